@@ -1,0 +1,281 @@
+//! `bsp bench env`: control steps per second of the port, against bare `mj_step` and Python dm_control.
+//!
+//! Every measurement replays the same workload: the body's walk task reset with one seed and driven by the same
+//! uniform actions (numpy's `RandomState(seed).uniform(-1, 1, size=(steps, nu))`, which `RandomState` reproduces),
+//! resetting at episode ends. Rounds interleave the measurements so a noisy machine hits all of them alike; each
+//! figure is the median over rounds and ratios are taken between medians of the same run.
+use crate::repo_root;
+use anyhow::{Context, Result, bail};
+use bsp_env::{Body, ControlEnv, Env, RandomState, TaskId, VecEnv, load_model, model_dir};
+use clap::{Args, Subcommand};
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Instant;
+
+#[derive(Subcommand)]
+pub enum BenchCommand {
+    /// Environment stepping speed per body: bare mj_step, one env, the vector env on 1 and all threads.
+    Env(EnvBenchArgs),
+}
+
+#[derive(Args)]
+pub struct EnvBenchArgs {
+    /// Also run the identical workload through Python dm_control and report the ratio.
+    #[arg(long)]
+    vs_dm_control: bool,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Control steps per measurement (walker; humanoid runs half as many).
+    #[arg(long, default_value_t = 20_000)]
+    steps: usize,
+    /// Interleaved rounds; medians are reported.
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
+    /// Environments in the vector env.
+    #[arg(long, default_value_t = 16)]
+    envs: usize,
+    /// Threads for the parallel vector env (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Seed of the workload (initial states and actions).
+    #[arg(long, default_value_t = 0)]
+    seed: u32,
+    /// Python of the dm_control reference venv.
+    #[arg(long)]
+    python: Option<PathBuf>,
+    /// Only these bodies (default: walker and humanoid).
+    #[arg(long, value_delimiter = ',')]
+    body: Vec<Body>,
+}
+
+#[derive(serde::Serialize)]
+struct BodyResult {
+    body: &'static str,
+    task: &'static str,
+    steps: usize,
+    rounds: usize,
+    bare_mj_step_steps_per_sec: f64,
+    env_steps_per_sec: f64,
+    vec_envs: usize,
+    vec_1_thread_steps_per_sec: f64,
+    vec_threads: usize,
+    vec_n_threads_steps_per_sec: f64,
+    /// vector env on `vec_threads` threads over the same on one thread.
+    vec_speedup: f64,
+    /// one env over bare mj_step.
+    ratio_vs_bare: f64,
+    dm_control_steps_per_sec: Option<f64>,
+    /// one env over dm_control, one core each.
+    ratio_vs_dm_control: Option<f64>,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    }
+}
+
+fn workload_actions(nu: usize, steps: usize, seed: u32) -> Vec<f64> {
+    let mut r = RandomState::new(seed);
+    (0..steps * nu).map(|_| r.uniform(-1.0, 1.0)).collect()
+}
+
+struct Workload {
+    task: TaskId,
+    seed: u32,
+    steps: usize,
+    nu: usize,
+    actions: Vec<f64>,
+}
+
+impl Workload {
+    fn bare(&self, model: &std::sync::Arc<bsp_env::MjModel>) -> Result<f64> {
+        let mut env = ControlEnv::with_model(model.clone(), self.task, self.seed)?;
+        env.reset(Some(self.seed))?;
+        let limit = env.spec().time_limit;
+        let t0 = Instant::now();
+        for (i, a) in self.actions.chunks_exact(self.nu).enumerate() {
+            env.physics_mut().step_bare(a);
+            if (i + 1) % limit == 0 {
+                env.reset(None)?;
+            }
+        }
+        Ok(self.steps as f64 / t0.elapsed().as_secs_f64())
+    }
+
+    fn env(&self, model: &std::sync::Arc<bsp_env::MjModel>) -> Result<f64> {
+        let mut env = ControlEnv::with_model(model.clone(), self.task, self.seed)?;
+        env.reset(Some(self.seed))?;
+        let t0 = Instant::now();
+        for a in self.actions.chunks_exact(self.nu) {
+            if env.step(a)?.done() {
+                env.reset(None)?;
+            }
+        }
+        Ok(self.steps as f64 / t0.elapsed().as_secs_f64())
+    }
+
+    fn vec(
+        &self,
+        model: &std::sync::Arc<bsp_env::MjModel>,
+        n: usize,
+        threads: usize,
+    ) -> Result<f64> {
+        let envs = (0..n)
+            .map(|i| {
+                ControlEnv::with_model(model.clone(), self.task, self.seed.wrapping_add(i as u32))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut venv = VecEnv::new(envs, threads)?;
+        venv.reset()?;
+        let iters = self.steps / n;
+        let t0 = Instant::now();
+        for batch in self.actions.chunks_exact(n * self.nu).take(iters) {
+            venv.step(batch)?;
+        }
+        Ok((iters * n) as f64 / t0.elapsed().as_secs_f64())
+    }
+
+    fn dm_control(&self, python: &PathBuf) -> Result<f64> {
+        let script = repo_root().join("scripts/reference/dmc_reference.py");
+        let out = Command::new(python)
+            .arg(&script)
+            .args([
+                "bench",
+                "--task",
+                self.task.name(),
+                "--steps",
+                &self.steps.to_string(),
+            ])
+            .args(["--seed", &self.seed.to_string(), "--rounds", "1"])
+            .env("MUJOCO_GL", "disable")
+            .output()
+            .with_context(|| format!("cannot run {}", python.display()))?;
+        if !out.status.success() {
+            bail!(
+                "dm_control benchmark failed: {}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            );
+        }
+        let v: serde_json::Value =
+            serde_json::from_slice(&out.stdout).context("dm_control benchmark output")?;
+        v["steps_per_sec"][0]
+            .as_f64()
+            .context("dm_control benchmark printed no steps_per_sec")
+    }
+}
+
+pub fn run(cmd: BenchCommand) -> Result<()> {
+    let BenchCommand::Env(args) = cmd;
+    anyhow::ensure!(
+        args.rounds >= 1 && args.envs >= 1 && args.steps >= 1000,
+        "need rounds >= 1, envs >= 1, steps >= 1000"
+    );
+    let threads = args
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let python = args
+        .python
+        .clone()
+        .unwrap_or_else(|| repo_root().join(".cache/venv/bin/python"));
+    if args.vs_dm_control && !python.exists() {
+        bail!(
+            "{} not found: run `python3 scripts/setup.py --venv` to create the dm_control reference venv",
+            python.display()
+        );
+    }
+    let bodies = if args.body.is_empty() {
+        Body::ALL.to_vec()
+    } else {
+        args.body.clone()
+    };
+    let mut results = Vec::new();
+    for body in bodies {
+        let task = body.tasks()[1];
+        let model = load_model(body, &model_dir())?;
+        let steps = if body == Body::Humanoid {
+            args.steps / 2
+        } else {
+            args.steps
+        };
+        let nu = model.ffi().nu as usize;
+        let w = Workload {
+            task,
+            seed: args.seed,
+            steps,
+            nu,
+            actions: workload_actions(nu, steps, args.seed),
+        };
+        let (mut bare, mut env, mut v1, mut vn, mut py) = (vec![], vec![], vec![], vec![], vec![]);
+        for round in 0..args.rounds {
+            if !args.json {
+                eprintln!("{}: round {}/{}", body, round + 1, args.rounds);
+            }
+            bare.push(w.bare(&model)?);
+            env.push(w.env(&model)?);
+            v1.push(w.vec(&model, args.envs, 1)?);
+            vn.push(w.vec(&model, args.envs, threads)?);
+            if args.vs_dm_control {
+                py.push(w.dm_control(&python)?);
+            }
+        }
+        let (bare, env, v1, vn) = (median(bare), median(env), median(v1), median(vn));
+        let py = (!py.is_empty()).then(|| median(py));
+        results.push(BodyResult {
+            body: body.name(),
+            task: task.name(),
+            steps,
+            rounds: args.rounds,
+            bare_mj_step_steps_per_sec: bare,
+            env_steps_per_sec: env,
+            vec_envs: args.envs,
+            vec_1_thread_steps_per_sec: v1,
+            vec_threads: threads,
+            vec_n_threads_steps_per_sec: vn,
+            vec_speedup: vn / v1,
+            ratio_vs_bare: env / bare,
+            dm_control_steps_per_sec: py,
+            ratio_vs_dm_control: py.map(|p| env / p),
+        });
+    }
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({"bench": "env", "results": results}))?
+        );
+        return Ok(());
+    }
+    println!(
+        "| body | task | bare mj_step | bsp env (1 core) | env / bare | vec {} envs, 1 thread | vec, {} threads | speed-up | dm_control (1 core) | bsp / dm_control |",
+        args.envs, threads
+    );
+    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    for r in &results {
+        let fmt =
+            |x: Option<f64>, suffix: &str| x.map_or("-".into(), |v| format!("{v:.2}{suffix}"));
+        println!(
+            "| {} | {} | {:.0} | {:.0} | {:.3} | {:.0} | {:.0} | {:.2}x | {} | {} |",
+            r.body,
+            r.task,
+            r.bare_mj_step_steps_per_sec,
+            r.env_steps_per_sec,
+            r.ratio_vs_bare,
+            r.vec_1_thread_steps_per_sec,
+            r.vec_n_threads_steps_per_sec,
+            r.vec_speedup,
+            r.dm_control_steps_per_sec
+                .map_or("-".into(), |v| format!("{v:.0}")),
+            fmt(r.ratio_vs_dm_control, "x"),
+        );
+    }
+    println!(
+        "(control steps per second, median of {} interleaved rounds)",
+        args.rounds
+    );
+    Ok(())
+}

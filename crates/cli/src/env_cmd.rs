@@ -1,0 +1,94 @@
+//! `bsp env ...`: list the tasks, print a seeded reset, replay a dm_control trace.
+use anyhow::Result;
+use bsp_env::trace::replay;
+use bsp_env::{ControlEnv, Env, TaskId};
+use clap::Subcommand;
+use std::path::PathBuf;
+
+#[derive(Subcommand)]
+pub enum EnvCommand {
+    /// The registered tasks with their observation and action sizes.
+    List,
+    /// Print the state after `reset(seed)` as JSON: {"qpos": [...], "qvel": [...], "obs": [...]}.
+    Reset {
+        #[arg(long)]
+        task: TaskId,
+        #[arg(long, default_value_t = 0)]
+        seed: u32,
+    },
+    /// Inject a dm_control trace's initial state, replay its actions, and report the largest differences;
+    /// exits non-zero when any exceeds the tolerance.
+    Replay {
+        trace: PathBuf,
+        #[arg(long, default_value_t = 1e-9)]
+        tol: f64,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub fn run(cmd: EnvCommand) -> Result<()> {
+    match cmd {
+        EnvCommand::List => {
+            println!(
+                "{:<16} {:>4} {:>4}  observation parts",
+                "task", "obs", "act"
+            );
+            for task in TaskId::ALL {
+                let env = ControlEnv::new(task, 0)?;
+                let s = env.spec();
+                let parts: Vec<String> = s
+                    .obs_parts
+                    .iter()
+                    .map(|(n, k)| format!("{n}({k})"))
+                    .collect();
+                println!(
+                    "{:<16} {:>4} {:>4}  {}",
+                    task.name(),
+                    s.obs_dim,
+                    s.act_dim,
+                    parts.join(" ")
+                );
+            }
+        }
+        EnvCommand::Reset { task, seed } => {
+            let mut env = ControlEnv::new(task, seed)?;
+            let obs = env.reset(Some(seed))?.obs;
+            let d = env.physics().data();
+            let out = serde_json::json!({"qpos": d.qpos(), "qvel": d.qvel(), "obs": obs});
+            println!("{out}");
+        }
+        EnvCommand::Replay { trace, tol, json } => {
+            let r = replay(&trace)?;
+            let ok = r.max_diff() <= tol && r.episode_end_matches;
+            if json {
+                println!("{}", serde_json::json!({"report": r, "tol": tol, "ok": ok}));
+            } else {
+                println!(
+                    "{}: {} steps; max |obs diff| {:.3e} (step {}), max |reward diff| {:.3e} (step {}), \
+                     reset obs diff {:.3e}, episode end {}",
+                    r.task,
+                    r.steps,
+                    r.max_obs_diff,
+                    r.max_obs_diff_step,
+                    r.max_reward_diff,
+                    r.max_reward_diff_step,
+                    r.reset_obs_diff,
+                    if r.episode_end_matches {
+                        "matches"
+                    } else {
+                        "DIFFERS"
+                    }
+                );
+            }
+            if !ok {
+                anyhow::bail!(
+                    "replay of {} differs from dm_control beyond tolerance {tol:e}",
+                    trace.display()
+                );
+            }
+        }
+    }
+    Ok(())
+}

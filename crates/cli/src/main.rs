@@ -1,0 +1,48 @@
+//! `bsp`: the command line of Body Schema Pretraining.
+mod bench;
+mod env_cmd;
+mod rollout;
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(
+    name = "bsp",
+    version,
+    about = "Body Schema Pretraining: reward-free body-dynamics pretraining for RL"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Random-policy rollouts of every task, printing returns and speed (the current main job).
+    Rollout(rollout::RolloutArgs),
+    /// Inspect and check the environments.
+    #[command(subcommand)]
+    Env(env_cmd::EnvCommand),
+    /// Speed benchmarks.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+/// The repository root (for the reference scripts and the venv that `scripts/setup.py --venv` makes).
+pub fn repo_root() -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Rollout(args) => rollout::run(args),
+        Command::Env(cmd) => env_cmd::run(cmd),
+        Command::Bench(cmd) => bench::run(cmd),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -1,0 +1,125 @@
+//! The `bsp` command line run as a user runs it.
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn bsp(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_bsp"))
+        .args(args)
+        .output()
+        .expect("run bsp")
+}
+
+fn reference(rel: &str) -> PathBuf {
+    let p = PathBuf::from(env!("BSP_DEFAULT_REFERENCE_DIR")).join(rel);
+    assert!(
+        p.exists(),
+        "{} missing: run `bash scripts/test.sh`",
+        p.display()
+    );
+    p
+}
+
+#[test]
+fn env_reset_prints_dm_control_state_as_json() {
+    let out = bsp(&["env", "reset", "--task", "humanoid-run", "--seed", "42"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let text = std::fs::read_to_string(reference("resets.jsonl")).unwrap();
+    let want: serde_json::Value = text
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .find(|v| v["task"] == "humanoid-run" && v["seed"] == 42 && v["episode"] == 1)
+        .unwrap();
+    for key in ["qpos", "qvel", "obs"] {
+        assert_eq!(got[key], want[key], "{key}");
+    }
+}
+
+#[test]
+fn env_replay_passes_a_dm_control_trace_and_fails_a_tampered_one() {
+    let trace = reference("traces/walker-run-out.jsonl");
+    let ok = bsp(&["env", "replay", trace.to_str().unwrap()]);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    assert!(String::from_utf8_lossy(&ok.stdout).contains("1000 steps"));
+
+    let text = std::fs::read_to_string(&trace).unwrap();
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    let mut step: serde_json::Value = serde_json::from_str(&lines[500]).unwrap();
+    step["reward"] = serde_json::json!(step["reward"].as_f64().unwrap() + 1e-6);
+    lines[500] = step.to_string();
+    let tampered = std::env::temp_dir().join(format!("bsp-tampered-{}.jsonl", std::process::id()));
+    std::fs::write(&tampered, lines.join("\n")).unwrap();
+    let bad = bsp(&["env", "replay", tampered.to_str().unwrap(), "--json"]);
+    assert!(!bad.status.success());
+    let report: serde_json::Value = serde_json::from_slice(&bad.stdout).unwrap();
+    assert_eq!(report["report"]["max_reward_diff_step"], 500);
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("beyond tolerance"));
+}
+
+#[test]
+fn unknown_task_is_a_clear_error() {
+    let out = bsp(&["env", "reset", "--task", "walker-fly"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("unknown task `walker-fly`") && err.contains("humanoid-stand"),
+        "{err}"
+    );
+}
+
+#[test]
+fn rollout_prints_a_return_per_task() {
+    let out = bsp(&["rollout", "--task", "walker-stand,humanoid-walk"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("walker-stand") && text.contains("humanoid-walk"),
+        "{text}"
+    );
+}
+
+#[test]
+fn bench_env_reports_every_figure_as_json() {
+    let out = bsp(&[
+        "bench",
+        "env",
+        "--json",
+        "--steps",
+        "2000",
+        "--rounds",
+        "1",
+        "--envs",
+        "2",
+        "--body",
+        "walker",
+        "--vs-dm-control",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let r = &v["results"][0];
+    assert_eq!(r["body"], "walker");
+    for key in [
+        "bare_mj_step_steps_per_sec",
+        "env_steps_per_sec",
+        "vec_n_threads_steps_per_sec",
+        "ratio_vs_dm_control",
+    ] {
+        assert!(r[key].as_f64().unwrap() > 0.0, "{key}: {r}");
+    }
+}

@@ -1,0 +1,182 @@
+//! MuJoCo physics with dm_control's stepping and reset semantics (`dm_control/mujoco/engine.py`).
+//!
+//! One [`MjModel`] per body is loaded once and shared (`Arc`) by every environment and thread; each environment
+//! owns its `MjData`. Warnings that MuJoCo raises during a step (which make it silently reset the data) become
+//! [`EnvError::Physics`], as dm_control's `check_invalid_state` turns them into `PhysicsError`.
+use crate::error::EnvError;
+use crate::task::Body;
+use mujoco_rs::mujoco_c::mjtWarning;
+use mujoco_rs::prelude::{MjData, MjModel, MjtObjBase};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+const N_WARNING: usize = mjtWarning::mjNWARNING as usize;
+const WARNING_NAMES: [&str; N_WARNING] = [
+    "mjWARN_INERTIA",
+    "mjWARN_CONTACTFULL",
+    "mjWARN_CNSTRFULL",
+    "mjWARN_BADQPOS",
+    "mjWARN_BADQVEL",
+    "mjWARN_BADQACC",
+    "mjWARN_BADCTRL",
+];
+
+/// The directory holding `suite/walker.xml`, `suite/humanoid.xml` and `suite/common/`: `$BSP_MODEL_DIR` if set,
+/// else the repository's `.cache/mujoco/models` that `scripts/setup.py` fills.
+pub fn model_dir() -> PathBuf {
+    std::env::var_os("BSP_MODEL_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("BSP_DEFAULT_MODEL_DIR")))
+}
+
+/// Loads the body's model from `dir` (see [`model_dir`]), failing clearly when the file is missing or invalid.
+pub fn load_model(body: Body, dir: &Path) -> Result<Arc<MjModel>, EnvError> {
+    let path = dir.join(body.xml());
+    if !path.is_file() {
+        return Err(EnvError::MissingModel { path });
+    }
+    let model = MjModel::from_xml(&path).map_err(|e| EnvError::ModelLoad {
+        path: path.clone(),
+        reason: e.to_string(),
+    })?;
+    Ok(Arc::new(model))
+}
+
+/// Looks up the id of a named model element, or says which task needed it.
+pub(crate) fn element_id(
+    model: &MjModel,
+    kind: MjtObjBase,
+    name: &str,
+    task: &str,
+) -> Result<usize, EnvError> {
+    model
+        .name_to_id(kind, name)
+        .ok_or_else(|| EnvError::ModelMismatch {
+            path: "loaded model".into(),
+            kind: match kind {
+                MjtObjBase::mjOBJ_BODY => "body",
+                MjtObjBase::mjOBJ_SENSOR => "sensor",
+                _ => "element",
+            },
+            name: name.to_string(),
+            task: task.to_string(),
+        })
+}
+
+/// One simulation: a shared model and this environment's data.
+pub struct Physics {
+    data: MjData<Arc<MjModel>>,
+    n_sub_steps: usize,
+}
+
+impl Physics {
+    pub fn new(model: Arc<MjModel>, n_sub_steps: usize) -> Self {
+        assert!(n_sub_steps >= 1, "n_sub_steps must be at least 1");
+        Self {
+            data: MjData::new(model),
+            n_sub_steps,
+        }
+    }
+
+    pub fn model(&self) -> &MjModel {
+        self.data.model()
+    }
+
+    pub fn data(&self) -> &MjData<Arc<MjModel>> {
+        &self.data
+    }
+
+    pub fn data_mut(&mut self) -> &mut MjData<Arc<MjModel>> {
+        &mut self.data
+    }
+
+    pub fn n_sub_steps(&self) -> usize {
+        self.n_sub_steps
+    }
+
+    pub fn nu(&self) -> usize {
+        self.model().ffi().nu as usize
+    }
+
+    fn warning_counts(&self) -> [i32; N_WARNING] {
+        let w = self.data.warning();
+        std::array::from_fn(|i| w[i].number)
+    }
+
+    /// Runs `f` and fails if it raised any MuJoCo warning (dm_control's `check_invalid_state`).
+    fn checked(&mut self, f: impl FnOnce(&mut MjData<Arc<MjModel>>)) -> Result<(), EnvError> {
+        let before = self.warning_counts();
+        f(&mut self.data);
+        let after = self.warning_counts();
+        let raised: Vec<&str> = (0..N_WARNING)
+            .filter(|&i| after[i] > before[i])
+            .map(|i| WARNING_NAMES[i])
+            .collect();
+        if raised.is_empty() {
+            Ok(())
+        } else {
+            Err(EnvError::Physics {
+                warnings: raised.join(", "),
+            })
+        }
+    }
+
+    /// `Physics.reset()`: `mj_resetData` then `mj_forward`, warnings ignored (as dm_control's `reset_context` does).
+    ///
+    /// dm_control runs these forwards with actuation disabled; here the controls are zero after `mj_resetData` and
+    /// both bodies' actuators are plain motors (gain x ctrl, no bias, no dynamics), so actuation contributes exactly
+    /// nothing and the shared model need not be mutated. The parity tests check the resulting state bit for bit.
+    pub fn reset(&mut self) {
+        self.data.reset();
+        self.data.forward();
+    }
+
+    /// `Physics.after_reset()`: `mj_forward` of the state the task set.
+    pub fn forward(&mut self) -> Result<(), EnvError> {
+        self.checked(|d| d.forward())
+    }
+
+    /// Sets the controls to `ctrl` and advances one control step in dm_control's order: `mj_step2`,
+    /// `mj_step` x (n - 1), `mj_step1`, so positions, velocities and sensors are current for the new state.
+    pub fn step(&mut self, ctrl: &[f64]) -> Result<(), EnvError> {
+        self.data.ctrl_mut().copy_from_slice(ctrl);
+        let n = self.n_sub_steps;
+        self.checked(|d| {
+            d.step2();
+            for _ in 1..n {
+                d.step();
+            }
+            d.step1();
+        })
+    }
+
+    /// Overwrites qpos and qvel (other state stays as the last reset left it); call [`Physics::forward`] next.
+    pub fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<(), EnvError> {
+        let (nq, nv) = (self.data.qpos().len(), self.data.qvel().len());
+        if qpos.len() != nq {
+            return Err(EnvError::StateLength {
+                what: "qpos",
+                expected: nq,
+                got: qpos.len(),
+            });
+        }
+        if qvel.len() != nv {
+            return Err(EnvError::StateLength {
+                what: "qvel",
+                expected: nv,
+                got: qvel.len(),
+            });
+        }
+        self.data.qpos_mut().copy_from_slice(qpos);
+        self.data.qvel_mut().copy_from_slice(qvel);
+        Ok(())
+    }
+
+    /// Bare physics for the benchmark ceiling: controls, then `mj_step` x n, no observation or reward.
+    pub fn step_bare(&mut self, ctrl: &[f64]) {
+        self.data.ctrl_mut().copy_from_slice(ctrl);
+        for _ in 0..self.n_sub_steps {
+            self.data.step();
+        }
+    }
+}

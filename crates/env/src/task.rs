@@ -1,0 +1,191 @@
+//! The task interface and the registry of tasks by name (dm_control's `control.Task` and `suite.load`).
+use crate::error::EnvError;
+use crate::physics::Physics;
+use crate::rng::RandomState;
+use crate::tasks::{humanoid::Humanoid, walker::Walker};
+use mujoco_rs::prelude::MjModel;
+use std::fmt;
+use std::str::FromStr;
+
+/// A robot body: one MuJoCo model shared by all of its tasks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Body {
+    Walker,
+    Humanoid,
+}
+
+impl Body {
+    pub const ALL: [Body; 2] = [Body::Walker, Body::Humanoid];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Body::Walker => "walker",
+            Body::Humanoid => "humanoid",
+        }
+    }
+
+    /// The model file, relative to the model directory (dm_control's `suite/` layout).
+    pub fn xml(self) -> &'static str {
+        match self {
+            Body::Walker => "suite/walker.xml",
+            Body::Humanoid => "suite/humanoid.xml",
+        }
+    }
+
+    /// The tasks of this body, in registry order.
+    pub fn tasks(self) -> &'static [TaskId] {
+        match self {
+            Body::Walker => &[TaskId::WalkerStand, TaskId::WalkerWalk, TaskId::WalkerRun],
+            Body::Humanoid => &[
+                TaskId::HumanoidStand,
+                TaskId::HumanoidWalk,
+                TaskId::HumanoidRun,
+            ],
+        }
+    }
+
+    /// Named parts of the observation, in dm_control's order, with their sizes.
+    pub fn obs_parts(self) -> &'static [(&'static str, usize)] {
+        match self {
+            Body::Walker => Walker::OBS_PARTS,
+            Body::Humanoid => Humanoid::OBS_PARTS,
+        }
+    }
+
+    /// Physics steps per control step: dm_control's control timestep 0.025 s over the model's timestep.
+    pub fn n_sub_steps(self) -> usize {
+        match self {
+            Body::Walker => 10,
+            Body::Humanoid => 5,
+        }
+    }
+}
+
+impl fmt::Display for Body {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Body {
+    type Err = EnvError;
+    fn from_str(s: &str) -> Result<Self, EnvError> {
+        Body::ALL
+            .into_iter()
+            .find(|b| b.name() == s)
+            .ok_or_else(|| EnvError::UnknownBody {
+                name: s.to_string(),
+            })
+    }
+}
+
+/// The six tasks, registered by their names `walker-stand` ... `humanoid-run`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum TaskId {
+    WalkerStand,
+    WalkerWalk,
+    WalkerRun,
+    HumanoidStand,
+    HumanoidWalk,
+    HumanoidRun,
+}
+
+impl TaskId {
+    pub const ALL: [TaskId; 6] = [
+        TaskId::WalkerStand,
+        TaskId::WalkerWalk,
+        TaskId::WalkerRun,
+        TaskId::HumanoidStand,
+        TaskId::HumanoidWalk,
+        TaskId::HumanoidRun,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            TaskId::WalkerStand => "walker-stand",
+            TaskId::WalkerWalk => "walker-walk",
+            TaskId::WalkerRun => "walker-run",
+            TaskId::HumanoidStand => "humanoid-stand",
+            TaskId::HumanoidWalk => "humanoid-walk",
+            TaskId::HumanoidRun => "humanoid-run",
+        }
+    }
+
+    pub fn body(self) -> Body {
+        match self {
+            TaskId::WalkerStand | TaskId::WalkerWalk | TaskId::WalkerRun => Body::Walker,
+            _ => Body::Humanoid,
+        }
+    }
+
+    /// dm_control's task name within the domain (`stand`, `walk`, `run`).
+    pub fn dm_task(self) -> &'static str {
+        self.name()
+            .split_once('-')
+            .map(|(_, t)| t)
+            .unwrap_or_default()
+    }
+
+    /// Target horizontal speed in m/s (0 for stand), the `move_speed` of dm_control's task constructors.
+    pub fn move_speed(self) -> f64 {
+        match self {
+            TaskId::WalkerStand | TaskId::HumanoidStand => 0.0,
+            TaskId::WalkerWalk | TaskId::HumanoidWalk => 1.0,
+            TaskId::WalkerRun => 8.0,
+            TaskId::HumanoidRun => 10.0,
+        }
+    }
+
+    /// Builds the task's reward and observation code against a loaded model of its body.
+    pub fn build(self, model: &MjModel) -> Result<Box<dyn Task>, EnvError> {
+        Ok(match self.body() {
+            Body::Walker => Box::new(Walker::new(self, model)?),
+            Body::Humanoid => Box::new(Humanoid::new(self, model)?),
+        })
+    }
+}
+
+impl fmt::Display for TaskId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for TaskId {
+    type Err = EnvError;
+    fn from_str(s: &str) -> Result<Self, EnvError> {
+        TaskId::ALL
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| EnvError::UnknownTask {
+                name: s.to_string(),
+                known: TaskId::ALL.map(|t| t.name()).join(", "),
+            })
+    }
+}
+
+/// What a task decides in dm_control's control loop (`rl/control.py`'s `Task`).
+///
+/// The environment calls, per episode, `initialize_episode` once, then per control step sets the controls,
+/// advances the physics and reads `reward`, `observation` and `terminated` of the new state.
+pub trait Task: Send {
+    fn id(&self) -> TaskId;
+
+    /// Randomises the initial state from `random` (dm_control's `initialize_episode`). The physics has just been
+    /// reset; the environment runs `mj_forward` afterwards.
+    fn initialize_episode(
+        &mut self,
+        physics: &mut Physics,
+        random: &mut RandomState,
+    ) -> Result<(), EnvError>;
+
+    /// Writes the flattened observation, parts in `Body::obs_parts` order, into `out` (its length is the obs size).
+    fn observation(&self, physics: &Physics, out: &mut [f64]);
+
+    /// The task reward of the current state (and current controls).
+    fn reward(&self, physics: &Physics) -> f64;
+
+    /// Whether the episode ends here for a reason other than the time limit (never, for the six suite tasks).
+    fn terminated(&self, physics: &Physics) -> bool;
+}

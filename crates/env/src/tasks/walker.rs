@@ -1,0 +1,100 @@
+//! The planar walker (`dm_control/suite/walker.py`): stand, walk (1 m/s) and run (8 m/s).
+use super::randomize_limited_and_rotational_joints;
+use crate::error::EnvError;
+use crate::physics::{Physics, element_id};
+use crate::rewards::{DEFAULT_VALUE_AT_MARGIN, Sigmoid, tolerance};
+use crate::rng::RandomState;
+use crate::task::{Task, TaskId};
+use mujoco_rs::prelude::{MjModel, MjtObjBase};
+
+const STAND_HEIGHT: f64 = 1.2;
+
+pub struct Walker {
+    id: TaskId,
+    move_speed: f64,
+    torso: usize,
+    subtreelinvel_adr: usize,
+}
+
+impl Walker {
+    /// orientations: `xmat[1:, (xx, xz)]` of the 7 bodies; height: torso z; velocity: qvel.
+    pub const OBS_PARTS: &'static [(&'static str, usize)] =
+        &[("orientations", 14), ("height", 1), ("velocity", 9)];
+
+    pub fn new(id: TaskId, model: &MjModel) -> Result<Self, EnvError> {
+        let torso = element_id(model, MjtObjBase::mjOBJ_BODY, "torso", id.name())?;
+        let sensor = element_id(
+            model,
+            MjtObjBase::mjOBJ_SENSOR,
+            "torso_subtreelinvel",
+            id.name(),
+        )?;
+        Ok(Self {
+            id,
+            move_speed: id.move_speed(),
+            torso,
+            subtreelinvel_adr: model.sensor_adr()[sensor] as usize,
+        })
+    }
+
+    fn torso_height(&self, physics: &Physics) -> f64 {
+        physics.data().xpos()[self.torso][2]
+    }
+}
+
+impl Task for Walker {
+    fn id(&self) -> TaskId {
+        self.id
+    }
+
+    fn initialize_episode(
+        &mut self,
+        physics: &mut Physics,
+        random: &mut RandomState,
+    ) -> Result<(), EnvError> {
+        randomize_limited_and_rotational_joints(physics, random)
+    }
+
+    fn observation(&self, physics: &Physics, out: &mut [f64]) {
+        let d = physics.data();
+        let xmat = d.xmat();
+        for (i, m) in xmat[1..].iter().enumerate() {
+            out[2 * i] = m[0];
+            out[2 * i + 1] = m[2];
+        }
+        let k = 2 * (xmat.len() - 1);
+        out[k] = self.torso_height(physics);
+        out[k + 1..].copy_from_slice(d.qvel());
+    }
+
+    fn reward(&self, physics: &Physics) -> f64 {
+        let d = physics.data();
+        let standing = tolerance(
+            self.torso_height(physics),
+            STAND_HEIGHT,
+            f64::INFINITY,
+            STAND_HEIGHT / 2.0,
+            Sigmoid::Gaussian,
+            DEFAULT_VALUE_AT_MARGIN,
+        );
+        let upright = (1.0 + d.xmat()[self.torso][8]) / 2.0;
+        let stand_reward = (3.0 * standing + upright) / 4.0;
+        if self.move_speed == 0.0 {
+            return stand_reward;
+        }
+        let horizontal_velocity = d.sensordata()[self.subtreelinvel_adr];
+        let move_reward = tolerance(
+            horizontal_velocity,
+            self.move_speed,
+            f64::INFINITY,
+            self.move_speed / 2.0,
+            Sigmoid::Linear,
+            0.5,
+        );
+        stand_reward * (5.0 * move_reward + 1.0) / 6.0
+    }
+
+    fn terminated(&self, _physics: &Physics) -> bool {
+        false
+    }
+}

@@ -1,0 +1,198 @@
+//! N environments stepped in parallel on worker threads, auto-resetting, sharing one `MjModel`.
+//!
+//! Every environment owns its random stream, so what each one does depends only on its seed and its actions:
+//! results are identical whatever the number of threads.
+use crate::control::{Env, EnvSpec, Info};
+use crate::error::EnvError;
+use crate::physics::{load_model, model_dir};
+use crate::pool::Pool;
+use crate::rng::derive_seed;
+use crate::task::TaskId;
+use crate::wrappers::EnvConfig;
+
+/// The result of one step of every environment. Arrays are env-major: `obs[i * obs_dim..(i + 1) * obs_dim]`.
+#[derive(Clone, Debug)]
+pub struct VecStep {
+    /// The observation to act on next: the first of a new episode where one ended.
+    pub obs: Vec<f64>,
+    pub reward: Vec<f64>,
+    pub terminated: Vec<bool>,
+    pub truncated: Vec<bool>,
+    /// The last observation of an episode that ended at this step (to bootstrap truncations from).
+    pub final_obs: Vec<Option<Vec<f64>>>,
+    /// The info of this step (its task and, at an episode's end, why it ended).
+    pub info: Vec<Info>,
+    /// The task of each environment's current episode (the new one after an auto-reset).
+    pub task: Vec<TaskId>,
+}
+
+pub struct VecEnv<E: Env = Box<dyn Env>> {
+    envs: Vec<E>,
+    pool: Pool,
+    spec: EnvSpec,
+    started: bool,
+}
+
+struct OneStep {
+    obs: Vec<f64>,
+    reward: f64,
+    terminated: bool,
+    truncated: bool,
+    final_obs: Option<Vec<f64>>,
+    info: Info,
+    task: TaskId,
+}
+
+impl VecEnv<Box<dyn Env>> {
+    /// `n` environments of `cfg` on one shared model; environment i has seed `derive_seed(root_seed, "env", i)`.
+    pub fn from_config(
+        cfg: &EnvConfig,
+        n: usize,
+        root_seed: u64,
+        threads: usize,
+    ) -> Result<Self, EnvError> {
+        let (body, _) = cfg.tasks()?;
+        let model = load_model(body, &model_dir())?;
+        let envs = (0..n)
+            .map(|i| cfg.build(model.clone(), derive_seed(root_seed, "env", i as u64)))
+            .collect::<Result<Vec<_>, _>>()?;
+        Self::new(envs, threads)
+    }
+}
+
+impl<E: Env> VecEnv<E> {
+    /// Steps `envs` on `threads` worker threads (1: on the calling thread).
+    pub fn new(envs: Vec<E>, threads: usize) -> Result<Self, EnvError> {
+        let spec = envs
+            .first()
+            .ok_or_else(|| EnvError::Config("a vector env needs at least one env".into()))?
+            .spec()
+            .clone();
+        if envs
+            .iter()
+            .any(|e| e.spec().obs_dim != spec.obs_dim || e.spec().act_dim != spec.act_dim)
+        {
+            return Err(EnvError::Config(
+                "all envs of a vector env must share observation and action sizes".into(),
+            ));
+        }
+        if threads == 0 {
+            return Err(EnvError::Config("threads must be at least 1".into()));
+        }
+        let pool = Pool::new(threads)
+            .map_err(|e| EnvError::Config(format!("cannot start {threads} env threads: {e}")))?;
+        Ok(Self {
+            envs,
+            pool,
+            spec,
+            started: false,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.envs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.envs.is_empty()
+    }
+
+    pub fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    /// Resets every environment (continuing each one's stream) and returns the stacked first observations
+    /// and each episode's task.
+    pub fn reset(&mut self) -> Result<(Vec<f64>, Vec<TaskId>), EnvError> {
+        let resets = self.run(|env, _| env.reset(None), &[])?;
+        self.started = true;
+        let tasks = resets.iter().map(|r| r.info.task).collect();
+        Ok((resets.into_iter().flat_map(|r| r.obs).collect(), tasks))
+    }
+
+    /// Steps every environment with its slice of `actions` (`len() * act_dim` values), resetting those whose
+    /// episode ended.
+    pub fn step(&mut self, actions: &[f64]) -> Result<VecStep, EnvError> {
+        if !self.started {
+            return Err(EnvError::NeedsReset);
+        }
+        let expected = self.envs.len() * self.spec.act_dim;
+        if actions.len() != expected {
+            return Err(EnvError::Config(format!(
+                "vector env step takes {} envs x {} actions = {expected} values, got {}",
+                self.envs.len(),
+                self.spec.act_dim,
+                actions.len()
+            )));
+        }
+        let steps = self.run(
+            |env, a| {
+                let t = env.step(a)?;
+                if t.done() {
+                    let r = env.reset(None)?;
+                    Ok(OneStep {
+                        obs: r.obs,
+                        reward: t.reward,
+                        terminated: t.terminated,
+                        truncated: t.truncated,
+                        final_obs: Some(t.obs),
+                        info: t.info,
+                        task: r.info.task,
+                    })
+                } else {
+                    Ok(OneStep {
+                        obs: t.obs,
+                        reward: t.reward,
+                        terminated: false,
+                        truncated: false,
+                        final_obs: None,
+                        info: t.info,
+                        task: t.info.task,
+                    })
+                }
+            },
+            actions,
+        );
+        let steps = steps.inspect_err(|_| self.started = false)?;
+        let mut out = VecStep {
+            obs: Vec::with_capacity(self.envs.len() * self.spec.obs_dim),
+            reward: Vec::with_capacity(self.envs.len()),
+            terminated: Vec::with_capacity(self.envs.len()),
+            truncated: Vec::with_capacity(self.envs.len()),
+            final_obs: Vec::with_capacity(self.envs.len()),
+            info: Vec::with_capacity(self.envs.len()),
+            task: Vec::with_capacity(self.envs.len()),
+        };
+        for s in steps {
+            out.obs.extend_from_slice(&s.obs);
+            out.reward.push(s.reward);
+            out.terminated.push(s.terminated);
+            out.truncated.push(s.truncated);
+            out.final_obs.push(s.final_obs);
+            out.info.push(s.info);
+            out.task.push(s.task);
+        }
+        Ok(out)
+    }
+
+    /// Applies `f` to every env (with its action slice, if any) on the pool's threads; results and the first
+    /// error come back in env order.
+    fn run<T: Send>(
+        &mut self,
+        f: impl Fn(&mut E, &[f64]) -> Result<T, EnvError> + Sync,
+        actions: &[f64],
+    ) -> Result<Vec<T>, EnvError> {
+        let act = self.spec.act_dim;
+        let slice = |i: usize| {
+            if actions.is_empty() {
+                &[][..]
+            } else {
+                &actions[i * act..(i + 1) * act]
+            }
+        };
+        self.pool
+            .map_mut(&mut self.envs, |i, e| f(e, slice(i)))
+            .into_iter()
+            .collect()
+    }
+}

@@ -1,0 +1,47 @@
+//! Action repeat: each action is applied `repeat` times, rewards summed, stopping early if the episode ends.
+use crate::control::{Env, EnvSpec, Reset, Transition};
+use crate::error::EnvError;
+
+pub struct ActionRepeat<E: Env> {
+    env: E,
+    repeat: usize,
+    /// The inner spec with the control timestep and time limit counted in repeated steps.
+    spec: EnvSpec,
+}
+
+impl<E: Env> ActionRepeat<E> {
+    pub fn new(env: E, repeat: usize) -> Result<Self, EnvError> {
+        if repeat == 0 {
+            return Err(EnvError::Config(
+                "env.action_repeat must be at least 1".into(),
+            ));
+        }
+        let mut spec = env.spec().clone();
+        spec.control_timestep *= repeat as f64;
+        spec.time_limit = spec.time_limit.div_ceil(repeat);
+        Ok(Self { env, repeat, spec })
+    }
+}
+
+impl<E: Env> Env for ActionRepeat<E> {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+    fn reset(&mut self, seed: Option<u32>) -> Result<Reset, EnvError> {
+        self.env.reset(seed)
+    }
+    fn step(&mut self, action: &[f64]) -> Result<Transition, EnvError> {
+        let mut t = self.env.step(action)?;
+        for _ in 1..self.repeat {
+            if t.done() {
+                break;
+            }
+            let next = self.env.step(action)?;
+            t = Transition {
+                reward: t.reward + next.reward,
+                ..next
+            };
+        }
+        Ok(t)
+    }
+}

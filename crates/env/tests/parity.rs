@@ -1,0 +1,88 @@
+//! Parity with Python dm_control 1.0.50 on the same libmujoco 3.17.0: full-episode traces of all six tasks
+//! (actions inside and outside [-1, 1]) and seeded resets, from `scripts/reference/dmc_reference.py`.
+//! `scripts/test.sh` (the README's test command) generates the reference data before running the tests.
+use bsp_env::trace::replay;
+use bsp_env::{ControlEnv, Env, TaskId};
+use std::path::PathBuf;
+
+fn reference_dir() -> PathBuf {
+    let dir = std::env::var_os("BSP_REFERENCE_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("BSP_DEFAULT_REFERENCE_DIR")));
+    assert!(
+        dir.join("stamp.txt").is_file(),
+        "no dm_control reference data in {}: run `bash scripts/test.sh` (it makes the venv and the data), or \
+         `.cache/venv/bin/python scripts/reference/dmc_reference.py all --out .cache/reference`",
+        dir.display()
+    );
+    dir
+}
+
+#[test]
+fn every_task_replays_dm_control_traces_within_1e9() {
+    let dir = reference_dir().join("traces");
+    let mut seen = Vec::new();
+    for task in TaskId::ALL {
+        for range in ["in", "out"] {
+            let path = dir.join(format!("{task}-{range}.jsonl"));
+            let r = replay(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            assert_eq!(
+                r.steps,
+                1000,
+                "{}: a trace is a full episode",
+                path.display()
+            );
+            assert!(
+                r.episode_end_matches,
+                "{}: time limit must truncate at step 1000 exactly",
+                path.display()
+            );
+            assert!(r.max_diff() <= 1e-9, "{}: {r:?}", path.display());
+            seen.push(format!(
+                "{task}-{range}: obs {:.1e} reward {:.1e}",
+                r.max_obs_diff, r.max_reward_diff
+            ));
+        }
+    }
+    eprintln!("{}", seen.join("\n"));
+}
+
+#[derive(serde::Deserialize)]
+struct ResetLine {
+    task: String,
+    seed: u32,
+    episode: u32,
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
+    obs: Vec<f64>,
+}
+
+#[test]
+fn seeded_resets_match_dm_control_bit_for_bit() {
+    let text = std::fs::read_to_string(reference_dir().join("resets.jsonl")).unwrap();
+    let lines: Vec<ResetLine> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(
+        lines.len() >= 6 * 2 * 5,
+        "expected several seeds per task, got {} resets",
+        lines.len()
+    );
+    let mut env: Option<ControlEnv> = None;
+    for line in &lines {
+        let task: TaskId = line.task.parse().unwrap();
+        let reset = if line.episode == 1 {
+            let e = env.insert(ControlEnv::new(task, line.seed).unwrap());
+            e.reset(Some(line.seed)).unwrap()
+        } else {
+            // Later episodes of the same env continue its stream, as dm_control's do.
+            env.as_mut().unwrap().reset(None).unwrap()
+        };
+        let e = env.as_ref().unwrap();
+        let what = format!("{} seed {} episode {}", line.task, line.seed, line.episode);
+        assert_eq!(e.physics().data().qpos(), &line.qpos[..], "qpos of {what}");
+        assert_eq!(e.physics().data().qvel(), &line.qvel[..], "qvel of {what}");
+        assert_eq!(reset.obs, line.obs, "obs of {what}");
+    }
+}

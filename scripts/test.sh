@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# The README's second command: the whole test suite. Sets up what it needs by itself: the pinned MuJoCo library and
+# model files, the Python dm_control reference venv, and the reference traces the parity tests replay.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+python3 scripts/setup.py --venv
+.cache/venv/bin/python scripts/reference/dmc_reference.py all --out .cache/reference
+python3 -m unittest discover -s scripts/tests
+cargo fmt --all -- --check
+# Release profile: the same build as the main job (built once), and full 1000-step episodes run fast.
+cargo test --release --locked --workspace
