@@ -8,4 +8,8 @@ python3 scripts/setup.py --venv
 python3 -m unittest discover -s scripts/tests
 cargo fmt --all -- --check
 # Release profile: the same build as the main job (built once), and full 1000-step episodes run fast.
-cargo test --release --locked --workspace
+log=$(mktemp)
+cargo test --release --locked --workspace 2>&1 | tee "$log"
+# One closing line over all test binaries.
+awk '/^test result:/ { p += $4; f += $6 } END { printf "cargo test: %d passed, %d failed\n", p, f }' "$log"
+rm -f "$log"

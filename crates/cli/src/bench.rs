@@ -2,14 +2,17 @@
 //!
 //! Every measurement replays the same workload: the body's walk task reset with one seed and driven by the same
 //! uniform actions (numpy's `RandomState(seed).uniform(-1, 1, size=(steps, nu))`, which `RandomState` reproduces),
-//! resetting at episode ends. Rounds interleave the measurements so a noisy machine hits all of them alike; each
-//! figure is the median over rounds and ratios are taken between medians of the same run.
+//! resetting at episode ends. The pairs that make the Rust-side ratios (bare mj_step vs env; vector env on 1 vs N
+//! threads) run on identical trajectories, alternating in blocks of about 100 control steps, because this machine's
+//! speed drifts by tens of percent over seconds. dm_control runs in its own process once per round. Each figure is
+//! the median over rounds.
 use crate::repo_root;
 use anyhow::{Context, Result, bail};
-use bsp_env::{Body, ControlEnv, Env, RandomState, TaskId, VecEnv, load_model, model_dir};
+use bsp_env::{Body, ControlEnv, Env, MjModel, RandomState, TaskId, VecEnv, load_model, model_dir};
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
 use std::process::Command;
+use std::sync::Arc;
 use std::time::Instant;
 
 #[derive(Subcommand)]
@@ -93,52 +96,100 @@ struct Workload {
     actions: Vec<f64>,
 }
 
+/// Times two steppers over the same number of blocks, alternating block by block (and which goes first), so that
+/// a machine whose speed drifts over seconds slows both alike. Returns the seconds each one took.
+fn interleaved(
+    blocks: usize,
+    mut a: impl FnMut(usize) -> Result<()>,
+    mut b: impl FnMut(usize) -> Result<()>,
+) -> Result<(f64, f64)> {
+    let (mut ta, mut tb) = (0.0, 0.0);
+    for k in 0..blocks {
+        let time = |f: &mut dyn FnMut(usize) -> Result<()>| -> Result<f64> {
+            let t0 = Instant::now();
+            f(k)?;
+            Ok(t0.elapsed().as_secs_f64())
+        };
+        if k % 2 == 0 {
+            ta += time(&mut a)?;
+            tb += time(&mut b)?;
+        } else {
+            tb += time(&mut b)?;
+            ta += time(&mut a)?;
+        }
+    }
+    Ok((ta, tb))
+}
+
+/// Control steps per interleaved block of the single-env measurements.
+const BLOCK: usize = 100;
+
 impl Workload {
-    fn bare(&self, model: &std::sync::Arc<bsp_env::MjModel>) -> Result<f64> {
+    fn single_env(&self, model: &Arc<MjModel>) -> Result<ControlEnv> {
         let mut env = ControlEnv::with_model(model.clone(), self.task, self.seed)?;
         env.reset(Some(self.seed))?;
+        Ok(env)
+    }
+
+    /// (bare mj_step, bsp env) steps/s on the same states and actions.
+    fn bare_and_env(&self, model: &Arc<MjModel>) -> Result<(f64, f64)> {
+        let (mut bare, mut env) = (self.single_env(model)?, self.single_env(model)?);
         let limit = env.spec().time_limit;
-        let t0 = Instant::now();
-        for (i, a) in self.actions.chunks_exact(self.nu).enumerate() {
-            env.physics_mut().step_bare(a);
-            if (i + 1) % limit == 0 {
-                env.reset(None)?;
-            }
-        }
-        Ok(self.steps as f64 / t0.elapsed().as_secs_f64())
+        let rows: Vec<&[f64]> = self.actions.chunks_exact(self.nu).collect();
+        let (t_bare, t_env) = interleaved(
+            self.steps / BLOCK,
+            |k| {
+                for i in k * BLOCK..(k + 1) * BLOCK {
+                    bare.physics_mut().step_bare(rows[i]);
+                    if (i + 1) % limit == 0 {
+                        bare.reset(None)?;
+                    }
+                }
+                Ok(())
+            },
+            |k| {
+                for row in &rows[k * BLOCK..(k + 1) * BLOCK] {
+                    if env.step(row)?.done() {
+                        env.reset(None)?;
+                    }
+                }
+                Ok(())
+            },
+        )?;
+        let steps = (self.steps / BLOCK * BLOCK) as f64;
+        Ok((steps / t_bare, steps / t_env))
     }
 
-    fn env(&self, model: &std::sync::Arc<bsp_env::MjModel>) -> Result<f64> {
-        let mut env = ControlEnv::with_model(model.clone(), self.task, self.seed)?;
-        env.reset(Some(self.seed))?;
-        let t0 = Instant::now();
-        for a in self.actions.chunks_exact(self.nu) {
-            if env.step(a)?.done() {
-                env.reset(None)?;
+    /// (vector env on 1 thread, on `threads`) steps/s: identical envs and actions.
+    fn vec(&self, model: &Arc<MjModel>, n: usize, threads: usize) -> Result<(f64, f64)> {
+        let make = |threads| -> Result<VecEnv<ControlEnv>> {
+            let envs = (0..n)
+                .map(|i| {
+                    ControlEnv::with_model(
+                        model.clone(),
+                        self.task,
+                        self.seed.wrapping_add(i as u32),
+                    )
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            let mut venv = VecEnv::new(envs, threads)?;
+            venv.reset()?;
+            Ok(venv)
+        };
+        let (mut one, mut many) = (make(1)?, make(threads)?);
+        let batches: Vec<&[f64]> = self.actions.chunks_exact(n * self.nu).collect();
+        // Blocks of about BLOCK control steps each.
+        let per_block = (BLOCK / n).max(1);
+        let blocks = batches.len() / per_block;
+        let run = |venv: &mut VecEnv<ControlEnv>, k: usize| -> Result<()> {
+            for b in &batches[k * per_block..(k + 1) * per_block] {
+                venv.step(b)?;
             }
-        }
-        Ok(self.steps as f64 / t0.elapsed().as_secs_f64())
-    }
-
-    fn vec(
-        &self,
-        model: &std::sync::Arc<bsp_env::MjModel>,
-        n: usize,
-        threads: usize,
-    ) -> Result<f64> {
-        let envs = (0..n)
-            .map(|i| {
-                ControlEnv::with_model(model.clone(), self.task, self.seed.wrapping_add(i as u32))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let mut venv = VecEnv::new(envs, threads)?;
-        venv.reset()?;
-        let iters = self.steps / n;
-        let t0 = Instant::now();
-        for batch in self.actions.chunks_exact(n * self.nu).take(iters) {
-            venv.step(batch)?;
-        }
-        Ok((iters * n) as f64 / t0.elapsed().as_secs_f64())
+            Ok(())
+        };
+        let (t1, tn) = interleaved(blocks, |k| run(&mut one, k), |k| run(&mut many, k))?;
+        let steps = (blocks * per_block * n) as f64;
+        Ok((steps / t1, steps / tn))
     }
 
     fn dm_control(&self, python: &PathBuf) -> Result<f64> {
@@ -216,10 +267,12 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             if !args.json {
                 eprintln!("{}: round {}/{}", body, round + 1, args.rounds);
             }
-            bare.push(w.bare(&model)?);
-            env.push(w.env(&model)?);
-            v1.push(w.vec(&model, args.envs, 1)?);
-            vn.push(w.vec(&model, args.envs, threads)?);
+            let (b, e) = w.bare_and_env(&model)?;
+            let (one, many) = w.vec(&model, args.envs, threads)?;
+            bare.push(b);
+            env.push(e);
+            v1.push(one);
+            vn.push(many);
             if args.vs_dm_control {
                 py.push(w.dm_control(&python)?);
             }

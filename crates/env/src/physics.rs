@@ -6,9 +6,9 @@
 use crate::error::EnvError;
 use crate::task::Body;
 use mujoco_rs::mujoco_c::mjtWarning;
-use mujoco_rs::prelude::{MjData, MjModel, MjtObjBase};
+use mujoco_rs::prelude::{MjData, MjLogMessage, MjModel, MjtObjBase, set_log_handler};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, Once};
 
 const N_WARNING: usize = mjtWarning::mjNWARNING as usize;
 const WARNING_NAMES: [&str; N_WARNING] = [
@@ -29,8 +29,22 @@ pub fn model_dir() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from(env!("BSP_DEFAULT_MODEL_DIR")))
 }
 
+/// MuJoCo's default message handler prints and appends to `MUJOCO_LOG.TXT` in the working directory; warnings
+/// already reach the caller as [`EnvError::Physics`], so they only go to stderr here, and no file is left behind.
+fn log_to_stderr(message: &MjLogMessage) {
+    eprintln!(
+        "MuJoCo {:?}: {} {}",
+        message.level(),
+        message.subject(),
+        message.body().unwrap_or_default()
+    );
+}
+
 /// Loads the body's model from `dir` (see [`model_dir`]), failing clearly when the file is missing or invalid.
 pub fn load_model(body: Body, dir: &Path) -> Result<Arc<MjModel>, EnvError> {
+    static HANDLER: Once = Once::new();
+    // SAFETY: runs before the first model of the process exists, so no thread can be simulating yet.
+    HANDLER.call_once(|| unsafe { set_log_handler(log_to_stderr) });
     let path = dir.join(body.xml());
     if !path.is_file() {
         return Err(EnvError::MissingModel { path });

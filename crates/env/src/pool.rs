@@ -5,8 +5,10 @@
 //! share of each step (rayon's 2-thread vector env reached 1.35-1.5x one thread; independent threads 1.75x).
 //! Workers here spin for a while after each job, so back-to-back steps find them awake, and park on a condvar
 //! when the caller is busy for longer (for example in a network update), so they do not steal its cores.
-//! The calling thread takes part in every job; indices are claimed from an atomic counter, and each result lands in
-//! the slot of its index, so what a job computes never depends on the number of threads.
+//! The calling thread takes part in every job. Each thread owns a contiguous share of the indices, so an
+//! environment is stepped on the same core step after step and its data stays in that core's cache; a thread that
+//! runs out of its own share takes what is left of the others'. Each result lands in the slot of its index, so
+//! what a job computes never depends on the number of threads.
 use std::cell::UnsafeCell;
 use std::mem::MaybeUninit;
 use std::panic::{AssertUnwindSafe, catch_unwind};
@@ -25,7 +27,8 @@ struct Shared {
     /// The current job; written by the caller before `epoch` is bumped, read by workers after they see the bump.
     job: UnsafeCell<Option<Job>>,
     n: AtomicUsize,
-    next: AtomicUsize,
+    /// Next unclaimed index of each thread's share (thread 0 is the caller).
+    next: Box<[AtomicUsize]>,
     done: AtomicUsize,
     panicked: AtomicBool,
     sleepers: AtomicUsize,
@@ -51,7 +54,7 @@ impl Pool {
             epoch: AtomicU64::new(0),
             job: UnsafeCell::new(None),
             n: AtomicUsize::new(0),
-            next: AtomicUsize::new(0),
+            next: (0..threads.max(1)).map(|_| AtomicUsize::new(0)).collect(),
             done: AtomicUsize::new(0),
             panicked: AtomicBool::new(false),
             sleepers: AtomicUsize::new(0),
@@ -64,7 +67,7 @@ impl Pool {
                 let s = shared.clone();
                 std::thread::Builder::new()
                     .name(format!("bsp-env-{i}"))
-                    .spawn(move || worker(&s))
+                    .spawn(move || worker(&s, i))
             })
             .collect::<std::io::Result<Vec<_>>>()?;
         Ok(Self { shared, workers })
@@ -112,14 +115,16 @@ impl Pool {
             *s.job.get() = Some(job);
         }
         s.n.store(n, Relaxed);
-        s.next.store(0, Relaxed);
+        for (t, next) in s.next.iter().enumerate() {
+            next.store(share(n, s.next.len(), t).start, Relaxed);
+        }
         s.done.store(0, Relaxed);
         s.epoch.fetch_add(1, SeqCst);
         if s.sleepers.load(SeqCst) > 0 {
             let _g = s.lock.lock().unwrap_or_else(|e| e.into_inner());
             s.wake.notify_all();
         }
-        claim_and_run(s, job);
+        claim_and_run(s, 0, job);
         let mut spins = 0u32;
         while s.done.load(Acquire) < self.workers.len() {
             spins = spins.wrapping_add(1);
@@ -137,20 +142,29 @@ impl Pool {
     }
 }
 
-fn claim_and_run(s: &Shared, job: &(dyn Fn(usize) + Sync)) {
-    let n = s.n.load(Relaxed);
-    loop {
-        let i = s.next.fetch_add(1, Relaxed);
-        if i >= n {
-            break;
-        }
-        if catch_unwind(AssertUnwindSafe(|| job(i))).is_err() {
-            s.panicked.store(true, SeqCst);
+/// The indices of `n` that thread `t` of `threads` owns.
+fn share(n: usize, threads: usize, t: usize) -> std::ops::Range<usize> {
+    t * n / threads..(t + 1) * n / threads
+}
+
+/// Runs thread `me`'s share, then whatever is left of the other shares.
+fn claim_and_run(s: &Shared, me: usize, job: &(dyn Fn(usize) + Sync)) {
+    let (n, threads) = (s.n.load(Relaxed), s.next.len());
+    for t in (0..threads).map(|k| (me + k) % threads) {
+        let end = share(n, threads, t).end;
+        loop {
+            let i = s.next[t].fetch_add(1, Relaxed);
+            if i >= end {
+                break;
+            }
+            if catch_unwind(AssertUnwindSafe(|| job(i))).is_err() {
+                s.panicked.store(true, SeqCst);
+            }
         }
     }
 }
 
-fn worker(s: &Shared) {
+fn worker(s: &Shared, me: usize) {
     let mut seen = 0;
     loop {
         seen = wait_for_job(s, seen);
@@ -160,7 +174,7 @@ fn worker(s: &Shared) {
         // SAFETY: the job was published before the epoch bump this thread has just seen (SeqCst/Acquire).
         let job = unsafe { (*s.job.get()).map(|j| &*j) };
         if let Some(job) = job {
-            claim_and_run(s, job);
+            claim_and_run(s, me, job);
         }
         s.done.fetch_add(1, Release);
     }

@@ -34,7 +34,6 @@ pub struct VecEnv<E: Env = Box<dyn Env>> {
 }
 
 struct OneStep {
-    obs: Vec<f64>,
     reward: f64,
     terminated: bool,
     truncated: bool,
@@ -104,7 +103,11 @@ impl<E: Env> VecEnv<E> {
     /// Resets every environment (continuing each one's stream) and returns the stacked first observations
     /// and each episode's task.
     pub fn reset(&mut self) -> Result<(Vec<f64>, Vec<TaskId>), EnvError> {
-        let resets = self.run(|env, _| env.reset(None), &[])?;
+        let resets = self
+            .pool
+            .map_mut(&mut self.envs, |_, env| env.reset(None))
+            .into_iter()
+            .collect::<Result<Vec<_>, _>>()?;
         self.started = true;
         let tasks = resets.iter().map(|r| r.info.task).collect();
         Ok((resets.into_iter().flat_map(|r| r.obs).collect(), tasks))
@@ -125,74 +128,46 @@ impl<E: Env> VecEnv<E> {
                 actions.len()
             )));
         }
-        let steps = self.run(
-            |env, a| {
-                let t = env.step(a)?;
-                if t.done() {
+        let (n, obs_dim, act) = (self.envs.len(), self.spec.obs_dim, self.spec.act_dim);
+        // Each env writes its observation straight into its slice of the output, on the thread that stepped it.
+        let mut obs = vec![0.0; n * obs_dim];
+        let mut items: Vec<(&mut E, &mut [f64])> =
+            self.envs.iter_mut().zip(obs.chunks_mut(obs_dim)).collect();
+        let steps = self.pool.map_mut(
+            &mut items,
+            |i, (env, obs_out)| -> Result<OneStep, EnvError> {
+                let t = env.step(&actions[i * act..(i + 1) * act])?;
+                let (final_obs, task) = if t.done() {
                     let r = env.reset(None)?;
-                    Ok(OneStep {
-                        obs: r.obs,
-                        reward: t.reward,
-                        terminated: t.terminated,
-                        truncated: t.truncated,
-                        final_obs: Some(t.obs),
-                        info: t.info,
-                        task: r.info.task,
-                    })
+                    obs_out.copy_from_slice(&r.obs);
+                    (Some(t.obs), r.info.task)
                 } else {
-                    Ok(OneStep {
-                        obs: t.obs,
-                        reward: t.reward,
-                        terminated: false,
-                        truncated: false,
-                        final_obs: None,
-                        info: t.info,
-                        task: t.info.task,
-                    })
-                }
+                    obs_out.copy_from_slice(&t.obs);
+                    (None, t.info.task)
+                };
+                Ok(OneStep {
+                    reward: t.reward,
+                    terminated: t.terminated,
+                    truncated: t.truncated,
+                    final_obs,
+                    info: t.info,
+                    task,
+                })
             },
-            actions,
         );
-        let steps = steps.inspect_err(|_| self.started = false)?;
-        let mut out = VecStep {
-            obs: Vec::with_capacity(self.envs.len() * self.spec.obs_dim),
-            reward: Vec::with_capacity(self.envs.len()),
-            terminated: Vec::with_capacity(self.envs.len()),
-            truncated: Vec::with_capacity(self.envs.len()),
-            final_obs: Vec::with_capacity(self.envs.len()),
-            info: Vec::with_capacity(self.envs.len()),
-            task: Vec::with_capacity(self.envs.len()),
-        };
-        for s in steps {
-            out.obs.extend_from_slice(&s.obs);
-            out.reward.push(s.reward);
-            out.terminated.push(s.terminated);
-            out.truncated.push(s.truncated);
-            out.final_obs.push(s.final_obs);
-            out.info.push(s.info);
-            out.task.push(s.task);
-        }
-        Ok(out)
-    }
-
-    /// Applies `f` to every env (with its action slice, if any) on the pool's threads; results and the first
-    /// error come back in env order.
-    fn run<T: Send>(
-        &mut self,
-        f: impl Fn(&mut E, &[f64]) -> Result<T, EnvError> + Sync,
-        actions: &[f64],
-    ) -> Result<Vec<T>, EnvError> {
-        let act = self.spec.act_dim;
-        let slice = |i: usize| {
-            if actions.is_empty() {
-                &[][..]
-            } else {
-                &actions[i * act..(i + 1) * act]
-            }
-        };
-        self.pool
-            .map_mut(&mut self.envs, |i, e| f(e, slice(i)))
+        drop(items);
+        let steps = steps
             .into_iter()
-            .collect()
+            .collect::<Result<Vec<_>, _>>()
+            .inspect_err(|_| self.started = false)?;
+        Ok(VecStep {
+            obs,
+            reward: steps.iter().map(|s| s.reward).collect(),
+            terminated: steps.iter().map(|s| s.terminated).collect(),
+            truncated: steps.iter().map(|s| s.truncated).collect(),
+            info: steps.iter().map(|s| s.info).collect(),
+            task: steps.iter().map(|s| s.task).collect(),
+            final_obs: steps.into_iter().map(|s| s.final_obs).collect(),
+        })
     }
 }
