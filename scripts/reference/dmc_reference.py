@@ -6,7 +6,8 @@ Run inside the reference venv that `python3 scripts/setup.py --venv` creates (`.
   traces --out DIR        one trace per task and action range (inside [-1, 1] and beyond it), full episodes
   resets --out FILE       post-reset qpos/qvel/obs for several seeds, first and second episode of one env
   all --out DIR           both, skipped when DIR already holds them from this same script
-  bench --task T ...      control steps per second of `env.step` on a fixed workload (JSON on stdout)
+  serve --task T ...      the benchmark workload block by block: prints `ready`, then answers each `run K` line
+                          with the seconds the next K steps of `env.step` took (`bsp bench env --vs-dm-control`)
 
 Trace format (JSON lines): first `{"task", "qpos", "qvel", "obs"}` (the state right after `reset()` and its
 observation flattened in dm_control's order), then one `{"action", "reward", "obs"}` per step.
@@ -102,22 +103,27 @@ def cmd_all(out):
     print(f"reference data written to {out} in {time.time() - t0:.1f} s")
 
 
-def cmd_bench(task, steps, seed, rounds):
-    """Steps/s of dm_control's env.step (resetting at episode ends) on the workload bsp's benchmark replays."""
+def cmd_serve(task, steps, seed):
+    """Steps the benchmark workload in blocks on request, so the caller can interleave it with its own."""
     env = load(task, seed)
     nu = env.action_spec().shape[0]
     actions = actions_for(nu, steps, seed, 1.0)
-    results = []
-    for _ in range(rounds):
-        env = load(task, seed)
-        env.reset()
+    env.reset()
+    i = 0
+    print("ready", flush=True)
+    for line in sys.stdin:
+        cmd = line.split()
+        if not cmd or cmd[0] == "quit":
+            break
+        k = int(cmd[1])
+        block = actions[i:i + k]
+        i += k
         t0 = time.perf_counter()
-        for a in actions:
+        for a in block:
             ts = env.step(a)
             if ts.last():
                 env.reset()
-        results.append(steps / (time.perf_counter() - t0))
-    print(json.dumps({"task": task, "steps": steps, "steps_per_sec": results}))
+        print(f"{time.perf_counter() - t0:.9f}", flush=True)
 
 
 def main():
@@ -126,11 +132,10 @@ def main():
     p = sub.add_parser("traces"); p.add_argument("--out", type=Path, required=True); p.add_argument("--seed", type=int, default=0)
     p = sub.add_parser("resets"); p.add_argument("--out", type=Path, required=True)
     p = sub.add_parser("all"); p.add_argument("--out", type=Path, required=True)
-    p = sub.add_parser("bench")
+    p = sub.add_parser("serve")
     p.add_argument("--task", required=True, choices=TASKS)
     p.add_argument("--steps", type=int, default=10000)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--rounds", type=int, default=1)
     args = ap.parse_args()
     if args.cmd == "traces":
         cmd_traces(args.out, args.seed)
@@ -139,7 +144,7 @@ def main():
     elif args.cmd == "all":
         cmd_all(args.out)
     else:
-        cmd_bench(args.task, args.steps, args.seed, args.rounds)
+        cmd_serve(args.task, args.steps, args.seed)
 
 
 if __name__ == "__main__":

@@ -2,16 +2,17 @@
 //!
 //! Every measurement replays the same workload: the body's walk task reset with one seed and driven by the same
 //! uniform actions (numpy's `RandomState(seed).uniform(-1, 1, size=(steps, nu))`, which `RandomState` reproduces),
-//! resetting at episode ends. The pairs that make the Rust-side ratios (bare mj_step vs env; vector env on 1 vs N
-//! threads) run on identical trajectories, alternating in blocks of about 100 control steps, because this machine's
-//! speed drifts by tens of percent over seconds. dm_control runs in its own process once per round. Each figure is
-//! the median over rounds.
+//! resetting at episode ends. Everything that is compared runs on identical trajectories, alternating in blocks
+//! (bare mj_step, one env and dm_control: 500 control steps each; the vector env on 1 and N threads: 25 steps),
+//! because this machine's speed drifts by tens of percent over seconds. dm_control runs in its own process, stepping
+//! block by block on request and timing each block itself. Each figure is the median over rounds.
 use crate::repo_root;
 use anyhow::{Context, Result, bail};
 use bsp_env::{Body, ControlEnv, Env, MjModel, RandomState, TaskId, VecEnv, load_model, model_dir};
 use clap::{Args, Subcommand};
-use std::path::PathBuf;
-use std::process::Command;
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -96,33 +97,98 @@ struct Workload {
     actions: Vec<f64>,
 }
 
-/// Times two steppers over the same number of blocks, alternating block by block (and which goes first), so that
-/// a machine whose speed drifts over seconds slows both alike. Returns the seconds each one took.
-fn interleaved(
-    blocks: usize,
-    mut a: impl FnMut(usize) -> Result<()>,
-    mut b: impl FnMut(usize) -> Result<()>,
-) -> Result<(f64, f64)> {
-    let (mut ta, mut tb) = (0.0, 0.0);
+/// One measured party of an interleaved run: runs block `k` of the workload and returns the seconds it took by its
+/// own clock (`Some`), or `None` to be timed by the caller.
+type Stepper<'a> = Box<dyn FnMut(usize) -> Result<Option<f64>> + 'a>;
+
+/// Runs every stepper over the same blocks, one block each in turn (rotating who goes first), so that a machine
+/// whose speed drifts over seconds slows all of them alike. Returns the seconds each one took.
+fn interleaved(blocks: usize, steppers: &mut [Stepper<'_>]) -> Result<Vec<f64>> {
+    let n = steppers.len();
+    let mut total = vec![0.0; n];
     for k in 0..blocks {
-        let time = |f: &mut dyn FnMut(usize) -> Result<()>| -> Result<f64> {
+        for j in (0..n).map(|j| (j + k) % n) {
             let t0 = Instant::now();
-            f(k)?;
-            Ok(t0.elapsed().as_secs_f64())
-        };
-        if k % 2 == 0 {
-            ta += time(&mut a)?;
-            tb += time(&mut b)?;
-        } else {
-            tb += time(&mut b)?;
-            ta += time(&mut a)?;
+            let own = (steppers[j])(k)?;
+            total[j] += own.unwrap_or_else(|| t0.elapsed().as_secs_f64());
         }
     }
-    Ok((ta, tb))
+    Ok(total)
 }
 
-/// Control steps per interleaved block of the single-env measurements.
-const BLOCK: usize = 100;
+/// Control steps per interleaved block of the single-env measurements. Long enough that switching between the
+/// Rust process and Python's (which evicts caches and moves threads) is a small part of each block; 100 steps cost
+/// the Rust side about a quarter of its speed here.
+const BLOCK: usize = 500;
+/// Vector-env steps per interleaved block.
+const VEC_BLOCK: usize = 25;
+
+/// Python dm_control stepping the same workload block by block on request (`dmc_reference.py serve`), timing each
+/// block itself so the pipe's latency is not counted.
+struct DmControl {
+    child: Child,
+    stdin: ChildStdin,
+    stdout: BufReader<ChildStdout>,
+}
+
+impl DmControl {
+    fn start(python: &Path, w: &Workload) -> Result<Self> {
+        let script = repo_root().join("scripts/reference/dmc_reference.py");
+        let mut child = Command::new(python)
+            .arg(&script)
+            .args([
+                "serve",
+                "--task",
+                w.task.name(),
+                "--steps",
+                &w.steps.to_string(),
+            ])
+            .args(["--seed", &w.seed.to_string()])
+            .env("MUJOCO_GL", "disable")
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .with_context(|| format!("cannot run {}", python.display()))?;
+        let stdin = child.stdin.take().context("dm_control stdin")?;
+        let stdout = BufReader::new(child.stdout.take().context("dm_control stdout")?);
+        let mut me = Self {
+            child,
+            stdin,
+            stdout,
+        };
+        let ready = me.read_line()?;
+        if ready != "ready" {
+            bail!("dm_control server said `{ready}` instead of `ready`");
+        }
+        Ok(me)
+    }
+
+    fn read_line(&mut self) -> Result<String> {
+        let mut line = String::new();
+        if self.stdout.read_line(&mut line)? == 0 {
+            bail!("the dm_control benchmark process exited early (see its error above)");
+        }
+        Ok(line.trim().to_string())
+    }
+
+    /// Steps the next `n` control steps; returns Python's own timing of them.
+    fn run(&mut self, n: usize) -> Result<f64> {
+        writeln!(self.stdin, "run {n}")?;
+        self.stdin.flush()?;
+        let line = self.read_line()?;
+        line.parse()
+            .with_context(|| format!("dm_control server replied `{line}`"))
+    }
+}
+
+impl Drop for DmControl {
+    fn drop(&mut self) {
+        let _ = writeln!(self.stdin, "quit");
+        let _ = self.stdin.flush();
+        let _ = self.child.wait();
+    }
+}
 
 impl Workload {
     fn single_env(&self, model: &Arc<MjModel>) -> Result<ControlEnv> {
@@ -131,33 +197,42 @@ impl Workload {
         Ok(env)
     }
 
-    /// (bare mj_step, bsp env) steps/s on the same states and actions.
-    fn bare_and_env(&self, model: &Arc<MjModel>) -> Result<(f64, f64)> {
+    /// Steps/s of bare mj_step, of one bsp env and (if `python` is given) of dm_control, on the same states and
+    /// actions, interleaved block by block.
+    fn single(
+        &self,
+        model: &Arc<MjModel>,
+        python: Option<&Path>,
+    ) -> Result<(f64, f64, Option<f64>)> {
         let (mut bare, mut env) = (self.single_env(model)?, self.single_env(model)?);
         let limit = env.spec().time_limit;
         let rows: Vec<&[f64]> = self.actions.chunks_exact(self.nu).collect();
-        let (t_bare, t_env) = interleaved(
-            self.steps / BLOCK,
-            |k| {
-                for i in k * BLOCK..(k + 1) * BLOCK {
-                    bare.physics_mut().step_bare(rows[i]);
+        let mut dm = python.map(|p| DmControl::start(p, self)).transpose()?;
+        let mut steppers: Vec<Stepper<'_>> = vec![
+            Box::new(|k| {
+                for (i, row) in rows.iter().enumerate().skip(k * BLOCK).take(BLOCK) {
+                    bare.physics_mut().step_bare(row);
                     if (i + 1) % limit == 0 {
                         bare.reset(None)?;
                     }
                 }
-                Ok(())
-            },
-            |k| {
+                Ok(None)
+            }),
+            Box::new(|k| {
                 for row in &rows[k * BLOCK..(k + 1) * BLOCK] {
                     if env.step(row)?.done() {
                         env.reset(None)?;
                     }
                 }
-                Ok(())
-            },
-        )?;
+                Ok(None)
+            }),
+        ];
+        if let Some(dm) = dm.as_mut() {
+            steppers.push(Box::new(|_| dm.run(BLOCK).map(Some)));
+        }
+        let t = interleaved(self.steps / BLOCK, &mut steppers)?;
         let steps = (self.steps / BLOCK * BLOCK) as f64;
-        Ok((steps / t_bare, steps / t_env))
+        Ok((steps / t[0], steps / t[1], t.get(2).map(|t| steps / t)))
     }
 
     /// (vector env on 1 thread, on `threads`) steps/s: identical envs and actions.
@@ -178,46 +253,27 @@ impl Workload {
         };
         let (mut one, mut many) = (make(1)?, make(threads)?);
         let batches: Vec<&[f64]> = self.actions.chunks_exact(n * self.nu).collect();
-        // Blocks of about BLOCK control steps each.
-        let per_block = (BLOCK / n).max(1);
-        let blocks = batches.len() / per_block;
-        let run = |venv: &mut VecEnv<ControlEnv>, k: usize| -> Result<()> {
-            for b in &batches[k * per_block..(k + 1) * per_block] {
+        let blocks = batches.len() / VEC_BLOCK;
+        anyhow::ensure!(
+            blocks >= 1,
+            "--steps too small for {n} envs: need at least {}",
+            n * VEC_BLOCK
+        );
+        let run = |venv: &mut VecEnv<ControlEnv>, k: usize| -> Result<Option<f64>> {
+            for b in &batches[k * VEC_BLOCK..(k + 1) * VEC_BLOCK] {
                 venv.step(b)?;
             }
-            Ok(())
+            Ok(None)
         };
-        let (t1, tn) = interleaved(blocks, |k| run(&mut one, k), |k| run(&mut many, k))?;
-        let steps = (blocks * per_block * n) as f64;
-        Ok((steps / t1, steps / tn))
-    }
-
-    fn dm_control(&self, python: &PathBuf) -> Result<f64> {
-        let script = repo_root().join("scripts/reference/dmc_reference.py");
-        let out = Command::new(python)
-            .arg(&script)
-            .args([
-                "bench",
-                "--task",
-                self.task.name(),
-                "--steps",
-                &self.steps.to_string(),
-            ])
-            .args(["--seed", &self.seed.to_string(), "--rounds", "1"])
-            .env("MUJOCO_GL", "disable")
-            .output()
-            .with_context(|| format!("cannot run {}", python.display()))?;
-        if !out.status.success() {
-            bail!(
-                "dm_control benchmark failed: {}",
-                String::from_utf8_lossy(&out.stderr).trim()
-            );
-        }
-        let v: serde_json::Value =
-            serde_json::from_slice(&out.stdout).context("dm_control benchmark output")?;
-        v["steps_per_sec"][0]
-            .as_f64()
-            .context("dm_control benchmark printed no steps_per_sec")
+        let t = interleaved(
+            blocks,
+            &mut [
+                Box::new(|k| run(&mut one, k)),
+                Box::new(|k| run(&mut many, k)),
+            ],
+        )?;
+        let steps = (blocks * VEC_BLOCK * n) as f64;
+        Ok((steps / t[0], steps / t[1]))
     }
 }
 
@@ -267,15 +323,13 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             if !args.json {
                 eprintln!("{}: round {}/{}", body, round + 1, args.rounds);
             }
-            let (b, e) = w.bare_and_env(&model)?;
+            let (b, e, p) = w.single(&model, args.vs_dm_control.then_some(python.as_path()))?;
             let (one, many) = w.vec(&model, args.envs, threads)?;
             bare.push(b);
             env.push(e);
+            py.extend(p);
             v1.push(one);
             vn.push(many);
-            if args.vs_dm_control {
-                py.push(w.dm_control(&python)?);
-            }
         }
         let (bare, env, v1, vn) = (median(bare), median(env), median(v1), median(vn));
         let py = (!py.is_empty()).then(|| median(py));
