@@ -6,7 +6,7 @@
 use crate::error::EnvError;
 use crate::task::Body;
 use mujoco_rs::mujoco_c::mjtWarning;
-use mujoco_rs::prelude::{MjData, MjLogMessage, MjModel, MjtObjBase, set_log_handler};
+use mujoco_rs::prelude::{MjData, MjLogMessage, MjModel, MjtLogLevel, MjtObjBase, set_log_handler};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Once};
 
@@ -30,14 +30,20 @@ pub fn model_dir() -> PathBuf {
 }
 
 /// MuJoCo's default message handler prints and appends to `MUJOCO_LOG.TXT` in the working directory; warnings
-/// already reach the caller as [`EnvError::Physics`], so they only go to stderr here, and no file is left behind.
+/// already reach the caller as [`EnvError::Physics`], so they only go to stderr here (debug and info messages, such
+/// as compile timings, are dropped), and no file is left behind.
 fn log_to_stderr(message: &MjLogMessage) {
-    eprintln!(
-        "MuJoCo {:?}: {} {}",
+    if matches!(
         message.level(),
-        message.subject(),
-        message.body().unwrap_or_default()
-    );
+        MjtLogLevel::mjLOG_WARNING | MjtLogLevel::mjLOG_ERROR
+    ) {
+        eprintln!(
+            "MuJoCo {:?}: {} {}",
+            message.level(),
+            message.subject(),
+            message.body().unwrap_or_default()
+        );
+    }
 }
 
 /// Loads the body's model from `dir` (see [`model_dir`]), failing clearly when the file is missing or invalid.
