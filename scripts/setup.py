@@ -6,8 +6,8 @@ Fetches the pinned wheels `mujoco==3.17.0` and `dm_control==1.0.50` from PyPI (h
 layout so the XML includes resolve) into the git-ignored `.cache/mujoco/`, verifies every extracted file against the
 sha256 recorded in `scripts/assets.sha256`, and makes the `libmujoco.so` symlink that mujoco-rs's build script wants.
 
-`--venv` also creates `.cache/venv`, the Python reference (dm_control + mujoco at the same pins) that the parity tests
-and `bsp bench env --vs-dm-control` run. A second run finds everything in place and does nothing.
+`--venv` also creates `.cache/venv`, the Python reference (dm_control + mujoco at the same pins, and safetensors)
+that the parity tests and `bsp bench env --vs-dm-control` run. A second run finds everything in place and does nothing.
 
 Only the standard library is used, so this runs on a bare CPython 3.
 """
@@ -58,8 +58,9 @@ EXTRACT = [
     ("dm_control==1.0.50", "dm_control/suite/common/visual.xml", "models/suite/common/visual.xml"),
 ]
 
-# The Python reference environment. numpy is left to dm_control's own requirement.
-VENV_REQUIREMENTS = ["dm_control==1.0.50", "mujoco==3.17.0"]
+# The Python reference environment. numpy is left to dm_control's own requirement; safetensors (the same format
+# version as the Rust crate) reads bsp's trajectory files in the tests.
+VENV_REQUIREMENTS = ["dm_control==1.0.50", "mujoco==3.17.0", "safetensors==0.8.0"]
 
 
 class SetupError(Exception):

@@ -123,3 +123,47 @@ fn bench_env_reports_every_figure_as_json() {
         assert!(r[key].as_f64().unwrap() > 0.0, "{key}: {r}");
     }
 }
+
+#[test]
+fn env_record_writes_trajectories_that_python_safetensors_reads() {
+    let out_dir = std::env::temp_dir().join(format!("bsp-record-{}", std::process::id()));
+    let out = bsp(&[
+        "env",
+        "record",
+        "--task",
+        "walker",
+        "--steps",
+        "1500",
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("recorded 1500 steps in 2 episodes"));
+    let data = bsp_data::Dataset::load(&out_dir).unwrap();
+    assert_eq!(
+        data.episodes.iter().map(|e| e.steps()).collect::<Vec<_>>(),
+        [1000, 500]
+    );
+
+    let python = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.cache/venv/bin/python");
+    let script = "import sys; from safetensors.numpy import load_file; t = load_file(sys.argv[1]); \
+                  print(t['obs'].shape, t['actions'].shape, t['rewards'].shape, t['episode_steps'].tolist())";
+    let py = Command::new(python)
+        .args(["-c", script])
+        .arg(out_dir.join("trajectories.safetensors"))
+        .output()
+        .unwrap();
+    assert!(
+        py.status.success(),
+        "{}",
+        String::from_utf8_lossy(&py.stderr)
+    );
+    assert_eq!(
+        String::from_utf8_lossy(&py.stdout).trim(),
+        "(1502, 24) (1500, 6) (1500,) [1000, 500]"
+    );
+}

@@ -11,7 +11,7 @@ use std::sync::Arc;
 pub const TIME_LIMIT_STEPS: usize = 1000;
 
 /// Why an episode ended.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EndReason {
     /// The task said so (`terminated`; agents do not bootstrap).

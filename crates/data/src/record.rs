@@ -1,0 +1,211 @@
+//! Recorded trajectories on disk: a directory with `trajectories.safetensors` (the float arrays; loadable in
+//! Python with the `safetensors` package) and `meta.json` (what was recorded, and how).
+//!
+//! Tensors: `obs` f32 `[sum(steps + 1), obs_dim]`, `actions` f32 `[sum(steps), act_dim]`, `rewards` f32
+//! `[sum(steps)]`, `episode_steps` i64 `[episodes]`; episode i's rows follow episode i - 1's.
+use crate::episode::Episode;
+use bsp_env::{EndReason, TaskId};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use std::path::{Path, PathBuf};
+
+pub const TENSORS: &str = "trajectories.safetensors";
+pub const META: &str = "meta.json";
+const FORMAT: u32 = 1;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    #[error("{path}: {reason}")]
+    File { path: PathBuf, reason: String },
+}
+
+/// What `meta.json` holds.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetMeta {
+    pub format: u32,
+    /// The env configuration's task (a task, or a body when tasks were cycled).
+    pub task: String,
+    pub policy: String,
+    pub seed: u64,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// Observation parts in order, with sizes.
+    pub obs_parts: Vec<(String, usize)>,
+    /// Per episode: its task and why it ended (`null`: the recording stopped mid-episode).
+    pub episodes: Vec<EpisodeMeta>,
+}
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeMeta {
+    pub task: String,
+    pub steps: usize,
+    pub end: Option<EndReason>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Dataset {
+    pub meta: DatasetMeta,
+    pub episodes: Vec<Episode>,
+}
+
+fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
+    let err = |e: std::io::Error| DataError::File {
+        path: path.to_path_buf(),
+        reason: format!("cannot write: {e}"),
+    };
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(err)?;
+    std::fs::rename(&tmp, path).map_err(err)
+}
+
+impl Dataset {
+    /// Writes `dir/trajectories.safetensors` and `dir/meta.json` (each atomically), creating `dir`.
+    pub fn save(&self, dir: &Path) -> Result<(), DataError> {
+        let err = |reason: String| DataError::File {
+            path: dir.to_path_buf(),
+            reason,
+        };
+        std::fs::create_dir_all(dir)
+            .map_err(|e| err(format!("cannot create the directory: {e}")))?;
+        let (d, a) = (self.meta.obs_dim, self.meta.act_dim);
+        let cat = |f: fn(&Episode) -> &Vec<f32>| {
+            self.episodes
+                .iter()
+                .flat_map(|e| f(e).iter().copied())
+                .collect::<Vec<f32>>()
+        };
+        let (obs, actions, rewards) = (
+            f32_bytes(&cat(|e| &e.obs)),
+            f32_bytes(&cat(|e| &e.actions)),
+            f32_bytes(&cat(|e| &e.rewards)),
+        );
+        let steps: Vec<u8> = self
+            .episodes
+            .iter()
+            .flat_map(|e| (e.steps() as i64).to_le_bytes())
+            .collect();
+        let total: usize = self.episodes.iter().map(Episode::steps).sum();
+        let e = self.episodes.len();
+        fn view(dtype: Dtype, shape: Vec<usize>, data: &[u8]) -> Result<TensorView<'_>, String> {
+            TensorView::new(dtype, shape, data).map_err(|e| e.to_string())
+        }
+        let view = |dtype, shape, data| view(dtype, shape, data).map_err(err);
+        let tensors = vec![
+            ("actions", view(Dtype::F32, vec![total, a], &actions)?),
+            ("episode_steps", view(Dtype::I64, vec![e], &steps)?),
+            ("obs", view(Dtype::F32, vec![total + e, d], &obs)?),
+            ("rewards", view(Dtype::F32, vec![total], &rewards)?),
+        ];
+        let bytes = safetensors::serialize(tensors, None).map_err(|e| err(e.to_string()))?;
+        write_atomic(&dir.join(TENSORS), &bytes)?;
+        let meta = serde_json::to_vec_pretty(&self.meta).expect("metadata serialises");
+        write_atomic(&dir.join(META), &meta)
+    }
+
+    /// Reads a directory written by [`Dataset::save`], checking every shape against the metadata.
+    pub fn load(dir: &Path) -> Result<Self, DataError> {
+        let meta_path = dir.join(META);
+        let file_err = |path: &Path, reason: String| DataError::File {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let text = std::fs::read_to_string(&meta_path).map_err(|e| {
+            file_err(
+                &meta_path,
+                format!("cannot read ({e}); record trajectories with `bsp env record --out DIR`"),
+            )
+        })?;
+        let meta: DatasetMeta = serde_json::from_str(&text)
+            .map_err(|e| file_err(&meta_path, format!("corrupt metadata: {e}")))?;
+        if meta.format != FORMAT {
+            return Err(file_err(
+                &meta_path,
+                format!("format {} is not the supported {FORMAT}", meta.format),
+            ));
+        }
+        let path = dir.join(TENSORS);
+        let bytes =
+            std::fs::read(&path).map_err(|e| file_err(&path, format!("cannot read: {e}")))?;
+        let bad = |reason: String| file_err(&path, reason);
+        let st = SafeTensors::deserialize(&bytes).map_err(|e| {
+            bad(format!(
+                "not a complete safetensors file ({e}); was it cut off? record it again"
+            ))
+        })?;
+        let get = |name: &str, dtype: Dtype, shape: Vec<usize>| -> Result<Vec<u8>, DataError> {
+            let t = st
+                .tensor(name)
+                .map_err(|e| bad(format!("tensor `{name}`: {e}")))?;
+            if t.dtype() != dtype || t.shape() != shape.as_slice() {
+                return Err(bad(format!(
+                    "tensor `{name}` is {:?} {:?}, but meta.json implies {dtype:?} {shape:?}",
+                    t.dtype(),
+                    t.shape()
+                )));
+            }
+            Ok(t.data().to_vec())
+        };
+        let e = meta.episodes.len();
+        let total: usize = meta.episodes.iter().map(|m| m.steps).sum();
+        let floats = |b: Vec<u8>| {
+            b.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect::<Vec<f32>>()
+        };
+        let steps: Vec<usize> = get("episode_steps", Dtype::I64, vec![e])?
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as usize)
+            .collect();
+        if steps.iter().zip(&meta.episodes).any(|(s, m)| *s != m.steps) {
+            return Err(bad("episode lengths disagree with meta.json".into()));
+        }
+        let (d, a) = (meta.obs_dim, meta.act_dim);
+        let obs = floats(get("obs", Dtype::F32, vec![total + e, d])?);
+        let actions = floats(get("actions", Dtype::F32, vec![total, a])?);
+        let rewards = floats(get("rewards", Dtype::F32, vec![total])?);
+        let (mut o, mut t) = (0, 0);
+        let mut episodes = Vec::with_capacity(e);
+        for m in &meta.episodes {
+            let task: TaskId = m
+                .task
+                .parse()
+                .map_err(|err: bsp_env::EnvError| file_err(&meta_path, err.to_string()))?;
+            episodes.push(Episode {
+                task,
+                obs_dim: d,
+                act_dim: a,
+                obs: obs[o * d..(o + m.steps + 1) * d].to_vec(),
+                actions: actions[t * a..(t + m.steps) * a].to_vec(),
+                rewards: rewards[t..t + m.steps].to_vec(),
+                end: m.end,
+            });
+            o += m.steps + 1;
+            t += m.steps;
+        }
+        Ok(Self { meta, episodes })
+    }
+}
+
+impl DatasetMeta {
+    pub fn new(task: &str, policy: &str, seed: u64, spec: &bsp_env::EnvSpec) -> Self {
+        Self {
+            format: FORMAT,
+            task: task.into(),
+            policy: policy.into(),
+            seed,
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+            obs_parts: spec
+                .obs_parts
+                .iter()
+                .map(|&(n, k)| (n.to_string(), k))
+                .collect(),
+            episodes: Vec::new(),
+        }
+    }
+}

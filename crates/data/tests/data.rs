@@ -1,0 +1,171 @@
+//! The trajectory buffer's and the dataset format's contracts.
+use bsp_data::record::DatasetMeta;
+use bsp_data::{Dataset, Episode, TrajectoryBuffer, WindowLengths};
+use bsp_env::{ControlEnv, EndReason, Env, RandomState, TaskId};
+
+/// An episode whose observation at t is [t, id] and action at t is [t + 0.5]: windows show where they came from.
+fn episode(id: usize, steps: usize) -> Episode {
+    let mut e = Episode::new(TaskId::WalkerStand, &[0.0, id as f64], 1);
+    for t in 0..steps {
+        e.push(&[t as f64 + 0.5], 0.0, &[(t + 1) as f64, id as f64]);
+    }
+    e.end = Some(EndReason::TimeLimit);
+    e
+}
+
+#[test]
+fn window_lengths_follow_the_formula() {
+    let mut rng = RandomState::new(0);
+    for lengths in [
+        WindowLengths { h_max: 32, k: 4.0 },
+        WindowLengths { h_max: 10, k: 1.0 },
+    ] {
+        let n = 200_000;
+        let draws: Vec<usize> = (0..n).map(|_| lengths.sample(&mut rng)).collect();
+        assert!(draws.iter().all(|&l| (1..=lengths.h_max).contains(&l)));
+        let h = lengths.h_max;
+        let mean: f64 = (1..=h).map(|l| l as f64 * lengths.probability(l)).sum();
+        let var: f64 = (1..=h)
+            .map(|l| (l as f64 - mean).powi(2) * lengths.probability(l))
+            .sum();
+        let got = draws.iter().sum::<usize>() as f64 / n as f64;
+        assert!(
+            (got - mean).abs() < 5.0 * (var / n as f64).sqrt(),
+            "{lengths:?}: mean {got} vs exact {mean}"
+        );
+        // The lower tail, P(L <= h/2) = (1/2)^k, and every single length's frequency.
+        let half = draws.iter().filter(|&&l| l <= h / 2).count() as f64 / n as f64;
+        let want = 0.5f64.powf(lengths.k);
+        assert!(
+            (half - want).abs() < 5.0 * (want * (1.0 - want) / n as f64).sqrt(),
+            "{half} vs {want}"
+        );
+        for l in 1..=h {
+            let p = lengths.probability(l);
+            let f = draws.iter().filter(|&&x| x == l).count() as f64 / n as f64;
+            assert!(
+                (f - p).abs() < 5.0 * (p * (1.0 - p) / n as f64).sqrt() + 1e-4,
+                "P(L = {l}): {f} vs {p}"
+            );
+        }
+    }
+}
+
+#[test]
+fn windows_never_cross_an_episode_boundary() {
+    let mut buf = TrajectoryBuffer::new(10_000);
+    let lens = [5, 40, 100, 1, 33];
+    for (id, &steps) in lens.iter().enumerate() {
+        buf.push(episode(id, steps)).unwrap();
+    }
+    let mut rng = RandomState::new(1);
+    let windows = buf.sample(20_000, WindowLengths { h_max: 48, k: 4.0 }, &mut rng);
+    for w in &windows {
+        let e = &buf.episodes()[w.episode];
+        assert!(
+            w.len >= 1 && w.start + w.len <= e.steps(),
+            "{w:?} in an episode of {} steps",
+            e.steps()
+        );
+        // Contiguous states of one episode, and the next state after the window exists.
+        for t in 0..=w.len {
+            assert_eq!(
+                e.obs_at(w.start + t),
+                &[(w.start + t) as f32, w.episode as f32]
+            );
+        }
+        // Lengths are capped at the longest episode (100 >= 48, so never here).
+        assert!(w.len <= 48);
+    }
+    // Short episodes are still sampled when short windows are drawn (a 1-step episode only for L = 1).
+    let short = buf.sample(20_000, WindowLengths { h_max: 5, k: 1.0 }, &mut rng);
+    assert!(
+        short.iter().any(|w| w.episode == 0) && short.iter().any(|w| w.episode == 3 && w.len == 1)
+    );
+}
+
+#[test]
+fn capacity_counts_transitions_and_evicts_oldest_first() {
+    let mut buf = TrajectoryBuffer::new(250);
+    for id in 0..3 {
+        buf.push(episode(id, 100)).unwrap();
+    }
+    assert_eq!(
+        (buf.transitions(), buf.evicted(), buf.episodes().len()),
+        (200, 1, 2)
+    );
+    assert_eq!(buf.episodes()[0].obs_at(0)[1], 1.0, "episode 0 went first");
+    buf.push(episode(3, 50)).unwrap();
+    assert_eq!((buf.transitions(), buf.evicted()), (250, 1));
+    assert!(
+        buf.push(episode(4, 251))
+            .unwrap_err()
+            .contains("does not fit")
+    );
+}
+
+#[test]
+fn memory_per_transition_is_its_floats() {
+    let mut env = ControlEnv::new(TaskId::WalkerWalk, 0).unwrap();
+    let mut buf = TrajectoryBuffer::new(100_000);
+    let mut rng = RandomState::new(2);
+    for _ in 0..3 {
+        let r = env.reset(None).unwrap();
+        let mut e = Episode::new(r.info.task, &r.obs, 6);
+        loop {
+            let a: Vec<f64> = (0..6).map(|_| rng.uniform(-1.0, 1.0)).collect();
+            let t = env.step(&a).unwrap();
+            e.push(&a, t.reward, &t.obs);
+            if t.done() {
+                break;
+            }
+        }
+        buf.push(e).unwrap();
+    }
+    // obs 24 + action 6 + reward 1 floats of 4 bytes, plus one extra observation per 1000-step episode.
+    let floats = (24 + 6 + 1) as f64 * 4.0;
+    let got = buf.bytes_per_transition();
+    assert!(
+        got >= floats && got < floats * 1.01,
+        "{got} bytes per transition"
+    );
+}
+
+#[test]
+fn dataset_round_trips_and_rejects_damage() {
+    let dir = std::env::temp_dir().join(format!("bsp-dataset-{}", std::process::id()));
+    let env = ControlEnv::new(TaskId::WalkerStand, 0).unwrap();
+    let mut meta = DatasetMeta::new("walker-stand", "random", 7, env.spec());
+    meta.obs_dim = 2;
+    meta.act_dim = 1;
+    let episodes = vec![episode(0, 12), episode(1, 3)];
+    for e in &episodes {
+        meta.episodes.push(bsp_data::record::EpisodeMeta {
+            task: e.task.name().into(),
+            steps: e.steps(),
+            end: e.end,
+        });
+    }
+    let data = Dataset { meta, episodes };
+    data.save(&dir).unwrap();
+    assert_eq!(Dataset::load(&dir).unwrap(), data);
+
+    let tensors = dir.join("trajectories.safetensors");
+    let bytes = std::fs::read(&tensors).unwrap();
+    std::fs::write(&tensors, &bytes[..bytes.len() - 10]).unwrap();
+    let e = Dataset::load(&dir).unwrap_err().to_string();
+    assert!(e.contains("cut off"), "{e}");
+
+    std::fs::write(&tensors, &bytes).unwrap();
+    let mut wrong = data.meta.clone();
+    wrong.obs_dim = 3;
+    std::fs::write(dir.join("meta.json"), serde_json::to_vec(&wrong).unwrap()).unwrap();
+    let e = Dataset::load(&dir).unwrap_err().to_string();
+    assert!(
+        e.contains("tensor `obs`") && e.contains("meta.json implies"),
+        "{e}"
+    );
+
+    let e = Dataset::load(&dir.join("nowhere")).unwrap_err().to_string();
+    assert!(e.contains("bsp env record"), "{e}");
+}
