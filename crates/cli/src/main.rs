@@ -1,5 +1,6 @@
 //! `bsp`: the command line of Body Schema Pretraining.
 mod bench;
+mod dpt_cmd;
 mod env_cmd;
 mod rollout;
 
@@ -24,6 +25,9 @@ enum Command {
     /// Inspect and check the environments.
     #[command(subcommand)]
     Env(env_cmd::EnvCommand),
+    /// Train and inspect the Dynamics Predictor Transformer.
+    #[command(subcommand)]
+    Dpt(dpt_cmd::DptCommand),
     /// Speed benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -40,6 +44,7 @@ fn main() {
         Command::Rollout(args) => rollout::run(args),
         Command::Env(cmd) => env_cmd::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
+        Command::Dpt(cmd) => dpt_cmd::run(cmd),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

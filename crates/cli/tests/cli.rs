@@ -167,3 +167,67 @@ fn env_record_writes_trajectories_that_python_safetensors_reads() {
         "(1502, 24) (1500, 6) (1500,) [1000, 500]"
     );
 }
+
+#[test]
+fn dpt_train_runs_on_recorded_data_and_writes_metrics() {
+    let root = std::env::temp_dir().join(format!("bsp-dpt-{}", std::process::id()));
+    let data = root.join("data");
+    let rec = bsp(&[
+        "env",
+        "record",
+        "--task",
+        "walker-walk",
+        "--steps",
+        "3000",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(
+        rec.status.success(),
+        "{}",
+        String::from_utf8_lossy(&rec.stderr)
+    );
+    let run = root.join("run");
+    let out = bsp(&[
+        "dpt",
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+        "--steps",
+        "4",
+        "--batch",
+        "8",
+        "--eval-every",
+        "2",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("copy-last-state"));
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = metrics
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(
+        lines
+            .iter()
+            .map(|l| l["step"].as_u64().unwrap())
+            .collect::<Vec<_>>(),
+        [2, 4]
+    );
+    assert!(
+        lines
+            .iter()
+            .all(|l| l["heldout_next_state_error"].as_f64().unwrap().is_finite())
+    );
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(
+        config.contains("[model]") && config.contains("[train]"),
+        "{config}"
+    );
+}

@@ -1,0 +1,14 @@
+//! bsp's network layer: the Dynamics Predictor Transformer of spec 3.1 and what it is trained with. Knows nothing of
+//! agents or environments.
+pub mod batch;
+pub mod dpt;
+pub mod positional;
+pub mod simnorm;
+pub mod train;
+
+pub use dpt::{ActionHead, Backbone, Dpt, DptConfig, DptInput, Pooling, ReconstructionHead};
+pub mod objective;
+
+pub use batch::WindowBatch;
+pub use objective::{MaskConfig, masked_reconstruction_loss, next_state_error, sample_token_mask};
+pub use train::{Eval, TrainConfig, Trainer};

@@ -1,0 +1,227 @@
+//! Training the DPT on recorded trajectories by masked reconstruction plus the next-state query (spec 3.2.1,
+//! 3.2.3), with a held-out next-state error against the copy-last-state baseline.
+use crate::batch::WindowBatch;
+use crate::dpt::{Dpt, DptConfig};
+use crate::objective::{
+    MaskConfig, masked_reconstruction_loss, next_state_error, sample_token_mask,
+};
+use bsp_data::{Episode, TrajectoryBuffer, Window, WindowLengths};
+use bsp_env::RandomState;
+use bsp_env::rng::derive_seed;
+use bsp_env::wrappers::ObsNormalizer;
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::{Device, Tensor};
+
+/// The `[train]` section.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Gradient updates.
+    pub steps: usize,
+    /// Windows per update.
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Adam's epsilon (PyTorch's default; burn's own is 1e-5).
+    pub adam_eps: f64,
+    /// Weight of the next-state query's squared error beside the masked reconstruction loss.
+    pub next_state_weight: f64,
+    pub windows: WindowLengths,
+    pub mask: MaskConfig,
+    /// Share of episodes held out for evaluation (the last ones recorded).
+    pub holdout: f64,
+    /// Held-out windows evaluated.
+    pub eval_windows: usize,
+    /// Updates between evaluations.
+    pub eval_every: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            steps: 2000,
+            batch: 256,
+            lr: 1e-3,
+            weight_decay: 1e-4,
+            adam_eps: 1e-8,
+            next_state_weight: 10.0,
+            windows: WindowLengths::default(),
+            mask: MaskConfig::default(),
+            holdout: 0.1,
+            eval_windows: 1024,
+            eval_every: 200,
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.steps == 0 || self.batch == 0 || self.eval_windows == 0 || self.eval_every == 0 {
+            return Err("train.steps, train.batch, train.eval_windows and train.eval_every must be at least 1".into());
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err(format!(
+                "train.lr must be a positive number, got {}",
+                self.lr
+            ));
+        }
+        if !(self.holdout > 0.0 && self.holdout < 1.0) {
+            return Err(format!(
+                "train.holdout must be in (0, 1), got {}",
+                self.holdout
+            ));
+        }
+        self.windows.validate()?;
+        self.mask.validate()
+    }
+}
+
+/// One evaluation: held-out next-state squared error (normalised observations) of the model and of predicting
+/// that the state does not change.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct Eval {
+    pub step: usize,
+    pub train_loss: f64,
+    pub heldout_next_state_error: f64,
+    pub copy_last_error: f64,
+}
+
+pub struct Trainer {
+    pub model: Dpt,
+    pub normalizer: ObsNormalizer,
+    cfg: TrainConfig,
+    train: TrajectoryBuffer,
+    heldout: TrajectoryBuffer,
+    heldout_windows: Vec<Window>,
+    rng: RandomState,
+    device: Device,
+}
+
+impl Trainer {
+    /// Splits `episodes` (the last `holdout` share held out), fits the observation normaliser on the training
+    /// part, and initialises the model from `seed`.
+    pub fn new(
+        model_cfg: &DptConfig,
+        cfg: TrainConfig,
+        episodes: Vec<Episode>,
+        seed: u64,
+        device: Device,
+    ) -> Result<Self, String> {
+        cfg.validate()?;
+        let n_held = ((episodes.len() as f64 * cfg.holdout).round() as usize).max(1);
+        if episodes.len() < 2 || n_held >= episodes.len() {
+            return Err(format!(
+                "need at least 2 episodes to hold some out, got {}",
+                episodes.len()
+            ));
+        }
+        let capacity: usize = episodes.iter().map(Episode::steps).sum();
+        let (mut train, mut heldout) = (
+            TrajectoryBuffer::new(capacity),
+            TrajectoryBuffer::new(capacity),
+        );
+        let mut normalizer =
+            ObsNormalizer::new(model_cfg.obs_dim, None, 1e-8).map_err(|e| e.to_string())?;
+        let split = episodes.len() - n_held;
+        for (i, e) in episodes.into_iter().enumerate() {
+            if i < split {
+                for t in 0..=e.steps() {
+                    let o: Vec<f64> = e.obs_at(t).iter().map(|&x| x as f64).collect();
+                    normalizer.update(&o);
+                }
+                train.push(e)?;
+            } else {
+                heldout.push(e)?;
+            }
+        }
+        let mut eval_rng = RandomState::new(derive_seed(seed, "dpt-heldout", 0));
+        let heldout_windows = heldout.sample(cfg.eval_windows, cfg.windows, &mut eval_rng);
+        let model = model_cfg.init(seed, &device)?;
+        Ok(Self {
+            model,
+            normalizer,
+            rng: RandomState::new(derive_seed(seed, "dpt-train", 0)),
+            cfg,
+            train,
+            heldout,
+            heldout_windows,
+            device,
+        })
+    }
+
+    /// Held-out next-state error of the current model and of the copy-last-state baseline.
+    pub fn evaluate(&self) -> (f64, f64) {
+        let (mut model_err, mut copy_err, mut n) = (0.0, 0.0, 0usize);
+        for chunk in self.heldout_windows.chunks(256) {
+            let batch = WindowBatch::gather(&self.heldout, chunk, Some(&self.normalizer));
+            let input = batch.input(None, true, &self.device);
+            let err: Vec<f32> =
+                next_state_error(&self.model, &input, batch.next_states(&self.device))
+                    .into_data()
+                    .try_into_vec()
+                    .expect("f32 errors");
+            model_err += err.iter().map(|&e| e as f64).sum::<f64>();
+            let (l, ds) = (batch.len, batch.obs_dim);
+            for i in 0..batch.batch {
+                let last = &batch.states[(i * l + l - 1) * ds..(i * l + l) * ds];
+                let next = &batch.next_states[i * ds..(i + 1) * ds];
+                copy_err += last
+                    .iter()
+                    .zip(next)
+                    .map(|(a, b)| ((a - b) as f64).powi(2))
+                    .sum::<f64>();
+            }
+            n += batch.batch;
+        }
+        (model_err / n as f64, copy_err / n as f64)
+    }
+
+    /// Runs all updates, calling `on_eval` at every evaluation (and once at the end).
+    pub fn run(&mut self, mut on_eval: impl FnMut(&Eval)) -> Result<Eval, String> {
+        let mut optim = AdamWConfig::new()
+            .with_epsilon(self.cfg.adam_eps as f32)
+            .with_weight_decay(self.cfg.weight_decay as f32)
+            .init();
+        let mut last = None;
+        for step in 1..=self.cfg.steps {
+            let windows = self
+                .train
+                .sample(self.cfg.batch, self.cfg.windows, &mut self.rng);
+            let batch = WindowBatch::gather(&self.train, &windows, Some(&self.normalizer));
+            let rng = &mut self.rng;
+            let mask = sample_token_mask(&batch.valid, batch.len, self.cfg.mask.ratio, || {
+                rng.random_sample()
+            });
+            let input = batch.input(Some(mask), false, &self.device);
+            let recon = masked_reconstruction_loss(&self.model, &input, &self.cfg.mask);
+            let next =
+                next_state_error(&self.model, &input, batch.next_states(&self.device)).mean();
+            let loss: Tensor<1> =
+                recon + next * (self.cfg.next_state_weight / batch.obs_dim as f64);
+            let value = loss
+                .clone()
+                .into_data()
+                .try_into_vec::<f32>()
+                .expect("f32 loss")[0] as f64;
+            if !value.is_finite() {
+                return Err(format!(
+                    "training loss became {value} at update {step}: lower train.lr"
+                ));
+            }
+            let grads = GradientsParams::from_grads(loss.backward(), &self.model);
+            self.model = optim.step(self.cfg.lr, self.model.clone(), grads);
+            if step % self.cfg.eval_every == 0 || step == self.cfg.steps {
+                let (heldout, copy) = self.evaluate();
+                let e = Eval {
+                    step,
+                    train_loss: value,
+                    heldout_next_state_error: heldout,
+                    copy_last_error: copy,
+                };
+                on_eval(&e);
+                last = Some(e);
+            }
+        }
+        Ok(last.expect("at least one evaluation"))
+    }
+}
