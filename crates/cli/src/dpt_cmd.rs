@@ -15,7 +15,8 @@ pub enum DptCommand {
         /// Recorded trajectories (`bsp env record --out DIR`).
         #[arg(long)]
         data: PathBuf,
-        /// Run directory (config.toml, metrics.jsonl); default runs/dpt-<data dir name>-seed<seed>.
+        /// Run directory (config.toml, metrics.jsonl, checkpoints/final/{model.safetensors, model.json,
+        /// normalizer.json}); default runs/dpt-<data dir name>-seed<seed>.
         #[arg(long)]
         out: Option<PathBuf>,
         #[arg(long, default_value_t = 0)]
@@ -110,16 +111,20 @@ pub fn run(cmd: DptCommand) -> Result<()> {
         .map_err(anyhow::Error::msg)?;
     bar.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
+    let ckpt = out.join("checkpoints/final");
+    bsp_nn::checkpoint::save(&trainer.model, &model_cfg, &ckpt)?;
+    trainer.normalizer.save(&ckpt.join("normalizer.json"))?;
     println!(
         "after {} updates ({:.0} s, {:.1} updates/s): held-out next-state error {:.4} vs copy-last-state {:.4} ({:.1}% of it); \
-         metrics in {}",
+         metrics in {}, checkpoint in {}",
         last.step,
         secs,
         last.step as f64 / secs,
         last.heldout_next_state_error,
         last.copy_last_error,
         100.0 * last.heldout_next_state_error / last.copy_last_error,
-        out.join("metrics.jsonl").display()
+        out.join("metrics.jsonl").display(),
+        ckpt.display()
     );
     Ok(())
 }

@@ -1,6 +1,7 @@
 //! bsp's network layer: the Dynamics Predictor Transformer of spec 3.1 and what it is trained with. Knows nothing of
 //! agents or environments.
 pub mod batch;
+pub mod checkpoint;
 pub mod dpt;
 pub mod positional;
 pub mod simnorm;

@@ -1,0 +1,86 @@
+//! DPT checkpoints: weights as safetensors (`model.safetensors`, tensor names are the module paths such as
+//! `backbone.state_embed.weight`, loadable from Python with the `safetensors` package) and the model configuration
+//! beside them (`model.json`). Loading rebuilds the model from the configuration and refuses weights whose names or
+//! shapes do not match it.
+use crate::dpt::{Dpt, DptConfig};
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::Device;
+use std::path::{Path, PathBuf};
+
+pub const WEIGHTS: &str = "model.safetensors";
+pub const CONFIG: &str = "model.json";
+
+#[derive(Debug, thiserror::Error)]
+#[error("checkpoint {path}: {reason}")]
+pub struct CheckpointError {
+    pub path: PathBuf,
+    pub reason: String,
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let err = |e: std::io::Error| CheckpointError {
+        path: path.to_path_buf(),
+        reason: format!("cannot write: {e}"),
+    };
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(err)?;
+    std::fs::rename(&tmp, path).map_err(err)
+}
+
+/// Writes `dir/model.safetensors` and `dir/model.json`, each atomically, creating `dir`.
+pub fn save(model: &Dpt, cfg: &DptConfig, dir: &Path) -> Result<(), CheckpointError> {
+    let err = |reason: String| CheckpointError {
+        path: dir.to_path_buf(),
+        reason,
+    };
+    std::fs::create_dir_all(dir).map_err(|e| err(format!("cannot create the directory: {e}")))?;
+    let mut store = SafetensorsStore::from_bytes(None);
+    model
+        .save_into(&mut store)
+        .map_err(|e| err(e.to_string()))?;
+    let bytes = store.get_bytes().map_err(|e| err(e.to_string()))?;
+    write_atomic(&dir.join(WEIGHTS), &bytes)?;
+    write_atomic(
+        &dir.join(CONFIG),
+        &serde_json::to_vec_pretty(cfg).expect("config serialises"),
+    )
+}
+
+/// Reads a checkpoint written by [`save`] onto `device`.
+pub fn load(dir: &Path, device: &Device) -> Result<(Dpt, DptConfig), CheckpointError> {
+    let cfg_path = dir.join(CONFIG);
+    let err = |path: &Path, reason: String| CheckpointError {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let text = std::fs::read_to_string(&cfg_path)
+        .map_err(|e| err(&cfg_path, format!("cannot read the model config: {e}")))?;
+    let cfg: DptConfig = serde_json::from_str(&text)
+        .map_err(|e| err(&cfg_path, format!("corrupt model config: {e}")))?;
+    cfg.validate().map_err(|e| err(&cfg_path, e))?;
+    let path = dir.join(WEIGHTS);
+    let bytes =
+        std::fs::read(&path).map_err(|e| err(&path, format!("cannot read the weights: {e}")))?;
+    let mut model = cfg.init(0, device).map_err(|e| err(&cfg_path, e))?;
+    let mut store = SafetensorsStore::from_bytes(Some(bytes))
+        .validate(true)
+        .allow_partial(false);
+    let result = model.load_from(&mut store).map_err(|e| {
+        err(
+            &path,
+            format!(
+                "weights do not fit the model config in {CONFIG} (or the file is cut off): {e}"
+            ),
+        )
+    })?;
+    if !result.unused.is_empty() {
+        return Err(err(
+            &path,
+            format!(
+                "tensors the model config has no place for: {:?}",
+                result.unused
+            ),
+        ));
+    }
+    Ok((model, cfg))
+}
