@@ -20,6 +20,164 @@ use std::time::Instant;
 pub enum BenchCommand {
     /// Environment stepping speed per body: bare mj_step, one env, the vector env on 1 and all threads.
     Env(EnvBenchArgs),
+    /// DPT throughput on the default backend: inference (next-state query) and training updates (forward,
+    /// backward, AdamW) of the default model on full-length walker-sized windows.
+    Dpt(DptBenchArgs),
+}
+
+#[derive(Args)]
+pub struct DptBenchArgs {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Inference batch sizes (rollouts over this many envs).
+    #[arg(long, value_delimiter = ',', default_value = "8,16")]
+    infer_batch: Vec<usize>,
+    /// Training batch sizes (windows per update).
+    #[arg(long, value_delimiter = ',', default_value = "256,1024")]
+    train_batch: Vec<usize>,
+    /// Window length in steps (tokens are twice this).
+    #[arg(long, default_value_t = 32)]
+    window: usize,
+    /// Timed repetitions per measurement (after one warm-up); the median is reported.
+    #[arg(long, default_value_t = 5)]
+    reps: usize,
+}
+
+#[derive(serde::Serialize)]
+struct DptBenchRow {
+    kind: &'static str,
+    batch: usize,
+    window: usize,
+    seconds_median: f64,
+    windows_per_sec: f64,
+    tokens_per_sec: f64,
+}
+
+fn bench_dpt(args: DptBenchArgs) -> Result<()> {
+    use bsp_nn::objective::bool_tensor;
+    use bsp_nn::{
+        DptConfig, DptInput, MaskConfig, masked_reconstruction_loss, next_state_error,
+        sample_token_mask,
+    };
+    use burn::optim::{AdamWConfig, GradientsParams};
+    use burn::tensor::{Device, Tensor, TensorData};
+    anyhow::ensure!(
+        args.reps >= 1 && args.window >= 1,
+        "need reps >= 1 and window >= 1"
+    );
+    let cfg = DptConfig::new(24, 6);
+    let l = args.window;
+    let mut rng = RandomState::new(0);
+    let mut make = |b: usize, device: &Device, masked: bool| {
+        let mut v = |n: usize| {
+            (0..n)
+                .map(|_| rng.uniform(-1.0, 1.0) as f32)
+                .collect::<Vec<f32>>()
+        };
+        let states = Tensor::from_data(TensorData::new(v(b * l * 24), [b, l, 24]), device);
+        let actions = Tensor::from_data(TensorData::new(v(b * l * 6), [b, l, 6]), device);
+        let next = Tensor::<2>::from_data(TensorData::new(v(b * 24), [b, 24]), device);
+        let mut r = RandomState::new(1);
+        let mask = masked.then(|| {
+            bool_tensor(
+                sample_token_mask(&vec![l; b], l, 0.3, || r.random_sample()),
+                b,
+                2 * l,
+                device,
+            )
+        });
+        (
+            DptInput {
+                states,
+                actions,
+                pad: bool_tensor(vec![false; b * l], b, l, device),
+                mask,
+                query_next: !masked,
+            },
+            next,
+        )
+    };
+    let time = |reps: usize, f: &mut dyn FnMut()| -> f64 {
+        f();
+        median(
+            (0..reps)
+                .map(|_| {
+                    let t0 = Instant::now();
+                    f();
+                    t0.elapsed().as_secs_f64()
+                })
+                .collect(),
+        )
+    };
+    let mut rows = Vec::new();
+    let device = Device::flex();
+    let model = cfg.init(0, &device).map_err(anyhow::Error::msg)?;
+    for &b in &args.infer_batch {
+        let (x, next) = make(b, &device, false);
+        let secs = time(args.reps, &mut || {
+            let e = next_state_error(&model, &x, next.clone());
+            let _ = e.into_data();
+        });
+        rows.push(DptBenchRow {
+            kind: "inference",
+            batch: b,
+            window: l,
+            seconds_median: secs,
+            windows_per_sec: b as f64 / secs,
+            tokens_per_sec: (b * (2 * l + 1)) as f64 / secs,
+        });
+    }
+    let device = Device::flex().autodiff();
+    for &b in &args.train_batch {
+        let mut model = cfg.init(0, &device).map_err(anyhow::Error::msg)?;
+        let mut optim = AdamWConfig::new().with_epsilon(1e-8).init();
+        let (x, next) = make(b, &device, true);
+        let mask_cfg = MaskConfig::default();
+        let secs = time(args.reps, &mut || {
+            let loss = masked_reconstruction_loss(&model, &x, &mask_cfg)
+                + next_state_error(&model, &x, next.clone()).mean();
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            model = optim.step(1e-4, model.clone(), grads);
+        });
+        rows.push(DptBenchRow {
+            kind: "train update",
+            batch: b,
+            window: l,
+            seconds_median: secs,
+            windows_per_sec: b as f64 / secs,
+            tokens_per_sec: (b * 2 * l) as f64 / secs,
+        });
+    }
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({"bench": "dpt", "model": cfg, "rows": rows})
+            )?
+        );
+        return Ok(());
+    }
+    println!(
+        "DPT d_model {} layers {} heads {}, flex backend, window {l} steps",
+        cfg.d_model, cfg.layers, cfg.heads
+    );
+    println!(
+        "| what | batch | ms (median of {}) | windows/s | tokens/s |",
+        args.reps
+    );
+    println!("|---|---:|---:|---:|---:|");
+    for r in &rows {
+        println!(
+            "| {} | {} | {:.1} | {:.0} | {:.0} |",
+            r.kind,
+            r.batch,
+            r.seconds_median * 1e3,
+            r.windows_per_sec,
+            r.tokens_per_sec
+        );
+    }
+    Ok(())
 }
 
 #[derive(Args)]
@@ -278,7 +436,13 @@ impl Workload {
 }
 
 pub fn run(cmd: BenchCommand) -> Result<()> {
-    let BenchCommand::Env(args) = cmd;
+    match cmd {
+        BenchCommand::Env(args) => bench_env(args),
+        BenchCommand::Dpt(args) => bench_dpt(args),
+    }
+}
+
+fn bench_env(args: EnvBenchArgs) -> Result<()> {
     anyhow::ensure!(
         args.rounds >= 1 && args.envs >= 1 && args.steps >= 1000,
         "need rounds >= 1, envs >= 1, steps >= 1000"

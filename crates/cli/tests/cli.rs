@@ -231,3 +231,36 @@ fn dpt_train_runs_on_recorded_data_and_writes_metrics() {
         "{config}"
     );
 }
+
+#[test]
+fn bench_dpt_reports_inference_and_training_throughput() {
+    let out = bsp(&[
+        "bench",
+        "dpt",
+        "--json",
+        "--reps",
+        "1",
+        "--infer-batch",
+        "2",
+        "--train-batch",
+        "4",
+        "--window",
+        "4",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(
+        (rows[0]["kind"].as_str(), rows[1]["kind"].as_str()),
+        (Some("inference"), Some("train update"))
+    );
+    assert!(
+        rows.iter()
+            .all(|r| r["tokens_per_sec"].as_f64().unwrap() > 0.0)
+    );
+}
