@@ -53,14 +53,19 @@ fn f32_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
-    let err = |e: std::io::Error| DataError::File {
+/// Writes `bytes` to a temporary file beside `path`, then renames it over `path`, so a reader sees the old file or
+/// the new one, never half of one.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes)?;
+    std::fs::rename(&tmp, path)
+}
+
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
+    write_atomic(path, bytes).map_err(|e| DataError::File {
         path: path.to_path_buf(),
         reason: format!("cannot write: {e}"),
-    };
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(err)?;
-    std::fs::rename(&tmp, path).map_err(err)
+    })
 }
 
 impl Dataset {
@@ -102,9 +107,9 @@ impl Dataset {
             ("rewards", view(Dtype::F32, vec![total], &rewards)?),
         ];
         let bytes = safetensors::serialize(tensors, None).map_err(|e| err(e.to_string()))?;
-        write_atomic(&dir.join(TENSORS), &bytes)?;
+        write_file(&dir.join(TENSORS), &bytes)?;
         let meta = serde_json::to_vec_pretty(&self.meta).expect("metadata serialises");
-        write_atomic(&dir.join(META), &meta)
+        write_file(&dir.join(META), &meta)
     }
 
     /// Reads a directory written by [`Dataset::save`], checking every shape against the metadata.

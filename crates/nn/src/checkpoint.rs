@@ -17,14 +17,11 @@ pub struct CheckpointError {
     pub reason: String,
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
-    let err = |e: std::io::Error| CheckpointError {
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    bsp_data::record::write_atomic(path, bytes).map_err(|e| CheckpointError {
         path: path.to_path_buf(),
         reason: format!("cannot write: {e}"),
-    };
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(err)?;
-    std::fs::rename(&tmp, path).map_err(err)
+    })
 }
 
 /// Writes `dir/model.safetensors` and `dir/model.json`, each atomically, creating `dir`.
@@ -39,8 +36,8 @@ pub fn save(model: &Dpt, cfg: &DptConfig, dir: &Path) -> Result<(), CheckpointEr
         .save_into(&mut store)
         .map_err(|e| err(e.to_string()))?;
     let bytes = store.get_bytes().map_err(|e| err(e.to_string()))?;
-    write_atomic(&dir.join(WEIGHTS), &bytes)?;
-    write_atomic(
+    write_file(&dir.join(WEIGHTS), &bytes)?;
+    write_file(
         &dir.join(CONFIG),
         &serde_json::to_vec_pretty(cfg).expect("config serialises"),
     )
