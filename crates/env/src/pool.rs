@@ -73,10 +73,6 @@ impl Pool {
         Ok(Self { shared, workers })
     }
 
-    pub fn threads(&self) -> usize {
-        self.workers.len() + 1
-    }
-
     /// Calls `f(i, &mut items[i])` once for every index, spread over the pool, and returns the results in index
     /// order.
     pub fn map_mut<E: Send, T: Send>(
