@@ -23,6 +23,9 @@ pub enum BenchCommand {
     /// DPT throughput on the default backend: inference (next-state query) and training updates (forward,
     /// backward, AdamW) of the default model on full-length walker-sized windows.
     Dpt(DptBenchArgs),
+    /// PPO steps per second end to end (collection + updates), MLP and DPT actors; `--vs-sb3` runs
+    /// Stable-Baselines3 with the same hyperparameters and prints the ratio.
+    Ppo(crate::bench_ppo::PpoBenchArgs),
 }
 
 #[derive(Args)]
@@ -439,6 +442,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Env(args) => bench_env(args),
         BenchCommand::Dpt(args) => bench_dpt(args),
+        BenchCommand::Ppo(args) => crate::bench_ppo::bench_ppo(args),
     }
 }
 

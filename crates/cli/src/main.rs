@@ -1,8 +1,10 @@
 //! `bsp`: the command line of Body Schema Pretraining.
 mod bench;
+mod bench_ppo;
 mod dpt_cmd;
 mod env_cmd;
 mod rollout;
+mod train_cmd;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -28,6 +30,8 @@ enum Command {
     /// Train and inspect the Dynamics Predictor Transformer.
     #[command(subcommand)]
     Dpt(dpt_cmd::DptCommand),
+    /// Train an agent on a task (PPO; MLP or DPT actor).
+    Train(train_cmd::TrainArgs),
     /// Speed benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -45,6 +49,7 @@ fn main() {
         Command::Env(cmd) => env_cmd::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Dpt(cmd) => dpt_cmd::run(cmd),
+        Command::Train(args) => train_cmd::run(args),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -134,10 +134,10 @@ impl DptConfig {
     /// Builds the model with every parameter drawn from the backend's generator seeded with `seed`.
     pub fn init(&self, seed: u64, device: &Device) -> Result<Dpt, String> {
         self.validate()?;
-        // The flex backend's generator is process-global: hold a lock so concurrent inits cannot interleave draws.
-        static INIT: Mutex<()> = Mutex::new(());
-        let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
-        device.seed(seed);
+        Ok(seeded(device, seed, || self.init_unlocked(device)))
+    }
+
+    fn init_unlocked(&self, device: &Device) -> Dpt {
         let d = self.d_model;
         let backbone = Backbone {
             state_embed: LinearConfig::new(self.obs_dim, d).init(device),
@@ -163,12 +163,21 @@ impl DptConfig {
             hidden: LinearConfig::new(d, self.action_hidden).init(device),
             out: LinearConfig::new(self.action_hidden, self.act_dim).init(device),
         };
-        Ok(Dpt {
+        Dpt {
             backbone,
             recon,
             action_head,
-        })
+        }
     }
+}
+
+/// Runs `init` with the backend's generator seeded with `seed`. The flex backend's generator is process-global:
+/// a lock keeps concurrent initialisations (tests run in parallel threads) from interleaving their draws.
+pub fn seeded<T>(device: &Device, seed: u64, init: impl FnOnce() -> T) -> T {
+    static INIT: Mutex<()> = Mutex::new(());
+    let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+    device.seed(seed);
+    init()
 }
 
 /// A batch of windows, left-padded to a common length L.

@@ -7,7 +7,9 @@ pub mod positional;
 pub mod simnorm;
 pub mod train;
 
-pub use dpt::{ActionHead, Backbone, Dpt, DptConfig, DptInput, Pooling, ReconstructionHead};
+pub use dpt::{
+    ActionHead, Backbone, Dpt, DptConfig, DptInput, Pooling, ReconstructionHead, seeded,
+};
 pub mod objective;
 
 pub use batch::WindowBatch;

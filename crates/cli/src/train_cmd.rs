@@ -1,0 +1,103 @@
+//! `bsp train --algo ppo --task T`: a PPO run into a run directory (see `bsp_rl::run`).
+use anyhow::{Context, Result, bail};
+use bsp_rl::RunConfig;
+use bsp_rl::run::Event;
+use clap::{Args, ValueEnum};
+use std::path::PathBuf;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Algo {
+    Ppo,
+}
+
+#[derive(Args)]
+pub struct TrainArgs {
+    #[arg(long, value_enum, default_value = "ppo")]
+    pub algo: Algo,
+    /// Task; its preset (configs/ppo/<task>.toml) is the base configuration unless --config is given.
+    #[arg(long, default_value = "walker-stand")]
+    pub task: String,
+    /// A TOML configuration file (replaces the preset).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Overrides, e.g. --set ppo.lr=1e-4 --set seed=3 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Run directory; default runs/ppo-<task>-seed<seed>.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Print one line per update instead of a progress bar.
+    #[arg(long)]
+    pub log: bool,
+}
+
+/// The base text of a run's configuration: the file given, or the task's preset.
+pub fn base_config(task: &str, config: Option<&PathBuf>) -> Result<String> {
+    match config {
+        Some(p) => std::fs::read_to_string(p)
+            .with_context(|| format!("cannot read the config {}", p.display())),
+        None => match bsp_rl::config::preset(task) {
+            Some(t) => Ok(t.to_string()),
+            None => bail!(
+                "no preset for task {task:?} (presets: walker-stand, walker-walk, walker-run); pass --config FILE"
+            ),
+        },
+    }
+}
+
+pub fn run(args: TrainArgs) -> Result<()> {
+    let Algo::Ppo = args.algo;
+    let mut sets = vec![format!("env.task={:?}", args.task)];
+    sets.extend(args.sets.iter().cloned());
+    let cfg = RunConfig::parse(&base_config(&args.task, args.config.as_ref())?, &sets)
+        .map_err(anyhow::Error::msg)?;
+    let out = args
+        .out
+        .unwrap_or_else(|| PathBuf::from(format!("runs/ppo-{}-seed{}", cfg.env.task, cfg.seed)));
+    let total = cfg.total_steps as u64;
+    let bar = if args.log {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(total).with_style(
+            indicatif::ProgressStyle::with_template(
+                "{prefix} {bar:30} {pos}/{len} steps ({per_sec}, eta {eta}) {msg}",
+            )
+            .expect("valid template"),
+        )
+    };
+    bar.set_prefix(format!("ppo {} seed {}", cfg.env.task, cfg.seed));
+    let mut last_eval = f64::NAN;
+    let start = std::time::Instant::now();
+    let log = args.log;
+    let result = bsp_rl::run::train(cfg, &out, |e| match e {
+        Event::Update(s) => {
+            bar.set_position(s.step as u64);
+            let ret = s.episodic_return.map_or("-".into(), |r| format!("{r:.1}"));
+            bar.set_message(format!("return {ret} eval {last_eval:.1} sps {:.0}", s.sps));
+            if log {
+                println!(
+                    "update {} step {} return {ret} sps {:.0} kl {:.4} clip {:.3} ev {:.3} log_std {:.3} sat {:.3}",
+                    s.update, s.step, s.sps, s.approx_kl, s.clip_fraction, s.explained_variance, s.log_std_mean,
+                    s.action_saturation
+                );
+            }
+        }
+        Event::Eval(r) => {
+            last_eval = r.mean;
+            if log {
+                println!("eval step {} mean return {:.1}", r.step, r.mean);
+            }
+        }
+    })
+    .map_err(anyhow::Error::msg)?;
+    bar.finish_and_clear();
+    println!(
+        "final eval at {} steps: mean return {:.1} over {} episodes ({:.0} s); run directory {}",
+        result.step,
+        result.mean,
+        result.returns.len(),
+        start.elapsed().as_secs_f64(),
+        out.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,155 @@
+//! The networks PPO trains: an MLP (actor or critic), the DPT actor (backbone + action head of spec 3.3), and the
+//! actor-critic module that holds them with the state-independent log-std.
+use bsp_nn::{ActionHead, Backbone, DptConfig, DptInput, Pooling};
+use burn::module::{Module, Param};
+use burn::nn::{Initializer, Linear};
+use burn::tensor::activation::relu;
+use burn::tensor::{Bool, Device, Tensor};
+
+/// Hidden-layer activation of an MLP.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    Tanh,
+    Relu,
+}
+
+/// A fully connected network; hidden layers orthogonally initialised with gain sqrt(2), the output layer with
+/// `out_gain`, biases zero (Stable-Baselines3's `ortho_init`).
+#[derive(Module, Debug)]
+pub struct Mlp {
+    pub layers: Vec<Linear>,
+    /// Hidden activation: ReLU when true, tanh otherwise.
+    pub relu: bool,
+}
+
+fn ortho_linear(d_in: usize, d_out: usize, gain: f64, device: &Device) -> Linear {
+    let weight = Initializer::Orthogonal { gain }.init([d_in, d_out], device);
+    let bias = Initializer::Zeros.init([d_out], device);
+    Linear {
+        weight,
+        bias: Some(bias),
+    }
+}
+
+impl Mlp {
+    /// Call inside [`bsp_nn::seeded`] for reproducible weights.
+    pub fn new(
+        d_in: usize,
+        hidden: &[usize],
+        d_out: usize,
+        activation: Activation,
+        out_gain: f64,
+        device: &Device,
+    ) -> Self {
+        let mut dims = vec![d_in];
+        dims.extend_from_slice(hidden);
+        let mut layers: Vec<Linear> = dims
+            .windows(2)
+            .map(|w| ortho_linear(w[0], w[1], 2f64.sqrt(), device))
+            .collect();
+        layers.push(ortho_linear(*dims.last().unwrap(), d_out, out_gain, device));
+        Self {
+            layers,
+            relu: activation == Activation::Relu,
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        let last = self.layers.len() - 1;
+        let mut h = x;
+        for (i, layer) in self.layers.iter().enumerate() {
+            h = layer.forward(h);
+            if i < last {
+                h = if self.relu { relu(h) } else { h.tanh() };
+            }
+        }
+        h
+    }
+}
+
+/// The DPT as an actor (spec 3.3): the window `(s_{t-H+1}, a_{t-H+1}, ..., s_t, [mask])` goes through the backbone
+/// with the not-yet-chosen action `a_t` replaced by the mask token; the action head reads the output (the newest
+/// position's, or the mean over valid positions) and gives the action mean.
+#[derive(Module, Debug)]
+pub struct DptActor {
+    pub backbone: Backbone,
+    pub action_head: ActionHead,
+    /// Pool by the mean over valid tokens instead of the newest one.
+    pub mean_pool: bool,
+}
+
+impl DptActor {
+    pub fn new(
+        cfg: &DptConfig,
+        pooling: Pooling,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self, String> {
+        let dpt = cfg.init(seed, device)?;
+        Ok(Self {
+            backbone: dpt.backbone,
+            action_head: dpt.action_head,
+            mean_pool: pooling == Pooling::Mean,
+        })
+    }
+
+    /// `input.mask` must mask each window's last action token (see [`crate::history::WindowBatchHost`]).
+    pub fn forward(&self, input: &DptInput) -> Tensor<2> {
+        let h = self.backbone.forward(input);
+        let [b, l] = input.pad.dims();
+        let pad: Tensor<2, Bool> =
+            Tensor::stack::<3>(vec![input.pad.clone(), input.pad.clone()], 2).reshape([b, 2 * l]);
+        let pooling = if self.mean_pool {
+            Pooling::Mean
+        } else {
+            Pooling::Last
+        };
+        self.action_head.forward(h, pad, pooling)
+    }
+}
+
+/// The actor network.
+#[derive(Module, Debug)]
+pub enum ActorNet {
+    Mlp(Mlp),
+    Dpt(DptActor),
+}
+
+/// What the actor reads: the current normalised observation, or a history window.
+pub enum ActorInput {
+    Obs(Tensor<2>),
+    Window(DptInput),
+}
+
+impl ActorNet {
+    /// `[B, act_dim]` action means.
+    pub fn forward(&self, input: &ActorInput) -> Tensor<2> {
+        match (self, input) {
+            (ActorNet::Mlp(m), ActorInput::Obs(x)) => m.forward(x.clone()),
+            (ActorNet::Dpt(d), ActorInput::Window(w)) => d.forward(w),
+            _ => panic!("actor input does not match the actor kind"),
+        }
+    }
+
+    pub fn is_dpt(&self) -> bool {
+        matches!(self, ActorNet::Dpt(_))
+    }
+}
+
+/// Actor, state-independent log-std (raw: soft-clipped before use) and the MLP critic on the observation.
+#[derive(Module, Debug)]
+pub struct ActorCritic {
+    pub actor: ActorNet,
+    pub log_std: Param<Tensor<1>>,
+    pub critic: Mlp,
+}
+
+impl ActorCritic {
+    /// `[B]` values of normalised observations `[B, obs_dim]`.
+    pub fn value(&self, obs: Tensor<2>) -> Tensor<1> {
+        let v = self.critic.forward(obs);
+        let [b, _] = v.dims();
+        v.reshape([b])
+    }
+}

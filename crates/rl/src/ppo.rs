@@ -1,0 +1,722 @@
+//! PPO as in Stable-Baselines3 (clipped surrogate, GAE with truncations bootstrapped, advantage normalisation per
+//! minibatch, optional value clipping, global gradient-norm clip, optional target-KL stop, linear LR option) with
+//! the method's additions: the tanh soft-clipped log-std (spec 4.5), the entropy and smoothness terms of spec 4.2,
+//! Welford observation normalisation (spec 4.1) and a DPT actor over per-env history.
+use crate::config::{ActorKind, RunConfig, Schedule};
+use crate::gae::{GaeInput, explained_variance, gae};
+use crate::history::{History, WindowBatchHost};
+use crate::nets::{ActorCritic, ActorInput, ActorNet, DptActor, Mlp};
+use crate::policy::{
+    gaussian_entropy, gaussian_log_prob, host, saturation_fraction, smoothness_penalty, tensor1,
+    tensor2,
+};
+use bsp_env::wrappers::{EnvConfig, ObsNormalizer, Welford};
+use bsp_env::{RandomState, VecEnv, derive_seed};
+use burn::module::{Module, ModuleVisitor, Param, ParamId};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use std::time::Instant;
+
+/// What one update logged (CleanRL/SB3 names).
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct UpdateStats {
+    pub update: usize,
+    /// Environment steps so far.
+    pub step: usize,
+    /// Mean task return and length of the episodes that ended during the rollout (None if none did).
+    pub episodic_return: Option<f64>,
+    pub episodic_length: Option<f64>,
+    pub episodes: usize,
+    /// Environment steps per second end to end (collection + update) over this iteration.
+    pub sps: f64,
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy_loss: f64,
+    pub smoothness_loss: f64,
+    pub approx_kl: f64,
+    pub clip_fraction: f64,
+    pub explained_variance: f64,
+    pub log_std_mean: f64,
+    pub action_saturation: f64,
+    pub grad_norm: f64,
+    pub learning_rate: f64,
+    /// Minibatch updates done (fewer than epochs x minibatches after a target-KL stop).
+    pub minibatches: usize,
+}
+
+/// One evaluation: deterministic policy, one episode per eval env.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct EvalResult {
+    pub step: usize,
+    pub returns: Vec<f64>,
+    pub mean: f64,
+}
+
+/// A rollout of `T` steps of `N` envs, time-major.
+struct Rollout {
+    obs: Vec<f32>,
+    windows: Option<WindowBatchHost>,
+    actions: Vec<f32>,
+    logp: Vec<f32>,
+    values: Vec<f32>,
+    rewards: Vec<f32>,
+    next_values: Vec<f32>,
+    terminated: Vec<bool>,
+    done: Vec<bool>,
+    env_actions: Vec<f64>,
+}
+
+/// SB3 VecNormalize's reward scaling: divide by the running std of the discounted return.
+struct ReturnScaler {
+    ret: Vec<f64>,
+    stats: Welford,
+    gamma: f64,
+    clip: f64,
+}
+
+impl ReturnScaler {
+    fn scale(&mut self, rewards: &[f64], done: &[bool]) -> Vec<f64> {
+        for (r, x) in self.ret.iter_mut().zip(rewards) {
+            *r = *r * self.gamma + x;
+        }
+        for r in &self.ret {
+            self.stats.update(&[*r]);
+        }
+        let std = (self.stats.variance()[0] + 1e-8).sqrt();
+        let out = rewards
+            .iter()
+            .map(|r| (r / std).clamp(-self.clip, self.clip))
+            .collect();
+        for (r, &d) in self.ret.iter_mut().zip(done) {
+            if d {
+                *r = 0.0;
+            }
+        }
+        out
+    }
+}
+
+pub struct Ppo {
+    pub cfg: RunConfig,
+    pub model: ActorCritic,
+    optim: ModuleOptimizer,
+    device: Device,
+    envs: VecEnv,
+    eval_envs: VecEnv,
+    pub normalizer: ObsNormalizer,
+    scaler: Option<ReturnScaler>,
+    obs: Vec<f64>,
+    history: Option<History>,
+    noise: RandomState,
+    shuffle: RandomState,
+    ep_return: Vec<f64>,
+    ep_len: Vec<usize>,
+    pub steps: usize,
+    pub updates: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    low: Vec<f64>,
+    high: Vec<f64>,
+}
+
+/// The model's parameters as (id, rank) pairs.
+struct ParamIds(Vec<(ParamId, usize)>);
+
+impl ModuleVisitor for ParamIds {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0.push((param.id, D));
+    }
+}
+
+/// Scales all gradients together so their global L2 norm is at most `max_norm` (PyTorch's `clip_grad_norm_`,
+/// which SB3 uses; burn's own clipping is per tensor). Returns the norm before clipping.
+pub fn clip_grad_norm<M: Module>(grads: &mut GradientsParams, model: &M, max_norm: f64) -> f64 {
+    let mut ids = ParamIds(Vec::new());
+    model.visit(&mut ids);
+    let mut squares: Vec<Tensor<1>> = Vec::new();
+    for &(id, rank) in &ids.0 {
+        let sq = match rank {
+            1 => grads.get::<1>(id).map(|g| g.powi_scalar(2).sum()),
+            2 => grads.get::<2>(id).map(|g| g.powi_scalar(2).sum()),
+            3 => grads.get::<3>(id).map(|g| g.powi_scalar(2).sum()),
+            r => panic!("clip_grad_norm: parameters of rank {r} are not supported"),
+        };
+        squares.extend(sq);
+    }
+    if squares.is_empty() {
+        return 0.0;
+    }
+    let norm = (host(Tensor::cat(squares, 0).sum())[0] as f64).sqrt();
+    let scale = max_norm / (norm + 1e-6);
+    if scale < 1.0 {
+        for &(id, rank) in &ids.0 {
+            match rank {
+                1 => scale_grad::<1>(grads, id, scale),
+                2 => scale_grad::<2>(grads, id, scale),
+                _ => scale_grad::<3>(grads, id, scale),
+            }
+        }
+    }
+    norm
+}
+
+fn scale_grad<const D: usize>(grads: &mut GradientsParams, id: ParamId, scale: f64) {
+    if let Some(g) = grads.remove::<D>(id) {
+        grads.register(id, g.mul_scalar(scale));
+    }
+}
+
+/// A standard normal draw (Box-Muller on the run's stream).
+fn randn(rng: &mut RandomState) -> f64 {
+    let u1 = 1.0 - rng.random_sample();
+    let u2 = rng.random_sample();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+impl Ppo {
+    /// Builds envs, networks and optimiser from `cfg` (validated) on `device` (an autodiff device).
+    pub fn new(cfg: RunConfig, device: Device) -> Result<Self, String> {
+        cfg.validate()?;
+        let p = &cfg.ppo;
+        let envs = VecEnv::from_config(
+            &cfg.env,
+            p.n_envs,
+            derive_seed(cfg.seed, "train-envs", 0) as u64,
+            p.threads,
+        )
+        .map_err(|e| e.to_string())?;
+        let eval_cfg = EnvConfig {
+            dead_end: bsp_env::wrappers::DeadEndConfig {
+                enabled: false,
+                ..cfg.env.dead_end.clone()
+            },
+            ..cfg.env.clone()
+        };
+        let eval_envs = VecEnv::from_config(
+            &eval_cfg,
+            cfg.eval.episodes,
+            derive_seed(cfg.seed, "eval-envs", 0) as u64,
+            p.threads,
+        )
+        .map_err(|e| e.to_string())?;
+        Self::with_envs(cfg, envs, eval_envs, device)
+    }
+
+    /// As [`Ppo::new`] on environments built by the caller (`cfg.env` is then only recorded).
+    pub fn with_envs(
+        cfg: RunConfig,
+        envs: VecEnv,
+        eval_envs: VecEnv,
+        device: Device,
+    ) -> Result<Self, String> {
+        cfg.validate()?;
+        let p = &cfg.ppo;
+        if envs.len() != p.n_envs || eval_envs.len() != cfg.eval.episodes {
+            return Err(format!(
+                "got {} train and {} eval envs for ppo.n_envs = {} and eval.episodes = {}",
+                envs.len(),
+                eval_envs.len(),
+                p.n_envs,
+                cfg.eval.episodes
+            ));
+        }
+        let spec = envs.spec().clone();
+        let (ds, da) = (spec.obs_dim, spec.act_dim);
+        let model = Self::init_model(&cfg, ds, da, &device)?;
+        let optim = AdamConfig::new().with_epsilon(p.adam_eps as f32).init();
+        let normalizer =
+            ObsNormalizer::new(ds, Some(p.obs_clip), 1e-8).map_err(|e| e.to_string())?;
+        let scaler = p.reward_norm.then(|| ReturnScaler {
+            ret: vec![0.0; p.n_envs],
+            stats: Welford::new(1),
+            gamma: p.gamma,
+            clip: p.reward_clip,
+        });
+        let history = (cfg.actor.kind == ActorKind::Dpt)
+            .then(|| History::new(p.n_envs, cfg.actor.history, ds, da));
+        Ok(Self {
+            noise: RandomState::new(derive_seed(cfg.seed, "ppo-noise", 0)),
+            shuffle: RandomState::new(derive_seed(cfg.seed, "ppo-shuffle", 0)),
+            ep_return: vec![0.0; p.n_envs],
+            ep_len: vec![0; p.n_envs],
+            optim,
+            device,
+            envs,
+            eval_envs,
+            normalizer,
+            scaler,
+            obs: Vec::new(),
+            history,
+            steps: 0,
+            updates: 0,
+            obs_dim: ds,
+            act_dim: da,
+            low: spec.action_low.clone(),
+            high: spec.action_high.clone(),
+            model,
+            cfg,
+        })
+    }
+
+    /// The actor-critic of `cfg` with fresh weights: the actor from seed stream "actor", the critic from "critic".
+    pub fn init_model(
+        cfg: &RunConfig,
+        ds: usize,
+        da: usize,
+        device: &Device,
+    ) -> Result<ActorCritic, String> {
+        let actor_seed = derive_seed(cfg.seed, "actor", 0) as u64;
+        let actor = match cfg.actor.kind {
+            ActorKind::Mlp => bsp_nn::seeded(device, actor_seed, || {
+                let m = &cfg.actor.mlp;
+                ActorNet::Mlp(Mlp::new(ds, &m.hidden, da, m.activation, 0.01, device))
+            }),
+            ActorKind::Dpt => ActorNet::Dpt(DptActor::new(
+                &cfg.actor.dpt.config(ds, da),
+                cfg.actor.pooling,
+                actor_seed,
+                device,
+            )?),
+        };
+        let critic = bsp_nn::seeded(device, derive_seed(cfg.seed, "critic", 0) as u64, || {
+            Mlp::new(
+                ds,
+                &cfg.critic.hidden,
+                1,
+                cfg.critic.activation,
+                1.0,
+                device,
+            )
+        });
+        let raw = match &cfg.ppo.log_std_bounds {
+            Some(b) => b.inverse(cfg.ppo.log_std_init)?,
+            None => cfg.ppo.log_std_init,
+        };
+        let log_std =
+            Param::from_tensor(tensor1(vec![raw as f32; da], device)).set_require_grad(true);
+        Ok(ActorCritic {
+            actor,
+            log_std,
+            critic,
+        })
+    }
+
+    /// The log-std in use (soft-clipped when bounds are set).
+    fn log_std(&self, model: &ActorCritic) -> Tensor<1> {
+        let raw = model.log_std.val();
+        match &self.cfg.ppo.log_std_bounds {
+            Some(b) => b.soft_clip_tensor(raw),
+            None => raw,
+        }
+    }
+
+    fn normalise(&self, raw: &[f64]) -> Vec<f32> {
+        let mut x = raw.to_vec();
+        if self.cfg.ppo.obs_norm {
+            for row in x.chunks_mut(self.obs_dim) {
+                self.normalizer.normalize(row);
+            }
+        }
+        x.into_iter().map(|v| v as f32).collect()
+    }
+
+    fn observe(&mut self, raw: &[f64]) {
+        if self.cfg.ppo.obs_norm {
+            for row in raw.chunks(self.obs_dim) {
+                self.normalizer.update(row);
+            }
+        }
+    }
+
+    fn actor_input(
+        &self,
+        norm: &[f32],
+        history: Option<&History>,
+        device: &Device,
+    ) -> (ActorInput, Option<WindowBatchHost>) {
+        let n = norm.len() / self.obs_dim;
+        match history {
+            None => (
+                ActorInput::Obs(tensor2(norm.to_vec(), n, self.obs_dim, device)),
+                None,
+            ),
+            Some(h) => {
+                let mut w = WindowBatchHost::new(h.horizon, self.obs_dim, self.act_dim);
+                for (e, row) in norm.chunks(self.obs_dim).enumerate() {
+                    h.write(e, row, &mut w);
+                }
+                (ActorInput::Window(w.input(device)), Some(w))
+            }
+        }
+    }
+
+    fn collect(&mut self, finished: &mut Vec<(f64, usize)>) -> Result<Rollout, String> {
+        let (n, t_len, ds, da) = (
+            self.cfg.ppo.n_envs,
+            self.cfg.ppo.n_steps,
+            self.obs_dim,
+            self.act_dim,
+        );
+        if self.obs.is_empty() {
+            let (obs, _) = self.envs.reset().map_err(|e| e.to_string())?;
+            self.observe(&obs);
+            self.obs = obs;
+        }
+        let infer = self.model.valid();
+        let dev = Device::flex();
+        let log_std: Vec<f64> = host(self.log_std(&infer))
+            .iter()
+            .map(|&v| v as f64)
+            .collect();
+        let std: Vec<f64> = log_std.iter().map(|l| l.exp()).collect();
+        let logp_const: f64 =
+            log_std.iter().sum::<f64>() + 0.5 * da as f64 * (std::f64::consts::TAU).ln();
+        let total = n * t_len;
+        let mut r = Rollout {
+            obs: Vec::with_capacity(total * ds),
+            windows: self
+                .history
+                .as_ref()
+                .map(|h| WindowBatchHost::new(h.horizon, ds, da)),
+            actions: Vec::with_capacity(total * da),
+            logp: Vec::with_capacity(total),
+            values: Vec::with_capacity(total),
+            rewards: Vec::with_capacity(total),
+            next_values: vec![0.0; total],
+            terminated: Vec::with_capacity(total),
+            done: Vec::with_capacity(total),
+            env_actions: Vec::with_capacity(total * da),
+        };
+        for t in 0..t_len {
+            let norm = self.normalise(&self.obs);
+            let (input, window) = self.actor_input(&norm, self.history.as_ref(), &dev);
+            let mean = host(infer.actor.forward(&input));
+            let value = host(infer.value(tensor2(norm.clone(), n, ds, &dev)));
+            let mut env_action = vec![0.0f64; n * da];
+            for e in 0..n {
+                let mut sq = 0.0;
+                for j in 0..da {
+                    let z = randn(&mut self.noise);
+                    let a = mean[e * da + j] as f64 + std[j] * z;
+                    sq += z * z;
+                    r.actions.push(a as f32);
+                    env_action[e * da + j] = a.clamp(self.low[j], self.high[j]);
+                }
+                r.logp.push((-0.5 * sq - logp_const) as f32);
+            }
+            let step = self.envs.step(&env_action).map_err(|e| e.to_string())?;
+            let done: Vec<bool> = (0..n)
+                .map(|e| step.terminated[e] || step.truncated[e])
+                .collect();
+            let rewards = match &mut self.scaler {
+                Some(s) => s.scale(&step.reward, &done),
+                None => step.reward.clone(),
+            };
+            // Bootstrap truncated episodes from the value of their final observation.
+            let trunc: Vec<usize> = (0..n)
+                .filter(|&e| step.truncated[e] && !step.terminated[e])
+                .collect();
+            if !trunc.is_empty() {
+                let finals: Vec<f64> = trunc
+                    .iter()
+                    .flat_map(|&e| {
+                        step.final_obs[e]
+                            .clone()
+                            .expect("final obs of an ended episode")
+                    })
+                    .collect();
+                let fnorm = self.normalise(&finals);
+                let fv = host(infer.value(tensor2(fnorm, trunc.len(), ds, &dev)));
+                for (k, &e) in trunc.iter().enumerate() {
+                    r.next_values[t * n + e] = fv[k];
+                }
+            }
+            for e in 0..n {
+                self.ep_return[e] += step.reward[e];
+                self.ep_len[e] += 1;
+                if let Some(h) = &mut self.history {
+                    let a: Vec<f32> = env_action[e * da..(e + 1) * da]
+                        .iter()
+                        .map(|&v| v as f32)
+                        .collect();
+                    h.push(e, &norm[e * ds..(e + 1) * ds], &a);
+                    if done[e] {
+                        h.reset(e);
+                    }
+                }
+                if done[e] {
+                    finished.push((self.ep_return[e], self.ep_len[e]));
+                    self.ep_return[e] = 0.0;
+                    self.ep_len[e] = 0;
+                }
+            }
+            r.obs.extend_from_slice(&norm);
+            if let (Some(all), Some(w)) = (&mut r.windows, window) {
+                all.states.extend(w.states);
+                all.actions.extend(w.actions);
+                all.pad.extend(w.pad);
+                all.batch += w.batch;
+            }
+            r.values.extend(value);
+            r.rewards.extend(rewards.iter().map(|&v| v as f32));
+            r.terminated.extend_from_slice(&step.terminated);
+            r.done.extend_from_slice(&done);
+            r.env_actions.extend(env_action);
+            self.observe(&step.obs);
+            self.obs = step.obs;
+        }
+        let last = host(infer.value(tensor2(self.normalise(&self.obs), n, ds, &dev)));
+        for i in 0..total {
+            if !r.done[i] {
+                r.next_values[i] = if i + n < total {
+                    r.values[i + n]
+                } else {
+                    last[i - (total - n)]
+                };
+            }
+        }
+        // Control steps: each decision is applied env.action_repeat times.
+        self.steps += total * self.cfg.env.action_repeat;
+        Ok(r)
+    }
+
+    fn learning_rate(&self) -> f64 {
+        match self.cfg.ppo.lr_schedule {
+            Schedule::Constant => self.cfg.ppo.lr,
+            Schedule::Linear => {
+                let progress = self.steps as f64 / self.cfg.total_steps as f64;
+                self.cfg.ppo.lr * (1.0 - progress).max(0.0)
+            }
+        }
+    }
+
+    /// Minibatch input for rollout rows `rows`.
+    fn batch_input(&self, r: &Rollout, rows: &[usize], device: &Device) -> (ActorInput, Tensor<2>) {
+        let ds = self.obs_dim;
+        let obs: Vec<f32> = rows
+            .iter()
+            .flat_map(|&i| r.obs[i * ds..(i + 1) * ds].iter().copied())
+            .collect();
+        let obs = tensor2(obs, rows.len(), ds, device);
+        let input = match &r.windows {
+            None => ActorInput::Obs(obs.clone()),
+            Some(w) => {
+                let mut b = WindowBatchHost::new(w.horizon, w.obs_dim, w.act_dim);
+                for &i in rows {
+                    b.push_from(w, i);
+                }
+                ActorInput::Window(b.input(device))
+            }
+        };
+        (input, obs)
+    }
+
+    /// One PPO iteration: collect a rollout, then epochs x minibatches of updates.
+    pub fn iterate(&mut self) -> Result<UpdateStats, String> {
+        let start = Instant::now();
+        let mut finished = Vec::new();
+        let lr = self.learning_rate();
+        let r = self.collect(&mut finished)?;
+        let p = self.cfg.ppo.clone();
+        let (n, da) = (p.n_envs, self.act_dim);
+        let (adv, ret) = gae(&GaeInput {
+            rewards: &r.rewards,
+            values: &r.values,
+            next_values: &r.next_values,
+            terminated: &r.terminated,
+            done: &r.done,
+            n_envs: n,
+            gamma: p.gamma as f32,
+            lambda: p.gae_lambda as f32,
+        });
+        let total = r.rewards.len();
+        let next_of: Vec<Option<usize>> = {
+            let mut v = vec![None; total];
+            for (i, j) in crate::policy::consecutive_pairs(&r.done, n) {
+                v[i] = Some(j);
+            }
+            v
+        };
+        let dev = self.device.clone();
+        let mut sums = [0.0f64; 6];
+        let (mut count, mut grad_norm) = (0usize, 0.0);
+        'epochs: for _ in 0..p.epochs {
+            let mut perm: Vec<usize> = (0..total).collect();
+            for i in (1..total).rev() {
+                perm.swap(i, self.shuffle.below(i + 1));
+            }
+            for rows in perm.chunks(p.minibatch_size) {
+                let m = rows.len();
+                let (input, obs) = self.batch_input(&r, rows, &dev);
+                let actions: Vec<f32> = rows
+                    .iter()
+                    .flat_map(|&i| r.actions[i * da..(i + 1) * da].iter().copied())
+                    .collect();
+                let mut a: Vec<f32> = rows.iter().map(|&i| adv[i]).collect();
+                if p.normalize_advantage && m > 1 {
+                    let mean = a.iter().map(|&v| v as f64).sum::<f64>() / m as f64;
+                    let var =
+                        a.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / (m - 1) as f64;
+                    let sd = var.sqrt() + 1e-8;
+                    a.iter_mut()
+                        .for_each(|v| *v = ((*v as f64 - mean) / sd) as f32);
+                }
+                let model = &self.model;
+                let mean = model.actor.forward(&input);
+                let log_std = self.log_std(model);
+                let logp =
+                    gaussian_log_prob(mean.clone(), log_std.clone(), tensor2(actions, m, da, &dev));
+                let old = tensor1(rows.iter().map(|&i| r.logp[i]).collect(), &dev);
+                let log_ratio = logp - old;
+                let ratio = log_ratio.clone().exp();
+                let adv_t = tensor1(a, &dev);
+                let s1 = ratio.clone() * adv_t.clone();
+                let s2 = ratio.clone().clamp(1.0 - p.clip_range, 1.0 + p.clip_range) * adv_t;
+                let policy_loss = s1.min_pair(s2).mean().neg();
+                let v = model.value(obs);
+                let old_v = tensor1(rows.iter().map(|&i| r.values[i]).collect(), &dev);
+                let v = match p.clip_range_vf {
+                    Some(c) => old_v.clone() + (v - old_v).clamp(-c, c),
+                    None => v,
+                };
+                let ret_t = tensor1(rows.iter().map(|&i| ret[i]).collect(), &dev);
+                let value_loss = (ret_t - v).powi_scalar(2).mean();
+                let entropy = gaussian_entropy(log_std);
+                let mut loss = policy_loss.clone() + value_loss.clone() * p.vf_coef
+                    - entropy.clone() * p.ent_coef;
+                let mut smooth = Tensor::<1>::zeros([1], &dev);
+                if p.smooth_coef > 0.0 {
+                    let pairs: Vec<(usize, usize)> = rows
+                        .iter()
+                        .enumerate()
+                        .filter_map(|(k, &i)| next_of[i].map(|j| (k, j)))
+                        .collect();
+                    if !pairs.is_empty() {
+                        let ks: Vec<i64> = pairs.iter().map(|&(k, _)| k as i64).collect();
+                        let js: Vec<usize> = pairs.iter().map(|&(_, j)| j).collect();
+                        let idx =
+                            Tensor::<1, Int>::from_data(TensorData::new(ks, [pairs.len()]), &dev);
+                        let now = mean.clone().select(0, idx);
+                        let (next_in, _) = self.batch_input(&r, &js, &dev);
+                        let next = model.actor.forward(&next_in);
+                        smooth = smoothness_penalty(now, next);
+                        loss = loss + smooth.clone() * p.smooth_coef;
+                    }
+                }
+                let kl = ((ratio.clone() - 1.0) - log_ratio).mean();
+                let clipped = (ratio - 1.0)
+                    .abs()
+                    .greater_elem(p.clip_range)
+                    .float()
+                    .mean();
+                let stats = host(Tensor::cat(
+                    vec![
+                        policy_loss,
+                        value_loss,
+                        entropy.neg(),
+                        smooth,
+                        kl.detach(),
+                        clipped,
+                    ],
+                    0,
+                ));
+                if !stats.iter().all(|v| v.is_finite()) {
+                    return Err(format!(
+                        "PPO update {} produced a non-finite loss ({stats:?}): lower ppo.lr or raise ppo.max_grad_norm's strictness",
+                        self.updates + 1
+                    ));
+                }
+                if let Some(target) = p.target_kl
+                    && stats[4] as f64 > 1.5 * target
+                {
+                    break 'epochs;
+                }
+                let mut grads = GradientsParams::from_grads(loss.backward(), &self.model);
+                grad_norm = clip_grad_norm(&mut grads, &self.model, p.max_grad_norm);
+                self.model = self.optim.step(lr, self.model.clone(), grads);
+                for (s, v) in sums.iter_mut().zip(&stats) {
+                    *s += *v as f64;
+                }
+                count += 1;
+            }
+        }
+        self.updates += 1;
+        let c = count.max(1) as f64;
+        let log_std: Vec<f64> = host(self.log_std(&self.model.valid()))
+            .iter()
+            .map(|&v| v as f64)
+            .collect();
+        let ep = finished.len();
+        Ok(UpdateStats {
+            update: self.updates,
+            step: self.steps,
+            episodic_return: (ep > 0)
+                .then(|| finished.iter().map(|f| f.0).sum::<f64>() / ep as f64),
+            episodic_length: (ep > 0)
+                .then(|| finished.iter().map(|f| f.1 as f64).sum::<f64>() / ep as f64),
+            episodes: ep,
+            sps: (total * self.cfg.env.action_repeat) as f64 / start.elapsed().as_secs_f64(),
+            policy_loss: sums[0] / c,
+            value_loss: sums[1] / c,
+            entropy_loss: sums[2] / c,
+            smoothness_loss: sums[3] / c,
+            approx_kl: sums[4] / c,
+            clip_fraction: sums[5] / c,
+            explained_variance: explained_variance(&r.values, &ret),
+            log_std_mean: log_std.iter().sum::<f64>() / log_std.len() as f64,
+            action_saturation: saturation_fraction(&r.env_actions),
+            grad_norm,
+            learning_rate: lr,
+            minibatches: count,
+        })
+    }
+
+    /// Deterministic evaluation: one episode on each eval env (their streams continue from the last evaluation),
+    /// observations normalised with the current statistics, frozen.
+    pub fn evaluate(&mut self) -> Result<EvalResult, String> {
+        let k = self.eval_envs.len();
+        let (ds, da) = (self.obs_dim, self.act_dim);
+        let infer = self.model.valid();
+        let dev = Device::flex();
+        let (mut obs, _) = self.eval_envs.reset().map_err(|e| e.to_string())?;
+        let mut history = self
+            .history
+            .as_ref()
+            .map(|h| History::new(k, h.horizon, ds, da));
+        let mut returns = vec![0.0; k];
+        let mut open = vec![true; k];
+        while open.iter().any(|&o| o) {
+            let norm = self.normalise(&obs);
+            let (input, _) = self.actor_input(&norm, history.as_ref(), &dev);
+            let mean = host(infer.actor.forward(&input));
+            let act: Vec<f64> = mean
+                .iter()
+                .enumerate()
+                .map(|(i, &m)| (m as f64).clamp(self.low[i % da], self.high[i % da]))
+                .collect();
+            let step = self.eval_envs.step(&act).map_err(|e| e.to_string())?;
+            for e in 0..k {
+                if open[e] {
+                    returns[e] += step.reward[e];
+                    if let Some(h) = &mut history {
+                        let a: Vec<f32> = act[e * da..(e + 1) * da]
+                            .iter()
+                            .map(|&v| v as f32)
+                            .collect();
+                        h.push(e, &norm[e * ds..(e + 1) * ds], &a);
+                    }
+                    if step.terminated[e] || step.truncated[e] {
+                        open[e] = false;
+                    }
+                }
+            }
+            obs = step.obs;
+        }
+        let mean = returns.iter().sum::<f64>() / k as f64;
+        Ok(EvalResult {
+            step: self.steps,
+            returns,
+            mean,
+        })
+    }
+}

@@ -1,0 +1,191 @@
+//! PPO on a toy task (act = -observation; 20-step episodes truncated by a time limit): it learns within seconds,
+//! the same seed gives the same metrics, and DPT actors and the regularisers run through the same loop.
+use bsp_env::{Body, Env, EnvError, EnvSpec, Info, RandomState, Reset, TaskId, Transition, VecEnv};
+use bsp_rl::{Ppo, RunConfig};
+use burn::tensor::Device;
+
+struct Mirror {
+    spec: EnvSpec,
+    rng: RandomState,
+    x: f64,
+    t: usize,
+}
+
+impl Mirror {
+    fn new(seed: u32) -> Self {
+        Self {
+            spec: EnvSpec {
+                body: Body::Walker,
+                obs_parts: vec![("x", 1)],
+                obs_dim: 1,
+                act_dim: 1,
+                action_low: vec![-1.0],
+                action_high: vec![1.0],
+                control_timestep: 0.025,
+                time_limit: 20,
+            },
+            rng: RandomState::new(seed),
+            x: 0.0,
+            t: 0,
+        }
+    }
+    fn info(&self, end: bool) -> Info {
+        Info {
+            task: TaskId::WalkerStand,
+            end: end.then_some(bsp_env::EndReason::TimeLimit),
+        }
+    }
+}
+
+impl Env for Mirror {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+    fn reset(&mut self, seed: Option<u32>) -> Result<Reset, EnvError> {
+        if let Some(s) = seed {
+            self.rng = RandomState::new(s);
+        }
+        self.x = self.rng.uniform(-0.8, 0.8);
+        self.t = 0;
+        Ok(Reset {
+            obs: vec![self.x],
+            info: self.info(false),
+        })
+    }
+    fn step(&mut self, action: &[f64]) -> Result<Transition, EnvError> {
+        let reward = 1.0 - (action[0] + self.x).abs();
+        self.t += 1;
+        self.x = self.rng.uniform(-0.8, 0.8);
+        let end = self.t >= 20;
+        Ok(Transition {
+            obs: vec![self.x],
+            reward,
+            terminated: false,
+            truncated: end,
+            info: self.info(end),
+        })
+    }
+}
+
+fn envs(n: usize, base: u32) -> VecEnv {
+    let v: Vec<Box<dyn Env>> = (0..n)
+        .map(|i| Box::new(Mirror::new(base + i as u32)) as Box<dyn Env>)
+        .collect();
+    VecEnv::new(v, 1).unwrap()
+}
+
+fn config(sets: &[&str]) -> RunConfig {
+    let mut all = vec![
+        "ppo.n_envs=4",
+        "ppo.n_steps=64",
+        "ppo.minibatch_size=64",
+        "ppo.epochs=4",
+        "ppo.lr=0.003",
+        "ppo.threads=1",
+        "eval.episodes=4",
+        "ppo.reward_norm=false",
+        "actor.mlp.hidden=[32]",
+        "critic.hidden=[32]",
+    ];
+    all.extend_from_slice(sets);
+    let sets: Vec<String> = all.iter().map(|s| s.to_string()).collect();
+    RunConfig::parse("total_steps = 12288\n", &sets).unwrap()
+}
+
+fn ppo(cfg: RunConfig) -> Ppo {
+    let (n, k) = (cfg.ppo.n_envs, cfg.eval.episodes);
+    Ppo::with_envs(cfg, envs(n, 1), envs(k, 1000), Device::flex().autodiff()).unwrap()
+}
+
+#[test]
+fn ppo_learns_the_toy_task_within_seconds() {
+    let mut p = ppo(config(&[]));
+    let before = p.evaluate().unwrap().mean;
+    while p.steps < p.cfg.total_steps {
+        p.iterate().unwrap();
+    }
+    let after = p.evaluate().unwrap().mean;
+    // Random-init policy: ~20 * (1 - E|x|) = 12; acting a = -x exactly gives 20.
+    assert!(
+        after > 17.0 && after > before + 4.0,
+        "eval return {before:.2} -> {after:.2}"
+    );
+}
+
+#[test]
+fn same_seed_gives_the_same_metrics_and_another_seed_does_not() {
+    let run = |seed: &str| {
+        let mut p = ppo(config(&[
+            seed,
+            "ppo.smooth_coef=0.1",
+            "ppo.ent_coef=0.01",
+            "total_steps=512",
+        ]));
+        let mut lines = Vec::new();
+        while p.steps < p.cfg.total_steps {
+            lines.push(
+                serde_json::to_string(&p.iterate().unwrap())
+                    .unwrap()
+                    .replace(|c: char| c == '\n', ""),
+            );
+        }
+        // sps is wall-clock; drop it.
+        lines
+            .iter()
+            .map(|l| {
+                let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+                v.as_object_mut().unwrap().remove("sps");
+                v.to_string()
+            })
+            .collect::<Vec<_>>()
+    };
+    let a = run("seed=3");
+    assert_eq!(a, run("seed=3"));
+    assert_ne!(a, run("seed=4"));
+}
+
+#[test]
+fn dpt_actor_trains_through_the_same_loop_with_both_regularisers() {
+    let mut p = ppo(config(&[
+        "actor.kind=\"dpt\"",
+        "actor.history=4",
+        "actor.dpt.d_model=16",
+        "actor.dpt.layers=1",
+        "actor.dpt.heads=2",
+        "actor.dpt.action_hidden=16",
+        "ppo.smooth_coef=0.5",
+        "ppo.ent_coef=0.01",
+        "total_steps=512",
+    ]));
+    let mut last = None;
+    while p.steps < p.cfg.total_steps {
+        last = Some(p.iterate().unwrap());
+    }
+    let s = last.unwrap();
+    assert!(
+        s.smoothness_loss > 0.0 && s.approx_kl.is_finite() && s.grad_norm > 0.0,
+        "{s:?}"
+    );
+    assert!(p.evaluate().unwrap().mean.is_finite());
+}
+
+#[test]
+fn global_gradient_clip_scales_all_tensors_to_the_norm() {
+    use bsp_rl::nets::{Activation, Mlp};
+    use burn::optim::GradientsParams;
+    use burn::tensor::{Tensor, TensorData};
+    let device = Device::flex().autodiff();
+    let m = bsp_nn::seeded(&device, 0, || {
+        Mlp::new(3, &[5], 2, Activation::Tanh, 1.0, &device)
+    });
+    let x = Tensor::<2>::from_data(
+        TensorData::new(vec![1.0f32, -2.0, 3.0, 0.5, 0.1, -1.0], [2, 3]),
+        &device,
+    );
+    let loss = m.forward(x).powi_scalar(2).sum() * 100.0;
+    let mut grads = GradientsParams::from_grads(loss.backward(), &m);
+    let before = bsp_rl::ppo::clip_grad_norm(&mut grads, &m, 0.5);
+    assert!(before > 0.5, "{before}");
+    let after = bsp_rl::ppo::clip_grad_norm(&mut grads, &m, 1e9);
+    assert!((after - 0.5).abs() < 1e-4, "norm after clipping {after}");
+}
