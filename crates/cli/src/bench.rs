@@ -45,6 +45,13 @@ pub struct DptBenchArgs {
     /// Timed repetitions per measurement (after one warm-up); the median is reported.
     #[arg(long, default_value_t = 5)]
     reps: usize,
+    /// Also time the same model and batches in PyTorch CPU (scripts/torch/dpt_bench.py in the venv of
+    /// scripts/sb3/setup_venv.sh) in the same run and print the ratio; skipped with a note if torch is absent.
+    #[arg(long)]
+    vs_torch: bool,
+    /// Python with torch (default .cache/sb3-venv/bin/python).
+    #[arg(long)]
+    python: Option<PathBuf>,
 }
 
 #[derive(serde::Serialize)]
@@ -55,6 +62,53 @@ struct DptBenchRow {
     seconds_median: f64,
     windows_per_sec: f64,
     tokens_per_sec: f64,
+    torch_windows_per_sec: Option<f64>,
+    ratio_vs_torch: Option<f64>,
+}
+
+/// PyTorch's windows/s for each (kind, batch), from scripts/torch/dpt_bench.py; None if torch is not installed.
+fn torch_dpt(args: &DptBenchArgs) -> Result<Option<(String, Vec<(String, usize, f64)>)>> {
+    let python = args
+        .python
+        .clone()
+        .unwrap_or_else(|| repo_root().join(".cache/sb3-venv/bin/python"));
+    let has_torch = python.exists()
+        && Command::new(&python)
+            .args(["-c", "import torch"])
+            .output()
+            .is_ok_and(|o| o.status.success());
+    if !has_torch {
+        eprintln!(
+            "--vs-torch: no torch at {} (run `bash scripts/sb3/setup_venv.sh` to install it); PyTorch skipped",
+            python.display()
+        );
+        return Ok(None);
+    }
+    let join = |v: &[usize]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(",");
+    let out = Command::new(&python)
+        .arg(repo_root().join("scripts/torch/dpt_bench.py"))
+        .args(["--infer-batch", &join(&args.infer_batch), "--train-batch", &join(&args.train_batch)])
+        .args(["--window", &args.window.to_string(), "--reps", &args.reps.to_string()])
+        .output()
+        .context("cannot run the PyTorch DPT benchmark")?;
+    if !out.status.success() {
+        bail!("PyTorch DPT benchmark failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("PyTorch benchmark output")?;
+    let rows = v["rows"]
+        .as_array()
+        .context("rows")?
+        .iter()
+        .map(|r| {
+            (
+                r["kind"].as_str().unwrap_or("").to_string(),
+                r["batch"].as_u64().unwrap_or(0) as usize,
+                r["windows_per_sec"].as_f64().unwrap_or(f64::NAN),
+            )
+        })
+        .collect();
+    let label = format!("torch {} ({} threads)", v["torch"].as_str().unwrap_or("?"), v["threads"]);
+    Ok(Some((label, rows)))
 }
 
 fn bench_dpt(args: DptBenchArgs) -> Result<()> {
@@ -129,6 +183,8 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
             seconds_median: secs,
             windows_per_sec: b as f64 / secs,
             tokens_per_sec: (b * (2 * l + 1)) as f64 / secs,
+            torch_windows_per_sec: None,
+            ratio_vs_torch: None,
         });
     }
     let device = Device::flex().autodiff();
@@ -150,13 +206,25 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
             seconds_median: secs,
             windows_per_sec: b as f64 / secs,
             tokens_per_sec: (b * 2 * l) as f64 / secs,
+            torch_windows_per_sec: None,
+            ratio_vs_torch: None,
         });
     }
+    let torch = if args.vs_torch { torch_dpt(&args)? } else { None };
+    if let Some((_, t)) = &torch {
+        for r in rows.iter_mut() {
+            if let Some((_, _, w)) = t.iter().find(|(k, b, _)| k == r.kind && *b == r.batch) {
+                r.torch_windows_per_sec = Some(*w);
+                r.ratio_vs_torch = Some(r.windows_per_sec / w);
+            }
+        }
+    }
+    let torch_label = torch.as_ref().map(|t| t.0.clone());
     if args.json {
         println!(
             "{}",
             serde_json::to_string_pretty(
-                &serde_json::json!({"bench": "dpt", "model": cfg, "rows": rows})
+                &serde_json::json!({"bench": "dpt", "model": cfg, "torch": torch_label, "rows": rows})
             )?
         );
         return Ok(());
@@ -165,19 +233,24 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
         "DPT d_model {} layers {} heads {}, flex backend, window {l} steps",
         cfg.d_model, cfg.layers, cfg.heads
     );
+    if let Some(t) = &torch_label {
+        println!("PyTorch: {t}");
+    }
     println!(
-        "| what | batch | ms (median of {}) | windows/s | tokens/s |",
+        "| what | batch | ms (median of {}) | windows/s | tokens/s | PyTorch windows/s | ratio |",
         args.reps
     );
-    println!("|---|---:|---:|---:|---:|");
+    println!("|---|---:|---:|---:|---:|---:|---:|");
     for r in &rows {
         println!(
-            "| {} | {} | {:.1} | {:.0} | {:.0} |",
+            "| {} | {} | {:.1} | {:.0} | {:.0} | {} | {} |",
             r.kind,
             r.batch,
             r.seconds_median * 1e3,
             r.windows_per_sec,
-            r.tokens_per_sec
+            r.tokens_per_sec,
+            r.torch_windows_per_sec.map_or("-".into(), |w| format!("{w:.0}")),
+            r.ratio_vs_torch.map_or("-".into(), |x| format!("{x:.2}x"))
         );
     }
     Ok(())

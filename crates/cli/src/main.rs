@@ -3,6 +3,8 @@ mod bench;
 mod bench_ppo;
 mod dpt_cmd;
 mod env_cmd;
+mod experiment;
+mod results;
 mod rollout;
 mod train_cmd;
 
@@ -32,6 +34,8 @@ enum Command {
     Dpt(dpt_cmd::DptCommand),
     /// Train an agent on a task (PPO; MLP or DPT actor).
     Train(train_cmd::TrainArgs),
+    /// Run a committed experiment (seeds in parallel, resumable) and write results/NAME/.
+    Experiment(experiment::ExperimentArgs),
     /// Speed benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -50,6 +54,7 @@ fn main() {
         Command::Bench(cmd) => bench::run(cmd),
         Command::Dpt(cmd) => dpt_cmd::run(cmd),
         Command::Train(args) => train_cmd::run(args),
+        Command::Experiment(args) => experiment::run(args),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -264,3 +264,43 @@ fn bench_dpt_reports_inference_and_training_throughput() {
             .all(|r| r["tokens_per_sec"].as_f64().unwrap() > 0.0)
     );
 }
+
+#[test]
+fn train_writes_a_run_directory_and_refuses_unknown_keys() {
+    let out = std::env::temp_dir().join(format!("bsp-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let o = out.to_str().unwrap();
+    let sets = [
+        "total_steps=512",
+        "ppo.n_envs=2",
+        "ppo.n_steps=128",
+        "ppo.minibatch_size=128",
+        "ppo.epochs=2",
+        "eval.episodes=1",
+        "eval.every=0",
+    ];
+    let mut args = vec!["train", "--algo", "ppo", "--task", "walker-stand", "--out", o];
+    for s in &sets {
+        args.extend(["--set", s]);
+    }
+    let run = bsp(&args);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    for f in ["config.toml", "metrics.jsonl", "eval.csv", "final_eval.json", "checkpoints/final/model.safetensors",
+        "checkpoints/final/normalizer.json"] {
+        assert!(out.join(f).exists(), "{f} missing");
+    }
+    let metrics = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(metrics.lines().next().unwrap()).unwrap();
+    for key in ["policy_loss", "value_loss", "entropy_loss", "smoothness_loss", "approx_kl", "clip_fraction",
+        "explained_variance", "log_std_mean", "action_saturation", "sps"] {
+        assert!(first.get(key).is_some(), "metric {key} missing");
+    }
+    // The same directory again is refused rather than overwritten.
+    let again = bsp(&args);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("already holds a run"));
+    let bad = bsp(&["train", "--task", "walker-stand", "--set", "ppo.learning_rate=1", "--out", o]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("learning_rate"));
+    let _ = std::fs::remove_dir_all(&out);
+}

@@ -222,8 +222,8 @@ impl Default for EvalConfig {
 }
 
 impl RunConfig {
-    /// Parses TOML text, applies `key=value` overrides (values parsed as TOML, else taken as strings) and
-    /// validates the result.
+    /// Parses TOML text, applies `key=value` overrides (values parsed as TOML, else taken as strings; `none`
+    /// unsets an optional key) and validates the result.
     pub fn parse(text: &str, sets: &[String]) -> Result<Self, String> {
         let mut root: toml::Table =
             toml::from_str(text).map_err(|e| format!("config is not valid TOML: {e}"))?;
@@ -244,7 +244,12 @@ impl RunConfig {
                     .as_table_mut()
                     .ok_or_else(|| format!("--set {key}: {part} is not a section"))?;
             }
-            table.insert(parts[parts.len() - 1].to_string(), value);
+            // `none` unsets an optional key (e.g. --set ppo.target_kl=none).
+            if value.as_str() == Some("none") {
+                table.remove(parts[parts.len() - 1]);
+            } else {
+                table.insert(parts[parts.len() - 1].to_string(), value);
+            }
         }
         let cfg: RunConfig = toml::Value::Table(root)
             .try_into()
@@ -362,6 +367,8 @@ mod tests {
             (4, 0.001, "walker-walk")
         );
         assert_eq!(c.ppo.target_kl, Some(0.02));
+        let c = RunConfig::parse("total_steps = 100\n[ppo]\ntarget_kl = 0.1\n", &["ppo.target_kl=none".into()]).unwrap();
+        assert_eq!(c.ppo.target_kl, None);
         let e =
             RunConfig::parse("total_steps = 100\n", &["ppo.learning_rate=1".into()]).unwrap_err();
         assert!(e.contains("learning_rate"), "{e}");

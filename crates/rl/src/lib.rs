@@ -4,6 +4,7 @@ pub mod config;
 pub mod gae;
 pub mod history;
 pub mod nets;
+pub mod optim;
 pub mod policy;
 pub mod ppo;
 pub mod run;

@@ -68,6 +68,63 @@ impl Mlp {
     }
 }
 
+/// An [`Mlp`]'s weights copied to the host, for rollouts: at the batch sizes of acting (one row per env) a plain
+/// loop is several times faster than dispatching tensor ops, and it computes the same function (summation order,
+/// and so the last bits, may differ from the tensor path).
+#[derive(Clone, Debug)]
+pub struct HostMlp {
+    /// (weights `[in, out]` row-major, bias, in, out) per layer.
+    layers: Vec<(Vec<f32>, Vec<f32>, usize, usize)>,
+    relu: bool,
+}
+
+impl HostMlp {
+    pub fn new(m: &Mlp) -> Self {
+        let layers = m
+            .layers
+            .iter()
+            .map(|l| {
+                let [i, o] = l.weight.val().dims();
+                let w = l.weight.val().into_data().try_into_vec::<f32>().expect("f32 weights");
+                let b = match &l.bias {
+                    Some(b) => b.val().into_data().try_into_vec::<f32>().expect("f32 bias"),
+                    None => vec![0.0; o],
+                };
+                (w, b, i, o)
+            })
+            .collect();
+        Self { layers, relu: m.relu }
+    }
+
+    /// `x: [rows, in]` row-major -> `[rows, out]`.
+    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
+        let d_in = self.layers[0].2;
+        let rows = x.len() / d_in;
+        let last = self.layers.len() - 1;
+        let mut out = Vec::new();
+        for r in 0..rows {
+            let mut h: Vec<f32> = x[r * d_in..(r + 1) * d_in].to_vec();
+            for (k, (w, b, i, o)) in self.layers.iter().enumerate() {
+                let mut y = b.clone();
+                for (a, xi) in h.iter().enumerate().take(*i) {
+                    let row = &w[a * o..(a + 1) * o];
+                    for (yj, wj) in y.iter_mut().zip(row) {
+                        *yj += xi * wj;
+                    }
+                }
+                if k < last {
+                    for v in &mut y {
+                        *v = if self.relu { v.max(0.0) } else { v.tanh() };
+                    }
+                }
+                h = y;
+            }
+            out.extend(h);
+        }
+        out
+    }
+}
+
 /// The DPT as an actor (spec 3.3): the window `(s_{t-H+1}, a_{t-H+1}, ..., s_t, [mask])` goes through the backbone
 /// with the not-yet-chosen action `a_t` replaced by the mask token; the action head reads the output (the newest
 /// position's, or the mean over valid positions) and gives the action mean.

@@ -5,15 +5,16 @@
 use crate::config::{ActorKind, RunConfig, Schedule};
 use crate::gae::{GaeInput, explained_variance, gae};
 use crate::history::{History, WindowBatchHost};
-use crate::nets::{ActorCritic, ActorInput, ActorNet, DptActor, Mlp};
+use crate::nets::{ActorCritic, ActorInput, ActorNet, DptActor, HostMlp, Mlp};
 use crate::policy::{
     gaussian_entropy, gaussian_log_prob, host, saturation_fraction, smoothness_penalty, tensor1,
     tensor2,
 };
 use bsp_env::wrappers::{EnvConfig, ObsNormalizer, Welford};
 use bsp_env::{RandomState, VecEnv, derive_seed};
-use burn::module::{Module, ModuleVisitor, Param, ParamId};
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::module::{Module, Param};
+use crate::optim::HostAdam;
+use burn::optim::GradientsParams;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use std::time::Instant;
 
@@ -42,6 +43,9 @@ pub struct UpdateStats {
     pub learning_rate: f64,
     /// Minibatch updates done (fewer than epochs x minibatches after a target-KL stop).
     pub minibatches: usize,
+    /// Wall seconds of this iteration spent collecting the rollout and updating.
+    pub collect_seconds: f64,
+    pub update_seconds: f64,
 }
 
 /// One evaluation: deterministic policy, one episode per eval env.
@@ -50,6 +54,38 @@ pub struct EvalResult {
     pub step: usize,
     pub returns: Vec<f64>,
     pub mean: f64,
+}
+
+/// The networks as used for acting: host copies of MLPs, the tensor model for the DPT actor.
+struct Acting {
+    model: ActorCritic,
+    actor: Option<HostMlp>,
+    critic: HostMlp,
+}
+
+impl Acting {
+    fn new(model: &ActorCritic) -> Self {
+        let model = model.valid();
+        Self {
+            actor: match &model.actor {
+                ActorNet::Mlp(m) => Some(HostMlp::new(m)),
+                ActorNet::Dpt(_) => None,
+            },
+            critic: HostMlp::new(&model.critic),
+            model,
+        }
+    }
+
+    fn means(&self, norm: &[f32], input: impl FnOnce() -> ActorInput) -> Vec<f32> {
+        match &self.actor {
+            Some(m) => m.forward(norm),
+            None => host(self.model.actor.forward(&input())),
+        }
+    }
+
+    fn values(&self, norm: &[f32]) -> Vec<f32> {
+        self.critic.forward(norm)
+    }
 }
 
 /// A rollout of `T` steps of `N` envs, time-major.
@@ -99,7 +135,7 @@ impl ReturnScaler {
 pub struct Ppo {
     pub cfg: RunConfig,
     pub model: ActorCritic,
-    optim: ModuleOptimizer,
+    optim: HostAdam,
     device: Device,
     envs: VecEnv,
     eval_envs: VecEnv,
@@ -117,53 +153,6 @@ pub struct Ppo {
     act_dim: usize,
     low: Vec<f64>,
     high: Vec<f64>,
-}
-
-/// The model's parameters as (id, rank) pairs.
-struct ParamIds(Vec<(ParamId, usize)>);
-
-impl ModuleVisitor for ParamIds {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        self.0.push((param.id, D));
-    }
-}
-
-/// Scales all gradients together so their global L2 norm is at most `max_norm` (PyTorch's `clip_grad_norm_`,
-/// which SB3 uses; burn's own clipping is per tensor). Returns the norm before clipping.
-pub fn clip_grad_norm<M: Module>(grads: &mut GradientsParams, model: &M, max_norm: f64) -> f64 {
-    let mut ids = ParamIds(Vec::new());
-    model.visit(&mut ids);
-    let mut squares: Vec<Tensor<1>> = Vec::new();
-    for &(id, rank) in &ids.0 {
-        let sq = match rank {
-            1 => grads.get::<1>(id).map(|g| g.powi_scalar(2).sum()),
-            2 => grads.get::<2>(id).map(|g| g.powi_scalar(2).sum()),
-            3 => grads.get::<3>(id).map(|g| g.powi_scalar(2).sum()),
-            r => panic!("clip_grad_norm: parameters of rank {r} are not supported"),
-        };
-        squares.extend(sq);
-    }
-    if squares.is_empty() {
-        return 0.0;
-    }
-    let norm = (host(Tensor::cat(squares, 0).sum())[0] as f64).sqrt();
-    let scale = max_norm / (norm + 1e-6);
-    if scale < 1.0 {
-        for &(id, rank) in &ids.0 {
-            match rank {
-                1 => scale_grad::<1>(grads, id, scale),
-                2 => scale_grad::<2>(grads, id, scale),
-                _ => scale_grad::<3>(grads, id, scale),
-            }
-        }
-    }
-    norm
-}
-
-fn scale_grad<const D: usize>(grads: &mut GradientsParams, id: ParamId, scale: f64) {
-    if let Some(g) = grads.remove::<D>(id) {
-        grads.register(id, g.mul_scalar(scale));
-    }
 }
 
 /// A standard normal draw (Box-Muller on the run's stream).
@@ -223,7 +212,7 @@ impl Ppo {
         let spec = envs.spec().clone();
         let (ds, da) = (spec.obs_dim, spec.act_dim);
         let model = Self::init_model(&cfg, ds, da, &device)?;
-        let optim = AdamConfig::new().with_epsilon(p.adam_eps as f32).init();
+        let optim = HostAdam::new(p.adam_eps);
         let normalizer =
             ObsNormalizer::new(ds, Some(p.obs_clip), 1e-8).map_err(|e| e.to_string())?;
         let scaler = p.reward_norm.then(|| ReturnScaler {
@@ -328,26 +317,15 @@ impl Ppo {
         }
     }
 
-    fn actor_input(
-        &self,
-        norm: &[f32],
-        history: Option<&History>,
-        device: &Device,
-    ) -> (ActorInput, Option<WindowBatchHost>) {
-        let n = norm.len() / self.obs_dim;
-        match history {
-            None => (
-                ActorInput::Obs(tensor2(norm.to_vec(), n, self.obs_dim, device)),
-                None,
-            ),
-            Some(h) => {
-                let mut w = WindowBatchHost::new(h.horizon, self.obs_dim, self.act_dim);
-                for (e, row) in norm.chunks(self.obs_dim).enumerate() {
-                    h.write(e, row, &mut w);
-                }
-                (ActorInput::Window(w.input(device)), Some(w))
+    /// The history windows of every env ending in `norm` (None for the MLP actor).
+    fn windows(&self, norm: &[f32], history: Option<&History>) -> Option<WindowBatchHost> {
+        history.map(|h| {
+            let mut w = WindowBatchHost::new(h.horizon, self.obs_dim, self.act_dim);
+            for (e, row) in norm.chunks(self.obs_dim).enumerate() {
+                h.write(e, row, &mut w);
             }
-        }
+            w
+        })
     }
 
     fn collect(&mut self, finished: &mut Vec<(f64, usize)>) -> Result<Rollout, String> {
@@ -362,9 +340,9 @@ impl Ppo {
             self.observe(&obs);
             self.obs = obs;
         }
-        let infer = self.model.valid();
+        let infer = Acting::new(&self.model);
         let dev = Device::flex();
-        let log_std: Vec<f64> = host(self.log_std(&infer))
+        let log_std: Vec<f64> = host(self.log_std(&infer.model))
             .iter()
             .map(|&v| v as f64)
             .collect();
@@ -389,9 +367,9 @@ impl Ppo {
         };
         for t in 0..t_len {
             let norm = self.normalise(&self.obs);
-            let (input, window) = self.actor_input(&norm, self.history.as_ref(), &dev);
-            let mean = host(infer.actor.forward(&input));
-            let value = host(infer.value(tensor2(norm.clone(), n, ds, &dev)));
+            let window = self.windows(&norm, self.history.as_ref());
+            let mean = infer.means(&norm, || ActorInput::Window(window.as_ref().expect("DPT windows").input(&dev)));
+            let value = infer.values(&norm);
             let mut env_action = vec![0.0f64; n * da];
             for e in 0..n {
                 let mut sq = 0.0;
@@ -425,8 +403,7 @@ impl Ppo {
                             .expect("final obs of an ended episode")
                     })
                     .collect();
-                let fnorm = self.normalise(&finals);
-                let fv = host(infer.value(tensor2(fnorm, trunc.len(), ds, &dev)));
+                let fv = infer.values(&self.normalise(&finals));
                 for (k, &e) in trunc.iter().enumerate() {
                     r.next_values[t * n + e] = fv[k];
                 }
@@ -465,7 +442,7 @@ impl Ppo {
             self.observe(&step.obs);
             self.obs = step.obs;
         }
-        let last = host(infer.value(tensor2(self.normalise(&self.obs), n, ds, &dev)));
+        let last = infer.values(&self.normalise(&self.obs));
         for i in 0..total {
             if !r.done[i] {
                 r.next_values[i] = if i + n < total {
@@ -517,6 +494,7 @@ impl Ppo {
         let mut finished = Vec::new();
         let lr = self.learning_rate();
         let r = self.collect(&mut finished)?;
+        let collect_seconds = start.elapsed().as_secs_f64();
         let p = self.cfg.ppo.clone();
         let (n, da) = (p.n_envs, self.act_dim);
         let (adv, ret) = gae(&GaeInput {
@@ -631,9 +609,10 @@ impl Ppo {
                 {
                     break 'epochs;
                 }
-                let mut grads = GradientsParams::from_grads(loss.backward(), &self.model);
-                grad_norm = clip_grad_norm(&mut grads, &self.model, p.max_grad_norm);
-                self.model = self.optim.step(lr, self.model.clone(), grads);
+                let grads = GradientsParams::from_grads(loss.backward(), &self.model);
+                let (model, norm) = self.optim.step(lr, self.model.clone(), grads, Some(p.max_grad_norm));
+                self.model = model;
+                grad_norm = norm;
                 for (s, v) in sums.iter_mut().zip(&stats) {
                     *s += *v as f64;
                 }
@@ -668,6 +647,8 @@ impl Ppo {
             grad_norm,
             learning_rate: lr,
             minibatches: count,
+            collect_seconds,
+            update_seconds: start.elapsed().as_secs_f64() - collect_seconds,
         })
     }
 
@@ -676,7 +657,7 @@ impl Ppo {
     pub fn evaluate(&mut self) -> Result<EvalResult, String> {
         let k = self.eval_envs.len();
         let (ds, da) = (self.obs_dim, self.act_dim);
-        let infer = self.model.valid();
+        let infer = Acting::new(&self.model);
         let dev = Device::flex();
         let (mut obs, _) = self.eval_envs.reset().map_err(|e| e.to_string())?;
         let mut history = self
@@ -687,8 +668,8 @@ impl Ppo {
         let mut open = vec![true; k];
         while open.iter().any(|&o| o) {
             let norm = self.normalise(&obs);
-            let (input, _) = self.actor_input(&norm, history.as_ref(), &dev);
-            let mean = host(infer.actor.forward(&input));
+            let window = self.windows(&norm, history.as_ref());
+            let mean = infer.means(&norm, || ActorInput::Window(window.as_ref().expect("DPT windows").input(&dev)));
             let act: Vec<f64> = mean
                 .iter()
                 .enumerate()

@@ -1,0 +1,255 @@
+//! `bsp experiment NAME`: the committed experiments. Each seed is a `bsp train` run of its own (in
+//! `runs/experiments/NAME/seedS`, at most `--jobs` at a time, one env thread each); finished seeds are kept, so an
+//! interrupted experiment resumes where it stopped (a seed cut off mid-run restarts). The results land in
+//! `results/NAME/` under the results contract.
+use crate::results::{Curve, Entry, plot, write_summary};
+use anyhow::{Context, Result, bail};
+use clap::{Args, ValueEnum};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Experiment {
+    /// PPO with the MLP actor on walker-stand (variant `ppo-mlp`), 5 seeds x 1M steps.
+    PpoWalkerStand,
+}
+
+#[derive(Args)]
+pub struct ExperimentArgs {
+    #[arg(value_enum)]
+    pub name: Experiment,
+    #[arg(long, default_value_t = 5)]
+    pub seeds: u64,
+    /// Environment steps per seed (default: the experiment's budget).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Seeds trained at once (each on one env thread).
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+    /// Where the seeds' run directories go.
+    #[arg(long, default_value = "runs/experiments")]
+    pub runs: PathBuf,
+    /// Where the results go (results/NAME).
+    #[arg(long, default_value = "results")]
+    pub results: PathBuf,
+    /// Extra configuration overrides for every seed (key=value).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+}
+
+struct Spec {
+    name: &'static str,
+    task: &'static str,
+    variant: &'static str,
+    steps: usize,
+}
+
+fn spec(e: Experiment) -> Spec {
+    match e {
+        Experiment::PpoWalkerStand => Spec {
+            name: "ppo-walker-stand",
+            task: "walker-stand",
+            variant: "ppo-mlp",
+            steps: 1_000_000,
+        },
+    }
+}
+
+/// (step, mean eval return, per-episode returns) rows of a run's eval.csv.
+fn read_evals(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    text.lines()
+        .skip(1)
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            let step = f[0].parse().context("eval.csv step")?;
+            let mean = f[1].parse().context("eval.csv mean")?;
+            let eps = f[2..].iter().map(|x| x.parse::<f64>()).collect::<Result<Vec<_>, _>>()?;
+            Ok((step, mean, eps))
+        })
+        .collect()
+}
+
+fn last_step(run: &Path) -> usize {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .ok()
+        .and_then(|t| t.lines().last().map(String::from))
+        .and_then(|l| serde_json::from_str::<serde_json::Value>(&l).ok())
+        .and_then(|v| v["step"].as_u64())
+        .unwrap_or(0) as usize
+}
+
+pub fn run(args: ExperimentArgs) -> Result<()> {
+    let s = spec(args.name);
+    anyhow::ensure!(args.seeds >= 1 && args.jobs >= 1, "need --seeds >= 1 and --jobs >= 1");
+    let steps = args.steps.unwrap_or(s.steps);
+    let runs = args.runs.join(s.name);
+    std::fs::create_dir_all(&runs)?;
+    let exe = std::env::current_exe()?;
+    let mut pending: Vec<u64> = Vec::new();
+    for seed in 0..args.seeds {
+        let dir = runs.join(format!("seed{seed}"));
+        if dir.join("final_eval.json").exists() {
+            let cfg = std::fs::read_to_string(dir.join("config.toml")).unwrap_or_default();
+            if !cfg.contains(&format!("total_steps = {steps}")) {
+                bail!(
+                    "{} was trained with another budget than {steps} steps; move it away or pass its --steps",
+                    dir.display()
+                );
+            }
+            println!("seed {seed}: done earlier, kept ({})", dir.display());
+        } else {
+            if dir.exists() {
+                println!("seed {seed}: unfinished run in {}, restarting it", dir.display());
+                std::fs::remove_dir_all(&dir)?;
+            }
+            pending.push(seed);
+        }
+    }
+    let total = (steps as u64) * pending.len() as u64;
+    let bar = indicatif::ProgressBar::new(total).with_style(
+        indicatif::ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} steps (eta {eta}) {msg}")
+            .expect("valid template"),
+    );
+    bar.set_prefix(s.name);
+    let mut running: Vec<(u64, PathBuf, Child)> = Vec::new();
+    let mut done_steps = 0u64;
+    let mut queue = pending.clone().into_iter();
+    loop {
+        while running.len() < args.jobs {
+            let Some(seed) = queue.next() else { break };
+            let dir = runs.join(format!("seed{seed}"));
+            std::fs::create_dir_all(&dir)?;
+            let log = std::fs::File::create(runs.join(format!("seed{seed}.log")))?;
+            let mut cmd = Command::new(&exe);
+            cmd.args(["train", "--algo", "ppo", "--task", s.task, "--log", "--out"])
+                .arg(&dir)
+                .args(["--set", &format!("seed={seed}"), "--set", &format!("total_steps={steps}")])
+                .args(["--set", "ppo.threads=1"]);
+            for x in &args.sets {
+                cmd.args(["--set", x]);
+            }
+            let child = cmd.stdout(log.try_clone()?).stderr(log).stdin(Stdio::null()).spawn()?;
+            running.push((seed, dir, child));
+        }
+        if running.is_empty() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_secs(2));
+        let mut still = Vec::new();
+        for (seed, dir, mut child) in running {
+            match child.try_wait()? {
+                Some(status) if !status.success() => {
+                    bail!("seed {seed} failed ({status}); see {}", runs.join(format!("seed{seed}.log")).display())
+                }
+                Some(_) => {
+                    done_steps += steps as u64;
+                    bar.println(format!("seed {seed}: finished"));
+                }
+                None => still.push((seed, dir, child)),
+            }
+        }
+        running = still;
+        let live: u64 = running.iter().map(|(_, d, _)| last_step(d) as u64).sum();
+        bar.set_position((done_steps + live).min(total));
+        bar.set_message(format!("{} running", running.len()));
+    }
+    bar.finish_and_clear();
+    aggregate(&s, &runs, &args, steps)
+}
+
+fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, steps: usize) -> Result<()> {
+    let out = args.results.join(s.name);
+    std::fs::create_dir_all(&out)?;
+    let mut curves: Vec<Vec<(usize, f64)>> = Vec::new();
+    let mut long = String::from("variant,seed,step,eval_return\n");
+    for seed in 0..args.seeds {
+        let dir = runs.join(format!("seed{seed}"));
+        let evals = read_evals(&dir.join("eval.csv"))?;
+        let mut csv = String::from("step,eval_return,episode_returns\n");
+        for (step, mean, eps) in &evals {
+            let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
+            csv.push_str(&format!("{step},{mean:.3},{}\n", e.join(" ")));
+            long.push_str(&format!("{},{seed},{step},{mean:.3}\n", s.variant));
+        }
+        std::fs::write(out.join(format!("{}-seed{seed}.csv", s.variant)), csv)?;
+        curves.push(evals.iter().map(|e| (e.0, e.1)).collect());
+        if seed == 0 {
+            std::fs::copy(dir.join("config.toml"), out.join("config-seed0.toml"))?;
+        }
+    }
+    std::fs::write(out.join("eval_curves.csv"), long)?;
+    let n = curves.iter().map(Vec::len).min().unwrap_or(0);
+    for c in &curves {
+        anyhow::ensure!(
+            c.iter().take(n).map(|x| x.0).eq(curves[0].iter().take(n).map(|x| x.0)),
+            "seeds were evaluated at different steps; were they trained with different configs?"
+        );
+    }
+    let entries: Vec<Entry> = (0..n)
+        .map(|i| Entry::new(s.task, s.variant, curves[0][i].0, curves.iter().map(|c| c[i].1).collect()))
+        .collect();
+    let mut command = format!("bsp experiment {} --seeds {} --steps {steps}", s.name, args.seeds);
+    for x in &args.sets {
+        command.push_str(&format!(" --set {x}"));
+    }
+    write_summary(&out, s.name, &command, &entries)?;
+    let refs: Vec<&Entry> = entries.iter().collect();
+    plot(
+        &out.join("learning_curve"),
+        &format!("{}: {} eval return (IQM, 95% CI, {} seeds)", s.task, s.variant, args.seeds),
+        "eval return (10 deterministic episodes)",
+        &[Curve::from_entries(s.variant, &refs, true)],
+    )?;
+    let last = entries.last().context("no evaluations")?;
+    let at = |k: usize| entries.iter().find(|e| e.step >= k);
+    let mut table = String::from("| step | IQM | 95% CI | per seed |\n|---:|---:|---|---|\n");
+    for k in [100_000, 250_000, 500_000, 750_000, steps] {
+        if let Some(e) = at(k) {
+            let ps: Vec<String> = e.per_seed.iter().map(|x| format!("{x:.0}")).collect();
+            table.push_str(&format!(
+                "| {} | {:.1} | [{:.1}, {:.1}] | {} |\n",
+                e.step,
+                e.iqm,
+                e.ci95[0],
+                e.ci95[1],
+                ps.join(", ")
+            ));
+        }
+    }
+    let readme = format!(
+        "# {name}\n\nPPO with the MLP actor (variant `{variant}`) on {task}, {seeds} seeds x {steps} environment \
+         steps, evaluated every 10k steps on 10 deterministic episodes of separately seeded envs. Configuration: \
+         `configs/ppo/{task}.toml` (resolved: `config-seed0.toml`).\n\nCommand: `{command}`\n\n\
+         Final IQM over seeds: **{iqm:.1}** (95% bootstrap CI [{lo:.1}, {hi:.1}]) at step {step}; goal >= 600: \
+         {verdict}.\n\n{table}\nFiles: `{variant}-seedS.csv` (every evaluation of seed S, with the 10 episode \
+         returns), `eval_curves.csv` (all seeds, long format), `summary.json` (one entry per eval step), \
+         `learning_curve.png`/`.svg` (IQM with its 95% band, thin lines: seeds).\n",
+        name = s.name,
+        variant = s.variant,
+        task = s.task,
+        seeds = args.seeds,
+        iqm = last.iqm,
+        lo = last.ci95[0],
+        hi = last.ci95[1],
+        step = last.step,
+        verdict = if last.iqm >= 600.0 { "met" } else { "not met" },
+    );
+    let path = out.join("README.md");
+    let keep = std::fs::read_to_string(&path)
+        .ok()
+        .and_then(|t| t.find("\n## Reading").map(|i| t[i..].to_string()))
+        .unwrap_or_default();
+    std::fs::write(&path, readme + &keep)?;
+    println!(
+        "{}: final IQM {:.1} [{:.1}, {:.1}] over {} seeds; results in {}",
+        s.name,
+        last.iqm,
+        last.ci95[0],
+        last.ci95[1],
+        args.seeds,
+        out.display()
+    );
+    Ok(())
+}
