@@ -84,17 +84,36 @@ fn torch_dpt(args: &DptBenchArgs) -> Result<Option<(String, Vec<(String, usize, 
         );
         return Ok(None);
     }
-    let join = |v: &[usize]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(",");
+    let join = |v: &[usize]| {
+        v.iter()
+            .map(|x| x.to_string())
+            .collect::<Vec<_>>()
+            .join(",")
+    };
     let out = Command::new(&python)
         .arg(repo_root().join("scripts/torch/dpt_bench.py"))
-        .args(["--infer-batch", &join(&args.infer_batch), "--train-batch", &join(&args.train_batch)])
-        .args(["--window", &args.window.to_string(), "--reps", &args.reps.to_string()])
+        .args([
+            "--infer-batch",
+            &join(&args.infer_batch),
+            "--train-batch",
+            &join(&args.train_batch),
+        ])
+        .args([
+            "--window",
+            &args.window.to_string(),
+            "--reps",
+            &args.reps.to_string(),
+        ])
         .output()
         .context("cannot run the PyTorch DPT benchmark")?;
     if !out.status.success() {
-        bail!("PyTorch DPT benchmark failed: {}", String::from_utf8_lossy(&out.stderr));
+        bail!(
+            "PyTorch DPT benchmark failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
     }
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("PyTorch benchmark output")?;
+    let v: serde_json::Value =
+        serde_json::from_slice(&out.stdout).context("PyTorch benchmark output")?;
     let rows = v["rows"]
         .as_array()
         .context("rows")?
@@ -107,7 +126,11 @@ fn torch_dpt(args: &DptBenchArgs) -> Result<Option<(String, Vec<(String, usize, 
             )
         })
         .collect();
-    let label = format!("torch {} ({} threads)", v["torch"].as_str().unwrap_or("?"), v["threads"]);
+    let label = format!(
+        "torch {} ({} threads)",
+        v["torch"].as_str().unwrap_or("?"),
+        v["threads"]
+    );
     Ok(Some((label, rows)))
 }
 
@@ -210,7 +233,11 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
             ratio_vs_torch: None,
         });
     }
-    let torch = if args.vs_torch { torch_dpt(&args)? } else { None };
+    let torch = if args.vs_torch {
+        torch_dpt(&args)?
+    } else {
+        None
+    };
     if let Some((_, t)) = &torch {
         for r in rows.iter_mut() {
             if let Some((_, _, w)) = t.iter().find(|(k, b, _)| k == r.kind && *b == r.batch) {
@@ -249,7 +276,8 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
             r.seconds_median * 1e3,
             r.windows_per_sec,
             r.tokens_per_sec,
-            r.torch_windows_per_sec.map_or("-".into(), |w| format!("{w:.0}")),
+            r.torch_windows_per_sec
+                .map_or("-".into(), |w| format!("{w:.0}")),
             r.ratio_vs_torch.map_or("-".into(), |x| format!("{x:.2}x"))
         );
     }

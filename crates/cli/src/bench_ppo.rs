@@ -5,7 +5,8 @@
 //! ReLU actor and critic, observation and reward normalisation) and `sb3-defaults` (SB3's PPO defaults: 1 env,
 //! 2048 steps, minibatch 64, 64x64 tanh, no normalisation). SB3 runs the same numbers through
 //! `scripts/sb3/ppo_bench.py` (DummyVecEnv, VecNormalize where normalising) in its own process; the two sides
-//! alternate round by round and each figure is the median over rounds. Only training is timed (not set-up).
+//! alternate round by round and each figure is the median over rounds. Only training is timed (not set-up). The
+//! preset's target-KL stop is off on both sides, so every iteration does its full epochs x minibatches.
 use crate::repo_root;
 use anyhow::{Context, Result, bail};
 use bsp_rl::{Ppo, RunConfig};
@@ -25,7 +26,7 @@ pub struct PpoBenchArgs {
     /// Environment steps per timed run (rounded up to whole rollouts).
     #[arg(long, default_value_t = 20480)]
     steps: usize,
-    /// Steps per timed run of the DPT actor.
+    /// Steps of the single timed run of the DPT actor.
     #[arg(long, default_value_t = 4096)]
     dpt_steps: usize,
     /// Timed rounds; medians are reported.
@@ -47,7 +48,12 @@ struct Row {
 
 fn config(name: &str, steps: usize, dpt: bool) -> Result<RunConfig> {
     let preset = bsp_rl::config::preset("walker-stand").expect("walker-stand preset");
-    let mut sets = vec![format!("total_steps={steps}"), "eval.episodes=1".into()];
+    // No target-KL stop: both sides do the full epochs x minibatches of work every iteration.
+    let mut sets = vec![
+        format!("total_steps={steps}"),
+        "eval.episodes=1".into(),
+        "ppo.target_kl=none".into(),
+    ];
     if name == "sb3-defaults" {
         sets.extend(
             [
@@ -207,7 +213,7 @@ pub fn bench_ppo(args: PpoBenchArgs) -> Result<()> {
         });
     }
     let dpt = config("preset", args.dpt_steps, true)?;
-    let d: Vec<f64> = (0..args.rounds.min(2))
+    let d: Vec<f64> = (0..1)
         .map(|_| bsp_sps(dpt.clone()))
         .collect::<Result<_>>()?;
     rows.push(Row {

@@ -57,7 +57,8 @@ fn spec(e: Experiment) -> Spec {
 
 /// (step, mean eval return, per-episode returns) rows of a run's eval.csv.
 fn read_evals(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     text.lines()
         .skip(1)
         .filter(|l| !l.trim().is_empty())
@@ -65,7 +66,10 @@ fn read_evals(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
             let f: Vec<&str> = l.split(',').collect();
             let step = f[0].parse().context("eval.csv step")?;
             let mean = f[1].parse().context("eval.csv mean")?;
-            let eps = f[2..].iter().map(|x| x.parse::<f64>()).collect::<Result<Vec<_>, _>>()?;
+            let eps = f[2..]
+                .iter()
+                .map(|x| x.parse::<f64>())
+                .collect::<Result<Vec<_>, _>>()?;
             Ok((step, mean, eps))
         })
         .collect()
@@ -82,7 +86,10 @@ fn last_step(run: &Path) -> usize {
 
 pub fn run(args: ExperimentArgs) -> Result<()> {
     let s = spec(args.name);
-    anyhow::ensure!(args.seeds >= 1 && args.jobs >= 1, "need --seeds >= 1 and --jobs >= 1");
+    anyhow::ensure!(
+        args.seeds >= 1 && args.jobs >= 1,
+        "need --seeds >= 1 and --jobs >= 1"
+    );
     let steps = args.steps.unwrap_or(s.steps);
     let runs = args.runs.join(s.name);
     std::fs::create_dir_all(&runs)?;
@@ -101,7 +108,10 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
             println!("seed {seed}: done earlier, kept ({})", dir.display());
         } else {
             if dir.exists() {
-                println!("seed {seed}: unfinished run in {}, restarting it", dir.display());
+                println!(
+                    "seed {seed}: unfinished run in {}, restarting it",
+                    dir.display()
+                );
                 std::fs::remove_dir_all(&dir)?;
             }
             pending.push(seed);
@@ -109,8 +119,10 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     }
     let total = (steps as u64) * pending.len() as u64;
     let bar = indicatif::ProgressBar::new(total).with_style(
-        indicatif::ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} steps (eta {eta}) {msg}")
-            .expect("valid template"),
+        indicatif::ProgressStyle::with_template(
+            "{prefix} {bar:30} {pos}/{len} steps (eta {eta}) {msg}",
+        )
+        .expect("valid template"),
     );
     bar.set_prefix(s.name);
     let mut running: Vec<(u64, PathBuf, Child)> = Vec::new();
@@ -125,12 +137,21 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
             let mut cmd = Command::new(&exe);
             cmd.args(["train", "--algo", "ppo", "--task", s.task, "--log", "--out"])
                 .arg(&dir)
-                .args(["--set", &format!("seed={seed}"), "--set", &format!("total_steps={steps}")])
+                .args([
+                    "--set",
+                    &format!("seed={seed}"),
+                    "--set",
+                    &format!("total_steps={steps}"),
+                ])
                 .args(["--set", "ppo.threads=1"]);
             for x in &args.sets {
                 cmd.args(["--set", x]);
             }
-            let child = cmd.stdout(log.try_clone()?).stderr(log).stdin(Stdio::null()).spawn()?;
+            let child = cmd
+                .stdout(log.try_clone()?)
+                .stderr(log)
+                .stdin(Stdio::null())
+                .spawn()?;
             running.push((seed, dir, child));
         }
         if running.is_empty() {
@@ -141,7 +162,10 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         for (seed, dir, mut child) in running {
             match child.try_wait()? {
                 Some(status) if !status.success() => {
-                    bail!("seed {seed} failed ({status}); see {}", runs.join(format!("seed{seed}.log")).display())
+                    bail!(
+                        "seed {seed} failed ({status}); see {}",
+                        runs.join(format!("seed{seed}.log")).display()
+                    )
                 }
                 Some(_) => {
                     done_steps += steps as u64;
@@ -183,14 +207,27 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, steps: usize) -> Resu
     let n = curves.iter().map(Vec::len).min().unwrap_or(0);
     for c in &curves {
         anyhow::ensure!(
-            c.iter().take(n).map(|x| x.0).eq(curves[0].iter().take(n).map(|x| x.0)),
+            c.iter()
+                .take(n)
+                .map(|x| x.0)
+                .eq(curves[0].iter().take(n).map(|x| x.0)),
             "seeds were evaluated at different steps; were they trained with different configs?"
         );
     }
     let entries: Vec<Entry> = (0..n)
-        .map(|i| Entry::new(s.task, s.variant, curves[0][i].0, curves.iter().map(|c| c[i].1).collect()))
+        .map(|i| {
+            Entry::new(
+                s.task,
+                s.variant,
+                curves[0][i].0,
+                curves.iter().map(|c| c[i].1).collect(),
+            )
+        })
         .collect();
-    let mut command = format!("bsp experiment {} --seeds {} --steps {steps}", s.name, args.seeds);
+    let mut command = format!(
+        "bsp experiment {} --seeds {} --steps {steps}",
+        s.name, args.seeds
+    );
     for x in &args.sets {
         command.push_str(&format!(" --set {x}"));
     }
@@ -198,7 +235,10 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, steps: usize) -> Resu
     let refs: Vec<&Entry> = entries.iter().collect();
     plot(
         &out.join("learning_curve"),
-        &format!("{}: {} eval return (IQM, 95% CI, {} seeds)", s.task, s.variant, args.seeds),
+        &format!(
+            "{}: {} eval return (IQM, 95% CI, {} seeds)",
+            s.task, s.variant, args.seeds
+        ),
         "eval return (10 deterministic episodes)",
         &[Curve::from_entries(s.variant, &refs, true)],
     )?;
@@ -218,12 +258,35 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, steps: usize) -> Resu
             ));
         }
     }
+    let tail: Vec<f64> = curves
+        .iter()
+        .map(|c| {
+            let k = c.len().min(5);
+            c[c.len() - k..].iter().map(|x| x.1).sum::<f64>() / k as f64
+        })
+        .collect();
+    let tail_entry = Entry::new(s.task, s.variant, last.step, tail);
+    let peak = entries
+        .iter()
+        .max_by(|a, b| a.iqm.total_cmp(&b.iqm))
+        .context("no evaluations")?;
+    let ps: Vec<String> = tail_entry.per_seed.iter().map(|x| format!("{x:.0}")).collect();
+    let smooth = format!(
+        "Each seed's mean over its last 5 evaluations (single evaluations swing by 100-200 between neighbours): IQM \
+         {:.1} [{:.1}, {:.1}] (per seed {}). Peak IQM over the run: {:.1} at step {}.",
+        tail_entry.iqm,
+        tail_entry.ci95[0],
+        tail_entry.ci95[1],
+        ps.join(", "),
+        peak.iqm,
+        peak.step
+    );
     let readme = format!(
         "# {name}\n\nPPO with the MLP actor (variant `{variant}`) on {task}, {seeds} seeds x {steps} environment \
          steps, evaluated every 10k steps on 10 deterministic episodes of separately seeded envs. Configuration: \
          `configs/ppo/{task}.toml` (resolved: `config-seed0.toml`).\n\nCommand: `{command}`\n\n\
          Final IQM over seeds: **{iqm:.1}** (95% bootstrap CI [{lo:.1}, {hi:.1}]) at step {step}; goal >= 600: \
-         {verdict}.\n\n{table}\nFiles: `{variant}-seedS.csv` (every evaluation of seed S, with the 10 episode \
+         {verdict}. {smooth}\n\n{table}\nFiles: `{variant}-seedS.csv` (every evaluation of seed S, with the 10 episode \
          returns), `eval_curves.csv` (all seeds, long format), `summary.json` (one entry per eval step), \
          `learning_curve.png`/`.svg` (IQM with its 95% band, thin lines: seeds).\n",
         name = s.name,

@@ -81,9 +81,14 @@ impl Curve {
         let n = e.iter().map(|x| x.per_seed.len()).min().unwrap_or(0);
         Self {
             label: label.into(),
-            points: e.iter().map(|x| (x.step as f64, x.iqm, x.ci95[0], x.ci95[1])).collect(),
+            points: e
+                .iter()
+                .map(|x| (x.step as f64, x.iqm, x.ci95[0], x.ci95[1]))
+                .collect(),
             seeds: if with_seeds {
-                (0..n).map(|s| e.iter().map(|x| (x.step as f64, x.per_seed[s])).collect()).collect()
+                (0..n)
+                    .map(|s| e.iter().map(|x| (x.step as f64, x.per_seed[s])).collect())
+                    .collect()
             } else {
                 Vec::new()
             },
@@ -120,9 +125,15 @@ where
             .flat_map(|p| [p.2, p.3])
             .chain(c.seeds.iter().flatten().map(|p| p.1))
     });
-    let (ymin, ymax) = all_y.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| (a.min(y), b.max(y)));
+    let (ymin, ymax) = all_y.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| {
+        (a.min(y), b.max(y))
+    });
     let pad = ((ymax - ymin) * 0.05).max(1e-9);
-    let (ymin, ymax) = if ymin.is_finite() { (ymin - pad, ymax + pad) } else { (0.0, 1.0) };
+    let (ymin, ymax) = if ymin.is_finite() {
+        (ymin - pad, ymax + pad)
+    } else {
+        (0.0, 1.0)
+    };
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 20))
         .margin(12)
@@ -143,12 +154,20 @@ where
             chart.draw_series(std::iter::once(Polygon::new(band, color.mix(0.18))))?;
         }
         for s in &c.seeds {
-            chart.draw_series(LineSeries::new(s.iter().copied(), color.mix(0.35).stroke_width(1)))?;
+            chart.draw_series(LineSeries::new(
+                s.iter().copied(),
+                color.mix(0.35).stroke_width(1),
+            ))?;
         }
         chart
-            .draw_series(LineSeries::new(c.points.iter().map(|p| (p.0, p.1)), color.stroke_width(2)))?
+            .draw_series(LineSeries::new(
+                c.points.iter().map(|p| (p.0, p.1)),
+                color.stroke_width(2),
+            ))?
             .label(c.label.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
     }
     chart
         .configure_series_labels()
@@ -164,10 +183,20 @@ where
 pub fn plot(stem: &Path, title: &str, y_desc: &str, curves: &[Curve]) -> Result<()> {
     let png = stem.with_extension("png");
     let svg = stem.with_extension("svg");
-    draw(BitMapBackend::new(&png, (900, 540)).into_drawing_area(), title, y_desc, curves)
-        .map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", png.display()))?;
-    draw(SVGBackend::new(&svg, (900, 540)).into_drawing_area(), title, y_desc, curves)
-        .map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", svg.display()))?;
+    draw(
+        BitMapBackend::new(&png, (900, 540)).into_drawing_area(),
+        title,
+        y_desc,
+        curves,
+    )
+    .map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", png.display()))?;
+    draw(
+        SVGBackend::new(&svg, (900, 540)).into_drawing_area(),
+        title,
+        y_desc,
+        curves,
+    )
+    .map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", svg.display()))?;
     Ok(())
 }
 
@@ -181,7 +210,10 @@ mod tests {
         assert_eq!(iqm(&[100.0, 1.0, 2.0, 3.0, -50.0]), 2.0);
         assert_eq!(iqm(&[7.0]), 7.0);
         let [lo, hi] = bootstrap_ci(&[1.0, 2.0, 3.0, 4.0, 5.0], 0);
-        assert!(lo <= 3.0 && hi >= 3.0 && lo >= 1.0 && hi <= 5.0, "{lo} {hi}");
+        assert!(
+            lo <= 3.0 && hi >= 3.0 && lo >= 1.0 && hi <= 5.0,
+            "{lo} {hi}"
+        );
         assert_eq!(bootstrap_ci(&[4.0; 5], 0), [4.0, 4.0]);
     }
 }

@@ -279,27 +279,63 @@ fn train_writes_a_run_directory_and_refuses_unknown_keys() {
         "eval.episodes=1",
         "eval.every=0",
     ];
-    let mut args = vec!["train", "--algo", "ppo", "--task", "walker-stand", "--out", o];
+    let mut args = vec![
+        "train",
+        "--algo",
+        "ppo",
+        "--task",
+        "walker-stand",
+        "--out",
+        o,
+    ];
     for s in &sets {
         args.extend(["--set", s]);
     }
     let run = bsp(&args);
-    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
-    for f in ["config.toml", "metrics.jsonl", "eval.csv", "final_eval.json", "checkpoints/final/model.safetensors",
-        "checkpoints/final/normalizer.json"] {
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    for f in [
+        "config.toml",
+        "metrics.jsonl",
+        "eval.csv",
+        "final_eval.json",
+        "checkpoints/final/model.safetensors",
+        "checkpoints/final/normalizer.json",
+    ] {
         assert!(out.join(f).exists(), "{f} missing");
     }
     let metrics = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
     let first: serde_json::Value = serde_json::from_str(metrics.lines().next().unwrap()).unwrap();
-    for key in ["policy_loss", "value_loss", "entropy_loss", "smoothness_loss", "approx_kl", "clip_fraction",
-        "explained_variance", "log_std_mean", "action_saturation", "sps"] {
+    for key in [
+        "policy_loss",
+        "value_loss",
+        "entropy_loss",
+        "smoothness_loss",
+        "approx_kl",
+        "clip_fraction",
+        "explained_variance",
+        "log_std_mean",
+        "action_saturation",
+        "sps",
+    ] {
         assert!(first.get(key).is_some(), "metric {key} missing");
     }
     // The same directory again is refused rather than overwritten.
     let again = bsp(&args);
     assert!(!again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("already holds a run"));
-    let bad = bsp(&["train", "--task", "walker-stand", "--set", "ppo.learning_rate=1", "--out", o]);
+    let bad = bsp(&[
+        "train",
+        "--task",
+        "walker-stand",
+        "--set",
+        "ppo.learning_rate=1",
+        "--out",
+        o,
+    ]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("learning_rate"));
     let _ = std::fs::remove_dir_all(&out);

@@ -367,7 +367,11 @@ mod tests {
             (4, 0.001, "walker-walk")
         );
         assert_eq!(c.ppo.target_kl, Some(0.02));
-        let c = RunConfig::parse("total_steps = 100\n[ppo]\ntarget_kl = 0.1\n", &["ppo.target_kl=none".into()]).unwrap();
+        let c = RunConfig::parse(
+            "total_steps = 100\n[ppo]\ntarget_kl = 0.1\n",
+            &["ppo.target_kl=none".into()],
+        )
+        .unwrap();
         assert_eq!(c.ppo.target_kl, None);
         let e =
             RunConfig::parse("total_steps = 100\n", &["ppo.learning_rate=1".into()]).unwrap_err();

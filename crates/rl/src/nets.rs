@@ -69,8 +69,8 @@ impl Mlp {
 }
 
 /// An [`Mlp`]'s weights copied to the host, for rollouts: at the batch sizes of acting (one row per env) a plain
-/// loop is several times faster than dispatching tensor ops, and it computes the same function (summation order,
-/// and so the last bits, may differ from the tensor path).
+/// loop avoids dispatching a dozen tensor ops per step, and it computes the same function (summation order, and so
+/// the last bits, may differ from the tensor path).
 #[derive(Clone, Debug)]
 pub struct HostMlp {
     /// (weights `[in, out]` row-major, bias, in, out) per layer.
@@ -85,7 +85,12 @@ impl HostMlp {
             .iter()
             .map(|l| {
                 let [i, o] = l.weight.val().dims();
-                let w = l.weight.val().into_data().try_into_vec::<f32>().expect("f32 weights");
+                let w = l
+                    .weight
+                    .val()
+                    .into_data()
+                    .try_into_vec::<f32>()
+                    .expect("f32 weights");
                 let b = match &l.bias {
                     Some(b) => b.val().into_data().try_into_vec::<f32>().expect("f32 bias"),
                     None => vec![0.0; o],
@@ -93,7 +98,10 @@ impl HostMlp {
                 (w, b, i, o)
             })
             .collect();
-        Self { layers, relu: m.relu }
+        Self {
+            layers,
+            relu: m.relu,
+        }
     }
 
     /// `x: [rows, in]` row-major -> `[rows, out]`.

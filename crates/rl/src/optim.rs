@@ -1,7 +1,7 @@
 //! Adam with a global gradient-norm clip, computed on the host: PyTorch's `clip_grad_norm_` followed by
-//! `torch.optim.Adam` (what SB3's PPO does), in one pass over the parameters. For PPO's small networks this is
-//! several times cheaper than dispatching burn's per-tensor optimiser ops (a dozen small tensor ops per parameter
-//! tensor per step), and burn's built-in clipping is per tensor, not global.
+//! `torch.optim.Adam` (what SB3's PPO does), in one pass over the parameters (burn's built-in clipping is per
+//! tensor, not global). Measured on PPO's walker updates it costs about what burn's Adam plus a tensor-side global
+//! clip did (the update time is in the forward and backward passes, not here).
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
 use burn::tensor::{Tensor, TensorData};
@@ -24,9 +24,12 @@ impl ModuleVisitor for Ids {
 }
 
 fn take<const D: usize>(grads: &mut GradientsParams, id: ParamId) -> Option<Vec<f32>> {
-    grads
-        .remove::<D>(id)
-        .map(|g| g.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 gradient"))
+    grads.remove::<D>(id).map(|g| {
+        g.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .expect("f32 gradient")
+    })
 }
 
 struct Apply<'a> {
@@ -44,7 +47,11 @@ impl ModuleMapper for Apply<'_> {
         };
         let shape = tensor.shape();
         let device = tensor.device();
-        let mut w = tensor.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 parameter");
+        let mut w = tensor
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .expect("f32 parameter");
         let (b1, b2, eps) = (self.opt.beta1, self.opt.beta2, self.opt.eps);
         let n = w.len();
         let (m, v, t) = self
@@ -56,7 +63,13 @@ impl ModuleMapper for Apply<'_> {
         let bc1 = 1.0 - b1.powi(*t as i32);
         let bc2_sqrt = (1.0 - b2.powi(*t as i32)).sqrt();
         let step = (self.lr / bc1) as f32;
-        let (b1, b2, eps, bc2_sqrt, scale) = (b1 as f32, b2 as f32, eps as f32, bc2_sqrt as f32, self.scale as f32);
+        let (b1, b2, eps, bc2_sqrt, scale) = (
+            b1 as f32,
+            b2 as f32,
+            eps as f32,
+            bc2_sqrt as f32,
+            self.scale as f32,
+        );
         for i in 0..n {
             let gi = g[i] * scale;
             m[i] = b1 * m[i] + (1.0 - b1) * gi;

@@ -6,6 +6,7 @@ use crate::config::{ActorKind, RunConfig, Schedule};
 use crate::gae::{GaeInput, explained_variance, gae};
 use crate::history::{History, WindowBatchHost};
 use crate::nets::{ActorCritic, ActorInput, ActorNet, DptActor, HostMlp, Mlp};
+use crate::optim::HostAdam;
 use crate::policy::{
     gaussian_entropy, gaussian_log_prob, host, saturation_fraction, smoothness_penalty, tensor1,
     tensor2,
@@ -13,7 +14,6 @@ use crate::policy::{
 use bsp_env::wrappers::{EnvConfig, ObsNormalizer, Welford};
 use bsp_env::{RandomState, VecEnv, derive_seed};
 use burn::module::{Module, Param};
-use crate::optim::HostAdam;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use std::time::Instant;
@@ -368,7 +368,9 @@ impl Ppo {
         for t in 0..t_len {
             let norm = self.normalise(&self.obs);
             let window = self.windows(&norm, self.history.as_ref());
-            let mean = infer.means(&norm, || ActorInput::Window(window.as_ref().expect("DPT windows").input(&dev)));
+            let mean = infer.means(&norm, || {
+                ActorInput::Window(window.as_ref().expect("DPT windows").input(&dev))
+            });
             let value = infer.values(&norm);
             let mut env_action = vec![0.0f64; n * da];
             for e in 0..n {
@@ -610,7 +612,9 @@ impl Ppo {
                     break 'epochs;
                 }
                 let grads = GradientsParams::from_grads(loss.backward(), &self.model);
-                let (model, norm) = self.optim.step(lr, self.model.clone(), grads, Some(p.max_grad_norm));
+                let (model, norm) =
+                    self.optim
+                        .step(lr, self.model.clone(), grads, Some(p.max_grad_norm));
                 self.model = model;
                 grad_norm = norm;
                 for (s, v) in sums.iter_mut().zip(&stats) {
@@ -669,7 +673,9 @@ impl Ppo {
         while open.iter().any(|&o| o) {
             let norm = self.normalise(&obs);
             let window = self.windows(&norm, history.as_ref());
-            let mean = infer.means(&norm, || ActorInput::Window(window.as_ref().expect("DPT windows").input(&dev)));
+            let mean = infer.means(&norm, || {
+                ActorInput::Window(window.as_ref().expect("DPT windows").input(&dev))
+            });
             let act: Vec<f64> = mean
                 .iter()
                 .enumerate()

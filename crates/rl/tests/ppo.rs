@@ -178,8 +178,13 @@ fn host_adam_clips_the_global_norm_and_takes_torch_steps() {
     use burn::optim::GradientsParams;
     use burn::tensor::{Tensor, TensorData};
     let device = Device::flex().autodiff();
-    let m = bsp_nn::seeded(&device, 0, || Mlp::new(3, &[5], 2, Activation::Tanh, 1.0, &device));
-    let x = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, -2.0, 3.0, 0.5, 0.1, -1.0], [2, 3]), &device);
+    let m = bsp_nn::seeded(&device, 0, || {
+        Mlp::new(3, &[5], 2, Activation::Tanh, 1.0, &device)
+    });
+    let x = Tensor::<2>::from_data(
+        TensorData::new(vec![1.0f32, -2.0, 3.0, 0.5, 0.1, -1.0], [2, 3]),
+        &device,
+    );
     let grads_of = |m: &Mlp| {
         let loss = m.forward(x.clone()).powi_scalar(2).sum() * 100.0;
         GradientsParams::from_grads(loss.backward(), m)
@@ -189,7 +194,15 @@ fn host_adam_clips_the_global_norm_and_takes_torch_steps() {
             .iter()
             .flat_map(|l| {
                 let mut w = l.weight.val().into_data().try_into_vec::<f32>().unwrap();
-                w.extend(l.bias.as_ref().unwrap().val().into_data().try_into_vec::<f32>().unwrap());
+                w.extend(
+                    l.bias
+                        .as_ref()
+                        .unwrap()
+                        .val()
+                        .into_data()
+                        .try_into_vec::<f32>()
+                        .unwrap(),
+                );
                 w
             })
             .collect()
@@ -198,21 +211,47 @@ fn host_adam_clips_the_global_norm_and_takes_torch_steps() {
     let mut g = grads_of(&m);
     let mut manual = 0.0f64;
     for l in &m.layers {
-        for v in g.remove::<2>(l.weight.id).unwrap().into_data().try_into_vec::<f32>().unwrap() {
+        for v in g
+            .remove::<2>(l.weight.id)
+            .unwrap()
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap()
+        {
             manual += (v as f64).powi(2);
         }
-        for v in g.remove::<1>(l.bias.as_ref().unwrap().id).unwrap().into_data().try_into_vec::<f32>().unwrap() {
+        for v in g
+            .remove::<1>(l.bias.as_ref().unwrap().id)
+            .unwrap()
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap()
+        {
             manual += (v as f64).powi(2);
         }
     }
     let before = flat(&m);
     let (m2, norm) = HostAdam::new(1e-8).step(1e-3, m.clone(), grads_of(&m), Some(0.5));
-    assert!((norm - manual.sqrt()).abs() < 1e-3 * norm, "{norm} vs {}", manual.sqrt());
+    assert!(
+        (norm - manual.sqrt()).abs() < 1e-3 * norm,
+        "{norm} vs {}",
+        manual.sqrt()
+    );
     // Adam's first step moves every weight with a non-zero gradient by lr in the direction against it, whatever
     // the clip (scaling cancels in m / sqrt(v)).
     let after = flat(&m2);
-    let moved: Vec<f32> = before.iter().zip(&after).map(|(a, b)| (a - b).abs()).collect();
-    assert!(moved.iter().filter(|&&d| d > 0.0).all(|&d| (d - 1e-3).abs() < 2e-5), "{moved:?}");
+    let moved: Vec<f32> = before
+        .iter()
+        .zip(&after)
+        .map(|(a, b)| (a - b).abs())
+        .collect();
+    assert!(
+        moved
+            .iter()
+            .filter(|&&d| d > 0.0)
+            .all(|&d| (d - 1e-3).abs() < 2e-5),
+        "{moved:?}"
+    );
     assert!(moved.iter().filter(|&&d| d > 0.0).count() > 20);
     // And the updated module still trains: its parameters take gradients.
     let g2 = grads_of(&m2);
