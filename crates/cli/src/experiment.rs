@@ -270,7 +270,11 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, steps: usize) -> Resu
         .iter()
         .max_by(|a, b| a.iqm.total_cmp(&b.iqm))
         .context("no evaluations")?;
-    let ps: Vec<String> = tail_entry.per_seed.iter().map(|x| format!("{x:.0}")).collect();
+    let ps: Vec<String> = tail_entry
+        .per_seed
+        .iter()
+        .map(|x| format!("{x:.0}"))
+        .collect();
     let smooth = format!(
         "Each seed's mean over its last 5 evaluations (single evaluations swing by 100-200 between neighbours): IQM \
          {:.1} [{:.1}, {:.1}] (per seed {}). Peak IQM over the run: {:.1} at step {}.",
