@@ -3,6 +3,7 @@
 pub mod batch;
 pub mod checkpoint;
 pub mod dpt;
+pub mod intrinsic;
 pub mod positional;
 pub mod simnorm;
 pub mod train;
