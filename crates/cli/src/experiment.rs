@@ -98,10 +98,22 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     for seed in 0..args.seeds {
         let dir = runs.join(format!("seed{seed}"));
         if dir.join("final_eval.json").exists() {
-            let cfg = std::fs::read_to_string(dir.join("config.toml")).unwrap_or_default();
-            if !cfg.contains(&format!("total_steps = {steps}")) {
+            // Keep a finished seed only if it ran exactly the configuration this invocation would run.
+            let mut sets = vec![
+                format!("env.task={:?}", s.task),
+                format!("seed={seed}"),
+                format!("total_steps={steps}"),
+                "ppo.threads=1".to_string(),
+            ];
+            sets.extend(args.sets.iter().cloned());
+            let preset = bsp_rl::config::preset(s.task).context("experiment task has no preset")?;
+            let want = bsp_rl::RunConfig::parse(preset, &sets).map_err(anyhow::Error::msg)?;
+            let text = std::fs::read_to_string(dir.join("config.toml")).unwrap_or_default();
+            let got = bsp_rl::RunConfig::parse(&text, &[]).ok();
+            if got.as_ref() != Some(&want) {
                 bail!(
-                    "{} was trained with another budget than {steps} steps; move it away or pass its --steps",
+                    "{} was trained with another configuration than this experiment's (preset, --steps, --set); \
+                     move it away or pass the same options",
                     dir.display()
                 );
             }
