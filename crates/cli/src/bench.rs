@@ -68,10 +68,7 @@ struct DptBenchRow {
 
 /// PyTorch's windows/s for each (kind, batch), from scripts/torch/dpt_bench.py; None if torch is not installed.
 fn torch_dpt(args: &DptBenchArgs) -> Result<Option<(String, Vec<(String, usize, f64)>)>> {
-    let python = args
-        .python
-        .clone()
-        .unwrap_or_else(|| repo_root().join(".cache/sb3-venv/bin/python"));
+    let python = crate::bench_ppo::sb3_python(args.python.as_ref());
     let has_torch = python.exists()
         && Command::new(&python)
             .args(["-c", "import torch"])
@@ -336,7 +333,7 @@ struct BodyResult {
     ratio_vs_dm_control: Option<f64>,
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
+pub(crate) fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     let n = v.len();
     if n % 2 == 1 {

@@ -7,6 +7,7 @@
 //! `scripts/sb3/ppo_bench.py` (DummyVecEnv, VecNormalize where normalising) in its own process; the two sides
 //! alternate round by round and each figure is the median over rounds. Only training is timed (not set-up). The
 //! preset's target-KL stop is off on both sides, so every iteration does its full epochs x minibatches.
+use crate::bench::median;
 use crate::repo_root;
 use anyhow::{Context, Result, bail};
 use bsp_rl::{Ppo, RunConfig};
@@ -158,9 +159,11 @@ fn sb3_sps(python: &PathBuf, cfg: &RunConfig) -> Result<f64> {
     v["sps"].as_f64().context("SB3 output lacks sps")
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+/// The Python of the venv made by scripts/sb3/setup_venv.sh (torch + stable-baselines3), unless one is given.
+pub fn sb3_python(given: Option<&PathBuf>) -> PathBuf {
+    given
+        .cloned()
+        .unwrap_or_else(|| repo_root().join(".cache/sb3-venv/bin/python"))
 }
 
 pub fn bench_ppo(args: PpoBenchArgs) -> Result<()> {
@@ -168,10 +171,7 @@ pub fn bench_ppo(args: PpoBenchArgs) -> Result<()> {
         args.rounds >= 1 && args.steps >= 1,
         "need rounds >= 1 and steps >= 1"
     );
-    let python = args
-        .python
-        .clone()
-        .unwrap_or_else(|| repo_root().join(".cache/sb3-venv/bin/python"));
+    let python = sb3_python(args.python.as_ref());
     if args.vs_sb3 && !python.exists() {
         bail!(
             "{} not found: run `bash scripts/sb3/setup_venv.sh` (installs torch + stable-baselines3, ~6 GB) first",

@@ -1,6 +1,5 @@
 //! Per-environment history for the DPT actor: the last `H - 1` (state, action) pairs of the current episode plus
 //! the current state, as a left-padded window whose final action token is masked (the action being chosen).
-use crate::policy::tensor2;
 use bsp_nn::DptInput;
 use bsp_nn::objective::bool_tensor;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -113,19 +112,6 @@ impl WindowBatchHost {
             mask: Some(bool_tensor(mask, b, 2 * h, device)),
             query_next: false,
         }
-    }
-
-    /// `[B, obs_dim]`: each window's current (last) state.
-    pub fn current_states(&self, device: &Device) -> Tensor<2> {
-        let (h, ds) = (self.horizon, self.obs_dim);
-        let v: Vec<f32> = (0..self.batch)
-            .flat_map(|i| {
-                self.states[(i * h + h - 1) * ds..(i * h + h) * ds]
-                    .iter()
-                    .copied()
-            })
-            .collect();
-        tensor2(v, self.batch, ds, device)
     }
 }
 

@@ -196,10 +196,6 @@ impl ActorNet {
             _ => panic!("actor input does not match the actor kind"),
         }
     }
-
-    pub fn is_dpt(&self) -> bool {
-        matches!(self, ActorNet::Dpt(_))
-    }
 }
 
 /// Actor, state-independent log-std (raw: soft-clipped before use) and the MLP critic on the observation.

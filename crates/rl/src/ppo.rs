@@ -625,7 +625,7 @@ impl Ppo {
         }
         self.updates += 1;
         let c = count.max(1) as f64;
-        let log_std: Vec<f64> = host(self.log_std(&self.model.valid()))
+        let log_std: Vec<f64> = host(self.log_std(&self.model))
             .iter()
             .map(|&v| v as f64)
             .collect();
