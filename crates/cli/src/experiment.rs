@@ -2,24 +2,28 @@
 //! `runs/experiments/NAME/seedS`, at most `--jobs` at a time, one env thread each); finished seeds are kept, so an
 //! interrupted experiment resumes where it stopped (a seed cut off mid-run restarts). The results land in
 //! `results/NAME/` under the results contract.
+use crate::jobs::{Job, run_jobs};
 use crate::results::{Curve, Entry, plot, write_summary};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum Experiment {
     /// PPO with the MLP actor on walker-stand (variant `ppo-mlp`), 5 seeds x 1M steps.
     PpoWalkerStand,
+    /// Stage 1 explorers (spec 5.1): PPO vs DDPG on walker and humanoid, and the random control on walker;
+    /// 3 seeds x 240k steps.
+    PretrainExplorers,
 }
 
 #[derive(Args)]
 pub struct ExperimentArgs {
     #[arg(value_enum)]
     pub name: Experiment,
-    #[arg(long, default_value_t = 5)]
-    pub seeds: u64,
+    /// Seeds per cell (default: the experiment's).
+    #[arg(long)]
+    pub seeds: Option<u64>,
     /// Environment steps per seed (default: the experiment's budget).
     #[arg(long)]
     pub steps: Option<usize>,
@@ -46,6 +50,7 @@ struct Spec {
 
 fn spec(e: Experiment) -> Spec {
     match e {
+        Experiment::PretrainExplorers => unreachable!("not a PPO experiment"),
         Experiment::PpoWalkerStand => Spec {
             name: "ppo-walker-stand",
             task: "walker-stand",
@@ -85,17 +90,20 @@ fn last_step(run: &Path) -> usize {
 }
 
 pub fn run(args: ExperimentArgs) -> Result<()> {
+    if let Experiment::PretrainExplorers = args.name {
+        return crate::experiment_pretrain::run(&args);
+    }
     let s = spec(args.name);
+    let seeds = args.seeds.unwrap_or(5);
     anyhow::ensure!(
-        args.seeds >= 1 && args.jobs >= 1,
+        seeds >= 1 && args.jobs >= 1,
         "need --seeds >= 1 and --jobs >= 1"
     );
     let steps = args.steps.unwrap_or(s.steps);
     let runs = args.runs.join(s.name);
     std::fs::create_dir_all(&runs)?;
-    let exe = std::env::current_exe()?;
     let mut pending: Vec<u64> = Vec::new();
-    for seed in 0..args.seeds {
+    for seed in 0..seeds {
         let dir = runs.join(format!("seed{seed}"));
         if dir.join("final_eval.json").exists() {
             // Keep a finished seed only if it ran exactly the configuration this invocation would run.
@@ -129,78 +137,40 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
             pending.push(seed);
         }
     }
-    let total = (steps as u64) * pending.len() as u64;
-    let bar = indicatif::ProgressBar::new(total).with_style(
-        indicatif::ProgressStyle::with_template(
-            "{prefix} {bar:30} {pos}/{len} steps (eta {eta}) {msg}",
-        )
-        .expect("valid template"),
-    );
-    bar.set_prefix(s.name);
-    let mut running: Vec<(u64, PathBuf, Child)> = Vec::new();
-    let mut done_steps = 0u64;
-    let mut queue = pending.clone().into_iter();
-    loop {
-        while running.len() < args.jobs {
-            let Some(seed) = queue.next() else { break };
-            let dir = runs.join(format!("seed{seed}"));
-            std::fs::create_dir_all(&dir)?;
-            let log = std::fs::File::create(runs.join(format!("seed{seed}.log")))?;
-            let mut cmd = Command::new(&exe);
-            cmd.args(["train", "--algo", "ppo", "--task", s.task, "--log", "--out"])
-                .arg(&dir)
-                .args([
-                    "--set",
-                    &format!("seed={seed}"),
-                    "--set",
-                    &format!("total_steps={steps}"),
-                ])
-                .args(["--set", "ppo.threads=1"]);
-            for x in &args.sets {
-                cmd.args(["--set", x]);
+    let jobs = pending
+        .iter()
+        .map(|&seed| {
+            let mut a: Vec<String> = ["train", "--algo", "ppo", "--task", s.task, "--log", "--out"]
+                .iter()
+                .map(|x| x.to_string())
+                .collect();
+            a.push(runs.join(format!("seed{seed}")).display().to_string());
+            for x in [format!("seed={seed}"), format!("total_steps={steps}"), "ppo.threads=1".into()]
+                .into_iter()
+                .chain(args.sets.iter().cloned())
+            {
+                a.push("--set".into());
+                a.push(x);
             }
-            let child = cmd
-                .stdout(log.try_clone()?)
-                .stderr(log)
-                .stdin(Stdio::null())
-                .spawn()?;
-            running.push((seed, dir, child));
-        }
-        if running.is_empty() {
-            break;
-        }
-        std::thread::sleep(std::time::Duration::from_secs(2));
-        let mut still = Vec::new();
-        for (seed, dir, mut child) in running {
-            match child.try_wait()? {
-                Some(status) if !status.success() => {
-                    bail!(
-                        "seed {seed} failed ({status}); see {}",
-                        runs.join(format!("seed{seed}.log")).display()
-                    )
-                }
-                Some(_) => {
-                    done_steps += steps as u64;
-                    bar.println(format!("seed {seed}: finished"));
-                }
-                None => still.push((seed, dir, child)),
+            Job {
+                label: format!("seed {seed}"),
+                dir: runs.join(format!("seed{seed}")),
+                log: runs.join(format!("seed{seed}.log")),
+                args: a,
+                total: steps as u64,
             }
-        }
-        running = still;
-        let live: u64 = running.iter().map(|(_, d, _)| last_step(d) as u64).sum();
-        bar.set_position((done_steps + live).min(total));
-        bar.set_message(format!("{} running", running.len()));
-    }
-    bar.finish_and_clear();
-    aggregate(&s, &runs, &args, steps)
+        })
+        .collect();
+    run_jobs(s.name, "steps", jobs, args.jobs, |d| last_step(d) as u64)?;
+    aggregate(&s, &runs, &args, seeds, steps)
 }
 
-fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, steps: usize) -> Result<()> {
+fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, seeds: u64, steps: usize) -> Result<()> {
     let out = args.results.join(s.name);
     std::fs::create_dir_all(&out)?;
     let mut curves: Vec<Vec<(usize, f64)>> = Vec::new();
     let mut long = String::from("variant,seed,step,eval_return\n");
-    for seed in 0..args.seeds {
+    for seed in 0..seeds {
         let dir = runs.join(format!("seed{seed}"));
         let evals = read_evals(&dir.join("eval.csv"))?;
         let mut csv = String::from("step,eval_return,episode_returns\n");
@@ -238,7 +208,7 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, steps: usize) -> Resu
         .collect();
     let mut command = format!(
         "bsp experiment {} --seeds {} --steps {steps}",
-        s.name, args.seeds
+        s.name, seeds
     );
     for x in &args.sets {
         command.push_str(&format!(" --set {x}"));
@@ -249,7 +219,7 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, steps: usize) -> Resu
         &out.join("learning_curve"),
         &format!(
             "{}: {} eval return (IQM, 95% CI, {} seeds)",
-            s.task, s.variant, args.seeds
+            s.task, s.variant, seeds
         ),
         "eval return (10 deterministic episodes)",
         &[Curve::from_entries(s.variant, &refs, true)],
@@ -308,7 +278,7 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, steps: usize) -> Resu
         name = s.name,
         variant = s.variant,
         task = s.task,
-        seeds = args.seeds,
+        seeds = seeds,
         iqm = last.iqm,
         lo = last.ci95[0],
         hi = last.ci95[1],
@@ -327,7 +297,7 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, steps: usize) -> Resu
         last.iqm,
         last.ci95[0],
         last.ci95[1],
-        args.seeds,
+        seeds,
         out.display()
     );
     Ok(())

@@ -3,7 +3,10 @@ mod bench;
 mod bench_ppo;
 mod dpt_cmd;
 mod env_cmd;
+mod pretrain_cmd;
 mod experiment;
+mod experiment_pretrain;
+mod jobs;
 mod results;
 mod rollout;
 mod train_cmd;
@@ -32,6 +35,8 @@ enum Command {
     /// Train and inspect the Dynamics Predictor Transformer.
     #[command(subcommand)]
     Dpt(dpt_cmd::DptCommand),
+    /// Stage 1: reward-free curiosity pretraining of the DPT on a body.
+    Pretrain(pretrain_cmd::PretrainArgs),
     /// Train an agent on a task (PPO; MLP or DPT actor).
     Train(train_cmd::TrainArgs),
     /// Run a committed experiment (seeds in parallel, resumable) and write results/NAME/.
@@ -53,6 +58,7 @@ fn main() {
         Command::Env(cmd) => env_cmd::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Dpt(cmd) => dpt_cmd::run(cmd),
+        Command::Pretrain(args) => pretrain_cmd::run(args),
         Command::Train(args) => train_cmd::run(args),
         Command::Experiment(args) => experiment::run(args),
     };

@@ -125,6 +125,11 @@ impl TrajectoryBuffer {
         self.evicted
     }
 
+    /// Sets the eviction count (a buffer restored from a checkpoint continues its predecessor's count).
+    pub fn set_evicted(&mut self, evicted: usize) {
+        self.evicted = evicted;
+    }
+
     /// Bytes of stored floats per stored transition.
     pub fn bytes_per_transition(&self) -> f64 {
         self.episodes.iter().map(Episode::bytes).sum::<usize>() as f64

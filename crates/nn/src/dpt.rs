@@ -171,13 +171,26 @@ impl DptConfig {
     }
 }
 
-/// Runs `init` with the backend's generator seeded with `seed`. The flex backend's generator is process-global:
-/// a lock keeps concurrent initialisations (tests run in parallel threads) from interleaving their draws.
-pub fn seeded<T>(device: &Device, seed: u64, init: impl FnOnce() -> T) -> T {
+/// Runs `init` with the backend's generator seeded with `seed`, and draws every parameter of the module it returns
+/// before returning: burn initialises parameters lazily, on first use, which would otherwise draw them from
+/// whatever state the process-global generator is in then. A lock keeps concurrent initialisations (tests run in
+/// parallel threads) from interleaving their draws.
+pub fn seeded<T: Module>(device: &Device, seed: u64, init: impl FnOnce() -> T) -> T {
     static INIT: Mutex<()> = Mutex::new(());
     let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
     device.seed(seed);
-    init()
+    let module = init();
+    module.visit(&mut Materialise);
+    module
+}
+
+/// Forces each lazily initialised parameter to be drawn now.
+struct Materialise;
+
+impl burn::module::ModuleVisitor for Materialise {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let _ = param.val();
+    }
 }
 
 /// A batch of windows, left-padded to a common length L.

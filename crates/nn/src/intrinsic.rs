@@ -37,9 +37,21 @@ pub fn intrinsic_rewards(
     let windows: Vec<Window> = (0..episode.steps())
         .map(|t| window_for(0, t, horizon))
         .collect();
+    rewards_for_windows(model, &buffer, &windows, normalizer, batch, device)
+}
+
+/// The intrinsic reward of each window's transition (the one after its last step), `batch` windows at a time.
+pub fn rewards_for_windows(
+    model: &Dpt,
+    buffer: &TrajectoryBuffer,
+    windows: &[Window],
+    normalizer: Option<&ObsNormalizer>,
+    batch: usize,
+    device: &Device,
+) -> Result<Vec<f32>, String> {
     let mut out = Vec::with_capacity(windows.len());
-    for chunk in windows.chunks(batch) {
-        let b = WindowBatch::gather(&buffer, chunk, normalizer);
+    for chunk in windows.chunks(batch.max(1)) {
+        let b = WindowBatch::gather(buffer, chunk, normalizer);
         let input = b.input(None, true, device);
         let err = next_state_error(model, &input, b.next_states(device));
         out.extend(

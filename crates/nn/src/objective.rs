@@ -103,16 +103,22 @@ pub fn masked_reconstruction_loss(model: &Dpt, input: &DptInput, cfg: &MaskConfi
 /// `[B]`: squared error `||DPT(window)_{s_{t+1}} - s_{t+1}||^2` of the next-state query for each window, the
 /// intrinsic reward of spec 3.2.3. `next_states: [B, obs_dim]`.
 pub fn next_state_error(model: &Dpt, input: &DptInput, next_states: Tensor<2>) -> Tensor<1> {
+    let pred = next_state_prediction(model, input);
+    let b = pred.dims()[0];
+    (pred - next_states).powi_scalar(2).sum_dim(1).reshape([b])
+}
+
+/// `[B, obs_dim]`: the next-state query's prediction of s_{t+1} for each window (in the DPT's normalised units).
+pub fn next_state_prediction(model: &Dpt, input: &DptInput) -> Tensor<2> {
     let input = DptInput {
         query_next: true,
         ..input.clone()
     };
     let h = model.backbone.forward(&input);
     let [b, t, d] = h.dims();
-    let pred = model
+    model
         .recon
-        .next_state(h.narrow(1, t - 1, 1).reshape([b, d]));
-    (pred - next_states).powi_scalar(2).sum_dim(1).reshape([b])
+        .next_state(h.narrow(1, t - 1, 1).reshape([b, d]))
 }
 
 /// A `[rows, cols]` bool tensor from row-major values.

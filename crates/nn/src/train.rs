@@ -86,6 +86,26 @@ pub struct Eval {
     pub copy_last_error: f64,
 }
 
+/// The DPT's training loss on one batch: the masked-reconstruction loss under `mask` plus the next-state query's
+/// squared error (on the same masked window, in a second pass) times `next_state_weight / obs_dim`. Returns
+/// (that total, the masked-reconstruction part alone).
+pub fn training_loss(
+    model: &Dpt,
+    batch: &WindowBatch,
+    mask: Vec<bool>,
+    mask_cfg: &MaskConfig,
+    next_state_weight: f64,
+    device: &Device,
+) -> (Tensor<1>, Tensor<1>) {
+    let input = batch.input(Some(mask), false, device);
+    let recon = masked_reconstruction_loss(model, &input, mask_cfg);
+    let next = next_state_error(model, &input, batch.next_states(device)).mean();
+    (
+        recon.clone() + next * (next_state_weight / batch.obs_dim as f64),
+        recon,
+    )
+}
+
 pub struct Trainer {
     pub model: Dpt,
     pub normalizer: ObsNormalizer,
@@ -192,12 +212,14 @@ impl Trainer {
             let mask = sample_token_mask(&batch.valid, batch.len, self.cfg.mask.ratio, || {
                 rng.random_sample()
             });
-            let input = batch.input(Some(mask), false, &self.device);
-            let recon = masked_reconstruction_loss(&self.model, &input, &self.cfg.mask);
-            let next =
-                next_state_error(&self.model, &input, batch.next_states(&self.device)).mean();
-            let loss: Tensor<1> =
-                recon + next * (self.cfg.next_state_weight / batch.obs_dim as f64);
+            let (loss, _) = training_loss(
+                &self.model,
+                &batch,
+                mask,
+                &self.cfg.mask,
+                self.cfg.next_state_weight,
+                &self.device,
+            );
             let value = loss
                 .clone()
                 .into_data()

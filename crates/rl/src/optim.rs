@@ -7,10 +7,20 @@ use burn::optim::GradientsParams;
 use burn::tensor::{Tensor, TensorData};
 use std::collections::HashMap;
 
+/// One parameter's Adam state.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AdamMoments {
+    pub m: Vec<f32>,
+    pub v: Vec<f32>,
+    pub steps: u64,
+}
+
 pub struct HostAdam {
     pub beta1: f64,
     pub beta2: f64,
     pub eps: f64,
+    /// Decoupled weight decay (torch's AdamW: `w -= lr * weight_decay * w` before the Adam step); 0 = Adam.
+    pub weight_decay: f64,
     /// Per parameter: (first moment, second moment, steps taken).
     state: HashMap<ParamId, (Vec<f32>, Vec<f32>, u64)>,
 }
@@ -54,6 +64,10 @@ impl ModuleMapper for Apply<'_> {
             .expect("f32 parameter");
         let (b1, b2, eps) = (self.opt.beta1, self.opt.beta2, self.opt.eps);
         let n = w.len();
+        if self.opt.weight_decay != 0.0 {
+            let keep = (1.0 - self.lr * self.opt.weight_decay) as f32;
+            w.iter_mut().for_each(|x| *x *= keep);
+        }
         let (m, v, t) = self
             .opt
             .state
@@ -87,8 +101,56 @@ impl HostAdam {
             beta1: 0.9,
             beta2: 0.999,
             eps,
+            weight_decay: 0.0,
             state: HashMap::new(),
         }
+    }
+
+    /// AdamW: Adam with decoupled weight decay.
+    pub fn with_weight_decay(mut self, weight_decay: f64) -> Self {
+        self.weight_decay = weight_decay;
+        self
+    }
+
+    /// The moments of `model`'s parameters in the module's parameter order (None for one not yet stepped), for
+    /// a checkpoint: parameter ids are not stable across processes, the order is.
+    pub fn export<M: Module>(&self, model: &M) -> Vec<Option<AdamMoments>> {
+        let mut ids = Ids(Vec::new());
+        model.visit(&mut ids);
+        ids.0
+            .iter()
+            .map(|(id, _)| {
+                self.state.get(id).map(|(m, v, t)| AdamMoments {
+                    m: m.clone(),
+                    v: v.clone(),
+                    steps: *t,
+                })
+            })
+            .collect()
+    }
+
+    /// Restores moments written by [`HostAdam::export`] onto `model`'s parameters (same architecture).
+    pub fn import<M: Module>(
+        &mut self,
+        model: &M,
+        moments: Vec<Option<AdamMoments>>,
+    ) -> Result<(), String> {
+        let mut ids = Ids(Vec::new());
+        model.visit(&mut ids);
+        if ids.0.len() != moments.len() {
+            return Err(format!(
+                "optimiser state holds {} parameters, the model has {}",
+                moments.len(),
+                ids.0.len()
+            ));
+        }
+        self.state.clear();
+        for ((id, _), m) in ids.0.into_iter().zip(moments) {
+            if let Some(m) = m {
+                self.state.insert(id, (m.m, m.v, m.steps));
+            }
+        }
+        Ok(())
     }
 
     /// Clips all of `grads` together to global L2 norm `max_norm` (None: no clip), applies one Adam step with
@@ -133,4 +195,77 @@ impl HostAdam {
         };
         (model.map(&mut apply), norm)
     }
+}
+
+/// Writes optimiser moments (from [`HostAdam::export`]) to `path` as safetensors, atomically: `m.{i}` and `v.{i}`
+/// f32 for parameter i, `steps` i64 `[n]` (0: not yet stepped).
+pub fn save_moments(path: &std::path::Path, moments: &[Option<AdamMoments>]) -> Result<(), String> {
+    use safetensors::tensor::{Dtype, TensorView};
+    let bytes = |v: &[f32]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+    let steps: Vec<u8> = moments
+        .iter()
+        .flat_map(|m| (m.as_ref().map_or(0, |m| m.steps) as i64).to_le_bytes())
+        .collect();
+    let data: Vec<(String, Vec<u8>, usize)> = moments
+        .iter()
+        .enumerate()
+        .filter_map(|(i, m)| m.as_ref().map(|m| (i, m)))
+        .flat_map(|(i, m)| {
+            [
+                (format!("m.{i}"), bytes(&m.m), m.m.len()),
+                (format!("v.{i}"), bytes(&m.v), m.v.len()),
+            ]
+        })
+        .collect();
+    let mut views = vec![(
+        "steps".to_string(),
+        TensorView::new(Dtype::I64, vec![moments.len()], &steps).map_err(|e| e.to_string())?,
+    )];
+    for (name, b, n) in &data {
+        views.push((
+            name.clone(),
+            TensorView::new(Dtype::F32, vec![*n], b).map_err(|e| e.to_string())?,
+        ));
+    }
+    let out = safetensors::serialize(views, None).map_err(|e| e.to_string())?;
+    bsp_data::record::write_atomic(path, &out).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// Reads moments written by [`save_moments`].
+pub fn load_moments(path: &std::path::Path) -> Result<Vec<Option<AdamMoments>>, String> {
+    use safetensors::tensor::SafeTensors;
+    let err = |e: String| format!("{}: {e}", path.display());
+    let bytes = std::fs::read(path).map_err(|e| err(format!("cannot read: {e}")))?;
+    let st = SafeTensors::deserialize(&bytes)
+        .map_err(|e| err(format!("not a complete optimiser state ({e}); was it cut off?")))?;
+    let steps: Vec<i64> = st
+        .tensor("steps")
+        .map_err(|e| err(e.to_string()))?
+        .data()
+        .chunks_exact(8)
+        .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    let floats = |name: String| -> Result<Vec<f32>, String> {
+        Ok(st
+            .tensor(&name)
+            .map_err(|e| err(format!("tensor `{name}`: {e}")))?
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect())
+    };
+    steps
+        .iter()
+        .enumerate()
+        .map(|(i, &s)| {
+            if s <= 0 {
+                return Ok(None);
+            }
+            Ok(Some(AdamMoments {
+                m: floats(format!("m.{i}"))?,
+                v: floats(format!("v.{i}"))?,
+                steps: s as u64,
+            }))
+        })
+        .collect()
 }

@@ -177,3 +177,10 @@ mod tests {
         assert_eq!(saturation_fraction(&[1.0, 0.2, -0.995, 0.0]), 0.5);
     }
 }
+
+/// A standard normal draw (Box-Muller on the given stream).
+pub fn randn(rng: &mut bsp_env::RandomState) -> f64 {
+    let u1 = 1.0 - rng.random_sample();
+    let u2 = rng.random_sample();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}

@@ -8,11 +8,12 @@ use crate::history::{History, WindowBatchHost};
 use crate::nets::{ActorCritic, ActorInput, ActorNet, DptActor, HostMlp, Mlp};
 use crate::optim::HostAdam;
 use crate::policy::{
-    gaussian_entropy, gaussian_log_prob, host, saturation_fraction, smoothness_penalty, tensor1,
+    gaussian_entropy, gaussian_log_prob, host, randn, saturation_fraction, smoothness_penalty, tensor1,
     tensor2,
 };
+use bsp_data::Episode;
 use bsp_env::wrappers::{EnvConfig, ObsNormalizer, Welford};
-use bsp_env::{RandomState, VecEnv, derive_seed};
+use bsp_env::{RandomState, TaskId, VecEnv, derive_seed};
 use burn::module::{Module, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -102,6 +103,14 @@ struct Rollout {
     env_actions: Vec<f64>,
 }
 
+/// One env's stretch of a rollout as an episode (raw observations, the actions applied after clipping, the task
+/// rewards), with the rollout row of each of its transitions; `episode.end` is None where the rollout ended first.
+#[derive(Clone, Debug)]
+pub struct Segment {
+    pub episode: Episode,
+    pub rows: Vec<usize>,
+}
+
 /// SB3 VecNormalize's reward scaling: divide by the running std of the discounted return.
 struct ReturnScaler {
     ret: Vec<f64>,
@@ -149,17 +158,14 @@ pub struct Ppo {
     ep_len: Vec<usize>,
     pub steps: usize,
     pub updates: usize,
+    /// Record every env's transitions as [`Segment`]s (for pretraining); off for plain training.
+    pub record: bool,
+    tasks: Vec<TaskId>,
+    open: Vec<Option<Segment>>,
     obs_dim: usize,
     act_dim: usize,
     low: Vec<f64>,
     high: Vec<f64>,
-}
-
-/// A standard normal draw (Box-Muller on the run's stream).
-fn randn(rng: &mut RandomState) -> f64 {
-    let u1 = 1.0 - rng.random_sample();
-    let u2 = rng.random_sample();
-    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
 impl Ppo {
@@ -238,6 +244,9 @@ impl Ppo {
             history,
             steps: 0,
             updates: 0,
+            record: false,
+            tasks: Vec::new(),
+            open: Vec::new(),
             obs_dim: ds,
             act_dim: da,
             low: spec.action_low.clone(),
@@ -245,6 +254,50 @@ impl Ppo {
             model,
             cfg,
         })
+    }
+
+    /// Replaces the training envs (same spec) and starts fresh episodes on them at the next rollout; the noise and
+    /// minibatch streams restart from `stream` (so a run that rebuilds its envs per round is resumable).
+    pub fn set_envs(&mut self, envs: VecEnv, stream: u64) -> Result<(), String> {
+        if envs.len() != self.cfg.ppo.n_envs
+            || envs.spec().obs_dim != self.obs_dim
+            || envs.spec().act_dim != self.act_dim
+        {
+            return Err("set_envs: envs of another count or spec".into());
+        }
+        self.envs = envs;
+        self.obs.clear();
+        self.ep_return.iter_mut().for_each(|r| *r = 0.0);
+        self.ep_len.iter_mut().for_each(|l| *l = 0);
+        if let Some(h) = &mut self.history {
+            for e in 0..self.cfg.ppo.n_envs {
+                h.reset(e);
+            }
+        }
+        self.noise = RandomState::new(derive_seed(self.cfg.seed, "ppo-noise", stream));
+        self.shuffle = RandomState::new(derive_seed(self.cfg.seed, "ppo-shuffle", stream));
+        Ok(())
+    }
+
+    pub fn optimizer(&self) -> &HostAdam {
+        &self.optim
+    }
+
+    /// Puts back a checkpointed state: weights, optimiser moments, normaliser and counters.
+    pub fn restore(
+        &mut self,
+        model: ActorCritic,
+        moments: Vec<Option<crate::optim::AdamMoments>>,
+        normalizer: ObsNormalizer,
+        steps: usize,
+        updates: usize,
+    ) -> Result<(), String> {
+        self.optim.import(&model, moments)?;
+        self.model = model;
+        self.normalizer = normalizer;
+        self.steps = steps;
+        self.updates = updates;
+        Ok(())
     }
 
     /// The actor-critic of `cfg` with fresh weights: the actor from seed stream "actor", the critic from "critic".
@@ -328,7 +381,11 @@ impl Ppo {
         })
     }
 
-    fn collect(&mut self, finished: &mut Vec<(f64, usize)>) -> Result<Rollout, String> {
+    fn collect(
+        &mut self,
+        finished: &mut Vec<(f64, usize)>,
+        segments: &mut Vec<Segment>,
+    ) -> Result<Rollout, String> {
         let (n, t_len, ds, da) = (
             self.cfg.ppo.n_envs,
             self.cfg.ppo.n_steps,
@@ -336,9 +393,20 @@ impl Ppo {
             self.act_dim,
         );
         if self.obs.is_empty() {
-            let (obs, _) = self.envs.reset().map_err(|e| e.to_string())?;
+            let (obs, tasks) = self.envs.reset().map_err(|e| e.to_string())?;
             self.observe(&obs);
             self.obs = obs;
+            self.tasks = tasks;
+        }
+        if self.record {
+            self.open = (0..n)
+                .map(|e| {
+                    Some(Segment {
+                        episode: Episode::new(self.tasks[e], &self.obs[e * ds..(e + 1) * ds], da),
+                        rows: Vec::new(),
+                    })
+                })
+                .collect();
         }
         let infer = Acting::new(&self.model);
         let dev = Device::flex();
@@ -411,6 +479,29 @@ impl Ppo {
                 }
             }
             for e in 0..n {
+                if self.record {
+                    let seg = self.open[e].as_mut().expect("open segment");
+                    let next = match &step.final_obs[e] {
+                        Some(f) if done[e] => f.as_slice(),
+                        _ => &step.obs[e * ds..(e + 1) * ds],
+                    };
+                    seg.episode
+                        .push(&env_action[e * da..(e + 1) * da], step.reward[e], next);
+                    seg.rows.push(t * n + e);
+                    if done[e] {
+                        let mut seg = self.open[e].take().expect("open segment");
+                        seg.episode.end = step.info[e].end;
+                        segments.push(seg);
+                        self.open[e] = Some(Segment {
+                            episode: Episode::new(
+                                step.task[e],
+                                &step.obs[e * ds..(e + 1) * ds],
+                                da,
+                            ),
+                            rows: Vec::new(),
+                        });
+                    }
+                }
                 self.ep_return[e] += step.reward[e];
                 self.ep_len[e] += 1;
                 if let Some(h) = &mut self.history {
@@ -443,6 +534,12 @@ impl Ppo {
             r.env_actions.extend(env_action);
             self.observe(&step.obs);
             self.obs = step.obs;
+            self.tasks = step.task;
+        }
+        for seg in self.open.drain(..).flatten() {
+            if !seg.rows.is_empty() {
+                segments.push(seg);
+            }
         }
         let last = infer.values(&self.normalise(&self.obs));
         for i in 0..total {
@@ -492,11 +589,35 @@ impl Ppo {
 
     /// One PPO iteration: collect a rollout, then epochs x minibatches of updates.
     pub fn iterate(&mut self) -> Result<UpdateStats, String> {
+        self.iterate_with(|_, _| Ok(None))
+    }
+
+    /// One iteration whose rewards `relabel` may replace: it receives the rollout's [`Segment`]s (empty unless
+    /// `record` is on) and the observation normaliser (updated with the rollout), and returns either `None` (keep the env rewards) or one reward per rollout row
+    /// (`row = t * n_envs + env`). Time spent in `relabel` counts as neither collection nor update.
+    pub fn iterate_with(
+        &mut self,
+        relabel: impl FnOnce(Vec<Segment>, &ObsNormalizer) -> Result<Option<Vec<f32>>, String>,
+    ) -> Result<UpdateStats, String> {
         let start = Instant::now();
         let mut finished = Vec::new();
+        let mut segments = Vec::new();
         let lr = self.learning_rate();
-        let r = self.collect(&mut finished)?;
+        let mut r = self.collect(&mut finished, &mut segments)?;
         let collect_seconds = start.elapsed().as_secs_f64();
+        let t_relabel = Instant::now();
+        if let Some(rewards) = relabel(segments, &self.normalizer)? {
+            if rewards.len() != r.rewards.len() {
+                return Err(format!(
+                    "relabelled {} rewards for a rollout of {}",
+                    rewards.len(),
+                    r.rewards.len()
+                ));
+            }
+            r.rewards = rewards;
+        }
+        let relabel_seconds = t_relabel.elapsed().as_secs_f64();
+        let start = start + std::time::Duration::from_secs_f64(relabel_seconds);
         let p = self.cfg.ppo.clone();
         let (n, da) = (p.n_envs, self.act_dim);
         let (adv, ret) = gae(&GaeInput {

@@ -16,7 +16,8 @@ pub struct DeadEndConfig {
     /// Largest change `| ||o_t|| - ||o_{t-1}|| |` that still counts as "no state change".
     pub obs_norm_delta: f64,
     /// Reward summed over a dead run that makes it live again; omit to ignore rewards (pretraining must not look
-    /// at the task reward).
+    /// at the task reward). Omitted in a configuration file it is unset, whatever `Default` says.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cumulative_reward: Option<f64>,
     /// K: consecutive dead steps that end the episode.
     pub patience: usize,

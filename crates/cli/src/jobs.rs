@@ -1,0 +1,68 @@
+//! Child `bsp` processes for experiments: at most `parallel` at a time, each writing its own log, with one
+//! progress bar over all of them.
+use anyhow::{Result, bail};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+pub struct Job {
+    pub label: String,
+    /// The run directory (passed to `progress`).
+    pub dir: PathBuf,
+    pub log: PathBuf,
+    /// Arguments to this executable.
+    pub args: Vec<String>,
+    /// Progress units the job is worth when finished.
+    pub total: u64,
+}
+
+/// Runs `jobs`, `parallel` at a time; `progress(dir)` reads how far a running job is. Fails on the first job that
+/// fails, naming its log.
+pub fn run_jobs(prefix: &str, unit: &str, jobs: Vec<Job>, parallel: usize, progress: impl Fn(&Path) -> u64) -> Result<()> {
+    let exe = std::env::current_exe()?;
+    let total: u64 = jobs.iter().map(|j| j.total).sum();
+    let bar = indicatif::ProgressBar::new(total).with_style(
+        indicatif::ProgressStyle::with_template(&format!("{{prefix}} {{bar:30}} {{pos}}/{{len}} {unit} (eta {{eta}}) {{msg}}"))
+            .expect("valid template"),
+    );
+    bar.set_prefix(prefix.to_string());
+    let mut running: Vec<(Job, Child)> = Vec::new();
+    let mut done = 0u64;
+    let mut queue = jobs.into_iter();
+    loop {
+        while running.len() < parallel.max(1) {
+            let Some(job) = queue.next() else { break };
+            std::fs::create_dir_all(job.dir.parent().unwrap_or(Path::new(".")))?;
+            let log = std::fs::File::create(&job.log)?;
+            let child = Command::new(&exe)
+                .args(&job.args)
+                .stdout(log.try_clone()?)
+                .stderr(log)
+                .stdin(Stdio::null())
+                .spawn()?;
+            running.push((job, child));
+        }
+        if running.is_empty() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_secs(2));
+        let mut still = Vec::new();
+        for (job, mut child) in running {
+            match child.try_wait()? {
+                Some(status) if !status.success() => {
+                    bail!("{} failed ({status}); see {}", job.label, job.log.display())
+                }
+                Some(_) => {
+                    done += job.total;
+                    bar.println(format!("{}: finished", job.label));
+                }
+                None => still.push((job, child)),
+            }
+        }
+        running = still;
+        let live: u64 = running.iter().map(|(j, _)| progress(&j.dir).min(j.total)).sum();
+        bar.set_position((done + live).min(total));
+        bar.set_message(format!("{} running", running.len()));
+    }
+    bar.finish_and_clear();
+    Ok(())
+}

@@ -1,0 +1,125 @@
+//! `bsp pretrain --body walker --algo ppo`: stage 1, curiosity pretraining of the DPT (see `bsp_rl::pretrain`).
+use anyhow::{Context, Result, bail};
+use bsp_rl::pretrain::{Event, PretrainConfig, preset};
+use clap::{Args, ValueEnum};
+use std::path::PathBuf;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Algo {
+    Ppo,
+    Ddpg,
+    /// Uniform random actions and no agent: the control curiosity has to beat.
+    Random,
+}
+
+#[derive(Args)]
+pub struct PretrainArgs {
+    /// Body whose tasks are cycled; its preset (configs/pretrain/<body>.toml) is the base unless --config is given.
+    #[arg(long, default_value = "walker")]
+    pub body: String,
+    #[arg(long, value_enum, default_value = "ppo")]
+    pub algo: Algo,
+    /// A TOML configuration file (replaces the preset).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Overrides, e.g. --set rounds=5 --set seed=3 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Run directory; default runs/pretrain-<body>-<algo>-seed<seed>.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue the run in this directory from its last checkpoint (its own config; other options ignored).
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "sets", "out"])]
+    pub resume: Option<PathBuf>,
+    /// Print one line per round instead of a progress bar.
+    #[arg(long)]
+    pub log: bool,
+}
+
+fn algo_name(a: Algo) -> &'static str {
+    match a {
+        Algo::Ppo => "ppo",
+        Algo::Ddpg => "ddpg",
+        Algo::Random => "random",
+    }
+}
+
+/// The configuration `bsp pretrain` would run for these arguments.
+pub fn resolve(body: &str, algo: Algo, config: Option<&PathBuf>, sets: &[String]) -> Result<PretrainConfig> {
+    let text = match config {
+        Some(p) => std::fs::read_to_string(p).with_context(|| format!("cannot read the config {}", p.display()))?,
+        None => match preset(body) {
+            Some(t) => t.to_string(),
+            None => bail!("no preset for body {body:?} (presets: walker, humanoid); pass --config FILE"),
+        },
+    };
+    let mut all = vec![format!("env.task={body:?}"), format!("algo={:?}", algo_name(algo))];
+    all.extend(sets.iter().cloned());
+    PretrainConfig::parse(&text, &all).map_err(anyhow::Error::msg)
+}
+
+pub fn run(args: PretrainArgs) -> Result<()> {
+    let (cfg, out, resume) = match &args.resume {
+        Some(dir) => (None, dir.clone(), true),
+        None => {
+            let cfg = resolve(&args.body, args.algo, args.config.as_ref(), &args.sets)?;
+            let out = args.out.clone().unwrap_or_else(|| {
+                PathBuf::from(format!("runs/pretrain-{}-{}-seed{}", cfg.env.task, cfg.algo.name(), cfg.seed))
+            });
+            (Some(cfg), out, false)
+        }
+    };
+    let (rounds, label) = match &cfg {
+        Some(c) => (c.rounds, format!("pretrain {} {} seed {}", c.env.task, c.algo.name(), c.seed)),
+        None => {
+            let text = std::fs::read_to_string(out.join("config.toml"))
+                .with_context(|| format!("{} is not a pretraining run directory", out.display()))?;
+            let c = PretrainConfig::parse(&text, &[]).map_err(anyhow::Error::msg)?;
+            (c.rounds, format!("pretrain {} {} seed {} (resumed)", c.env.task, c.algo.name(), c.seed))
+        }
+    };
+    let bar = if args.log {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(rounds as u64).with_style(
+            indicatif::ProgressStyle::with_template("{prefix} {bar:30} round {pos}/{len} (eta {eta}) {msg}")
+                .expect("valid template"),
+        )
+    };
+    bar.set_prefix(label);
+    let log = args.log;
+    let start = std::time::Instant::now();
+    let dpt = bsp_rl::pretrain::run(cfg, &out, resume, |e| match e {
+        Event::Start { round } => {
+            bar.set_position(round as u64);
+            if log && round > 0 {
+                println!("resuming after round {round}");
+            }
+        }
+        Event::Round(m) => {
+            bar.set_position(m.round as u64);
+            let msg = format!(
+                "steps {} dpt loss {:.3} held-out next-state {:.2} (copy-last {:.2}) intrinsic {:.2} sat {:.3}",
+                m.step,
+                m.dpt_loss_train,
+                m.next_state_error_heldout,
+                m.copy_last_error_heldout,
+                m.intrinsic_mean,
+                m.action_saturation
+            );
+            if log {
+                println!("round {} {msg} ({:.0} s)", m.round, m.seconds.total);
+            }
+            bar.set_message(msg);
+        }
+    })
+    .map_err(anyhow::Error::msg)?;
+    bar.finish_and_clear();
+    println!(
+        "pretraining done ({:.0} s); DPT and normaliser in {}; metrics in {}",
+        start.elapsed().as_secs_f64(),
+        dpt.display(),
+        out.join("metrics.jsonl").display()
+    );
+    Ok(())
+}
