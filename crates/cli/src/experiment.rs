@@ -15,6 +15,9 @@ pub enum Experiment {
     /// Stage 1 explorers (spec 5.1): PPO vs DDPG on walker and humanoid, and the random control on walker;
     /// 3 seeds x 240k steps.
     PretrainExplorers,
+    /// Stage 2 (spec 5.4): pretrained vs random-init DPT actor on walker-stand/walk/run, with the PPO-MLP baseline;
+    /// 5 seeds x 100k fine-tuning steps, one pretraining run per seed.
+    FinetuneWalker,
 }
 
 #[derive(Args)]
@@ -39,6 +42,18 @@ pub struct ExperimentArgs {
     /// Extra configuration overrides for every seed (key=value).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
+    /// finetune-walker: the tasks (default walker-stand,walker-walk,walker-run).
+    #[arg(long, value_delimiter = ',')]
+    pub tasks: Vec<String>,
+    /// finetune-walker: environment steps of each pretraining run (default 240000).
+    #[arg(long)]
+    pub pretrain_steps: Option<usize>,
+    /// finetune-walker: overrides for the pretraining runs (key=value, repeatable).
+    #[arg(long = "pretrain-set", value_name = "KEY=VALUE")]
+    pub pretrain_sets: Vec<String>,
+    /// finetune-walker: leave out the PPO-MLP baseline runs.
+    #[arg(long)]
+    pub no_baseline: bool,
 }
 
 struct Spec {
@@ -50,7 +65,7 @@ struct Spec {
 
 fn spec(e: Experiment) -> Spec {
     match e {
-        Experiment::PretrainExplorers => unreachable!("not a PPO experiment"),
+        Experiment::PretrainExplorers | Experiment::FinetuneWalker => unreachable!("not a PPO experiment"),
         Experiment::PpoWalkerStand => Spec {
             name: "ppo-walker-stand",
             task: "walker-stand",
@@ -61,7 +76,7 @@ fn spec(e: Experiment) -> Spec {
 }
 
 /// (step, mean eval return, per-episode returns) rows of a run's eval.csv.
-fn read_evals(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
+pub(crate) fn read_evals(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     text.lines()
@@ -90,9 +105,15 @@ fn last_step(run: &Path) -> usize {
 }
 
 pub fn run(args: ExperimentArgs) -> Result<()> {
-    if let Experiment::PretrainExplorers = args.name {
-        return crate::experiment_pretrain::run(&args);
+    match args.name {
+        Experiment::PretrainExplorers => return crate::experiment_pretrain::run(&args),
+        Experiment::FinetuneWalker => return crate::experiment_finetune::run(&args),
+        Experiment::PpoWalkerStand => {}
     }
+    anyhow::ensure!(
+        args.tasks.is_empty() && args.pretrain_steps.is_none() && !args.no_baseline && args.pretrain_sets.is_empty(),
+        "--tasks, --pretrain-steps, --pretrain-set and --no-baseline are options of finetune-walker"
+    );
     let s = spec(args.name);
     let seeds = args.seeds.unwrap_or(5);
     anyhow::ensure!(

@@ -4,7 +4,9 @@ mod bench_ppo;
 mod dpt_cmd;
 mod env_cmd;
 mod pretrain_cmd;
+mod report;
 mod experiment;
+mod experiment_finetune;
 mod experiment_pretrain;
 mod jobs;
 mod results;
@@ -37,10 +39,14 @@ enum Command {
     Dpt(dpt_cmd::DptCommand),
     /// Stage 1: reward-free curiosity pretraining of the DPT on a body.
     Pretrain(pretrain_cmd::PretrainArgs),
+    /// Stage 2: fine-tune the DPT (pretrained or random init) as the actor backbone with PPO on a task.
+    Finetune(train_cmd::FinetuneArgs),
     /// Train an agent on a task (PPO; MLP or DPT actor).
     Train(train_cmd::TrainArgs),
     /// Run a committed experiment (seeds in parallel, resumable) and write results/NAME/.
     Experiment(experiment::ExperimentArgs),
+    /// An HTML + Markdown report of a results directory, with the published anchors on the same axes.
+    Report(report::ReportArgs),
     /// Speed benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -60,6 +66,8 @@ fn main() {
         Command::Dpt(cmd) => dpt_cmd::run(cmd),
         Command::Pretrain(args) => pretrain_cmd::run(args),
         Command::Train(args) => train_cmd::run(args),
+        Command::Finetune(args) => train_cmd::finetune(args),
+        Command::Report(args) => report::run(args),
         Command::Experiment(args) => experiment::run(args),
     };
     if let Err(e) = result {

@@ -54,8 +54,63 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let out = args
         .out
         .unwrap_or_else(|| PathBuf::from(format!("runs/ppo-{}-seed{}", cfg.env.task, cfg.seed)));
+    train_into(cfg, &out, args.log, "ppo")
+}
+
+#[derive(Args)]
+pub struct FinetuneArgs {
+    /// Task; its preset (configs/finetune/<task>.toml) is the base configuration unless --config is given.
+    #[arg(long, default_value = "walker-stand")]
+    pub task: String,
+    /// A pretraining run directory (its dpt/ is loaded), or `random` for a fresh backbone.
+    #[arg(long)]
+    pub init: String,
+    /// A TOML configuration file (replaces the preset).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Overrides, e.g. --set finetune.freeze_backbone_updates=5 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Run directory; default runs/finetune-<task>-<pretrained|random>-seed<seed>.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Print one line per update instead of a progress bar.
+    #[arg(long)]
+    pub log: bool,
+}
+
+/// The configuration `bsp finetune` runs for these arguments.
+pub fn finetune_config(task: &str, init: &str, config: Option<&PathBuf>, sets: &[String]) -> Result<RunConfig> {
+    let text = match config {
+        Some(p) => std::fs::read_to_string(p).with_context(|| format!("cannot read the config {}", p.display()))?,
+        None => match bsp_rl::config::finetune_preset(task) {
+            Some(t) => t.to_string(),
+            None => bail!(
+                "no fine-tuning preset for task {task:?} (presets: walker-stand, walker-walk, walker-run); pass --config FILE"
+            ),
+        },
+    };
+    if init != "random" && !std::path::Path::new(init).join("dpt").join("model.json").exists() {
+        bail!("--init {init}: not a pretraining run directory (no dpt/model.json); run `bsp pretrain` first or pass random");
+    }
+    let mut all = vec![format!("env.task={task:?}"), format!("finetune.init={init:?}")];
+    all.extend(sets.iter().cloned());
+    RunConfig::parse(&text, &all).map_err(anyhow::Error::msg)
+}
+
+pub fn finetune(args: FinetuneArgs) -> Result<()> {
+    let cfg = finetune_config(&args.task, &args.init, args.config.as_ref(), &args.sets)?;
+    let arm = if args.init == "random" { "random" } else { "pretrained" };
+    let out = args
+        .out
+        .unwrap_or_else(|| PathBuf::from(format!("runs/finetune-{}-{arm}-seed{}", cfg.env.task, cfg.seed)));
+    train_into(cfg, &out, args.log, arm)
+}
+
+/// Trains `cfg` into `out` with a progress bar (or one line per update with `log`).
+fn train_into(cfg: RunConfig, out: &std::path::Path, log: bool, label: &str) -> Result<()> {
     let total = cfg.total_steps as u64;
-    let bar = if args.log {
+    let bar = if log {
         indicatif::ProgressBar::hidden()
     } else {
         indicatif::ProgressBar::new(total).with_style(
@@ -65,11 +120,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
             .expect("valid template"),
         )
     };
-    bar.set_prefix(format!("ppo {} seed {}", cfg.env.task, cfg.seed));
+    bar.set_prefix(format!("{label} {} seed {}", cfg.env.task, cfg.seed));
     let mut last_eval = f64::NAN;
     let start = std::time::Instant::now();
-    let log = args.log;
-    let result = bsp_rl::run::train(cfg, &out, |e| match e {
+    let result = bsp_rl::run::train(cfg, out, |e| match e {
         Event::Update(s) => {
             bar.set_position(s.step as u64);
             let ret = s.episodic_return.map_or("-".into(), |r| format!("{r:.1}"));

@@ -23,6 +23,32 @@ pub struct RunConfig {
     pub critic: MlpConfig,
     #[serde(default)]
     pub eval: EvalConfig,
+    /// Stage 2: where the DPT actor's backbone comes from and how it is trained (spec 3.3).
+    #[serde(default)]
+    pub finetune: FinetuneConfig,
+}
+
+/// The `[finetune]` section: only for the DPT actor.
+#[derive(Clone, Debug, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FinetuneConfig {
+    /// A pretraining run directory whose `dpt/` (backbone and observation normaliser) is loaded, or "random" for
+    /// a fresh backbone from the run's seed stream; unset: plain training (`bsp train`).
+    pub init: Option<String>,
+    /// PPO updates at the start during which the backbone gets no gradient step (its Adam moments untouched).
+    pub freeze_backbone_updates: usize,
+    /// Learning rate of the backbone (None: `ppo.lr`, like the heads).
+    pub backbone_lr: Option<f64>,
+    /// Keep the observation normaliser at its loaded statistics instead of updating it with the task's
+    /// observations.
+    pub freeze_normalizer: bool,
+}
+
+impl FinetuneConfig {
+    /// The pretraining run to load from (None for random or plain training).
+    pub fn pretrained(&self) -> Option<&str> {
+        self.init.as_deref().filter(|i| *i != "random")
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -295,6 +321,20 @@ impl RunConfig {
             b.inverse(p.log_std_init)
                 .map_err(|e| format!("ppo.log_std_init: {e}"))?;
         }
+        let f = &self.finetune;
+        if (f.init.is_some() || f.freeze_backbone_updates > 0 || f.backbone_lr.is_some())
+            && self.actor.kind != ActorKind::Dpt
+        {
+            return Err("the [finetune] section needs the DPT actor (actor.kind = \"dpt\")".into());
+        }
+        if let Some(lr) = f.backbone_lr
+            && !(lr >= 0.0 && lr.is_finite())
+        {
+            return Err(format!("finetune.backbone_lr must be >= 0, got {lr}"));
+        }
+        if f.freeze_normalizer && !p.obs_norm {
+            return Err("finetune.freeze_normalizer needs ppo.obs_norm = true".into());
+        }
         for (k, m) in [("actor.mlp", &self.actor.mlp), ("critic", &self.critic)] {
             if m.hidden.contains(&0) {
                 return Err(format!("{k}.hidden: every layer needs at least 1 unit"));
@@ -351,6 +391,16 @@ pub fn preset(task: &str) -> Option<&'static str> {
         "walker-stand" => Some(include_str!("../../../configs/ppo/walker-stand.toml")),
         "walker-walk" => Some(include_str!("../../../configs/ppo/walker-walk.toml")),
         "walker-run" => Some(include_str!("../../../configs/ppo/walker-run.toml")),
+        _ => None,
+    }
+}
+
+/// The fine-tuning preset of a task, if there is one (`configs/finetune/<task>.toml`).
+pub fn finetune_preset(task: &str) -> Option<&'static str> {
+    match task {
+        "walker-stand" => Some(include_str!("../../../configs/finetune/walker-stand.toml")),
+        "walker-walk" => Some(include_str!("../../../configs/finetune/walker-walk.toml")),
+        "walker-run" => Some(include_str!("../../../configs/finetune/walker-run.toml")),
         _ => None,
     }
 }

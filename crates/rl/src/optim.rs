@@ -23,6 +23,27 @@ pub struct HostAdam {
     pub weight_decay: f64,
     /// Per parameter: (first moment, second moment, steps taken).
     state: HashMap<ParamId, (Vec<f32>, Vec<f32>, u64)>,
+    /// Learning-rate multipliers of some parameters (1 for the others).
+    pub lr_scale: HashMap<ParamId, f64>,
+}
+
+/// Every float parameter of `m` in module order, with its rank.
+pub fn param_ids<M: Module>(m: &M) -> Vec<(ParamId, usize)> {
+    let mut ids = Ids(Vec::new());
+    m.visit(&mut ids);
+    ids.0
+}
+
+/// Drops the gradients of `params` (from [`param_ids`]) so they get no step and no say in the clip norm.
+pub fn drop_grads(grads: &mut GradientsParams, params: &[(ParamId, usize)]) {
+    for &(id, rank) in params {
+        match rank {
+            1 => drop(grads.remove::<1>(id)),
+            2 => drop(grads.remove::<2>(id)),
+            3 => drop(grads.remove::<3>(id)),
+            r => panic!("parameters of rank {r} are not supported"),
+        }
+    }
 }
 
 struct Ids(Vec<(ParamId, usize)>);
@@ -64,8 +85,9 @@ impl ModuleMapper for Apply<'_> {
             .expect("f32 parameter");
         let (b1, b2, eps) = (self.opt.beta1, self.opt.beta2, self.opt.eps);
         let n = w.len();
+        let lr = self.lr * self.opt.lr_scale.get(&id).copied().unwrap_or(1.0);
         if self.opt.weight_decay != 0.0 {
-            let keep = (1.0 - self.lr * self.opt.weight_decay) as f32;
+            let keep = (1.0 - lr * self.opt.weight_decay) as f32;
             w.iter_mut().for_each(|x| *x *= keep);
         }
         let (m, v, t) = self
@@ -76,7 +98,7 @@ impl ModuleMapper for Apply<'_> {
         *t += 1;
         let bc1 = 1.0 - b1.powi(*t as i32);
         let bc2_sqrt = (1.0 - b2.powi(*t as i32)).sqrt();
-        let step = (self.lr / bc1) as f32;
+        let step = (lr / bc1) as f32;
         let (b1, b2, eps, bc2_sqrt, scale) = (
             b1 as f32,
             b2 as f32,
@@ -103,6 +125,7 @@ impl HostAdam {
             eps,
             weight_decay: 0.0,
             state: HashMap::new(),
+            lr_scale: HashMap::new(),
         }
     }
 

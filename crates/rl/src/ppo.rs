@@ -160,6 +160,8 @@ pub struct Ppo {
     pub updates: usize,
     /// Record every env's transitions as [`Segment`]s (for pretraining); off for plain training.
     pub record: bool,
+    /// The DPT actor's backbone parameters (frozen for the first `finetune.freeze_backbone_updates` updates).
+    backbone_params: Vec<(burn::module::ParamId, usize)>,
     tasks: Vec<TaskId>,
     open: Vec<Option<Segment>>,
     obs_dim: usize,
@@ -217,10 +219,37 @@ impl Ppo {
         }
         let spec = envs.spec().clone();
         let (ds, da) = (spec.obs_dim, spec.act_dim);
-        let model = Self::init_model(&cfg, ds, da, &device)?;
-        let optim = HostAdam::new(p.adam_eps);
-        let normalizer =
+        let mut model = Self::init_model(&cfg, ds, da, &device)?;
+        let mut optim = HostAdam::new(p.adam_eps);
+        let mut normalizer =
             ObsNormalizer::new(ds, Some(p.obs_clip), 1e-8).map_err(|e| e.to_string())?;
+        if let Some(run) = cfg.finetune.pretrained() {
+            // Stage 2 (spec 3.3): the pretrained backbone and the normaliser it was trained with; the action head
+            // and the critic stay fresh.
+            let dir = std::path::Path::new(run).join("dpt");
+            let (dpt, got) = bsp_nn::checkpoint::load(&dir, &device).map_err(|e| e.to_string())?;
+            let want = cfg.actor.dpt.config(ds, da);
+            if got != want {
+                return Err(format!(
+                    "{}: the pretrained DPT is {got:?}, but actor.dpt describes {want:?}; set actor.dpt to the \
+                     pretraining run's [dpt] section",
+                    dir.display()
+                ));
+            }
+            if let ActorNet::Dpt(a) = &mut model.actor {
+                a.backbone = dpt.backbone;
+            }
+            normalizer = ObsNormalizer::load(&dir.join("normalizer.json"), ds).map_err(|e| e.to_string())?;
+        }
+        let backbone_params = match &model.actor {
+            ActorNet::Dpt(a) => crate::optim::param_ids(&a.backbone),
+            ActorNet::Mlp(_) => Vec::new(),
+        };
+        if let Some(lr) = cfg.finetune.backbone_lr {
+            for (id, _) in &backbone_params {
+                optim.lr_scale.insert(*id, lr / p.lr);
+            }
+        }
         let scaler = p.reward_norm.then(|| ReturnScaler {
             ret: vec![0.0; p.n_envs],
             stats: Welford::new(1),
@@ -245,6 +274,7 @@ impl Ppo {
             steps: 0,
             updates: 0,
             record: false,
+            backbone_params,
             tasks: Vec::new(),
             open: Vec::new(),
             obs_dim: ds,
@@ -363,7 +393,7 @@ impl Ppo {
     }
 
     fn observe(&mut self, raw: &[f64]) {
-        if self.cfg.ppo.obs_norm {
+        if self.cfg.ppo.obs_norm && !self.cfg.finetune.freeze_normalizer {
             for row in raw.chunks(self.obs_dim) {
                 self.normalizer.update(row);
             }
@@ -732,7 +762,10 @@ impl Ppo {
                 {
                     break 'epochs;
                 }
-                let grads = GradientsParams::from_grads(loss.backward(), &self.model);
+                let mut grads = GradientsParams::from_grads(loss.backward(), &self.model);
+                if self.updates < self.cfg.finetune.freeze_backbone_updates {
+                    crate::optim::drop_grads(&mut grads, &self.backbone_params);
+                }
                 let (model, norm) =
                     self.optim
                         .step(lr, self.model.clone(), grads, Some(p.max_grad_norm));

@@ -362,6 +362,7 @@ impl PretrainConfig {
                 every: 0,
                 episodes: 1,
             },
+            finetune: Default::default(),
         }
     }
 }

@@ -295,3 +295,99 @@ fn tempdir(name: &str) -> std::path::PathBuf {
     std::fs::create_dir_all(&d).unwrap();
     d
 }
+
+/// A fine-tuning run of the tiny pretraining's architecture on walker-stand.
+fn finetune_cfg(init: &str, extra: &[&str]) -> bsp_rl::RunConfig {
+    let mut sets: Vec<String> = [
+        &format!("finetune.init={init:?}"),
+        "total_steps=128",
+        "ppo.n_envs=2",
+        "ppo.n_steps=32",
+        "ppo.minibatch_size=32",
+        "ppo.epochs=1",
+        "ppo.threads=1",
+        "eval.episodes=1",
+        "actor.history=4",
+        "actor.dpt={ d_model = 16, layers = 1, heads = 2 }",
+        "critic.hidden=[16]",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    sets.extend(extra.iter().map(|s| s.to_string()));
+    bsp_rl::RunConfig::parse(bsp_rl::config::finetune_preset("walker-stand").unwrap(), &sets).unwrap()
+}
+
+fn actor_tensors(m: &bsp_rl::nets::ActorCritic, dir: &Path, name: &str) -> std::collections::BTreeMap<String, Vec<u8>> {
+    let p = dir.join(format!("{name}.safetensors"));
+    bsp_rl::pretrain::save_module(m, &p).unwrap();
+    tensors(&p)
+}
+
+#[test]
+fn a_pretrained_backbone_loads_whole_and_the_heads_stay_fresh() {
+    let tmp = tempdir("finetune");
+    let run_dir = tmp.join("pretrain");
+    run(Some(tiny("ppo", &["rounds=1"])), &run_dir, false, |_| {}).unwrap();
+    let dpt = tensors(&run_dir.join("dpt/model.safetensors"));
+    let dev = Device::flex().autodiff();
+    let pre = bsp_rl::Ppo::new(finetune_cfg(run_dir.to_str().unwrap(), &[]), dev.clone()).unwrap();
+    let rnd = bsp_rl::Ppo::new(finetune_cfg("random", &[]), dev.clone()).unwrap();
+    let (p, r) = (actor_tensors(&pre.model, &tmp, "pre"), actor_tensors(&rnd.model, &tmp, "rnd"));
+    // Same architecture: the same tensors, of the same sizes.
+    assert_eq!(p.keys().collect::<Vec<_>>(), r.keys().collect::<Vec<_>>());
+    assert!(p.iter().all(|(k, v)| r[k].len() == v.len()));
+    let mut backbone = 0;
+    for (k, v) in &p {
+        if let Some(name) = k.strip_prefix("actor.Dpt.backbone.") {
+            assert_eq!(v, &dpt[&format!("backbone.{name}")], "{k} is not the pretrained weight");
+            assert_ne!(v, &r[k], "{k}: the random init equals the pretrained one");
+            backbone += 1;
+        } else {
+            // Heads and critic: fresh, from the run's seed streams, as in the random-init run.
+            assert_eq!(v, &r[k], "{k} differs between the two inits");
+            if let Some(name) = k.strip_prefix("actor.Dpt.action_head.") {
+                assert_ne!(v, &dpt[&format!("action_head.{name}")], "{k} came from the checkpoint");
+            }
+        }
+    }
+    assert!(backbone >= 10, "only {backbone} backbone tensors");
+    // The pretraining normaliser comes along.
+    let n = bsp_env::wrappers::ObsNormalizer::load(&run_dir.join("dpt/normalizer.json"), 24).unwrap();
+    assert_eq!(pre.normalizer.stats, n.stats);
+    assert_eq!(rnd.normalizer.stats.count, 0);
+}
+
+#[test]
+fn a_frozen_backbone_gets_no_step_while_the_head_does() {
+    let tmp = tempdir("freeze");
+    let dev = Device::flex().autodiff();
+    for (sets, frozen) in [
+        (vec!["finetune.freeze_backbone_updates=1"], true),
+        (vec!["finetune.backbone_lr=0.0"], true),
+        (vec![], false),
+    ] {
+        let mut ppo = bsp_rl::Ppo::new(finetune_cfg("random", &sets), dev.clone()).unwrap();
+        let before = actor_tensors(&ppo.model, &tmp, "before");
+        ppo.iterate().unwrap();
+        let after = actor_tensors(&ppo.model, &tmp, "after");
+        let (mut seen_backbone, mut seen_head) = (0, 0);
+        for (k, v) in &before {
+            if k.starts_with("actor.Dpt.backbone.encoder") {
+                assert_eq!(frozen, v == &after[k], "{sets:?}: {k}");
+                seen_backbone += 1;
+            }
+            if k.starts_with("actor.Dpt.action_head.out") {
+                assert_ne!(v, &after[k], "{sets:?}: the head did not move");
+                seen_head += 1;
+            }
+        }
+        assert!(seen_backbone > 0 && seen_head > 0);
+    }
+    let e = bsp_rl::RunConfig::parse(
+        bsp_rl::config::preset("walker-stand").unwrap(),
+        &["finetune.init=\"random\"".into()],
+    )
+    .unwrap_err();
+    assert!(e.contains("actor.kind"), "{e}");
+}

@@ -1,0 +1,316 @@
+//! `bsp experiment finetune-walker` (spec 5.4, Figure 6): for each walker task, the DPT actor fine-tuned with PPO
+//! from a pretrained backbone (`pretrained`) and from a random one (`random`), and the PPO-MLP baseline (`ppo-mlp`,
+//! `configs/ppo/<task>.toml` at the same budget); 5 seeds each. Seed S of `pretrained` loads the pretraining run of
+//! seed S (`pretrain-seedS`, the walker preset). Runs go to `runs/experiments/finetune-walker/`, finished ones are
+//! kept (if their configuration is this invocation's), unfinished pretraining runs resume from their checkpoint,
+//! unfinished fine-tuning runs restart. Results in `results/finetune-walker/`.
+use crate::experiment::{ExperimentArgs, read_evals};
+use crate::jobs::{Job, run_jobs};
+use crate::pretrain_cmd::{Algo, resolve};
+use crate::results::{Curve, Entry, plot, write_summary};
+use crate::train_cmd::finetune_config;
+use anyhow::{Context, Result, bail};
+use bsp_rl::RunConfig;
+use bsp_rl::pretrain::PretrainConfig;
+use std::path::{Path, PathBuf};
+
+pub const NAME: &str = "finetune-walker";
+const STEPS: usize = 100_000;
+const PRETRAIN_STEPS: usize = 240_000;
+const TASKS: [&str; 3] = ["walker-stand", "walker-walk", "walker-run"];
+/// Variants in plotting order (colours: blue, red, green).
+const VARIANTS: [&str; 3] = ["random", "ppo-mlp", "pretrained"];
+
+/// Return thresholds per task for the steps-to-threshold table.
+fn thresholds(task: &str) -> [f64; 3] {
+    match task {
+        "walker-stand" => [500.0, 700.0, 900.0],
+        "walker-walk" => [300.0, 500.0, 700.0],
+        _ => [150.0, 250.0, 350.0],
+    }
+}
+
+fn last_step(dir: &Path) -> u64 {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .ok()
+        .and_then(|t| t.lines().last().map(String::from))
+        .and_then(|l| serde_json::from_str::<serde_json::Value>(&l).ok())
+        .and_then(|v| v["step"].as_u64())
+        .unwrap_or(0)
+}
+
+/// Keeps a finished run whose configuration is `want`, refuses one with another, clears an unfinished one.
+/// Returns whether it still has to run.
+fn check_run(dir: &Path, want: &RunConfig, label: &str) -> Result<bool> {
+    if !dir.exists() {
+        return Ok(true);
+    }
+    let text = std::fs::read_to_string(dir.join("config.toml")).unwrap_or_default();
+    let got = RunConfig::parse(&text, &[]).ok();
+    if dir.join("final_eval.json").exists() {
+        if got.as_ref() != Some(want) {
+            bail!(
+                "{} was run with another configuration than this experiment's (--steps, --set, --runs); move it away \
+                 or pass the same options",
+                dir.display()
+            );
+        }
+        println!("{label}: done earlier, kept");
+        return Ok(false);
+    }
+    println!("{label}: unfinished, restarting it");
+    std::fs::remove_dir_all(dir)?;
+    Ok(true)
+}
+
+fn args_with_sets(mut a: Vec<String>, sets: &[String]) -> Vec<String> {
+    for s in sets {
+        a.push("--set".into());
+        a.push(s.clone());
+    }
+    a
+}
+
+pub fn run(args: &ExperimentArgs) -> Result<()> {
+    let seeds = args.seeds.unwrap_or(5);
+    anyhow::ensure!(seeds >= 1 && args.jobs >= 1, "need --seeds >= 1 and --jobs >= 1");
+    let steps = args.steps.unwrap_or(STEPS);
+    let pretrain_steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
+    let tasks: Vec<String> = if args.tasks.is_empty() {
+        TASKS.iter().map(|t| t.to_string()).collect()
+    } else {
+        args.tasks.clone()
+    };
+    for t in &tasks {
+        anyhow::ensure!(TASKS.contains(&t.as_str()), "--tasks: {t} is not a walker task ({})", TASKS.join(", "));
+    }
+    let runs = args.runs.join(NAME);
+    std::fs::create_dir_all(&runs)?;
+    let runs = runs.canonicalize()?;
+    // Phase 1: one pretraining run per seed.
+    let mut phase1 = Vec::new();
+    let rounds = pretrain_steps.div_ceil(resolve("walker", Algo::Ppo, None, &args.pretrain_sets)?.steps_per_round());
+    for seed in 0..seeds {
+        let mut sets = vec![format!("seed={seed}"), "collect.threads=1".into(), format!("rounds={rounds}")];
+        sets.extend(args.pretrain_sets.iter().cloned());
+        let want = resolve("walker", Algo::Ppo, None, &sets)?;
+        let dir = runs.join(format!("pretrain-seed{seed}"));
+        let label = format!("pretrain seed {seed}");
+        let mut a: Vec<String> = vec!["pretrain".into(), "--log".into()];
+        if dir.join("config.toml").exists() {
+            let got = PretrainConfig::parse(&std::fs::read_to_string(dir.join("config.toml"))?, &[]).ok();
+            if got.as_ref() != Some(&want) {
+                bail!("{} was pretrained with another configuration (--pretrain-steps); move it away", dir.display());
+            }
+            if dir.join("buffer.json").exists() {
+                println!("{label}: done earlier, kept");
+                continue;
+            }
+            if dir.join("checkpoints").join("latest").exists() {
+                a.extend(["--resume".into(), dir.display().to_string()]);
+            } else {
+                std::fs::remove_dir_all(&dir)?;
+            }
+        }
+        if a.len() == 2 {
+            a.extend(["--body".into(), "walker".into(), "--out".into(), dir.display().to_string()]);
+            a = args_with_sets(a, &sets);
+        }
+        phase1.push(Job {
+            label,
+            log: runs.join(format!("pretrain-seed{seed}.log")),
+            dir,
+            args: a,
+            total: rounds as u64,
+        });
+    }
+    run_jobs(&format!("{NAME} pretraining"), "rounds", phase1, args.jobs, |d| {
+        std::fs::read_to_string(d.join("metrics.jsonl")).map_or(0, |t| t.lines().count() as u64)
+    })?;
+    // Phase 2: fine-tuning from both inits, and the baseline.
+    let mut phase2 = Vec::new();
+    for task in &tasks {
+        for seed in 0..seeds {
+            let mut sets = vec![format!("seed={seed}"), format!("total_steps={steps}"), "ppo.threads=1".into()];
+            sets.extend(args.sets.iter().cloned());
+            for variant in VARIANTS {
+                if variant == "ppo-mlp" && args.no_baseline {
+                    continue;
+                }
+                let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
+                let label = format!("{task} {variant} seed {seed}");
+                let (want, a) = match variant {
+                    "ppo-mlp" => {
+                        let mut base = vec![format!("env.task={task:?}")];
+                        base.extend(sets.iter().cloned());
+                        let preset = bsp_rl::config::preset(task).context("task has no PPO preset")?;
+                        // The baseline keeps its own preset; only the budget and the seed are the experiment's.
+                        let want = RunConfig::parse(preset, &base[..4]).map_err(anyhow::Error::msg)?;
+                        let a = vec!["train", "--algo", "ppo", "--task", task, "--log", "--out"];
+                        let mut a: Vec<String> = a.into_iter().map(String::from).collect();
+                        a.push(dir.display().to_string());
+                        (want, args_with_sets(a, &sets[..3]))
+                    }
+                    _ => {
+                        let init = if variant == "random" {
+                            "random".to_string()
+                        } else {
+                            runs.join(format!("pretrain-seed{seed}")).display().to_string()
+                        };
+                        let want = finetune_config(task, &init, None, &sets)?;
+                        let a = vec!["finetune", "--task", task, "--init", &init, "--log", "--out"];
+                        let mut a: Vec<String> = a.into_iter().map(String::from).collect();
+                        a.push(dir.display().to_string());
+                        (want, args_with_sets(a, &sets))
+                    }
+                };
+                if check_run(&dir, &want, &label)? {
+                    phase2.push(Job {
+                        label,
+                        log: runs.join(format!("{task}-{variant}-seed{seed}.log")),
+                        dir,
+                        args: a,
+                        total: steps as u64,
+                    });
+                }
+            }
+        }
+    }
+    run_jobs(&format!("{NAME} fine-tuning"), "steps", phase2, args.jobs, last_step)?;
+    aggregate(args, &runs, &tasks, seeds, steps, pretrain_steps)
+}
+
+/// Per variant, per seed: (step, mean eval return) of every evaluation.
+type Curves = Vec<(String, Vec<Vec<(usize, f64)>>)>;
+
+fn aggregate(
+    args: &ExperimentArgs,
+    runs: &Path,
+    tasks: &[String],
+    seeds: u64,
+    steps: usize,
+    pretrain_steps: usize,
+) -> Result<()> {
+    let out: PathBuf = args.results.join(NAME);
+    std::fs::create_dir_all(&out)?;
+    let mut long = String::from("task,variant,seed,step,eval_return\n");
+    let mut entries = Vec::new();
+    let mut by_task: Vec<(String, Curves)> = Vec::new();
+    let variants: Vec<&str> = VARIANTS
+        .iter()
+        .copied()
+        .filter(|v| !(args.no_baseline && *v == "ppo-mlp"))
+        .collect();
+    for task in tasks {
+        let mut curves: Curves = Vec::new();
+        for &variant in &variants {
+            let mut per_seed = Vec::new();
+            for seed in 0..seeds {
+                let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
+                let evals = read_evals(&dir.join("eval.csv"))?;
+                let mut csv = String::from("step,eval_return,episode_returns\n");
+                for (step, mean, eps) in &evals {
+                    let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
+                    csv.push_str(&format!("{step},{mean:.3},{}\n", e.join(" ")));
+                    long.push_str(&format!("{task},{variant},{seed},{step},{mean:.3}\n"));
+                }
+                std::fs::write(out.join(format!("{task}-{variant}-seed{seed}.csv")), csv)?;
+                if seed == 0 {
+                    std::fs::copy(dir.join("config.toml"), out.join(format!("config-{task}-{variant}.toml")))?;
+                }
+                per_seed.push(evals.iter().map(|e| (e.0, e.1)).collect::<Vec<_>>());
+            }
+            let n = per_seed.iter().map(Vec::len).min().unwrap_or(0);
+            anyhow::ensure!(n > 0, "{task} {variant}: no evaluations");
+            for i in 0..n {
+                let step = per_seed[0][i].0;
+                anyhow::ensure!(
+                    per_seed.iter().all(|c| c[i].0 == step),
+                    "{task} {variant}: seeds were evaluated at different steps"
+                );
+                entries.push(Entry::new(task, variant, step, per_seed.iter().map(|c| c[i].1).collect()));
+            }
+            curves.push((variant.to_string(), per_seed));
+        }
+        by_task.push((task.clone(), curves));
+    }
+    std::fs::copy(runs.join("pretrain-seed0").join("config.toml"), out.join("config-pretrain.toml"))?;
+    std::fs::write(out.join("eval_curves.csv"), long)?;
+    let mut command = format!("bsp experiment {NAME} --seeds {seeds} --steps {steps} --pretrain-steps {pretrain_steps}");
+    if tasks.len() != TASKS.len() {
+        command.push_str(&format!(" --tasks {}", tasks.join(",")));
+    }
+    if args.no_baseline {
+        command.push_str(" --no-baseline");
+    }
+    for x in &args.pretrain_sets {
+        command.push_str(&format!(" --pretrain-set {x}"));
+    }
+    for x in &args.sets {
+        command.push_str(&format!(" --set {x}"));
+    }
+    write_summary(&out, NAME, &command, &entries)?;
+    let mut table = String::from("| task | variant | IQM at 50k | IQM at 100k | IQM at the final step | per seed (final) |\n|---|---|---|---|---|---|\n");
+    let mut thresh = String::from("| task | variant | threshold | seeds reaching it | median steps to reach it (of those) |\n|---|---|---:|---:|---:|\n");
+    for (task, curves) in &by_task {
+        let of = |v: &str| -> Vec<&Entry> { entries.iter().filter(|e| &e.task == task && e.variant == v).collect() };
+        let drawn: Vec<Curve> = curves.iter().map(|(v, _)| Curve::from_entries(v, &of(v), true)).collect();
+        plot(
+            &out.join(format!("learning_curve_{task}")),
+            &format!("{task}: eval return (IQM, 95% CI, {seeds} seeds)"),
+            "eval return (10 deterministic episodes)",
+            &drawn,
+        )?;
+        for (v, per_seed) in curves {
+            let es = of(v);
+            let at = |k: usize| {
+                es.iter()
+                    .find(|e| e.step >= k)
+                    .map_or("-".to_string(), |e| format!("{:.1} [{:.1}, {:.1}]", e.iqm, e.ci95[0], e.ci95[1]))
+            };
+            let last = es.last().expect("entries");
+            let ps: Vec<String> = last.per_seed.iter().map(|x| format!("{x:.0}")).collect();
+            table.push_str(&format!(
+                "| {task} | {v} | {} | {} | {} (step {}) | {} |\n",
+                at(50_000),
+                at(100_000),
+                format_args!("{:.1} [{:.1}, {:.1}]", last.iqm, last.ci95[0], last.ci95[1]),
+                last.step,
+                ps.join(", ")
+            ));
+            for th in thresholds(task) {
+                let mut reached: Vec<f64> = per_seed
+                    .iter()
+                    .filter_map(|c| c.iter().find(|(_, r)| *r >= th).map(|(s, _)| *s as f64))
+                    .collect();
+                reached.sort_by(f64::total_cmp);
+                let med = if reached.is_empty() {
+                    "-".to_string()
+                } else {
+                    format!("{:.0}", reached[reached.len() / 2])
+                };
+                thresh.push_str(&format!("| {task} | {v} | {th:.0} | {}/{seeds} | {med} |\n", reached.len()));
+            }
+        }
+    }
+    let readme = format!(
+        "# {NAME}\n\nSpec 5.4 / Figure 6: PPO with the DPT as the actor backbone, from a pretrained backbone \
+         (`pretrained`: seed S loads `bsp pretrain --body walker` seed S, {pretrain_steps} reward-free steps) and \
+         from a random one (`random`), with identical fine-tuning hyperparameters (`configs/finetune/<task>.toml`; \
+         resolved: `config-<task>-<variant>.toml`, `config-pretrain.toml`), and the PPO-MLP baseline (`ppo-mlp`, \
+         `configs/ppo/<task>.toml` at the same budget). {seeds} seeds x {steps} environment steps per run, evaluated \
+         every 10k steps on 10 deterministic episodes.\n\nCommand: `{command}`\n\nIQM over seeds with 95% bootstrap \
+         intervals:\n\n{table}\nSteps to reach a return threshold (first evaluation at or above it):\n\n{thresh}\n\
+         Files: `<task>-<variant>-seedS.csv` (every evaluation, with the 10 episode returns), `eval_curves.csv` (all, \
+         long format), `summary.json` (task x variant x eval step), `learning_curve_<task>.png/.svg` (IQM with its \
+         95% band, thin lines: seeds). `bsp report results/{NAME}` draws them with the published anchors.\n"
+    );
+    let path = out.join("README.md");
+    let keep = std::fs::read_to_string(&path)
+        .ok()
+        .and_then(|t| t.find("\n## Reading").map(|i| t[i..].to_string()))
+        .unwrap_or_default();
+    std::fs::write(&path, readme + &keep)?;
+    println!("{NAME}: results in {}", out.display());
+    Ok(())
+}
