@@ -65,7 +65,9 @@ struct Spec {
 
 fn spec(e: Experiment) -> Spec {
     match e {
-        Experiment::PretrainExplorers | Experiment::FinetuneWalker => unreachable!("not a PPO experiment"),
+        Experiment::PretrainExplorers | Experiment::FinetuneWalker => {
+            unreachable!("not a PPO experiment")
+        }
         Experiment::PpoWalkerStand => Spec {
             name: "ppo-walker-stand",
             task: "walker-stand",
@@ -111,7 +113,10 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         Experiment::PpoWalkerStand => {}
     }
     anyhow::ensure!(
-        args.tasks.is_empty() && args.pretrain_steps.is_none() && !args.no_baseline && args.pretrain_sets.is_empty(),
+        args.tasks.is_empty()
+            && args.pretrain_steps.is_none()
+            && !args.no_baseline
+            && args.pretrain_sets.is_empty(),
         "--tasks, --pretrain-steps, --pretrain-set and --no-baseline are options of finetune-walker"
     );
     let s = spec(args.name);
@@ -166,9 +171,13 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                 .map(|x| x.to_string())
                 .collect();
             a.push(runs.join(format!("seed{seed}")).display().to_string());
-            for x in [format!("seed={seed}"), format!("total_steps={steps}"), "ppo.threads=1".into()]
-                .into_iter()
-                .chain(args.sets.iter().cloned())
+            for x in [
+                format!("seed={seed}"),
+                format!("total_steps={steps}"),
+                "ppo.threads=1".into(),
+            ]
+            .into_iter()
+            .chain(args.sets.iter().cloned())
             {
                 a.push("--set".into());
                 a.push(x);

@@ -73,7 +73,10 @@ fn args_with_sets(mut a: Vec<String>, sets: &[String]) -> Vec<String> {
 
 pub fn run(args: &ExperimentArgs) -> Result<()> {
     let seeds = args.seeds.unwrap_or(5);
-    anyhow::ensure!(seeds >= 1 && args.jobs >= 1, "need --seeds >= 1 and --jobs >= 1");
+    anyhow::ensure!(
+        seeds >= 1 && args.jobs >= 1,
+        "need --seeds >= 1 and --jobs >= 1"
+    );
     let steps = args.steps.unwrap_or(STEPS);
     let pretrain_steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
     let tasks: Vec<String> = if args.tasks.is_empty() {
@@ -82,25 +85,38 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         args.tasks.clone()
     };
     for t in &tasks {
-        anyhow::ensure!(TASKS.contains(&t.as_str()), "--tasks: {t} is not a walker task ({})", TASKS.join(", "));
+        anyhow::ensure!(
+            TASKS.contains(&t.as_str()),
+            "--tasks: {t} is not a walker task ({})",
+            TASKS.join(", ")
+        );
     }
     let runs = args.runs.join(NAME);
     std::fs::create_dir_all(&runs)?;
     let runs = runs.canonicalize()?;
     // Phase 1: one pretraining run per seed.
     let mut phase1 = Vec::new();
-    let rounds = pretrain_steps.div_ceil(resolve("walker", Algo::Ppo, None, &args.pretrain_sets)?.steps_per_round());
+    let rounds = pretrain_steps
+        .div_ceil(resolve("walker", Algo::Ppo, None, &args.pretrain_sets)?.steps_per_round());
     for seed in 0..seeds {
-        let mut sets = vec![format!("seed={seed}"), "collect.threads=1".into(), format!("rounds={rounds}")];
+        let mut sets = vec![
+            format!("seed={seed}"),
+            "collect.threads=1".into(),
+            format!("rounds={rounds}"),
+        ];
         sets.extend(args.pretrain_sets.iter().cloned());
         let want = resolve("walker", Algo::Ppo, None, &sets)?;
         let dir = runs.join(format!("pretrain-seed{seed}"));
         let label = format!("pretrain seed {seed}");
         let mut a: Vec<String> = vec!["pretrain".into(), "--log".into()];
         if dir.join("config.toml").exists() {
-            let got = PretrainConfig::parse(&std::fs::read_to_string(dir.join("config.toml"))?, &[]).ok();
+            let got =
+                PretrainConfig::parse(&std::fs::read_to_string(dir.join("config.toml"))?, &[]).ok();
             if got.as_ref() != Some(&want) {
-                bail!("{} was pretrained with another configuration (--pretrain-steps); move it away", dir.display());
+                bail!(
+                    "{} was pretrained with another configuration (--pretrain-steps); move it away",
+                    dir.display()
+                );
             }
             if dir.join("buffer.json").exists() {
                 println!("{label}: done earlier, kept");
@@ -113,7 +129,12 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
             }
         }
         if a.len() == 2 {
-            a.extend(["--body".into(), "walker".into(), "--out".into(), dir.display().to_string()]);
+            a.extend([
+                "--body".into(),
+                "walker".into(),
+                "--out".into(),
+                dir.display().to_string(),
+            ]);
             a = args_with_sets(a, &sets);
         }
         phase1.push(Job {
@@ -124,14 +145,24 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
             total: rounds as u64,
         });
     }
-    run_jobs(&format!("{NAME} pretraining"), "rounds", phase1, args.jobs, |d| {
-        std::fs::read_to_string(d.join("metrics.jsonl")).map_or(0, |t| t.lines().count() as u64)
-    })?;
+    run_jobs(
+        &format!("{NAME} pretraining"),
+        "rounds",
+        phase1,
+        args.jobs,
+        |d| {
+            std::fs::read_to_string(d.join("metrics.jsonl")).map_or(0, |t| t.lines().count() as u64)
+        },
+    )?;
     // Phase 2: fine-tuning from both inits, and the baseline.
     let mut phase2 = Vec::new();
     for task in &tasks {
         for seed in 0..seeds {
-            let mut sets = vec![format!("seed={seed}"), format!("total_steps={steps}"), "ppo.threads=1".into()];
+            let mut sets = vec![
+                format!("seed={seed}"),
+                format!("total_steps={steps}"),
+                "ppo.threads=1".into(),
+            ];
             sets.extend(args.sets.iter().cloned());
             for variant in VARIANTS {
                 if variant == "ppo-mlp" && args.no_baseline {
@@ -143,9 +174,11 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
                     "ppo-mlp" => {
                         let mut base = vec![format!("env.task={task:?}")];
                         base.extend(sets.iter().cloned());
-                        let preset = bsp_rl::config::preset(task).context("task has no PPO preset")?;
+                        let preset =
+                            bsp_rl::config::preset(task).context("task has no PPO preset")?;
                         // The baseline keeps its own preset; only the budget and the seed are the experiment's.
-                        let want = RunConfig::parse(preset, &base[..4]).map_err(anyhow::Error::msg)?;
+                        let want =
+                            RunConfig::parse(preset, &base[..4]).map_err(anyhow::Error::msg)?;
                         let a = vec!["train", "--algo", "ppo", "--task", task, "--log", "--out"];
                         let mut a: Vec<String> = a.into_iter().map(String::from).collect();
                         a.push(dir.display().to_string());
@@ -155,10 +188,14 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
                         let init = if variant == "random" {
                             "random".to_string()
                         } else {
-                            runs.join(format!("pretrain-seed{seed}")).display().to_string()
+                            runs.join(format!("pretrain-seed{seed}"))
+                                .display()
+                                .to_string()
                         };
                         let want = finetune_config(task, &init, None, &sets)?;
-                        let a = vec!["finetune", "--task", task, "--init", &init, "--log", "--out"];
+                        let a = vec![
+                            "finetune", "--task", task, "--init", &init, "--log", "--out",
+                        ];
                         let mut a: Vec<String> = a.into_iter().map(String::from).collect();
                         a.push(dir.display().to_string());
                         (want, args_with_sets(a, &sets))
@@ -176,7 +213,13 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
             }
         }
     }
-    run_jobs(&format!("{NAME} fine-tuning"), "steps", phase2, args.jobs, last_step)?;
+    run_jobs(
+        &format!("{NAME} fine-tuning"),
+        "steps",
+        phase2,
+        args.jobs,
+        last_step,
+    )?;
     aggregate(args, &runs, &tasks, seeds, steps, pretrain_steps)
 }
 
@@ -216,7 +259,10 @@ fn aggregate(
                 }
                 std::fs::write(out.join(format!("{task}-{variant}-seed{seed}.csv")), csv)?;
                 if seed == 0 {
-                    std::fs::copy(dir.join("config.toml"), out.join(format!("config-{task}-{variant}.toml")))?;
+                    std::fs::copy(
+                        dir.join("config.toml"),
+                        out.join(format!("config-{task}-{variant}.toml")),
+                    )?;
                 }
                 per_seed.push(evals.iter().map(|e| (e.0, e.1)).collect::<Vec<_>>());
             }
@@ -228,15 +274,25 @@ fn aggregate(
                     per_seed.iter().all(|c| c[i].0 == step),
                     "{task} {variant}: seeds were evaluated at different steps"
                 );
-                entries.push(Entry::new(task, variant, step, per_seed.iter().map(|c| c[i].1).collect()));
+                entries.push(Entry::new(
+                    task,
+                    variant,
+                    step,
+                    per_seed.iter().map(|c| c[i].1).collect(),
+                ));
             }
             curves.push((variant.to_string(), per_seed));
         }
         by_task.push((task.clone(), curves));
     }
-    std::fs::copy(runs.join("pretrain-seed0").join("config.toml"), out.join("config-pretrain.toml"))?;
+    std::fs::copy(
+        runs.join("pretrain-seed0").join("config.toml"),
+        out.join("config-pretrain.toml"),
+    )?;
     std::fs::write(out.join("eval_curves.csv"), long)?;
-    let mut command = format!("bsp experiment {NAME} --seeds {seeds} --steps {steps} --pretrain-steps {pretrain_steps}");
+    let mut command = format!(
+        "bsp experiment {NAME} --seeds {seeds} --steps {steps} --pretrain-steps {pretrain_steps}"
+    );
     if tasks.len() != TASKS.len() {
         command.push_str(&format!(" --tasks {}", tasks.join(",")));
     }
@@ -250,11 +306,23 @@ fn aggregate(
         command.push_str(&format!(" --set {x}"));
     }
     write_summary(&out, NAME, &command, &entries)?;
-    let mut table = String::from("| task | variant | IQM at 50k | IQM at 100k | IQM at the final step | per seed (final) |\n|---|---|---|---|---|---|\n");
-    let mut thresh = String::from("| task | variant | threshold | seeds reaching it | median steps to reach it (of those) |\n|---|---|---:|---:|---:|\n");
+    let mut table = String::from(
+        "| task | variant | IQM at 50k | IQM at 100k | IQM at the final step | per seed (final) |\n|---|---|---|---|---|---|\n",
+    );
+    let mut thresh = String::from(
+        "| task | variant | threshold | seeds reaching it | median steps to reach it (of those) |\n|---|---|---:|---:|---:|\n",
+    );
     for (task, curves) in &by_task {
-        let of = |v: &str| -> Vec<&Entry> { entries.iter().filter(|e| &e.task == task && e.variant == v).collect() };
-        let drawn: Vec<Curve> = curves.iter().map(|(v, _)| Curve::from_entries(v, &of(v), true)).collect();
+        let of = |v: &str| -> Vec<&Entry> {
+            entries
+                .iter()
+                .filter(|e| &e.task == task && e.variant == v)
+                .collect()
+        };
+        let drawn: Vec<Curve> = curves
+            .iter()
+            .map(|(v, _)| Curve::from_entries(v, &of(v), true))
+            .collect();
         plot(
             &out.join(format!("learning_curve_{task}")),
             &format!("{task}: eval return (IQM, 95% CI, {seeds} seeds)"),
@@ -266,7 +334,9 @@ fn aggregate(
             let at = |k: usize| {
                 es.iter()
                     .find(|e| e.step >= k)
-                    .map_or("-".to_string(), |e| format!("{:.1} [{:.1}, {:.1}]", e.iqm, e.ci95[0], e.ci95[1]))
+                    .map_or("-".to_string(), |e| {
+                        format!("{:.1} [{:.1}, {:.1}]", e.iqm, e.ci95[0], e.ci95[1])
+                    })
             };
             let last = es.last().expect("entries");
             let ps: Vec<String> = last.per_seed.iter().map(|x| format!("{x:.0}")).collect();
@@ -289,17 +359,26 @@ fn aggregate(
                 } else {
                     format!("{:.0}", reached[reached.len() / 2])
                 };
-                thresh.push_str(&format!("| {task} | {v} | {th:.0} | {}/{seeds} | {med} |\n", reached.len()));
+                thresh.push_str(&format!(
+                    "| {task} | {v} | {th:.0} | {}/{seeds} | {med} |\n",
+                    reached.len()
+                ));
             }
         }
     }
+    let first = RunConfig::parse(
+        &std::fs::read_to_string(out.join(format!("config-{}-random.toml", tasks[0])))?,
+        &[],
+    )
+    .map_err(anyhow::Error::msg)?;
+    let (every, episodes) = (first.eval.every, first.eval.episodes);
     let readme = format!(
         "# {NAME}\n\nSpec 5.4 / Figure 6: PPO with the DPT as the actor backbone, from a pretrained backbone \
          (`pretrained`: seed S loads `bsp pretrain --body walker` seed S, {pretrain_steps} reward-free steps) and \
          from a random one (`random`), with identical fine-tuning hyperparameters (`configs/finetune/<task>.toml`; \
          resolved: `config-<task>-<variant>.toml`, `config-pretrain.toml`), and the PPO-MLP baseline (`ppo-mlp`, \
-         `configs/ppo/<task>.toml` at the same budget). {seeds} seeds x {steps} environment steps per run, evaluated \
-         every 10k steps on 10 deterministic episodes.\n\nCommand: `{command}`\n\nIQM over seeds with 95% bootstrap \
+         `configs/ppo/<task>.toml` at the same budget). {seeds} seed(s) x {steps} environment steps per run, \
+         evaluated every {every} steps (0: at the start and the end only) on {episodes} deterministic episodes.\n\nCommand: `{command}`\n\nIQM over seeds with 95% bootstrap \
          intervals:\n\n{table}\nSteps to reach a return threshold (first evaluation at or above it):\n\n{thresh}\n\
          Files: `<task>-<variant>-seedS.csv` (every evaluation, with the 10 episode returns), `eval_curves.csv` (all, \
          long format), `summary.json` (task x variant x eval step), `learning_curve_<task>.png/.svg` (IQM with its \

@@ -25,10 +25,13 @@ const CELLS: [(&str, Algo, &str); 5] = [
 
 fn read_metrics(dir: &Path) -> Result<Vec<RoundMetrics>> {
     let p = dir.join("metrics.jsonl");
-    let text = std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
+    let text =
+        std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
     text.lines()
         .filter(|l| !l.trim().is_empty())
-        .map(|l| serde_json::from_str(l).with_context(|| format!("corrupt line in {}", p.display())))
+        .map(|l| {
+            serde_json::from_str(l).with_context(|| format!("corrupt line in {}", p.display()))
+        })
         .collect()
 }
 
@@ -40,7 +43,10 @@ fn rounds_done(dir: &Path) -> u64 {
 
 pub fn run(args: &ExperimentArgs) -> Result<()> {
     let seeds = args.seeds.unwrap_or(3);
-    anyhow::ensure!(seeds >= 1 && args.jobs >= 1, "need --seeds >= 1 and --jobs >= 1");
+    anyhow::ensure!(
+        seeds >= 1 && args.jobs >= 1,
+        "need --seeds >= 1 and --jobs >= 1"
+    );
     let steps = args.steps.unwrap_or(STEPS);
     let runs = args.runs.join(NAME);
     std::fs::create_dir_all(&runs)?;
@@ -125,7 +131,12 @@ const PLOTS: [(&str, &str, &str, &str); 5] = [
         "intrinsic reward = DPT next-state error on the agent's own transitions (Figure 4)",
         "mean intrinsic reward per transition",
     ),
-    ("mlm_loss", "mlm_loss_train", "DPT masked-reconstruction loss (train batches)", "MLM loss"),
+    (
+        "mlm_loss",
+        "mlm_loss_train",
+        "DPT masked-reconstruction loss (train batches)",
+        "MLM loss",
+    ),
     (
         "heldout_next_state",
         "next_state_error_heldout",
@@ -146,7 +157,13 @@ const PLOTS: [(&str, &str, &str, &str); 5] = [
     ),
 ];
 
-fn aggregate(args: &ExperimentArgs, runs: &Path, seeds: u64, steps: usize, rounds: usize) -> Result<()> {
+fn aggregate(
+    args: &ExperimentArgs,
+    runs: &Path,
+    seeds: u64,
+    steps: usize,
+    rounds: usize,
+) -> Result<()> {
     let out: PathBuf = args.results.join(NAME);
     std::fs::create_dir_all(&out)?;
     let mut long = String::from(
@@ -161,7 +178,12 @@ fn aggregate(args: &ExperimentArgs, runs: &Path, seeds: u64, steps: usize, round
         for seed in 0..seeds {
             let dir = runs.join(format!("{body}-{variant}-seed{seed}"));
             let ms = read_metrics(&dir)?;
-            anyhow::ensure!(ms.len() == rounds, "{} has {} of {rounds} rounds", dir.display(), ms.len());
+            anyhow::ensure!(
+                ms.len() == rounds,
+                "{} has {} of {rounds} rounds",
+                dir.display(),
+                ms.len()
+            );
             let mut csv = String::from(long.lines().next().unwrap_or_default());
             csv.push('\n');
             for m in &ms {
@@ -188,18 +210,29 @@ fn aggregate(args: &ExperimentArgs, runs: &Path, seeds: u64, steps: usize, round
             }
             std::fs::write(out.join(format!("{body}-{variant}-seed{seed}.csv")), csv)?;
             if seed == 0 {
-                std::fs::copy(dir.join("config.toml"), out.join(format!("config-{body}-{variant}.toml")))?;
+                std::fs::copy(
+                    dir.join("config.toml"),
+                    out.join(format!("config-{body}-{variant}.toml")),
+                )?;
             }
             per.push(ms);
         }
         all.push((body, variant, per));
     }
     std::fs::write(out.join("rounds.csv"), long)?;
-    let entries_of = |per: &[Vec<RoundMetrics>], body: &str, variant: &str, name: &str| -> Vec<Entry> {
-        (0..rounds)
-            .map(|r| Entry::new(body, variant, per[0][r].step, per.iter().map(|ms| metric(&ms[r], name)).collect()))
-            .collect()
-    };
+    let entries_of =
+        |per: &[Vec<RoundMetrics>], body: &str, variant: &str, name: &str| -> Vec<Entry> {
+            (0..rounds)
+                .map(|r| {
+                    Entry::new(
+                        body,
+                        variant,
+                        per[0][r].step,
+                        per.iter().map(|ms| metric(&ms[r], name)).collect(),
+                    )
+                })
+                .collect()
+        };
     let mut summary = Vec::new();
     for (body, variant, per) in &all {
         summary.extend(entries_of(per, body, variant, "next_state_error_heldout"));
@@ -235,11 +268,25 @@ fn aggregate(args: &ExperimentArgs, runs: &Path, seeds: u64, steps: usize, round
     );
     for (body, variant, per) in &all {
         let f = |name: &str| {
-            let e = Entry::new(body, variant, steps, per.iter().map(|ms| metric(ms.last().unwrap(), name)).collect());
+            let e = Entry::new(
+                body,
+                variant,
+                steps,
+                per.iter()
+                    .map(|ms| metric(ms.last().unwrap(), name))
+                    .collect(),
+            );
             format!("{:.3} [{:.3}, {:.3}]", e.iqm, e.ci95[0], e.ci95[1])
         };
-        let copy = per.iter().map(|ms| ms.last().unwrap().copy_last_error_heldout).sum::<f64>() / per.len() as f64;
-        let dead: usize = per.iter().flat_map(|ms| ms.iter().map(|m| m.truncations["dead_end"])).sum();
+        let copy = per
+            .iter()
+            .map(|ms| ms.last().unwrap().copy_last_error_heldout)
+            .sum::<f64>()
+            / per.len() as f64;
+        let dead: usize = per
+            .iter()
+            .flat_map(|ms| ms.iter().map(|m| m.truncations["dead_end"]))
+            .sum();
         table.push_str(&format!(
             "| {body} | {variant} | {} | {copy:.2} | {} | {} | {} | {} | {dead} |\n",
             f("next_state_error_heldout"),

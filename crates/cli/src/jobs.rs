@@ -17,12 +17,20 @@ pub struct Job {
 
 /// Runs `jobs`, `parallel` at a time; `progress(dir)` reads how far a running job is. Fails on the first job that
 /// fails, naming its log.
-pub fn run_jobs(prefix: &str, unit: &str, jobs: Vec<Job>, parallel: usize, progress: impl Fn(&Path) -> u64) -> Result<()> {
+pub fn run_jobs(
+    prefix: &str,
+    unit: &str,
+    jobs: Vec<Job>,
+    parallel: usize,
+    progress: impl Fn(&Path) -> u64,
+) -> Result<()> {
     let exe = std::env::current_exe()?;
     let total: u64 = jobs.iter().map(|j| j.total).sum();
     let bar = indicatif::ProgressBar::new(total).with_style(
-        indicatif::ProgressStyle::with_template(&format!("{{prefix}} {{bar:30}} {{pos}}/{{len}} {unit} (eta {{eta}}) {{msg}}"))
-            .expect("valid template"),
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{prefix}} {{bar:30}} {{pos}}/{{len}} {unit} (eta {{eta}}) {{msg}}"
+        ))
+        .expect("valid template"),
     );
     bar.set_prefix(prefix.to_string());
     let mut running: Vec<(Job, Child)> = Vec::new();
@@ -59,7 +67,10 @@ pub fn run_jobs(prefix: &str, unit: &str, jobs: Vec<Job>, parallel: usize, progr
             }
         }
         running = still;
-        let live: u64 = running.iter().map(|(j, _)| progress(&j.dir).min(j.total)).sum();
+        let live: u64 = running
+            .iter()
+            .map(|(j, _)| progress(&j.dir).min(j.total))
+            .sum();
         bar.set_position((done + live).min(total));
         bar.set_message(format!("{} running", running.len()));
     }

@@ -45,15 +45,26 @@ fn algo_name(a: Algo) -> &'static str {
 }
 
 /// The configuration `bsp pretrain` would run for these arguments.
-pub fn resolve(body: &str, algo: Algo, config: Option<&PathBuf>, sets: &[String]) -> Result<PretrainConfig> {
+pub fn resolve(
+    body: &str,
+    algo: Algo,
+    config: Option<&PathBuf>,
+    sets: &[String],
+) -> Result<PretrainConfig> {
     let text = match config {
-        Some(p) => std::fs::read_to_string(p).with_context(|| format!("cannot read the config {}", p.display()))?,
+        Some(p) => std::fs::read_to_string(p)
+            .with_context(|| format!("cannot read the config {}", p.display()))?,
         None => match preset(body) {
             Some(t) => t.to_string(),
-            None => bail!("no preset for body {body:?} (presets: walker, humanoid); pass --config FILE"),
+            None => {
+                bail!("no preset for body {body:?} (presets: walker, humanoid); pass --config FILE")
+            }
         },
     };
-    let mut all = vec![format!("env.task={body:?}"), format!("algo={:?}", algo_name(algo))];
+    let mut all = vec![
+        format!("env.task={body:?}"),
+        format!("algo={:?}", algo_name(algo)),
+    ];
     all.extend(sets.iter().cloned());
     PretrainConfig::parse(&text, &all).map_err(anyhow::Error::msg)
 }
@@ -64,26 +75,44 @@ pub fn run(args: PretrainArgs) -> Result<()> {
         None => {
             let cfg = resolve(&args.body, args.algo, args.config.as_ref(), &args.sets)?;
             let out = args.out.clone().unwrap_or_else(|| {
-                PathBuf::from(format!("runs/pretrain-{}-{}-seed{}", cfg.env.task, cfg.algo.name(), cfg.seed))
+                PathBuf::from(format!(
+                    "runs/pretrain-{}-{}-seed{}",
+                    cfg.env.task,
+                    cfg.algo.name(),
+                    cfg.seed
+                ))
             });
             (Some(cfg), out, false)
         }
     };
     let (rounds, label) = match &cfg {
-        Some(c) => (c.rounds, format!("pretrain {} {} seed {}", c.env.task, c.algo.name(), c.seed)),
+        Some(c) => (
+            c.rounds,
+            format!("pretrain {} {} seed {}", c.env.task, c.algo.name(), c.seed),
+        ),
         None => {
             let text = std::fs::read_to_string(out.join("config.toml"))
                 .with_context(|| format!("{} is not a pretraining run directory", out.display()))?;
             let c = PretrainConfig::parse(&text, &[]).map_err(anyhow::Error::msg)?;
-            (c.rounds, format!("pretrain {} {} seed {} (resumed)", c.env.task, c.algo.name(), c.seed))
+            (
+                c.rounds,
+                format!(
+                    "pretrain {} {} seed {} (resumed)",
+                    c.env.task,
+                    c.algo.name(),
+                    c.seed
+                ),
+            )
         }
     };
     let bar = if args.log {
         indicatif::ProgressBar::hidden()
     } else {
         indicatif::ProgressBar::new(rounds as u64).with_style(
-            indicatif::ProgressStyle::with_template("{prefix} {bar:30} round {pos}/{len} (eta {eta}) {msg}")
-                .expect("valid template"),
+            indicatif::ProgressStyle::with_template(
+                "{prefix} {bar:30} round {pos}/{len} (eta {eta}) {msg}",
+            )
+            .expect("valid template"),
         )
     };
     bar.set_prefix(label);

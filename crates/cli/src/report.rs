@@ -30,18 +30,26 @@ fn anchors_dir() -> PathBuf {
 /// Mean over seeds per step of an anchor CSV (`step,reward,seed`), steps converted to control steps (x2: the
 /// TD-MPC2 results count policy steps with action repeat 2).
 fn anchor_curve(path: &Path) -> Result<Vec<(f64, f64)>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let mut by: BTreeMap<u64, (f64, usize)> = BTreeMap::new();
     for line in text.lines().skip(1).filter(|l| !l.trim().is_empty()) {
         let f: Vec<&str> = line.split(',').collect();
         anyhow::ensure!(f.len() >= 2, "{}: bad row {line:?}", path.display());
-        let step: f64 = f[0].parse().with_context(|| format!("{}: step", path.display()))?;
-        let r: f64 = f[1].parse().with_context(|| format!("{}: reward", path.display()))?;
+        let step: f64 = f[0]
+            .parse()
+            .with_context(|| format!("{}: step", path.display()))?;
+        let r: f64 = f[1]
+            .parse()
+            .with_context(|| format!("{}: reward", path.display()))?;
         let e = by.entry((step * 2.0) as u64).or_insert((0.0, 0));
         e.0 += r;
         e.1 += 1;
     }
-    Ok(by.into_iter().map(|(s, (sum, n))| (s as f64, sum / n as f64)).collect())
+    Ok(by
+        .into_iter()
+        .map(|(s, (sum, n))| (s as f64, sum / n as f64))
+        .collect())
 }
 
 fn flat(label: &str, points: Vec<(f64, f64)>) -> Curve {
@@ -56,50 +64,89 @@ fn base64(bytes: &[u8]) -> String {
     const T: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
     let mut s = String::with_capacity(bytes.len().div_ceil(3) * 4);
     for c in bytes.chunks(3) {
-        let n = (c[0] as u32) << 16 | (*c.get(1).unwrap_or(&0) as u32) << 8 | *c.get(2).unwrap_or(&0) as u32;
+        let n = (c[0] as u32) << 16
+            | (*c.get(1).unwrap_or(&0) as u32) << 8
+            | *c.get(2).unwrap_or(&0) as u32;
         for (i, shift) in [18, 12, 6, 0].iter().enumerate() {
-            s.push(if i <= c.len() { T[(n >> shift) as usize & 63] as char } else { '=' });
+            s.push(if i <= c.len() {
+                T[(n >> shift) as usize & 63] as char
+            } else {
+                '='
+            });
         }
     }
     s
 }
 
 fn escape(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
 }
 
 /// Draws `report_<task>.png/svg` for every task with anchors; returns their stems' file names.
 fn anchor_plots(dir: &Path, entries: &[Entry]) -> Result<Vec<String>> {
     let published: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(anchors_dir().join("published.json")).context("anchors/published.json")?,
+        &std::fs::read_to_string(anchors_dir().join("published.json"))
+            .context("anchors/published.json")?,
     )?;
     let mut tasks: Vec<&str> = entries.iter().map(|e| e.task.as_str()).collect();
     tasks.dedup();
     let mut out = Vec::new();
     for task in tasks {
-        let tdmpc = anchors_dir().join("tdmpc2-results/tdmpc2").join(format!("{task}.csv"));
+        let tdmpc = anchors_dir()
+            .join("tdmpc2-results/tdmpc2")
+            .join(format!("{task}.csv"));
         if !tdmpc.exists() {
             continue;
         }
-        let mut variants: Vec<&str> = entries.iter().filter(|e| e.task == task).map(|e| e.variant.as_str()).collect();
+        let mut variants: Vec<&str> = entries
+            .iter()
+            .filter(|e| e.task == task)
+            .map(|e| e.variant.as_str())
+            .collect();
         variants.sort();
         variants.dedup();
         let mut curves: Vec<Curve> = variants
             .iter()
             .map(|v| {
-                let es: Vec<&Entry> = entries.iter().filter(|e| e.task == task && e.variant == *v).collect();
+                let es: Vec<&Entry> = entries
+                    .iter()
+                    .filter(|e| e.task == task && e.variant == *v)
+                    .collect();
                 Curve::from_entries(v, &es, false)
             })
             .collect();
-        let xmax = entries.iter().filter(|e| e.task == task).map(|e| e.step as f64).fold(0.0, f64::max);
-        for (name, label) in [("tdmpc2", "TD-MPC2 (published)"), ("sac", "SAC (published)")] {
-            let c = anchor_curve(&anchors_dir().join("tdmpc2-results").join(name).join(format!("{task}.csv")))?;
+        let xmax = entries
+            .iter()
+            .filter(|e| e.task == task)
+            .map(|e| e.step as f64)
+            .fold(0.0, f64::max);
+        for (name, label) in [
+            ("tdmpc2", "TD-MPC2 (published)"),
+            ("sac", "SAC (published)"),
+        ] {
+            let c = anchor_curve(
+                &anchors_dir()
+                    .join("tdmpc2-results")
+                    .join(name)
+                    .join(format!("{task}.csv")),
+            )?;
             // Up to the first published point at or past the experiment's last step.
-            let cut = c.iter().position(|p| p.0 >= xmax).map_or(c.len(), |i| i + 1);
+            let cut = c
+                .iter()
+                .position(|p| p.0 >= xmax)
+                .map_or(c.len(), |i| i + 1);
             curves.push(flat(label, c[..cut].to_vec()));
         }
-        let right = curves.iter().flat_map(|c| c.points.iter().map(|p| p.0)).fold(xmax, f64::max);
-        for (key, label) in [("icm", "URLB ICM, 100k fine-tuning"), ("cic", "URLB CIC, 100k fine-tuning")] {
+        let right = curves
+            .iter()
+            .flat_map(|c| c.points.iter().map(|p| p.0))
+            .fold(xmax, f64::max);
+        for (key, label) in [
+            ("icm", "URLB ICM, 100k fine-tuning"),
+            ("cic", "URLB CIC, 100k fine-tuning"),
+        ] {
             if let Some(v) = published["urlb"][task][key].as_f64() {
                 curves.push(flat(label, vec![(0.0, v), (right, v)]));
             }
@@ -119,11 +166,15 @@ fn anchor_plots(dir: &Path, entries: &[Entry]) -> Result<Vec<String>> {
 pub fn run(args: ReportArgs) -> Result<()> {
     let dir = &args.dir;
     let spath = dir.join("summary.json");
-    let summary: Summary = serde_json::from_str(
-        &std::fs::read_to_string(&spath)
-            .with_context(|| format!("cannot read {}; is {} a results directory?", spath.display(), dir.display()))?,
-    )
-    .with_context(|| format!("{} is not a results summary", spath.display()))?;
+    let summary: Summary =
+        serde_json::from_str(&std::fs::read_to_string(&spath).with_context(|| {
+            format!(
+                "cannot read {}; is {} a results directory?",
+                spath.display(),
+                dir.display()
+            )
+        })?)
+        .with_context(|| format!("{} is not a results summary", spath.display()))?;
     let out = args.out.clone().unwrap_or_else(|| dir.clone());
     std::fs::create_dir_all(&out)?;
     let anchor_stems = anchor_plots(&out, &summary.entries)?;
@@ -141,16 +192,26 @@ pub fn run(args: ReportArgs) -> Result<()> {
         }
     }
     // The table: every task x variant at 50k, 100k and its last step.
-    let mut groups: Vec<(String, String)> =
-        summary.entries.iter().map(|e| (e.task.clone(), e.variant.clone())).collect();
+    let mut groups: Vec<(String, String)> = summary
+        .entries
+        .iter()
+        .map(|e| (e.task.clone(), e.variant.clone()))
+        .collect();
     groups.dedup();
     let mut rows = Vec::new();
     for (t, v) in &groups {
-        let es: Vec<&Entry> = summary.entries.iter().filter(|e| &e.task == t && &e.variant == v).collect();
+        let es: Vec<&Entry> = summary
+            .entries
+            .iter()
+            .filter(|e| &e.task == t && &e.variant == v)
+            .collect();
         let at = |k: usize| {
-            es.iter()
-                .find(|e| e.step >= k)
-                .map_or("-".into(), |e| format!("{:.2} [{:.2}, {:.2}] (step {})", e.iqm, e.ci95[0], e.ci95[1], e.step))
+            es.iter().find(|e| e.step >= k).map_or("-".into(), |e| {
+                format!(
+                    "{:.2} [{:.2}, {:.2}] (step {})",
+                    e.iqm, e.ci95[0], e.ci95[1], e.step
+                )
+            })
         };
         let last = es.last().expect("non-empty group");
         rows.push([
@@ -158,7 +219,10 @@ pub fn run(args: ReportArgs) -> Result<()> {
             v.clone(),
             at(50_000),
             at(100_000),
-            format!("{:.2} [{:.2}, {:.2}] (step {})", last.iqm, last.ci95[0], last.ci95[1], last.step),
+            format!(
+                "{:.2} [{:.2}, {:.2}] (step {})",
+                last.iqm, last.ci95[0], last.ci95[1], last.step
+            ),
             last.seeds.to_string(),
         ]);
     }
@@ -232,7 +296,10 @@ pub fn run(args: ReportArgs) -> Result<()> {
             n = escape(&p.file_name().unwrap_or_default().to_string_lossy())
         ));
     }
-    html.push_str(&format!("<h2>The experiment's own reading</h2><pre>{}</pre><h2>Resolved configurations</h2>", escape(&readme)));
+    html.push_str(&format!(
+        "<h2>The experiment's own reading</h2><pre>{}</pre><h2>Resolved configurations</h2>",
+        escape(&readme)
+    ));
     for c in &configs {
         html.push_str(&format!(
             "<h3>{}</h3><pre>{}</pre>",
@@ -248,7 +315,11 @@ pub fn run(args: ReportArgs) -> Result<()> {
         "report: {} ({} plots{}; Markdown beside it)",
         hp.display(),
         pngs.len(),
-        if anchor_stems.is_empty() { String::new() } else { format!(", {} with published anchors", anchor_stems.len()) }
+        if anchor_stems.is_empty() {
+            String::new()
+        } else {
+            format!(", {} with published anchors", anchor_stems.len())
+        }
     );
     Ok(())
 }
@@ -257,7 +328,13 @@ pub fn run(args: ReportArgs) -> Result<()> {
 mod tests {
     #[test]
     fn base64_matches_the_rfc_examples() {
-        for (i, o) in [("", ""), ("f", "Zg=="), ("fo", "Zm8="), ("foo", "Zm9v"), ("foobar", "Zm9vYmFy")] {
+        for (i, o) in [
+            ("", ""),
+            ("f", "Zg=="),
+            ("fo", "Zm8="),
+            ("foo", "Zm9v"),
+            ("foobar", "Zm9vYmFy"),
+        ] {
             assert_eq!(super::base64(i.as_bytes()), o);
         }
     }

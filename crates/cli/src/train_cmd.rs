@@ -80,9 +80,15 @@ pub struct FinetuneArgs {
 }
 
 /// The configuration `bsp finetune` runs for these arguments.
-pub fn finetune_config(task: &str, init: &str, config: Option<&PathBuf>, sets: &[String]) -> Result<RunConfig> {
+pub fn finetune_config(
+    task: &str,
+    init: &str,
+    config: Option<&PathBuf>,
+    sets: &[String],
+) -> Result<RunConfig> {
     let text = match config {
-        Some(p) => std::fs::read_to_string(p).with_context(|| format!("cannot read the config {}", p.display()))?,
+        Some(p) => std::fs::read_to_string(p)
+            .with_context(|| format!("cannot read the config {}", p.display()))?,
         None => match bsp_rl::config::finetune_preset(task) {
             Some(t) => t.to_string(),
             None => bail!(
@@ -90,20 +96,37 @@ pub fn finetune_config(task: &str, init: &str, config: Option<&PathBuf>, sets: &
             ),
         },
     };
-    if init != "random" && !std::path::Path::new(init).join("dpt").join("model.json").exists() {
-        bail!("--init {init}: not a pretraining run directory (no dpt/model.json); run `bsp pretrain` first or pass random");
+    if init != "random"
+        && !std::path::Path::new(init)
+            .join("dpt")
+            .join("model.json")
+            .exists()
+    {
+        bail!(
+            "--init {init}: not a pretraining run directory (no dpt/model.json); run `bsp pretrain` first or pass random"
+        );
     }
-    let mut all = vec![format!("env.task={task:?}"), format!("finetune.init={init:?}")];
+    let mut all = vec![
+        format!("env.task={task:?}"),
+        format!("finetune.init={init:?}"),
+    ];
     all.extend(sets.iter().cloned());
     RunConfig::parse(&text, &all).map_err(anyhow::Error::msg)
 }
 
 pub fn finetune(args: FinetuneArgs) -> Result<()> {
     let cfg = finetune_config(&args.task, &args.init, args.config.as_ref(), &args.sets)?;
-    let arm = if args.init == "random" { "random" } else { "pretrained" };
-    let out = args
-        .out
-        .unwrap_or_else(|| PathBuf::from(format!("runs/finetune-{}-{arm}-seed{}", cfg.env.task, cfg.seed)));
+    let arm = if args.init == "random" {
+        "random"
+    } else {
+        "pretrained"
+    };
+    let out = args.out.unwrap_or_else(|| {
+        PathBuf::from(format!(
+            "runs/finetune-{}-{arm}-seed{}",
+            cfg.env.task, cfg.seed
+        ))
+    });
     train_into(cfg, &out, args.log, arm)
 }
 

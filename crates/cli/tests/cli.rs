@@ -357,43 +357,103 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
         "probe.windows=16",
         "probe.coverage_states=50",
     ];
-    let mut args = vec!["pretrain", "--body", "walker", "--algo", "ppo", "--log", "--out", run_dir.to_str().unwrap()];
+    let mut args = vec![
+        "pretrain",
+        "--body",
+        "walker",
+        "--algo",
+        "ppo",
+        "--log",
+        "--out",
+        run_dir.to_str().unwrap(),
+    ];
     for s in small.iter().chain(&["rounds=1"]) {
         args.extend(["--set", s]);
     }
     let o = bsp(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    for f in ["config.toml", "metrics.jsonl", "dpt/model.safetensors", "dpt/normalizer.json", "buffer.json"] {
+    for f in [
+        "config.toml",
+        "metrics.jsonl",
+        "dpt/model.safetensors",
+        "dpt/normalizer.json",
+        "buffer.json",
+    ] {
         assert!(run_dir.join(f).exists(), "{f} missing");
     }
-    let m: serde_json::Value =
-        serde_json::from_str(std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap().lines().next().unwrap())
-            .unwrap();
-    for k in ["mlm_loss_train", "mlm_loss_heldout", "next_state_error_heldout", "intrinsic_mean", "intrinsic_std",
-        "task_mix", "truncations", "action_saturation", "coverage_knn_entropy"] {
+    let m: serde_json::Value = serde_json::from_str(
+        std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .next()
+            .unwrap(),
+    )
+    .unwrap();
+    for k in [
+        "mlm_loss_train",
+        "mlm_loss_heldout",
+        "next_state_error_heldout",
+        "intrinsic_mean",
+        "intrinsic_std",
+        "task_mix",
+        "truncations",
+        "action_saturation",
+        "coverage_knn_entropy",
+    ] {
         assert!(m.get(k).is_some(), "metric {k} missing");
     }
     // A second start into the same directory is refused; --resume of a finished run changes nothing.
     let again = bsp(&args);
     assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
     let resumed = bsp(&["pretrain", "--resume", run_dir.to_str().unwrap(), "--log"]);
-    assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
+    assert!(
+        resumed.status.success(),
+        "{}",
+        String::from_utf8_lossy(&resumed.stderr)
+    );
     // Unknown keys and the task reward in the dead-end rule are refused by name.
-    let bad = bsp(&["pretrain", "--set", "dpt_train.epochs=3", "--out", tmp.join("bad").to_str().unwrap()]);
+    let bad = bsp(&[
+        "pretrain",
+        "--set",
+        "dpt_train.epochs=3",
+        "--out",
+        tmp.join("bad").to_str().unwrap(),
+    ]);
     assert!(String::from_utf8_lossy(&bad.stderr).contains("epochs"));
     // Fine-tuning both inits through the experiment, then the report.
     let mut args = vec![
-        "experiment", "finetune-walker", "--tasks", "walker-stand", "--seeds", "1", "--steps", "128",
-        "--pretrain-steps", "1", "--no-baseline",
+        "experiment",
+        "finetune-walker",
+        "--tasks",
+        "walker-stand",
+        "--seeds",
+        "1",
+        "--steps",
+        "128",
+        "--pretrain-steps",
+        "1",
+        "--no-baseline",
     ];
     let runs = tmp.join("runs");
     let results = tmp.join("results");
-    args.extend(["--runs", runs.to_str().unwrap(), "--results", results.to_str().unwrap()]);
+    args.extend([
+        "--runs",
+        runs.to_str().unwrap(),
+        "--results",
+        results.to_str().unwrap(),
+    ]);
     for s in &small {
         args.extend(["--pretrain-set", s]);
     }
-    for s in ["eval.episodes=1", "eval.every=0", "ppo.n_envs=2", "ppo.n_steps=64", "ppo.minibatch_size=64",
-        "ppo.epochs=1", "actor.history=4"] {
+    for s in [
+        "eval.episodes=1",
+        "eval.every=0",
+        "ppo.n_envs=2",
+        "ppo.n_steps=64",
+        "ppo.minibatch_size=64",
+        "ppo.epochs=1",
+        "actor.history=4",
+    ] {
         args.extend(["--set", s]);
     }
     let o = bsp(&args);
@@ -403,11 +463,18 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     let rnd = std::fs::read_to_string(res.join("config-walker-stand-random.toml")).unwrap();
     assert!(pre.contains("pretrain-seed0") && rnd.contains("init = \"random\""));
     // The two arms' resolved configs differ only in finetune.init.
-    let diff: Vec<(&str, &str)> = pre.lines().zip(rnd.lines()).filter(|(a, b)| a != b).collect();
+    let diff: Vec<(&str, &str)> = pre
+        .lines()
+        .zip(rnd.lines())
+        .filter(|(a, b)| a != b)
+        .collect();
     assert_eq!(diff.len(), 1, "{diff:?}");
     let o = bsp(&["report", res.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let html = std::fs::read_to_string(res.join("report.html")).unwrap();
-    assert!(html.matches("data:image/png;base64,").count() >= 2, "the report has no plots");
+    assert!(
+        html.matches("data:image/png;base64,").count() >= 2,
+        "the report has no plots"
+    );
     assert!(html.contains("TD-MPC2") && res.join("report.md").exists());
 }

@@ -15,6 +15,7 @@ pub mod objective;
 
 pub use batch::WindowBatch;
 pub use objective::{
-    MaskConfig, masked_reconstruction_loss, next_state_error, next_state_prediction, sample_token_mask,
+    MaskConfig, masked_reconstruction_loss, next_state_error, next_state_prediction,
+    sample_token_mask,
 };
 pub use train::{Eval, TrainConfig, Trainer, training_loss};

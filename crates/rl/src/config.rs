@@ -354,32 +354,32 @@ pub fn parse_with_sets<T: serde::de::DeserializeOwned>(
     text: &str,
     sets: &[String],
 ) -> Result<T, String> {
-        let mut root: toml::Table =
-            toml::from_str(text).map_err(|e| format!("config is not valid TOML: {e}"))?;
-        for set in sets {
-            let (key, value) = set
-                .split_once('=')
-                .ok_or_else(|| format!("--set {set:?}: expected key=value"))?;
-            let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
-                .ok()
-                .and_then(|mut t| t.remove("v"))
-                .unwrap_or_else(|| toml::Value::String(value.to_string()));
-            let parts: Vec<&str> = key.trim().split('.').collect();
-            let mut table = &mut root;
-            for part in &parts[..parts.len() - 1] {
-                table = table
-                    .entry(part.to_string())
-                    .or_insert_with(|| toml::Value::Table(Default::default()))
-                    .as_table_mut()
-                    .ok_or_else(|| format!("--set {key}: {part} is not a section"))?;
-            }
-            // `none` unsets an optional key (e.g. --set ppo.target_kl=none).
-            if value.as_str() == Some("none") {
-                table.remove(parts[parts.len() - 1]);
-            } else {
-                table.insert(parts[parts.len() - 1].to_string(), value);
-            }
+    let mut root: toml::Table =
+        toml::from_str(text).map_err(|e| format!("config is not valid TOML: {e}"))?;
+    for set in sets {
+        let (key, value) = set
+            .split_once('=')
+            .ok_or_else(|| format!("--set {set:?}: expected key=value"))?;
+        let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(value.to_string()));
+        let parts: Vec<&str> = key.trim().split('.').collect();
+        let mut table = &mut root;
+        for part in &parts[..parts.len() - 1] {
+            table = table
+                .entry(part.to_string())
+                .or_insert_with(|| toml::Value::Table(Default::default()))
+                .as_table_mut()
+                .ok_or_else(|| format!("--set {key}: {part} is not a section"))?;
         }
+        // `none` unsets an optional key (e.g. --set ppo.target_kl=none).
+        if value.as_str() == Some("none") {
+            table.remove(parts[parts.len() - 1]);
+        } else {
+            table.insert(parts[parts.len() - 1].to_string(), value);
+        }
+    }
     toml::Value::Table(root)
         .try_into()
         .map_err(|e| format!("config: {e}"))

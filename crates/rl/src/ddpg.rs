@@ -143,7 +143,11 @@ impl ModuleMapper for Polyak {
         for (t, o) in w.iter_mut().zip(&online) {
             *t = (1.0 - self.tau) * *t + self.tau * o;
         }
-        Param::from_mapped_value(id, Tensor::from_data(TensorData::new(w, shape), &device), mapper)
+        Param::from_mapped_value(
+            id,
+            Tensor::from_data(TensorData::new(w, shape), &device),
+            mapper,
+        )
     }
 }
 
@@ -173,7 +177,14 @@ impl Ddpg {
     ) -> Result<Self, String> {
         cfg.validate()?;
         let actor = bsp_nn::seeded(&device, derive_seed(seed, "ddpg-actor", 0) as u64, || {
-            Mlp::new(obs_dim, &actor_net.hidden, act_dim, actor_net.activation, 0.01, &device)
+            Mlp::new(
+                obs_dim,
+                &actor_net.hidden,
+                act_dim,
+                actor_net.activation,
+                0.01,
+                &device,
+            )
         });
         let critic = bsp_nn::seeded(&device, derive_seed(seed, "ddpg-critic", 0) as u64, || {
             Mlp::new(
@@ -252,7 +263,11 @@ impl Ddpg {
         let q_next = host(tc.forward(Tensor::cat(vec![next, next_a], 1)));
         let y: Vec<f32> = (0..m)
             .map(|i| {
-                let boot = if b.terminal[i] { 0.0 } else { self.cfg.gamma as f32 };
+                let boot = if b.terminal[i] {
+                    0.0
+                } else {
+                    self.cfg.gamma as f32
+                };
                 b.rewards[i] + boot * q_next[i]
             })
             .collect();
@@ -266,9 +281,9 @@ impl Ddpg {
         let cl = host(critic_loss.clone())[0] as f64;
         let q_mean = host(q.mean())[0] as f64;
         let grads = GradientsParams::from_grads(critic_loss.backward(), &self.critic);
-        let (critic, _) = self
-            .critic_optim
-            .step(self.cfg.critic_lr, self.critic.clone(), grads, None);
+        let (critic, _) =
+            self.critic_optim
+                .step(self.cfg.critic_lr, self.critic.clone(), grads, None);
         self.critic = critic;
         // Actor: maximise Q(s, mu(s)) (+ lambda * smoothness).
         let mu = self.act_tensor(&self.actor, obs.clone());
@@ -333,8 +348,12 @@ impl Ddpg {
         let [ma, mc] = moments;
         self.actor_optim.import(&actor, ma)?;
         self.critic_optim.import(&critic, mc)?;
-        (self.actor, self.critic, self.target_actor, self.target_critic) =
-            (actor, critic, target_actor, target_critic);
+        (
+            self.actor,
+            self.critic,
+            self.target_actor,
+            self.target_critic,
+        ) = (actor, critic, target_actor, target_critic);
         self.updates = updates;
         Ok(())
     }

@@ -259,8 +259,11 @@ pub fn load_moments(path: &std::path::Path) -> Result<Vec<Option<AdamMoments>>, 
     use safetensors::tensor::SafeTensors;
     let err = |e: String| format!("{}: {e}", path.display());
     let bytes = std::fs::read(path).map_err(|e| err(format!("cannot read: {e}")))?;
-    let st = SafeTensors::deserialize(&bytes)
-        .map_err(|e| err(format!("not a complete optimiser state ({e}); was it cut off?")))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| {
+        err(format!(
+            "not a complete optimiser state ({e}); was it cut off?"
+        ))
+    })?;
     let steps: Vec<i64> = st
         .tensor("steps")
         .map_err(|e| err(e.to_string()))?

@@ -8,8 +8,8 @@ use crate::history::{History, WindowBatchHost};
 use crate::nets::{ActorCritic, ActorInput, ActorNet, DptActor, HostMlp, Mlp};
 use crate::optim::HostAdam;
 use crate::policy::{
-    gaussian_entropy, gaussian_log_prob, host, randn, saturation_fraction, smoothness_penalty, tensor1,
-    tensor2,
+    gaussian_entropy, gaussian_log_prob, host, randn, saturation_fraction, smoothness_penalty,
+    tensor1, tensor2,
 };
 use bsp_data::Episode;
 use bsp_env::wrappers::{EnvConfig, ObsNormalizer, Welford};
@@ -239,7 +239,8 @@ impl Ppo {
             if let ActorNet::Dpt(a) = &mut model.actor {
                 a.backbone = dpt.backbone;
             }
-            normalizer = ObsNormalizer::load(&dir.join("normalizer.json"), ds).map_err(|e| e.to_string())?;
+            normalizer =
+                ObsNormalizer::load(&dir.join("normalizer.json"), ds).map_err(|e| e.to_string())?;
         }
         let backbone_params = match &model.actor {
             ActorNet::Dpt(a) => crate::optim::param_ids(&a.backbone),

@@ -11,7 +11,9 @@
 //! streams from the round index; episodes still running when a round's collection ends are cut there (stored with
 //! no end reason, bootstrapped by PPO). So the state at a round boundary is fully in the checkpoint (weights,
 //! optimiser moments, normalisers, buffer, counters) and a resumed run is bit-identical to an uninterrupted one.
-use crate::config::{ActorConfig, ActorKind, DptArch, EvalConfig, MlpConfig, PpoConfig, RunConfig, parse_with_sets};
+use crate::config::{
+    ActorConfig, ActorKind, DptArch, EvalConfig, MlpConfig, PpoConfig, RunConfig, parse_with_sets,
+};
 use crate::ddpg::{Ddpg, DdpgConfig, DdpgStats, TransitionBatch};
 use crate::nets::{Activation, Mlp};
 use crate::optim::{HostAdam, load_moments, save_moments};
@@ -22,7 +24,10 @@ use bsp_data::{Dataset, Episode, TrajectoryBuffer, Window, WindowLengths};
 use bsp_env::wrappers::{EnvConfig, ObsNormalizer, Welford};
 use bsp_env::{Body, EndReason, EnvSpec, RandomState, VecEnv, derive_seed};
 use bsp_nn::intrinsic::{rewards_for_windows, window_for};
-use bsp_nn::{Dpt, DptConfig, MaskConfig, WindowBatch, masked_reconstruction_loss, next_state_prediction, sample_token_mask, training_loss};
+use bsp_nn::{
+    Dpt, DptConfig, MaskConfig, WindowBatch, masked_reconstruction_loss, next_state_prediction,
+    sample_token_mask, training_loss,
+};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
@@ -251,7 +256,11 @@ impl PretrainConfig {
             .try_into()
             .map_err(|e| format!("config: {e}"))?;
         let c = cfg.collect.clone();
-        for (k, want) in [("n_envs", c.n_envs), ("n_steps", c.n_steps), ("threads", c.threads)] {
+        for (k, want) in [
+            ("n_envs", c.n_envs),
+            ("n_steps", c.n_steps),
+            ("threads", c.threads),
+        ] {
             if let Some(v) = given(k)
                 && v as usize != want
             {
@@ -304,7 +313,10 @@ impl PretrainConfig {
             ("collect.n_envs", self.collect.n_envs),
             ("collect.n_steps", self.collect.n_steps),
             ("collect.threads", self.collect.threads),
-            ("dpt_train.updates_per_round", self.dpt_train.updates_per_round),
+            (
+                "dpt_train.updates_per_round",
+                self.dpt_train.updates_per_round,
+            ),
             ("dpt_train.batch", self.dpt_train.batch),
             ("intrinsic.horizon", self.intrinsic.horizon),
             ("intrinsic.batch", self.intrinsic.batch),
@@ -319,7 +331,9 @@ impl PretrainConfig {
             return Err("probe.coverage_states must exceed probe.knn".into());
         }
         if self.collect.n_steps > self.buffer_capacity {
-            return Err("buffer_capacity must hold at least one round's episode (collect.n_steps)".into());
+            return Err(
+                "buffer_capacity must hold at least one round's episode (collect.n_steps)".into(),
+            );
         }
         let t = &self.dpt_train;
         for (k, v) in [("dpt_train.lr", t.lr), ("dpt_train.adam_eps", t.adam_eps)] {
@@ -328,9 +342,13 @@ impl PretrainConfig {
             }
         }
         if !(t.weight_decay >= 0.0 && t.next_state_weight >= 0.0) {
-            return Err("dpt_train.weight_decay and dpt_train.next_state_weight must be >= 0".into());
+            return Err(
+                "dpt_train.weight_decay and dpt_train.next_state_weight must be >= 0".into(),
+            );
         }
-        t.windows.validate().map_err(|e| format!("dpt_train.windows: {e}"))?;
+        t.windows
+            .validate()
+            .map_err(|e| format!("dpt_train.windows: {e}"))?;
         t.mask.validate().map_err(|e| format!("dpt_train.{e}"))?;
         self.ddpg.validate()?;
         self.dpt
@@ -434,14 +452,22 @@ struct Probe {
 impl Probe {
     fn new(cfg: &PretrainConfig, spec: &EnvSpec) -> Result<Self, String> {
         let p = &cfg.probe;
-        let mut envs = VecEnv::from_config(&cfg.env, p.episodes, p.seed, 1).map_err(|e| e.to_string())?;
+        let mut envs =
+            VecEnv::from_config(&cfg.env, p.episodes, p.seed, 1).map_err(|e| e.to_string())?;
         let mut rng = RandomState::new(derive_seed(p.seed, "probe-actions", 0));
-        let mut identity = ObsNormalizer::new(spec.obs_dim, None, 1e-8).map_err(|e| e.to_string())?;
-        let segments = collect_segments(&mut envs, bsp_env::TIME_LIMIT_STEPS, &mut identity, |obs| {
-            (0..obs.len() / spec.obs_dim * spec.act_dim)
-                .map(|i| rng.uniform(spec.action_low[i % spec.act_dim], spec.action_high[i % spec.act_dim]))
-                .collect()
-        })?;
+        let mut identity =
+            ObsNormalizer::new(spec.obs_dim, None, 1e-8).map_err(|e| e.to_string())?;
+        let segments =
+            collect_segments(&mut envs, bsp_env::TIME_LIMIT_STEPS, &mut identity, |obs| {
+                (0..obs.len() / spec.obs_dim * spec.act_dim)
+                    .map(|i| {
+                        rng.uniform(
+                            spec.action_low[i % spec.act_dim],
+                            spec.action_high[i % spec.act_dim],
+                        )
+                    })
+                    .collect()
+            })?;
         let total: usize = segments.iter().map(|s| s.episode.steps()).sum();
         let mut buffer = TrajectoryBuffer::new(total);
         let mut stats = Welford::new(spec.obs_dim);
@@ -459,11 +485,16 @@ impl Probe {
             .map(|c| {
                 let l = c.iter().map(|w| w.len).max().unwrap_or(1);
                 let valid: Vec<usize> = c.iter().map(|w| w.len).collect();
-                let mask = sample_token_mask(&valid, l, cfg.dpt_train.mask.ratio, || wrng.random_sample());
+                let mask =
+                    sample_token_mask(&valid, l, cfg.dpt_train.mask.ratio, || wrng.random_sample());
                 (c.to_vec(), mask)
             })
             .collect();
-        let std = stats.variance().iter().map(|v| v.sqrt().max(1e-6)).collect();
+        let std = stats
+            .variance()
+            .iter()
+            .map(|v| v.sqrt().max(1e-6))
+            .collect();
         Ok(Self {
             buffer,
             chunks,
@@ -473,15 +504,23 @@ impl Probe {
     }
 
     /// (MLM loss, next-state error, copy-last error) of `model` on the held-out windows.
-    fn evaluate(&self, model: &Dpt, normalizer: &ObsNormalizer, mask: &MaskConfig) -> (f64, f64, f64) {
+    fn evaluate(
+        &self,
+        model: &Dpt,
+        normalizer: &ObsNormalizer,
+        mask: &MaskConfig,
+    ) -> (f64, f64, f64) {
         let dev = Device::flex();
         let (mut mlm, mut err, mut copy, mut n) = (0.0, 0.0, 0.0, 0usize);
-        let (mu, var): (Vec<f64>, Vec<f64>) = (normalizer.stats.mean.clone(), normalizer.stats.variance());
+        let (mu, var): (Vec<f64>, Vec<f64>) =
+            (normalizer.stats.mean.clone(), normalizer.stats.variance());
         for (windows, m) in &self.chunks {
             let b = WindowBatch::gather(&self.buffer, windows, Some(normalizer));
             let input = b.input(Some(m.clone()), false, &dev);
-            mlm += crate::policy::host(masked_reconstruction_loss(model, &input, mask))[0] as f64 * b.batch as f64;
-            let pred = crate::policy::host(next_state_prediction(model, &b.input(None, true, &dev)));
+            mlm += crate::policy::host(masked_reconstruction_loss(model, &input, mask))[0] as f64
+                * b.batch as f64;
+            let pred =
+                crate::policy::host(next_state_prediction(model, &b.input(None, true, &dev)));
             let raw = WindowBatch::gather(&self.buffer, windows, None);
             let ds = b.obs_dim;
             for i in 0..b.batch {
@@ -516,7 +555,9 @@ pub fn collect_segments(
         episode: Episode::new(task, o, da),
         rows: Vec::new(),
     };
-    let mut open: Vec<Segment> = (0..n).map(|e| new_seg(tasks[e], &obs[e * ds..(e + 1) * ds])).collect();
+    let mut open: Vec<Segment> = (0..n)
+        .map(|e| new_seg(tasks[e], &obs[e * ds..(e + 1) * ds]))
+        .collect();
     let mut out = Vec::new();
     for row in obs.chunks(ds) {
         normalizer.update(row);
@@ -535,10 +576,15 @@ pub fn collect_segments(
                 Some(f) if done => f.as_slice(),
                 _ => &step.obs[e * ds..(e + 1) * ds],
             };
-            open[e].episode.push(&action[e * da..(e + 1) * da], step.reward[e], next);
+            open[e]
+                .episode
+                .push(&action[e * da..(e + 1) * da], step.reward[e], next);
             open[e].rows.push(t * n + e);
             if done {
-                let mut seg = std::mem::replace(&mut open[e], new_seg(step.task[e], &step.obs[e * ds..(e + 1) * ds]));
+                let mut seg = std::mem::replace(
+                    &mut open[e],
+                    new_seg(step.task[e], &step.obs[e * ds..(e + 1) * ds]),
+                );
                 seg.episode.end = step.info[e].end;
                 out.push(seg);
             }
@@ -558,14 +604,17 @@ pub fn collect_segments(
 pub fn knn_entropy(points: &[f64], d: usize, k: usize) -> f64 {
     let n = points.len() / d;
     assert!(n > k && k >= 1, "knn_entropy needs more than k points");
-    let digamma = |m: usize| -> f64 { -0.577_215_664_901_532_9 + (1..m).map(|j| 1.0 / j as f64).sum::<f64>() };
+    let digamma = |m: usize| -> f64 {
+        -0.577_215_664_901_532_9 + (1..m).map(|j| 1.0 / j as f64).sum::<f64>()
+    };
     // ln Gamma(d/2 + 1) exactly for integer and half-integer arguments.
     let ln_gamma_half = |twice: usize| -> f64 {
         // Gamma(twice / 2)
         if twice % 2 == 0 {
             (1..twice / 2).map(|j| (j as f64).ln()).sum()
         } else {
-            0.5 * std::f64::consts::PI.ln() + (0..twice / 2).map(|j| (j as f64 + 0.5).ln()).sum::<f64>()
+            0.5 * std::f64::consts::PI.ln()
+                + (0..twice / 2).map(|j| (j as f64 + 0.5).ln()).sum::<f64>()
         }
     };
     let ln_vd = d as f64 / 2.0 * std::f64::consts::PI.ln() - ln_gamma_half(d + 2);
@@ -575,7 +624,11 @@ pub fn knn_entropy(points: &[f64], d: usize, k: usize) -> f64 {
         let pi = &points[i * d..(i + 1) * d];
         for (j, dj) in dist.iter_mut().enumerate() {
             let pj = &points[j * d..(j + 1) * d];
-            *dj = pi.iter().zip(pj).map(|(a, b)| (a - b) * (a - b)).sum::<f64>();
+            *dj = pi
+                .iter()
+                .zip(pj)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum::<f64>();
         }
         dist[i] = f64::INFINITY;
         let (_, kth, _) = dist.select_nth_unstable_by(k - 1, |a, b| a.total_cmp(b));
@@ -609,7 +662,12 @@ struct Absorbed {
 impl Learner {
     /// Steps (b)-(d) of a round: store the episodes (task reward dropped), train the DPT, then the intrinsic reward
     /// of every new transition under the trained DPT (raw, per segment).
-    fn absorb(&mut self, segments: &[Segment], normalizer: &ObsNormalizer, round: usize) -> Result<Absorbed, String> {
+    fn absorb(
+        &mut self,
+        segments: &[Segment],
+        normalizer: &ObsNormalizer,
+        round: usize,
+    ) -> Result<Absorbed, String> {
         let mut out = Absorbed::default();
         for s in segments {
             let mut e = s.episode.clone();
@@ -622,9 +680,21 @@ impl Learner {
         for _ in 0..tc.updates_per_round {
             let windows = self.buffer.sample(tc.batch, tc.windows, &mut rng);
             let batch = WindowBatch::gather(&self.buffer, &windows, Some(normalizer));
-            let mask = sample_token_mask(&batch.valid, batch.len, tc.mask.ratio, || rng.random_sample());
-            let (loss, recon) = training_loss(&self.dpt, &batch, mask, &tc.mask, tc.next_state_weight, &self.device);
-            let values = crate::policy::host(burn::tensor::Tensor::cat(vec![loss.clone(), recon.detach()], 0));
+            let mask = sample_token_mask(&batch.valid, batch.len, tc.mask.ratio, || {
+                rng.random_sample()
+            });
+            let (loss, recon) = training_loss(
+                &self.dpt,
+                &batch,
+                mask,
+                &tc.mask,
+                tc.next_state_weight,
+                &self.device,
+            );
+            let values = crate::policy::host(burn::tensor::Tensor::cat(
+                vec![loss.clone(), recon.detach()],
+                0,
+            ));
             if !values.iter().all(|v| v.is_finite()) {
                 return Err(format!(
                     "DPT loss became {} at update {} (round {}): lower dpt_train.lr or set dpt_train.max_grad_norm",
@@ -634,7 +704,9 @@ impl Learner {
                 ));
             }
             let grads = GradientsParams::from_grads(loss.backward(), &self.dpt);
-            let (dpt, _) = self.optim.step(tc.lr, self.dpt.clone(), grads, tc.max_grad_norm);
+            let (dpt, _) = self
+                .optim
+                .step(tc.lr, self.dpt.clone(), grads, tc.max_grad_norm);
             self.dpt = dpt;
             self.updates += 1;
             out.loss += values[0] as f64 / tc.updates_per_round as f64;
@@ -726,7 +798,8 @@ impl Learner {
             out.actions.extend_from_slice(ep.action_at(t));
             out.next_obs.extend(norm(ep.obs_at(t + 1)));
             let last = t + 1 == ep.steps();
-            out.terminal.push(last && ep.end == Some(EndReason::Terminated));
+            out.terminal
+                .push(last && ep.end == Some(EndReason::Terminated));
             out.continues.push(!last);
         }
         Ok(out)
@@ -735,8 +808,13 @@ impl Learner {
 
 enum Explorer {
     Ppo(Box<Ppo>),
-    Ddpg { agent: Box<Ddpg>, normalizer: ObsNormalizer },
-    Random { normalizer: ObsNormalizer },
+    Ddpg {
+        agent: Box<Ddpg>,
+        normalizer: ObsNormalizer,
+    },
+    Random {
+        normalizer: ObsNormalizer,
+    },
 }
 
 impl Explorer {
@@ -787,7 +865,8 @@ impl Pretrainer {
         let device = Device::flex().autodiff();
         let dpt_config = cfg.dpt.config(ds, da);
         let dpt = dpt_config.init(derive_seed(cfg.seed, "dpt", 0) as u64, &device)?;
-        let norm = || ObsNormalizer::new(ds, Some(cfg.ppo.obs_clip), 1e-8).map_err(|e| e.to_string());
+        let norm =
+            || ObsNormalizer::new(ds, Some(cfg.ppo.obs_clip), 1e-8).map_err(|e| e.to_string());
         let explorer = match cfg.algo {
             Algo::Ppo => {
                 let rc = cfg.run_config();
@@ -810,11 +889,14 @@ impl Pretrainer {
                 )?),
                 normalizer: norm()?,
             },
-            Algo::Random => Explorer::Random { normalizer: norm()? },
+            Algo::Random => Explorer::Random {
+                normalizer: norm()?,
+            },
         };
         let probe = Probe::new(&cfg, &spec)?;
         let learner = Learner {
-            optim: HostAdam::new(cfg.dpt_train.adam_eps).with_weight_decay(cfg.dpt_train.weight_decay),
+            optim: HostAdam::new(cfg.dpt_train.adam_eps)
+                .with_weight_decay(cfg.dpt_train.weight_decay),
             buffer: TrajectoryBuffer::new(cfg.buffer_capacity),
             intrinsic_stats: Welford::new(1),
             probe,
@@ -890,10 +972,12 @@ impl Pretrainer {
             Explorer::Ddpg { agent, normalizer } => {
                 let tc = Instant::now();
                 let acting = agent.acting();
-                let mut noise = RandomState::new(derive_seed(self.cfg.seed, "ddpg-noise", r as u64));
-                let segments = collect_segments(&mut envs, self.cfg.collect.n_steps, normalizer, |obs| {
-                    agent.explore(&acting, obs, &mut noise)
-                })?;
+                let mut noise =
+                    RandomState::new(derive_seed(self.cfg.seed, "ddpg-noise", r as u64));
+                let segments =
+                    collect_segments(&mut envs, self.cfg.collect.n_steps, normalizer, |obs| {
+                        agent.explore(&acting, obs, &mut noise)
+                    })?;
                 seconds.collect = tc.elapsed().as_secs_f64();
                 absorbed = learner.absorb(&segments, normalizer, r)?;
                 segments_seen = segments;
@@ -902,7 +986,11 @@ impl Pretrainer {
                 let mut st = DdpgStats::default();
                 let n = self.cfg.ddpg.updates_per_round;
                 for _ in 0..n {
-                    let b = learner.sample_transitions(self.cfg.ddpg.batch_size, normalizer, &mut rng)?;
+                    let b = learner.sample_transitions(
+                        self.cfg.ddpg.batch_size,
+                        normalizer,
+                        &mut rng,
+                    )?;
                     let [c, a, q, s] = agent.update(&b)?;
                     st.critic_loss += c / n as f64;
                     st.actor_loss += a / n as f64;
@@ -915,13 +1003,20 @@ impl Pretrainer {
             }
             Explorer::Random { normalizer } => {
                 let tc = Instant::now();
-                let mut rng = RandomState::new(derive_seed(self.cfg.seed, "random-actions", r as u64));
+                let mut rng =
+                    RandomState::new(derive_seed(self.cfg.seed, "random-actions", r as u64));
                 let spec = &self.spec;
-                let segments = collect_segments(&mut envs, self.cfg.collect.n_steps, normalizer, |obs| {
-                    (0..obs.len() / spec.obs_dim * spec.act_dim)
-                        .map(|i| rng.uniform(spec.action_low[i % spec.act_dim], spec.action_high[i % spec.act_dim]))
-                        .collect()
-                })?;
+                let segments =
+                    collect_segments(&mut envs, self.cfg.collect.n_steps, normalizer, |obs| {
+                        (0..obs.len() / spec.obs_dim * spec.act_dim)
+                            .map(|i| {
+                                rng.uniform(
+                                    spec.action_low[i % spec.act_dim],
+                                    spec.action_high[i % spec.act_dim],
+                                )
+                            })
+                            .collect()
+                    })?;
                 seconds.collect = tc.elapsed().as_secs_f64();
                 absorbed = learner.absorb(&segments, normalizer, r)?;
                 segments_seen = segments;
@@ -933,20 +1028,32 @@ impl Pretrainer {
         self.round += 1;
         self.steps += self.cfg.steps_per_round();
         let normalizer = self.explorer.normalizer();
-        let (mlm_h, err_h, copy_h) =
-            self.learner
-                .probe
-                .evaluate(&self.learner.dpt.valid(), normalizer, &self.cfg.dpt_train.mask);
-        let all: Vec<f64> = absorbed.rewards.iter().flatten().map(|&x| x as f64).collect();
+        let (mlm_h, err_h, copy_h) = self.learner.probe.evaluate(
+            &self.learner.dpt.valid(),
+            normalizer,
+            &self.cfg.dpt_train.mask,
+        );
+        let all: Vec<f64> = absorbed
+            .rewards
+            .iter()
+            .flatten()
+            .map(|&x| x as f64)
+            .collect();
         let mean = all.iter().sum::<f64>() / all.len().max(1) as f64;
-        let std = (all.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / all.len().max(1) as f64).sqrt();
+        let std =
+            (all.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / all.len().max(1) as f64).sqrt();
         let mut task_mix = BTreeMap::new();
         let mut truncations: BTreeMap<String, usize> =
-            ["time_limit", "dead_end", "terminated", "round_end"].iter().map(|k| (k.to_string(), 0)).collect();
+            ["time_limit", "dead_end", "terminated", "round_end"]
+                .iter()
+                .map(|k| (k.to_string(), 0))
+                .collect();
         let mut actions = Vec::new();
         let mut states = Vec::new();
         for s in &segments_seen {
-            *task_mix.entry(s.episode.task.name().to_string()).or_insert(0) += 1;
+            *task_mix
+                .entry(s.episode.task.name().to_string())
+                .or_insert(0) += 1;
             let k = match s.episode.end {
                 Some(EndReason::TimeLimit) => "time_limit",
                 Some(EndReason::DeadEnd) => "dead_end",
@@ -969,7 +1076,11 @@ impl Pretrainer {
                 pts.push((o[j] as f64 - self.learner.probe.mean[j]) / self.learner.probe.std[j]);
             }
         }
-        let coverage = if m > self.cfg.probe.knn { knn_entropy(&pts, ds, self.cfg.probe.knn) } else { f64::NAN };
+        let coverage = if m > self.cfg.probe.knn {
+            knn_entropy(&pts, ds, self.cfg.probe.knn)
+        } else {
+            f64::NAN
+        };
         seconds.total = t0.elapsed().as_secs_f64();
         let b = &self.learner.buffer;
         Ok(RoundMetrics {
@@ -999,17 +1110,24 @@ impl Pretrainer {
     /// Writes the whole state after the current round into `dir` (each file atomically).
     pub fn save(&self, dir: &Path) -> Result<(), String> {
         std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
-        bsp_nn::checkpoint::save(&self.learner.dpt, &self.dpt_config, &dir.join("dpt")).map_err(|e| e.to_string())?;
+        bsp_nn::checkpoint::save(&self.learner.dpt, &self.dpt_config, &dir.join("dpt"))
+            .map_err(|e| e.to_string())?;
         self.normalizer()
             .save(&dir.join("dpt").join("normalizer.json"))
             .map_err(|e| e.to_string())?;
-        save_moments(&dir.join("dpt_optim.safetensors"), &self.learner.optim.export(&self.learner.dpt))?;
+        save_moments(
+            &dir.join("dpt_optim.safetensors"),
+            &self.learner.optim.export(&self.learner.dpt),
+        )?;
         let stats = serde_json::to_vec(&self.learner.intrinsic_stats).expect("serialises");
         write_atomic(&dir.join("intrinsic_stats.json"), &stats).map_err(|e| io(dir, e))?;
         let agent_updates = match &self.explorer {
             Explorer::Ppo(p) => {
                 save_module(&p.model, &dir.join("agent.safetensors"))?;
-                save_moments(&dir.join("agent_optim.safetensors"), &p.optimizer().export(&p.model))?;
+                save_moments(
+                    &dir.join("agent_optim.safetensors"),
+                    &p.optimizer().export(&p.model),
+                )?;
                 p.updates
             }
             Explorer::Ddpg { agent, .. } => {
@@ -1027,7 +1145,12 @@ impl Pretrainer {
             }
             Explorer::Random { .. } => 0,
         };
-        let mut meta = DatasetMeta::new(&self.cfg.env.task, self.cfg.algo.name(), self.cfg.seed, &self.spec);
+        let mut meta = DatasetMeta::new(
+            &self.cfg.env.task,
+            self.cfg.algo.name(),
+            self.cfg.seed,
+            &self.spec,
+        );
         meta.episodes = self
             .learner
             .buffer
@@ -1052,20 +1175,31 @@ impl Pretrainer {
             agent_updates,
             buffer_evicted: self.learner.buffer.evicted(),
         };
-        write_atomic(&dir.join(STATE), &serde_json::to_vec_pretty(&state).expect("serialises")).map_err(|e| io(dir, e))
+        write_atomic(
+            &dir.join(STATE),
+            &serde_json::to_vec_pretty(&state).expect("serialises"),
+        )
+        .map_err(|e| io(dir, e))
     }
 
     /// Puts back the state [`Pretrainer::save`] wrote into `dir` (the configuration must be the run's).
     pub fn load(&mut self, dir: &Path) -> Result<(), String> {
         let text = std::fs::read_to_string(dir.join(STATE)).map_err(|e| io(&dir.join(STATE), e))?;
         let state: State = serde_json::from_str(&text).map_err(|e| io(&dir.join(STATE), e))?;
-        let (dpt, cfg) = bsp_nn::checkpoint::load(&dir.join("dpt"), &self.learner.device).map_err(|e| e.to_string())?;
+        let (dpt, cfg) = bsp_nn::checkpoint::load(&dir.join("dpt"), &self.learner.device)
+            .map_err(|e| e.to_string())?;
         if cfg != self.dpt_config {
-            return Err(format!("{}: the DPT of this checkpoint is not the configuration's", dir.display()));
+            return Err(format!(
+                "{}: the DPT of this checkpoint is not the configuration's",
+                dir.display()
+            ));
         }
         let ds = self.spec.obs_dim;
-        let normalizer = ObsNormalizer::load(&dir.join("dpt").join("normalizer.json"), ds).map_err(|e| e.to_string())?;
-        self.learner.optim.import(&dpt, load_moments(&dir.join("dpt_optim.safetensors"))?)?;
+        let normalizer = ObsNormalizer::load(&dir.join("dpt").join("normalizer.json"), ds)
+            .map_err(|e| e.to_string())?;
+        self.learner
+            .optim
+            .import(&dpt, load_moments(&dir.join("dpt_optim.safetensors"))?)?;
         self.learner.dpt = dpt;
         self.learner.updates = state.dpt_updates;
         let p = dir.join("intrinsic_stats.json");
@@ -1087,7 +1221,10 @@ impl Pretrainer {
                 let moments = load_moments(&dir.join("agent_optim.safetensors"))?;
                 ppo.restore(model, moments, normalizer, state.steps, state.agent_updates)?;
             }
-            Explorer::Ddpg { agent, normalizer: n } => {
+            Explorer::Ddpg {
+                agent,
+                normalizer: n,
+            } => {
                 let fresh = DdpgNets {
                     actor: agent.actor.clone(),
                     critic: agent.critic.clone(),
@@ -1099,7 +1236,16 @@ impl Pretrainer {
                     load_moments(&dir.join("agent_optim.safetensors"))?,
                     load_moments(&dir.join("critic_optim.safetensors"))?,
                 ];
-                agent.restore([nets.actor, nets.critic, nets.target_actor, nets.target_critic], moments, state.agent_updates)?;
+                agent.restore(
+                    [
+                        nets.actor,
+                        nets.critic,
+                        nets.target_actor,
+                        nets.target_critic,
+                    ],
+                    moments,
+                    state.agent_updates,
+                )?;
                 *n = normalizer;
             }
             Explorer::Random { normalizer: n } => *n = normalizer,
@@ -1144,18 +1290,26 @@ pub fn save_module<M: Module>(model: &M, path: &Path) -> Result<(), String> {
 
 /// Loads weights written by [`save_module`] into `model` (same architecture; every tensor must fit).
 pub fn load_module<M: Module>(mut model: M, path: &Path) -> Result<M, String> {
-    let bytes = std::fs::read(path).map_err(|e| io(path, format!("cannot read the weights: {e}")))?;
-    let mut store = SafetensorsStore::from_bytes(Some(bytes)).validate(true).allow_partial(false);
-    model
-        .load_from(&mut store)
-        .map_err(|e| io(path, format!("weights do not fit the configuration (or the file is cut off): {e}")))?;
+    let bytes =
+        std::fs::read(path).map_err(|e| io(path, format!("cannot read the weights: {e}")))?;
+    let mut store = SafetensorsStore::from_bytes(Some(bytes))
+        .validate(true)
+        .allow_partial(false);
+    model.load_from(&mut store).map_err(|e| {
+        io(
+            path,
+            format!("weights do not fit the configuration (or the file is cut off): {e}"),
+        )
+    })?;
     Ok(model)
 }
 
 /// What the caller is told as the run goes.
 pub enum Event<'a> {
     /// The run (re)starts at this round of `cfg.rounds`.
-    Start { round: usize },
+    Start {
+        round: usize,
+    },
     Round(&'a RoundMetrics),
 }
 
@@ -1172,8 +1326,12 @@ pub fn run(
     let metrics_path = out.join("metrics.jsonl");
     let cfg_path = out.join("config.toml");
     let (cfg, start) = if resume {
-        let text = std::fs::read_to_string(&cfg_path)
-            .map_err(|e| io(&cfg_path, format!("cannot read ({e}); is this a pretraining run directory?")))?;
+        let text = std::fs::read_to_string(&cfg_path).map_err(|e| {
+            io(
+                &cfg_path,
+                format!("cannot read ({e}); is this a pretraining run directory?"),
+            )
+        })?;
         let cfg = PretrainConfig::parse(&text, &[])?;
         let latest = std::fs::read_to_string(out.join("checkpoints").join("latest")).ok();
         (cfg, latest.map(|l| out.join("checkpoints").join(l.trim())))
@@ -1212,13 +1370,21 @@ pub fn run(
     let ckpts = out.join("checkpoints");
     while p.round < p.cfg.rounds {
         let m = p.round()?;
-        writeln!(metrics, "{}", serde_json::to_string(&m).expect("serialises")).map_err(|e| io(&metrics_path, e))?;
+        writeln!(
+            metrics,
+            "{}",
+            serde_json::to_string(&m).expect("serialises")
+        )
+        .map_err(|e| io(&metrics_path, e))?;
         metrics.flush().map_err(|e| io(&metrics_path, e))?;
         if p.round % p.cfg.checkpoint_every == 0 || p.round == p.cfg.rounds {
             let name = format!("round-{:05}", p.round);
             p.save(&ckpts.join(&name))?;
             write_atomic(&ckpts.join("latest"), name.as_bytes()).map_err(|e| io(&ckpts, e))?;
-            for old in std::fs::read_dir(&ckpts).map_err(|e| io(&ckpts, e))?.flatten() {
+            for old in std::fs::read_dir(&ckpts)
+                .map_err(|e| io(&ckpts, e))?
+                .flatten()
+            {
                 let n = old.file_name().to_string_lossy().to_string();
                 if n.starts_with("round-") && n != name {
                     std::fs::remove_dir_all(old.path()).map_err(|e| io(&old.path(), e))?;
@@ -1227,7 +1393,9 @@ pub fn run(
             // The DPT for fine-tuning, beside the checkpoint.
             let dpt = out.join("dpt");
             bsp_nn::checkpoint::save(p.dpt(), &p.dpt_config, &dpt).map_err(|e| e.to_string())?;
-            p.normalizer().save(&dpt.join("normalizer.json")).map_err(|e| e.to_string())?;
+            p.normalizer()
+                .save(&dpt.join("normalizer.json"))
+                .map_err(|e| e.to_string())?;
         }
         on_event(Event::Round(&m));
     }
@@ -1240,6 +1408,10 @@ pub fn run(
         "capacity": p.cfg.buffer_capacity,
     });
     let bpath = out.join("buffer.json");
-    write_atomic(&bpath, &serde_json::to_vec_pretty(&stats).expect("serialises")).map_err(|e| io(&bpath, e))?;
+    write_atomic(
+        &bpath,
+        &serde_json::to_vec_pretty(&stats).expect("serialises"),
+    )
+    .map_err(|e| io(&bpath, e))?;
     Ok(out.join("dpt"))
 }

@@ -129,10 +129,20 @@ fn task_reward_replaced_by_noise_leaves_the_run_bit_identical() {
             runs.push((comparable(&ms), bytes, buffer));
         }
         assert!(runs[0].0[0].contains("intrinsic_mean"));
-        assert_eq!(runs[0].0, runs[1].0, "{algo}: metrics differ with a noisy task reward");
-        assert!(runs[0].1 == runs[1].1, "{algo}: DPT weights differ with a noisy task reward");
+        assert_eq!(
+            runs[0].0, runs[1].0,
+            "{algo}: metrics differ with a noisy task reward"
+        );
         assert!(
-            runs[0].2.iter().zip(&runs[1].2).all(|(a, b)| a.to_bits() == b.to_bits()),
+            runs[0].1 == runs[1].1,
+            "{algo}: DPT weights differ with a noisy task reward"
+        );
+        assert!(
+            runs[0]
+                .2
+                .iter()
+                .zip(&runs[1].2)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
             "{algo}: buffers differ"
         );
     }
@@ -144,12 +154,18 @@ fn same_seed_same_run_and_another_seed_another() {
     let go = |seed: u64, algo: &str| {
         let mut p = Pretrainer::new(tiny(algo, &[&format!("seed={seed}")])).unwrap();
         let ms: Vec<RoundMetrics> = (0..2).map(|_| p.round().unwrap()).collect();
-        (comparable(&ms), dpt_bytes(&p, &tmp.join(format!("{algo}{seed}"))))
+        (
+            comparable(&ms),
+            dpt_bytes(&p, &tmp.join(format!("{algo}{seed}"))),
+        )
     };
     for algo in ["ddpg", "random"] {
         let (a, b, c) = (go(0, algo), go(0, algo), go(1, algo));
         assert_eq!(a.0, b.0, "{algo}: the same seed gave different metrics");
-        assert!(a.1 == b.1, "{algo}: the same seed gave different DPT weights");
+        assert!(
+            a.1 == b.1,
+            "{algo}: the same seed gave different DPT weights"
+        );
         assert_ne!(a.0, c.0, "{algo}: another seed gave the same run");
     }
 }
@@ -157,14 +173,26 @@ fn same_seed_same_run_and_another_seed_another() {
 #[test]
 fn polyak_moves_the_target_by_tau() {
     let dev = Device::flex();
-    let online = bsp_nn::seeded(&dev, 1, || Mlp::new(3, &[4], 2, Activation::Relu, 1.0, &dev));
-    let target = bsp_nn::seeded(&dev, 2, || Mlp::new(3, &[4], 2, Activation::Relu, 1.0, &dev));
+    let online = bsp_nn::seeded(&dev, 1, || {
+        Mlp::new(3, &[4], 2, Activation::Relu, 1.0, &dev)
+    });
+    let target = bsp_nn::seeded(&dev, 2, || {
+        Mlp::new(3, &[4], 2, Activation::Relu, 1.0, &dev)
+    });
     let w = |m: &Mlp| -> Vec<f32> {
         m.layers
             .iter()
             .flat_map(|l| {
                 let mut v = l.weight.val().into_data().to_vec::<f32>().unwrap();
-                v.extend(l.bias.as_ref().unwrap().val().into_data().to_vec::<f32>().unwrap());
+                v.extend(
+                    l.bias
+                        .as_ref()
+                        .unwrap()
+                        .val()
+                        .into_data()
+                        .to_vec::<f32>()
+                        .unwrap(),
+                );
                 v
             })
             .collect()
@@ -188,11 +216,23 @@ fn ddpg_exploration_noise_is_seeded() {
         activation: Activation::Relu,
     };
     let make = || {
-        bsp_rl::ddpg::Ddpg::new(cfg.clone(), &net, &net, 4, 2, vec![-1.0; 2], vec![1.0; 2], 7, dev.clone()).unwrap()
+        bsp_rl::ddpg::Ddpg::new(
+            cfg.clone(),
+            &net,
+            &net,
+            4,
+            2,
+            vec![-1.0; 2],
+            vec![1.0; 2],
+            7,
+            dev.clone(),
+        )
+        .unwrap()
     };
     let (a, b) = (make(), make());
     let obs = vec![0.1f32, -0.2, 0.3, 0.0, 1.0, 2.0, -1.0, 0.5];
-    let act = |d: &bsp_rl::ddpg::Ddpg, s: u32| d.explore(&d.acting(), &obs, &mut RandomState::new(s));
+    let act =
+        |d: &bsp_rl::ddpg::Ddpg, s: u32| d.explore(&d.acting(), &obs, &mut RandomState::new(s));
     assert_eq!(act(&a, 3), act(&b, 3));
     assert_ne!(act(&a, 3), act(&a, 4));
     assert!(act(&a, 3).iter().all(|x| (-1.0..=1.0).contains(x)));
@@ -234,8 +274,15 @@ fn a_killed_run_resumes_from_its_checkpoint_bit_identically() {
             })
         }));
         assert!(killed.is_err());
-        assert_eq!(std::fs::read_to_string(cut.join("checkpoints/latest")).unwrap(), "round-00002");
-        assert!(run(Some(cfg.clone()), &cut, false, |_| {}).unwrap_err().contains("--resume"));
+        assert_eq!(
+            std::fs::read_to_string(cut.join("checkpoints/latest")).unwrap(),
+            "round-00002"
+        );
+        assert!(
+            run(Some(cfg.clone()), &cut, false, |_| {})
+                .unwrap_err()
+                .contains("--resume")
+        );
         let mut started = None;
         run(None, &cut, true, |e| {
             if let Event::Start { round } = e {
@@ -252,12 +299,25 @@ fn a_killed_run_resumes_from_its_checkpoint_bit_identically() {
                 .collect()
         };
         assert_eq!(lines(&cut).len(), 4);
-        assert_eq!(comparable(&lines(&whole)), comparable(&lines(&cut)), "{algo}: resumed metrics differ");
-        for f in ["dpt/model.safetensors", "checkpoints/round-00004/agent.safetensors"] {
-            assert!(tensors(&whole.join(f)) == tensors(&cut.join(f)), "{algo}: {f} differs after resuming");
+        assert_eq!(
+            comparable(&lines(&whole)),
+            comparable(&lines(&cut)),
+            "{algo}: resumed metrics differ"
+        );
+        for f in [
+            "dpt/model.safetensors",
+            "checkpoints/round-00004/agent.safetensors",
+        ] {
+            assert!(
+                tensors(&whole.join(f)) == tensors(&cut.join(f)),
+                "{algo}: {f} differs after resuming"
+            );
         }
         let f = "dpt/normalizer.json";
-        assert_eq!(std::fs::read(whole.join(f)).unwrap(), std::fs::read(cut.join(f)).unwrap());
+        assert_eq!(
+            std::fs::read(whole.join(f)).unwrap(),
+            std::fs::read(cut.join(f)).unwrap()
+        );
     }
 }
 
@@ -265,7 +325,11 @@ fn a_killed_run_resumes_from_its_checkpoint_bit_identically() {
 fn configuration_errors_name_the_key() {
     let text = bsp_rl::pretrain::preset("walker").unwrap();
     let err = |sets: &[&str]| {
-        PretrainConfig::parse(text, &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap_err()
+        PretrainConfig::parse(
+            text,
+            &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>(),
+        )
+        .unwrap_err()
     };
     assert!(err(&["env.dead_end.cumulative_reward=0.01"]).contains("cumulative_reward"));
     assert!(err(&["ppo.reward_norm=true"]).contains("intrinsic.normalize"));
@@ -315,10 +379,18 @@ fn finetune_cfg(init: &str, extra: &[&str]) -> bsp_rl::RunConfig {
     .map(|s| s.to_string())
     .collect();
     sets.extend(extra.iter().map(|s| s.to_string()));
-    bsp_rl::RunConfig::parse(bsp_rl::config::finetune_preset("walker-stand").unwrap(), &sets).unwrap()
+    bsp_rl::RunConfig::parse(
+        bsp_rl::config::finetune_preset("walker-stand").unwrap(),
+        &sets,
+    )
+    .unwrap()
 }
 
-fn actor_tensors(m: &bsp_rl::nets::ActorCritic, dir: &Path, name: &str) -> std::collections::BTreeMap<String, Vec<u8>> {
+fn actor_tensors(
+    m: &bsp_rl::nets::ActorCritic,
+    dir: &Path,
+    name: &str,
+) -> std::collections::BTreeMap<String, Vec<u8>> {
     let p = dir.join(format!("{name}.safetensors"));
     bsp_rl::pretrain::save_module(m, &p).unwrap();
     tensors(&p)
@@ -333,27 +405,39 @@ fn a_pretrained_backbone_loads_whole_and_the_heads_stay_fresh() {
     let dev = Device::flex().autodiff();
     let pre = bsp_rl::Ppo::new(finetune_cfg(run_dir.to_str().unwrap(), &[]), dev.clone()).unwrap();
     let rnd = bsp_rl::Ppo::new(finetune_cfg("random", &[]), dev.clone()).unwrap();
-    let (p, r) = (actor_tensors(&pre.model, &tmp, "pre"), actor_tensors(&rnd.model, &tmp, "rnd"));
+    let (p, r) = (
+        actor_tensors(&pre.model, &tmp, "pre"),
+        actor_tensors(&rnd.model, &tmp, "rnd"),
+    );
     // Same architecture: the same tensors, of the same sizes.
     assert_eq!(p.keys().collect::<Vec<_>>(), r.keys().collect::<Vec<_>>());
     assert!(p.iter().all(|(k, v)| r[k].len() == v.len()));
     let mut backbone = 0;
     for (k, v) in &p {
         if let Some(name) = k.strip_prefix("actor.Dpt.backbone.") {
-            assert_eq!(v, &dpt[&format!("backbone.{name}")], "{k} is not the pretrained weight");
+            assert_eq!(
+                v,
+                &dpt[&format!("backbone.{name}")],
+                "{k} is not the pretrained weight"
+            );
             assert_ne!(v, &r[k], "{k}: the random init equals the pretrained one");
             backbone += 1;
         } else {
             // Heads and critic: fresh, from the run's seed streams, as in the random-init run.
             assert_eq!(v, &r[k], "{k} differs between the two inits");
             if let Some(name) = k.strip_prefix("actor.Dpt.action_head.") {
-                assert_ne!(v, &dpt[&format!("action_head.{name}")], "{k} came from the checkpoint");
+                assert_ne!(
+                    v,
+                    &dpt[&format!("action_head.{name}")],
+                    "{k} came from the checkpoint"
+                );
             }
         }
     }
     assert!(backbone >= 10, "only {backbone} backbone tensors");
     // The pretraining normaliser comes along.
-    let n = bsp_env::wrappers::ObsNormalizer::load(&run_dir.join("dpt/normalizer.json"), 24).unwrap();
+    let n =
+        bsp_env::wrappers::ObsNormalizer::load(&run_dir.join("dpt/normalizer.json"), 24).unwrap();
     assert_eq!(pre.normalizer.stats, n.stats);
     assert_eq!(rnd.normalizer.stats.count, 0);
 }
