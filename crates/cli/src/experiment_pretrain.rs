@@ -124,7 +124,7 @@ fn metric(m: &RoundMetrics, name: &str) -> f64 {
 }
 
 /// (file stem, metric, title, y axis) of every plot, each drawn per body.
-const PLOTS: [(&str, &str, &str, &str); 5] = [
+const PLOTS: [(&str, &str, &str, &str); 6] = [
     (
         "intrinsic",
         "intrinsic_mean",
@@ -135,6 +135,12 @@ const PLOTS: [(&str, &str, &str, &str); 5] = [
         "mlm_loss",
         "mlm_loss_train",
         "DPT masked-reconstruction loss (train batches)",
+        "MLM loss",
+    ),
+    (
+        "mlm_loss_heldout",
+        "mlm_loss_heldout",
+        "DPT masked-reconstruction loss on held-out random-policy data",
         "MLM loss",
     ),
     (
@@ -263,8 +269,8 @@ fn aggregate(
     }
     // The table of final values.
     let mut table = String::from(
-        "| body | explorer | held-out next-state error | copy-last | MLM loss (train) | intrinsic reward | \
-         saturation | coverage (nats) | dead-end truncations |\n|---|---|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| body | explorer | held-out next-state error | copy-last | held-out MLM loss | MLM loss (train) | \
+         intrinsic reward | saturation | coverage (nats) | dead-end truncations |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for (body, variant, per) in &all {
         let f = |name: &str| {
@@ -288,8 +294,9 @@ fn aggregate(
             .flat_map(|ms| ms.iter().map(|m| m.truncations["dead_end"]))
             .sum();
         table.push_str(&format!(
-            "| {body} | {variant} | {} | {copy:.2} | {} | {} | {} | {} | {dead} |\n",
+            "| {body} | {variant} | {} | {copy:.2} | {} | {} | {} | {} | {} | {dead} |\n",
             f("next_state_error_heldout"),
+            f("mlm_loss_heldout"),
             f("mlm_loss_train"),
             f("intrinsic_mean"),
             f("action_saturation"),
@@ -309,7 +316,7 @@ fn aggregate(
          Files: `<body>-<explorer>-seedS.csv` (every round of every run), `rounds.csv` (all, long format), \
          `summary.json` (held-out next-state error per body x explorer x round), plots `<metric>_<body>.png/.svg` \
          (mean over seeds with the 95% band, thin lines: seeds): `intrinsic` (Figure 4), `action_saturation` \
-         (Figure 5), `mlm_loss`, `heldout_next_state`, `coverage`.\n",
+         (Figure 5), `mlm_loss`, `mlm_loss_heldout`, `heldout_next_state`, `coverage`.\n",
         all[0].2[0].last().map_or(0, |m| m.dpt_updates)
     );
     let path = out.join("README.md");

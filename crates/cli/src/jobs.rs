@@ -47,6 +47,9 @@ pub fn run_jobs(
                 .stderr(log)
                 .stdin(Stdio::null())
                 .spawn()?;
+            if bar.is_hidden() {
+                println!("{}: started (log {})", job.label, job.log.display());
+            }
             running.push((job, child));
         }
         if running.is_empty() {
@@ -61,7 +64,12 @@ pub fn run_jobs(
                 }
                 Some(_) => {
                     done += job.total;
-                    bar.println(format!("{}: finished", job.label));
+                    // Shown even where the bar is not (output not a terminal).
+                    if bar.is_hidden() {
+                        println!("{}: finished", job.label);
+                    } else {
+                        bar.println(format!("{}: finished", job.label));
+                    }
                 }
                 None => still.push((job, child)),
             }
