@@ -183,14 +183,14 @@ fn polyak_moves_the_target_by_tau() {
         m.layers
             .iter()
             .flat_map(|l| {
-                let mut v = l.weight.val().into_data().to_vec::<f32>().unwrap();
+                let mut v = l.weight.val().into_data().try_into_vec::<f32>().unwrap();
                 v.extend(
                     l.bias
                         .as_ref()
                         .unwrap()
                         .val()
                         .into_data()
-                        .to_vec::<f32>()
+                        .try_into_vec::<f32>()
                         .unwrap(),
                 );
                 v
