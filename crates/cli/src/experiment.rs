@@ -3,7 +3,7 @@
 //! interrupted experiment resumes where it stopped (a seed cut off mid-run restarts). The results land in
 //! `results/NAME/` under the results contract.
 use crate::jobs::{Job, run_jobs};
-use crate::results::{Curve, Entry, plot, write_summary};
+use crate::results::{Curve, Entry, plot, write_readme, write_summary};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use std::path::{Path, PathBuf};
@@ -97,7 +97,7 @@ pub(crate) fn read_evals(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
         .collect()
 }
 
-fn last_step(run: &Path) -> usize {
+pub(crate) fn last_step(run: &Path) -> usize {
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .ok()
         .and_then(|t| t.lines().last().map(String::from))
@@ -315,12 +315,7 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, seeds: u64, steps: us
         step = last.step,
         verdict = if last.iqm >= 600.0 { "met" } else { "not met" },
     );
-    let path = out.join("README.md");
-    let keep = std::fs::read_to_string(&path)
-        .ok()
-        .and_then(|t| t.find("\n## Reading").map(|i| t[i..].to_string()))
-        .unwrap_or_default();
-    std::fs::write(&path, readme + &keep)?;
+    write_readme(&out, readme)?;
     println!(
         "{}: final IQM {:.1} [{:.1}, {:.1}] over {} seeds; results in {}",
         s.name,

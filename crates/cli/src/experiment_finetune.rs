@@ -4,14 +4,14 @@
 //! seed S (`pretrain-seedS`, the walker preset). Runs go to `runs/experiments/finetune-walker/`, finished ones are
 //! kept (if their configuration is this invocation's), unfinished pretraining runs resume from their checkpoint,
 //! unfinished fine-tuning runs restart. Results in `results/finetune-walker/`.
-use crate::experiment::{ExperimentArgs, read_evals};
+use crate::experiment::{ExperimentArgs, last_step, read_evals};
+use crate::experiment_pretrain::{pretrain_job, rounds_done};
 use crate::jobs::{Job, run_jobs};
 use crate::pretrain_cmd::{Algo, resolve};
-use crate::results::{Curve, Entry, plot, write_summary};
+use crate::results::{Curve, Entry, plot, write_readme, write_summary};
 use crate::train_cmd::finetune_config;
 use anyhow::{Context, Result, bail};
 use bsp_rl::RunConfig;
-use bsp_rl::pretrain::PretrainConfig;
 use std::path::{Path, PathBuf};
 
 pub const NAME: &str = "finetune-walker";
@@ -28,15 +28,6 @@ fn thresholds(task: &str) -> [f64; 3] {
         "walker-walk" => [300.0, 500.0, 700.0],
         _ => [150.0, 250.0, 350.0],
     }
-}
-
-fn last_step(dir: &Path) -> u64 {
-    std::fs::read_to_string(dir.join("metrics.jsonl"))
-        .ok()
-        .and_then(|t| t.lines().last().map(String::from))
-        .and_then(|l| serde_json::from_str::<serde_json::Value>(&l).ok())
-        .and_then(|v| v["step"].as_u64())
-        .unwrap_or(0)
 }
 
 /// Keeps a finished run whose configuration is `want`, refuses one with another, clears an unfinished one.
@@ -107,52 +98,21 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         sets.extend(args.pretrain_sets.iter().cloned());
         let want = resolve("walker", Algo::Ppo, None, &sets)?;
         let dir = runs.join(format!("pretrain-seed{seed}"));
-        let label = format!("pretrain seed {seed}");
-        let mut a: Vec<String> = vec!["pretrain".into(), "--log".into()];
-        if dir.join("config.toml").exists() {
-            let got =
-                PretrainConfig::parse(&std::fs::read_to_string(dir.join("config.toml"))?, &[]).ok();
-            if got.as_ref() != Some(&want) {
-                bail!(
-                    "{} was pretrained with another configuration (--pretrain-steps); move it away",
-                    dir.display()
-                );
-            }
-            if dir.join("buffer.json").exists() {
-                println!("{label}: done earlier, kept");
-                continue;
-            }
-            if dir.join("checkpoints").join("latest").exists() {
-                a.extend(["--resume".into(), dir.display().to_string()]);
-            } else {
-                std::fs::remove_dir_all(&dir)?;
-            }
-        }
-        if a.len() == 2 {
-            a.extend([
-                "--body".into(),
-                "walker".into(),
-                "--out".into(),
-                dir.display().to_string(),
-            ]);
-            a = args_with_sets(a, &sets);
-        }
-        phase1.push(Job {
-            label,
-            log: runs.join(format!("pretrain-seed{seed}.log")),
-            dir,
-            args: a,
-            total: rounds as u64,
-        });
+        phase1.extend(pretrain_job(
+            &dir,
+            &want,
+            "ppo",
+            &sets,
+            format!("pretrain seed {seed}"),
+            rounds,
+        )?);
     }
     run_jobs(
         &format!("{NAME} pretraining"),
         "rounds",
         phase1,
         args.jobs,
-        |d| {
-            std::fs::read_to_string(d.join("metrics.jsonl")).map_or(0, |t| t.lines().count() as u64)
-        },
+        rounds_done,
     )?;
     // Phase 2: fine-tuning from both inits, and the baseline.
     let mut phase2 = Vec::new();
@@ -218,7 +178,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         "steps",
         phase2,
         args.jobs,
-        last_step,
+        |d| last_step(d) as u64,
     )?;
     aggregate(args, &runs, &tasks, seeds, steps, pretrain_steps)
 }
@@ -384,12 +344,7 @@ fn aggregate(
          long format), `summary.json` (task x variant x eval step), `learning_curve_<task>.png/.svg` (IQM with its \
          95% band, thin lines: seeds). `bsp report results/{NAME}` draws them with the published anchors.\n"
     );
-    let path = out.join("README.md");
-    let keep = std::fs::read_to_string(&path)
-        .ok()
-        .and_then(|t| t.find("\n## Reading").map(|i| t[i..].to_string()))
-        .unwrap_or_default();
-    std::fs::write(&path, readme + &keep)?;
+    write_readme(&out, readme)?;
     println!("{NAME}: results in {}", out.display());
     Ok(())
 }

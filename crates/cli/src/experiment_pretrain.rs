@@ -5,7 +5,7 @@
 use crate::experiment::ExperimentArgs;
 use crate::jobs::{Job, run_jobs};
 use crate::pretrain_cmd::{Algo, resolve};
-use crate::results::{Curve, Entry, plot, write_summary};
+use crate::results::{Curve, Entry, plot, write_readme, write_summary};
 use anyhow::{Context, Result, bail};
 use bsp_rl::pretrain::{PretrainConfig, RoundMetrics};
 use std::path::{Path, PathBuf};
@@ -23,6 +23,61 @@ const CELLS: [(&str, Algo, &str); 5] = [
     ("humanoid", Algo::Ddpg, "ddpg"),
 ];
 
+/// The `bsp pretrain` job of `dir` for configuration `want` (`sets` applied to the `variant` explorer's preset):
+/// None when a finished run with that configuration is there; a resume when an unfinished one has a checkpoint;
+/// a fresh run otherwise. A run of another configuration is an error.
+pub(crate) fn pretrain_job(
+    dir: &Path,
+    want: &PretrainConfig,
+    variant: &str,
+    sets: &[String],
+    label: String,
+    rounds: usize,
+) -> Result<Option<Job>> {
+    let mut a: Vec<String> = vec!["pretrain".into(), "--log".into()];
+    if dir.join("config.toml").exists() {
+        let text = std::fs::read_to_string(dir.join("config.toml"))?;
+        let got = PretrainConfig::parse(&text, &[]).ok();
+        if got.as_ref() != Some(want) {
+            bail!(
+                "{} was run with another configuration than this experiment's (--steps, --pretrain-steps, --set, \
+                 --pretrain-set); move it away or pass the same options",
+                dir.display()
+            );
+        }
+        if dir.join("buffer.json").exists() {
+            println!("{label}: done earlier, kept");
+            return Ok(None);
+        }
+        if dir.join("checkpoints").join("latest").exists() {
+            println!("{label}: unfinished, resuming from its checkpoint");
+            a.extend(["--resume".into(), dir.display().to_string()]);
+        } else {
+            std::fs::remove_dir_all(dir)?;
+        }
+    }
+    if a.len() == 2 {
+        a.extend([
+            "--body".into(),
+            want.env.task.clone(),
+            "--algo".into(),
+            variant.into(),
+        ]);
+        a.extend(["--out".into(), dir.display().to_string()]);
+        for s in sets {
+            a.extend(["--set".into(), s.clone()]);
+        }
+    }
+    let log = dir.with_extension("log");
+    Ok(Some(Job {
+        label,
+        log,
+        dir: dir.to_path_buf(),
+        args: a,
+        total: rounds as u64,
+    }))
+}
+
 fn read_metrics(dir: &Path) -> Result<Vec<RoundMetrics>> {
     let p = dir.join("metrics.jsonl");
     let text =
@@ -35,7 +90,7 @@ fn read_metrics(dir: &Path) -> Result<Vec<RoundMetrics>> {
         .collect()
 }
 
-fn rounds_done(dir: &Path) -> u64 {
+pub(crate) fn rounds_done(dir: &Path) -> u64 {
     std::fs::read_to_string(dir.join("metrics.jsonl"))
         .map(|t| t.lines().count() as u64)
         .unwrap_or(0)
@@ -62,48 +117,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
             let want = resolve(body, algo, None, &sets)?;
             let dir = runs.join(format!("{body}-{variant}-seed{seed}"));
             let label = format!("{body} {variant} seed {seed}");
-            let mut a: Vec<String> = vec!["pretrain".into(), "--log".into()];
-            if dir.join("config.toml").exists() {
-                let text = std::fs::read_to_string(dir.join("config.toml"))?;
-                let got = PretrainConfig::parse(&text, &[]).ok();
-                if got.as_ref() != Some(&want) {
-                    bail!(
-                        "{} was run with another configuration than this experiment's (--steps, --set); move it \
-                         away or pass the same options",
-                        dir.display()
-                    );
-                }
-                if dir.join("buffer.json").exists() {
-                    println!("{label}: done earlier, kept");
-                    continue;
-                }
-                if dir.join("checkpoints").join("latest").exists() {
-                    println!("{label}: unfinished, resuming from its checkpoint");
-                    a.extend(["--resume".into(), dir.display().to_string()]);
-                } else {
-                    std::fs::remove_dir_all(&dir)?;
-                }
-            }
-            if a.len() == 2 {
-                a.extend([
-                    "--body".into(),
-                    body.into(),
-                    "--algo".into(),
-                    variant.into(),
-                    "--out".into(),
-                    dir.display().to_string(),
-                ]);
-                for s in &sets {
-                    a.extend(["--set".into(), s.clone()]);
-                }
-            }
-            jobs.push(Job {
-                label,
-                log: runs.join(format!("{body}-{variant}-seed{seed}.log")),
-                dir,
-                args: a,
-                total: rounds as u64,
-            });
+            jobs.extend(pretrain_job(&dir, &want, variant, &sets, label, rounds)?);
         }
     }
     run_jobs(NAME, "rounds", jobs, args.jobs, rounds_done)?;
@@ -319,12 +333,7 @@ fn aggregate(
          (Figure 5), `mlm_loss`, `mlm_loss_heldout`, `heldout_next_state`, `coverage`.\n",
         all[0].2[0].last().map_or(0, |m| m.dpt_updates)
     );
-    let path = out.join("README.md");
-    let keep = std::fs::read_to_string(&path)
-        .ok()
-        .and_then(|t| t.find("\n## Reading").map(|i| t[i..].to_string()))
-        .unwrap_or_default();
-    std::fs::write(&path, readme + &keep)?;
+    write_readme(&out, readme)?;
     println!("{NAME}: results in {}", out.display());
     Ok(())
 }

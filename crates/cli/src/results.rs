@@ -65,6 +65,17 @@ pub fn write_summary(dir: &Path, experiment: &str, command: &str, entries: &[Ent
         .with_context(|| format!("cannot write {}", path.display()))
 }
 
+/// Writes an experiment's `README.md` from `text`, keeping the `## Reading` section (and what follows it) that a
+/// person wrote into the previous one.
+pub fn write_readme(dir: &Path, text: String) -> Result<()> {
+    let path = dir.join("README.md");
+    let keep = std::fs::read_to_string(&path)
+        .ok()
+        .and_then(|t| t.find("\n## Reading").map(|i| t[i..].to_string()))
+        .unwrap_or_default();
+    std::fs::write(&path, text + &keep).with_context(|| format!("cannot write {}", path.display()))
+}
+
 /// One curve to draw: IQM and its interval per step, and optionally each seed's own curve.
 pub struct Curve {
     pub label: String,

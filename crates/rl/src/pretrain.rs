@@ -459,14 +459,7 @@ impl Probe {
             ObsNormalizer::new(spec.obs_dim, None, 1e-8).map_err(|e| e.to_string())?;
         let segments =
             collect_segments(&mut envs, bsp_env::TIME_LIMIT_STEPS, &mut identity, |obs| {
-                (0..obs.len() / spec.obs_dim * spec.act_dim)
-                    .map(|i| {
-                        rng.uniform(
-                            spec.action_low[i % spec.act_dim],
-                            spec.action_high[i % spec.act_dim],
-                        )
-                    })
-                    .collect()
+                random_actions(spec, obs.len() / spec.obs_dim, &mut rng)
             })?;
         let total: usize = segments.iter().map(|s| s.episode.steps()).sum();
         let mut buffer = TrajectoryBuffer::new(total);
@@ -538,6 +531,18 @@ impl Probe {
         let n = n.max(1) as f64;
         (mlm / n, err / n, copy / n)
     }
+}
+
+/// `rows` action vectors drawn uniformly within the action bounds, `[rows, act_dim]` row-major.
+fn random_actions(spec: &EnvSpec, rows: usize, rng: &mut RandomState) -> Vec<f64> {
+    (0..rows * spec.act_dim)
+        .map(|i| {
+            rng.uniform(
+                spec.action_low[i % spec.act_dim],
+                spec.action_high[i % spec.act_dim],
+            )
+        })
+        .collect()
 }
 
 /// Steps `envs` for `n_steps` with `act` (normalised observations `[n, obs_dim]` to actions `[n, act_dim]`),
@@ -1008,14 +1013,7 @@ impl Pretrainer {
                 let spec = &self.spec;
                 let segments =
                     collect_segments(&mut envs, self.cfg.collect.n_steps, normalizer, |obs| {
-                        (0..obs.len() / spec.obs_dim * spec.act_dim)
-                            .map(|i| {
-                                rng.uniform(
-                                    spec.action_low[i % spec.act_dim],
-                                    spec.action_high[i % spec.act_dim],
-                                )
-                            })
-                            .collect()
+                        random_actions(spec, obs.len() / spec.obs_dim, &mut rng)
                     })?;
                 seconds.collect = tc.elapsed().as_secs_f64();
                 absorbed = learner.absorb(&segments, normalizer, r)?;
@@ -1131,12 +1129,7 @@ impl Pretrainer {
                 p.updates
             }
             Explorer::Ddpg { agent, .. } => {
-                let nets = DdpgNets {
-                    actor: agent.actor.clone(),
-                    critic: agent.critic.clone(),
-                    target_actor: agent.target_actor.clone(),
-                    target_critic: agent.target_critic.clone(),
-                };
+                let nets = DdpgNets::of(agent);
                 save_module(&nets, &dir.join("agent.safetensors"))?;
                 let [a, c] = agent.moments();
                 save_moments(&dir.join("agent_optim.safetensors"), &a)?;
@@ -1225,12 +1218,7 @@ impl Pretrainer {
                 agent,
                 normalizer: n,
             } => {
-                let fresh = DdpgNets {
-                    actor: agent.actor.clone(),
-                    critic: agent.critic.clone(),
-                    target_actor: agent.target_actor.clone(),
-                    target_critic: agent.target_critic.clone(),
-                };
+                let fresh = DdpgNets::of(agent);
                 let nets = load_module(fresh, &dir.join("agent.safetensors"))?;
                 let moments = [
                     load_moments(&dir.join("agent_optim.safetensors"))?,
@@ -1274,6 +1262,17 @@ struct DdpgNets {
     critic: Mlp,
     target_actor: Mlp,
     target_critic: Mlp,
+}
+
+impl DdpgNets {
+    fn of(agent: &Ddpg) -> Self {
+        Self {
+            actor: agent.actor.clone(),
+            critic: agent.critic.clone(),
+            target_actor: agent.target_actor.clone(),
+            target_critic: agent.target_critic.clone(),
+        }
+    }
 }
 
 fn io(path: &Path, e: impl std::fmt::Display) -> String {
