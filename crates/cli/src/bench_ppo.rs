@@ -42,18 +42,20 @@ pub struct PpoBenchArgs {
 struct Row {
     config: &'static str,
     actor: &'static str,
+    engine: &'static str,
     bsp_sps: f64,
     sb3_sps: Option<f64>,
     ratio_vs_sb3: Option<f64>,
 }
 
-fn config(name: &str, steps: usize, dpt: bool) -> Result<RunConfig> {
+fn config(name: &str, steps: usize, dpt: bool, engine: &str) -> Result<RunConfig> {
     let preset = bsp_rl::config::preset("walker-stand").expect("walker-stand preset");
     // No target-KL stop: both sides do the full epochs x minibatches of work every iteration.
     let mut sets = vec![
         format!("total_steps={steps}"),
         "eval.episodes=1".into(),
         "ppo.target_kl=none".into(),
+        format!("ppo.engine=\"{engine}\""),
     ];
     if name == "sb3-defaults" {
         sets.extend(
@@ -179,52 +181,73 @@ pub fn bench_ppo(args: PpoBenchArgs) -> Result<()> {
         );
     }
     let mut rows = Vec::new();
+    const ENGINES: [&str; 2] = ["tensor", "host"];
     for name in ["preset", "sb3-defaults"] {
-        let cfg = config(name, args.steps, false)?;
-        let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+        // Rounds alternate bsp's two engines and SB3 on the same config, so drifts of this VM's speed hit all alike.
+        let cfgs: Vec<RunConfig> = ENGINES
+            .iter()
+            .map(|e| config(name, args.steps, false, e))
+            .collect::<Result<_>>()?;
+        let (mut ours, mut theirs) = (vec![Vec::new(); ENGINES.len()], Vec::new());
         for round in 0..args.rounds {
-            ours.push(bsp_sps(cfg.clone())?);
+            for (k, cfg) in cfgs.iter().enumerate() {
+                ours[k].push(bsp_sps(cfg.clone())?);
+            }
             if args.vs_sb3 {
-                theirs.push(sb3_sps(&python, &cfg)?);
+                theirs.push(sb3_sps(&python, &cfgs[0])?);
             }
             if !args.json {
+                let b: Vec<String> = ENGINES
+                    .iter()
+                    .zip(&ours)
+                    .map(|(e, o)| format!("bsp {e} {:.0} steps/s", o[round]))
+                    .collect();
                 eprintln!(
-                    "{name} round {}: bsp {:.0} steps/s{}",
+                    "{name} round {}: {}{}",
                     round + 1,
-                    ours[round],
+                    b.join(", "),
                     theirs
                         .get(round)
                         .map_or(String::new(), |s| format!(", SB3 {s:.0} steps/s"))
                 );
             }
         }
-        let b = median(ours);
         let s = (!theirs.is_empty()).then(|| median(theirs));
-        rows.push(Row {
-            config: if name == "preset" {
-                "preset"
-            } else {
-                "sb3-defaults"
-            },
-            actor: "mlp",
-            bsp_sps: b,
-            sb3_sps: s,
-            ratio_vs_sb3: s.map(|s| b / s),
-        });
+        for (engine, o) in ENGINES.iter().zip(ours) {
+            let b = median(o);
+            rows.push(Row {
+                config: if name == "preset" {
+                    "preset"
+                } else {
+                    "sb3-defaults"
+                },
+                actor: "mlp",
+                engine,
+                bsp_sps: b,
+                sb3_sps: s,
+                ratio_vs_sb3: s.map(|s| b / s),
+            });
+        }
     }
-    let dpt = config("preset", args.dpt_steps, true)?;
+    let dpt = config("preset", args.dpt_steps, true, "tensor")?;
     let d: Vec<f64> = (0..1)
         .map(|_| bsp_sps(dpt.clone()))
         .collect::<Result<_>>()?;
     rows.push(Row {
         config: "preset",
         actor: "dpt",
+        engine: "tensor",
         bsp_sps: median(d),
         sb3_sps: None,
         ratio_vs_sb3: None,
     });
     if args.json {
-        let ratio = rows[0].ratio_vs_sb3;
+        // The headline ratio: the preset with the faster engine (the host engine, where it is faster).
+        let ratio = rows
+            .iter()
+            .filter(|r| r.config == "preset" && r.actor == "mlp")
+            .max_by(|a, b| a.bsp_sps.total_cmp(&b.bsp_sps))
+            .and_then(|r| r.ratio_vs_sb3);
         println!(
             "{}",
             serde_json::to_string_pretty(
@@ -234,13 +257,14 @@ pub fn bench_ppo(args: PpoBenchArgs) -> Result<()> {
         );
     } else {
         println!(
-            "| config | actor | bsp steps/s | SB3 steps/s | ratio |\n|---|---|---:|---:|---:|"
+            "| config | actor | engine | bsp steps/s | SB3 steps/s | ratio |\n|---|---|---|---:|---:|---:|"
         );
         for r in &rows {
             println!(
-                "| {} | {} | {:.0} | {} | {} |",
+                "| {} | {} | {} | {:.0} | {} | {} |",
                 r.config,
                 r.actor,
+                r.engine,
                 r.bsp_sps,
                 r.sb3_sps.map_or("-".into(), |s| format!("{s:.0}")),
                 r.ratio_vs_sb3.map_or("-".into(), |s| format!("{s:.2}x"))

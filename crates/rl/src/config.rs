@@ -96,8 +96,20 @@ pub struct PpoConfig {
     pub log_std_init: f64,
     /// The tanh soft clip of spec 4.5; None: an unbounded log-std as in SB3.
     pub log_std_bounds: Option<LogStdBounds>,
-    /// Worker threads stepping the envs.
+    /// Worker threads stepping the envs (and, with the host engine, computing each minibatch's two halves).
     pub threads: usize,
+    /// How minibatch updates are computed: "tensor" (burn's autodiff; any actor) or "host" (the MLP actor-critic's
+    /// forward and backward by hand on gemm kernels, with batched acting: `bsp_rl::hostnet`). Same loss, other
+    /// summation order: runs differ in the last bits, then diverge as RL runs do.
+    pub engine: Engine,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Engine {
+    #[default]
+    Tensor,
+    Host,
 }
 
 impl Default for PpoConfig {
@@ -130,6 +142,7 @@ impl Default for PpoConfig {
                 max: 2.0,
             }),
             threads: 2,
+            engine: Engine::Tensor,
         }
     }
 }
@@ -320,6 +333,12 @@ impl RunConfig {
                 .map_err(|e| format!("ppo.log_std_bounds: {e}"))?;
             b.inverse(p.log_std_init)
                 .map_err(|e| format!("ppo.log_std_init: {e}"))?;
+        }
+        if p.engine == Engine::Host && self.actor.kind != ActorKind::Mlp {
+            return Err(
+                "ppo.engine = \"host\" trains the MLP actor only; the DPT actor needs ppo.engine = \"tensor\""
+                    .into(),
+            );
         }
         let f = &self.finetune;
         if (f.init.is_some() || f.freeze_backbone_updates > 0 || f.backbone_lr.is_some())

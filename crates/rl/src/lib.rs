@@ -4,6 +4,7 @@ pub mod config;
 pub mod ddpg;
 pub mod gae;
 pub mod history;
+pub mod hostnet;
 pub mod nets;
 pub mod optim;
 pub mod policy;
@@ -11,5 +12,5 @@ pub mod ppo;
 pub mod pretrain;
 pub mod run;
 
-pub use config::RunConfig;
+pub use config::{Engine, RunConfig};
 pub use ppo::{EvalResult, Ppo, UpdateStats};

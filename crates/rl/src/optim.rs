@@ -83,15 +83,23 @@ impl ModuleMapper for Apply<'_> {
             .convert::<f32>()
             .try_into_vec::<f32>()
             .expect("f32 parameter");
-        let (b1, b2, eps) = (self.opt.beta1, self.opt.beta2, self.opt.eps);
+        self.opt.update(id, &mut w, &g, self.lr, self.scale);
+        let t = Tensor::<D>::from_data(TensorData::new(w, shape), &device).require_grad();
+        Param::from_mapped_value(id, t, mapper)
+    }
+}
+
+impl HostAdam {
+    /// One Adam step of parameter `id` (weights `w`, gradient `g` before the clip's `scale`).
+    fn update(&mut self, id: ParamId, w: &mut [f32], g: &[f32], lr: f64, scale: f64) {
+        let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
         let n = w.len();
-        let lr = self.lr * self.opt.lr_scale.get(&id).copied().unwrap_or(1.0);
-        if self.opt.weight_decay != 0.0 {
-            let keep = (1.0 - lr * self.opt.weight_decay) as f32;
+        let lr = lr * self.lr_scale.get(&id).copied().unwrap_or(1.0);
+        if self.weight_decay != 0.0 {
+            let keep = (1.0 - lr * self.weight_decay) as f32;
             w.iter_mut().for_each(|x| *x *= keep);
         }
         let (m, v, t) = self
-            .opt
             .state
             .entry(id)
             .or_insert_with(|| (vec![0.0; n], vec![0.0; n], 0));
@@ -104,7 +112,7 @@ impl ModuleMapper for Apply<'_> {
             b2 as f32,
             eps as f32,
             bc2_sqrt as f32,
-            self.scale as f32,
+            scale as f32,
         );
         for i in 0..n {
             let gi = g[i] * scale;
@@ -112,9 +120,38 @@ impl ModuleMapper for Apply<'_> {
             v[i] = b2 * v[i] + (1.0 - b2) * gi * gi;
             w[i] -= step * m[i] / (v[i].sqrt() / bc2_sqrt + eps);
         }
-        let t = Tensor::<D>::from_data(TensorData::new(w, shape), &device).require_grad();
-        Param::from_mapped_value(id, t, mapper)
     }
+
+    /// [`HostAdam::step`] on host copies of the parameters (the host engine): `grads[i]` belongs to `params[i]`,
+    /// the clip norm is summed in that order. Returns the norm before clipping.
+    pub fn step_host(
+        &mut self,
+        lr: f64,
+        params: Vec<(ParamId, &mut [f32])>,
+        grads: &[Vec<f32>],
+        max_norm: Option<f64>,
+    ) -> f64 {
+        assert_eq!(params.len(), grads.len(), "one gradient per parameter");
+        let norm = global_norm(grads.iter().map(|g| g.as_slice()));
+        let scale = match max_norm {
+            Some(c) if norm > c => c / (norm + 1e-6),
+            _ => 1.0,
+        };
+        for ((id, w), g) in params.into_iter().zip(grads) {
+            assert_eq!(w.len(), g.len(), "gradient shape");
+            self.update(id, w, g, lr, scale);
+        }
+        norm
+    }
+}
+
+/// The global L2 norm of gradients, summed in f64 in the order given.
+fn global_norm<'a>(grads: impl Iterator<Item = &'a [f32]>) -> f64 {
+    grads
+        .flat_map(|g| g.iter())
+        .map(|&x| (x as f64) * (x as f64))
+        .sum::<f64>()
+        .sqrt()
 }
 
 impl HostAdam {
@@ -200,12 +237,7 @@ impl HostAdam {
                 ordered.push((id, g));
             }
         }
-        let norm = ordered
-            .iter()
-            .flat_map(|(_, g)| g.iter())
-            .map(|&x| (x as f64) * (x as f64))
-            .sum::<f64>()
-            .sqrt();
+        let norm = global_norm(ordered.iter().map(|(_, g)| g.as_slice()));
         let scale = match max_norm {
             Some(c) if norm > c => c / (norm + 1e-6),
             _ => 1.0,

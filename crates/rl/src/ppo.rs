@@ -2,9 +2,10 @@
 //! minibatch, optional value clipping, global gradient-norm clip, optional target-KL stop, linear LR option) with
 //! the method's additions: the tanh soft-clipped log-std (spec 4.5), the entropy and smoothness terms of spec 4.2,
 //! Welford observation normalisation (spec 4.1) and a DPT actor over per-env history.
-use crate::config::{ActorKind, RunConfig, Schedule};
+use crate::config::{ActorKind, Engine, RunConfig, Schedule};
 use crate::gae::{GaeInput, explained_variance, gae};
 use crate::history::{History, WindowBatchHost};
+use crate::hostnet::{HostActorCritic, HostNet, LossCoefs, Minibatch};
 use crate::nets::{ActorCritic, ActorInput, ActorNet, DptActor, HostMlp, Mlp};
 use crate::optim::HostAdam;
 use crate::policy::{
@@ -57,22 +58,45 @@ pub struct EvalResult {
     pub mean: f64,
 }
 
+/// A host copy of an MLP for acting: the row-by-row loop of [`HostMlp`] (the tensor engine's, kept so its runs
+/// reproduce) or the host engine's batched gemm forward.
+enum HostCopy {
+    Loop(HostMlp),
+    Gemm(HostNet),
+}
+
+impl HostCopy {
+    fn new(m: &Mlp, engine: Engine) -> Self {
+        match engine {
+            Engine::Tensor => HostCopy::Loop(HostMlp::new(m)),
+            Engine::Host => HostCopy::Gemm(HostNet::of(m)),
+        }
+    }
+
+    fn forward(&self, x: &[f32]) -> Vec<f32> {
+        match self {
+            HostCopy::Loop(m) => m.forward(x),
+            HostCopy::Gemm(n) => n.output(x, x.len() / n.layers[0].d_in),
+        }
+    }
+}
+
 /// The networks as used for acting: host copies of MLPs, the tensor model for the DPT actor.
 struct Acting {
     model: ActorCritic,
-    actor: Option<HostMlp>,
-    critic: HostMlp,
+    actor: Option<HostCopy>,
+    critic: HostCopy,
 }
 
 impl Acting {
-    fn new(model: &ActorCritic) -> Self {
+    fn new(model: &ActorCritic, engine: Engine) -> Self {
         let model = model.valid();
         Self {
             actor: match &model.actor {
-                ActorNet::Mlp(m) => Some(HostMlp::new(m)),
+                ActorNet::Mlp(m) => Some(HostCopy::new(m, engine)),
                 ActorNet::Dpt(_) => None,
             },
-            critic: HostMlp::new(&model.critic),
+            critic: HostCopy::new(&model.critic, engine),
             model,
         }
     }
@@ -439,7 +463,7 @@ impl Ppo {
                 })
                 .collect();
         }
-        let infer = Acting::new(&self.model);
+        let infer = Acting::new(&self.model, self.cfg.ppo.engine);
         let dev = Device::flex();
         let log_std: Vec<f64> = host(self.log_std(&infer.model))
             .iter()
@@ -672,6 +696,32 @@ impl Ppo {
         let dev = self.device.clone();
         let mut sums = [0.0f64; 6];
         let (mut count, mut grad_norm) = (0usize, 0.0);
+        let mut host_ac = match p.engine {
+            Engine::Host => Some(
+                HostActorCritic::of(&self.model)
+                    .ok_or("ppo.engine = \"host\" needs the MLP actor")?,
+            ),
+            Engine::Tensor => None,
+        };
+        let coefs = LossCoefs {
+            clip_range: p.clip_range as f32,
+            clip_range_vf: p.clip_range_vf.map(|c| c as f32),
+            vf_coef: p.vf_coef as f32,
+            ent_coef: p.ent_coef as f32,
+            smooth_coef: p.smooth_coef as f32,
+            bounds: p.log_std_bounds,
+        };
+        let updates = self.updates;
+        // Non-finite statistics are an error; Ok(true): the target-KL stop.
+        let check = |stats: &[f32]| -> Result<bool, String> {
+            if !stats.iter().all(|v| v.is_finite()) {
+                return Err(format!(
+                    "PPO update {} produced a non-finite loss ({stats:?}): lower ppo.lr or raise ppo.max_grad_norm's strictness",
+                    updates + 1
+                ));
+            }
+            Ok(matches!(p.target_kl, Some(target) if stats[4] as f64 > 1.5 * target))
+        };
         'epochs: for _ in 0..p.epochs {
             let mut perm: Vec<usize> = (0..total).collect();
             for i in (1..total).rev() {
@@ -679,7 +729,6 @@ impl Ppo {
             }
             for rows in perm.chunks(p.minibatch_size) {
                 let m = rows.len();
-                let (input, obs) = self.batch_input(&r, rows, &dev);
                 let actions: Vec<f32> = rows
                     .iter()
                     .flat_map(|&i| r.actions[i * da..(i + 1) * da].iter().copied())
@@ -693,6 +742,48 @@ impl Ppo {
                     a.iter_mut()
                         .for_each(|v| *v = ((*v as f64 - mean) / sd) as f32);
                 }
+                if let Some(h) = host_ac.as_mut() {
+                    let ds = self.obs_dim;
+                    let gather = |v: &[f32]| -> Vec<f32> { rows.iter().map(|&i| v[i]).collect() };
+                    let successors: Vec<(usize, Vec<f32>)> = if p.smooth_coef > 0.0 {
+                        rows.iter()
+                            .enumerate()
+                            .filter_map(|(k, &i)| {
+                                next_of[i].map(|j| (k, r.obs[j * ds..(j + 1) * ds].to_vec()))
+                            })
+                            .collect()
+                    } else {
+                        Vec::new()
+                    };
+                    let obs: Vec<f32> = rows
+                        .iter()
+                        .flat_map(|&i| r.obs[i * ds..(i + 1) * ds].iter().copied())
+                        .collect();
+                    let (old_logp, old_values, returns) =
+                        (gather(&r.logp), gather(&r.values), gather(&ret));
+                    let mb = Minibatch {
+                        obs: &obs,
+                        actions: &actions,
+                        old_logp: &old_logp,
+                        adv: &a,
+                        old_values: &old_values,
+                        returns: &returns,
+                        successors: &successors,
+                    };
+                    let (stats, grads) = h.loss(&mb, &coefs, p.threads);
+                    if check(&stats)? {
+                        break 'epochs;
+                    }
+                    grad_norm =
+                        self.optim
+                            .step_host(lr, h.params_mut(), &grads, Some(p.max_grad_norm));
+                    for (s, v) in sums.iter_mut().zip(&stats) {
+                        *s += *v as f64;
+                    }
+                    count += 1;
+                    continue;
+                }
+                let (input, obs) = self.batch_input(&r, rows, &dev);
                 let model = &self.model;
                 let mean = model.actor.forward(&input);
                 let log_std = self.log_std(model);
@@ -752,15 +843,7 @@ impl Ppo {
                     ],
                     0,
                 ));
-                if !stats.iter().all(|v| v.is_finite()) {
-                    return Err(format!(
-                        "PPO update {} produced a non-finite loss ({stats:?}): lower ppo.lr or raise ppo.max_grad_norm's strictness",
-                        self.updates + 1
-                    ));
-                }
-                if let Some(target) = p.target_kl
-                    && stats[4] as f64 > 1.5 * target
-                {
+                if check(&stats)? {
                     break 'epochs;
                 }
                 let mut grads = GradientsParams::from_grads(loss.backward(), &self.model);
@@ -777,6 +860,9 @@ impl Ppo {
                 }
                 count += 1;
             }
+        }
+        if let Some(h) = host_ac {
+            self.model = h.write_back(self.model.clone());
         }
         self.updates += 1;
         let c = count.max(1) as f64;
@@ -816,7 +902,7 @@ impl Ppo {
     pub fn evaluate(&mut self) -> Result<EvalResult, String> {
         let k = self.eval_envs.len();
         let (ds, da) = (self.obs_dim, self.act_dim);
-        let infer = Acting::new(&self.model);
+        let infer = Acting::new(&self.model, self.cfg.ppo.engine);
         let dev = Device::flex();
         let (mut obs, _) = self.eval_envs.reset().map_err(|e| e.to_string())?;
         let mut history = self

@@ -113,13 +113,74 @@ fn ppo_learns_the_toy_task_within_seconds() {
 }
 
 #[test]
+fn host_engine_learns_the_toy_task_and_computes_the_tensor_engines_update() {
+    // The first iteration from the same seed: same rollout up to the last bits of the means, so the logged losses
+    // agree closely (they are not bit-identical: other summation order).
+    let sets = [
+        "ppo.smooth_coef=0.1",
+        "ppo.ent_coef=0.01",
+        "ppo.clip_range_vf=0.2",
+    ];
+    let mut tensor = ppo(config(&sets));
+    let mut all = sets.to_vec();
+    all.push("ppo.engine=\"host\"");
+    let mut host = ppo(config(&all));
+    let before = host.evaluate().unwrap().mean;
+    let (a, b) = (tensor.iterate().unwrap(), host.iterate().unwrap());
+    for (name, x, y) in [
+        ("policy_loss", a.policy_loss, b.policy_loss),
+        ("value_loss", a.value_loss, b.value_loss),
+        ("entropy_loss", a.entropy_loss, b.entropy_loss),
+        ("smoothness_loss", a.smoothness_loss, b.smoothness_loss),
+        ("approx_kl", a.approx_kl, b.approx_kl),
+        ("grad_norm", a.grad_norm, b.grad_norm),
+        ("log_std_mean", a.log_std_mean, b.log_std_mean),
+    ] {
+        assert!(
+            (x - y).abs() <= 1e-3 * (1.0 + x.abs()),
+            "{name}: tensor {x} host {y}"
+        );
+    }
+    assert_eq!(a.minibatches, b.minibatches);
+    while host.steps < host.cfg.total_steps {
+        host.iterate().unwrap();
+    }
+    let after = host.evaluate().unwrap().mean;
+    assert!(
+        after > 17.0 && after > before + 4.0,
+        "host engine: eval return {before:.2} -> {after:.2}"
+    );
+}
+
+#[test]
+fn host_engine_refuses_the_dpt_actor() {
+    let sets: Vec<String> = ["ppo.engine=\"host\"", "actor.kind=\"dpt\""]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let err = RunConfig::parse("total_steps = 1000\n", &sets).unwrap_err();
+    assert!(
+        err.contains("ppo.engine") && err.contains("tensor"),
+        "{err}"
+    );
+}
+
+#[test]
 fn same_seed_gives_the_same_metrics_and_another_seed_does_not() {
+    for engine in ["tensor", "host"] {
+        same_seed_same_metrics(engine);
+    }
+}
+
+fn same_seed_same_metrics(engine: &str) {
+    let engine = format!("ppo.engine=\"{engine}\"");
     let run = |seed: &str| {
         let mut p = ppo(config(&[
             seed,
             "ppo.smooth_coef=0.1",
             "ppo.ent_coef=0.01",
             "total_steps=512",
+            &engine,
         ]));
         let mut lines = Vec::new();
         while p.steps < p.cfg.total_steps {
