@@ -118,49 +118,13 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let mut phase2 = Vec::new();
     for task in &tasks {
         for seed in 0..seeds {
-            let mut sets = vec![
-                format!("seed={seed}"),
-                format!("total_steps={steps}"),
-                "ppo.threads=1".into(),
-            ];
-            sets.extend(args.sets.iter().cloned());
             for variant in VARIANTS {
                 if variant == "ppo-mlp" && args.no_baseline {
                     continue;
                 }
                 let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
                 let label = format!("{task} {variant} seed {seed}");
-                let (want, a) = match variant {
-                    "ppo-mlp" => {
-                        let mut base = vec![format!("env.task={task:?}")];
-                        base.extend(sets.iter().cloned());
-                        let preset =
-                            bsp_rl::config::preset(task).context("task has no PPO preset")?;
-                        // The baseline keeps its own preset; only the budget and the seed are the experiment's.
-                        let want =
-                            RunConfig::parse(preset, &base[..4]).map_err(anyhow::Error::msg)?;
-                        let a = vec!["train", "--algo", "ppo", "--task", task, "--log", "--out"];
-                        let mut a: Vec<String> = a.into_iter().map(String::from).collect();
-                        a.push(dir.display().to_string());
-                        (want, args_with_sets(a, &sets[..3]))
-                    }
-                    _ => {
-                        let init = if variant == "random" {
-                            "random".to_string()
-                        } else {
-                            runs.join(format!("pretrain-seed{seed}"))
-                                .display()
-                                .to_string()
-                        };
-                        let want = finetune_config(task, &init, None, &sets)?;
-                        let a = vec![
-                            "finetune", "--task", task, "--init", &init, "--log", "--out",
-                        ];
-                        let mut a: Vec<String> = a.into_iter().map(String::from).collect();
-                        a.push(dir.display().to_string());
-                        (want, args_with_sets(a, &sets))
-                    }
-                };
+                let (want, a) = run_spec(args, &runs, task, variant, seed, steps)?;
                 if check_run(&dir, &want, &label)? {
                     phase2.push(Job {
                         label,
@@ -181,6 +145,110 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         |d| last_step(d) as u64,
     )?;
     aggregate(args, &runs, &tasks, seeds, steps, pretrain_steps)
+}
+
+/// The configuration of one fine-tuning run of this experiment and the `bsp` arguments that make it.
+fn run_spec(
+    args: &ExperimentArgs,
+    runs: &Path,
+    task: &str,
+    variant: &str,
+    seed: u64,
+    steps: usize,
+) -> Result<(RunConfig, Vec<String>)> {
+    let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
+    let mut sets = vec![
+        format!("seed={seed}"),
+        format!("total_steps={steps}"),
+        "ppo.threads=1".into(),
+    ];
+    sets.extend(args.sets.iter().cloned());
+    Ok(match variant {
+        "ppo-mlp" => {
+            let mut base = vec![format!("env.task={task:?}")];
+            base.extend(sets.iter().cloned());
+            let preset = bsp_rl::config::preset(task).context("task has no PPO preset")?;
+            // The baseline keeps its own preset; only the budget and the seed are the experiment's.
+            let want = RunConfig::parse(preset, &base[..4]).map_err(anyhow::Error::msg)?;
+            let a = vec!["train", "--algo", "ppo", "--task", task, "--log", "--out"];
+            let mut a: Vec<String> = a.into_iter().map(String::from).collect();
+            a.push(dir.display().to_string());
+            (want, args_with_sets(a, &sets[..3]))
+        }
+        _ => {
+            let init = if variant == "random" {
+                "random".to_string()
+            } else {
+                runs.join(format!("pretrain-seed{seed}"))
+                    .display()
+                    .to_string()
+            };
+            let want = finetune_config(task, &init, None, &sets)?;
+            let a = vec![
+                "finetune", "--task", task, "--init", &init, "--log", "--out",
+            ];
+            let mut a: Vec<String> = a.into_iter().map(String::from).collect();
+            a.push(dir.display().to_string());
+            (want, args_with_sets(a, &sets))
+        }
+    })
+}
+
+/// Whether `task`'s results are in `out` from an earlier sitting (this invocation does not run it): every
+/// variant's seed CSVs there, and the recorded configurations (fine-tuning, up to where the pretraining run lay,
+/// and pretraining) this invocation's.
+fn carried(
+    args: &ExperimentArgs,
+    runs: &Path,
+    out: &Path,
+    task: &str,
+    variants: &[&str],
+    seeds: u64,
+    steps: usize,
+) -> Result<bool> {
+    let pretrain = |d: &Path| std::fs::read_to_string(d).ok();
+    if pretrain(&out.join("config-pretrain.toml")).is_none()
+        || pretrain(&out.join("config-pretrain.toml"))
+            != pretrain(&runs.join("pretrain-seed0").join("config.toml"))
+    {
+        return Ok(false);
+    }
+    for &v in variants {
+        if (0..seeds).any(|s| !out.join(format!("{task}-{v}-seed{s}.csv")).exists()) {
+            return Ok(false);
+        }
+        let text = std::fs::read_to_string(out.join(format!("config-{task}-{v}.toml")))
+            .unwrap_or_default();
+        let Ok(mut got) = RunConfig::parse(&text, &[]) else {
+            return Ok(false);
+        };
+        let (mut want, _) = run_spec(args, runs, task, v, 0, steps)?;
+        got.finetune.init = None;
+        want.finetune.init = None;
+        if got != want {
+            return Ok(false);
+        }
+    }
+    Ok(true)
+}
+
+/// A results CSV written by [`aggregate`]: `step,eval_return,episode_returns` (returns space-separated).
+fn read_result_csv(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    text.lines()
+        .skip(1)
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            anyhow::ensure!(f.len() == 3, "{}: malformed line {l:?}", path.display());
+            let eps = f[2]
+                .split_whitespace()
+                .map(|x| x.parse::<f64>())
+                .collect::<Result<Vec<_>, _>>()?;
+            Ok((f[0].parse()?, f[1].parse()?, eps))
+        })
+        .collect()
 }
 
 /// Per variant, per seed: (step, mean eval return) of every evaluation.
@@ -204,25 +272,48 @@ fn aggregate(
         .copied()
         .filter(|v| !(args.no_baseline && *v == "ppo-mlp"))
         .collect();
-    for task in tasks {
+    // Tasks this invocation did not run whose results an earlier sitting left in `out` (same configuration) are
+    // carried over from their CSVs, so that the summary, plots and tables cover every task done so far.
+    let mut all: Vec<String> = Vec::new();
+    for t in TASKS {
+        let here = tasks.iter().any(|x| x == t);
+        if here {
+            all.push(t.to_string());
+        } else if carried(args, runs, &out, t, &variants, seeds, steps)? {
+            println!(
+                "{t}: results of an earlier sitting in {}, carried over",
+                out.display()
+            );
+            all.push(t.to_string());
+        }
+    }
+    for task in &all {
+        let here = tasks.contains(task);
         let mut curves: Curves = Vec::new();
         for &variant in &variants {
             let mut per_seed = Vec::new();
             for seed in 0..seeds {
                 let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
-                let evals = read_evals(&dir.join("eval.csv"))?;
+                let csv_path = out.join(format!("{task}-{variant}-seed{seed}.csv"));
+                let evals = if here {
+                    read_evals(&dir.join("eval.csv"))?
+                } else {
+                    read_result_csv(&csv_path)?
+                };
                 let mut csv = String::from("step,eval_return,episode_returns\n");
                 for (step, mean, eps) in &evals {
                     let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
                     csv.push_str(&format!("{step},{mean:.3},{}\n", e.join(" ")));
                     long.push_str(&format!("{task},{variant},{seed},{step},{mean:.3}\n"));
                 }
-                std::fs::write(out.join(format!("{task}-{variant}-seed{seed}.csv")), csv)?;
-                if seed == 0 {
-                    std::fs::copy(
-                        dir.join("config.toml"),
-                        out.join(format!("config-{task}-{variant}.toml")),
-                    )?;
+                if here {
+                    std::fs::write(&csv_path, csv)?;
+                    if seed == 0 {
+                        std::fs::copy(
+                            dir.join("config.toml"),
+                            out.join(format!("config-{task}-{variant}.toml")),
+                        )?;
+                    }
                 }
                 per_seed.push(evals.iter().map(|e| (e.0, e.1)).collect::<Vec<_>>());
             }
@@ -253,8 +344,8 @@ fn aggregate(
     let mut command = format!(
         "bsp experiment {NAME} --seeds {seeds} --steps {steps} --pretrain-steps {pretrain_steps}"
     );
-    if tasks.len() != TASKS.len() {
-        command.push_str(&format!(" --tasks {}", tasks.join(",")));
+    if all.len() != TASKS.len() {
+        command.push_str(&format!(" --tasks {}", all.join(",")));
     }
     if args.no_baseline {
         command.push_str(" --no-baseline");
@@ -327,7 +418,7 @@ fn aggregate(
         }
     }
     let first = RunConfig::parse(
-        &std::fs::read_to_string(out.join(format!("config-{}-random.toml", tasks[0])))?,
+        &std::fs::read_to_string(out.join(format!("config-{}-random.toml", all[0])))?,
         &[],
     )
     .map_err(anyhow::Error::msg)?;

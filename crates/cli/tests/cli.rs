@@ -477,4 +477,52 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
         "the report has no plots"
     );
     assert!(html.contains("TD-MPC2") && res.join("report.md").exists());
+    // A later sitting runs another task: walker-stand's results (same configuration) are carried over from the
+    // CSVs, with its run directories gone.
+    let stand_csv = std::fs::read_to_string(res.join("walker-stand-random-seed0.csv")).unwrap();
+    for v in ["random", "pretrained"] {
+        std::fs::remove_dir_all(
+            runs.join("finetune-walker")
+                .join(format!("walker-stand-{v}-seed0")),
+        )
+        .unwrap();
+    }
+    let mut walk = args.clone();
+    walk[3] = "walker-walk";
+    let o = bsp(&walk);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("walker-stand: results of an earlier sitting")
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(res.join("summary.json")).unwrap()).unwrap();
+    let tasks: std::collections::BTreeSet<&str> = summary["entries"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["task"].as_str().unwrap())
+        .collect();
+    assert_eq!(tasks, ["walker-stand", "walker-walk"].into_iter().collect());
+    assert!(
+        summary["command"]
+            .as_str()
+            .unwrap()
+            .contains("--tasks walker-stand,walker-walk")
+    );
+    assert_eq!(
+        std::fs::read_to_string(res.join("walker-stand-random-seed0.csv")).unwrap(),
+        stand_csv
+    );
+    assert!(res.join("learning_curve_walker-walk.png").exists());
+    // Another budget is another experiment: nothing is carried, and walker-stand is not in the summary.
+    let mut other = walk.clone();
+    let i = other.iter().position(|a| *a == "128").unwrap();
+    other[i] = "192";
+    let runs2 = tmp.join("runs2");
+    let i = other.iter().position(|a| *a == "--runs").unwrap();
+    other[i + 1] = runs2.to_str().unwrap();
+    let o = bsp(&other);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary = std::fs::read_to_string(res.join("summary.json")).unwrap();
+    assert!(!summary.contains("walker-stand"), "carried across budgets");
 }
