@@ -77,24 +77,29 @@ fn spec(e: Experiment) -> Spec {
     }
 }
 
-/// (step, mean eval return, per-episode returns) rows of a run's eval.csv.
-pub(crate) fn read_evals(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
+/// The rows of a CSV file with a header line (blank lines skipped), each parsed by `row`.
+pub(crate) fn csv_rows<T>(path: &Path, row: impl Fn(&str) -> Result<T>) -> Result<Vec<T>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     text.lines()
         .skip(1)
         .filter(|l| !l.trim().is_empty())
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            let step = f[0].parse().context("eval.csv step")?;
-            let mean = f[1].parse().context("eval.csv mean")?;
-            let eps = f[2..]
-                .iter()
-                .map(|x| x.parse::<f64>())
-                .collect::<Result<Vec<_>, _>>()?;
-            Ok((step, mean, eps))
-        })
+        .map(row)
         .collect()
+}
+
+/// (step, mean eval return, per-episode returns) rows of a run's eval.csv.
+pub(crate) fn read_evals(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
+    csv_rows(path, |l| {
+        let f: Vec<&str> = l.split(',').collect();
+        let step = f[0].parse().context("eval.csv step")?;
+        let mean = f[1].parse().context("eval.csv mean")?;
+        let eps = f[2..]
+            .iter()
+            .map(|x| x.parse::<f64>())
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok((step, mean, eps))
+    })
 }
 
 pub(crate) fn last_step(run: &Path) -> usize {

@@ -4,7 +4,7 @@
 //! seed S (`pretrain-seedS`, the walker preset). Runs go to `runs/experiments/finetune-walker/`, finished ones are
 //! kept (if their configuration is this invocation's), unfinished pretraining runs resume from their checkpoint,
 //! unfinished fine-tuning runs restart. Results in `results/finetune-walker/`.
-use crate::experiment::{ExperimentArgs, last_step, read_evals};
+use crate::experiment::{ExperimentArgs, csv_rows, last_step, read_evals};
 use crate::experiment_pretrain::{pretrain_job, rounds_done};
 use crate::jobs::{Job, run_jobs};
 use crate::pretrain_cmd::{Algo, resolve};
@@ -234,21 +234,15 @@ fn carried(
 
 /// A results CSV written by [`aggregate`]: `step,eval_return,episode_returns` (returns space-separated).
 fn read_result_csv(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    text.lines()
-        .skip(1)
-        .filter(|l| !l.trim().is_empty())
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            anyhow::ensure!(f.len() == 3, "{}: malformed line {l:?}", path.display());
-            let eps = f[2]
-                .split_whitespace()
-                .map(|x| x.parse::<f64>())
-                .collect::<Result<Vec<_>, _>>()?;
-            Ok((f[0].parse()?, f[1].parse()?, eps))
-        })
-        .collect()
+    csv_rows(path, |l| {
+        let f: Vec<&str> = l.split(',').collect();
+        anyhow::ensure!(f.len() == 3, "{}: malformed line {l:?}", path.display());
+        let eps = f[2]
+            .split_whitespace()
+            .map(|x| x.parse::<f64>())
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok((f[0].parse()?, f[1].parse()?, eps))
+    })
 }
 
 /// Per variant, per seed: (step, mean eval return) of every evaluation.

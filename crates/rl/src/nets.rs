@@ -1,5 +1,6 @@
 //! The networks PPO trains: an MLP (actor or critic), the DPT actor (backbone + action head of spec 3.3), and the
 //! actor-critic module that holds them with the state-independent log-std.
+use crate::hostnet::HostNet;
 use bsp_nn::{ActionHead, Backbone, DptConfig, DptInput, Pooling};
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, Linear};
@@ -70,51 +71,28 @@ impl Mlp {
 
 /// An [`Mlp`]'s weights copied to the host, for rollouts: at the batch sizes of acting (one row per env) a plain
 /// loop avoids dispatching a dozen tensor ops per step, and it computes the same function (summation order, and so
-/// the last bits, may differ from the tensor path).
+/// the last bits, may differ from the tensor path). The weights are [`HostNet`]'s; this is its row-by-row forward.
 #[derive(Clone, Debug)]
-pub struct HostMlp {
-    /// (weights `[in, out]` row-major, bias, in, out) per layer.
-    layers: Vec<(Vec<f32>, Vec<f32>, usize, usize)>,
-    relu: bool,
-}
+pub struct HostMlp(HostNet);
 
 impl HostMlp {
     pub fn new(m: &Mlp) -> Self {
-        let layers = m
-            .layers
-            .iter()
-            .map(|l| {
-                let [i, o] = l.weight.val().dims();
-                let w = l
-                    .weight
-                    .val()
-                    .into_data()
-                    .try_into_vec::<f32>()
-                    .expect("f32 weights");
-                let b = match &l.bias {
-                    Some(b) => b.val().into_data().try_into_vec::<f32>().expect("f32 bias"),
-                    None => vec![0.0; o],
-                };
-                (w, b, i, o)
-            })
-            .collect();
-        Self {
-            layers,
-            relu: m.relu,
-        }
+        Self(HostNet::of(m))
     }
 
     /// `x: [rows, in]` row-major -> `[rows, out]`.
     pub fn forward(&self, x: &[f32]) -> Vec<f32> {
-        let d_in = self.layers[0].2;
+        let net = &self.0;
+        let d_in = net.layers[0].d_in;
         let rows = x.len() / d_in;
-        let last = self.layers.len() - 1;
+        let last = net.layers.len() - 1;
         let mut out = Vec::new();
         for r in 0..rows {
             let mut h: Vec<f32> = x[r * d_in..(r + 1) * d_in].to_vec();
-            for (k, (w, b, i, o)) in self.layers.iter().enumerate() {
-                let mut y = b.clone();
-                for (a, xi) in h.iter().enumerate().take(*i) {
+            for (k, l) in net.layers.iter().enumerate() {
+                let (w, o) = (&l.w, l.d_out);
+                let mut y = l.b.clone();
+                for (a, xi) in h.iter().enumerate().take(l.d_in) {
                     let row = &w[a * o..(a + 1) * o];
                     for (yj, wj) in y.iter_mut().zip(row) {
                         *yj += xi * wj;
@@ -122,7 +100,7 @@ impl HostMlp {
                 }
                 if k < last {
                     for v in &mut y {
-                        *v = if self.relu { v.max(0.0) } else { v.tanh() };
+                        *v = if net.relu { v.max(0.0) } else { v.tanh() };
                     }
                 }
                 h = y;
