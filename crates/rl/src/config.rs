@@ -336,7 +336,8 @@ impl RunConfig {
         }
         if p.engine == Engine::Host && self.actor.kind != ActorKind::Mlp {
             return Err(
-                "ppo.engine = \"host\" trains the MLP actor only; the DPT actor needs ppo.engine = \"tensor\""
+                "ppo.engine = \"host\" trains the MLP actor only; the DPT actor needs ppo.engine = \"tensor\" \
+                 (--set ppo.engine='\"tensor\"'; the PPO presets use the host engine)"
                     .into(),
             );
         }

@@ -233,10 +233,9 @@ impl HostNet {
             );
             let h = &outs[k - 1];
             if self.relu {
+                // A select, not a conditional store: this loop vectorises (it was an eighth of a PPO run's time).
                 for (d, &hv) in dh.iter_mut().zip(h) {
-                    if hv <= 0.0 {
-                        *d = 0.0;
-                    }
+                    *d = if hv <= 0.0 { 0.0 } else { *d };
                 }
             } else {
                 for (d, &hv) in dh.iter_mut().zip(h) {

@@ -114,11 +114,13 @@ impl HostAdam {
             bc2_sqrt as f32,
             scale as f32,
         );
-        for i in 0..n {
-            let gi = g[i] * scale;
-            m[i] = b1 * m[i] + (1.0 - b1) * gi;
-            v[i] = b2 * v[i] + (1.0 - b2) * gi * gi;
-            w[i] -= step * m[i] / (v[i].sqrt() / bc2_sqrt + eps);
+        assert!(g.len() == n && m.len() == n && v.len() == n, "Adam: shapes");
+        // Zipped iterators (no bounds checks), so the loop vectorises; the same operations in the same order.
+        for (((w, &g), m), v) in w.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            let gi = g * scale;
+            *m = b1 * *m + (1.0 - b1) * gi;
+            *v = b2 * *v + (1.0 - b2) * gi * gi;
+            *w -= step * *m / (v.sqrt() / bc2_sqrt + eps);
         }
     }
 
