@@ -157,23 +157,24 @@ fn run_spec(
     steps: usize,
 ) -> Result<(RunConfig, Vec<String>)> {
     let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
-    let mut sets = vec![
+    let common = vec![
         format!("seed={seed}"),
         format!("total_steps={steps}"),
         "ppo.threads=1".into(),
     ];
+    let mut sets = common.clone();
     sets.extend(args.sets.iter().cloned());
     Ok(match variant {
         "ppo-mlp" => {
+            // The baseline keeps its own preset; only the budget and the seed are the experiment's (no --set).
             let mut base = vec![format!("env.task={task:?}")];
-            base.extend(sets.iter().cloned());
+            base.extend(common.iter().cloned());
             let preset = bsp_rl::config::preset(task).context("task has no PPO preset")?;
-            // The baseline keeps its own preset; only the budget and the seed are the experiment's.
-            let want = RunConfig::parse(preset, &base[..4]).map_err(anyhow::Error::msg)?;
+            let want = RunConfig::parse(preset, &base).map_err(anyhow::Error::msg)?;
             let a = vec!["train", "--algo", "ppo", "--task", task, "--log", "--out"];
             let mut a: Vec<String> = a.into_iter().map(String::from).collect();
             a.push(dir.display().to_string());
-            (want, args_with_sets(a, &sets[..3]))
+            (want, args_with_sets(a, &common))
         }
         _ => {
             let init = if variant == "random" {
@@ -206,10 +207,9 @@ fn carried(
     seeds: u64,
     steps: usize,
 ) -> Result<bool> {
-    let pretrain = |d: &Path| std::fs::read_to_string(d).ok();
-    if pretrain(&out.join("config-pretrain.toml")).is_none()
-        || pretrain(&out.join("config-pretrain.toml"))
-            != pretrain(&runs.join("pretrain-seed0").join("config.toml"))
+    let recorded = std::fs::read_to_string(out.join("config-pretrain.toml")).ok();
+    if recorded.is_none()
+        || recorded != std::fs::read_to_string(runs.join("pretrain-seed0").join("config.toml")).ok()
     {
         return Ok(false);
     }

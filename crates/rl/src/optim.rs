@@ -134,11 +134,7 @@ impl HostAdam {
         max_norm: Option<f64>,
     ) -> f64 {
         assert_eq!(params.len(), grads.len(), "one gradient per parameter");
-        let norm = global_norm(grads.iter().map(|g| g.as_slice()));
-        let scale = match max_norm {
-            Some(c) if norm > c => c / (norm + 1e-6),
-            _ => 1.0,
-        };
+        let (norm, scale) = clip(grads.iter().map(|g| g.as_slice()), max_norm);
         for ((id, w), g) in params.into_iter().zip(grads) {
             assert_eq!(w.len(), g.len(), "gradient shape");
             self.update(id, w, g, lr, scale);
@@ -147,13 +143,19 @@ impl HostAdam {
     }
 }
 
-/// The global L2 norm of gradients, summed in f64 in the order given.
-fn global_norm<'a>(grads: impl Iterator<Item = &'a [f32]>) -> f64 {
-    grads
+/// The global L2 norm of gradients (summed in f64 in the order given) and the factor the clip at `max_norm`
+/// scales them by (1 when unclipped).
+fn clip<'a>(grads: impl Iterator<Item = &'a [f32]>, max_norm: Option<f64>) -> (f64, f64) {
+    let norm = grads
         .flat_map(|g| g.iter())
         .map(|&x| (x as f64) * (x as f64))
         .sum::<f64>()
-        .sqrt()
+        .sqrt();
+    let scale = match max_norm {
+        Some(c) if norm > c => c / (norm + 1e-6),
+        _ => 1.0,
+    };
+    (norm, scale)
 }
 
 impl HostAdam {
@@ -239,11 +241,7 @@ impl HostAdam {
                 ordered.push((id, g));
             }
         }
-        let norm = global_norm(ordered.iter().map(|(_, g)| g.as_slice()));
-        let scale = match max_norm {
-            Some(c) if norm > c => c / (norm + 1e-6),
-            _ => 1.0,
-        };
+        let (norm, scale) = clip(ordered.iter().map(|(_, g)| g.as_slice()), max_norm);
         let mut apply = Apply {
             opt: self,
             grads: ordered.into_iter().collect(),

@@ -58,6 +58,13 @@ pub struct EvalResult {
     pub mean: f64,
 }
 
+/// Rows `rows` of the row-major `[_, width]` array `v`, in that order.
+fn gather_rows(v: &[f32], rows: &[usize], width: usize) -> Vec<f32> {
+    rows.iter()
+        .flat_map(|&i| v[i * width..(i + 1) * width].iter().copied())
+        .collect()
+}
+
 /// A host copy of an MLP for acting: the row-by-row loop of [`HostMlp`] (the tensor engine's, kept so its runs
 /// reproduce) or the host engine's batched gemm forward.
 enum HostCopy {
@@ -624,11 +631,7 @@ impl Ppo {
     /// Minibatch input for rollout rows `rows`.
     fn batch_input(&self, r: &Rollout, rows: &[usize], device: &Device) -> (ActorInput, Tensor<2>) {
         let ds = self.obs_dim;
-        let obs: Vec<f32> = rows
-            .iter()
-            .flat_map(|&i| r.obs[i * ds..(i + 1) * ds].iter().copied())
-            .collect();
-        let obs = tensor2(obs, rows.len(), ds, device);
+        let obs = tensor2(gather_rows(&r.obs, rows, ds), rows.len(), ds, device);
         let input = match &r.windows {
             None => ActorInput::Obs(obs.clone()),
             Some(w) => {
@@ -729,10 +732,7 @@ impl Ppo {
             }
             for rows in perm.chunks(p.minibatch_size) {
                 let m = rows.len();
-                let actions: Vec<f32> = rows
-                    .iter()
-                    .flat_map(|&i| r.actions[i * da..(i + 1) * da].iter().copied())
-                    .collect();
+                let actions = gather_rows(&r.actions, rows, da);
                 let mut a: Vec<f32> = rows.iter().map(|&i| adv[i]).collect();
                 if p.normalize_advantage && m > 1 {
                     let mean = a.iter().map(|&v| v as f64).sum::<f64>() / m as f64;
@@ -744,7 +744,6 @@ impl Ppo {
                 }
                 if let Some(h) = host_ac.as_mut() {
                     let ds = self.obs_dim;
-                    let gather = |v: &[f32]| -> Vec<f32> { rows.iter().map(|&i| v[i]).collect() };
                     let successors: Vec<(usize, Vec<f32>)> = if p.smooth_coef > 0.0 {
                         rows.iter()
                             .enumerate()
@@ -755,12 +754,12 @@ impl Ppo {
                     } else {
                         Vec::new()
                     };
-                    let obs: Vec<f32> = rows
-                        .iter()
-                        .flat_map(|&i| r.obs[i * ds..(i + 1) * ds].iter().copied())
-                        .collect();
-                    let (old_logp, old_values, returns) =
-                        (gather(&r.logp), gather(&r.values), gather(&ret));
+                    let obs = gather_rows(&r.obs, rows, ds);
+                    let (old_logp, old_values, returns) = (
+                        gather_rows(&r.logp, rows, 1),
+                        gather_rows(&r.values, rows, 1),
+                        gather_rows(&ret, rows, 1),
+                    );
                     let mb = Minibatch {
                         obs: &obs,
                         actions: &actions,

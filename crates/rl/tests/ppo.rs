@@ -101,6 +101,11 @@ fn ppo(cfg: RunConfig) -> Ppo {
 fn ppo_learns_the_toy_task_within_seconds() {
     let mut p = ppo(config(&[]));
     let before = p.evaluate().unwrap().mean;
+    train_and_check_it_learned(&mut p, before, "tensor engine");
+}
+
+/// Trains `p` to its budget and checks its eval return rose from `before` to near the optimum.
+fn train_and_check_it_learned(p: &mut Ppo, before: f64, what: &str) {
     while p.steps < p.cfg.total_steps {
         p.iterate().unwrap();
     }
@@ -108,7 +113,7 @@ fn ppo_learns_the_toy_task_within_seconds() {
     // Random-init policy: ~20 * (1 - E|x|) = 12; acting a = -x exactly gives 20.
     assert!(
         after > 17.0 && after > before + 4.0,
-        "eval return {before:.2} -> {after:.2}"
+        "{what}: eval return {before:.2} -> {after:.2}"
     );
 }
 
@@ -142,14 +147,7 @@ fn host_engine_learns_the_toy_task_and_computes_the_tensor_engines_update() {
         );
     }
     assert_eq!(a.minibatches, b.minibatches);
-    while host.steps < host.cfg.total_steps {
-        host.iterate().unwrap();
-    }
-    let after = host.evaluate().unwrap().mean;
-    assert!(
-        after > 17.0 && after > before + 4.0,
-        "host engine: eval return {before:.2} -> {after:.2}"
-    );
+    train_and_check_it_learned(&mut host, before, "host engine");
 }
 
 #[test]
