@@ -77,7 +77,9 @@ pub fn run(cmd: DptCommand) -> Result<()> {
         model: &model_cfg,
         train: &cfg,
     };
-    std::fs::write(out.join("config.toml"), toml::to_string(&resolved)?)?;
+    let cpath = out.join("config.toml");
+    bsp_core::write_atomic(&cpath, toml::to_string(&resolved)?.as_bytes())
+        .with_context(|| format!("cannot write {}", cpath.display()))?;
     let episodes = dataset.episodes.len();
     let mut trainer = Trainer::new(
         &model_cfg,
@@ -91,7 +93,11 @@ pub fn run(cmd: DptCommand) -> Result<()> {
     println!(
         "{episodes} episodes; held-out next-state error before training {before:.4}, copy-last-state baseline {copy:.4}"
     );
-    let mut metrics = std::fs::File::create(out.join("metrics.jsonl"))?;
+    let mpath = out.join("metrics.jsonl");
+    let mut metrics = std::fs::File::create(&mpath)
+        .with_context(|| format!("cannot create {}", mpath.display()))?;
+    // The first failed write of a metrics line, reported as the command's error once training ends.
+    let mut write_error: Option<std::io::Error> = None;
     let bar = indicatif::ProgressBar::new(cfg.steps as u64).with_style(
         indicatif::ProgressStyle::with_template(
             "training {bar:40} {pos}/{len} updates ({per_sec}, eta {eta}) {msg}",
@@ -106,9 +112,16 @@ pub fn run(cmd: DptCommand) -> Result<()> {
             let line = serde_json::json!({"step": e.step, "train_loss": e.train_loss,
                 "heldout_next_state_error": e.heldout_next_state_error, "copy_last_error": e.copy_last_error,
                 "seconds": start.elapsed().as_secs_f64()});
-            let _ = writeln!(metrics, "{line}");
+            if write_error.is_none()
+                && let Err(err) = writeln!(metrics, "{line}").and_then(|_| metrics.flush())
+            {
+                write_error = Some(err);
+            }
         })
         .map_err(anyhow::Error::msg)?;
+    if let Some(e) = write_error {
+        return Err(e).with_context(|| format!("cannot write {}", mpath.display()));
+    }
     bar.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
     let ckpt = out.join("checkpoints/final");

@@ -55,10 +55,11 @@ pub struct RecordArgs {
 }
 
 fn record(args: RecordArgs) -> Result<()> {
+    use bsp_core::{RandomState, derive_seed};
     use bsp_data::record::{DatasetMeta, EpisodeMeta};
     use bsp_data::{Dataset, Episode};
     use bsp_env::wrappers::EnvConfig;
-    use bsp_env::{RandomState, derive_seed, load_model, model_dir};
+    use bsp_env::{load_model, model_dir};
     anyhow::ensure!(args.steps >= 1, "--steps must be at least 1");
     let cfg = EnvConfig {
         task: args.task.clone(),

@@ -1,20 +1,16 @@
 //! `bsp`: the command line of Body Schema Pretraining.
-mod bench;
-mod bench_ppo;
+//!
+//! Argument parsing and dispatch only: each subcommand's work is a library call (`bsp_pipeline`, `bsp_agents`,
+//! `bsp_lab`, ...).
 mod dpt_cmd;
 mod env_cmd;
-mod experiment;
-mod experiment_finetune;
-mod experiment_pretrain;
-mod jobs;
 mod pretrain_cmd;
-mod report;
-mod results;
 mod rollout;
 mod train_cmd;
 
+use bsp_lab::{bench, experiment, report};
+
 use clap::{Parser, Subcommand};
-use std::path::PathBuf;
 
 #[derive(Parser)]
 #[command(
@@ -50,11 +46,6 @@ enum Command {
     /// Speed benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
-}
-
-/// The repository root (for the reference scripts and the venv that `scripts/setup.py --venv` makes).
-pub fn repo_root() -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
 }
 
 fn main() {

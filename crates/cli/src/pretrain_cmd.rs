@@ -1,6 +1,6 @@
-//! `bsp pretrain --body walker --algo ppo`: stage 1, curiosity pretraining of the DPT (see `bsp_rl::pretrain`).
-use anyhow::{Context, Result, bail};
-use bsp_rl::pretrain::{Event, PretrainConfig, preset};
+//! `bsp pretrain --body walker --algo ppo`: stage 1, curiosity pretraining of the DPT (see `bsp_pipeline::pretrain`).
+use anyhow::{Context, Result};
+use bsp_pipeline::pretrain::{Event, PretrainConfig, resolve};
 use clap::{Args, ValueEnum};
 use std::path::PathBuf;
 
@@ -36,44 +36,27 @@ pub struct PretrainArgs {
     pub log: bool,
 }
 
-fn algo_name(a: Algo) -> &'static str {
-    match a {
-        Algo::Ppo => "ppo",
-        Algo::Ddpg => "ddpg",
-        Algo::Random => "random",
+impl From<Algo> for bsp_pipeline::pretrain::Algo {
+    fn from(a: Algo) -> Self {
+        match a {
+            Algo::Ppo => Self::Ppo,
+            Algo::Ddpg => Self::Ddpg,
+            Algo::Random => Self::Random,
+        }
     }
-}
-
-/// The configuration `bsp pretrain` would run for these arguments.
-pub fn resolve(
-    body: &str,
-    algo: Algo,
-    config: Option<&PathBuf>,
-    sets: &[String],
-) -> Result<PretrainConfig> {
-    let text = match config {
-        Some(p) => std::fs::read_to_string(p)
-            .with_context(|| format!("cannot read the config {}", p.display()))?,
-        None => match preset(body) {
-            Some(t) => t.to_string(),
-            None => {
-                bail!("no preset for body {body:?} (presets: walker, humanoid); pass --config FILE")
-            }
-        },
-    };
-    let mut all = vec![
-        format!("env.task={body:?}"),
-        format!("algo={:?}", algo_name(algo)),
-    ];
-    all.extend(sets.iter().cloned());
-    PretrainConfig::parse(&text, &all).map_err(anyhow::Error::msg)
 }
 
 pub fn run(args: PretrainArgs) -> Result<()> {
     let (cfg, out, resume) = match &args.resume {
         Some(dir) => (None, dir.clone(), true),
         None => {
-            let cfg = resolve(&args.body, args.algo, args.config.as_ref(), &args.sets)?;
+            let cfg = resolve(
+                &args.body,
+                args.algo.into(),
+                args.config.as_deref(),
+                &args.sets,
+            )
+            .map_err(anyhow::Error::msg)?;
             let out = args.out.clone().unwrap_or_else(|| {
                 PathBuf::from(format!(
                     "runs/pretrain-{}-{}-seed{}",
@@ -118,7 +101,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
     bar.set_prefix(label);
     let log = args.log;
     let start = std::time::Instant::now();
-    let dpt = bsp_rl::pretrain::run(cfg, &out, resume, |e| match e {
+    let dpt = bsp_pipeline::pretrain::run(cfg, &out, resume, |e| match e {
         Event::Start { round } => {
             bar.set_position(round as u64);
             if log && round > 0 {

@@ -1,6 +1,7 @@
 //! `bsp rollout`: uniform-random-policy episodes of every task, with returns and speed.
 use anyhow::Result;
-use bsp_env::{ControlEnv, Env, RandomState, TaskId, derive_seed};
+use bsp_core::{RandomState, derive_seed};
+use bsp_env::{ControlEnv, Env, TaskId};
 use clap::Args;
 use std::time::Instant;
 

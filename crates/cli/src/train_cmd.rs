@@ -1,7 +1,7 @@
-//! `bsp train --algo ppo --task T`: a PPO run into a run directory (see `bsp_rl::run`).
+//! `bsp train --algo ppo --task T`: a PPO run into a run directory (see `bsp_agents::run`).
 use anyhow::{Context, Result, bail};
-use bsp_rl::RunConfig;
-use bsp_rl::run::Event;
+use bsp_agents::RunConfig;
+use bsp_agents::run::Event;
 use clap::{Args, ValueEnum};
 use std::path::PathBuf;
 
@@ -36,7 +36,7 @@ pub fn base_config(task: &str, config: Option<&PathBuf>) -> Result<String> {
     match config {
         Some(p) => std::fs::read_to_string(p)
             .with_context(|| format!("cannot read the config {}", p.display())),
-        None => match bsp_rl::config::preset(task) {
+        None => match bsp_agents::config::preset(task) {
             Some(t) => Ok(t.to_string()),
             None => bail!(
                 "no preset for task {task:?} (presets: walker-stand, walker-walk, walker-run); pass --config FILE"
@@ -79,43 +79,10 @@ pub struct FinetuneArgs {
     pub log: bool,
 }
 
-/// The configuration `bsp finetune` runs for these arguments.
-pub fn finetune_config(
-    task: &str,
-    init: &str,
-    config: Option<&PathBuf>,
-    sets: &[String],
-) -> Result<RunConfig> {
-    let text = match config {
-        Some(p) => std::fs::read_to_string(p)
-            .with_context(|| format!("cannot read the config {}", p.display()))?,
-        None => match bsp_rl::config::finetune_preset(task) {
-            Some(t) => t.to_string(),
-            None => bail!(
-                "no fine-tuning preset for task {task:?} (presets: walker-stand, walker-walk, walker-run); pass --config FILE"
-            ),
-        },
-    };
-    if init != "random"
-        && !std::path::Path::new(init)
-            .join("dpt")
-            .join("model.json")
-            .exists()
-    {
-        bail!(
-            "--init {init}: not a pretraining run directory (no dpt/model.json); run `bsp pretrain` first or pass random"
-        );
-    }
-    let mut all = vec![
-        format!("env.task={task:?}"),
-        format!("finetune.init={init:?}"),
-    ];
-    all.extend(sets.iter().cloned());
-    RunConfig::parse(&text, &all).map_err(anyhow::Error::msg)
-}
-
 pub fn finetune(args: FinetuneArgs) -> Result<()> {
-    let cfg = finetune_config(&args.task, &args.init, args.config.as_ref(), &args.sets)?;
+    let cfg =
+        bsp_pipeline::finetune::config(&args.task, &args.init, args.config.as_deref(), &args.sets)
+            .map_err(anyhow::Error::msg)?;
     let arm = if args.init == "random" {
         "random"
     } else {
@@ -146,7 +113,8 @@ fn train_into(cfg: RunConfig, out: &std::path::Path, log: bool, label: &str) -> 
     bar.set_prefix(format!("{label} {} seed {}", cfg.env.task, cfg.seed));
     let mut last_eval = f64::NAN;
     let start = std::time::Instant::now();
-    let result = bsp_rl::run::train(cfg, out, |e| match e {
+    // The pipeline's train: it loads the backbone when finetune.init names a pretraining run.
+    let result = bsp_pipeline::finetune::train(cfg, out, |e| match e {
         Event::Update(s) => {
             bar.set_position(s.step as u64);
             let ret = s.episodic_return.map_or("-".into(), |r| format!("{r:.1}"));

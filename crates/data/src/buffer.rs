@@ -1,7 +1,7 @@
 //! The trajectory replay buffer (spec 3.2.2): whole episodes, a capacity counted in transitions with oldest-first
 //! eviction, and windows of variable length that never cross an episode boundary.
 use crate::episode::Episode;
-use bsp_env::RandomState;
+use bsp_core::RandomState;
 use std::collections::VecDeque;
 
 /// How window lengths are drawn: `L = ceil(h_max * U^(1/k))`, `U ~ Uniform(0, 1)`, so `P(L <= l) = (l / h_max)^k`

@@ -4,6 +4,7 @@
 //! Tensors: `obs` f32 `[sum(steps + 1), obs_dim]`, `actions` f32 `[sum(steps), act_dim]`, `rewards` f32
 //! `[sum(steps)]`, `episode_steps` i64 `[episodes]`; episode i's rows follow episode i - 1's.
 use crate::episode::Episode;
+use bsp_core::write_atomic;
 use bsp_env::{EndReason, TaskId};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use std::path::{Path, PathBuf};
@@ -51,14 +52,6 @@ pub struct Dataset {
 
 fn f32_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
-}
-
-/// Writes `bytes` to a temporary file beside `path`, then renames it over `path`, so a reader sees the old file or
-/// the new one, never half of one.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(&tmp, path)
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), DataError> {

@@ -1,7 +1,8 @@
 //! The trajectory buffer's and the dataset format's contracts.
+use bsp_core::RandomState;
 use bsp_data::record::DatasetMeta;
 use bsp_data::{Dataset, Episode, TrajectoryBuffer, WindowLengths};
-use bsp_env::{ControlEnv, EndReason, Env, RandomState, TaskId};
+use bsp_env::{ControlEnv, EndReason, Env, TaskId};
 
 /// An episode whose observation at t is [t, id] and action at t is [t + 0.5]: windows show where they came from.
 fn episode(id: usize, steps: usize) -> Episode {

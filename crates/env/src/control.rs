@@ -2,8 +2,8 @@
 //! random stream and a time limit, behind the [`Env`] trait that the wrappers and the vector environment share.
 use crate::error::EnvError;
 use crate::physics::{Physics, load_model, model_dir};
-use crate::rng::RandomState;
 use crate::task::{Body, Task, TaskId};
+use bsp_core::rng::RandomState;
 use mujoco_rs::prelude::MjModel;
 use std::sync::Arc;
 

@@ -52,4 +52,6 @@ pub enum EnvError {
     Config(String),
     #[error("{path}: {reason}")]
     File { path: PathBuf, reason: String },
+    #[error(transparent)]
+    Core(#[from] bsp_core::CoreError),
 }

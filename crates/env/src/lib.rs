@@ -6,7 +6,6 @@ pub mod error;
 pub mod physics;
 pub mod pool;
 pub mod rewards;
-pub mod rng;
 pub mod task;
 pub mod tasks;
 pub mod trace;
@@ -18,6 +17,5 @@ pub use error::EnvError;
 /// The MuJoCo model type, re-exported so callers that share models need not depend on mujoco-rs.
 pub use mujoco_rs::prelude::MjModel;
 pub use physics::{Physics, load_model, model_dir};
-pub use rng::{RandomState, derive_seed};
 pub use task::{Body, Task, TaskId};
 pub use vector::{VecEnv, VecStep};

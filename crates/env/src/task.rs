@@ -1,8 +1,8 @@
 //! The task interface and the registry of tasks by name (dm_control's `control.Task` and `suite.load`).
 use crate::error::EnvError;
 use crate::physics::Physics;
-use crate::rng::RandomState;
 use crate::tasks::{humanoid::Humanoid, walker::Walker};
+use bsp_core::rng::RandomState;
 use mujoco_rs::prelude::MjModel;
 use std::fmt;
 use std::str::FromStr;

@@ -6,9 +6,9 @@ use crate::control::{Env, EnvSpec, Info};
 use crate::error::EnvError;
 use crate::physics::{load_model, model_dir};
 use crate::pool::Pool;
-use crate::rng::derive_seed;
 use crate::task::TaskId;
 use crate::wrappers::EnvConfig;
+use bsp_core::rng::derive_seed;
 
 /// The result of one step of every environment. Arrays are env-major: `obs[i * obs_dim..(i + 1) * obs_dim]`.
 #[derive(Clone, Debug)]

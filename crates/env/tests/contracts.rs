@@ -1,8 +1,9 @@
 //! The environment layer's contracts: clear errors, wrapper semantics, vector-env determinism.
+use bsp_core::RandomState;
 use bsp_env::wrappers::{ActionRepeat, DeadEndConfig, DeadEndTruncation, EnvConfig, TaskCycling};
 use bsp_env::{
-    Body, ControlEnv, EndReason, Env, EnvError, EnvSpec, Info, RandomState, Reset, TaskId,
-    Transition, VecEnv, load_model, model_dir,
+    Body, ControlEnv, EndReason, Env, EnvError, EnvSpec, Info, Reset, TaskId, Transition, VecEnv,
+    load_model, model_dir,
 };
 use std::collections::HashMap;
 

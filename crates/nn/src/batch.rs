@@ -2,8 +2,8 @@
 //! normalised with the run's Welford statistics (spec 4.1), and each window's next state for the query.
 use crate::dpt::DptInput;
 use crate::objective::bool_tensor;
+use bsp_core::ObsNormalizer;
 use bsp_data::{TrajectoryBuffer, Window};
-use bsp_env::wrappers::ObsNormalizer;
 use burn::tensor::{Device, Tensor, TensorData};
 
 /// A batch of windows on the host, `[B, L, ...]` row-major, padding first.

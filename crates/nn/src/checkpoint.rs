@@ -18,7 +18,7 @@ pub struct CheckpointError {
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
-    bsp_data::record::write_atomic(path, bytes).map_err(|e| CheckpointError {
+    bsp_core::write_atomic(path, bytes).map_err(|e| CheckpointError {
         path: path.to_path_buf(),
         reason: format!("cannot write: {e}"),
     })

@@ -5,8 +5,8 @@
 use crate::batch::WindowBatch;
 use crate::dpt::Dpt;
 use crate::objective::next_state_error;
+use bsp_core::ObsNormalizer;
 use bsp_data::{Episode, TrajectoryBuffer, Window};
-use bsp_env::wrappers::ObsNormalizer;
 use burn::tensor::Device;
 
 /// The window of transition `t` (0-based) with horizon `h`: steps `max(0, t + 1 - h)..=t`.

@@ -1,5 +1,5 @@
 //! bsp's network layer: the Dynamics Predictor Transformer of spec 3.1 and what it is trained with. Knows nothing of
-//! agents or environments.
+//! agents or environments (its data are `bsp_data`'s episodes; seeds and normalisers are `bsp_core`'s).
 pub mod batch;
 pub mod checkpoint;
 pub mod dpt;
@@ -12,6 +12,7 @@ pub use dpt::{
     ActionHead, Backbone, Dpt, DptConfig, DptInput, Pooling, ReconstructionHead, seeded,
 };
 pub mod objective;
+pub mod optim;
 
 pub use batch::WindowBatch;
 pub use objective::{

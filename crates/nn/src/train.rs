@@ -5,10 +5,10 @@ use crate::dpt::{Dpt, DptConfig};
 use crate::objective::{
     MaskConfig, masked_reconstruction_loss, next_state_error, sample_token_mask,
 };
+use bsp_core::ObsNormalizer;
+use bsp_core::RandomState;
+use bsp_core::derive_seed;
 use bsp_data::{Episode, TrajectoryBuffer, Window, WindowLengths};
-use bsp_env::RandomState;
-use bsp_env::rng::derive_seed;
-use bsp_env::wrappers::ObsNormalizer;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor};
 
@@ -104,6 +104,63 @@ pub fn training_loss(
         recon.clone() + next * (next_state_weight / batch.obs_dim as f64),
         recon,
     )
+}
+
+/// One DPT update's loss values and gradients (the optimiser step is the caller's: `bsp dpt train` uses burn's
+/// AdamW, stage 1 the host Adam with its global clip).
+pub struct Update {
+    /// The training loss ([`training_loss`]) and its masked-reconstruction part.
+    pub loss: f64,
+    pub recon: f64,
+    pub grads: GradientsParams,
+}
+
+/// What one DPT update draws and weighs.
+#[derive(Clone, Copy, Debug)]
+pub struct UpdateSpec<'a> {
+    /// Windows per update.
+    pub batch: usize,
+    pub windows: WindowLengths,
+    pub mask: &'a MaskConfig,
+    pub next_state_weight: f64,
+}
+
+/// The one DPT update of every training loop: `spec.batch` windows sampled from `buffer` with `rng` (observations
+/// normalised by `normalizer`), a token mask from the same stream, [`training_loss`] and its gradients. A
+/// non-finite loss is `Err` with its value (the caller names the fix).
+pub fn dpt_update(
+    model: &Dpt,
+    buffer: &TrajectoryBuffer,
+    normalizer: &ObsNormalizer,
+    rng: &mut RandomState,
+    spec: &UpdateSpec,
+    device: &Device,
+) -> Result<Update, f64> {
+    let windows = buffer.sample(spec.batch, spec.windows, rng);
+    let batch = WindowBatch::gather(buffer, &windows, Some(normalizer));
+    let mask = sample_token_mask(&batch.valid, batch.len, spec.mask.ratio, || {
+        rng.random_sample()
+    });
+    let (loss, recon) = training_loss(
+        model,
+        &batch,
+        mask,
+        spec.mask,
+        spec.next_state_weight,
+        device,
+    );
+    let values: Vec<f32> = Tensor::cat(vec![loss.clone(), recon.detach()], 0)
+        .into_data()
+        .try_into_vec()
+        .expect("f32 losses");
+    if !values.iter().all(|v| v.is_finite()) {
+        return Err(values[0] as f64);
+    }
+    Ok(Update {
+        loss: values[0] as f64,
+        recon: values[1] as f64,
+        grads: GradientsParams::from_grads(loss.backward(), model),
+    })
 }
 
 pub struct Trainer {
@@ -203,35 +260,26 @@ impl Trainer {
             .with_weight_decay(self.cfg.weight_decay as f32)
             .init();
         let mut last = None;
+        let spec = UpdateSpec {
+            batch: self.cfg.batch,
+            windows: self.cfg.windows,
+            mask: &self.cfg.mask,
+            next_state_weight: self.cfg.next_state_weight,
+        };
         for step in 1..=self.cfg.steps {
-            let windows = self
-                .train
-                .sample(self.cfg.batch, self.cfg.windows, &mut self.rng);
-            let batch = WindowBatch::gather(&self.train, &windows, Some(&self.normalizer));
-            let rng = &mut self.rng;
-            let mask = sample_token_mask(&batch.valid, batch.len, self.cfg.mask.ratio, || {
-                rng.random_sample()
-            });
-            let (loss, _) = training_loss(
+            let update = dpt_update(
                 &self.model,
-                &batch,
-                mask,
-                &self.cfg.mask,
-                self.cfg.next_state_weight,
+                &self.train,
+                &self.normalizer,
+                &mut self.rng,
+                &spec,
                 &self.device,
-            );
-            let value = loss
-                .clone()
-                .into_data()
-                .try_into_vec::<f32>()
-                .expect("f32 loss")[0] as f64;
-            if !value.is_finite() {
-                return Err(format!(
-                    "training loss became {value} at update {step}: lower train.lr"
-                ));
-            }
-            let grads = GradientsParams::from_grads(loss.backward(), &self.model);
-            self.model = optim.step(self.cfg.lr, self.model.clone(), grads);
+            )
+            .map_err(|value| {
+                format!("training loss became {value} at update {step}: lower train.lr")
+            })?;
+            let value = update.loss;
+            self.model = optim.step(self.cfg.lr, self.model.clone(), update.grads);
             if step % self.cfg.eval_every == 0 || step == self.cfg.steps {
                 let (heldout, copy) = self.evaluate();
                 let e = Eval {

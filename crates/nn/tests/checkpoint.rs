@@ -6,7 +6,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use std::path::PathBuf;
 
 fn input(device: &Device) -> DptInput {
-    let mut r = bsp_env::RandomState::new(3);
+    let mut r = bsp_core::RandomState::new(3);
     let mut v = |n: usize| {
         (0..n)
             .map(|_| r.uniform(-1.0, 1.0) as f32)

@@ -13,7 +13,7 @@ const DS: usize = 5;
 const DA: usize = 2;
 
 fn values(n: usize, seed: u32) -> Vec<f32> {
-    let mut r = bsp_env::RandomState::new(seed);
+    let mut r = bsp_core::RandomState::new(seed);
     (0..n).map(|_| r.uniform(-1.0, 1.0) as f32).collect()
 }
 
@@ -193,7 +193,7 @@ fn every_parameter_gets_a_gradient() {
     let model = small().init(3, &device).unwrap();
     let (b, l) = (4, 5);
     let valid = [5, 3, 5, 1];
-    let mut r = bsp_env::RandomState::new(4);
+    let mut r = bsp_core::RandomState::new(4);
     let mask = sample_token_mask(&valid, l, 0.3, || r.random_sample());
     let x = DptInput {
         mask: Some(bool_tensor(mask, b, 2 * l, &device)),
@@ -223,7 +223,7 @@ fn overfits_a_batch_of_32_windows() {
     let mut model = small().init(5, &device).unwrap();
     let (b, l) = (32, 8);
     let valid: Vec<usize> = (0..b).map(|i| 1 + i % l).collect();
-    let mut r = bsp_env::RandomState::new(8);
+    let mut r = bsp_core::RandomState::new(8);
     let mask = sample_token_mask(&valid, l, 0.3, || r.random_sample());
     let x = DptInput {
         mask: Some(bool_tensor(mask, b, 2 * l, &device)),

@@ -7,7 +7,7 @@ use bsp_nn::{DptConfig, DptInput, objective::bool_tensor};
 use burn::tensor::{Device, Tensor, TensorData};
 
 fn episode(steps: usize, seed: u32) -> Episode {
-    let mut r = bsp_env::RandomState::new(seed);
+    let mut r = bsp_core::RandomState::new(seed);
     let mut v = |n: usize| (0..n).map(|_| r.uniform(-1.0, 1.0)).collect::<Vec<f64>>();
     let mut e = Episode::new(TaskId::WalkerStand, &v(3), 2);
     for _ in 0..steps {

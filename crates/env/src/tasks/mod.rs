@@ -4,7 +4,7 @@ pub mod walker;
 
 use crate::error::EnvError;
 use crate::physics::Physics;
-use crate::rng::RandomState;
+use bsp_core::rng::RandomState;
 use mujoco_rs::mujoco_c::mjtJoint;
 
 /// `randomizers.randomize_limited_and_rotational_joints`: limited hinges and slides uniform in their range,

@@ -3,8 +3,8 @@ use super::randomize_limited_and_rotational_joints;
 use crate::error::EnvError;
 use crate::physics::{Physics, element_id};
 use crate::rewards::{DEFAULT_VALUE_AT_MARGIN, Sigmoid, tolerance};
-use crate::rng::RandomState;
 use crate::task::{Task, TaskId};
+use bsp_core::rng::RandomState;
 use mujoco_rs::prelude::{MjModel, MjtObjBase};
 
 const STAND_HEIGHT: f64 = 1.2;

@@ -1,8 +1,8 @@
 //! Task cycling for one body (spec, Implementation): every episode runs a task of the body drawn uniformly.
 use crate::control::{ControlEnv, Env, EnvSpec, Reset, Transition};
 use crate::error::EnvError;
-use crate::rng::{RandomState, derive_seed};
 use crate::task::TaskId;
+use bsp_core::rng::{RandomState, derive_seed};
 
 /// Draws the task of each episode from its own stream, seeded from the environment's seed, so the physics stream
 /// (and with it dm_control parity of the initial states for a given task) is untouched.

@@ -1,0 +1,456 @@
+//! The configuration of a PPO run (`bsp train`): TOML with every section optional, unknown keys refused, and
+//! `--set section.key=value` overrides applied before validation.
+use crate::nets::Activation;
+use crate::policy::LogStdBounds;
+use bsp_env::wrappers::EnvConfig;
+use bsp_nn::{DptConfig, Pooling};
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// The root seed: every random stream of the run derives from it.
+    #[serde(default)]
+    pub seed: u64,
+    /// Environment control steps (summed over the parallel envs).
+    pub total_steps: usize,
+    #[serde(default)]
+    pub env: EnvConfig,
+    #[serde(default)]
+    pub ppo: PpoConfig,
+    #[serde(default)]
+    pub actor: ActorConfig,
+    #[serde(default)]
+    pub critic: MlpConfig,
+    #[serde(default)]
+    pub eval: EvalConfig,
+    /// Stage 2: where the DPT actor's backbone comes from and how it is trained (spec 3.3).
+    #[serde(default)]
+    pub finetune: FinetuneConfig,
+}
+
+/// The `[finetune]` section: only for the DPT actor.
+#[derive(Clone, Debug, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FinetuneConfig {
+    /// A pretraining run directory whose `dpt/` (backbone and observation normaliser) is loaded, or "random" for
+    /// a fresh backbone from the run's seed stream; unset: plain training (`bsp train`).
+    pub init: Option<String>,
+    /// PPO updates at the start during which the backbone gets no gradient step (its Adam moments untouched).
+    pub freeze_backbone_updates: usize,
+    /// Learning rate of the backbone (None: `ppo.lr`, like the heads).
+    pub backbone_lr: Option<f64>,
+    /// Keep the observation normaliser at its loaded statistics instead of updating it with the task's
+    /// observations.
+    pub freeze_normalizer: bool,
+}
+
+impl FinetuneConfig {
+    /// The pretraining run to load from (None for random or plain training).
+    pub fn pretrained(&self) -> Option<&str> {
+        self.init.as_deref().filter(|i| *i != "random")
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Schedule {
+    Constant,
+    /// From `lr` at the start to 0 at `total_steps` (SB3's linear schedule).
+    Linear,
+}
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    pub n_envs: usize,
+    /// Steps per env per rollout.
+    pub n_steps: usize,
+    pub epochs: usize,
+    pub minibatch_size: usize,
+    pub lr: f64,
+    pub lr_schedule: Schedule,
+    pub gamma: f64,
+    pub gae_lambda: f64,
+    pub clip_range: f64,
+    /// Clip the value prediction around the old one (None: no value clipping, SB3's default).
+    pub clip_range_vf: Option<f64>,
+    pub vf_coef: f64,
+    /// Entropy bonus beta (spec 4.2).
+    pub ent_coef: f64,
+    /// Smoothness (jerk) penalty lambda (spec 4.2) on consecutive policy means of one episode.
+    pub smooth_coef: f64,
+    /// Global gradient-norm clip over all parameters.
+    pub max_grad_norm: f64,
+    /// Stop an update's epochs early once the approximate KL exceeds 1.5 x this (None: never).
+    pub target_kl: Option<f64>,
+    /// Adam epsilon (SB3's PPO uses 1e-5).
+    pub adam_eps: f64,
+    pub normalize_advantage: bool,
+    /// Welford observation normalisation shared by all envs (spec 4.1), clipped to +-obs_clip.
+    pub obs_norm: bool,
+    pub obs_clip: f64,
+    /// Scale rewards by the running std of the discounted return (SB3's VecNormalize), clipped to +-reward_clip.
+    pub reward_norm: bool,
+    pub reward_clip: f64,
+    /// Initial (clipped) log-std of the policy.
+    pub log_std_init: f64,
+    /// The tanh soft clip of spec 4.5; None: an unbounded log-std as in SB3.
+    pub log_std_bounds: Option<LogStdBounds>,
+    /// Worker threads stepping the envs (and, with the host engine, computing each minibatch's two halves).
+    pub threads: usize,
+    /// How minibatch updates are computed: "tensor" (burn's autodiff; any actor) or "host" (the MLP actor-critic's
+    /// forward and backward by hand on gemm kernels, with batched acting: `bsp_agents::hostnet`). Same loss, other
+    /// summation order: runs differ in the last bits, then diverge as RL runs do.
+    pub engine: Engine,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Engine {
+    #[default]
+    Tensor,
+    Host,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            n_envs: 16,
+            n_steps: 256,
+            epochs: 10,
+            minibatch_size: 256,
+            lr: 3e-4,
+            lr_schedule: Schedule::Constant,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip_range: 0.2,
+            clip_range_vf: None,
+            vf_coef: 0.5,
+            ent_coef: 0.0,
+            smooth_coef: 0.0,
+            max_grad_norm: 0.5,
+            target_kl: None,
+            adam_eps: 1e-5,
+            normalize_advantage: true,
+            obs_norm: true,
+            obs_clip: 10.0,
+            reward_norm: true,
+            reward_clip: 10.0,
+            log_std_init: 0.0,
+            log_std_bounds: Some(LogStdBounds {
+                min: -5.0,
+                max: 2.0,
+            }),
+            threads: 2,
+            engine: Engine::Tensor,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActorKind {
+    Mlp,
+    Dpt,
+}
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MlpConfig {
+    pub hidden: Vec<usize>,
+    pub activation: Activation,
+}
+
+impl Default for MlpConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![64, 64],
+            activation: Activation::Tanh,
+        }
+    }
+}
+
+/// The DPT's architecture without its input sizes (taken from the environment).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DptArch {
+    pub d_model: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub mlp_ratio: usize,
+    pub dropout: f64,
+    pub simnorm: bool,
+    pub simnorm_group: usize,
+    pub action_hidden: usize,
+}
+
+impl Default for DptArch {
+    fn default() -> Self {
+        let d = DptConfig::new(1, 1);
+        Self {
+            d_model: d.d_model,
+            layers: d.layers,
+            heads: d.heads,
+            mlp_ratio: d.mlp_ratio,
+            dropout: d.dropout,
+            simnorm: d.simnorm,
+            simnorm_group: d.simnorm_group,
+            action_hidden: d.action_hidden,
+        }
+    }
+}
+
+impl DptArch {
+    pub fn config(&self, obs_dim: usize, act_dim: usize) -> DptConfig {
+        DptConfig {
+            obs_dim,
+            act_dim,
+            d_model: self.d_model,
+            layers: self.layers,
+            heads: self.heads,
+            mlp_ratio: self.mlp_ratio,
+            dropout: self.dropout,
+            simnorm: self.simnorm,
+            simnorm_group: self.simnorm_group,
+            action_hidden: self.action_hidden,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    pub kind: ActorKind,
+    /// The MLP actor.
+    pub mlp: MlpConfig,
+    /// The DPT actor.
+    pub dpt: DptArch,
+    /// Steps of history the DPT actor sees (H, current step included).
+    pub history: usize,
+    pub pooling: Pooling,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        Self {
+            kind: ActorKind::Mlp,
+            mlp: MlpConfig::default(),
+            dpt: DptArch::default(),
+            history: 16,
+            pooling: Pooling::Last,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Environment steps between evaluations (0: only at the end).
+    pub every: usize,
+    /// Deterministic episodes per evaluation, each on its own seeded env.
+    pub episodes: usize,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            every: 10_000,
+            episodes: 10,
+        }
+    }
+}
+
+impl RunConfig {
+    /// Parses TOML text, applies `key=value` overrides (values parsed as TOML, else taken as strings; `none`
+    /// unsets an optional key) and validates the result.
+    pub fn parse(text: &str, sets: &[String]) -> Result<Self, String> {
+        let cfg: RunConfig = parse_with_sets(text, sets)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        self.env.validate().map_err(|e| e.to_string())?;
+        let p = &self.ppo;
+        let counts = [
+            ("total_steps", self.total_steps),
+            ("ppo.n_envs", p.n_envs),
+            ("ppo.n_steps", p.n_steps),
+            ("ppo.epochs", p.epochs),
+            ("ppo.minibatch_size", p.minibatch_size),
+            ("ppo.threads", p.threads),
+            ("eval.episodes", self.eval.episodes),
+            ("actor.history", self.actor.history),
+        ];
+        if let Some((k, _)) = counts.iter().find(|(_, v)| *v == 0) {
+            return Err(format!("{k} must be at least 1"));
+        }
+        if p.minibatch_size > p.n_envs * p.n_steps {
+            return Err(format!(
+                "ppo.minibatch_size ({}) exceeds the rollout (n_envs x n_steps = {})",
+                p.minibatch_size,
+                p.n_envs * p.n_steps
+            ));
+        }
+        let unit = [("ppo.gamma", p.gamma), ("ppo.gae_lambda", p.gae_lambda)];
+        if let Some((k, v)) = unit.iter().find(|(_, v)| !(0.0..=1.0).contains(v)) {
+            return Err(format!("{k} must be in [0, 1], got {v}"));
+        }
+        let positive = [
+            ("ppo.lr", p.lr),
+            ("ppo.clip_range", p.clip_range),
+            ("ppo.max_grad_norm", p.max_grad_norm),
+            ("ppo.adam_eps", p.adam_eps),
+            ("ppo.obs_clip", p.obs_clip),
+            ("ppo.reward_clip", p.reward_clip),
+        ];
+        if let Some((k, v)) = positive.iter().find(|(_, v)| !(*v > 0.0 && v.is_finite())) {
+            return Err(format!("{k} must be a positive number, got {v}"));
+        }
+        let nonneg = [
+            ("ppo.vf_coef", p.vf_coef),
+            ("ppo.ent_coef", p.ent_coef),
+            ("ppo.smooth_coef", p.smooth_coef),
+        ];
+        if let Some((k, v)) = nonneg.iter().find(|(_, v)| !(*v >= 0.0 && v.is_finite())) {
+            return Err(format!("{k} must be >= 0, got {v}"));
+        }
+        for (k, v) in [
+            ("ppo.clip_range_vf", p.clip_range_vf),
+            ("ppo.target_kl", p.target_kl),
+        ] {
+            if let Some(v) = v
+                && !(v > 0.0 && v.is_finite())
+            {
+                return Err(format!("{k} must be a positive number when set, got {v}"));
+            }
+        }
+        if let Some(b) = &p.log_std_bounds {
+            b.validate()
+                .map_err(|e| format!("ppo.log_std_bounds: {e}"))?;
+            b.inverse(p.log_std_init)
+                .map_err(|e| format!("ppo.log_std_init: {e}"))?;
+        }
+        if p.engine == Engine::Host && self.actor.kind != ActorKind::Mlp {
+            return Err(
+                "ppo.engine = \"host\" trains the MLP actor only; the DPT actor needs ppo.engine = \"tensor\" \
+                 (--set ppo.engine='\"tensor\"'; the PPO presets use the host engine)"
+                    .into(),
+            );
+        }
+        let f = &self.finetune;
+        if (f.init.is_some() || f.freeze_backbone_updates > 0 || f.backbone_lr.is_some())
+            && self.actor.kind != ActorKind::Dpt
+        {
+            return Err("the [finetune] section needs the DPT actor (actor.kind = \"dpt\")".into());
+        }
+        if let Some(lr) = f.backbone_lr
+            && !(lr >= 0.0 && lr.is_finite())
+        {
+            return Err(format!("finetune.backbone_lr must be >= 0, got {lr}"));
+        }
+        if f.freeze_normalizer && !p.obs_norm {
+            return Err("finetune.freeze_normalizer needs ppo.obs_norm = true".into());
+        }
+        for (k, m) in [("actor.mlp", &self.actor.mlp), ("critic", &self.critic)] {
+            if m.hidden.contains(&0) {
+                return Err(format!("{k}.hidden: every layer needs at least 1 unit"));
+            }
+        }
+        self.actor
+            .dpt
+            .config(1, 1)
+            .validate()
+            .map_err(|e| e.replace("model.", "actor.dpt."))
+    }
+}
+
+/// Parses TOML `text` into `T` after applying `key=value` overrides (values parsed as TOML, else taken as
+/// strings; `none` unsets an optional key). Unknown keys are refused by `T`'s `deny_unknown_fields`.
+pub fn parse_with_sets<T: serde::de::DeserializeOwned>(
+    text: &str,
+    sets: &[String],
+) -> Result<T, String> {
+    let mut root: toml::Table =
+        toml::from_str(text).map_err(|e| format!("config is not valid TOML: {e}"))?;
+    for set in sets {
+        let (key, value) = set
+            .split_once('=')
+            .ok_or_else(|| format!("--set {set:?}: expected key=value"))?;
+        let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(value.to_string()));
+        let parts: Vec<&str> = key.trim().split('.').collect();
+        let mut table = &mut root;
+        for part in &parts[..parts.len() - 1] {
+            table = table
+                .entry(part.to_string())
+                .or_insert_with(|| toml::Value::Table(Default::default()))
+                .as_table_mut()
+                .ok_or_else(|| format!("--set {key}: {part} is not a section"))?;
+        }
+        // `none` unsets an optional key (e.g. --set ppo.target_kl=none).
+        if value.as_str() == Some("none") {
+            table.remove(parts[parts.len() - 1]);
+        } else {
+            table.insert(parts[parts.len() - 1].to_string(), value);
+        }
+    }
+    toml::Value::Table(root)
+        .try_into()
+        .map_err(|e| format!("config: {e}"))
+}
+
+/// The preset configuration of a task, if there is one (`configs/ppo/<task>.toml`).
+pub fn preset(task: &str) -> Option<&'static str> {
+    match task {
+        "walker-stand" => Some(include_str!("../../../configs/ppo/walker-stand.toml")),
+        "walker-walk" => Some(include_str!("../../../configs/ppo/walker-walk.toml")),
+        "walker-run" => Some(include_str!("../../../configs/ppo/walker-run.toml")),
+        _ => None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sets_override_and_unknown_keys_are_refused() {
+        let c = RunConfig::parse(
+            "total_steps = 100\n[ppo]\nn_envs = 4\n",
+            &[
+                "ppo.lr=0.001".into(),
+                "env.task=walker-walk".into(),
+                "ppo.target_kl=0.02".into(),
+            ],
+        )
+        .unwrap();
+        assert_eq!(
+            (c.ppo.n_envs, c.ppo.lr, c.env.task.as_str()),
+            (4, 0.001, "walker-walk")
+        );
+        assert_eq!(c.ppo.target_kl, Some(0.02));
+        let c = RunConfig::parse(
+            "total_steps = 100\n[ppo]\ntarget_kl = 0.1\n",
+            &["ppo.target_kl=none".into()],
+        )
+        .unwrap();
+        assert_eq!(c.ppo.target_kl, None);
+        let e =
+            RunConfig::parse("total_steps = 100\n", &["ppo.learning_rate=1".into()]).unwrap_err();
+        assert!(e.contains("learning_rate"), "{e}");
+        let e = RunConfig::parse("total_steps = 100\n", &["ppo.gamma=1.5".into()]).unwrap_err();
+        assert!(e.contains("ppo.gamma"), "{e}");
+        let e =
+            RunConfig::parse("total_steps = 100\n", &["env.task=walker-fly".into()]).unwrap_err();
+        assert!(e.contains("walker-fly"), "{e}");
+        for task in ["walker-stand", "walker-walk", "walker-run"] {
+            RunConfig::parse(preset(task).unwrap(), &[]).unwrap();
+        }
+    }
+}

@@ -1,0 +1,817 @@
+//! PPO's MLP actor-critic trained on the host (`ppo.engine = "host"`): forward and backward passes written out by
+//! hand on `gemm`'s matrix kernels (the ones burn's flex backend calls), so a minibatch costs a dozen matrix
+//! products instead of a tensor graph of ~60 operations with their allocations. The loss is the tensor engine's
+//! (clipped surrogate, value loss with optional clipping, entropy bonus, smoothness penalty on consecutive means,
+//! tanh soft-clipped log-std); it computes the same function, in another summation order, so the last bits differ.
+//!
+//! The parameters live in the burn [`ActorCritic`] between iterations (checkpoints, evaluation, the optimiser's
+//! parameter ids are the module's): an iteration copies them out ([`HostActorCritic::of`]), steps them with
+//! [`bsp_nn::optim::HostAdam::step_host`] and writes them back ([`HostActorCritic::write_back`]).
+use crate::nets::{ActorCritic, ActorNet, Mlp};
+use crate::policy::LogStdBounds;
+use burn::module::{Module, ModuleMapper, Param, ParamId};
+use burn::tensor::{Tensor, TensorData};
+use std::collections::HashMap;
+
+const LOG_2PI: f32 = 1.837_877_1;
+
+/// `c[m, n] (+)= a[m, k] b[k, n]`, `c` row-major; `a` and `b` addressed by (row stride, column stride), so
+/// transposed operands cost nothing. Single-threaded (deterministic).
+#[allow(clippy::too_many_arguments)]
+fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    c: &mut [f32],
+    accumulate: bool,
+    a: &[f32],
+    (a_rs, a_cs): (usize, usize),
+    b: &[f32],
+    (b_rs, b_cs): (usize, usize),
+) {
+    assert!(c.len() >= m * n, "matmul: output too small");
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            c[..m * n].fill(0.0);
+        }
+        return;
+    }
+    assert!(
+        a.len() > (m - 1) * a_rs + (k - 1) * a_cs,
+        "matmul: lhs too small"
+    );
+    assert!(
+        b.len() > (k - 1) * b_rs + (n - 1) * b_cs,
+        "matmul: rhs too small"
+    );
+    // SAFETY: the asserts above keep every index the kernel reads or writes inside the slices.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.as_ptr(),
+            a_cs as isize,
+            a_rs as isize,
+            b.as_ptr(),
+            b_cs as isize,
+            b_rs as isize,
+            1.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+/// tanh as a rational function (Eigen's `ptanh` for float: odd degree-13 over even degree-6 polynomial on
+/// [-7.9053, 7.9053], saturating outside): branch-free, so loops over it vectorise, where libm's `tanhf` (through
+/// `expm1f`) was a third of an SB3-default PPO run's time. Within 5e-7 of the exact value, a few ulps (a test checks).
+#[inline]
+pub fn tanh(x: f32) -> f32 {
+    let x = x.clamp(-7.905_311, 7.905_311);
+    let x2 = x * x;
+    let mut p = x2 * -2.760_768_5e-16 + 2.000_188e-13;
+    p = p * x2 + -8.604_672e-11;
+    p = p * x2 + 5.122_297e-8;
+    p = p * x2 + 1.485_722_4e-5;
+    p = p * x2 + 6.372_619_3e-4;
+    p = p * x2 + 4.893_524_6e-3;
+    let p = x * p;
+    let mut q = x2 * 1.198_258_4e-6 + 1.185_347_1e-4;
+    q = q * x2 + 2.268_434_6e-3;
+    q = q * x2 + 4.893_525_2e-3;
+    p / q
+}
+
+/// One affine layer: `w` is `[d_in, d_out]` row-major (burn's `Linear` layout).
+#[derive(Clone, Debug)]
+pub struct Dense {
+    pub w: Vec<f32>,
+    pub b: Vec<f32>,
+    pub d_in: usize,
+    pub d_out: usize,
+    ids: (ParamId, ParamId),
+}
+
+/// An [`Mlp`]'s weights on the host.
+#[derive(Clone, Debug)]
+pub struct HostNet {
+    pub layers: Vec<Dense>,
+    pub relu: bool,
+}
+
+fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("f32 parameter")
+}
+
+impl HostNet {
+    pub fn of(m: &Mlp) -> Self {
+        let layers = m
+            .layers
+            .iter()
+            .map(|l| {
+                let [d_in, d_out] = l.weight.val().dims();
+                let bias = l.bias.as_ref().expect("MLP layers have biases");
+                Dense {
+                    w: floats(l.weight.val()),
+                    b: floats(bias.val()),
+                    d_in,
+                    d_out,
+                    ids: (l.weight.id, bias.id),
+                }
+            })
+            .collect();
+        Self {
+            layers,
+            relu: m.relu,
+        }
+    }
+
+    pub fn d_out(&self) -> usize {
+        self.layers.last().map_or(0, |l| l.d_out)
+    }
+
+    /// `x: [rows, d_in]` row-major -> every layer's output (after the activation; the last layer's is linear).
+    pub fn forward(&self, x: &[f32], rows: usize) -> Vec<Vec<f32>> {
+        let last = self.layers.len() - 1;
+        let mut outs: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
+        for (k, l) in self.layers.iter().enumerate() {
+            let input = if k == 0 { x } else { &outs[k - 1] };
+            assert_eq!(input.len(), rows * l.d_in, "HostNet::forward: input shape");
+            let mut y = Vec::with_capacity(rows * l.d_out);
+            for _ in 0..rows {
+                y.extend_from_slice(&l.b);
+            }
+            matmul(
+                rows,
+                l.d_out,
+                l.d_in,
+                &mut y,
+                true,
+                input,
+                (l.d_in, 1),
+                &l.w,
+                (l.d_out, 1),
+            );
+            if k < last {
+                if self.relu {
+                    y.iter_mut().for_each(|v| *v = v.max(0.0));
+                } else {
+                    y.iter_mut().for_each(|v| *v = tanh(*v));
+                }
+            }
+            outs.push(y);
+        }
+        outs
+    }
+
+    /// The network's output for `x: [rows, d_in]`.
+    pub fn output(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        self.forward(x, rows).pop().unwrap_or_default()
+    }
+
+    /// Adds the gradients of a loss with `dy = dL/d(output)` to `grads` (`[w0, b0, w1, b1, ...]`, zeroed by the
+    /// caller), given the input and the outputs [`HostNet::forward`] returned.
+    pub fn backward(
+        &self,
+        x: &[f32],
+        rows: usize,
+        outs: &[Vec<f32>],
+        dy: Vec<f32>,
+        grads: &mut [Vec<f32>],
+    ) {
+        let mut dz = dy;
+        for k in (0..self.layers.len()).rev() {
+            let l = &self.layers[k];
+            let input = if k == 0 { x } else { &outs[k - 1] };
+            // dW = input^T dz: [d_in, rows] x [rows, d_out].
+            matmul(
+                l.d_in,
+                l.d_out,
+                rows,
+                &mut grads[2 * k],
+                true,
+                input,
+                (1, l.d_in),
+                &dz,
+                (l.d_out, 1),
+            );
+            let gb = &mut grads[2 * k + 1];
+            for row in dz.chunks_exact(l.d_out) {
+                for (g, d) in gb.iter_mut().zip(row) {
+                    *g += d;
+                }
+            }
+            if k == 0 {
+                break;
+            }
+            // d input = dz W^T: [rows, d_out] x [d_out, d_in], then through the activation.
+            let mut dh = vec![0.0f32; rows * l.d_in];
+            matmul(
+                rows,
+                l.d_in,
+                l.d_out,
+                &mut dh,
+                false,
+                &dz,
+                (l.d_out, 1),
+                &l.w,
+                (1, l.d_out),
+            );
+            let h = &outs[k - 1];
+            if self.relu {
+                // A select, not a conditional store: this loop vectorises (it was an eighth of a PPO run's time).
+                for (d, &hv) in dh.iter_mut().zip(h) {
+                    *d = if hv <= 0.0 { 0.0 } else { *d };
+                }
+            } else {
+                for (d, &hv) in dh.iter_mut().zip(h) {
+                    *d *= 1.0 - hv * hv;
+                }
+            }
+            dz = dh;
+        }
+    }
+
+    /// Zeroed gradient buffers in the layout [`HostNet::backward`] fills.
+    pub fn zero_grads(&self) -> Vec<Vec<f32>> {
+        self.layers
+            .iter()
+            .flat_map(|l| [vec![0.0; l.w.len()], vec![0.0; l.b.len()]])
+            .collect()
+    }
+
+    fn params_mut(&mut self) -> impl Iterator<Item = (ParamId, &mut [f32])> {
+        self.layers
+            .iter_mut()
+            .flat_map(|l| [(l.ids.0, l.w.as_mut_slice()), (l.ids.1, l.b.as_mut_slice())])
+    }
+
+    fn values_by_id(&self, out: &mut HashMap<ParamId, Vec<f32>>) {
+        for l in &self.layers {
+            out.insert(l.ids.0, l.w.clone());
+            out.insert(l.ids.1, l.b.clone());
+        }
+    }
+}
+
+/// What one minibatch needs from the rollout (row-major, `m` rows).
+pub struct Minibatch<'a> {
+    pub obs: &'a [f32],
+    pub actions: &'a [f32],
+    pub old_logp: &'a [f32],
+    /// Advantages, already normalised if they are to be.
+    pub adv: &'a [f32],
+    pub old_values: &'a [f32],
+    pub returns: &'a [f32],
+    /// For the smoothness term: (row k of this minibatch, observation of the step after it in its episode).
+    pub successors: &'a [(usize, Vec<f32>)],
+}
+
+/// The loss's coefficients (from `[ppo]`).
+#[derive(Clone, Copy, Debug)]
+pub struct LossCoefs {
+    pub clip_range: f32,
+    pub clip_range_vf: Option<f32>,
+    pub vf_coef: f32,
+    pub ent_coef: f32,
+    pub smooth_coef: f32,
+    pub bounds: Option<LogStdBounds>,
+}
+
+/// The MLP actor, the raw log-std and the critic on the host.
+pub struct HostActorCritic {
+    pub actor: HostNet,
+    pub log_std: Vec<f32>,
+    log_std_id: ParamId,
+    pub critic: HostNet,
+}
+
+/// Sets the parameters named in the map (by id) to the given values.
+struct SetParams(HashMap<ParamId, Vec<f32>>);
+
+impl ModuleMapper for SetParams {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (id, tensor, mapper) = param.consume();
+        match self.0.remove(&id) {
+            None => Param::from_mapped_value(id, tensor, mapper),
+            Some(v) => {
+                let shape = tensor.shape();
+                let device = tensor.device();
+                let t = Tensor::<D>::from_data(TensorData::new(v, shape), &device).require_grad();
+                Param::from_mapped_value(id, t, mapper)
+            }
+        }
+    }
+}
+
+impl HostActorCritic {
+    /// None for the DPT actor (the host engine trains MLPs only).
+    pub fn of(model: &ActorCritic) -> Option<Self> {
+        let ActorNet::Mlp(actor) = &model.actor else {
+            return None;
+        };
+        Some(Self {
+            actor: HostNet::of(actor),
+            log_std: floats(model.log_std.val()),
+            log_std_id: model.log_std.id,
+            critic: HostNet::of(&model.critic),
+        })
+    }
+
+    /// The parameters in the module's order (actor layers, log-std, critic layers), as [`HostActorCritic::loss`]
+    /// orders its gradients.
+    pub fn params_mut(&mut self) -> Vec<(ParamId, &mut [f32])> {
+        let mut v: Vec<(ParamId, &mut [f32])> = self.actor.params_mut().collect();
+        v.push((self.log_std_id, self.log_std.as_mut_slice()));
+        v.extend(self.critic.params_mut());
+        v
+    }
+
+    /// `model` with this host copy's parameter values.
+    pub fn write_back(&self, model: ActorCritic) -> ActorCritic {
+        let mut values = HashMap::new();
+        self.actor.values_by_id(&mut values);
+        values.insert(self.log_std_id, self.log_std.clone());
+        self.critic.values_by_id(&mut values);
+        model.map(&mut SetParams(values))
+    }
+
+    /// PPO's loss on one minibatch: the statistics `[policy loss, value loss, entropy loss (-H), smoothness, approx
+    /// KL, clip fraction]` and the gradient of `policy + vf_coef value - ent_coef H + smooth_coef smoothness` with
+    /// respect to every parameter, in [`HostActorCritic::params_mut`]'s order. With `threads >= 2` the rows are
+    /// split in two contiguous halves computed side by side and summed in a fixed order (so the result depends on
+    /// `threads`, never on scheduling).
+    pub fn loss(&self, mb: &Minibatch, c: &LossCoefs, threads: usize) -> ([f32; 6], Vec<Vec<f32>>) {
+        let m = mb.old_logp.len();
+        let ls: Vec<f32> = self
+            .log_std
+            .iter()
+            .map(|&x| match c.bounds {
+                Some(b) => (x.tanh() + 1.0) * (0.5 * (b.max - b.min)) as f32 + b.min as f32,
+                None => x,
+            })
+            .collect();
+        let ctx = Ctx {
+            mb,
+            c,
+            inv_std: ls.iter().map(|&l| (-l).exp()).collect(),
+            ls: &ls,
+            m,
+            pairs: if c.smooth_coef > 0.0 {
+                mb.successors.len()
+            } else {
+                0
+            },
+        };
+        // Splitting pays where a half's matrix products dwarf a thread's start (~50 us): not for SB3's 64x64 nets.
+        let macs: usize = [&self.actor, &self.critic]
+            .iter()
+            .flat_map(|n| n.layers.iter().map(|l| l.d_in * l.d_out))
+            .sum();
+        let mut part = if threads >= 2 && m >= 2 && m * macs >= 1 << 22 {
+            let half = m / 2;
+            let (a, b) = std::thread::scope(|s| {
+                let second = s.spawn(|| self.part(&ctx, half..m));
+                let first = self.part(&ctx, 0..half);
+                (first, second.join().expect("PPO loss thread panicked"))
+            });
+            a.add(b)
+        } else {
+            self.part(&ctx, 0..m)
+        };
+        let entropy: f32 = ls.iter().map(|l| l + 0.5 * (1.0 + LOG_2PI)).sum();
+        part.dls.iter_mut().for_each(|d| *d -= c.ent_coef);
+        let dlog_std: Vec<f32> = match c.bounds {
+            Some(b) => self
+                .log_std
+                .iter()
+                .zip(&part.dls)
+                .map(|(&x, &d)| {
+                    let t = x.tanh();
+                    d * (0.5 * (b.max - b.min)) as f32 * (1.0 - t * t)
+                })
+                .collect(),
+            None => part.dls,
+        };
+        let mut grads = part.actor;
+        grads.push(dlog_std);
+        grads.extend(part.critic);
+        let [policy, value, smooth, kl, clipped] = part.sums;
+        let mf = m as f64;
+        let stats = [
+            (-policy / mf) as f32,
+            (value / mf) as f32,
+            -entropy,
+            if ctx.pairs > 0 {
+                (smooth / ctx.pairs as f64) as f32
+            } else {
+                0.0
+            },
+            (kl / mf) as f32,
+            (clipped / mf) as f32,
+        ];
+        (stats, grads)
+    }
+
+    /// The loss's sums and gradients over minibatch rows `rows` (means scaled by the whole minibatch's size).
+    fn part(&self, x: &Ctx, rows: std::ops::Range<usize>) -> Part {
+        let (mb, c, ls, inv_std) = (x.mb, x.c, x.ls, &x.inv_std);
+        let da = ls.len();
+        let ds = self.actor.layers[0].d_in;
+        let (r0, m) = (rows.start, rows.len());
+        let mf = x.m as f32;
+        let obs = &mb.obs[r0 * ds..rows.end * ds];
+        let a_outs = self.actor.forward(obs, m);
+        let mu = a_outs.last().expect("actor has layers");
+        let c_outs = self.critic.forward(obs, m);
+        let v = c_outs.last().expect("critic has layers");
+
+        let mut dmu = vec![0.0f32; m * da];
+        let mut dls = vec![0.0f32; da];
+        let mut sums = [0.0f64; 5];
+        let (lo, hi) = (1.0 - c.clip_range, 1.0 + c.clip_range);
+        let mut z = vec![0.0f32; da];
+        for i in 0..m {
+            let g = r0 + i;
+            for j in 0..da {
+                z[j] = (mb.actions[g * da + j] - mu[i * da + j]) * inv_std[j];
+            }
+            let logp: f32 = z
+                .iter()
+                .zip(ls)
+                .map(|(z, l)| -0.5 * z * z - l - 0.5 * LOG_2PI)
+                .sum();
+            let log_ratio = logp - mb.old_logp[g];
+            let ratio = log_ratio.exp();
+            let a = mb.adv[g];
+            let (s1, s2) = (ratio * a, ratio.clamp(lo, hi) * a);
+            sums[0] += s1.min(s2) as f64;
+            sums[3] += ((ratio - 1.0) - log_ratio) as f64;
+            if (ratio - 1.0).abs() > c.clip_range {
+                sums[4] += 1.0;
+            }
+            // Where the clipped term is the smaller one the ratio lies outside the clip range: no gradient.
+            let g_logp = if s1 <= s2 { -a * ratio / mf } else { 0.0 };
+            if g_logp != 0.0 {
+                for j in 0..da {
+                    dmu[i * da + j] = g_logp * z[j] * inv_std[j];
+                    dls[j] += g_logp * (z[j] * z[j] - 1.0);
+                }
+            }
+        }
+        let mut dv = vec![0.0f32; m];
+        for i in 0..m {
+            let g = r0 + i;
+            let (vi, old) = (v[i], mb.old_values[g]);
+            let (vp, pass) = match c.clip_range_vf {
+                Some(r) => {
+                    let d = vi - old;
+                    (old + d.clamp(-r, r), (-r..=r).contains(&d))
+                }
+                None => (vi, true),
+            };
+            let e = mb.returns[g] - vp;
+            sums[1] += (e * e) as f64;
+            if pass {
+                dv[i] = -2.0 * e / mf * c.vf_coef;
+            }
+        }
+        let mut actor = self.actor.zero_grads();
+        let succ: Vec<&(usize, Vec<f32>)> = if x.pairs > 0 {
+            mb.successors
+                .iter()
+                .filter(|(k, _)| rows.contains(k))
+                .collect()
+        } else {
+            Vec::new()
+        };
+        if !succ.is_empty() {
+            let p = succ.len();
+            let next_obs: Vec<f32> = succ.iter().flat_map(|(_, o)| o.iter().copied()).collect();
+            let n_outs = self.actor.forward(&next_obs, p);
+            let next = n_outs.last().expect("actor has layers");
+            let mut dnext = vec![0.0f32; p * da];
+            let scale = 2.0 * c.smooth_coef / x.pairs as f32;
+            for (q, &&(k, _)) in succ.iter().enumerate() {
+                let k = k - r0;
+                let mut s = 0.0f32;
+                for j in 0..da {
+                    let d = next[q * da + j] - mu[k * da + j];
+                    s += d * d;
+                    dnext[q * da + j] = scale * d;
+                    dmu[k * da + j] -= scale * d;
+                }
+                sums[2] += s as f64;
+            }
+            self.actor
+                .backward(&next_obs, p, &n_outs, dnext, &mut actor);
+        }
+        self.actor.backward(obs, m, &a_outs, dmu, &mut actor);
+        let mut critic = self.critic.zero_grads();
+        self.critic.backward(obs, m, &c_outs, dv, &mut critic);
+        Part {
+            sums,
+            dls,
+            actor,
+            critic,
+        }
+    }
+}
+
+/// What every part of a minibatch's loss reads.
+struct Ctx<'a> {
+    mb: &'a Minibatch<'a>,
+    c: &'a LossCoefs,
+    ls: &'a [f32],
+    inv_std: Vec<f32>,
+    /// Rows of the whole minibatch, and smoothness pairs in it (0 when the term is off).
+    m: usize,
+    pairs: usize,
+}
+
+/// One part's sums (policy objective, squared value error, smoothness, KL, clipped count) and gradients (the
+/// log-std's before the soft clip and without the entropy term).
+struct Part {
+    sums: [f64; 5],
+    dls: Vec<f32>,
+    actor: Vec<Vec<f32>>,
+    critic: Vec<Vec<f32>>,
+}
+
+impl Part {
+    fn add(mut self, o: Part) -> Part {
+        for (a, b) in self.sums.iter_mut().zip(o.sums) {
+            *a += b;
+        }
+        let add = |x: &mut [f32], y: &[f32]| x.iter_mut().zip(y).for_each(|(a, b)| *a += b);
+        add(&mut self.dls, &o.dls);
+        for (a, b) in self.actor.iter_mut().zip(&o.actor) {
+            add(a, b);
+        }
+        for (a, b) in self.critic.iter_mut().zip(&o.critic) {
+            add(a, b);
+        }
+        self
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nets::Activation;
+    use crate::policy::{
+        gaussian_entropy, gaussian_log_prob, host, smoothness_penalty, tensor1, tensor2,
+    };
+    use burn::optim::GradientsParams;
+    use burn::tensor::Device;
+
+    fn rand_vec(rng: &mut bsp_core::RandomState, n: usize, scale: f64) -> Vec<f32> {
+        (0..n)
+            .map(|_| (scale * (2.0 * rng.random_sample() - 1.0)) as f32)
+            .collect()
+    }
+
+    /// The tensor engine's loss, written as `Ppo::iterate_with` writes it, on the same minibatch.
+    fn tensor_loss(
+        model: &ActorCritic,
+        mb: &Minibatch,
+        c: &LossCoefs,
+        da: usize,
+        ds: usize,
+        device: &Device,
+    ) -> (Vec<f32>, GradientsParams) {
+        let m = mb.old_logp.len();
+        let obs = tensor2(mb.obs.to_vec(), m, ds, device);
+        let ActorNet::Mlp(actor) = &model.actor else {
+            unreachable!()
+        };
+        let mean = actor.forward(obs.clone());
+        let raw = model.log_std.val();
+        let log_std = match c.bounds {
+            Some(b) => b.soft_clip_tensor(raw),
+            None => raw,
+        };
+        let logp = gaussian_log_prob(
+            mean.clone(),
+            log_std.clone(),
+            tensor2(mb.actions.to_vec(), m, da, device),
+        );
+        let log_ratio = logp - tensor1(mb.old_logp.to_vec(), device);
+        let ratio = log_ratio.clone().exp();
+        let adv = tensor1(mb.adv.to_vec(), device);
+        let s1 = ratio.clone() * adv.clone();
+        let cr = c.clip_range as f64;
+        let s2 = ratio.clone().clamp(1.0 - cr, 1.0 + cr) * adv;
+        let policy = s1.min_pair(s2).mean().neg();
+        let v = model.value(obs);
+        let old_v = tensor1(mb.old_values.to_vec(), device);
+        let v = match c.clip_range_vf {
+            Some(r) => old_v.clone() + (v - old_v).clamp(-r as f64, r as f64),
+            None => v,
+        };
+        let value = (tensor1(mb.returns.to_vec(), device) - v)
+            .powi_scalar(2)
+            .mean();
+        let entropy = gaussian_entropy(log_std);
+        let mut loss =
+            policy.clone() + value.clone() * c.vf_coef as f64 - entropy.clone() * c.ent_coef as f64;
+        let ks: Vec<i64> = mb.successors.iter().map(|s| s.0 as i64).collect();
+        let p = ks.len();
+        let idx = Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(ks, [p]), device);
+        let now = mean.select(0, idx);
+        let next_obs: Vec<f32> = mb.successors.iter().flat_map(|s| s.1.clone()).collect();
+        let next = actor.forward(tensor2(next_obs, p, ds, device));
+        let smooth = smoothness_penalty(now, next);
+        loss = loss + smooth.clone() * c.smooth_coef as f64;
+        let kl = ((ratio.clone() - 1.0) - log_ratio).mean();
+        let clipped = (ratio - 1.0).abs().greater_elem(cr).float().mean();
+        let stats = host(Tensor::cat(
+            vec![policy, value, entropy.neg(), smooth, kl.detach(), clipped],
+            0,
+        ));
+        let grads = GradientsParams::from_grads(loss.backward(), model);
+        (stats, grads)
+    }
+
+    #[test]
+    fn host_loss_and_gradients_match_the_tensor_engine() {
+        let device = Device::flex().autodiff();
+        let (ds, da, m) = (7, 3, 37);
+        for (relu, clip_vf, bounds, threads) in [
+            (
+                true,
+                None,
+                Some(LogStdBounds {
+                    min: -5.0,
+                    max: 2.0,
+                }),
+                1,
+            ),
+            (
+                true,
+                None,
+                Some(LogStdBounds {
+                    min: -5.0,
+                    max: 2.0,
+                }),
+                2,
+            ),
+            (false, Some(0.1f32), None, 2),
+        ] {
+            let act = if relu {
+                Activation::Relu
+            } else {
+                Activation::Tanh
+            };
+            let model = bsp_nn::seeded(&device, 3, || ActorCritic {
+                actor: ActorNet::Mlp(Mlp::new(ds, &[16, 12], da, act, 0.5, &device)),
+                log_std: Param::from_tensor(
+                    Tensor::<1>::from_data(
+                        TensorData::new(vec![-0.4f32, 0.3, -1.2], [da]),
+                        &device,
+                    )
+                    .require_grad(),
+                ),
+                critic: Mlp::new(ds, &[16, 12], 1, act, 1.0, &device),
+            });
+            let mut rng = bsp_core::RandomState::new(11);
+            let obs = rand_vec(&mut rng, m * ds, 2.0);
+            let actions = rand_vec(&mut rng, m * da, 1.5);
+            // Old log-probs within +-0.3 of the current ones: some ratios inside the clip range, some out.
+            let hm = HostActorCritic::of(&model).unwrap();
+            let mu = hm.actor.output(&obs, m);
+            let ls: Vec<f32> = hm
+                .log_std
+                .iter()
+                .map(|&x| bounds.map_or(x, |b| b.soft_clip(x as f64) as f32))
+                .collect();
+            let old_logp: Vec<f32> = (0..m)
+                .map(|i| {
+                    let lp: f32 = (0..da)
+                        .map(|j| {
+                            let z = (actions[i * da + j] - mu[i * da + j]) * (-ls[j]).exp();
+                            -0.5 * z * z - ls[j] - 0.5 * LOG_2PI
+                        })
+                        .sum();
+                    lp + 0.3 * (2.0 * rng.random_sample() as f32 - 1.0)
+                })
+                .collect();
+            let adv = rand_vec(&mut rng, m, 1.0);
+            let old_values = rand_vec(&mut rng, m, 0.3);
+            let returns = rand_vec(&mut rng, m, 1.0);
+            let successors: Vec<(usize, Vec<f32>)> = (0..m)
+                .step_by(3)
+                .map(|k| (k, rand_vec(&mut rng, ds, 2.0)))
+                .collect();
+            let mb = Minibatch {
+                obs: &obs,
+                actions: &actions,
+                old_logp: &old_logp,
+                adv: &adv,
+                old_values: &old_values,
+                returns: &returns,
+                successors: &successors,
+            };
+            let c = LossCoefs {
+                clip_range: 0.2,
+                clip_range_vf: clip_vf,
+                vf_coef: 0.5,
+                ent_coef: 0.01,
+                smooth_coef: 0.3,
+                bounds,
+            };
+            let (stats, grads) = hm.loss(&mb, &c, threads);
+            let (want, mut tgrads) = tensor_loss(&model, &mb, &c, da, ds, &device);
+            assert!(
+                stats[5] > 0.0 && stats[5] < 1.0,
+                "clip fraction {}",
+                stats[5]
+            );
+            for (k, (h, t)) in stats.iter().zip(&want).enumerate() {
+                assert!(
+                    (h - t).abs() <= 1e-4 * (1.0 + t.abs()),
+                    "stat {k}: host {h} tensor {t}"
+                );
+            }
+            let ids = bsp_nn::optim::param_ids(&model);
+            assert_eq!(ids.len(), grads.len());
+            for ((id, rank), g) in ids.into_iter().zip(&grads) {
+                let t = match rank {
+                    1 => floats(tgrads.remove::<1>(id).expect("grad")),
+                    _ => floats(tgrads.remove::<2>(id).expect("grad")),
+                };
+                assert_eq!(t.len(), g.len());
+                let scale = t.iter().fold(0.0f32, |a, x| a.max(x.abs())).max(1e-3);
+                for (a, b) in g.iter().zip(&t) {
+                    assert!(
+                        (a - b).abs() <= 1e-4 * scale,
+                        "gradient {a} vs {b} (scale {scale})"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn rational_tanh_is_within_5e7_of_the_exact_value() {
+        let mut worst = 0.0f64;
+        for i in -2_000_000..=2_000_000 {
+            let x = i as f32 * 5e-6;
+            worst = worst.max((tanh(x) as f64 - (x as f64).tanh()).abs());
+        }
+        for x in [-1e30f32, -50.0, -9.0, 8.0, 20.0, 1e30] {
+            worst = worst.max((tanh(x) as f64 - (x as f64).tanh()).abs());
+        }
+        assert!(worst < 5e-7, "max error {worst}");
+        assert_eq!(tanh(0.0), 0.0);
+        assert!(tanh(f32::INFINITY) <= 1.0 && tanh(f32::NEG_INFINITY) >= -1.0);
+    }
+
+    #[test]
+    fn write_back_round_trips_and_changes_only_what_was_changed() {
+        let device = Device::flex().autodiff();
+        let model = bsp_nn::seeded(&device, 5, || ActorCritic {
+            actor: ActorNet::Mlp(Mlp::new(4, &[8], 2, Activation::Relu, 0.01, &device)),
+            log_std: Param::from_tensor(Tensor::<1>::zeros([2], &device).require_grad()),
+            critic: Mlp::new(4, &[8], 1, Activation::Relu, 1.0, &device),
+        });
+        let mut h = HostActorCritic::of(&model).unwrap();
+        h.actor.layers[1].b[1] = 7.0;
+        h.log_std[0] = -1.5;
+        let back = h.write_back(model.clone());
+        let h2 = HostActorCritic::of(&back).unwrap();
+        assert_eq!(h2.actor.layers[1].b, vec![0.0, 7.0]);
+        assert_eq!(h2.log_std, vec![-1.5, 0.0]);
+        assert_eq!(
+            h2.actor.layers[0].w,
+            HostNet::of(match &model.actor {
+                ActorNet::Mlp(m) => m,
+                _ => unreachable!(),
+            })
+            .layers[0]
+                .w
+        );
+        assert_eq!(h2.critic.layers[0].w, h.critic.layers[0].w);
+        // Forward passes agree with the tensor MLP.
+        let x = vec![0.5f32, -1.0, 2.0, 0.1, 1.0, 1.0, -0.3, 0.0];
+        let t = host(back.critic.forward(tensor2(x.clone(), 2, 4, &device)));
+        let o = h2.critic.output(&x, 2);
+        for (a, b) in o.iter().zip(&t) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
+    }
+}

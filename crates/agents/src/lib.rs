@@ -1,0 +1,16 @@
+//! bsp's agents: PPO as in Stable-Baselines3 with the method's regularisers (spec 3.3, 4.2, 4.5) and DDPG, the MLP
+//! and DPT actors, and the run loop that writes a run directory. Knows the DPT as a network, never a pretraining
+//! run's files: stage 2 hands a pretrained backbone in (`bsp_pipeline::finetune`).
+pub mod config;
+pub mod ddpg;
+pub mod gae;
+pub mod history;
+pub mod hostnet;
+pub mod nets;
+pub mod policy;
+pub mod ppo;
+pub mod rollout;
+pub mod run;
+
+pub use config::{Engine, RunConfig};
+pub use ppo::{EvalResult, Ppo, UpdateStats};

@@ -1,0 +1,12 @@
+//! The bottom of bsp's crate stack: what every other crate shares and nothing else. Named seed streams from one
+//! root seed ([`rng`]), atomic file writes ([`fs`]), Welford observation statistics ([`normalize`]) and the error
+//! type of these ([`CoreError`]). Depends on no other bsp crate.
+pub mod error;
+pub mod fs;
+pub mod normalize;
+pub mod rng;
+
+pub use error::CoreError;
+pub use fs::write_atomic;
+pub use normalize::{ObsNormalizer, Welford};
+pub use rng::{RandomState, derive_seed};

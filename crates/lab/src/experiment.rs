@@ -1,0 +1,355 @@
+//! `bsp experiment NAME`: the committed experiments. Each seed is a `bsp train` run of its own (in
+//! `runs/experiments/NAME/seedS`, at most `--jobs` at a time, one env thread each); finished seeds are kept, so an
+//! interrupted experiment resumes where it stopped (a seed cut off mid-run restarts). The results land in
+//! `results/NAME/` under the results contract.
+use crate::jobs::{Job, run_jobs};
+use crate::results::{Curve, Entry, plot, write_readme, write_summary};
+use anyhow::{Context, Result, bail};
+use clap::{Args, ValueEnum};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Experiment {
+    /// PPO with the MLP actor on walker-stand (variant `ppo-mlp`), 5 seeds x 1M steps.
+    PpoWalkerStand,
+    /// Stage 1 explorers (spec 5.1): PPO vs DDPG on walker and humanoid, and the random control on walker;
+    /// 3 seeds x 240k steps.
+    PretrainExplorers,
+    /// Stage 2 (spec 5.4): pretrained vs random-init DPT actor on walker-stand/walk/run, with the PPO-MLP baseline;
+    /// 5 seeds x 100k fine-tuning steps, one pretraining run per seed.
+    FinetuneWalker,
+}
+
+#[derive(Args)]
+pub struct ExperimentArgs {
+    #[arg(value_enum)]
+    pub name: Experiment,
+    /// Seeds per cell (default: the experiment's).
+    #[arg(long)]
+    pub seeds: Option<u64>,
+    /// Environment steps per seed (default: the experiment's budget).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Seeds trained at once (each on one env thread).
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+    /// Where the seeds' run directories go.
+    #[arg(long, default_value = "runs/experiments")]
+    pub runs: PathBuf,
+    /// Where the results go (results/NAME).
+    #[arg(long, default_value = "results")]
+    pub results: PathBuf,
+    /// Extra configuration overrides for every seed (key=value).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// finetune-walker: the tasks (default walker-stand,walker-walk,walker-run).
+    #[arg(long, value_delimiter = ',')]
+    pub tasks: Vec<String>,
+    /// finetune-walker: environment steps of each pretraining run (default 240000).
+    #[arg(long)]
+    pub pretrain_steps: Option<usize>,
+    /// finetune-walker: overrides for the pretraining runs (key=value, repeatable).
+    #[arg(long = "pretrain-set", value_name = "KEY=VALUE")]
+    pub pretrain_sets: Vec<String>,
+    /// finetune-walker: leave out the PPO-MLP baseline runs.
+    #[arg(long)]
+    pub no_baseline: bool,
+}
+
+struct Spec {
+    name: &'static str,
+    task: &'static str,
+    variant: &'static str,
+    steps: usize,
+}
+
+fn spec(e: Experiment) -> Spec {
+    match e {
+        Experiment::PretrainExplorers | Experiment::FinetuneWalker => {
+            unreachable!("not a PPO experiment")
+        }
+        Experiment::PpoWalkerStand => Spec {
+            name: "ppo-walker-stand",
+            task: "walker-stand",
+            variant: "ppo-mlp",
+            steps: 1_000_000,
+        },
+    }
+}
+
+/// The rows of a CSV file with a header line (blank lines skipped), each parsed by `row`.
+pub(crate) fn csv_rows<T>(path: &Path, row: impl Fn(&str) -> Result<T>) -> Result<Vec<T>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    text.lines()
+        .skip(1)
+        .filter(|l| !l.trim().is_empty())
+        .map(row)
+        .collect()
+}
+
+/// (step, mean eval return, per-episode returns) rows of a run's eval.csv.
+pub(crate) fn read_evals(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
+    csv_rows(path, |l| {
+        let f: Vec<&str> = l.split(',').collect();
+        let step = f[0].parse().context("eval.csv step")?;
+        let mean = f[1].parse().context("eval.csv mean")?;
+        let eps = f[2..]
+            .iter()
+            .map(|x| x.parse::<f64>())
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok((step, mean, eps))
+    })
+}
+
+/// The configuration recorded in `dir/config.toml`, read by `parse`. An unreadable or unparsable file is an error
+/// that says so, not a configuration that differs.
+pub(crate) fn recorded_config<T>(
+    dir: &Path,
+    parse: impl Fn(&str) -> Result<T, String>,
+) -> Result<T> {
+    let path = dir.join("config.toml");
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "cannot read {}; repair it or move the run directory away",
+            path.display()
+        )
+    })?;
+    parse(&text).map_err(|e| {
+        anyhow::anyhow!(
+            "{} is not a configuration this version reads ({e}); move the run directory away",
+            path.display()
+        )
+    })
+}
+
+pub(crate) fn last_step(run: &Path) -> usize {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .ok()
+        .and_then(|t| t.lines().last().map(String::from))
+        .and_then(|l| serde_json::from_str::<serde_json::Value>(&l).ok())
+        .and_then(|v| v["step"].as_u64())
+        .unwrap_or(0) as usize
+}
+
+pub fn run(args: ExperimentArgs) -> Result<()> {
+    match args.name {
+        Experiment::PretrainExplorers => return crate::experiment_pretrain::run(&args),
+        Experiment::FinetuneWalker => return crate::experiment_finetune::run(&args),
+        Experiment::PpoWalkerStand => {}
+    }
+    anyhow::ensure!(
+        args.tasks.is_empty()
+            && args.pretrain_steps.is_none()
+            && !args.no_baseline
+            && args.pretrain_sets.is_empty(),
+        "--tasks, --pretrain-steps, --pretrain-set and --no-baseline are options of finetune-walker"
+    );
+    let s = spec(args.name);
+    let seeds = args.seeds.unwrap_or(5);
+    anyhow::ensure!(
+        seeds >= 1 && args.jobs >= 1,
+        "need --seeds >= 1 and --jobs >= 1"
+    );
+    let steps = args.steps.unwrap_or(s.steps);
+    let runs = args.runs.join(s.name);
+    std::fs::create_dir_all(&runs)?;
+    let mut pending: Vec<u64> = Vec::new();
+    for seed in 0..seeds {
+        let dir = runs.join(format!("seed{seed}"));
+        if dir.join("final_eval.json").exists() {
+            // Keep a finished seed only if it ran exactly the configuration this invocation would run.
+            let mut sets = vec![
+                format!("env.task={:?}", s.task),
+                format!("seed={seed}"),
+                format!("total_steps={steps}"),
+                "ppo.threads=1".to_string(),
+            ];
+            sets.extend(args.sets.iter().cloned());
+            let preset =
+                bsp_agents::config::preset(s.task).context("experiment task has no preset")?;
+            let want = bsp_agents::RunConfig::parse(preset, &sets).map_err(anyhow::Error::msg)?;
+            let got = recorded_config(&dir, |t| bsp_agents::RunConfig::parse(t, &[]))?;
+            if got != want {
+                bail!(
+                    "{} was trained with another configuration than this experiment's (preset, --steps, --set); \
+                     move it away or pass the same options",
+                    dir.display()
+                );
+            }
+            println!("seed {seed}: done earlier, kept ({})", dir.display());
+        } else {
+            if dir.exists() {
+                println!(
+                    "seed {seed}: unfinished run in {}, restarting it",
+                    dir.display()
+                );
+                std::fs::remove_dir_all(&dir)?;
+            }
+            pending.push(seed);
+        }
+    }
+    let jobs = pending
+        .iter()
+        .map(|&seed| {
+            let mut a: Vec<String> = ["train", "--algo", "ppo", "--task", s.task, "--log", "--out"]
+                .iter()
+                .map(|x| x.to_string())
+                .collect();
+            a.push(runs.join(format!("seed{seed}")).display().to_string());
+            for x in [
+                format!("seed={seed}"),
+                format!("total_steps={steps}"),
+                "ppo.threads=1".into(),
+            ]
+            .into_iter()
+            .chain(args.sets.iter().cloned())
+            {
+                a.push("--set".into());
+                a.push(x);
+            }
+            Job {
+                label: format!("seed {seed}"),
+                dir: runs.join(format!("seed{seed}")),
+                log: runs.join(format!("seed{seed}.log")),
+                args: a,
+                total: steps as u64,
+            }
+        })
+        .collect();
+    run_jobs(s.name, "steps", jobs, args.jobs, |d| last_step(d) as u64)?;
+    aggregate(&s, &runs, &args, seeds, steps)
+}
+
+fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, seeds: u64, steps: usize) -> Result<()> {
+    let out = args.results.join(s.name);
+    std::fs::create_dir_all(&out)?;
+    let mut curves: Vec<Vec<(usize, f64)>> = Vec::new();
+    let mut long = String::from("variant,seed,step,eval_return\n");
+    for seed in 0..seeds {
+        let dir = runs.join(format!("seed{seed}"));
+        let evals = read_evals(&dir.join("eval.csv"))?;
+        let mut csv = String::from("step,eval_return,episode_returns\n");
+        for (step, mean, eps) in &evals {
+            let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
+            csv.push_str(&format!("{step},{mean:.3},{}\n", e.join(" ")));
+            long.push_str(&format!("{},{seed},{step},{mean:.3}\n", s.variant));
+        }
+        std::fs::write(out.join(format!("{}-seed{seed}.csv", s.variant)), csv)?;
+        curves.push(evals.iter().map(|e| (e.0, e.1)).collect());
+        if seed == 0 {
+            std::fs::copy(dir.join("config.toml"), out.join("config-seed0.toml"))?;
+        }
+    }
+    std::fs::write(out.join("eval_curves.csv"), long)?;
+    let n = curves.iter().map(Vec::len).min().unwrap_or(0);
+    for c in &curves {
+        anyhow::ensure!(
+            c.iter()
+                .take(n)
+                .map(|x| x.0)
+                .eq(curves[0].iter().take(n).map(|x| x.0)),
+            "seeds were evaluated at different steps; were they trained with different configs?"
+        );
+    }
+    let entries: Vec<Entry> = (0..n)
+        .map(|i| {
+            Entry::new(
+                s.task,
+                s.variant,
+                curves[0][i].0,
+                curves.iter().map(|c| c[i].1).collect(),
+            )
+        })
+        .collect();
+    let mut command = format!(
+        "bsp experiment {} --seeds {} --steps {steps}",
+        s.name, seeds
+    );
+    for x in &args.sets {
+        command.push_str(&format!(" --set {x}"));
+    }
+    write_summary(&out, s.name, &command, &entries)?;
+    let refs: Vec<&Entry> = entries.iter().collect();
+    plot(
+        &out.join("learning_curve"),
+        &format!(
+            "{}: {} eval return (IQM, 95% CI, {} seeds)",
+            s.task, s.variant, seeds
+        ),
+        "eval return (10 deterministic episodes)",
+        &[Curve::from_entries(s.variant, &refs, true)],
+    )?;
+    let last = entries.last().context("no evaluations")?;
+    let at = |k: usize| entries.iter().find(|e| e.step >= k);
+    let mut table = String::from("| step | IQM | 95% CI | per seed |\n|---:|---:|---|---|\n");
+    for k in [100_000, 250_000, 500_000, 750_000, steps] {
+        if let Some(e) = at(k) {
+            let ps: Vec<String> = e.per_seed.iter().map(|x| format!("{x:.0}")).collect();
+            table.push_str(&format!(
+                "| {} | {:.1} | [{:.1}, {:.1}] | {} |\n",
+                e.step,
+                e.iqm,
+                e.ci95[0],
+                e.ci95[1],
+                ps.join(", ")
+            ));
+        }
+    }
+    let tail: Vec<f64> = curves
+        .iter()
+        .map(|c| {
+            let k = c.len().min(5);
+            c[c.len() - k..].iter().map(|x| x.1).sum::<f64>() / k as f64
+        })
+        .collect();
+    let tail_entry = Entry::new(s.task, s.variant, last.step, tail);
+    let peak = entries
+        .iter()
+        .max_by(|a, b| a.iqm.total_cmp(&b.iqm))
+        .context("no evaluations")?;
+    let ps: Vec<String> = tail_entry
+        .per_seed
+        .iter()
+        .map(|x| format!("{x:.0}"))
+        .collect();
+    let smooth = format!(
+        "Each seed's mean over its last 5 evaluations (single evaluations swing by 100-200 between neighbours): IQM \
+         {:.1} [{:.1}, {:.1}] (per seed {}). Peak IQM over the run: {:.1} at step {}.",
+        tail_entry.iqm,
+        tail_entry.ci95[0],
+        tail_entry.ci95[1],
+        ps.join(", "),
+        peak.iqm,
+        peak.step
+    );
+    let readme = format!(
+        "# {name}\n\nPPO with the MLP actor (variant `{variant}`) on {task}, {seeds} seeds x {steps} environment \
+         steps, evaluated every 10k steps on 10 deterministic episodes of separately seeded envs. Configuration: \
+         `configs/ppo/{task}.toml` (resolved: `config-seed0.toml`).\n\nCommand: `{command}`\n\n\
+         Final IQM over seeds: **{iqm:.1}** (95% bootstrap CI [{lo:.1}, {hi:.1}]) at step {step}; goal >= 600: \
+         {verdict}. {smooth}\n\n{table}\nFiles: `{variant}-seedS.csv` (every evaluation of seed S, with the 10 episode \
+         returns), `eval_curves.csv` (all seeds, long format), `summary.json` (one entry per eval step), \
+         `learning_curve.png`/`.svg` (IQM with its 95% band, thin lines: seeds).\n",
+        name = s.name,
+        variant = s.variant,
+        task = s.task,
+        seeds = seeds,
+        iqm = last.iqm,
+        lo = last.ci95[0],
+        hi = last.ci95[1],
+        step = last.step,
+        verdict = if last.iqm >= 600.0 { "met" } else { "not met" },
+    );
+    write_readme(&out, readme)?;
+    println!(
+        "{}: final IQM {:.1} [{:.1}, {:.1}] over {} seeds; results in {}",
+        s.name,
+        last.iqm,
+        last.ci95[0],
+        last.ci95[1],
+        seeds,
+        out.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,437 @@
+//! `bsp experiment finetune-walker` (spec 5.4, Figure 6): for each walker task, the DPT actor fine-tuned with PPO
+//! from a pretrained backbone (`pretrained`) and from a random one (`random`), and the PPO-MLP baseline (`ppo-mlp`,
+//! `configs/ppo/<task>.toml` at the same budget); 5 seeds each. Seed S of `pretrained` loads the pretraining run of
+//! seed S (`pretrain-seedS`, the walker preset). Runs go to `runs/experiments/finetune-walker/`, finished ones are
+//! kept (if their configuration is this invocation's), unfinished pretraining runs resume from their checkpoint,
+//! unfinished fine-tuning runs restart. Results in `results/finetune-walker/`.
+use crate::experiment::{ExperimentArgs, csv_rows, last_step, read_evals, recorded_config};
+use crate::experiment_pretrain::{pretrain_job, rounds_done};
+use crate::jobs::{Job, run_jobs};
+use crate::results::{Curve, Entry, plot, write_readme, write_summary};
+use anyhow::{Context, Result, bail};
+use bsp_agents::RunConfig;
+use bsp_pipeline::pretrain::{Algo, resolve};
+use std::path::{Path, PathBuf};
+
+pub const NAME: &str = "finetune-walker";
+const STEPS: usize = 100_000;
+const PRETRAIN_STEPS: usize = 240_000;
+const TASKS: [&str; 3] = ["walker-stand", "walker-walk", "walker-run"];
+/// Variants in plotting order (colours: blue, red, green).
+const VARIANTS: [&str; 3] = ["random", "ppo-mlp", "pretrained"];
+
+/// Return thresholds per task for the steps-to-threshold table.
+fn thresholds(task: &str) -> [f64; 3] {
+    match task {
+        "walker-stand" => [500.0, 700.0, 900.0],
+        "walker-walk" => [300.0, 500.0, 700.0],
+        _ => [150.0, 250.0, 350.0],
+    }
+}
+
+/// Keeps a finished run whose configuration is `want`, refuses one with another, clears an unfinished one.
+/// Returns whether it still has to run.
+fn check_run(dir: &Path, want: &RunConfig, label: &str) -> Result<bool> {
+    if !dir.exists() {
+        return Ok(true);
+    }
+    if dir.join("final_eval.json").exists() {
+        let got = recorded_config(dir, |t| RunConfig::parse(t, &[]))?;
+        if &got != want {
+            bail!(
+                "{} was run with another configuration than this experiment's (--steps, --set, --runs); move it away \
+                 or pass the same options",
+                dir.display()
+            );
+        }
+        println!("{label}: done earlier, kept");
+        return Ok(false);
+    }
+    println!("{label}: unfinished, restarting it");
+    std::fs::remove_dir_all(dir)?;
+    Ok(true)
+}
+
+fn args_with_sets(mut a: Vec<String>, sets: &[String]) -> Vec<String> {
+    for s in sets {
+        a.push("--set".into());
+        a.push(s.clone());
+    }
+    a
+}
+
+pub fn run(args: &ExperimentArgs) -> Result<()> {
+    let seeds = args.seeds.unwrap_or(5);
+    anyhow::ensure!(
+        seeds >= 1 && args.jobs >= 1,
+        "need --seeds >= 1 and --jobs >= 1"
+    );
+    let steps = args.steps.unwrap_or(STEPS);
+    let pretrain_steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
+    let tasks: Vec<String> = if args.tasks.is_empty() {
+        TASKS.iter().map(|t| t.to_string()).collect()
+    } else {
+        args.tasks.clone()
+    };
+    for t in &tasks {
+        anyhow::ensure!(
+            TASKS.contains(&t.as_str()),
+            "--tasks: {t} is not a walker task ({})",
+            TASKS.join(", ")
+        );
+    }
+    let runs = args.runs.join(NAME);
+    std::fs::create_dir_all(&runs)?;
+    let runs = runs.canonicalize()?;
+    // Phase 1: one pretraining run per seed.
+    let mut phase1 = Vec::new();
+    let rounds = pretrain_steps.div_ceil(
+        resolve("walker", Algo::Ppo, None, &args.pretrain_sets)
+            .map_err(anyhow::Error::msg)?
+            .steps_per_round(),
+    );
+    for seed in 0..seeds {
+        let mut sets = vec![
+            format!("seed={seed}"),
+            "collect.threads=1".into(),
+            format!("rounds={rounds}"),
+        ];
+        sets.extend(args.pretrain_sets.iter().cloned());
+        let want = resolve("walker", Algo::Ppo, None, &sets).map_err(anyhow::Error::msg)?;
+        let dir = runs.join(format!("pretrain-seed{seed}"));
+        phase1.extend(pretrain_job(
+            &dir,
+            &want,
+            "ppo",
+            &sets,
+            format!("pretrain seed {seed}"),
+            rounds,
+        )?);
+    }
+    run_jobs(
+        &format!("{NAME} pretraining"),
+        "rounds",
+        phase1,
+        args.jobs,
+        rounds_done,
+    )?;
+    // Phase 2: fine-tuning from both inits, and the baseline.
+    let mut phase2 = Vec::new();
+    for task in &tasks {
+        for seed in 0..seeds {
+            for variant in VARIANTS {
+                if variant == "ppo-mlp" && args.no_baseline {
+                    continue;
+                }
+                let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
+                let label = format!("{task} {variant} seed {seed}");
+                let (want, a) = run_spec(args, &runs, task, variant, seed, steps)?;
+                if check_run(&dir, &want, &label)? {
+                    phase2.push(Job {
+                        label,
+                        log: runs.join(format!("{task}-{variant}-seed{seed}.log")),
+                        dir,
+                        args: a,
+                        total: steps as u64,
+                    });
+                }
+            }
+        }
+    }
+    run_jobs(
+        &format!("{NAME} fine-tuning"),
+        "steps",
+        phase2,
+        args.jobs,
+        |d| last_step(d) as u64,
+    )?;
+    aggregate(args, &runs, &tasks, seeds, steps, pretrain_steps)
+}
+
+/// The configuration of one fine-tuning run of this experiment and the `bsp` arguments that make it.
+fn run_spec(
+    args: &ExperimentArgs,
+    runs: &Path,
+    task: &str,
+    variant: &str,
+    seed: u64,
+    steps: usize,
+) -> Result<(RunConfig, Vec<String>)> {
+    let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
+    let common = vec![
+        format!("seed={seed}"),
+        format!("total_steps={steps}"),
+        "ppo.threads=1".into(),
+    ];
+    let mut sets = common.clone();
+    sets.extend(args.sets.iter().cloned());
+    Ok(match variant {
+        "ppo-mlp" => {
+            // The baseline keeps its own preset; only the budget and the seed are the experiment's (no --set).
+            let mut base = vec![format!("env.task={task:?}")];
+            base.extend(common.iter().cloned());
+            let preset = bsp_agents::config::preset(task).context("task has no PPO preset")?;
+            let want = RunConfig::parse(preset, &base).map_err(anyhow::Error::msg)?;
+            let a = vec!["train", "--algo", "ppo", "--task", task, "--log", "--out"];
+            let mut a: Vec<String> = a.into_iter().map(String::from).collect();
+            a.push(dir.display().to_string());
+            (want, args_with_sets(a, &common))
+        }
+        _ => {
+            let init = if variant == "random" {
+                "random".to_string()
+            } else {
+                runs.join(format!("pretrain-seed{seed}"))
+                    .display()
+                    .to_string()
+            };
+            let want = bsp_pipeline::finetune::config(task, &init, None, &sets)
+                .map_err(anyhow::Error::msg)?;
+            let a = vec![
+                "finetune", "--task", task, "--init", &init, "--log", "--out",
+            ];
+            let mut a: Vec<String> = a.into_iter().map(String::from).collect();
+            a.push(dir.display().to_string());
+            (want, args_with_sets(a, &sets))
+        }
+    })
+}
+
+/// Whether `task`'s results are in `out` from an earlier sitting (this invocation does not run it): every
+/// variant's seed CSVs there, and the recorded configurations (fine-tuning, up to where the pretraining run lay,
+/// and pretraining) this invocation's.
+fn carried(
+    args: &ExperimentArgs,
+    runs: &Path,
+    out: &Path,
+    task: &str,
+    variants: &[&str],
+    seeds: u64,
+    steps: usize,
+) -> Result<bool> {
+    let recorded = std::fs::read_to_string(out.join("config-pretrain.toml")).ok();
+    if recorded.is_none()
+        || recorded != std::fs::read_to_string(runs.join("pretrain-seed0").join("config.toml")).ok()
+    {
+        return Ok(false);
+    }
+    for &v in variants {
+        if (0..seeds).any(|s| !out.join(format!("{task}-{v}-seed{s}.csv")).exists()) {
+            return Ok(false);
+        }
+        let text = std::fs::read_to_string(out.join(format!("config-{task}-{v}.toml")))
+            .unwrap_or_default();
+        let Ok(mut got) = RunConfig::parse(&text, &[]) else {
+            return Ok(false);
+        };
+        let (mut want, _) = run_spec(args, runs, task, v, 0, steps)?;
+        got.finetune.init = None;
+        want.finetune.init = None;
+        if got != want {
+            return Ok(false);
+        }
+    }
+    Ok(true)
+}
+
+/// A results CSV written by [`aggregate`]: `step,eval_return,episode_returns` (returns space-separated).
+fn read_result_csv(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
+    csv_rows(path, |l| {
+        let f: Vec<&str> = l.split(',').collect();
+        anyhow::ensure!(f.len() == 3, "{}: malformed line {l:?}", path.display());
+        let eps = f[2]
+            .split_whitespace()
+            .map(|x| x.parse::<f64>())
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok((f[0].parse()?, f[1].parse()?, eps))
+    })
+}
+
+/// Per variant, per seed: (step, mean eval return) of every evaluation.
+type Curves = Vec<(String, Vec<Vec<(usize, f64)>>)>;
+
+fn aggregate(
+    args: &ExperimentArgs,
+    runs: &Path,
+    tasks: &[String],
+    seeds: u64,
+    steps: usize,
+    pretrain_steps: usize,
+) -> Result<()> {
+    let out: PathBuf = args.results.join(NAME);
+    std::fs::create_dir_all(&out)?;
+    let mut long = String::from("task,variant,seed,step,eval_return\n");
+    let mut entries = Vec::new();
+    let mut by_task: Vec<(String, Curves)> = Vec::new();
+    let variants: Vec<&str> = VARIANTS
+        .iter()
+        .copied()
+        .filter(|v| !(args.no_baseline && *v == "ppo-mlp"))
+        .collect();
+    // Tasks this invocation did not run whose results an earlier sitting left in `out` (same configuration) are
+    // carried over from their CSVs, so that the summary, plots and tables cover every task done so far.
+    let mut all: Vec<String> = Vec::new();
+    for t in TASKS {
+        let here = tasks.iter().any(|x| x == t);
+        if here {
+            all.push(t.to_string());
+        } else if carried(args, runs, &out, t, &variants, seeds, steps)? {
+            println!(
+                "{t}: results of an earlier sitting in {}, carried over",
+                out.display()
+            );
+            all.push(t.to_string());
+        }
+    }
+    for task in &all {
+        let here = tasks.contains(task);
+        let mut curves: Curves = Vec::new();
+        for &variant in &variants {
+            let mut per_seed = Vec::new();
+            for seed in 0..seeds {
+                let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
+                let csv_path = out.join(format!("{task}-{variant}-seed{seed}.csv"));
+                let evals = if here {
+                    read_evals(&dir.join("eval.csv"))?
+                } else {
+                    read_result_csv(&csv_path)?
+                };
+                let mut csv = String::from("step,eval_return,episode_returns\n");
+                for (step, mean, eps) in &evals {
+                    let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
+                    csv.push_str(&format!("{step},{mean:.3},{}\n", e.join(" ")));
+                    long.push_str(&format!("{task},{variant},{seed},{step},{mean:.3}\n"));
+                }
+                if here {
+                    std::fs::write(&csv_path, csv)?;
+                    if seed == 0 {
+                        std::fs::copy(
+                            dir.join("config.toml"),
+                            out.join(format!("config-{task}-{variant}.toml")),
+                        )?;
+                    }
+                }
+                per_seed.push(evals.iter().map(|e| (e.0, e.1)).collect::<Vec<_>>());
+            }
+            let n = per_seed.iter().map(Vec::len).min().unwrap_or(0);
+            anyhow::ensure!(n > 0, "{task} {variant}: no evaluations");
+            for i in 0..n {
+                let step = per_seed[0][i].0;
+                anyhow::ensure!(
+                    per_seed.iter().all(|c| c[i].0 == step),
+                    "{task} {variant}: seeds were evaluated at different steps"
+                );
+                entries.push(Entry::new(
+                    task,
+                    variant,
+                    step,
+                    per_seed.iter().map(|c| c[i].1).collect(),
+                ));
+            }
+            curves.push((variant.to_string(), per_seed));
+        }
+        by_task.push((task.clone(), curves));
+    }
+    std::fs::copy(
+        runs.join("pretrain-seed0").join("config.toml"),
+        out.join("config-pretrain.toml"),
+    )?;
+    std::fs::write(out.join("eval_curves.csv"), long)?;
+    let mut command = format!(
+        "bsp experiment {NAME} --seeds {seeds} --steps {steps} --pretrain-steps {pretrain_steps}"
+    );
+    if all.len() != TASKS.len() {
+        command.push_str(&format!(" --tasks {}", all.join(",")));
+    }
+    if args.no_baseline {
+        command.push_str(" --no-baseline");
+    }
+    for x in &args.pretrain_sets {
+        command.push_str(&format!(" --pretrain-set {x}"));
+    }
+    for x in &args.sets {
+        command.push_str(&format!(" --set {x}"));
+    }
+    write_summary(&out, NAME, &command, &entries)?;
+    let mut table = String::from(
+        "| task | variant | IQM at 50k | IQM at 100k | IQM at the final step | per seed (final) |\n|---|---|---|---|---|---|\n",
+    );
+    let mut thresh = String::from(
+        "| task | variant | threshold | seeds reaching it | median steps to reach it (of those) |\n|---|---|---:|---:|---:|\n",
+    );
+    for (task, curves) in &by_task {
+        let of = |v: &str| -> Vec<&Entry> {
+            entries
+                .iter()
+                .filter(|e| &e.task == task && e.variant == v)
+                .collect()
+        };
+        let drawn: Vec<Curve> = curves
+            .iter()
+            .map(|(v, _)| Curve::from_entries(v, &of(v), true))
+            .collect();
+        plot(
+            &out.join(format!("learning_curve_{task}")),
+            &format!("{task}: eval return (IQM, 95% CI, {seeds} seeds)"),
+            "eval return (10 deterministic episodes)",
+            &drawn,
+        )?;
+        for (v, per_seed) in curves {
+            let es = of(v);
+            let at = |k: usize| {
+                es.iter()
+                    .find(|e| e.step >= k)
+                    .map_or("-".to_string(), |e| {
+                        format!("{:.1} [{:.1}, {:.1}]", e.iqm, e.ci95[0], e.ci95[1])
+                    })
+            };
+            let last = es.last().expect("entries");
+            let ps: Vec<String> = last.per_seed.iter().map(|x| format!("{x:.0}")).collect();
+            table.push_str(&format!(
+                "| {task} | {v} | {} | {} | {} (step {}) | {} |\n",
+                at(50_000),
+                at(100_000),
+                format_args!("{:.1} [{:.1}, {:.1}]", last.iqm, last.ci95[0], last.ci95[1]),
+                last.step,
+                ps.join(", ")
+            ));
+            for th in thresholds(task) {
+                let mut reached: Vec<f64> = per_seed
+                    .iter()
+                    .filter_map(|c| c.iter().find(|(_, r)| *r >= th).map(|(s, _)| *s as f64))
+                    .collect();
+                reached.sort_by(f64::total_cmp);
+                let med = if reached.is_empty() {
+                    "-".to_string()
+                } else {
+                    format!("{:.0}", reached[reached.len() / 2])
+                };
+                thresh.push_str(&format!(
+                    "| {task} | {v} | {th:.0} | {}/{seeds} | {med} |\n",
+                    reached.len()
+                ));
+            }
+        }
+    }
+    let first = RunConfig::parse(
+        &std::fs::read_to_string(out.join(format!("config-{}-random.toml", all[0])))?,
+        &[],
+    )
+    .map_err(anyhow::Error::msg)?;
+    let (every, episodes) = (first.eval.every, first.eval.episodes);
+    let readme = format!(
+        "# {NAME}\n\nSpec 5.4 / Figure 6: PPO with the DPT as the actor backbone, from a pretrained backbone \
+         (`pretrained`: seed S loads `bsp pretrain --body walker` seed S, {pretrain_steps} reward-free steps) and \
+         from a random one (`random`), with identical fine-tuning hyperparameters (`configs/finetune/<task>.toml`; \
+         resolved: `config-<task>-<variant>.toml`, `config-pretrain.toml`), and the PPO-MLP baseline (`ppo-mlp`, \
+         `configs/ppo/<task>.toml` at the same budget). {seeds} seed(s) x {steps} environment steps per run, \
+         evaluated every {every} steps (0: at the start and the end only) on {episodes} deterministic episodes.\n\nCommand: `{command}`\n\nIQM over seeds with 95% bootstrap \
+         intervals:\n\n{table}\nSteps to reach a return threshold (first evaluation at or above it):\n\n{thresh}\n\
+         Files: `<task>-<variant>-seedS.csv` (every evaluation, with the 10 episode returns), `eval_curves.csv` (all, \
+         long format), `summary.json` (task x variant x eval step), `learning_curve_<task>.png/.svg` (IQM with its \
+         95% band, thin lines: seeds). `bsp report results/{NAME}` draws them with the published anchors.\n"
+    );
+    write_readme(&out, readme)?;
+    println!("{NAME}: results in {}", out.display());
+    Ok(())
+}

@@ -1,0 +1,338 @@
+//! `bsp experiment pretrain-explorers` (spec 5.1): PPO vs DDPG as the curiosity agent of stage 1 on walker and
+//! humanoid, and on walker the random-action control, each a `bsp pretrain` run of its own in
+//! `runs/experiments/pretrain-explorers/<body>-<algo>-seedS` (unfinished runs are resumed from their checkpoint,
+//! finished ones kept if their configuration is this invocation's). Results in `results/pretrain-explorers/`.
+use crate::experiment::{ExperimentArgs, recorded_config};
+use crate::jobs::{Job, run_jobs};
+use crate::results::{Curve, Entry, plot, write_readme, write_summary};
+use anyhow::{Context, Result, bail};
+use bsp_pipeline::pretrain::{Algo, resolve};
+use bsp_pipeline::pretrain::{PretrainConfig, RoundMetrics};
+use std::path::{Path, PathBuf};
+
+const NAME: &str = "pretrain-explorers";
+/// Environment steps per run: 30 rounds of 8 envs x 1000 steps (750 DPT updates of 64 windows).
+const STEPS: usize = 240_000;
+
+/// (body, algo, variant name) of every cell.
+const CELLS: [(&str, Algo, &str); 5] = [
+    ("walker", Algo::Ppo, "ppo"),
+    ("walker", Algo::Ddpg, "ddpg"),
+    ("walker", Algo::Random, "random"),
+    ("humanoid", Algo::Ppo, "ppo"),
+    ("humanoid", Algo::Ddpg, "ddpg"),
+];
+
+/// The `bsp pretrain` job of `dir` for configuration `want` (`sets` applied to the `variant` explorer's preset):
+/// None when a finished run with that configuration is there; a resume when an unfinished one has a checkpoint;
+/// a fresh run otherwise. A run of another configuration is an error.
+pub(crate) fn pretrain_job(
+    dir: &Path,
+    want: &PretrainConfig,
+    variant: &str,
+    sets: &[String],
+    label: String,
+    rounds: usize,
+) -> Result<Option<Job>> {
+    let mut a: Vec<String> = vec!["pretrain".into(), "--log".into()];
+    if dir.join("config.toml").exists() {
+        let got = recorded_config(dir, |t| PretrainConfig::parse(t, &[]))?;
+        if &got != want {
+            bail!(
+                "{} was run with another configuration than this experiment's (--steps, --pretrain-steps, --set, \
+                 --pretrain-set); move it away or pass the same options",
+                dir.display()
+            );
+        }
+        if dir.join("buffer.json").exists() {
+            println!("{label}: done earlier, kept");
+            return Ok(None);
+        }
+        if dir.join("checkpoints").join("latest").exists() {
+            println!("{label}: unfinished, resuming from its checkpoint");
+            a.extend(["--resume".into(), dir.display().to_string()]);
+        } else {
+            std::fs::remove_dir_all(dir)?;
+        }
+    }
+    if a.len() == 2 {
+        a.extend([
+            "--body".into(),
+            want.env.task.clone(),
+            "--algo".into(),
+            variant.into(),
+        ]);
+        a.extend(["--out".into(), dir.display().to_string()]);
+        for s in sets {
+            a.extend(["--set".into(), s.clone()]);
+        }
+    }
+    let log = dir.with_extension("log");
+    Ok(Some(Job {
+        label,
+        log,
+        dir: dir.to_path_buf(),
+        args: a,
+        total: rounds as u64,
+    }))
+}
+
+fn read_metrics(dir: &Path) -> Result<Vec<RoundMetrics>> {
+    let p = dir.join("metrics.jsonl");
+    let text =
+        std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| {
+            serde_json::from_str(l).with_context(|| format!("corrupt line in {}", p.display()))
+        })
+        .collect()
+}
+
+pub(crate) fn rounds_done(dir: &Path) -> u64 {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .map(|t| t.lines().count() as u64)
+        .unwrap_or(0)
+}
+
+pub fn run(args: &ExperimentArgs) -> Result<()> {
+    let seeds = args.seeds.unwrap_or(3);
+    anyhow::ensure!(
+        seeds >= 1 && args.jobs >= 1,
+        "need --seeds >= 1 and --jobs >= 1"
+    );
+    let steps = args.steps.unwrap_or(STEPS);
+    let runs = args.runs.join(NAME);
+    std::fs::create_dir_all(&runs)?;
+    let mut jobs = Vec::new();
+    let mut rounds = 0;
+    for (body, algo, variant) in CELLS {
+        for seed in 0..seeds {
+            let mut sets = vec![format!("seed={seed}"), "collect.threads=1".to_string()];
+            let base = resolve(body, algo, None, &sets).map_err(anyhow::Error::msg)?;
+            rounds = steps.div_ceil(base.steps_per_round());
+            sets.push(format!("rounds={rounds}"));
+            sets.extend(args.sets.iter().cloned());
+            let want = resolve(body, algo, None, &sets).map_err(anyhow::Error::msg)?;
+            let dir = runs.join(format!("{body}-{variant}-seed{seed}"));
+            let label = format!("{body} {variant} seed {seed}");
+            jobs.extend(pretrain_job(&dir, &want, variant, &sets, label, rounds)?);
+        }
+    }
+    run_jobs(NAME, "rounds", jobs, args.jobs, rounds_done)?;
+    aggregate(args, &runs, seeds, steps, rounds)
+}
+
+/// One metric of a round, by name.
+fn metric(m: &RoundMetrics, name: &str) -> f64 {
+    match name {
+        "intrinsic_mean" => m.intrinsic_mean,
+        "mlm_loss_train" => m.mlm_loss_train,
+        "mlm_loss_heldout" => m.mlm_loss_heldout,
+        "next_state_error_heldout" => m.next_state_error_heldout,
+        "action_saturation" => m.action_saturation,
+        "coverage_knn_entropy" => m.coverage_knn_entropy,
+        _ => unreachable!("known metric"),
+    }
+}
+
+/// (file stem, metric, title, y axis) of every plot, each drawn per body.
+const PLOTS: [(&str, &str, &str, &str); 6] = [
+    (
+        "intrinsic",
+        "intrinsic_mean",
+        "intrinsic reward = DPT next-state error on the agent's own transitions (Figure 4)",
+        "mean intrinsic reward per transition",
+    ),
+    (
+        "mlm_loss",
+        "mlm_loss_train",
+        "DPT masked-reconstruction loss (train batches)",
+        "MLM loss",
+    ),
+    (
+        "mlm_loss_heldout",
+        "mlm_loss_heldout",
+        "DPT masked-reconstruction loss on held-out random-policy data",
+        "MLM loss",
+    ),
+    (
+        "heldout_next_state",
+        "next_state_error_heldout",
+        "DPT next-state error on held-out random-policy data",
+        "squared error (held-out std units)",
+    ),
+    (
+        "action_saturation",
+        "action_saturation",
+        "share of action components with |a| >= 0.99 (Figure 5)",
+        "saturated fraction",
+    ),
+    (
+        "coverage",
+        "coverage_knn_entropy",
+        "state coverage: k-NN entropy of the round's states",
+        "entropy estimate (nats)",
+    ),
+];
+
+fn aggregate(
+    args: &ExperimentArgs,
+    runs: &Path,
+    seeds: u64,
+    steps: usize,
+    rounds: usize,
+) -> Result<()> {
+    let out: PathBuf = args.results.join(NAME);
+    std::fs::create_dir_all(&out)?;
+    let mut long = String::from(
+        "body,variant,seed,round,step,dpt_updates,mlm_loss_train,mlm_loss_heldout,next_state_error_heldout,\
+         copy_last_error_heldout,intrinsic_mean,intrinsic_std,action_saturation,coverage_knn_entropy,dead_end,\
+         time_limit,round_end,seconds\n",
+    );
+    // (body, variant) -> per seed metrics
+    let mut all: Vec<(&str, &str, Vec<Vec<RoundMetrics>>)> = Vec::new();
+    for (body, _, variant) in CELLS {
+        let mut per = Vec::new();
+        for seed in 0..seeds {
+            let dir = runs.join(format!("{body}-{variant}-seed{seed}"));
+            let ms = read_metrics(&dir)?;
+            anyhow::ensure!(
+                ms.len() == rounds,
+                "{} has {} of {rounds} rounds",
+                dir.display(),
+                ms.len()
+            );
+            let mut csv = String::from(long.lines().next().unwrap_or_default());
+            csv.push('\n');
+            for m in &ms {
+                let row = format!(
+                    "{body},{variant},{seed},{},{},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.4},{},{},{},{:.1}\n",
+                    m.round,
+                    m.step,
+                    m.dpt_updates,
+                    m.mlm_loss_train,
+                    m.mlm_loss_heldout,
+                    m.next_state_error_heldout,
+                    m.copy_last_error_heldout,
+                    m.intrinsic_mean,
+                    m.intrinsic_std,
+                    m.action_saturation,
+                    m.coverage_knn_entropy,
+                    m.truncations["dead_end"],
+                    m.truncations["time_limit"],
+                    m.truncations["round_end"],
+                    m.seconds.total
+                );
+                csv.push_str(&row);
+                long.push_str(&row);
+            }
+            std::fs::write(out.join(format!("{body}-{variant}-seed{seed}.csv")), csv)?;
+            if seed == 0 {
+                std::fs::copy(
+                    dir.join("config.toml"),
+                    out.join(format!("config-{body}-{variant}.toml")),
+                )?;
+            }
+            per.push(ms);
+        }
+        all.push((body, variant, per));
+    }
+    std::fs::write(out.join("rounds.csv"), long)?;
+    let entries_of =
+        |per: &[Vec<RoundMetrics>], body: &str, variant: &str, name: &str| -> Vec<Entry> {
+            (0..rounds)
+                .map(|r| {
+                    Entry::new(
+                        body,
+                        variant,
+                        per[0][r].step,
+                        per.iter().map(|ms| metric(&ms[r], name)).collect(),
+                    )
+                })
+                .collect()
+        };
+    let mut summary = Vec::new();
+    for (body, variant, per) in &all {
+        summary.extend(entries_of(per, body, variant, "next_state_error_heldout"));
+    }
+    let mut command = format!("bsp experiment {NAME} --seeds {seeds} --steps {steps}");
+    for x in &args.sets {
+        command.push_str(&format!(" --set {x}"));
+    }
+    write_summary(&out, NAME, &command, &summary)?;
+    for (stem, name, title, y) in PLOTS {
+        for body in ["walker", "humanoid"] {
+            let curves: Vec<Curve> = all
+                .iter()
+                .filter(|(b, _, _)| *b == body)
+                .map(|(b, v, per)| {
+                    let e = entries_of(per, b, v, name);
+                    let refs: Vec<&Entry> = e.iter().collect();
+                    Curve::from_entries(v, &refs, true)
+                })
+                .collect();
+            plot(
+                &out.join(format!("{stem}_{body}")),
+                &format!("{body}: {title}"),
+                y,
+                &curves,
+            )?;
+        }
+    }
+    // The table of final values.
+    let mut table = String::from(
+        "| body | explorer | held-out next-state error | copy-last | held-out MLM loss | MLM loss (train) | \
+         intrinsic reward | saturation | coverage (nats) | dead-end truncations |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for (body, variant, per) in &all {
+        let f = |name: &str| {
+            let e = Entry::new(
+                body,
+                variant,
+                steps,
+                per.iter()
+                    .map(|ms| metric(ms.last().unwrap(), name))
+                    .collect(),
+            );
+            format!("{:.3} [{:.3}, {:.3}]", e.iqm, e.ci95[0], e.ci95[1])
+        };
+        let copy = per
+            .iter()
+            .map(|ms| ms.last().unwrap().copy_last_error_heldout)
+            .sum::<f64>()
+            / per.len() as f64;
+        let dead: usize = per
+            .iter()
+            .flat_map(|ms| ms.iter().map(|m| m.truncations["dead_end"]))
+            .sum();
+        table.push_str(&format!(
+            "| {body} | {variant} | {} | {copy:.2} | {} | {} | {} | {} | {} | {dead} |\n",
+            f("next_state_error_heldout"),
+            f("mlm_loss_heldout"),
+            f("mlm_loss_train"),
+            f("intrinsic_mean"),
+            f("action_saturation"),
+            f("coverage_knn_entropy"),
+        ));
+    }
+    let readme = format!(
+        "# {NAME}\n\nSpec 5.1: PPO vs DDPG as the curiosity agent of stage 1 (`bsp pretrain`), on walker and humanoid, \
+         with the random-action control on walker; {seeds} seeds each, {rounds} rounds = {steps} environment steps \
+         and {} DPT updates per run (presets `configs/pretrain/<body>.toml`; resolved: `config-<body>-<explorer>.toml`).\n\n\
+         Command: `{command}`\n\nFinal round, mean over seeds (with {seeds} seeds the IQM is the mean) and 95% \
+         bootstrap interval:\n\n{table}\n\
+         Held-out next-state error: squared error of the DPT's next-state query on fixed random-policy walker/humanoid \
+         windows (`probe` section; the same windows for every run of a body), in units of that set's per-dimension \
+         std; `copy-last` predicts no change. Coverage: Kozachenko-Leonenko k-NN (k = 5) entropy estimate of 1000 \
+         states sampled from each round's, standardised by the held-out set's statistics.\n\n\
+         Files: `<body>-<explorer>-seedS.csv` (every round of every run), `rounds.csv` (all, long format), \
+         `summary.json` (held-out next-state error per body x explorer x round), plots `<metric>_<body>.png/.svg` \
+         (mean over seeds with the 95% band, thin lines: seeds): `intrinsic` (Figure 4), `action_saturation` \
+         (Figure 5), `mlm_loss`, `mlm_loss_heldout`, `heldout_next_state`, `coverage`.\n",
+        all[0].2[0].last().map_or(0, |m| m.dpt_updates)
+    );
+    write_readme(&out, readme)?;
+    println!("{NAME}: results in {}", out.display());
+    Ok(())
+}

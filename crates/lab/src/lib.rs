@@ -1,0 +1,19 @@
+//! bsp's lab: everything that runs many jobs or reads their results. The committed experiments (seeds as `bsp`
+//! subprocesses, resumable, aggregated under the results contract), the statistics and plots of `results/`
+//! (IQM with bootstrap intervals), the HTML + Markdown report with the published anchors, and the speed benchmarks
+//! against the Python peers. Above the pipeline; below only the command line.
+pub mod bench;
+pub mod bench_ppo;
+pub mod experiment;
+pub mod experiment_finetune;
+pub mod experiment_pretrain;
+pub mod jobs;
+pub mod report;
+pub mod results;
+
+use std::path::PathBuf;
+
+/// The repository root (for the reference scripts, the anchors and the venvs that `scripts/setup.py` makes).
+pub fn repo_root() -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
+}

@@ -1,0 +1,341 @@
+//! `bsp report DIR`: a self-contained HTML page (plots embedded) and a Markdown page from an experiment's results
+//! directory (its `summary.json`, plots, resolved configs and README), with the published reference results of
+//! `anchors/` drawn on the same axes where a task has them.
+use crate::results::{Curve, Entry, plot};
+use anyhow::{Context, Result};
+use clap::Args;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+#[derive(Args)]
+pub struct ReportArgs {
+    /// A results directory (with summary.json), e.g. results/finetune-walker.
+    pub dir: PathBuf,
+    /// Where report.html and report.md go (default: DIR).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(serde::Deserialize)]
+struct Summary {
+    experiment: String,
+    command: String,
+    entries: Vec<Entry>,
+}
+
+fn anchors_dir() -> PathBuf {
+    crate::repo_root().join("anchors")
+}
+
+/// Mean over seeds per step of an anchor CSV (`step,reward,seed`), steps converted to control steps (x2: the
+/// TD-MPC2 results count policy steps with action repeat 2).
+fn anchor_curve(path: &Path) -> Result<Vec<(f64, f64)>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut by: BTreeMap<u64, (f64, usize)> = BTreeMap::new();
+    for line in text.lines().skip(1).filter(|l| !l.trim().is_empty()) {
+        let f: Vec<&str> = line.split(',').collect();
+        anyhow::ensure!(f.len() >= 2, "{}: bad row {line:?}", path.display());
+        let step: f64 = f[0]
+            .parse()
+            .with_context(|| format!("{}: step", path.display()))?;
+        let r: f64 = f[1]
+            .parse()
+            .with_context(|| format!("{}: reward", path.display()))?;
+        let e = by.entry((step * 2.0) as u64).or_insert((0.0, 0));
+        e.0 += r;
+        e.1 += 1;
+    }
+    Ok(by
+        .into_iter()
+        .map(|(s, (sum, n))| (s as f64, sum / n as f64))
+        .collect())
+}
+
+fn flat(label: &str, points: Vec<(f64, f64)>) -> Curve {
+    Curve {
+        label: label.into(),
+        points: points.into_iter().map(|(x, y)| (x, y, y, y)).collect(),
+        seeds: Vec::new(),
+    }
+}
+
+fn base64(bytes: &[u8]) -> String {
+    const T: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let mut s = String::with_capacity(bytes.len().div_ceil(3) * 4);
+    for c in bytes.chunks(3) {
+        let n = (c[0] as u32) << 16
+            | (*c.get(1).unwrap_or(&0) as u32) << 8
+            | *c.get(2).unwrap_or(&0) as u32;
+        for (i, shift) in [18, 12, 6, 0].iter().enumerate() {
+            s.push(if i <= c.len() {
+                T[(n >> shift) as usize & 63] as char
+            } else {
+                '='
+            });
+        }
+    }
+    s
+}
+
+fn escape(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+/// Draws `report_<task>.png/svg` for every task with anchors; returns their stems' file names.
+fn anchor_plots(dir: &Path, entries: &[Entry]) -> Result<Vec<String>> {
+    let published: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(anchors_dir().join("published.json"))
+            .context("anchors/published.json")?,
+    )?;
+    let mut tasks: Vec<&str> = entries.iter().map(|e| e.task.as_str()).collect();
+    tasks.dedup();
+    let mut out = Vec::new();
+    for task in tasks {
+        let tdmpc = anchors_dir()
+            .join("tdmpc2-results/tdmpc2")
+            .join(format!("{task}.csv"));
+        if !tdmpc.exists() {
+            continue;
+        }
+        let mut variants: Vec<&str> = entries
+            .iter()
+            .filter(|e| e.task == task)
+            .map(|e| e.variant.as_str())
+            .collect();
+        variants.sort();
+        variants.dedup();
+        let mut curves: Vec<Curve> = variants
+            .iter()
+            .map(|v| {
+                let es: Vec<&Entry> = entries
+                    .iter()
+                    .filter(|e| e.task == task && e.variant == *v)
+                    .collect();
+                Curve::from_entries(v, &es, false)
+            })
+            .collect();
+        let xmax = entries
+            .iter()
+            .filter(|e| e.task == task)
+            .map(|e| e.step as f64)
+            .fold(0.0, f64::max);
+        for (name, label) in [
+            ("tdmpc2", "TD-MPC2 (published)"),
+            ("sac", "SAC (published)"),
+        ] {
+            let c = anchor_curve(
+                &anchors_dir()
+                    .join("tdmpc2-results")
+                    .join(name)
+                    .join(format!("{task}.csv")),
+            )?;
+            // Up to the first published point at or past the experiment's last step.
+            let cut = c
+                .iter()
+                .position(|p| p.0 >= xmax)
+                .map_or(c.len(), |i| i + 1);
+            curves.push(flat(label, c[..cut].to_vec()));
+        }
+        let right = curves
+            .iter()
+            .flat_map(|c| c.points.iter().map(|p| p.0))
+            .fold(xmax, f64::max);
+        for (key, label) in [
+            ("icm", "URLB ICM, 100k fine-tuning"),
+            ("cic", "URLB CIC, 100k fine-tuning"),
+        ] {
+            if let Some(v) = published["urlb"][task][key].as_f64() {
+                curves.push(flat(label, vec![(0.0, v), (right, v)]));
+            }
+        }
+        let stem = format!("report_{task}");
+        plot(
+            &dir.join(&stem),
+            &format!("{task}: this experiment (IQM) and published results (control steps)"),
+            "episode return",
+            &curves,
+        )?;
+        out.push(stem);
+    }
+    Ok(out)
+}
+
+pub fn run(args: ReportArgs) -> Result<()> {
+    let dir = &args.dir;
+    let spath = dir.join("summary.json");
+    let summary: Summary =
+        serde_json::from_str(&std::fs::read_to_string(&spath).with_context(|| {
+            format!(
+                "cannot read {}; is {} a results directory?",
+                spath.display(),
+                dir.display()
+            )
+        })?)
+        .with_context(|| format!("{} is not a results summary", spath.display()))?;
+    let out = args.out.clone().unwrap_or_else(|| dir.clone());
+    std::fs::create_dir_all(&out)?;
+    let anchor_stems = anchor_plots(&out, &summary.entries)?;
+    let mut pngs: Vec<PathBuf> = std::fs::read_dir(&out)?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "png"))
+        .collect();
+    pngs.sort();
+    if out != *dir {
+        for e in std::fs::read_dir(dir)?.flatten() {
+            if e.path().extension().is_some_and(|x| x == "png") {
+                pngs.push(e.path());
+            }
+        }
+    }
+    // The table: every task x variant at 50k, 100k and its last step.
+    let mut groups: Vec<(String, String)> = summary
+        .entries
+        .iter()
+        .map(|e| (e.task.clone(), e.variant.clone()))
+        .collect();
+    groups.dedup();
+    let mut rows = Vec::new();
+    for (t, v) in &groups {
+        let es: Vec<&Entry> = summary
+            .entries
+            .iter()
+            .filter(|e| &e.task == t && &e.variant == v)
+            .collect();
+        let at = |k: usize| {
+            es.iter().find(|e| e.step >= k).map_or("-".into(), |e| {
+                format!(
+                    "{:.2} [{:.2}, {:.2}] (step {})",
+                    e.iqm, e.ci95[0], e.ci95[1], e.step
+                )
+            })
+        };
+        let last = es.last().expect("non-empty group");
+        rows.push([
+            t.clone(),
+            v.clone(),
+            at(50_000),
+            at(100_000),
+            format!(
+                "{:.2} [{:.2}, {:.2}] (step {})",
+                last.iqm, last.ci95[0], last.ci95[1], last.step
+            ),
+            last.seeds.to_string(),
+        ]);
+    }
+    let header = ["task", "variant", "at 50k", "at 100k", "final", "seeds"];
+    let mut configs: Vec<PathBuf> = std::fs::read_dir(dir)?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    configs.sort();
+    let readme = std::fs::read_to_string(dir.join("README.md")).unwrap_or_default();
+    let anchors_text = "Published anchors (from `anchors/`, not produced here): TD-MPC2 and SAC curves are the TD-MPC2 \
+        authors' per-seed results averaged over seeds; their steps count policy steps with action repeat 2 and are \
+        doubled here to control steps. URLB's ICM and CIC numbers are returns after 2M reward-free pretraining steps \
+        and 100k DDPG fine-tuning steps, drawn as horizontal lines.";
+    // Markdown.
+    let mut md = format!(
+        "# Report: {}\n\nCommand: `{}`\n\n## Results\n\n| {} |\n|{}|\n",
+        summary.experiment,
+        summary.command,
+        header.join(" | "),
+        header.iter().map(|_| "---").collect::<Vec<_>>().join("|")
+    );
+    for r in &rows {
+        md.push_str(&format!("| {} |\n", r.join(" | ")));
+    }
+    md.push_str(&format!("\nIQM over seeds with 95% bootstrap intervals (from `summary.json`).\n\n## Plots\n\n{anchors_text}\n\n"));
+    for p in &pngs {
+        let name = p.file_name().unwrap_or_default().to_string_lossy();
+        md.push_str(&format!("![{name}]({name})\n\n"));
+    }
+    md.push_str("## The experiment's own reading\n\n");
+    md.push_str(&readme.replace("\n# ", "\n### ").replacen("# ", "### ", 1));
+    md.push_str("\n## Resolved configurations\n\n");
+    for c in &configs {
+        let text = std::fs::read_to_string(c)?;
+        md.push_str(&format!(
+            "### {}\n\n```toml\n{text}```\n\n",
+            c.file_name().unwrap_or_default().to_string_lossy()
+        ));
+    }
+    // HTML, plots embedded.
+    let mut html = format!(
+        "<!doctype html><html><head><meta charset=\"utf-8\"><title>bsp report: {e}</title><style>body{{font-family:sans-serif;\
+         max-width:1000px;margin:2em auto;padding:0 1em}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;\
+         padding:3px 8px}}pre{{background:#f6f6f6;padding:8px;overflow-x:auto;white-space:pre-wrap}}img{{max-width:100%}}\
+         </style></head><body><h1>Report: {e}</h1><p>Command: <code>{c}</code></p><h2>Results</h2><table><tr>",
+        e = escape(&summary.experiment),
+        c = escape(&summary.command)
+    );
+    for h in header {
+        html.push_str(&format!("<th>{h}</th>"));
+    }
+    html.push_str("</tr>");
+    for r in &rows {
+        html.push_str("<tr>");
+        for c in r {
+            html.push_str(&format!("<td>{}</td>", escape(c)));
+        }
+        html.push_str("</tr>");
+    }
+    html.push_str(&format!(
+        "</table><p>IQM over seeds with 95% bootstrap intervals.</p><h2>Plots</h2><p>{}</p>",
+        escape(anchors_text)
+    ));
+    for p in &pngs {
+        let bytes = std::fs::read(p)?;
+        html.push_str(&format!(
+            "<figure><img alt=\"{n}\" src=\"data:image/png;base64,{}\"><figcaption>{n}</figcaption></figure>",
+            base64(&bytes),
+            n = escape(&p.file_name().unwrap_or_default().to_string_lossy())
+        ));
+    }
+    html.push_str(&format!(
+        "<h2>The experiment's own reading</h2><pre>{}</pre><h2>Resolved configurations</h2>",
+        escape(&readme)
+    ));
+    for c in &configs {
+        html.push_str(&format!(
+            "<h3>{}</h3><pre>{}</pre>",
+            escape(&c.file_name().unwrap_or_default().to_string_lossy()),
+            escape(&std::fs::read_to_string(c)?)
+        ));
+    }
+    html.push_str("</body></html>\n");
+    let hp = out.join("report.html");
+    bsp_core::write_atomic(&hp, html.as_bytes())?;
+    bsp_core::write_atomic(&out.join("report.md"), md.as_bytes())?;
+    println!(
+        "report: {} ({} plots{}; Markdown beside it)",
+        hp.display(),
+        pngs.len(),
+        if anchor_stems.is_empty() {
+            String::new()
+        } else {
+            format!(", {} with published anchors", anchor_stems.len())
+        }
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn base64_matches_the_rfc_examples() {
+        for (i, o) in [
+            ("", ""),
+            ("f", "Zg=="),
+            ("fo", "Zm8="),
+            ("foo", "Zm9v"),
+            ("foobar", "Zm9vYmFy"),
+        ] {
+            assert_eq!(super::base64(i.as_bytes()), o);
+        }
+    }
+}

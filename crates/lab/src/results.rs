@@ -1,0 +1,235 @@
+//! The results contract shared by every experiment: per-seed CSVs, `summary.json` entries (IQM over seeds with a
+//! 95% bootstrap interval), and learning-curve plots as PNG and SVG.
+use anyhow::{Context, Result};
+use bsp_core::RandomState;
+use plotters::prelude::*;
+use std::path::Path;
+
+/// The interquartile mean: the mean of the values left after cutting `floor(n / 4)` from each end (scipy's
+/// `trim_mean(x, 0.25)`, which rliable uses).
+pub fn iqm(values: &[f64]) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let cut = v.len() / 4;
+    let mid = &v[cut..v.len() - cut];
+    mid.iter().sum::<f64>() / mid.len() as f64
+}
+
+/// 95% percentile-bootstrap interval of the IQM over seeds (2000 resamples of the seeds with replacement, from a
+/// fixed stream). With one task per entry this is rliable's stratified bootstrap: the stratum is the task.
+pub fn bootstrap_ci(values: &[f64], seed: u32) -> [f64; 2] {
+    let n = values.len();
+    let mut rng = RandomState::new(seed);
+    let mut stats: Vec<f64> = (0..2000)
+        .map(|_| {
+            let sample: Vec<f64> = (0..n).map(|_| values[rng.below(n)]).collect();
+            iqm(&sample)
+        })
+        .collect();
+    stats.sort_by(f64::total_cmp);
+    let at = |q: f64| stats[((q * (stats.len() - 1) as f64).round()) as usize];
+    [at(0.025), at(0.975)]
+}
+
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct Entry {
+    pub task: String,
+    pub variant: String,
+    /// Environment control steps.
+    pub step: usize,
+    pub seeds: usize,
+    pub iqm: f64,
+    pub ci95: [f64; 2],
+    pub per_seed: Vec<f64>,
+}
+
+impl Entry {
+    pub fn new(task: &str, variant: &str, step: usize, per_seed: Vec<f64>) -> Self {
+        Self {
+            task: task.into(),
+            variant: variant.into(),
+            step,
+            seeds: per_seed.len(),
+            iqm: iqm(&per_seed),
+            ci95: bootstrap_ci(&per_seed, step as u32),
+            per_seed,
+        }
+    }
+}
+
+/// Writes `dir/summary.json`.
+pub fn write_summary(dir: &Path, experiment: &str, command: &str, entries: &[Entry]) -> Result<()> {
+    let v = serde_json::json!({"experiment": experiment, "command": command, "entries": entries});
+    let path = dir.join("summary.json");
+    bsp_core::write_atomic(&path, serde_json::to_string_pretty(&v)?.as_bytes())
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Writes an experiment's `README.md` from `text`, keeping the `## Reading` section (and what follows it) that a
+/// person wrote into the previous one.
+pub fn write_readme(dir: &Path, text: String) -> Result<()> {
+    let path = dir.join("README.md");
+    let keep = std::fs::read_to_string(&path)
+        .ok()
+        .and_then(|t| t.find("\n## Reading").map(|i| t[i..].to_string()))
+        .unwrap_or_default();
+    std::fs::write(&path, text + &keep).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// One curve to draw: IQM and its interval per step, and optionally each seed's own curve.
+pub struct Curve {
+    pub label: String,
+    /// (step, iqm, lo, hi)
+    pub points: Vec<(f64, f64, f64, f64)>,
+    pub seeds: Vec<Vec<(f64, f64)>>,
+}
+
+impl Curve {
+    /// From entries of one task and variant, sorted by step.
+    pub fn from_entries(label: &str, entries: &[&Entry], with_seeds: bool) -> Self {
+        let mut e: Vec<&&Entry> = entries.iter().collect();
+        e.sort_by_key(|x| x.step);
+        let n = e.iter().map(|x| x.per_seed.len()).min().unwrap_or(0);
+        Self {
+            label: label.into(),
+            points: e
+                .iter()
+                .map(|x| (x.step as f64, x.iqm, x.ci95[0], x.ci95[1]))
+                .collect(),
+            seeds: if with_seeds {
+                (0..n)
+                    .map(|s| e.iter().map(|x| (x.step as f64, x.per_seed[s])).collect())
+                    .collect()
+            } else {
+                Vec::new()
+            },
+        }
+    }
+}
+
+/// matplotlib's tab10: enough for the report's plots (three variants and four anchors) without reusing a colour.
+const COLORS: [RGBColor; 10] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+];
+
+fn draw<DB: DrawingBackend>(
+    root: DrawingArea<DB, plotters::coord::Shift>,
+    title: &str,
+    y_desc: &str,
+    curves: &[Curve],
+) -> Result<(), Box<dyn std::error::Error>>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE)?;
+    let xmax = curves
+        .iter()
+        .flat_map(|c| c.points.iter().map(|p| p.0))
+        .fold(1.0, f64::max);
+    let all_y = curves.iter().flat_map(|c| {
+        c.points
+            .iter()
+            .flat_map(|p| [p.2, p.3])
+            .chain(c.seeds.iter().flatten().map(|p| p.1))
+    });
+    let (ymin, ymax) = all_y.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| {
+        (a.min(y), b.max(y))
+    });
+    let pad = ((ymax - ymin) * 0.05).max(1e-9);
+    let (ymin, ymax) = if ymin.is_finite() {
+        (ymin - pad, ymax + pad)
+    } else {
+        (0.0, 1.0)
+    };
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..xmax * 1.02, ymin..ymax)?;
+    chart
+        .configure_mesh()
+        .x_desc("environment steps")
+        .y_desc(y_desc)
+        .x_label_formatter(&|x| format!("{:.0}k", x / 1000.0))
+        .draw()?;
+    for (i, c) in curves.iter().enumerate() {
+        let color = COLORS[i % COLORS.len()];
+        if c.points.len() > 1 {
+            let mut band: Vec<(f64, f64)> = c.points.iter().map(|p| (p.0, p.3)).collect();
+            band.extend(c.points.iter().rev().map(|p| (p.0, p.2)));
+            chart.draw_series(std::iter::once(Polygon::new(band, color.mix(0.18))))?;
+        }
+        for s in &c.seeds {
+            chart.draw_series(LineSeries::new(
+                s.iter().copied(),
+                color.mix(0.35).stroke_width(1),
+            ))?;
+        }
+        chart
+            .draw_series(LineSeries::new(
+                c.points.iter().map(|p| (p.0, p.1)),
+                color.stroke_width(2),
+            ))?
+            .label(c.label.clone())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+/// Writes `stem.png` and `stem.svg`.
+pub fn plot(stem: &Path, title: &str, y_desc: &str, curves: &[Curve]) -> Result<()> {
+    let png = stem.with_extension("png");
+    let svg = stem.with_extension("svg");
+    draw(
+        BitMapBackend::new(&png, (900, 540)).into_drawing_area(),
+        title,
+        y_desc,
+        curves,
+    )
+    .map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", png.display()))?;
+    draw(
+        SVGBackend::new(&svg, (900, 540)).into_drawing_area(),
+        title,
+        y_desc,
+        curves,
+    )
+    .map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", svg.display()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn iqm_trims_a_quarter_from_each_end() {
+        assert_eq!(iqm(&[1.0, 2.0, 3.0, 4.0]), 2.5);
+        assert_eq!(iqm(&[100.0, 1.0, 2.0, 3.0, -50.0]), 2.0);
+        assert_eq!(iqm(&[7.0]), 7.0);
+        let [lo, hi] = bootstrap_ci(&[1.0, 2.0, 3.0, 4.0, 5.0], 0);
+        assert!(
+            lo <= 3.0 && hi >= 3.0 && lo >= 1.0 && hi <= 5.0,
+            "{lo} {hi}"
+        );
+        assert_eq!(bootstrap_ci(&[4.0; 5], 0), [4.0, 4.0]);
+    }
+}

@@ -1,0 +1,88 @@
+//! Stage 2 (spec 3.3): a DPT backbone put into PPO's actor and fine-tuned on a task of the body it was pretrained
+//! on. This is the only place that reads a pretraining run's `dpt/` directory: it loads the backbone and the
+//! observation normaliser it was trained with and hands them to the agent ([`bsp_agents::ppo::Pretrained`]);
+//! the action head and the critic start fresh. `finetune.init = "random"` is the control arm: the same actor with
+//! a backbone from the run's own seed stream.
+use bsp_agents::RunConfig;
+use bsp_agents::ppo::{EvalResult, Pretrained};
+use bsp_agents::run::Event;
+use bsp_core::ObsNormalizer;
+use burn::tensor::Device;
+use std::path::Path;
+
+/// The preset of a task (`configs/finetune/<task>.toml`).
+pub fn preset(task: &str) -> Option<&'static str> {
+    match task {
+        "walker-stand" => Some(include_str!("../../../configs/finetune/walker-stand.toml")),
+        "walker-walk" => Some(include_str!("../../../configs/finetune/walker-walk.toml")),
+        "walker-run" => Some(include_str!("../../../configs/finetune/walker-run.toml")),
+        _ => None,
+    }
+}
+
+/// The configuration `bsp finetune` runs: `config`'s text (or the task's preset) with the task, the init (a
+/// pretraining run directory or `random`) and `sets` applied.
+pub fn config(
+    task: &str,
+    init: &str,
+    config: Option<&Path>,
+    sets: &[String],
+) -> Result<RunConfig, String> {
+    let text = match config {
+        Some(p) => std::fs::read_to_string(p)
+            .map_err(|e| format!("cannot read the config {}: {e}", p.display()))?,
+        None => match preset(task) {
+            Some(t) => t.to_string(),
+            None => {
+                return Err(format!(
+                    "no fine-tuning preset for task {task:?} (presets: walker-stand, walker-walk, walker-run); pass \
+                     --config FILE"
+                ));
+            }
+        },
+    };
+    if init != "random" && !Path::new(init).join("dpt").join("model.json").exists() {
+        return Err(format!(
+            "--init {init}: not a pretraining run directory (no dpt/model.json); run `bsp pretrain` first or pass \
+             random"
+        ));
+    }
+    let mut all = vec![
+        format!("env.task={task:?}"),
+        format!("finetune.init={init:?}"),
+    ];
+    all.extend(sets.iter().cloned());
+    RunConfig::parse(&text, &all)
+}
+
+/// The backbone and normaliser of the pretraining run `run` (its `dpt/`), on `device`.
+pub fn load_pretrained(run: &Path, device: &Device) -> Result<Pretrained, String> {
+    let dir = run.join("dpt");
+    let (dpt, config) = bsp_nn::checkpoint::load(&dir, device).map_err(|e| e.to_string())?;
+    let normalizer = ObsNormalizer::load(&dir.join("normalizer.json"), config.obs_dim)
+        .map_err(|e| e.to_string())?;
+    Ok(Pretrained {
+        backbone: dpt.backbone,
+        config,
+        normalizer,
+        source: dir.display().to_string(),
+    })
+}
+
+/// The backbone `cfg.finetune.init` names (None for a random init or plain training).
+pub fn pretrained_for(cfg: &RunConfig, device: &Device) -> Result<Option<Pretrained>, String> {
+    cfg.finetune
+        .pretrained()
+        .map(|run| load_pretrained(Path::new(run), device))
+        .transpose()
+}
+
+/// Fine-tunes `cfg` into the new run directory `out` (`bsp_agents::run::train` with the backbone handed in).
+pub fn train(
+    cfg: RunConfig,
+    out: &Path,
+    on_event: impl FnMut(Event),
+) -> Result<EvalResult, String> {
+    let pretrained = pretrained_for(&cfg, &Device::flex().autodiff())?;
+    bsp_agents::run::train(cfg, out, pretrained, on_event)
+}

@@ -1,0 +1,105 @@
+#!/usr/bin/env bash
+# The refactor check: a short version of every training command, run by the binary of a git revision and by the
+# binary of the working tree, with their outputs diffed. A refactor passes when every file is byte-identical
+# (metrics lines compared without their wall-clock fields; safetensors headers compared as maps, since burn writes
+# their metadata in a per-process hash order, and their tensor bytes exactly).
+#
+#   bash scripts/refactor_check.sh [REV]       # REV defaults to HEAD
+#
+# Environment: BSP_BASE_BIN=PATH uses an already built binary of REV instead of building it; KEEP=1 keeps the
+# output directories (printed at the end). Needs the set-up of `scripts/setup.py` (the first README command).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+root=$(pwd)
+rev=${1:-HEAD}
+work=$(mktemp -d "${TMPDIR:-/tmp}/bsp-refactor-check.XXXXXX")
+cleanup() {
+    if [ -d "$work/base-src" ]; then git -C "$root" worktree remove --force "$work/base-src" || true; fi
+    if [ "${KEEP:-0}" = 1 ]; then echo "outputs kept in $work"; else rm -rf "$work"; fi
+}
+trap cleanup EXIT
+python3 scripts/setup.py >/dev/null
+
+# --- the two binaries (one target directory, so dependencies are built once)
+cargo build --release --locked --bin bsp
+cp target/release/bsp "$work/bsp-new"
+if [ -n "${BSP_BASE_BIN:-}" ]; then
+    cp "$BSP_BASE_BIN" "$work/bsp-base"
+else
+    git worktree add --detach "$work/base-src" "$rev" >/dev/null
+    mkdir -p "$work/base-src/.cache"
+    ln -s "$root/.cache/mujoco" "$work/base-src/.cache/mujoco"
+    (cd "$work/base-src" && CARGO_TARGET_DIR="$root/target/refactor-base" cargo build --release --locked --bin bsp)
+    cp "$root/target/refactor-base/release/bsp" "$work/bsp-base"
+fi
+
+# --- every command, short, into $work/<side>/
+run_all() {
+    local bin=$1 out=$2
+    mkdir -p "$out"
+    local train=(--set total_steps=1024 --set ppo.n_envs=2 --set ppo.n_steps=128 --set ppo.minibatch_size=64
+        --set ppo.epochs=2 --set eval.episodes=1 --set eval.every=512)
+    "$bin" train --task walker-stand --out "$out/train-host" "${train[@]}" --log >/dev/null
+    "$bin" train --task walker-walk --out "$out/train-tensor" "${train[@]}" --set 'ppo.engine="tensor"' \
+        --set ppo.smooth_coef=0.1 --log >/dev/null
+    "$bin" train --task walker-stand --config configs/finetune/walker-stand.toml --out "$out/train-dpt" \
+        --set total_steps=256 --set ppo.n_envs=2 --set ppo.n_steps=64 --set ppo.minibatch_size=64 \
+        --set ppo.epochs=1 --set eval.episodes=1 --set eval.every=0 --set actor.history=4 --log >/dev/null
+    local pre=(--set rounds=2 --set collect.n_envs=2 --set collect.n_steps=100 --set ppo.minibatch_size=100
+        --set ppo.epochs=2 --set dpt_train.updates_per_round=2 --set dpt_train.batch=8 --set probe.episodes=1
+        --set probe.windows=16 --set probe.coverage_states=50 --set ddpg.updates_per_round=5
+        --set ddpg.batch_size=32)
+    local algo
+    for algo in ppo ddpg random; do
+        "$bin" pretrain --body walker --algo "$algo" --out "$out/pretrain-$algo" "${pre[@]}" --log >/dev/null
+    done
+    local fine=(--set total_steps=256 --set ppo.n_envs=2 --set ppo.n_steps=64 --set ppo.minibatch_size=64
+        --set ppo.epochs=1 --set eval.episodes=1 --set eval.every=128 --set actor.history=4)
+    "$bin" finetune --task walker-stand --init "$out/pretrain-ppo" --out "$out/finetune-pretrained" "${fine[@]}" \
+        --set finetune.backbone_lr=1e-4 --log >/dev/null
+    "$bin" finetune --task walker-walk --init random --out "$out/finetune-random" "${fine[@]}" \
+        --set finetune.freeze_backbone_updates=1 --log >/dev/null
+    "$bin" env record --task walker --steps 1500 --out "$out/record" --seed 3 >/dev/null
+    "$bin" dpt train --data "$out/record" --out "$out/dpt-train" --steps 6 --batch 8 --eval-every 3 >/dev/null
+}
+echo "refactor check: running the commands with $rev's binary"
+run_all "$work/bsp-base" "$work/base"
+echo "refactor check: running the commands with the working tree's binary"
+run_all "$work/bsp-new" "$work/new"
+
+# --- the diff: every file, metrics without wall-clock fields; paths that name the side are made the same
+python3 - "$work/base" "$work/new" <<'PY'
+import json, pathlib, sys
+base, new = (pathlib.Path(p) for p in sys.argv[1:])
+CLOCK = {"sps", "collect_seconds", "update_seconds", "seconds"}
+def content(p, side):
+    data = p.read_bytes()
+    if p.suffix == ".safetensors":
+        # burn writes the header's metadata map in a per-process hash order: compare the header as a map and the
+        # tensor bytes exactly.
+        n = int.from_bytes(data[:8], "little")
+        header = json.loads(data[8:8 + n])
+        return json.dumps(header, sort_keys=True).encode() + data[8 + n:]
+    data = data.replace(str(side).encode(), b"<RUN>")
+    if p.name == "metrics.jsonl":
+        lines = [json.loads(l) for l in data.decode().splitlines() if l.strip()]
+        def strip(v):
+            if isinstance(v, dict):
+                return {k: strip(x) for k, x in v.items() if k not in CLOCK}
+            return v
+        return json.dumps([strip(l) for l in lines], sort_keys=True).encode()
+    return data
+files = sorted({p.relative_to(base) for p in base.rglob("*") if p.is_file()}
+               | {p.relative_to(new) for p in new.rglob("*") if p.is_file()})
+bad = []
+for rel in files:
+    a, b = base / rel, new / rel
+    if not a.exists() or not b.exists():
+        bad.append(f"{rel}: only in {'new' if b.exists() else 'base'}")
+    elif content(a, base) != content(b, new):
+        bad.append(f"{rel}: differs")
+print(f"refactor check: {len(files)} files compared, {len(bad)} differ")
+for line in bad:
+    print("  " + line)
+sys.exit(1 if bad else 0)
+PY
