@@ -29,8 +29,11 @@ else
     git worktree add --detach "$work/base-src" "$rev" >/dev/null
     mkdir -p "$work/base-src/.cache"
     ln -s "$root/.cache/mujoco" "$work/base-src/.cache/mujoco"
-    (cd "$work/base-src" && CARGO_TARGET_DIR="$root/target/refactor-base" cargo build --release --locked --bin bsp)
-    cp "$root/target/refactor-base/release/bsp" "$work/bsp-base"
+    # The same target directory: the dependencies are built once (the workspace crates of the two trees have
+    # different paths, so their artifacts live side by side); only target/release/bsp is overwritten.
+    (cd "$work/base-src" && CARGO_TARGET_DIR="$root/target" cargo build --release --locked --bin bsp)
+    cp "$root/target/release/bsp" "$work/bsp-base"
+    touch crates/cli/src/main.rs
 fi
 
 # --- every command, short, into $work/<side>/

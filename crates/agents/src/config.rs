@@ -1,5 +1,6 @@
 //! The configuration of a PPO run (`bsp train`): TOML with every section optional, unknown keys refused, and
 //! `--set section.key=value` overrides applied before validation.
+use crate::error::AgentError;
 use crate::nets::Activation;
 use crate::policy::LogStdBounds;
 use bsp_env::wrappers::EnvConfig;
@@ -263,7 +264,7 @@ impl Default for EvalConfig {
 impl RunConfig {
     /// Parses TOML text, applies `key=value` overrides (values parsed as TOML, else taken as strings; `none`
     /// unsets an optional key) and validates the result.
-    pub fn parse(text: &str, sets: &[String]) -> Result<Self, String> {
+    pub fn parse(text: &str, sets: &[String]) -> Result<Self, AgentError> {
         let cfg: RunConfig = parse_with_sets(text, sets)?;
         cfg.validate()?;
         Ok(cfg)
@@ -272,8 +273,8 @@ impl RunConfig {
         toml::to_string_pretty(self).expect("config serialises")
     }
 
-    pub fn validate(&self) -> Result<(), String> {
-        self.env.validate().map_err(|e| e.to_string())?;
+    pub fn validate(&self) -> Result<(), AgentError> {
+        self.env.validate()?;
         let p = &self.ppo;
         let counts = [
             ("total_steps", self.total_steps),
@@ -286,18 +287,20 @@ impl RunConfig {
             ("actor.history", self.actor.history),
         ];
         if let Some((k, _)) = counts.iter().find(|(_, v)| *v == 0) {
-            return Err(format!("{k} must be at least 1"));
+            return Err(AgentError::Config(format!("{k} must be at least 1")));
         }
         if p.minibatch_size > p.n_envs * p.n_steps {
-            return Err(format!(
+            return Err(AgentError::Config(format!(
                 "ppo.minibatch_size ({}) exceeds the rollout (n_envs x n_steps = {})",
                 p.minibatch_size,
                 p.n_envs * p.n_steps
-            ));
+            )));
         }
         let unit = [("ppo.gamma", p.gamma), ("ppo.gae_lambda", p.gae_lambda)];
         if let Some((k, v)) = unit.iter().find(|(_, v)| !(0.0..=1.0).contains(v)) {
-            return Err(format!("{k} must be in [0, 1], got {v}"));
+            return Err(AgentError::Config(format!(
+                "{k} must be in [0, 1], got {v}"
+            )));
         }
         let positive = [
             ("ppo.lr", p.lr),
@@ -308,7 +311,9 @@ impl RunConfig {
             ("ppo.reward_clip", p.reward_clip),
         ];
         if let Some((k, v)) = positive.iter().find(|(_, v)| !(*v > 0.0 && v.is_finite())) {
-            return Err(format!("{k} must be a positive number, got {v}"));
+            return Err(AgentError::Config(format!(
+                "{k} must be a positive number, got {v}"
+            )));
         }
         let nonneg = [
             ("ppo.vf_coef", p.vf_coef),
@@ -316,7 +321,7 @@ impl RunConfig {
             ("ppo.smooth_coef", p.smooth_coef),
         ];
         if let Some((k, v)) = nonneg.iter().find(|(_, v)| !(*v >= 0.0 && v.is_finite())) {
-            return Err(format!("{k} must be >= 0, got {v}"));
+            return Err(AgentError::Config(format!("{k} must be >= 0, got {v}")));
         }
         for (k, v) in [
             ("ppo.clip_range_vf", p.clip_range_vf),
@@ -325,46 +330,56 @@ impl RunConfig {
             if let Some(v) = v
                 && !(v > 0.0 && v.is_finite())
             {
-                return Err(format!("{k} must be a positive number when set, got {v}"));
+                return Err(AgentError::Config(format!(
+                    "{k} must be a positive number when set, got {v}"
+                )));
             }
         }
         if let Some(b) = &p.log_std_bounds {
             b.validate()
-                .map_err(|e| format!("ppo.log_std_bounds: {e}"))?;
+                .map_err(|e| AgentError::Config(format!("ppo.log_std_bounds: {e}")))?;
             b.inverse(p.log_std_init)
-                .map_err(|e| format!("ppo.log_std_init: {e}"))?;
+                .map_err(|e| AgentError::Config(format!("ppo.log_std_init: {e}")))?;
         }
         if p.engine == Engine::Host && self.actor.kind != ActorKind::Mlp {
-            return Err(
+            return Err(AgentError::Config(
                 "ppo.engine = \"host\" trains the MLP actor only; the DPT actor needs ppo.engine = \"tensor\" \
                  (--set ppo.engine='\"tensor\"'; the PPO presets use the host engine)"
                     .into(),
-            );
+            ));
         }
         let f = &self.finetune;
         if (f.init.is_some() || f.freeze_backbone_updates > 0 || f.backbone_lr.is_some())
             && self.actor.kind != ActorKind::Dpt
         {
-            return Err("the [finetune] section needs the DPT actor (actor.kind = \"dpt\")".into());
+            return Err(AgentError::Config(
+                "the [finetune] section needs the DPT actor (actor.kind = \"dpt\")".into(),
+            ));
         }
         if let Some(lr) = f.backbone_lr
             && !(lr >= 0.0 && lr.is_finite())
         {
-            return Err(format!("finetune.backbone_lr must be >= 0, got {lr}"));
+            return Err(AgentError::Config(format!(
+                "finetune.backbone_lr must be >= 0, got {lr}"
+            )));
         }
         if f.freeze_normalizer && !p.obs_norm {
-            return Err("finetune.freeze_normalizer needs ppo.obs_norm = true".into());
+            return Err(AgentError::Config(
+                "finetune.freeze_normalizer needs ppo.obs_norm = true".into(),
+            ));
         }
         for (k, m) in [("actor.mlp", &self.actor.mlp), ("critic", &self.critic)] {
             if m.hidden.contains(&0) {
-                return Err(format!("{k}.hidden: every layer needs at least 1 unit"));
+                return Err(AgentError::Config(format!(
+                    "{k}.hidden: every layer needs at least 1 unit"
+                )));
             }
         }
         self.actor
             .dpt
             .config(1, 1)
             .validate()
-            .map_err(|e| e.replace("model.", "actor.dpt."))
+            .map_err(|e| AgentError::Config(e.to_string().replace("model.", "actor.dpt.")))
     }
 }
 
@@ -373,13 +388,13 @@ impl RunConfig {
 pub fn parse_with_sets<T: serde::de::DeserializeOwned>(
     text: &str,
     sets: &[String],
-) -> Result<T, String> {
-    let mut root: toml::Table =
-        toml::from_str(text).map_err(|e| format!("config is not valid TOML: {e}"))?;
+) -> Result<T, AgentError> {
+    let mut root: toml::Table = toml::from_str(text)
+        .map_err(|e| AgentError::Config(format!("config is not valid TOML: {e}")))?;
     for set in sets {
         let (key, value) = set
             .split_once('=')
-            .ok_or_else(|| format!("--set {set:?}: expected key=value"))?;
+            .ok_or_else(|| AgentError::Config(format!("--set {set:?}: expected key=value")))?;
         let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
             .ok()
             .and_then(|mut t| t.remove("v"))
@@ -391,7 +406,9 @@ pub fn parse_with_sets<T: serde::de::DeserializeOwned>(
                 .entry(part.to_string())
                 .or_insert_with(|| toml::Value::Table(Default::default()))
                 .as_table_mut()
-                .ok_or_else(|| format!("--set {key}: {part} is not a section"))?;
+                .ok_or_else(|| {
+                    AgentError::Config(format!("--set {key}: {part} is not a section"))
+                })?;
         }
         // `none` unsets an optional key (e.g. --set ppo.target_kl=none).
         if value.as_str() == Some("none") {
@@ -402,7 +419,7 @@ pub fn parse_with_sets<T: serde::de::DeserializeOwned>(
     }
     toml::Value::Table(root)
         .try_into()
-        .map_err(|e| format!("config: {e}"))
+        .map_err(|e| AgentError::Config(format!("config: {e}")))
 }
 
 /// The preset configuration of a task, if there is one (`configs/ppo/<task>.toml`).
@@ -443,12 +460,12 @@ mod tests {
         assert_eq!(c.ppo.target_kl, None);
         let e =
             RunConfig::parse("total_steps = 100\n", &["ppo.learning_rate=1".into()]).unwrap_err();
-        assert!(e.contains("learning_rate"), "{e}");
+        assert!(e.to_string().contains("learning_rate"), "{e}");
         let e = RunConfig::parse("total_steps = 100\n", &["ppo.gamma=1.5".into()]).unwrap_err();
-        assert!(e.contains("ppo.gamma"), "{e}");
+        assert!(e.to_string().contains("ppo.gamma"), "{e}");
         let e =
             RunConfig::parse("total_steps = 100\n", &["env.task=walker-fly".into()]).unwrap_err();
-        assert!(e.contains("walker-fly"), "{e}");
+        assert!(e.to_string().contains("walker-fly"), "{e}");
         for task in ["walker-stand", "walker-walk", "walker-run"] {
             RunConfig::parse(preset(task).unwrap(), &[]).unwrap();
         }

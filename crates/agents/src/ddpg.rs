@@ -2,6 +2,7 @@
 //! Gaussian exploration noise), as the off-policy exploration agent of pretraining (spec 3.2, 5.1): it learns from
 //! transitions sampled from the trajectory buffer, their rewards supplied by the caller at sampling time.
 use crate::config::MlpConfig;
+use crate::error::AgentError;
 use crate::nets::{HostMlp, Mlp};
 use crate::policy::{host, randn, smoothness_penalty, tensor1, tensor2};
 use bsp_core::{RandomState, derive_seed};
@@ -48,16 +49,20 @@ impl Default for DdpgConfig {
 }
 
 impl DdpgConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), AgentError> {
         if self.updates_per_round == 0 || self.batch_size == 0 {
-            return Err("ddpg.updates_per_round and ddpg.batch_size must be at least 1".into());
+            return Err(AgentError::Config(
+                "ddpg.updates_per_round and ddpg.batch_size must be at least 1".into(),
+            ));
         }
         for (k, v, lo, hi) in [
             ("ddpg.gamma", self.gamma, 0.0, 1.0),
             ("ddpg.tau", self.tau, 0.0, 1.0),
         ] {
             if !(lo..=hi).contains(&v) {
-                return Err(format!("{k} must be in [{lo}, {hi}], got {v}"));
+                return Err(AgentError::Config(format!(
+                    "{k} must be in [{lo}, {hi}], got {v}"
+                )));
             }
         }
         for (k, v) in [
@@ -66,7 +71,9 @@ impl DdpgConfig {
             ("ddpg.adam_eps", self.adam_eps),
         ] {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(format!("{k} must be a positive number, got {v}"));
+                return Err(AgentError::Config(format!(
+                    "{k} must be a positive number, got {v}"
+                )));
             }
         }
         for (k, v) in [
@@ -74,7 +81,7 @@ impl DdpgConfig {
             ("ddpg.smooth_coef", self.smooth_coef),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
-                return Err(format!("{k} must be >= 0, got {v}"));
+                return Err(AgentError::Config(format!("{k} must be >= 0, got {v}")));
             }
         }
         Ok(())
@@ -174,7 +181,7 @@ impl Ddpg {
         high: Vec<f64>,
         seed: u64,
         device: Device,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, AgentError> {
         cfg.validate()?;
         let actor = bsp_nn::seeded(&device, derive_seed(seed, "ddpg-actor", 0) as u64, || {
             Mlp::new(
@@ -251,7 +258,7 @@ impl Ddpg {
     }
 
     /// One gradient step of the critic, then the actor, then both targets.
-    pub fn update(&mut self, b: &TransitionBatch) -> Result<[f64; 4], String> {
+    pub fn update(&mut self, b: &TransitionBatch) -> Result<[f64; 4], AgentError> {
         let (ds, da, dev) = (self.obs_dim, self.act_dim, self.device.clone());
         let m = b.rewards.len();
         let inner = Device::flex();
@@ -313,10 +320,10 @@ impl Ddpg {
         }
         let al = host(actor_loss.clone())[0] as f64;
         if !(cl.is_finite() && al.is_finite()) {
-            return Err(format!(
+            return Err(AgentError::NonFinite(format!(
                 "DDPG update {} produced a non-finite loss (critic {cl}, actor {al}): lower ddpg.critic_lr / ddpg.actor_lr",
                 self.updates + 1
-            ));
+            )));
         }
         let grads = GradientsParams::from_grads(actor_loss.backward(), &self.actor);
         let (actor, _) = self
@@ -343,7 +350,7 @@ impl Ddpg {
         nets: [Mlp; 4],
         moments: [Vec<Option<AdamMoments>>; 2],
         updates: usize,
-    ) -> Result<(), String> {
+    ) -> Result<(), AgentError> {
         let [actor, critic, target_actor, target_critic] = nets;
         let [ma, mc] = moments;
         self.actor_optim.import(&actor, ma)?;

@@ -7,8 +7,8 @@
 //! The parameters live in the burn [`ActorCritic`] between iterations (checkpoints, evaluation, the optimiser's
 //! parameter ids are the module's): an iteration copies them out ([`HostActorCritic::of`]), steps them with
 //! [`bsp_nn::optim::HostAdam::step_host`] and writes them back ([`HostActorCritic::write_back`]).
+use crate::loss::{LossCoefs, Minibatch};
 use crate::nets::{ActorCritic, ActorNet, Mlp};
-use crate::policy::LogStdBounds;
 use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::tensor::{Tensor, TensorData};
 use std::collections::HashMap;
@@ -268,28 +268,28 @@ impl HostNet {
     }
 }
 
-/// What one minibatch needs from the rollout (row-major, `m` rows).
-pub struct Minibatch<'a> {
-    pub obs: &'a [f32],
-    pub actions: &'a [f32],
-    pub old_logp: &'a [f32],
-    /// Advantages, already normalised if they are to be.
-    pub adv: &'a [f32],
-    pub old_values: &'a [f32],
-    pub returns: &'a [f32],
-    /// For the smoothness term: (row k of this minibatch, observation of the step after it in its episode).
-    pub successors: &'a [(usize, Vec<f32>)],
+/// [`LossCoefs`] in the f32 the host loss computes in.
+#[derive(Clone, Copy, Debug)]
+struct Coefs32 {
+    clip_range: f32,
+    clip_range_vf: Option<f32>,
+    vf_coef: f32,
+    ent_coef: f32,
+    smooth_coef: f32,
+    bounds: Option<crate::policy::LogStdBounds>,
 }
 
-/// The loss's coefficients (from `[ppo]`).
-#[derive(Clone, Copy, Debug)]
-pub struct LossCoefs {
-    pub clip_range: f32,
-    pub clip_range_vf: Option<f32>,
-    pub vf_coef: f32,
-    pub ent_coef: f32,
-    pub smooth_coef: f32,
-    pub bounds: Option<LogStdBounds>,
+impl Coefs32 {
+    fn of(c: &LossCoefs) -> Self {
+        Self {
+            clip_range: c.clip_range as f32,
+            clip_range_vf: c.clip_range_vf.map(|v| v as f32),
+            vf_coef: c.vf_coef as f32,
+            ent_coef: c.ent_coef as f32,
+            smooth_coef: c.smooth_coef as f32,
+            bounds: c.bounds,
+        }
+    }
 }
 
 /// The MLP actor, the raw log-std and the critic on the host.
@@ -356,6 +356,7 @@ impl HostActorCritic {
     /// split in two contiguous halves computed side by side and summed in a fixed order (so the result depends on
     /// `threads`, never on scheduling).
     pub fn loss(&self, mb: &Minibatch, c: &LossCoefs, threads: usize) -> ([f32; 6], Vec<Vec<f32>>) {
+        let c = &Coefs32::of(c);
         let m = mb.old_logp.len();
         let ls: Vec<f32> = self
             .log_std
@@ -535,7 +536,7 @@ impl HostActorCritic {
 /// What every part of a minibatch's loss reads.
 struct Ctx<'a> {
     mb: &'a Minibatch<'a>,
-    c: &'a LossCoefs,
+    c: &'a Coefs32,
     ls: &'a [f32],
     inv_std: Vec<f32>,
     /// Rows of the whole minibatch, and smoothness pairs in it (0 when the term is off).
@@ -572,10 +573,8 @@ impl Part {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nets::Activation;
-    use crate::policy::{
-        gaussian_entropy, gaussian_log_prob, host, smoothness_penalty, tensor1, tensor2,
-    };
+    use crate::nets::{Activation, ActorInput};
+    use crate::policy::{LogStdBounds, host, tensor2};
     use burn::optim::GradientsParams;
     use burn::tensor::Device;
 
@@ -585,66 +584,30 @@ mod tests {
             .collect()
     }
 
-    /// The tensor engine's loss, written as `Ppo::iterate_with` writes it, on the same minibatch.
+    /// The tensor engine's loss of training ([`crate::loss::tensor_loss`]) and its gradients, on `mb`.
     fn tensor_loss(
         model: &ActorCritic,
         mb: &Minibatch,
         c: &LossCoefs,
-        da: usize,
         ds: usize,
         device: &Device,
     ) -> (Vec<f32>, GradientsParams) {
         let m = mb.old_logp.len();
         let obs = tensor2(mb.obs.to_vec(), m, ds, device);
-        let ActorNet::Mlp(actor) = &model.actor else {
-            unreachable!()
-        };
-        let mean = actor.forward(obs.clone());
-        let raw = model.log_std.val();
-        let log_std = match c.bounds {
-            Some(b) => b.soft_clip_tensor(raw),
-            None => raw,
-        };
-        let logp = gaussian_log_prob(
-            mean.clone(),
-            log_std.clone(),
-            tensor2(mb.actions.to_vec(), m, da, device),
-        );
-        let log_ratio = logp - tensor1(mb.old_logp.to_vec(), device);
-        let ratio = log_ratio.clone().exp();
-        let adv = tensor1(mb.adv.to_vec(), device);
-        let s1 = ratio.clone() * adv.clone();
-        let cr = c.clip_range as f64;
-        let s2 = ratio.clone().clamp(1.0 - cr, 1.0 + cr) * adv;
-        let policy = s1.min_pair(s2).mean().neg();
-        let v = model.value(obs);
-        let old_v = tensor1(mb.old_values.to_vec(), device);
-        let v = match c.clip_range_vf {
-            Some(r) => old_v.clone() + (v - old_v).clamp(-r as f64, r as f64),
-            None => v,
-        };
-        let value = (tensor1(mb.returns.to_vec(), device) - v)
-            .powi_scalar(2)
-            .mean();
-        let entropy = gaussian_entropy(log_std);
-        let mut loss =
-            policy.clone() + value.clone() * c.vf_coef as f64 - entropy.clone() * c.ent_coef as f64;
-        let ks: Vec<i64> = mb.successors.iter().map(|s| s.0 as i64).collect();
-        let p = ks.len();
-        let idx = Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(ks, [p]), device);
-        let now = mean.select(0, idx);
+        let rows: Vec<usize> = mb.successors.iter().map(|s| s.0).collect();
         let next_obs: Vec<f32> = mb.successors.iter().flat_map(|s| s.1.clone()).collect();
-        let next = actor.forward(tensor2(next_obs, p, ds, device));
-        let smooth = smoothness_penalty(now, next);
-        loss = loss + smooth.clone() * c.smooth_coef as f64;
-        let kl = ((ratio.clone() - 1.0) - log_ratio).mean();
-        let clipped = (ratio - 1.0).abs().greater_elem(cr).float().mean();
-        let stats = host(Tensor::cat(
-            vec![policy, value, entropy.neg(), smooth, kl.detach(), clipped],
-            0,
-        ));
+        let next = ActorInput::Obs(tensor2(next_obs, rows.len(), ds, device));
+        let (loss, stats) = crate::loss::tensor_loss(
+            model,
+            mb,
+            &ActorInput::Obs(obs.clone()),
+            obs,
+            Some((&rows, next)),
+            c,
+            device,
+        );
         let grads = GradientsParams::from_grads(loss.backward(), model);
-        (stats, grads)
+        (stats.to_vec(), grads)
     }
 
     #[test]
@@ -670,7 +633,7 @@ mod tests {
                 }),
                 2,
             ),
-            (false, Some(0.1f32), None, 2),
+            (false, Some(0.1f64), None, 2),
         ] {
             let act = if relu {
                 Activation::Relu
@@ -735,7 +698,7 @@ mod tests {
                 bounds,
             };
             let (stats, grads) = hm.loss(&mb, &c, threads);
-            let (want, mut tgrads) = tensor_loss(&model, &mb, &c, da, ds, &device);
+            let (want, mut tgrads) = tensor_loss(&model, &mb, &c, ds, &device);
             assert!(
                 stats[5] > 0.0 && stats[5] < 1.0,
                 "clip fraction {}",

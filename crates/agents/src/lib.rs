@@ -3,9 +3,11 @@
 //! run's files: stage 2 hands a pretrained backbone in (`bsp_pipeline::finetune`).
 pub mod config;
 pub mod ddpg;
+pub mod error;
 pub mod gae;
 pub mod history;
 pub mod hostnet;
+pub mod loss;
 pub mod nets;
 pub mod policy;
 pub mod ppo;
@@ -13,4 +15,5 @@ pub mod rollout;
 pub mod run;
 
 pub use config::{Engine, RunConfig};
+pub use error::AgentError;
 pub use ppo::{EvalResult, Ppo, UpdateStats};

@@ -1,5 +1,6 @@
 //! The networks PPO trains: an MLP (actor or critic), the DPT actor (backbone + action head of spec 3.3), and the
 //! actor-critic module that holds them with the state-independent log-std.
+use crate::error::AgentError;
 use crate::hostnet::HostNet;
 use bsp_nn::{ActionHead, Backbone, DptConfig, DptInput, Pooling};
 use burn::module::{Module, Param};
@@ -128,7 +129,7 @@ impl DptActor {
         pooling: Pooling,
         seed: u64,
         device: &Device,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, AgentError> {
         let dpt = cfg.init(seed, device)?;
         Ok(Self {
             backbone: dpt.backbone,

@@ -1,5 +1,6 @@
 //! The Gaussian policy's pieces: the tanh soft clip of the log-std (spec 4.5), log-probabilities and entropy of a
 //! diagonal Gaussian, the smoothness (jerk) penalty of spec 4.2 and the action-saturation fraction of spec 5.2.
+use crate::error::AgentError;
 use burn::tensor::{Tensor, TensorData};
 
 const LOG_2PI: f64 = 1.837_877_066_409_345_5;
@@ -13,12 +14,12 @@ pub struct LogStdBounds {
 }
 
 impl LogStdBounds {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), AgentError> {
         if !(self.min.is_finite() && self.max.is_finite() && self.min < self.max) {
-            return Err(format!(
+            return Err(AgentError::Config(format!(
                 "log-std bounds need min < max, both finite; got [{}, {}]",
                 self.min, self.max
-            ));
+            )));
         }
         Ok(())
     }
@@ -29,12 +30,12 @@ impl LogStdBounds {
     }
 
     /// The raw parameter whose soft clip is `target` (which must lie strictly inside the bounds).
-    pub fn inverse(&self, target: f64) -> Result<f64, String> {
+    pub fn inverse(&self, target: f64) -> Result<f64, AgentError> {
         if !(target > self.min && target < self.max) {
-            return Err(format!(
+            return Err(AgentError::Config(format!(
                 "initial log-std {target} must lie strictly inside the soft-clip bounds [{}, {}]",
                 self.min, self.max
-            ));
+            )));
         }
         Ok((2.0 * (target - self.min) / (self.max - self.min) - 1.0).atanh())
     }

@@ -3,14 +3,13 @@
 //! the method's additions: the tanh soft-clipped log-std (spec 4.5), the entropy and smoothness terms of spec 4.2,
 //! Welford observation normalisation (spec 4.1) and a DPT actor over per-env history.
 use crate::config::{ActorKind, Engine, RunConfig, Schedule};
+use crate::error::AgentError;
 use crate::gae::{GaeInput, explained_variance, gae};
 use crate::history::{History, WindowBatchHost};
-use crate::hostnet::{HostActorCritic, HostNet, LossCoefs, Minibatch};
+use crate::hostnet::{HostActorCritic, HostNet};
+use crate::loss::{LossCoefs, Minibatch, tensor_loss};
 use crate::nets::{ActorCritic, ActorInput, ActorNet, DptActor, HostMlp, Mlp};
-use crate::policy::{
-    gaussian_entropy, gaussian_log_prob, host, randn, saturation_fraction, smoothness_penalty,
-    tensor1, tensor2,
-};
+use crate::policy::{host, randn, saturation_fraction, tensor1, tensor2};
 use crate::rollout::{Recorder, Segment};
 use bsp_core::{ObsNormalizer, Welford};
 use bsp_core::{RandomState, derive_seed};
@@ -20,7 +19,7 @@ use bsp_nn::optim::HostAdam;
 use bsp_nn::{Backbone, DptConfig};
 use burn::module::{Module, Param};
 use burn::optim::GradientsParams;
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Tensor};
 use std::time::Instant;
 
 /// What one update logged (CleanRL/SB3 names).
@@ -123,6 +122,13 @@ impl Acting {
     }
 }
 
+/// A minibatch's loss waiting for its optimiser step: the host engine's gradients, or the tensor engine's loss
+/// graph (its gradients by autodiff).
+enum Step {
+    Host(Vec<Vec<f32>>),
+    Tensor(Tensor<1>),
+}
+
 /// A rollout of `T` steps of `N` envs, time-major.
 struct Rollout {
     obs: Vec<f32>,
@@ -213,7 +219,7 @@ impl Ppo {
         cfg: RunConfig,
         device: Device,
         pretrained: Option<Pretrained>,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, AgentError> {
         cfg.validate()?;
         let p = &cfg.ppo;
         let envs = VecEnv::from_config(
@@ -221,8 +227,7 @@ impl Ppo {
             p.n_envs,
             derive_seed(cfg.seed, "train-envs", 0) as u64,
             p.threads,
-        )
-        .map_err(|e| e.to_string())?;
+        )?;
         let eval_cfg = EnvConfig {
             dead_end: bsp_env::wrappers::DeadEndConfig {
                 enabled: false,
@@ -235,8 +240,7 @@ impl Ppo {
             cfg.eval.episodes,
             derive_seed(cfg.seed, "eval-envs", 0) as u64,
             p.threads,
-        )
-        .map_err(|e| e.to_string())?;
+        )?;
         Self::with_envs(cfg, envs, eval_envs, device, pretrained)
     }
 
@@ -247,53 +251,54 @@ impl Ppo {
         eval_envs: VecEnv,
         device: Device,
         pretrained: Option<Pretrained>,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, AgentError> {
         cfg.validate()?;
         let p = &cfg.ppo;
         if envs.len() != p.n_envs || eval_envs.len() != cfg.eval.episodes {
-            return Err(format!(
+            return Err(AgentError::Config(format!(
                 "got {} train and {} eval envs for ppo.n_envs = {} and eval.episodes = {}",
                 envs.len(),
                 eval_envs.len(),
                 p.n_envs,
                 cfg.eval.episodes
-            ));
+            )));
         }
         let spec = envs.spec().clone();
         let (ds, da) = (spec.obs_dim, spec.act_dim);
         let mut model = Self::init_model(&cfg, ds, da, &device)?;
         let mut optim = HostAdam::new(p.adam_eps);
-        let mut normalizer =
-            ObsNormalizer::new(ds, Some(p.obs_clip), 1e-8).map_err(|e| e.to_string())?;
+        let mut normalizer = ObsNormalizer::new(ds, Some(p.obs_clip), 1e-8)?;
         match (pretrained, cfg.finetune.pretrained()) {
             (Some(p), Some(_)) => {
                 // Stage 2 (spec 3.3): the pretrained backbone and the normaliser it was trained with; the action
                 // head and the critic stay fresh.
                 let want = cfg.actor.dpt.config(ds, da);
                 if p.config != want {
-                    return Err(format!(
+                    return Err(AgentError::Config(format!(
                         "{}: the pretrained DPT is {:?}, but actor.dpt describes {want:?}; set actor.dpt to the \
                          pretraining run's [dpt] section",
                         p.source, p.config
-                    ));
+                    )));
                 }
                 let ActorNet::Dpt(a) = &mut model.actor else {
-                    return Err("a pretrained backbone needs actor.kind = \"dpt\"".into());
+                    return Err(AgentError::Config(
+                        "a pretrained backbone needs actor.kind = \"dpt\"".into(),
+                    ));
                 };
                 a.backbone = p.backbone;
                 normalizer = p.normalizer;
             }
             (None, None) => {}
             (None, Some(run)) => {
-                return Err(format!(
+                return Err(AgentError::Config(format!(
                     "finetune.init names the pretraining run {run}, but no backbone was handed in: build the agent \
                      through bsp_pipeline::finetune (as `bsp finetune` does)"
-                ));
+                )));
             }
             (Some(_), None) => {
-                return Err(
+                return Err(AgentError::Config(
                     "a pretrained backbone was handed in, but finetune.init = \"random\"".into(),
-                );
+                ));
             }
         }
         let backbone_params = match &model.actor {
@@ -342,12 +347,14 @@ impl Ppo {
 
     /// Replaces the training envs (same spec) and starts fresh episodes on them at the next rollout; the noise and
     /// minibatch streams restart from `stream` (so a run that rebuilds its envs per round is resumable).
-    pub fn set_envs(&mut self, envs: VecEnv, stream: u64) -> Result<(), String> {
+    pub fn set_envs(&mut self, envs: VecEnv, stream: u64) -> Result<(), AgentError> {
         if envs.len() != self.cfg.ppo.n_envs
             || envs.spec().obs_dim != self.obs_dim
             || envs.spec().act_dim != self.act_dim
         {
-            return Err("set_envs: envs of another count or spec".into());
+            return Err(AgentError::Config(
+                "set_envs: envs of another count or spec".into(),
+            ));
         }
         self.envs = envs;
         self.obs.clear();
@@ -375,7 +382,7 @@ impl Ppo {
         normalizer: ObsNormalizer,
         steps: usize,
         updates: usize,
-    ) -> Result<(), String> {
+    ) -> Result<(), AgentError> {
         self.optim.import(&model, moments)?;
         self.model = model;
         self.normalizer = normalizer;
@@ -390,7 +397,7 @@ impl Ppo {
         ds: usize,
         da: usize,
         device: &Device,
-    ) -> Result<ActorCritic, String> {
+    ) -> Result<ActorCritic, AgentError> {
         let actor_seed = derive_seed(cfg.seed, "actor", 0) as u64;
         let actor = match cfg.actor.kind {
             ActorKind::Mlp => bsp_nn::seeded(device, actor_seed, || {
@@ -429,11 +436,7 @@ impl Ppo {
 
     /// The log-std in use (soft-clipped when bounds are set).
     fn log_std(&self, model: &ActorCritic) -> Tensor<1> {
-        let raw = model.log_std.val();
-        match &self.cfg.ppo.log_std_bounds {
-            Some(b) => b.soft_clip_tensor(raw),
-            None => raw,
-        }
+        crate::loss::log_std(model, self.cfg.ppo.log_std_bounds)
     }
 
     fn normalise(&self, raw: &[f64]) -> Vec<f32> {
@@ -469,7 +472,7 @@ impl Ppo {
         &mut self,
         finished: &mut Vec<(f64, usize)>,
         segments: &mut Vec<Segment>,
-    ) -> Result<Rollout, String> {
+    ) -> Result<Rollout, AgentError> {
         let (n, t_len, ds, da) = (
             self.cfg.ppo.n_envs,
             self.cfg.ppo.n_steps,
@@ -477,7 +480,7 @@ impl Ppo {
             self.act_dim,
         );
         if self.obs.is_empty() {
-            let (obs, tasks) = self.envs.reset().map_err(|e| e.to_string())?;
+            let (obs, tasks) = self.envs.reset()?;
             self.observe(&obs);
             self.obs = obs;
             self.tasks = tasks;
@@ -529,7 +532,7 @@ impl Ppo {
                 }
                 r.logp.push((-0.5 * sq - logp_const) as f32);
             }
-            let step = self.envs.step(&env_action).map_err(|e| e.to_string())?;
+            let step = self.envs.step(&env_action)?;
             let done: Vec<bool> = (0..n)
                 .map(|e| step.terminated[e] || step.truncated[e])
                 .collect();
@@ -639,17 +642,17 @@ impl Ppo {
     }
 
     /// One PPO iteration: collect a rollout, then epochs x minibatches of updates.
-    pub fn iterate(&mut self) -> Result<UpdateStats, String> {
-        self.iterate_with(|_, _| Ok(None))
+    pub fn iterate(&mut self) -> Result<UpdateStats, AgentError> {
+        self.iterate_with(|_, _| Ok::<_, AgentError>(None))
     }
 
     /// One iteration whose rewards `relabel` may replace: it receives the rollout's [`Segment`]s (empty unless
     /// `record` is on) and the observation normaliser (updated with the rollout), and returns either `None` (keep the env rewards) or one reward per rollout row
     /// (`row = t * n_envs + env`). Time spent in `relabel` counts as neither collection nor update.
-    pub fn iterate_with(
+    pub fn iterate_with<E: From<AgentError>>(
         &mut self,
-        relabel: impl FnOnce(Vec<Segment>, &ObsNormalizer) -> Result<Option<Vec<f32>>, String>,
-    ) -> Result<UpdateStats, String> {
+        relabel: impl FnOnce(Vec<Segment>, &ObsNormalizer) -> Result<Option<Vec<f32>>, E>,
+    ) -> Result<UpdateStats, E> {
         let start = Instant::now();
         let mut finished = Vec::new();
         let mut segments = Vec::new();
@@ -659,11 +662,12 @@ impl Ppo {
         let t_relabel = Instant::now();
         if let Some(rewards) = relabel(segments, &self.normalizer)? {
             if rewards.len() != r.rewards.len() {
-                return Err(format!(
+                return Err(AgentError::Config(format!(
                     "relabelled {} rewards for a rollout of {}",
                     rewards.len(),
                     r.rewards.len()
-                ));
+                ))
+                .into());
             }
             r.rewards = rewards;
         }
@@ -692,40 +696,34 @@ impl Ppo {
         let dev = self.device.clone();
         let mut sums = [0.0f64; 6];
         let (mut count, mut grad_norm) = (0usize, 0.0);
+        // The host engine trains a host copy of the networks, written back after the epochs.
         let mut host_ac = match p.engine {
-            Engine::Host => Some(
-                HostActorCritic::of(&self.model)
-                    .ok_or("ppo.engine = \"host\" needs the MLP actor")?,
-            ),
+            Engine::Host => Some(HostActorCritic::of(&self.model).ok_or(AgentError::Config(
+                "ppo.engine = \"host\" needs the MLP actor".into(),
+            ))?),
             Engine::Tensor => None,
         };
-        let coefs = LossCoefs {
-            clip_range: p.clip_range as f32,
-            clip_range_vf: p.clip_range_vf.map(|c| c as f32),
-            vf_coef: p.vf_coef as f32,
-            ent_coef: p.ent_coef as f32,
-            smooth_coef: p.smooth_coef as f32,
-            bounds: p.log_std_bounds,
-        };
+        let coefs = LossCoefs::of(&p);
         let updates = self.updates;
         // Non-finite statistics are an error; Ok(true): the target-KL stop.
-        let check = |stats: &[f32]| -> Result<bool, String> {
+        let check = |stats: &[f32]| -> Result<bool, AgentError> {
             if !stats.iter().all(|v| v.is_finite()) {
-                return Err(format!(
+                return Err(AgentError::NonFinite(format!(
                     "PPO update {} produced a non-finite loss ({stats:?}): lower ppo.lr or raise ppo.max_grad_norm's strictness",
                     updates + 1
-                ));
+                )));
             }
             Ok(matches!(p.target_kl, Some(target) if stats[4] as f64 > 1.5 * target))
         };
+        let ds = self.obs_dim;
         'epochs: for _ in 0..p.epochs {
             let mut perm: Vec<usize> = (0..total).collect();
             for i in (1..total).rev() {
                 perm.swap(i, self.shuffle.below(i + 1));
             }
             for rows in perm.chunks(p.minibatch_size) {
+                // the minibatch
                 let m = rows.len();
-                let actions = gather_rows(&r.actions, rows, da);
                 let mut a: Vec<f32> = rows.iter().map(|&i| adv[i]).collect();
                 if p.normalize_advantage && m > 1 {
                     let mean = a.iter().map(|&v| v as f64).sum::<f64>() / m as f64;
@@ -735,118 +733,87 @@ impl Ppo {
                     a.iter_mut()
                         .for_each(|v| *v = ((*v as f64 - mean) / sd) as f32);
                 }
-                if let Some(h) = host_ac.as_mut() {
-                    let ds = self.obs_dim;
-                    let successors: Vec<(usize, Vec<f32>)> = if p.smooth_coef > 0.0 {
-                        rows.iter()
-                            .enumerate()
-                            .filter_map(|(k, &i)| {
-                                next_of[i].map(|j| (k, r.obs[j * ds..(j + 1) * ds].to_vec()))
-                            })
-                            .collect()
-                    } else {
-                        Vec::new()
-                    };
-                    let obs = gather_rows(&r.obs, rows, ds);
-                    let (old_logp, old_values, returns) = (
-                        gather_rows(&r.logp, rows, 1),
-                        gather_rows(&r.values, rows, 1),
-                        gather_rows(&ret, rows, 1),
-                    );
-                    let mb = Minibatch {
-                        obs: &obs,
-                        actions: &actions,
-                        old_logp: &old_logp,
-                        adv: &a,
-                        old_values: &old_values,
-                        returns: &returns,
-                        successors: &successors,
-                    };
-                    let (stats, grads) = h.loss(&mb, &coefs, p.threads);
-                    if check(&stats)? {
-                        break 'epochs;
-                    }
-                    grad_norm =
-                        self.optim
-                            .step_host(lr, h.params_mut(), &grads, Some(p.max_grad_norm));
-                    for (s, v) in sums.iter_mut().zip(&stats) {
-                        *s += *v as f64;
-                    }
-                    count += 1;
-                    continue;
-                }
-                let (input, obs) = self.batch_input(&r, rows, &dev);
-                let model = &self.model;
-                let mean = model.actor.forward(&input);
-                let log_std = self.log_std(model);
-                let logp =
-                    gaussian_log_prob(mean.clone(), log_std.clone(), tensor2(actions, m, da, &dev));
-                let old = tensor1(rows.iter().map(|&i| r.logp[i]).collect(), &dev);
-                let log_ratio = logp - old;
-                let ratio = log_ratio.clone().exp();
-                let adv_t = tensor1(a, &dev);
-                let s1 = ratio.clone() * adv_t.clone();
-                let s2 = ratio.clone().clamp(1.0 - p.clip_range, 1.0 + p.clip_range) * adv_t;
-                let policy_loss = s1.min_pair(s2).mean().neg();
-                let v = model.value(obs);
-                let old_v = tensor1(rows.iter().map(|&i| r.values[i]).collect(), &dev);
-                let v = match p.clip_range_vf {
-                    Some(c) => old_v.clone() + (v - old_v).clamp(-c, c),
-                    None => v,
-                };
-                let ret_t = tensor1(rows.iter().map(|&i| ret[i]).collect(), &dev);
-                let value_loss = (ret_t - v).powi_scalar(2).mean();
-                let entropy = gaussian_entropy(log_std);
-                let mut loss = policy_loss.clone() + value_loss.clone() * p.vf_coef
-                    - entropy.clone() * p.ent_coef;
-                let mut smooth = Tensor::<1>::zeros([1], &dev);
-                if p.smooth_coef > 0.0 {
-                    let pairs: Vec<(usize, usize)> = rows
-                        .iter()
+                // Smoothness pairs: (row k of the minibatch, rollout row of the step after it in its episode).
+                let pairs: Vec<(usize, usize)> = if p.smooth_coef > 0.0 {
+                    rows.iter()
                         .enumerate()
                         .filter_map(|(k, &i)| next_of[i].map(|j| (k, j)))
-                        .collect();
-                    if !pairs.is_empty() {
-                        let ks: Vec<i64> = pairs.iter().map(|&(k, _)| k as i64).collect();
-                        let js: Vec<usize> = pairs.iter().map(|&(_, j)| j).collect();
-                        let idx =
-                            Tensor::<1, Int>::from_data(TensorData::new(ks, [pairs.len()]), &dev);
-                        let now = mean.clone().select(0, idx);
-                        let (next_in, _) = self.batch_input(&r, &js, &dev);
-                        let next = model.actor.forward(&next_in);
-                        smooth = smoothness_penalty(now, next);
-                        loss = loss + smooth.clone() * p.smooth_coef;
+                        .collect()
+                } else {
+                    Vec::new()
+                };
+                let successors: Vec<(usize, Vec<f32>)> = match &host_ac {
+                    Some(_) => pairs
+                        .iter()
+                        .map(|&(k, j)| (k, r.obs[j * ds..(j + 1) * ds].to_vec()))
+                        .collect(),
+                    None => Vec::new(),
+                };
+                let (obs, actions) = (
+                    gather_rows(&r.obs, rows, ds),
+                    gather_rows(&r.actions, rows, da),
+                );
+                let (old_logp, old_values, returns) = (
+                    gather_rows(&r.logp, rows, 1),
+                    gather_rows(&r.values, rows, 1),
+                    gather_rows(&ret, rows, 1),
+                );
+                let mb = Minibatch {
+                    obs: &obs,
+                    actions: &actions,
+                    old_logp: &old_logp,
+                    adv: &a,
+                    old_values: &old_values,
+                    returns: &returns,
+                    successors: &successors,
+                };
+                // the loss, by the engine
+                let (stats, step) = match &host_ac {
+                    Some(h) => {
+                        let (stats, grads) = h.loss(&mb, &coefs, p.threads);
+                        (stats, Step::Host(grads))
                     }
-                }
-                let kl = ((ratio.clone() - 1.0) - log_ratio).mean();
-                let clipped = (ratio - 1.0)
-                    .abs()
-                    .greater_elem(p.clip_range)
-                    .float()
-                    .mean();
-                let stats = host(Tensor::cat(
-                    vec![
-                        policy_loss,
-                        value_loss,
-                        entropy.neg(),
-                        smooth,
-                        kl.detach(),
-                        clipped,
-                    ],
-                    0,
-                ));
+                    None => {
+                        let (input, obs) = self.batch_input(&r, rows, &dev);
+                        let next = (!pairs.is_empty()).then(|| {
+                            let js: Vec<usize> = pairs.iter().map(|&(_, j)| j).collect();
+                            self.batch_input(&r, &js, &dev).0
+                        });
+                        let ks: Vec<usize> = pairs.iter().map(|&(k, _)| k).collect();
+                        let (loss, stats) = tensor_loss(
+                            &self.model,
+                            &mb,
+                            &input,
+                            obs,
+                            next.map(|n| (ks.as_slice(), n)),
+                            &coefs,
+                            &dev,
+                        );
+                        (stats, Step::Tensor(loss))
+                    }
+                };
                 if check(&stats)? {
                     break 'epochs;
                 }
-                let mut grads = GradientsParams::from_grads(loss.backward(), &self.model);
-                if self.updates < self.cfg.finetune.freeze_backbone_updates {
-                    bsp_nn::optim::drop_grads(&mut grads, &self.backbone_params);
-                }
-                let (model, norm) =
-                    self.optim
-                        .step(lr, self.model.clone(), grads, Some(p.max_grad_norm));
-                self.model = model;
-                grad_norm = norm;
+                // the optimiser step (global gradient-norm clip, Adam)
+                grad_norm = match step {
+                    Step::Host(grads) => {
+                        let h = host_ac.as_mut().expect("host engine");
+                        self.optim
+                            .step_host(lr, h.params_mut(), &grads, Some(p.max_grad_norm))
+                    }
+                    Step::Tensor(loss) => {
+                        let mut grads = GradientsParams::from_grads(loss.backward(), &self.model);
+                        if self.updates < self.cfg.finetune.freeze_backbone_updates {
+                            bsp_nn::optim::drop_grads(&mut grads, &self.backbone_params);
+                        }
+                        let (model, norm) =
+                            self.optim
+                                .step(lr, self.model.clone(), grads, Some(p.max_grad_norm));
+                        self.model = model;
+                        norm
+                    }
+                };
                 for (s, v) in sums.iter_mut().zip(&stats) {
                     *s += *v as f64;
                 }
@@ -891,12 +858,12 @@ impl Ppo {
 
     /// Deterministic evaluation: one episode on each eval env (their streams continue from the last evaluation),
     /// observations normalised with the current statistics, frozen.
-    pub fn evaluate(&mut self) -> Result<EvalResult, String> {
+    pub fn evaluate(&mut self) -> Result<EvalResult, AgentError> {
         let k = self.eval_envs.len();
         let (ds, da) = (self.obs_dim, self.act_dim);
         let infer = Acting::new(&self.model, self.cfg.ppo.engine);
         let dev = Device::flex();
-        let (mut obs, _) = self.eval_envs.reset().map_err(|e| e.to_string())?;
+        let (mut obs, _) = self.eval_envs.reset()?;
         let mut history = self
             .history
             .as_ref()
@@ -914,7 +881,7 @@ impl Ppo {
                 .enumerate()
                 .map(|(i, &m)| (m as f64).clamp(self.low[i % da], self.high[i % da]))
                 .collect();
-            let step = self.eval_envs.step(&act).map_err(|e| e.to_string())?;
+            let step = self.eval_envs.step(&act)?;
             for e in 0..k {
                 if open[e] {
                     returns[e] += step.reward[e];

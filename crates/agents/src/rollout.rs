@@ -2,6 +2,7 @@
 //! observations, the actions applied after clipping, the task rewards, the end reason), the one recorder that PPO's
 //! rollouts and the other collectors share, and the collector for policies without a rollout buffer of their own
 //! (random actions, DDPG).
+use crate::error::AgentError;
 use bsp_core::{ObsNormalizer, RandomState};
 use bsp_data::Episode;
 use bsp_env::{EnvSpec, TaskId, VecEnv, VecStep};
@@ -92,9 +93,9 @@ pub fn collect_segments(
     n_steps: usize,
     normalizer: &mut ObsNormalizer,
     mut act: impl FnMut(&[f32]) -> Vec<f64>,
-) -> Result<Vec<Segment>, String> {
+) -> Result<Vec<Segment>, AgentError> {
     let (ds, da) = (envs.spec().obs_dim, envs.spec().act_dim);
-    let (mut obs, tasks) = envs.reset().map_err(|e| e.to_string())?;
+    let (mut obs, tasks) = envs.reset()?;
     let mut recorder = Recorder::start(&obs, &tasks, ds, da);
     let mut out = Vec::new();
     for row in obs.chunks(ds) {
@@ -107,7 +108,7 @@ pub fn collect_segments(
         }
         let norm: Vec<f32> = norm.into_iter().map(|v| v as f32).collect();
         let action = act(&norm);
-        let step = envs.step(&action).map_err(|e| e.to_string())?;
+        let step = envs.step(&action)?;
         recorder.push(t, &action, &step, &mut out);
         for row in step.obs.chunks(ds) {
             normalizer.update(row);

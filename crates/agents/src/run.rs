@@ -2,6 +2,7 @@
 //! `eval.csv` (one row per evaluation), `checkpoints/final/` (weights as safetensors, the observation normaliser,
 //! the configuration) and `final_eval.json`.
 use crate::RunConfig;
+use crate::error::AgentError;
 use crate::ppo::{EvalResult, Ppo, Pretrained, UpdateStats};
 use bsp_core::write_atomic;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
@@ -15,21 +16,19 @@ pub enum Event<'a> {
     Eval(&'a EvalResult),
 }
 
-fn io(path: &Path, e: impl std::fmt::Display) -> String {
-    format!("{}: {e}", path.display())
+fn io(path: &Path, e: impl std::fmt::Display) -> AgentError {
+    AgentError::file(path, e)
 }
 
 /// Saves the agent's weights, normaliser and configuration into `dir`, each file atomically.
-pub fn save_checkpoint(ppo: &Ppo, dir: &Path) -> Result<(), String> {
+pub fn save_checkpoint(ppo: &Ppo, dir: &Path) -> Result<(), AgentError> {
     std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
     let mut store = SafetensorsStore::from_bytes(None);
     ppo.model.save_into(&mut store).map_err(|e| io(dir, e))?;
     let bytes = store.get_bytes().map_err(|e| io(dir, e))?;
     let w = dir.join("model.safetensors");
     write_atomic(&w, &bytes).map_err(|e| io(&w, e))?;
-    ppo.normalizer
-        .save(&dir.join("normalizer.json"))
-        .map_err(|e| e.to_string())?;
+    ppo.normalizer.save(&dir.join("normalizer.json"))?;
     let c = dir.join("config.toml");
     write_atomic(&c, ppo.cfg.to_toml().as_bytes()).map_err(|e| io(&c, e))
 }
@@ -41,12 +40,12 @@ pub fn train(
     out: &Path,
     pretrained: Option<Pretrained>,
     mut on_event: impl FnMut(Event),
-) -> Result<EvalResult, String> {
+) -> Result<EvalResult, AgentError> {
     if out.join("metrics.jsonl").exists() {
-        return Err(format!(
+        return Err(AgentError::RunDir(format!(
             "{} already holds a run; choose another --out or remove it",
             out.display()
-        ));
+        )));
     }
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let cpath = out.join("config.toml");
@@ -59,7 +58,7 @@ pub fn train(
     let k = ppo.cfg.eval.episodes;
     let header: Vec<String> = (0..k).map(|i| format!("return_{i}")).collect();
     writeln!(evals, "step,mean,{}", header.join(",")).map_err(|e| io(&epath, e))?;
-    let mut write_eval = |e: &EvalResult| -> Result<(), String> {
+    let mut write_eval = |e: &EvalResult| -> Result<(), AgentError> {
         let cols: Vec<String> = e.returns.iter().map(|r| format!("{r:.6}")).collect();
         writeln!(evals, "{},{:.6},{}", e.step, e.mean, cols.join(","))
             .and_then(|_| evals.flush())

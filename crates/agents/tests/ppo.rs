@@ -164,7 +164,9 @@ fn host_engine_refuses_the_dpt_actor() {
         .iter()
         .map(|s| s.to_string())
         .collect();
-    let err = RunConfig::parse("total_steps = 1000\n", &sets).unwrap_err();
+    let err = RunConfig::parse("total_steps = 1000\n", &sets)
+        .unwrap_err()
+        .to_string();
     assert!(
         err.contains("ppo.engine") && err.contains("tensor"),
         "{err}"

@@ -87,8 +87,7 @@ pub fn run(cmd: DptCommand) -> Result<()> {
         dataset.episodes,
         seed,
         Device::flex().autodiff(),
-    )
-    .map_err(anyhow::Error::msg)?;
+    )?;
     let (before, copy) = trainer.evaluate();
     println!(
         "{episodes} episodes; held-out next-state error before training {before:.4}, copy-last-state baseline {copy:.4}"
@@ -118,7 +117,7 @@ pub fn run(cmd: DptCommand) -> Result<()> {
                 write_error = Some(err);
             }
         })
-        .map_err(anyhow::Error::msg)?;
+        ?;
     if let Some(e) = write_error {
         return Err(e).with_context(|| format!("cannot write {}", mpath.display()));
     }

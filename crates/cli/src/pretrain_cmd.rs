@@ -55,8 +55,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
                 args.algo.into(),
                 args.config.as_deref(),
                 &args.sets,
-            )
-            .map_err(anyhow::Error::msg)?;
+            )?;
             let out = args.out.clone().unwrap_or_else(|| {
                 PathBuf::from(format!(
                     "runs/pretrain-{}-{}-seed{}",
@@ -76,7 +75,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
         None => {
             let text = std::fs::read_to_string(out.join("config.toml"))
                 .with_context(|| format!("{} is not a pretraining run directory", out.display()))?;
-            let c = PretrainConfig::parse(&text, &[]).map_err(anyhow::Error::msg)?;
+            let c = PretrainConfig::parse(&text, &[])?;
             (
                 c.rounds,
                 format!(
@@ -124,8 +123,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
             }
             bar.set_message(msg);
         }
-    })
-    .map_err(anyhow::Error::msg)?;
+    })?;
     bar.finish_and_clear();
     println!(
         "pretraining done ({:.0} s); DPT and normaliser in {}; metrics in {}",

@@ -49,8 +49,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let Algo::Ppo = args.algo;
     let mut sets = vec![format!("env.task={:?}", args.task)];
     sets.extend(args.sets.iter().cloned());
-    let cfg = RunConfig::parse(&base_config(&args.task, args.config.as_ref())?, &sets)
-        .map_err(anyhow::Error::msg)?;
+    let cfg = RunConfig::parse(&base_config(&args.task, args.config.as_ref())?, &sets)?;
     let out = args
         .out
         .unwrap_or_else(|| PathBuf::from(format!("runs/ppo-{}-seed{}", cfg.env.task, cfg.seed)));
@@ -81,8 +80,7 @@ pub struct FinetuneArgs {
 
 pub fn finetune(args: FinetuneArgs) -> Result<()> {
     let cfg =
-        bsp_pipeline::finetune::config(&args.task, &args.init, args.config.as_deref(), &args.sets)
-            .map_err(anyhow::Error::msg)?;
+        bsp_pipeline::finetune::config(&args.task, &args.init, args.config.as_deref(), &args.sets)?;
     let arm = if args.init == "random" {
         "random"
     } else {
@@ -122,7 +120,13 @@ fn train_into(cfg: RunConfig, out: &std::path::Path, log: bool, label: &str) -> 
             if log {
                 println!(
                     "update {} step {} return {ret} sps {:.0} kl {:.4} clip {:.3} ev {:.3} log_std {:.3} sat {:.3}",
-                    s.update, s.step, s.sps, s.approx_kl, s.clip_fraction, s.explained_variance, s.log_std_mean,
+                    s.update,
+                    s.step,
+                    s.sps,
+                    s.approx_kl,
+                    s.clip_fraction,
+                    s.explained_variance,
+                    s.log_std_mean,
                     s.action_saturation
                 );
             }
@@ -133,8 +137,7 @@ fn train_into(cfg: RunConfig, out: &std::path::Path, log: bool, label: &str) -> 
                 println!("eval step {} mean return {:.1}", r.step, r.mean);
             }
         }
-    })
-    .map_err(anyhow::Error::msg)?;
+    })?;
     bar.finish_and_clear();
     println!(
         "final eval at {} steps: mean return {:.1} over {} episodes ({:.0} s); run directory {}",

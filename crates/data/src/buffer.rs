@@ -1,6 +1,7 @@
 //! The trajectory replay buffer (spec 3.2.2): whole episodes, a capacity counted in transitions with oldest-first
 //! eviction, and windows of variable length that never cross an episode boundary.
 use crate::episode::Episode;
+use crate::record::DataError;
 use bsp_core::RandomState;
 use std::collections::VecDeque;
 
@@ -22,15 +23,15 @@ impl Default for WindowLengths {
 }
 
 impl WindowLengths {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), DataError> {
         if self.h_max == 0 {
-            return Err("window h_max must be at least 1".into());
+            return Err(DataError::Config("window h_max must be at least 1".into()));
         }
         if !(self.k.is_finite() && self.k > 0.0) {
-            return Err(format!(
+            return Err(DataError::Config(format!(
                 "window k must be a positive number, got {}",
                 self.k
-            ));
+            )));
         }
         Ok(())
     }
@@ -77,7 +78,7 @@ impl TrajectoryBuffer {
     }
 
     /// Stores an episode whole, evicting the oldest episodes until it fits. Empty episodes are ignored.
-    pub fn push(&mut self, mut episode: Episode) -> Result<(), String> {
+    pub fn push(&mut self, mut episode: Episode) -> Result<(), DataError> {
         episode.validate()?;
         // Growth slack would otherwise cost up to as much again as the floats themselves.
         episode.obs.shrink_to_fit();
@@ -87,16 +88,18 @@ impl TrajectoryBuffer {
             return Ok(());
         }
         if episode.steps() > self.capacity {
-            return Err(format!(
+            return Err(DataError::Invalid(format!(
                 "an episode of {} steps does not fit a buffer of {} transitions",
                 episode.steps(),
                 self.capacity
-            ));
+            )));
         }
         if let Some(first) = self.episodes.front()
             && (first.obs_dim, first.act_dim) != (episode.obs_dim, episode.act_dim)
         {
-            return Err("all episodes of a buffer must share observation and action sizes".into());
+            return Err(DataError::Invalid(
+                "all episodes of a buffer must share observation and action sizes".into(),
+            ));
         }
         while self.transitions + episode.steps() > self.capacity {
             let old = self

@@ -1,4 +1,5 @@
 //! One episode, stored as flat `f32` arrays: memory per transition is its floats and nothing else.
+use crate::record::DataError;
 use bsp_env::{EndReason, TaskId};
 
 #[derive(Clone, Debug, PartialEq)]
@@ -67,22 +68,22 @@ impl Episode {
     }
 
     /// Checks the arrays agree with each other.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), DataError> {
         let t = self.rewards.len();
         if self.actions.len() != t * self.act_dim {
-            return Err(format!(
+            return Err(DataError::Invalid(format!(
                 "{} action values for {t} steps of {} dims",
                 self.actions.len(),
                 self.act_dim
-            ));
+            )));
         }
         if self.obs.len() != (t + 1) * self.obs_dim {
-            return Err(format!(
+            return Err(DataError::Invalid(format!(
                 "{} observation values for {} states of {} dims",
                 self.obs.len(),
                 t + 1,
                 self.obs_dim
-            ));
+            )));
         }
         Ok(())
     }

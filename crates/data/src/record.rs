@@ -17,6 +17,12 @@ const FORMAT: u32 = 1;
 pub enum DataError {
     #[error("{path}: {reason}")]
     File { path: PathBuf, reason: String },
+    /// An episode or buffer whose contents do not fit (the message says how).
+    #[error("{0}")]
+    Invalid(String),
+    /// A configuration value out of range (the message names it).
+    #[error("{0}")]
+    Config(String),
 }
 
 /// What `meta.json` holds.

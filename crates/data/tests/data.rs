@@ -101,6 +101,7 @@ fn capacity_counts_transitions_and_evicts_oldest_first() {
     assert!(
         buf.push(episode(4, 251))
             .unwrap_err()
+            .to_string()
             .contains("does not fit")
     );
 }
@@ -155,7 +156,7 @@ fn dataset_round_trips_and_rejects_damage() {
     let bytes = std::fs::read(&tensors).unwrap();
     std::fs::write(&tensors, &bytes[..bytes.len() - 10]).unwrap();
     let e = Dataset::load(&dir).unwrap_err().to_string();
-    assert!(e.contains("cut off"), "{e}");
+    assert!(e.to_string().contains("cut off"), "{e}");
 
     std::fs::write(&tensors, &bytes).unwrap();
     let mut wrong = data.meta.clone();
@@ -168,5 +169,5 @@ fn dataset_round_trips_and_rejects_damage() {
     );
 
     let e = Dataset::load(&dir.join("nowhere")).unwrap_err().to_string();
-    assert!(e.contains("bsp env record"), "{e}");
+    assert!(e.to_string().contains("bsp env record"), "{e}");
 }

@@ -190,7 +190,7 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
     };
     let mut rows = Vec::new();
     let device = Device::flex();
-    let model = cfg.init(0, &device).map_err(anyhow::Error::msg)?;
+    let model = cfg.init(0, &device)?;
     for &b in &args.infer_batch {
         let (x, next) = make(b, &device, false);
         let secs = time(args.reps, &mut || {
@@ -210,7 +210,7 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
     }
     let device = Device::flex().autodiff();
     for &b in &args.train_batch {
-        let mut model = cfg.init(0, &device).map_err(anyhow::Error::msg)?;
+        let mut model = cfg.init(0, &device)?;
         let mut optim = AdamWConfig::new().with_epsilon(1e-8).init();
         let (x, next) = make(b, &device, true);
         let mask_cfg = MaskConfig::default();

@@ -77,16 +77,15 @@ fn config(name: &str, steps: usize, dpt: bool, engine: &str) -> Result<RunConfig
     if dpt {
         sets.push("actor.kind=\"dpt\"".into());
     }
-    RunConfig::parse(preset, &sets).map_err(anyhow::Error::msg)
+    Ok(RunConfig::parse(preset, &sets)?)
 }
 
 /// Steps per second of `cfg` trained to `total_steps` (training only).
 fn bsp_sps(cfg: RunConfig) -> Result<f64> {
-    let mut ppo =
-        Ppo::new(cfg, burn::tensor::Device::flex().autodiff(), None).map_err(anyhow::Error::msg)?;
+    let mut ppo = Ppo::new(cfg, burn::tensor::Device::flex().autodiff(), None)?;
     let start = Instant::now();
     while ppo.steps < ppo.cfg.total_steps {
-        ppo.iterate().map_err(anyhow::Error::msg)?;
+        ppo.iterate()?;
     }
     Ok(ppo.steps as f64 / start.elapsed().as_secs_f64())
 }

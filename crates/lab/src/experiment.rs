@@ -104,9 +104,9 @@ pub(crate) fn read_evals(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
 
 /// The configuration recorded in `dir/config.toml`, read by `parse`. An unreadable or unparsable file is an error
 /// that says so, not a configuration that differs.
-pub(crate) fn recorded_config<T>(
+pub(crate) fn recorded_config<T, E: std::fmt::Display>(
     dir: &Path,
-    parse: impl Fn(&str) -> Result<T, String>,
+    parse: impl Fn(&str) -> Result<T, E>,
 ) -> Result<T> {
     let path = dir.join("config.toml");
     let text = std::fs::read_to_string(&path).with_context(|| {
@@ -168,7 +168,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
             sets.extend(args.sets.iter().cloned());
             let preset =
                 bsp_agents::config::preset(s.task).context("experiment task has no preset")?;
-            let want = bsp_agents::RunConfig::parse(preset, &sets).map_err(anyhow::Error::msg)?;
+            let want = bsp_agents::RunConfig::parse(preset, &sets)?;
             let got = recorded_config(&dir, |t| bsp_agents::RunConfig::parse(t, &[]))?;
             if got != want {
                 bail!(

@@ -85,11 +85,8 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let runs = runs.canonicalize()?;
     // Phase 1: one pretraining run per seed.
     let mut phase1 = Vec::new();
-    let rounds = pretrain_steps.div_ceil(
-        resolve("walker", Algo::Ppo, None, &args.pretrain_sets)
-            .map_err(anyhow::Error::msg)?
-            .steps_per_round(),
-    );
+    let rounds = pretrain_steps
+        .div_ceil(resolve("walker", Algo::Ppo, None, &args.pretrain_sets)?.steps_per_round());
     for seed in 0..seeds {
         let mut sets = vec![
             format!("seed={seed}"),
@@ -97,7 +94,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
             format!("rounds={rounds}"),
         ];
         sets.extend(args.pretrain_sets.iter().cloned());
-        let want = resolve("walker", Algo::Ppo, None, &sets).map_err(anyhow::Error::msg)?;
+        let want = resolve("walker", Algo::Ppo, None, &sets)?;
         let dir = runs.join(format!("pretrain-seed{seed}"));
         phase1.extend(pretrain_job(
             &dir,
@@ -171,7 +168,7 @@ fn run_spec(
             let mut base = vec![format!("env.task={task:?}")];
             base.extend(common.iter().cloned());
             let preset = bsp_agents::config::preset(task).context("task has no PPO preset")?;
-            let want = RunConfig::parse(preset, &base).map_err(anyhow::Error::msg)?;
+            let want = RunConfig::parse(preset, &base)?;
             let a = vec!["train", "--algo", "ppo", "--task", task, "--log", "--out"];
             let mut a: Vec<String> = a.into_iter().map(String::from).collect();
             a.push(dir.display().to_string());
@@ -185,8 +182,7 @@ fn run_spec(
                     .display()
                     .to_string()
             };
-            let want = bsp_pipeline::finetune::config(task, &init, None, &sets)
-                .map_err(anyhow::Error::msg)?;
+            let want = bsp_pipeline::finetune::config(task, &init, None, &sets)?;
             let a = vec![
                 "finetune", "--task", task, "--init", &init, "--log", "--out",
             ];
@@ -416,8 +412,7 @@ fn aggregate(
     let first = RunConfig::parse(
         &std::fs::read_to_string(out.join(format!("config-{}-random.toml", all[0])))?,
         &[],
-    )
-    .map_err(anyhow::Error::msg)?;
+    )?;
     let (every, episodes) = (first.eval.every, first.eval.episodes);
     let readme = format!(
         "# {NAME}\n\nSpec 5.4 / Figure 6: PPO with the DPT as the actor backbone, from a pretrained backbone \

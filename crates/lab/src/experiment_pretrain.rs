@@ -109,11 +109,11 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     for (body, algo, variant) in CELLS {
         for seed in 0..seeds {
             let mut sets = vec![format!("seed={seed}"), "collect.threads=1".to_string()];
-            let base = resolve(body, algo, None, &sets).map_err(anyhow::Error::msg)?;
+            let base = resolve(body, algo, None, &sets)?;
             rounds = steps.div_ceil(base.steps_per_round());
             sets.push(format!("rounds={rounds}"));
             sets.extend(args.sets.iter().cloned());
-            let want = resolve(body, algo, None, &sets).map_err(anyhow::Error::msg)?;
+            let want = resolve(body, algo, None, &sets)?;
             let dir = runs.join(format!("{body}-{variant}-seed{seed}"));
             let label = format!("{body} {variant} seed {seed}");
             jobs.extend(pretrain_job(&dir, &want, variant, &sets, label, rounds)?);

@@ -54,11 +54,13 @@ pub fn load(dir: &Path, device: &Device) -> Result<(Dpt, DptConfig), CheckpointE
         .map_err(|e| err(&cfg_path, format!("cannot read the model config: {e}")))?;
     let cfg: DptConfig = serde_json::from_str(&text)
         .map_err(|e| err(&cfg_path, format!("corrupt model config: {e}")))?;
-    cfg.validate().map_err(|e| err(&cfg_path, e))?;
+    cfg.validate().map_err(|e| err(&cfg_path, e.to_string()))?;
     let path = dir.join(WEIGHTS);
     let bytes =
         std::fs::read(&path).map_err(|e| err(&path, format!("cannot read the weights: {e}")))?;
-    let mut model = cfg.init(0, device).map_err(|e| err(&cfg_path, e))?;
+    let mut model = cfg
+        .init(0, device)
+        .map_err(|e| err(&cfg_path, e.to_string()))?;
     let mut store = SafetensorsStore::from_bytes(Some(bytes))
         .validate(true)
         .allow_partial(false);

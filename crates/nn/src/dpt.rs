@@ -3,6 +3,7 @@
 //!
 //! Parameter names are stable (`backbone.*`, `recon.*`, `action_head.*`) so a pretrained backbone loads into a
 //! policy unchanged.
+use crate::error::NnError;
 use crate::positional::sinusoidal_from_end;
 use crate::simnorm::simnorm;
 use burn::module::{Module, Param};
@@ -96,7 +97,7 @@ impl DptConfig {
         }
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), NnError> {
         let positive = [
             ("obs_dim", self.obs_dim),
             ("act_dim", self.act_dim),
@@ -108,31 +109,31 @@ impl DptConfig {
             ("action_hidden", self.action_hidden),
         ];
         if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
-            return Err(format!("model.{name} must be at least 1"));
+            return Err(NnError::Config(format!("model.{name} must be at least 1")));
         }
         if !self.d_model.is_multiple_of(self.heads) {
-            return Err(format!(
+            return Err(NnError::Config(format!(
                 "model.d_model ({}) must be a multiple of model.heads ({})",
                 self.d_model, self.heads
-            ));
+            )));
         }
         if self.simnorm && !self.d_model.is_multiple_of(self.simnorm_group) {
-            return Err(format!(
+            return Err(NnError::Config(format!(
                 "model.d_model ({}) must be a multiple of model.simnorm_group ({})",
                 self.d_model, self.simnorm_group
-            ));
+            )));
         }
         if !(0.0..1.0).contains(&self.dropout) {
-            return Err(format!(
+            return Err(NnError::Config(format!(
                 "model.dropout must be in [0, 1), got {}",
                 self.dropout
-            ));
+            )));
         }
         Ok(())
     }
 
     /// Builds the model with every parameter drawn from the backend's generator seeded with `seed`.
-    pub fn init(&self, seed: u64, device: &Device) -> Result<Dpt, String> {
+    pub fn init(&self, seed: u64, device: &Device) -> Result<Dpt, NnError> {
         self.validate()?;
         Ok(seeded(device, seed, || self.init_unlocked(device)))
     }

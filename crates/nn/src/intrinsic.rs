@@ -4,6 +4,7 @@
 //! (left-padded and masked), never steps of another episode.
 use crate::batch::WindowBatch;
 use crate::dpt::Dpt;
+use crate::error::NnError;
 use crate::objective::next_state_error;
 use bsp_core::ObsNormalizer;
 use bsp_data::{Episode, TrajectoryBuffer, Window};
@@ -28,9 +29,11 @@ pub fn intrinsic_rewards(
     horizon: usize,
     batch: usize,
     device: &Device,
-) -> Result<Vec<f32>, String> {
+) -> Result<Vec<f32>, NnError> {
     if horizon == 0 || batch == 0 {
-        return Err("intrinsic reward: horizon and batch must be at least 1".into());
+        return Err(NnError::Config(
+            "intrinsic reward: horizon and batch must be at least 1".into(),
+        ));
     }
     let mut buffer = TrajectoryBuffer::new(episode.steps().max(1));
     buffer.push(episode.clone())?;
@@ -48,7 +51,7 @@ pub fn rewards_for_windows(
     normalizer: Option<&ObsNormalizer>,
     batch: usize,
     device: &Device,
-) -> Result<Vec<f32>, String> {
+) -> Result<Vec<f32>, NnError> {
     let mut out = Vec::with_capacity(windows.len());
     for chunk in windows.chunks(batch.max(1)) {
         let b = WindowBatch::gather(buffer, chunk, normalizer);
@@ -57,7 +60,7 @@ pub fn rewards_for_windows(
         out.extend(
             err.into_data()
                 .try_into_vec::<f32>()
-                .map_err(|e| format!("intrinsic reward: {e:?}"))?,
+                .map_err(|e| NnError::NonFinite(format!("intrinsic reward: {e:?}")))?,
         );
     }
     Ok(out)

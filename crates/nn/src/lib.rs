@@ -3,6 +3,7 @@
 pub mod batch;
 pub mod checkpoint;
 pub mod dpt;
+pub mod error;
 pub mod intrinsic;
 pub mod positional;
 pub mod simnorm;
@@ -15,6 +16,7 @@ pub mod objective;
 pub mod optim;
 
 pub use batch::WindowBatch;
+pub use error::NnError;
 pub use objective::{
     MaskConfig, masked_reconstruction_loss, next_state_error, next_state_prediction,
     sample_token_mask,

@@ -1,5 +1,6 @@
 //! The masked-reconstruction objective (spec 3.2.1) and the next-state error (spec 3.2.3).
 use crate::dpt::{Dpt, DptInput};
+use crate::error::NnError;
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 
 /// What is masked and how the errors are weighted.
@@ -25,16 +26,19 @@ impl Default for MaskConfig {
 }
 
 impl MaskConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), NnError> {
         if !(self.ratio > 0.0 && self.ratio <= 1.0) {
-            return Err(format!("mask.ratio must be in (0, 1], got {}", self.ratio));
+            return Err(NnError::Config(format!(
+                "mask.ratio must be in (0, 1], got {}",
+                self.ratio
+            )));
         }
         if !(self.state_weight >= 0.0 && self.action_weight >= 0.0)
             || self.state_weight + self.action_weight == 0.0
         {
-            return Err(
+            return Err(NnError::Config(
                 "mask.state_weight and mask.action_weight must be >= 0 and not both 0".into(),
-            );
+            ));
         }
         Ok(())
     }

@@ -2,6 +2,7 @@
 //! `torch.optim.Adam` (what SB3's PPO does), in one pass over the parameters (burn's built-in clipping is per
 //! tensor, not global). Measured on PPO's walker updates it costs about what burn's Adam plus a tensor-side global
 //! clip did (the update time is in the forward and backward passes, not here).
+use crate::error::NnError;
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
 use burn::tensor::{Tensor, TensorData};
@@ -198,15 +199,15 @@ impl HostAdam {
         &mut self,
         model: &M,
         moments: Vec<Option<AdamMoments>>,
-    ) -> Result<(), String> {
+    ) -> Result<(), NnError> {
         let mut ids = Ids(Vec::new());
         model.visit(&mut ids);
         if ids.0.len() != moments.len() {
-            return Err(format!(
+            return Err(NnError::Mismatch(format!(
                 "optimiser state holds {} parameters, the model has {}",
                 moments.len(),
                 ids.0.len()
-            ));
+            )));
         }
         self.state.clear();
         for ((id, _), m) in ids.0.into_iter().zip(moments) {
@@ -254,7 +255,14 @@ impl HostAdam {
 
 /// Writes optimiser moments (from [`HostAdam::export`]) to `path` as safetensors, atomically: `m.{i}` and `v.{i}`
 /// f32 for parameter i, `steps` i64 `[n]` (0: not yet stepped).
-pub fn save_moments(path: &std::path::Path, moments: &[Option<AdamMoments>]) -> Result<(), String> {
+pub fn save_moments(
+    path: &std::path::Path,
+    moments: &[Option<AdamMoments>],
+) -> Result<(), NnError> {
+    let file = |reason: String| NnError::File {
+        path: path.to_path_buf(),
+        reason,
+    };
     use safetensors::tensor::{Dtype, TensorView};
     let bytes = |v: &[f32]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
     let steps: Vec<u8> = moments
@@ -274,22 +282,26 @@ pub fn save_moments(path: &std::path::Path, moments: &[Option<AdamMoments>]) -> 
         .collect();
     let mut views = vec![(
         "steps".to_string(),
-        TensorView::new(Dtype::I64, vec![moments.len()], &steps).map_err(|e| e.to_string())?,
+        TensorView::new(Dtype::I64, vec![moments.len()], &steps)
+            .map_err(|e| file(e.to_string()))?,
     )];
     for (name, b, n) in &data {
         views.push((
             name.clone(),
-            TensorView::new(Dtype::F32, vec![*n], b).map_err(|e| e.to_string())?,
+            TensorView::new(Dtype::F32, vec![*n], b).map_err(|e| file(e.to_string()))?,
         ));
     }
-    let out = safetensors::serialize(views, None).map_err(|e| e.to_string())?;
-    bsp_core::write_atomic(path, &out).map_err(|e| format!("{}: {e}", path.display()))
+    let out = safetensors::serialize(views, None).map_err(|e| file(e.to_string()))?;
+    bsp_core::write_atomic(path, &out).map_err(|e| file(e.to_string()))
 }
 
 /// Reads moments written by [`save_moments`].
-pub fn load_moments(path: &std::path::Path) -> Result<Vec<Option<AdamMoments>>, String> {
+pub fn load_moments(path: &std::path::Path) -> Result<Vec<Option<AdamMoments>>, NnError> {
     use safetensors::tensor::SafeTensors;
-    let err = |e: String| format!("{}: {e}", path.display());
+    let err = |reason: String| NnError::File {
+        path: path.to_path_buf(),
+        reason,
+    };
     let bytes = std::fs::read(path).map_err(|e| err(format!("cannot read: {e}")))?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| {
         err(format!(
@@ -303,7 +315,7 @@ pub fn load_moments(path: &std::path::Path) -> Result<Vec<Option<AdamMoments>>, 
         .chunks_exact(8)
         .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
         .collect();
-    let floats = |name: String| -> Result<Vec<f32>, String> {
+    let floats = |name: String| -> Result<Vec<f32>, NnError> {
         Ok(st
             .tensor(&name)
             .map_err(|e| err(format!("tensor `{name}`: {e}")))?

@@ -2,6 +2,7 @@
 //! 3.2.3), with a held-out next-state error against the copy-last-state baseline.
 use crate::batch::WindowBatch;
 use crate::dpt::{Dpt, DptConfig};
+use crate::error::NnError;
 use crate::objective::{
     MaskConfig, masked_reconstruction_loss, next_state_error, sample_token_mask,
 };
@@ -55,21 +56,21 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), NnError> {
         if self.steps == 0 || self.batch == 0 || self.eval_windows == 0 || self.eval_every == 0 {
-            return Err("train.steps, train.batch, train.eval_windows and train.eval_every must be at least 1".into());
+            return Err(NnError::Config("train.steps, train.batch, train.eval_windows and train.eval_every must be at least 1".into()));
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
-            return Err(format!(
+            return Err(NnError::Config(format!(
                 "train.lr must be a positive number, got {}",
                 self.lr
-            ));
+            )));
         }
         if !(self.holdout > 0.0 && self.holdout < 1.0) {
-            return Err(format!(
+            return Err(NnError::Config(format!(
                 "train.holdout must be in (0, 1), got {}",
                 self.holdout
-            ));
+            )));
         }
         self.windows.validate()?;
         self.mask.validate()
@@ -183,22 +184,21 @@ impl Trainer {
         episodes: Vec<Episode>,
         seed: u64,
         device: Device,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, NnError> {
         cfg.validate()?;
         let n_held = ((episodes.len() as f64 * cfg.holdout).round() as usize).max(1);
         if episodes.len() < 2 || n_held >= episodes.len() {
-            return Err(format!(
+            return Err(NnError::Config(format!(
                 "need at least 2 episodes to hold some out, got {}",
                 episodes.len()
-            ));
+            )));
         }
         let capacity: usize = episodes.iter().map(Episode::steps).sum();
         let (mut train, mut heldout) = (
             TrajectoryBuffer::new(capacity),
             TrajectoryBuffer::new(capacity),
         );
-        let mut normalizer =
-            ObsNormalizer::new(model_cfg.obs_dim, None, 1e-8).map_err(|e| e.to_string())?;
+        let mut normalizer = ObsNormalizer::new(model_cfg.obs_dim, None, 1e-8)?;
         let split = episodes.len() - n_held;
         for (i, e) in episodes.into_iter().enumerate() {
             if i < split {
@@ -254,7 +254,7 @@ impl Trainer {
     }
 
     /// Runs all updates, calling `on_eval` at every evaluation (and once at the end).
-    pub fn run(&mut self, mut on_eval: impl FnMut(&Eval)) -> Result<Eval, String> {
+    pub fn run(&mut self, mut on_eval: impl FnMut(&Eval)) -> Result<Eval, NnError> {
         let mut optim = AdamWConfig::new()
             .with_epsilon(self.cfg.adam_eps as f32)
             .with_weight_decay(self.cfg.weight_decay as f32)
@@ -276,7 +276,9 @@ impl Trainer {
                 &self.device,
             )
             .map_err(|value| {
-                format!("training loss became {value} at update {step}: lower train.lr")
+                NnError::NonFinite(format!(
+                    "training loss became {value} at update {step}: lower train.lr"
+                ))
             })?;
             let value = update.loss;
             self.model = optim.step(self.cfg.lr, self.model.clone(), update.grads);

@@ -71,7 +71,7 @@ fn wrong_shape_cut_off_file_and_missing_checkpoint_are_clear_errors() {
     };
     std::fs::write(d.join("model.json"), serde_json::to_vec(&wrong).unwrap()).unwrap();
     let e = load(&d, &device).err().unwrap().to_string();
-    assert!(e.contains("do not fit the model config"), "{e}");
+    assert!(e.to_string().contains("do not fit the model config"), "{e}");
 
     std::fs::write(d.join("model.json"), serde_json::to_vec(&cfg).unwrap()).unwrap();
     std::fs::write(d.join("model.safetensors"), &weights[..weights.len() / 2]).unwrap();
@@ -82,7 +82,10 @@ fn wrong_shape_cut_off_file_and_missing_checkpoint_are_clear_errors() {
     );
 
     let e = load(&dir("nowhere"), &device).err().unwrap().to_string();
-    assert!(e.contains("cannot read the model config"), "{e}");
+    assert!(
+        e.to_string().contains("cannot read the model config"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -3,6 +3,7 @@
 //! observation normaliser it was trained with and hands them to the agent ([`bsp_agents::ppo::Pretrained`]);
 //! the action head and the critic start fresh. `finetune.init = "random"` is the control arm: the same actor with
 //! a backbone from the run's own seed stream.
+use crate::error::PipelineError;
 use bsp_agents::RunConfig;
 use bsp_agents::ppo::{EvalResult, Pretrained};
 use bsp_agents::run::Event;
@@ -27,40 +28,40 @@ pub fn config(
     init: &str,
     config: Option<&Path>,
     sets: &[String],
-) -> Result<RunConfig, String> {
+) -> Result<RunConfig, PipelineError> {
     let text = match config {
-        Some(p) => std::fs::read_to_string(p)
-            .map_err(|e| format!("cannot read the config {}: {e}", p.display()))?,
+        Some(p) => std::fs::read_to_string(p).map_err(|e| {
+            PipelineError::Config(format!("cannot read the config {}: {e}", p.display()))
+        })?,
         None => match preset(task) {
             Some(t) => t.to_string(),
             None => {
-                return Err(format!(
+                return Err(PipelineError::Config(format!(
                     "no fine-tuning preset for task {task:?} (presets: walker-stand, walker-walk, walker-run); pass \
                      --config FILE"
-                ));
+                )));
             }
         },
     };
     if init != "random" && !Path::new(init).join("dpt").join("model.json").exists() {
-        return Err(format!(
+        return Err(PipelineError::RunDir(format!(
             "--init {init}: not a pretraining run directory (no dpt/model.json); run `bsp pretrain` first or pass \
              random"
-        ));
+        )));
     }
     let mut all = vec![
         format!("env.task={task:?}"),
         format!("finetune.init={init:?}"),
     ];
     all.extend(sets.iter().cloned());
-    RunConfig::parse(&text, &all)
+    Ok(RunConfig::parse(&text, &all)?)
 }
 
 /// The backbone and normaliser of the pretraining run `run` (its `dpt/`), on `device`.
-pub fn load_pretrained(run: &Path, device: &Device) -> Result<Pretrained, String> {
+pub fn load_pretrained(run: &Path, device: &Device) -> Result<Pretrained, PipelineError> {
     let dir = run.join("dpt");
-    let (dpt, config) = bsp_nn::checkpoint::load(&dir, device).map_err(|e| e.to_string())?;
-    let normalizer = ObsNormalizer::load(&dir.join("normalizer.json"), config.obs_dim)
-        .map_err(|e| e.to_string())?;
+    let (dpt, config) = bsp_nn::checkpoint::load(&dir, device)?;
+    let normalizer = ObsNormalizer::load(&dir.join("normalizer.json"), config.obs_dim)?;
     Ok(Pretrained {
         backbone: dpt.backbone,
         config,
@@ -70,7 +71,10 @@ pub fn load_pretrained(run: &Path, device: &Device) -> Result<Pretrained, String
 }
 
 /// The backbone `cfg.finetune.init` names (None for a random init or plain training).
-pub fn pretrained_for(cfg: &RunConfig, device: &Device) -> Result<Option<Pretrained>, String> {
+pub fn pretrained_for(
+    cfg: &RunConfig,
+    device: &Device,
+) -> Result<Option<Pretrained>, PipelineError> {
     cfg.finetune
         .pretrained()
         .map(|run| load_pretrained(Path::new(run), device))
@@ -82,7 +86,7 @@ pub fn train(
     cfg: RunConfig,
     out: &Path,
     on_event: impl FnMut(Event),
-) -> Result<EvalResult, String> {
+) -> Result<EvalResult, PipelineError> {
     let pretrained = pretrained_for(&cfg, &Device::flex().autodiff())?;
-    bsp_agents::run::train(cfg, out, pretrained, on_event)
+    Ok(bsp_agents::run::train(cfg, out, pretrained, on_event)?)
 }

@@ -11,6 +11,7 @@
 //! streams from the round index; episodes still running when a round's collection ends are cut there (stored with
 //! no end reason, bootstrapped by PPO). So the state at a round boundary is fully in the checkpoint (weights,
 //! optimiser moments, normalisers, buffer, counters) and a resumed run is bit-identical to an uninterrupted one.
+use crate::error::PipelineError;
 use bsp_agents::config::{
     ActorConfig, ActorKind, DptArch, EvalConfig, MlpConfig, PpoConfig, RunConfig, parse_with_sets,
 };
@@ -249,7 +250,7 @@ mod defaults {
 impl PretrainConfig {
     /// Parses TOML with `--set` overrides and validates. `ppo.n_envs`, `ppo.n_steps` and `ppo.threads` are taken
     /// from `collect`; setting them to anything else is refused.
-    pub fn parse(text: &str, sets: &[String]) -> Result<Self, String> {
+    pub fn parse(text: &str, sets: &[String]) -> Result<Self, PipelineError> {
         let raw: toml::Table = parse_with_sets(text, sets)?;
         let given = |k: &str| {
             raw.get("ppo")
@@ -258,7 +259,7 @@ impl PretrainConfig {
         };
         let mut cfg: PretrainConfig = toml::Value::Table(raw.clone())
             .try_into()
-            .map_err(|e| format!("config: {e}"))?;
+            .map_err(|e| PipelineError::Config(format!("config: {e}")))?;
         let c = cfg.collect.clone();
         for (k, want) in [
             ("n_envs", c.n_envs),
@@ -268,10 +269,10 @@ impl PretrainConfig {
             if let Some(v) = given(k)
                 && v as usize != want
             {
-                return Err(format!(
+                return Err(PipelineError::Config(format!(
                     "ppo.{k} = {v} differs from collect.{k} = {want}: pretraining collects the same way for every \
                      explorer, set collect.{k} instead"
-                ));
+                )));
             }
         }
         (cfg.ppo.n_envs, cfg.ppo.n_steps, cfg.ppo.threads) = (c.n_envs, c.n_steps, c.threads);
@@ -283,12 +284,12 @@ impl PretrainConfig {
         toml::to_string_pretty(self).expect("config serialises")
     }
 
-    pub fn body(&self) -> Result<Body, String> {
+    pub fn body(&self) -> Result<Body, PipelineError> {
         self.env.task.parse::<Body>().map_err(|_| {
-            format!(
+            PipelineError::Config(format!(
                 "env.task must be a body (walker, humanoid) whose tasks pretraining cycles, got {:?}",
                 self.env.task
-            )
+            ))
         })
     }
 
@@ -297,18 +298,18 @@ impl PretrainConfig {
         self.collect.n_envs * self.collect.n_steps * self.env.action_repeat
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), PipelineError> {
         self.body()?;
-        self.env.validate().map_err(|e| e.to_string())?;
+        self.env.validate()?;
         if self.env.dead_end.enabled && self.env.dead_end.cumulative_reward.is_some() {
-            return Err("env.dead_end.cumulative_reward reads the task reward, which pretraining must never see: \
+            return Err(PipelineError::Config("env.dead_end.cumulative_reward reads the task reward, which pretraining must never see: \
                         remove it (the rule then looks at observation changes only)"
-                .into());
+                .into()));
         }
         if self.ppo.reward_norm {
-            return Err("ppo.reward_norm scales the task reward; pretraining replaces it: use intrinsic.normalize \
+            return Err(PipelineError::Config("ppo.reward_norm scales the task reward; pretraining replaces it: use intrinsic.normalize \
                         to normalise the intrinsic reward"
-                .into());
+                .into()));
         }
         let counts = [
             ("rounds", self.rounds),
@@ -329,37 +330,43 @@ impl PretrainConfig {
             ("probe.knn", self.probe.knn),
         ];
         if let Some((k, _)) = counts.iter().find(|(_, v)| *v == 0) {
-            return Err(format!("{k} must be at least 1"));
+            return Err(PipelineError::Config(format!("{k} must be at least 1")));
         }
         if self.probe.coverage_states <= self.probe.knn {
-            return Err("probe.coverage_states must exceed probe.knn".into());
+            return Err(PipelineError::Config(
+                "probe.coverage_states must exceed probe.knn".into(),
+            ));
         }
         if self.collect.n_steps > self.buffer_capacity {
-            return Err(
+            return Err(PipelineError::Config(
                 "buffer_capacity must hold at least one round's episode (collect.n_steps)".into(),
-            );
+            ));
         }
         let t = &self.dpt_train;
         for (k, v) in [("dpt_train.lr", t.lr), ("dpt_train.adam_eps", t.adam_eps)] {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(format!("{k} must be a positive number, got {v}"));
+                return Err(PipelineError::Config(format!(
+                    "{k} must be a positive number, got {v}"
+                )));
             }
         }
         if !(t.weight_decay >= 0.0 && t.next_state_weight >= 0.0) {
-            return Err(
+            return Err(PipelineError::Config(
                 "dpt_train.weight_decay and dpt_train.next_state_weight must be >= 0".into(),
-            );
+            ));
         }
         t.windows
             .validate()
-            .map_err(|e| format!("dpt_train.windows: {e}"))?;
-        t.mask.validate().map_err(|e| format!("dpt_train.{e}"))?;
+            .map_err(|e| PipelineError::Config(format!("dpt_train.windows: {e}")))?;
+        t.mask
+            .validate()
+            .map_err(|e| PipelineError::Config(format!("dpt_train.{e}")))?;
         self.ddpg.validate()?;
         self.dpt
             .config(1, 1)
             .validate()
-            .map_err(|e| e.replace("model.", "dpt."))?;
-        self.run_config().validate()
+            .map_err(|e| PipelineError::Config(e.to_string().replace("model.", "dpt.")))?;
+        Ok(self.run_config().validate()?)
     }
 
     /// The PPO run configuration of the explorer.
@@ -396,16 +403,17 @@ pub fn resolve(
     algo: Algo,
     config: Option<&Path>,
     sets: &[String],
-) -> Result<PretrainConfig, String> {
+) -> Result<PretrainConfig, PipelineError> {
     let text = match config {
-        Some(p) => std::fs::read_to_string(p)
-            .map_err(|e| format!("cannot read the config {}: {e}", p.display()))?,
+        Some(p) => std::fs::read_to_string(p).map_err(|e| {
+            PipelineError::Config(format!("cannot read the config {}: {e}", p.display()))
+        })?,
         None => match preset(body) {
             Some(t) => t.to_string(),
             None => {
-                return Err(format!(
+                return Err(PipelineError::Config(format!(
                     "no preset for body {body:?} (presets: walker, humanoid); pass --config FILE"
-                ));
+                )));
             }
         },
     };
@@ -482,13 +490,11 @@ struct Probe {
 }
 
 impl Probe {
-    fn new(cfg: &PretrainConfig, spec: &EnvSpec) -> Result<Self, String> {
+    fn new(cfg: &PretrainConfig, spec: &EnvSpec) -> Result<Self, PipelineError> {
         let p = &cfg.probe;
-        let mut envs =
-            VecEnv::from_config(&cfg.env, p.episodes, p.seed, 1).map_err(|e| e.to_string())?;
+        let mut envs = VecEnv::from_config(&cfg.env, p.episodes, p.seed, 1)?;
         let mut rng = RandomState::new(derive_seed(p.seed, "probe-actions", 0));
-        let mut identity =
-            ObsNormalizer::new(spec.obs_dim, None, 1e-8).map_err(|e| e.to_string())?;
+        let mut identity = ObsNormalizer::new(spec.obs_dim, None, 1e-8)?;
         let segments =
             collect_segments(&mut envs, bsp_env::TIME_LIMIT_STEPS, &mut identity, |obs| {
                 random_actions(spec, obs.len() / spec.obs_dim, &mut rng)
@@ -635,7 +641,7 @@ impl Learner {
         segments: &[Segment],
         normalizer: &ObsNormalizer,
         round: usize,
-    ) -> Result<Absorbed, String> {
+    ) -> Result<Absorbed, PipelineError> {
         let mut out = Absorbed::default();
         for s in segments {
             let mut e = s.episode.clone();
@@ -661,12 +667,12 @@ impl Learner {
                 &self.device,
             )
             .map_err(|value| {
-                format!(
+                PipelineError::NonFinite(format!(
                     "DPT loss became {value} at update {} (round {}): lower dpt_train.lr or set \
                      dpt_train.max_grad_norm",
                     self.updates + 1,
                     round + 1
-                )
+                ))
             })?;
             let (dpt, _) = self
                 .optim
@@ -718,7 +724,7 @@ impl Learner {
         b: usize,
         normalizer: &ObsNormalizer,
         rng: &mut RandomState,
-    ) -> Result<TransitionBatch, String> {
+    ) -> Result<TransitionBatch, PipelineError> {
         let eps = self.buffer.episodes();
         let total = self.buffer.transitions();
         let mut picks = Vec::with_capacity(b);
@@ -791,17 +797,17 @@ impl Explorer {
 }
 
 /// Builds the envs of a round (replaceable in tests).
-pub type EnvFactory = Box<dyn Fn(&PretrainConfig, usize) -> Result<VecEnv, String>>;
+pub type EnvFactory = Box<dyn Fn(&PretrainConfig, usize) -> Result<VecEnv, PipelineError>>;
 
 /// The round's envs as the configuration says: seed stream ("pretrain-envs", round).
-pub fn default_envs(cfg: &PretrainConfig, round: usize) -> Result<VecEnv, String> {
+pub fn default_envs(cfg: &PretrainConfig, round: usize) -> Result<VecEnv, PipelineError> {
     VecEnv::from_config(
         &cfg.env,
         cfg.collect.n_envs,
         derive_seed(cfg.seed, "pretrain-envs", round as u64) as u64,
         cfg.collect.threads,
     )
-    .map_err(|e| e.to_string())
+    .map_err(PipelineError::from)
 }
 
 pub struct Pretrainer {
@@ -817,11 +823,11 @@ pub struct Pretrainer {
 }
 
 impl Pretrainer {
-    pub fn new(cfg: PretrainConfig) -> Result<Self, String> {
+    pub fn new(cfg: PretrainConfig) -> Result<Self, PipelineError> {
         Self::with_env_factory(cfg, Box::new(default_envs))
     }
 
-    pub fn with_env_factory(cfg: PretrainConfig, envs: EnvFactory) -> Result<Self, String> {
+    pub fn with_env_factory(cfg: PretrainConfig, envs: EnvFactory) -> Result<Self, PipelineError> {
         cfg.validate()?;
         let first = envs(&cfg, 0)?;
         let spec = first.spec().clone();
@@ -830,11 +836,11 @@ impl Pretrainer {
         let dpt_config = cfg.dpt.config(ds, da);
         let dpt = dpt_config.init(derive_seed(cfg.seed, "dpt", 0) as u64, &device)?;
         let norm =
-            || ObsNormalizer::new(ds, Some(cfg.ppo.obs_clip), 1e-8).map_err(|e| e.to_string());
+            || ObsNormalizer::new(ds, Some(cfg.ppo.obs_clip), 1e-8).map_err(PipelineError::from);
         let explorer = match cfg.algo {
             Algo::Ppo => {
                 let rc = cfg.run_config();
-                let eval = VecEnv::from_config(&cfg.env, 1, 0, 1).map_err(|e| e.to_string())?;
+                let eval = VecEnv::from_config(&cfg.env, 1, 0, 1)?;
                 let mut ppo = Ppo::with_envs(rc, first, eval, device.clone(), None)?;
                 ppo.record = true;
                 Explorer::Ppo(Box::new(ppo))
@@ -894,7 +900,7 @@ impl Pretrainer {
     }
 
     /// One round: collect, store, train the DPT, intrinsic rewards, agent update.
-    pub fn round(&mut self) -> Result<RoundMetrics, String> {
+    pub fn round(&mut self) -> Result<RoundMetrics, PipelineError> {
         let r = self.round;
         let t0 = Instant::now();
         let mut envs = (self.envs)(&self.cfg, r)?;
@@ -916,7 +922,7 @@ impl Pretrainer {
                     }
                     absorbed = a;
                     segments_seen = segments;
-                    Ok(Some(rewards))
+                    Ok::<_, PipelineError>(Some(rewards))
                 })?;
                 seconds.collect = stats.collect_seconds;
                 seconds.agent = stats.update_seconds;
@@ -1065,13 +1071,11 @@ impl Pretrainer {
     }
 
     /// Writes the whole state after the current round into `dir` (each file atomically).
-    pub fn save(&self, dir: &Path) -> Result<(), String> {
+    pub fn save(&self, dir: &Path) -> Result<(), PipelineError> {
         std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
-        bsp_nn::checkpoint::save(&self.learner.dpt, &self.dpt_config, &dir.join("dpt"))
-            .map_err(|e| e.to_string())?;
+        bsp_nn::checkpoint::save(&self.learner.dpt, &self.dpt_config, &dir.join("dpt"))?;
         self.normalizer()
-            .save(&dir.join("dpt").join("normalizer.json"))
-            .map_err(|e| e.to_string())?;
+            .save(&dir.join("dpt").join("normalizer.json"))?;
         save_moments(
             &dir.join("dpt_optim.safetensors"),
             &self.learner.optim.export(&self.learner.dpt),
@@ -1118,8 +1122,7 @@ impl Pretrainer {
             meta,
             episodes: self.learner.buffer.episodes().iter().cloned().collect(),
         }
-        .save(&dir.join("buffer"))
-        .map_err(|e| e.to_string())?;
+        .save(&dir.join("buffer"))?;
         let state = State {
             round: self.round,
             steps: self.steps,
@@ -1135,20 +1138,18 @@ impl Pretrainer {
     }
 
     /// Puts back the state [`Pretrainer::save`] wrote into `dir` (the configuration must be the run's).
-    pub fn load(&mut self, dir: &Path) -> Result<(), String> {
+    pub fn load(&mut self, dir: &Path) -> Result<(), PipelineError> {
         let text = std::fs::read_to_string(dir.join(STATE)).map_err(|e| io(&dir.join(STATE), e))?;
         let state: State = serde_json::from_str(&text).map_err(|e| io(&dir.join(STATE), e))?;
-        let (dpt, cfg) = bsp_nn::checkpoint::load(&dir.join("dpt"), &self.learner.device)
-            .map_err(|e| e.to_string())?;
+        let (dpt, cfg) = bsp_nn::checkpoint::load(&dir.join("dpt"), &self.learner.device)?;
         if cfg != self.dpt_config {
-            return Err(format!(
+            return Err(PipelineError::RunDir(format!(
                 "{}: the DPT of this checkpoint is not the configuration's",
                 dir.display()
-            ));
+            )));
         }
         let ds = self.spec.obs_dim;
-        let normalizer = ObsNormalizer::load(&dir.join("dpt").join("normalizer.json"), ds)
-            .map_err(|e| e.to_string())?;
+        let normalizer = ObsNormalizer::load(&dir.join("dpt").join("normalizer.json"), ds)?;
         self.learner
             .optim
             .import(&dpt, load_moments(&dir.join("dpt_optim.safetensors"))?)?;
@@ -1157,7 +1158,7 @@ impl Pretrainer {
         let p = dir.join("intrinsic_stats.json");
         let text = std::fs::read_to_string(&p).map_err(|e| io(&p, e))?;
         self.learner.intrinsic_stats = serde_json::from_str(&text).map_err(|e| io(&p, e))?;
-        let data = Dataset::load(&dir.join("buffer")).map_err(|e| e.to_string())?;
+        let data = Dataset::load(&dir.join("buffer"))?;
         let mut buffer = TrajectoryBuffer::new(self.cfg.buffer_capacity);
         for e in data.episodes {
             buffer.push(e)?;
@@ -1234,12 +1235,12 @@ impl DdpgNets {
     }
 }
 
-fn io(path: &Path, e: impl std::fmt::Display) -> String {
-    format!("{}: {e}", path.display())
+fn io(path: &Path, e: impl std::fmt::Display) -> PipelineError {
+    PipelineError::file(path, e)
 }
 
 /// A module's weights as safetensors (module-path names), atomically.
-pub fn save_module<M: Module>(model: &M, path: &Path) -> Result<(), String> {
+pub fn save_module<M: Module>(model: &M, path: &Path) -> Result<(), PipelineError> {
     let mut store = SafetensorsStore::from_bytes(None);
     model.save_into(&mut store).map_err(|e| io(path, e))?;
     let bytes = store.get_bytes().map_err(|e| io(path, e))?;
@@ -1247,7 +1248,7 @@ pub fn save_module<M: Module>(model: &M, path: &Path) -> Result<(), String> {
 }
 
 /// Loads weights written by [`save_module`] into `model` (same architecture; every tensor must fit).
-pub fn load_module<M: Module>(mut model: M, path: &Path) -> Result<M, String> {
+pub fn load_module<M: Module>(mut model: M, path: &Path) -> Result<M, PipelineError> {
     let bytes =
         std::fs::read(path).map_err(|e| io(path, format!("cannot read the weights: {e}")))?;
     let mut store = SafetensorsStore::from_bytes(Some(bytes))
@@ -1280,7 +1281,7 @@ pub fn run(
     out: &Path,
     resume: bool,
     mut on_event: impl FnMut(Event),
-) -> Result<PathBuf, String> {
+) -> Result<PathBuf, PipelineError> {
     let metrics_path = out.join("metrics.jsonl");
     let cfg_path = out.join("config.toml");
     let (cfg, start) = if resume {
@@ -1294,12 +1295,12 @@ pub fn run(
         let latest = std::fs::read_to_string(out.join("checkpoints").join("latest")).ok();
         (cfg, latest.map(|l| out.join("checkpoints").join(l.trim())))
     } else {
-        let cfg = cfg.ok_or("no configuration given")?;
+        let cfg = cfg.ok_or(PipelineError::Config("no configuration given".into()))?;
         if metrics_path.exists() {
-            return Err(format!(
+            return Err(PipelineError::RunDir(format!(
                 "{} already holds a pretraining run; continue it with --resume, or choose another --out",
                 out.display()
-            ));
+            )));
         }
         std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
         write_atomic(&cfg_path, cfg.to_toml().as_bytes()).map_err(|e| io(&cfg_path, e))?;
@@ -1350,10 +1351,8 @@ pub fn run(
             }
             // The DPT for fine-tuning, beside the checkpoint.
             let dpt = out.join("dpt");
-            bsp_nn::checkpoint::save(p.dpt(), &p.dpt_config, &dpt).map_err(|e| e.to_string())?;
-            p.normalizer()
-                .save(&dpt.join("normalizer.json"))
-                .map_err(|e| e.to_string())?;
+            bsp_nn::checkpoint::save(p.dpt(), &p.dpt_config, &dpt)?;
+            p.normalizer().save(&dpt.join("normalizer.json"))?;
         }
         on_event(Event::Round(&m));
     }

@@ -4,6 +4,7 @@ use bsp_agents::nets::{Activation, Mlp};
 use bsp_core::{RandomState, derive_seed};
 use bsp_env::control::{Env, EnvSpec, Reset, Transition};
 use bsp_env::{EnvError, VecEnv, load_model, model_dir};
+use bsp_pipeline::PipelineError;
 use bsp_pipeline::pretrain::{Event, PretrainConfig, Pretrainer, RoundMetrics, knn_entropy, run};
 use burn::module::Module;
 use burn::tensor::Device;
@@ -62,23 +63,22 @@ impl Env for NoisyReward {
     }
 }
 
-fn noisy_envs(cfg: &PretrainConfig, round: usize) -> Result<VecEnv, String> {
+fn noisy_envs(cfg: &PretrainConfig, round: usize) -> Result<VecEnv, PipelineError> {
     // The same envs and seeds as `default_envs`, wrapped.
     let root = derive_seed(cfg.seed, "pretrain-envs", round as u64) as u64;
-    let model = load_model(cfg.body()?, &model_dir()).map_err(|e| e.to_string())?;
+    let model = load_model(cfg.body()?, &model_dir())?;
     let envs = (0..cfg.collect.n_envs)
         .map(|i| {
             let inner = cfg
                 .env
-                .build(model.clone(), derive_seed(root, "env", i as u64))
-                .map_err(|e| e.to_string())?;
+                .build(model.clone(), derive_seed(root, "env", i as u64))?;
             Ok(Box::new(NoisyReward {
                 inner,
                 rng: RandomState::new(1000 + i as u32 + round as u32),
             }) as Box<dyn Env>)
         })
-        .collect::<Result<Vec<_>, String>>()?;
-    VecEnv::new(envs, 1).map_err(|e| e.to_string())
+        .collect::<Result<Vec<_>, PipelineError>>()?;
+    Ok(VecEnv::new(envs, 1)?)
 }
 
 /// Metrics without wall times, as JSON text.
@@ -282,6 +282,7 @@ fn a_killed_run_resumes_from_its_checkpoint_bit_identically() {
         assert!(
             run(Some(cfg.clone()), &cut, false, |_| {})
                 .unwrap_err()
+                .to_string()
                 .contains("--resume")
         );
         let mut started = None;
@@ -331,6 +332,7 @@ fn configuration_errors_name_the_key() {
             &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>(),
         )
         .unwrap_err()
+        .to_string()
     };
     assert!(err(&["env.dead_end.cumulative_reward=0.01"]).contains("cumulative_reward"));
     assert!(err(&["ppo.reward_norm=true"]).contains("intrinsic.normalize"));
@@ -381,7 +383,7 @@ fn finetune_cfg(init: &str, extra: &[&str]) -> bsp_agents::RunConfig {
     .collect();
     sets.extend(extra.iter().map(|s| s.to_string()));
     bsp_agents::RunConfig::parse(
-        bsp_agents::config::finetune_preset("walker-stand").unwrap(),
+        bsp_pipeline::finetune::preset("walker-stand").unwrap(),
         &sets,
     )
     .unwrap()
@@ -409,7 +411,10 @@ fn a_pretrained_backbone_loads_whole_and_the_heads_stay_fresh() {
     let refused = bsp_agents::Ppo::new(pre_cfg.clone(), dev.clone(), None)
         .err()
         .unwrap();
-    assert!(refused.contains("bsp_pipeline::finetune"), "{refused}");
+    assert!(
+        refused.to_string().contains("bsp_pipeline::finetune"),
+        "{refused}"
+    );
     let backbone = bsp_pipeline::finetune::pretrained_for(&pre_cfg, &dev).unwrap();
     assert!(backbone.is_some());
     let pre = bsp_agents::Ppo::new(pre_cfg, dev.clone(), backbone).unwrap();
@@ -482,5 +487,5 @@ fn a_frozen_backbone_gets_no_step_while_the_head_does() {
         &["finetune.init=\"random\"".into()],
     )
     .unwrap_err();
-    assert!(e.contains("actor.kind"), "{e}");
+    assert!(e.to_string().contains("actor.kind"), "{e}");
 }
