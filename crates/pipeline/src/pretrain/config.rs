@@ -1,0 +1,404 @@
+//! The configuration of a pretraining run (`bsp pretrain`), its presets and their resolution.
+use crate::error::PipelineError;
+use bsp_agents::config::{
+    ActorConfig, ActorKind, DptArch, EvalConfig, MlpConfig, PpoConfig, RunConfig, parse_with_sets,
+};
+use bsp_agents::ddpg::DdpgConfig;
+use bsp_agents::nets::Activation;
+use bsp_data::WindowLengths;
+use bsp_env::Body;
+use bsp_env::wrappers::EnvConfig;
+use bsp_nn::MaskConfig;
+use std::path::Path;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algo {
+    /// PPO (on-policy; the method's choice).
+    Ppo,
+    /// DDPG (off-policy; spec 5.1's comparison).
+    Ddpg,
+    /// Uniform random actions, no agent: the control that curiosity must beat.
+    Random,
+}
+
+impl Algo {
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Ppo => "ppo",
+            Algo::Ddpg => "ddpg",
+            Algo::Random => "random",
+        }
+    }
+}
+
+/// How each round collects (the same for every exploration agent, so their budgets match).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CollectConfig {
+    pub n_envs: usize,
+    /// Steps per env per round (1000 = one full episode of the suite when nothing truncates early).
+    pub n_steps: usize,
+    /// Worker threads stepping the envs.
+    pub threads: usize,
+}
+
+impl Default for CollectConfig {
+    fn default() -> Self {
+        Self {
+            n_envs: 8,
+            n_steps: 1000,
+            threads: 1,
+        }
+    }
+}
+
+/// The DPT's training in each round (spec 3.2.1-3.2.2).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DptTrainConfig {
+    pub updates_per_round: usize,
+    /// Windows per update.
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub adam_eps: f64,
+    /// Weight of the next-state query's squared error beside the masked reconstruction loss.
+    pub next_state_weight: f64,
+    /// Global gradient-norm clip (None: none, as `bsp dpt train`).
+    pub max_grad_norm: Option<f64>,
+    pub windows: WindowLengths,
+    pub mask: MaskConfig,
+}
+
+impl Default for DptTrainConfig {
+    fn default() -> Self {
+        Self {
+            updates_per_round: 25,
+            batch: 64,
+            lr: 1e-3,
+            weight_decay: 1e-4,
+            adam_eps: 1e-8,
+            next_state_weight: 10.0,
+            max_grad_norm: None,
+            windows: WindowLengths::default(),
+            mask: MaskConfig::default(),
+        }
+    }
+}
+
+/// The intrinsic reward (spec 3.2.3).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IntrinsicConfig {
+    /// h: steps of history in each reward's window (bounded by the episode start).
+    pub horizon: usize,
+    /// Windows per DPT evaluation.
+    pub batch: usize,
+    /// Divide by the running std of all intrinsic rewards so far (off: the spec's reward as it is).
+    pub normalize: bool,
+}
+
+impl Default for IntrinsicConfig {
+    fn default() -> Self {
+        Self {
+            horizon: 16,
+            batch: 256,
+            normalize: false,
+        }
+    }
+}
+
+/// The fixed yardsticks every run is measured with: held-out random-policy trajectories of the body (the same for
+/// every run of a body whatever its seed) and the state-coverage estimate.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ProbeConfig {
+    /// Seed of the held-out random-policy episodes and their windows (not the run's seed, on purpose).
+    pub seed: u64,
+    pub episodes: usize,
+    pub windows: usize,
+    /// States per round (sampled from the round's) in the k-nearest-neighbour entropy estimate.
+    pub coverage_states: usize,
+    pub knn: usize,
+}
+
+impl Default for ProbeConfig {
+    fn default() -> Self {
+        Self {
+            seed: 777,
+            episodes: 4,
+            windows: 512,
+            coverage_states: 1000,
+            knn: 5,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PretrainConfig {
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default = "defaults::algo")]
+    pub algo: Algo,
+    pub rounds: usize,
+    /// Trajectory-buffer capacity in transitions (oldest episodes evicted first).
+    #[serde(default = "defaults::capacity")]
+    pub buffer_capacity: usize,
+    /// Rounds between checkpoints (the last round always writes one).
+    #[serde(default = "defaults::one")]
+    pub checkpoint_every: usize,
+    #[serde(default = "defaults::env")]
+    pub env: EnvConfig,
+    #[serde(default)]
+    pub collect: CollectConfig,
+    /// PPO as the explorer; its n_envs, n_steps and threads are `collect`'s.
+    #[serde(default = "defaults::ppo")]
+    pub ppo: PpoConfig,
+    #[serde(default)]
+    pub ddpg: DdpgConfig,
+    /// The explorer's actor (PPO's Gaussian mean or DDPG's deterministic policy) and critic.
+    #[serde(default = "defaults::net")]
+    pub actor: MlpConfig,
+    #[serde(default = "defaults::net")]
+    pub critic: MlpConfig,
+    #[serde(default)]
+    pub dpt: DptArch,
+    #[serde(default)]
+    pub dpt_train: DptTrainConfig,
+    #[serde(default)]
+    pub intrinsic: IntrinsicConfig,
+    #[serde(default)]
+    pub probe: ProbeConfig,
+}
+
+mod defaults {
+    use super::*;
+    pub fn algo() -> Algo {
+        Algo::Ppo
+    }
+    pub fn capacity() -> usize {
+        300_000
+    }
+    pub fn one() -> usize {
+        1
+    }
+    pub fn env() -> EnvConfig {
+        EnvConfig {
+            task: "walker".into(),
+            action_repeat: 1,
+            dead_end: bsp_env::wrappers::DeadEndConfig {
+                enabled: true,
+                cumulative_reward: None,
+                ..Default::default()
+            },
+        }
+    }
+    pub fn ppo() -> PpoConfig {
+        let c = CollectConfig::default();
+        PpoConfig {
+            n_envs: c.n_envs,
+            n_steps: c.n_steps,
+            threads: c.threads,
+            reward_norm: false,
+            ent_coef: 0.005,
+            smooth_coef: 0.1,
+            target_kl: Some(0.02),
+            ..PpoConfig::default()
+        }
+    }
+    pub fn net() -> MlpConfig {
+        MlpConfig {
+            hidden: vec![256, 256],
+            activation: Activation::Relu,
+        }
+    }
+}
+
+impl PretrainConfig {
+    /// Parses TOML with `--set` overrides and validates. `ppo.n_envs`, `ppo.n_steps` and `ppo.threads` are taken
+    /// from `collect`; setting them to anything else is refused.
+    pub fn parse(text: &str, sets: &[String]) -> Result<Self, PipelineError> {
+        let raw: toml::Table = parse_with_sets(text, sets)?;
+        let given = |k: &str| {
+            raw.get("ppo")
+                .and_then(|p| p.get(k))
+                .and_then(|v| v.as_integer())
+        };
+        let mut cfg: PretrainConfig = toml::Value::Table(raw.clone())
+            .try_into()
+            .map_err(|e| PipelineError::Config(format!("config: {e}")))?;
+        let c = cfg.collect.clone();
+        for (k, want) in [
+            ("n_envs", c.n_envs),
+            ("n_steps", c.n_steps),
+            ("threads", c.threads),
+        ] {
+            if let Some(v) = given(k)
+                && v as usize != want
+            {
+                return Err(PipelineError::Config(format!(
+                    "ppo.{k} = {v} differs from collect.{k} = {want}: pretraining collects the same way for every \
+                     explorer, set collect.{k} instead"
+                )));
+            }
+        }
+        (cfg.ppo.n_envs, cfg.ppo.n_steps, cfg.ppo.threads) = (c.n_envs, c.n_steps, c.threads);
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+
+    pub fn body(&self) -> Result<Body, PipelineError> {
+        self.env.task.parse::<Body>().map_err(|_| {
+            PipelineError::Config(format!(
+                "env.task must be a body (walker, humanoid) whose tasks pretraining cycles, got {:?}",
+                self.env.task
+            ))
+        })
+    }
+
+    /// Environment control steps per round.
+    pub fn steps_per_round(&self) -> usize {
+        self.collect.n_envs * self.collect.n_steps * self.env.action_repeat
+    }
+
+    pub fn validate(&self) -> Result<(), PipelineError> {
+        self.body()?;
+        self.env.validate()?;
+        if self.env.dead_end.enabled && self.env.dead_end.cumulative_reward.is_some() {
+            return Err(PipelineError::Config("env.dead_end.cumulative_reward reads the task reward, which pretraining must never see: \
+                        remove it (the rule then looks at observation changes only)"
+                .into()));
+        }
+        if self.ppo.reward_norm {
+            return Err(PipelineError::Config("ppo.reward_norm scales the task reward; pretraining replaces it: use intrinsic.normalize \
+                        to normalise the intrinsic reward"
+                .into()));
+        }
+        let counts = [
+            ("rounds", self.rounds),
+            ("buffer_capacity", self.buffer_capacity),
+            ("checkpoint_every", self.checkpoint_every),
+            ("collect.n_envs", self.collect.n_envs),
+            ("collect.n_steps", self.collect.n_steps),
+            ("collect.threads", self.collect.threads),
+            (
+                "dpt_train.updates_per_round",
+                self.dpt_train.updates_per_round,
+            ),
+            ("dpt_train.batch", self.dpt_train.batch),
+            ("intrinsic.horizon", self.intrinsic.horizon),
+            ("intrinsic.batch", self.intrinsic.batch),
+            ("probe.episodes", self.probe.episodes),
+            ("probe.windows", self.probe.windows),
+            ("probe.knn", self.probe.knn),
+        ];
+        if let Some((k, _)) = counts.iter().find(|(_, v)| *v == 0) {
+            return Err(PipelineError::Config(format!("{k} must be at least 1")));
+        }
+        if self.probe.coverage_states <= self.probe.knn {
+            return Err(PipelineError::Config(
+                "probe.coverage_states must exceed probe.knn".into(),
+            ));
+        }
+        if self.collect.n_steps > self.buffer_capacity {
+            return Err(PipelineError::Config(
+                "buffer_capacity must hold at least one round's episode (collect.n_steps)".into(),
+            ));
+        }
+        let t = &self.dpt_train;
+        for (k, v) in [("dpt_train.lr", t.lr), ("dpt_train.adam_eps", t.adam_eps)] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(PipelineError::Config(format!(
+                    "{k} must be a positive number, got {v}"
+                )));
+            }
+        }
+        if !(t.weight_decay >= 0.0 && t.next_state_weight >= 0.0) {
+            return Err(PipelineError::Config(
+                "dpt_train.weight_decay and dpt_train.next_state_weight must be >= 0".into(),
+            ));
+        }
+        t.windows
+            .validate()
+            .map_err(|e| PipelineError::Config(format!("dpt_train.windows: {e}")))?;
+        t.mask
+            .validate()
+            .map_err(|e| PipelineError::Config(format!("dpt_train.{e}")))?;
+        self.ddpg.validate()?;
+        self.dpt
+            .config(1, 1)
+            .validate()
+            .map_err(|e| PipelineError::Config(e.to_string().replace("model.", "dpt.")))?;
+        Ok(self.run_config().validate()?)
+    }
+
+    /// The PPO run configuration of the explorer.
+    pub fn run_config(&self) -> RunConfig {
+        RunConfig {
+            seed: self.seed,
+            total_steps: self.rounds * self.steps_per_round(),
+            env: self.env.clone(),
+            ppo: PpoConfig {
+                n_envs: self.collect.n_envs,
+                n_steps: self.collect.n_steps,
+                threads: self.collect.threads,
+                ..self.ppo.clone()
+            },
+            actor: ActorConfig {
+                kind: ActorKind::Mlp,
+                mlp: self.actor.clone(),
+                ..ActorConfig::default()
+            },
+            critic: self.critic.clone(),
+            eval: EvalConfig {
+                every: 0,
+                episodes: 1,
+            },
+            finetune: Default::default(),
+        }
+    }
+}
+
+/// The configuration `bsp pretrain` runs: `config`'s text (or the body's preset) with the body, the explorer and
+/// `sets` applied.
+pub fn resolve(
+    body: &str,
+    algo: Algo,
+    config: Option<&Path>,
+    sets: &[String],
+) -> Result<PretrainConfig, PipelineError> {
+    let text = match config {
+        Some(p) => std::fs::read_to_string(p).map_err(|e| {
+            PipelineError::Config(format!("cannot read the config {}: {e}", p.display()))
+        })?,
+        None => match preset(body) {
+            Some(t) => t.to_string(),
+            None => {
+                return Err(PipelineError::Config(format!(
+                    "no preset for body {body:?} (presets: walker, humanoid); pass --config FILE"
+                )));
+            }
+        },
+    };
+    let mut all = vec![
+        format!("env.task={body:?}"),
+        format!("algo={:?}", algo.name()),
+    ];
+    all.extend(sets.iter().cloned());
+    PretrainConfig::parse(&text, &all)
+}
+
+/// The preset of a body (`configs/pretrain/<body>.toml`).
+pub fn preset(body: &str) -> Option<&'static str> {
+    match body {
+        "walker" => Some(include_str!("../../../../configs/pretrain/walker.toml")),
+        "humanoid" => Some(include_str!("../../../../configs/pretrain/humanoid.toml")),
+        _ => None,
+    }
+}

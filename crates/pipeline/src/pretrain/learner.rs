@@ -1,0 +1,181 @@
+//! The DPT side of a round: the buffer, the DPT's training and the intrinsic reward of every new transition.
+use super::*;
+use crate::error::PipelineError;
+use bsp_agents::ddpg::TransitionBatch;
+use bsp_agents::rollout::Segment;
+use bsp_core::{ObsNormalizer, Welford};
+use bsp_core::{RandomState, derive_seed};
+use bsp_data::{TrajectoryBuffer, Window};
+use bsp_env::EndReason;
+use bsp_nn::Dpt;
+use bsp_nn::intrinsic::{rewards_for_windows, window_for};
+use bsp_nn::optim::HostAdam;
+use bsp_nn::train::{UpdateSpec, dpt_update};
+use burn::module::Module;
+use burn::tensor::Device;
+use std::time::Instant;
+
+/// The DPT, its optimiser, the buffer and the intrinsic-reward statistics: everything but the explorer.
+pub(super) struct Learner {
+    pub(super) cfg: PretrainConfig,
+    pub(super) dpt: Dpt,
+    pub(super) optim: HostAdam,
+    pub(super) buffer: TrajectoryBuffer,
+    pub(super) intrinsic_stats: Welford,
+    pub(super) probe: Probe,
+    pub(super) updates: usize,
+    pub(super) device: Device,
+}
+
+/// What absorbing one round's episodes measured.
+#[derive(Default)]
+pub(super) struct Absorbed {
+    pub(super) mlm: f64,
+    pub(super) loss: f64,
+    pub(super) rewards: Vec<Vec<f32>>,
+    pub(super) dpt_seconds: f64,
+    pub(super) intrinsic_seconds: f64,
+}
+
+impl Learner {
+    /// Steps (b)-(d) of a round: store the episodes (task reward dropped), train the DPT, then the intrinsic reward
+    /// of every new transition under the trained DPT (raw, per segment).
+    pub(super) fn absorb(
+        &mut self,
+        segments: &[Segment],
+        normalizer: &ObsNormalizer,
+        round: usize,
+    ) -> Result<Absorbed, PipelineError> {
+        let mut out = Absorbed::default();
+        for s in segments {
+            let mut e = s.episode.clone();
+            e.rewards.iter_mut().for_each(|r| *r = 0.0);
+            self.buffer.push(e)?;
+        }
+        let t0 = Instant::now();
+        let tc = self.cfg.dpt_train.clone();
+        let mut rng = RandomState::new(derive_seed(self.cfg.seed, "dpt-train", round as u64));
+        let spec = UpdateSpec {
+            batch: tc.batch,
+            windows: tc.windows,
+            mask: &tc.mask,
+            next_state_weight: tc.next_state_weight,
+        };
+        for _ in 0..tc.updates_per_round {
+            let update = dpt_update(
+                &self.dpt,
+                &self.buffer,
+                normalizer,
+                &mut rng,
+                &spec,
+                &self.device,
+            )
+            .map_err(|value| {
+                PipelineError::NonFinite(format!(
+                    "DPT loss became {value} at update {} (round {}): lower dpt_train.lr or set \
+                     dpt_train.max_grad_norm",
+                    self.updates + 1,
+                    round + 1
+                ))
+            })?;
+            let (dpt, _) = self
+                .optim
+                .step(tc.lr, self.dpt.clone(), update.grads, tc.max_grad_norm);
+            self.dpt = dpt;
+            self.updates += 1;
+            out.loss += update.loss / tc.updates_per_round as f64;
+            out.mlm += update.recon / tc.updates_per_round as f64;
+        }
+        out.dpt_seconds = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let k = segments.len();
+        let first = self.buffer.episodes().len() - k;
+        let model = self.dpt.valid();
+        for (i, s) in segments.iter().enumerate() {
+            let windows: Vec<Window> = (0..s.episode.steps())
+                .map(|t| window_for(first + i, t, self.cfg.intrinsic.horizon))
+                .collect();
+            let r = rewards_for_windows(
+                &model,
+                &self.buffer,
+                &windows,
+                Some(normalizer),
+                self.cfg.intrinsic.batch,
+                &Device::flex(),
+            )?;
+            for &x in &r {
+                self.intrinsic_stats.update(&[x as f64]);
+            }
+            out.rewards.push(r);
+        }
+        out.intrinsic_seconds = t1.elapsed().as_secs_f64();
+        Ok(out)
+    }
+
+    /// The reward the agent is given for raw intrinsic reward `r`.
+    pub(super) fn scale(&self, r: f32) -> f32 {
+        if self.cfg.intrinsic.normalize {
+            (r as f64 / (self.intrinsic_stats.variance()[0] + 1e-8).sqrt()) as f32
+        } else {
+            r
+        }
+    }
+
+    /// `b` transitions uniform over the buffer, observations normalised, rewards the intrinsic reward under the
+    /// current DPT computed now (spec 3.2: "rewards replaced ... at sampling time").
+    pub(super) fn sample_transitions(
+        &self,
+        b: usize,
+        normalizer: &ObsNormalizer,
+        rng: &mut RandomState,
+    ) -> Result<TransitionBatch, PipelineError> {
+        let eps = self.buffer.episodes();
+        let total = self.buffer.transitions();
+        let mut picks = Vec::with_capacity(b);
+        for _ in 0..b {
+            let mut u = rng.below(total);
+            let mut ei = 0;
+            while u >= eps[ei].steps() {
+                u -= eps[ei].steps();
+                ei += 1;
+            }
+            picks.push((ei, u));
+        }
+        let windows: Vec<Window> = picks
+            .iter()
+            .map(|&(e, t)| window_for(e, t, self.cfg.intrinsic.horizon))
+            .collect();
+        let raw = rewards_for_windows(
+            &self.dpt.valid(),
+            &self.buffer,
+            &windows,
+            Some(normalizer),
+            self.cfg.intrinsic.batch,
+            &Device::flex(),
+        )?;
+        let norm = |o: &[f32]| -> Vec<f32> {
+            let mut x: Vec<f64> = o.iter().map(|&v| v as f64).collect();
+            normalizer.normalize(&mut x);
+            x.into_iter().map(|v| v as f32).collect()
+        };
+        let mut out = TransitionBatch {
+            obs: Vec::new(),
+            actions: Vec::new(),
+            rewards: raw.iter().map(|&r| self.scale(r)).collect(),
+            next_obs: Vec::new(),
+            terminal: Vec::new(),
+            continues: Vec::new(),
+        };
+        for &(e, t) in &picks {
+            let ep = &eps[e];
+            out.obs.extend(norm(ep.obs_at(t)));
+            out.actions.extend_from_slice(ep.action_at(t));
+            out.next_obs.extend(norm(ep.obs_at(t + 1)));
+            let last = t + 1 == ep.steps();
+            out.terminal
+                .push(last && ep.end == Some(EndReason::Terminated));
+            out.continues.push(!last);
+        }
+        Ok(out)
+    }
+}

@@ -1,0 +1,389 @@
+//! Stage 1 (spec 3.2, 3.2.3, 4.1-4.3, 5.1): reward-free curiosity pretraining of the DPT on one body.
+//!
+//! Rounds of: (a) collect `collect.n_envs x collect.n_steps` steps with the exploration agent on the body's tasks
+//! (cycled uniformly per episode, dead-end truncation on, Welford-normalised observations); (b) store the episodes
+//! whole in the trajectory buffer; (c) train the DPT by masked reconstruction on variable-length windows; (d)
+//! compute the intrinsic reward `||DPT(tau_{t-h+1:t})_{s_{t+1}} - s_{t+1}||^2` with the current DPT; (e) update the
+//! agent on those rewards. The task reward the envs return is dropped where it is received: it is never stored,
+//! never given to the agent or to the DPT, and never read by the dead-end rule (validated).
+//!
+//! Every round builds fresh envs from the seed stream `("pretrain-envs", round)` and restarts the agent's noise
+//! streams from the round index; episodes still running when a round's collection ends are cut there (stored with
+//! no end reason, bootstrapped by PPO). So the state at a round boundary is fully in the checkpoint (weights,
+//! optimiser moments, normalisers, buffer, counters) and a resumed run is bit-identical to an uninterrupted one.
+mod checkpoint;
+mod config;
+mod coverage;
+mod learner;
+mod probe;
+mod run;
+
+pub use checkpoint::{load_module, save_module};
+pub use config::*;
+pub use coverage::knn_entropy;
+pub use run::{Event, run};
+
+use crate::error::PipelineError;
+use bsp_agents::ddpg::{Ddpg, DdpgStats};
+use bsp_agents::policy::saturation_fraction;
+use bsp_agents::ppo::Ppo;
+use bsp_agents::rollout::{collect_segments, random_actions};
+use bsp_core::{ObsNormalizer, Welford};
+use bsp_core::{RandomState, derive_seed};
+use bsp_data::TrajectoryBuffer;
+use bsp_env::{EndReason, EnvSpec, VecEnv};
+use bsp_nn::optim::HostAdam;
+use bsp_nn::{Dpt, DptConfig};
+use burn::module::Module;
+use burn::tensor::Device;
+use learner::{Absorbed, Learner};
+use probe::Probe;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+/// What one round logged.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct RoundMetrics {
+    pub round: usize,
+    /// Environment control steps so far.
+    pub step: usize,
+    pub dpt_updates: usize,
+    /// Masked-reconstruction loss (the MLM part) and total DPT loss, means over this round's updates.
+    pub mlm_loss_train: f64,
+    pub dpt_loss_train: f64,
+    /// Masked-reconstruction loss on the held-out random-policy windows (fixed masks).
+    pub mlm_loss_heldout: f64,
+    /// Next-state squared error on the held-out random-policy windows, in units of the held-out set's own
+    /// per-dimension std (the same yardstick for every run of the body), and of predicting "no change".
+    pub next_state_error_heldout: f64,
+    pub copy_last_error_heldout: f64,
+    /// The round's intrinsic rewards (after the DPT's training, before any normalisation).
+    pub intrinsic_mean: f64,
+    pub intrinsic_std: f64,
+    pub intrinsic_max: f64,
+    /// Episodes (or parts of one) collected this round per task.
+    pub task_mix: BTreeMap<String, usize>,
+    /// How the round's episodes ended: time_limit, dead_end, terminated, round_end (cut by the round's end).
+    pub truncations: BTreeMap<String, usize>,
+    /// Share of applied action components with |a| >= 0.99.
+    pub action_saturation: f64,
+    /// Kozachenko-Leonenko k-NN entropy estimate (nats) of the round's visited states, standardised by the
+    /// held-out random-policy statistics.
+    pub coverage_knn_entropy: f64,
+    pub buffer_transitions: usize,
+    pub buffer_episodes: usize,
+    pub buffer_evicted: usize,
+    /// The explorer's own diagnostics (PPO: CleanRL names; DDPG: critic/actor losses).
+    pub agent: serde_json::Value,
+    pub seconds: Seconds,
+}
+
+/// Wall time of a round's phases (excluded when runs are compared for identity).
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct Seconds {
+    pub collect: f64,
+    pub dpt_train: f64,
+    pub intrinsic: f64,
+    pub agent: f64,
+    pub total: f64,
+}
+
+enum Explorer {
+    Ppo(Box<Ppo>),
+    Ddpg {
+        agent: Box<Ddpg>,
+        normalizer: ObsNormalizer,
+    },
+    Random {
+        normalizer: ObsNormalizer,
+    },
+}
+
+impl Explorer {
+    fn normalizer(&self) -> &ObsNormalizer {
+        match self {
+            Explorer::Ppo(p) => &p.normalizer,
+            Explorer::Ddpg { normalizer, .. } | Explorer::Random { normalizer } => normalizer,
+        }
+    }
+}
+
+/// Builds the envs of a round (replaceable in tests).
+pub type EnvFactory = Box<dyn Fn(&PretrainConfig, usize) -> Result<VecEnv, PipelineError>>;
+
+/// The round's envs as the configuration says: seed stream ("pretrain-envs", round).
+pub fn default_envs(cfg: &PretrainConfig, round: usize) -> Result<VecEnv, PipelineError> {
+    VecEnv::from_config(
+        &cfg.env,
+        cfg.collect.n_envs,
+        derive_seed(cfg.seed, "pretrain-envs", round as u64) as u64,
+        cfg.collect.threads,
+    )
+    .map_err(PipelineError::from)
+}
+
+pub struct Pretrainer {
+    pub cfg: PretrainConfig,
+    pub dpt_config: DptConfig,
+    learner: Learner,
+    explorer: Explorer,
+    envs: EnvFactory,
+    spec: EnvSpec,
+    /// Rounds completed.
+    pub round: usize,
+    pub steps: usize,
+}
+
+impl Pretrainer {
+    pub fn new(cfg: PretrainConfig) -> Result<Self, PipelineError> {
+        Self::with_env_factory(cfg, Box::new(default_envs))
+    }
+
+    pub fn with_env_factory(cfg: PretrainConfig, envs: EnvFactory) -> Result<Self, PipelineError> {
+        cfg.validate()?;
+        let first = envs(&cfg, 0)?;
+        let spec = first.spec().clone();
+        let (ds, da) = (spec.obs_dim, spec.act_dim);
+        let device = Device::flex().autodiff();
+        let dpt_config = cfg.dpt.config(ds, da);
+        let dpt = dpt_config.init(derive_seed(cfg.seed, "dpt", 0) as u64, &device)?;
+        let norm =
+            || ObsNormalizer::new(ds, Some(cfg.ppo.obs_clip), 1e-8).map_err(PipelineError::from);
+        let explorer = match cfg.algo {
+            Algo::Ppo => {
+                let rc = cfg.run_config();
+                let eval = VecEnv::from_config(&cfg.env, 1, 0, 1)?;
+                let mut ppo = Ppo::with_envs(rc, first, eval, device.clone(), None)?;
+                ppo.record = true;
+                Explorer::Ppo(Box::new(ppo))
+            }
+            Algo::Ddpg => Explorer::Ddpg {
+                agent: Box::new(Ddpg::new(
+                    cfg.ddpg.clone(),
+                    &cfg.actor,
+                    &cfg.critic,
+                    ds,
+                    da,
+                    spec.action_low.clone(),
+                    spec.action_high.clone(),
+                    cfg.seed,
+                    device.clone(),
+                )?),
+                normalizer: norm()?,
+            },
+            Algo::Random => Explorer::Random {
+                normalizer: norm()?,
+            },
+        };
+        let probe = Probe::new(&cfg, &spec)?;
+        let learner = Learner {
+            optim: HostAdam::new(cfg.dpt_train.adam_eps)
+                .with_weight_decay(cfg.dpt_train.weight_decay),
+            buffer: TrajectoryBuffer::new(cfg.buffer_capacity),
+            intrinsic_stats: Welford::new(1),
+            probe,
+            updates: 0,
+            dpt,
+            device,
+            cfg: cfg.clone(),
+        };
+        Ok(Self {
+            cfg,
+            dpt_config,
+            learner,
+            explorer,
+            envs,
+            spec,
+            round: 0,
+            steps: 0,
+        })
+    }
+
+    pub fn dpt(&self) -> &Dpt {
+        &self.learner.dpt
+    }
+
+    pub fn normalizer(&self) -> &ObsNormalizer {
+        self.explorer.normalizer()
+    }
+
+    pub fn buffer(&self) -> &TrajectoryBuffer {
+        &self.learner.buffer
+    }
+
+    /// One round: collect, store, train the DPT, intrinsic rewards, agent update.
+    pub fn round(&mut self) -> Result<RoundMetrics, PipelineError> {
+        let r = self.round;
+        let t0 = Instant::now();
+        let mut envs = (self.envs)(&self.cfg, r)?;
+        let learner = &mut self.learner;
+        let mut seconds = Seconds::default();
+        let mut segments_seen = Vec::new();
+        let mut absorbed = Absorbed::default();
+        let agent = match &mut self.explorer {
+            Explorer::Ppo(ppo) => {
+                ppo.set_envs(envs, r as u64)?;
+                let total_rows = self.cfg.collect.n_envs * self.cfg.collect.n_steps;
+                let stats = ppo.iterate_with(|segments, normalizer| {
+                    let a = learner.absorb(&segments, normalizer, r)?;
+                    let mut rewards = vec![0.0f32; total_rows];
+                    for (s, rs) in segments.iter().zip(&a.rewards) {
+                        for (&row, &x) in s.rows.iter().zip(rs) {
+                            rewards[row] = learner.scale(x);
+                        }
+                    }
+                    absorbed = a;
+                    segments_seen = segments;
+                    Ok::<_, PipelineError>(Some(rewards))
+                })?;
+                seconds.collect = stats.collect_seconds;
+                seconds.agent = stats.update_seconds;
+                serde_json::json!({
+                    "policy_loss": stats.policy_loss,
+                    "value_loss": stats.value_loss,
+                    "entropy_loss": stats.entropy_loss,
+                    "smoothness_loss": stats.smoothness_loss,
+                    "approx_kl": stats.approx_kl,
+                    "clip_fraction": stats.clip_fraction,
+                    "explained_variance": stats.explained_variance,
+                    "log_std_mean": stats.log_std_mean,
+                    "grad_norm": stats.grad_norm,
+                    "minibatches": stats.minibatches,
+                })
+            }
+            Explorer::Ddpg { agent, normalizer } => {
+                let tc = Instant::now();
+                let acting = agent.acting();
+                let mut noise =
+                    RandomState::new(derive_seed(self.cfg.seed, "ddpg-noise", r as u64));
+                let segments =
+                    collect_segments(&mut envs, self.cfg.collect.n_steps, normalizer, |obs| {
+                        agent.explore(&acting, obs, &mut noise)
+                    })?;
+                seconds.collect = tc.elapsed().as_secs_f64();
+                absorbed = learner.absorb(&segments, normalizer, r)?;
+                segments_seen = segments;
+                let ta = Instant::now();
+                let mut rng = RandomState::new(derive_seed(self.cfg.seed, "ddpg-sample", r as u64));
+                let mut st = DdpgStats::default();
+                let n = self.cfg.ddpg.updates_per_round;
+                for _ in 0..n {
+                    let b = learner.sample_transitions(
+                        self.cfg.ddpg.batch_size,
+                        normalizer,
+                        &mut rng,
+                    )?;
+                    let [c, a, q, s] = agent.update(&b)?;
+                    st.critic_loss += c / n as f64;
+                    st.actor_loss += a / n as f64;
+                    st.q_mean += q / n as f64;
+                    st.smoothness_loss += s / n as f64;
+                }
+                st.updates = agent.updates;
+                seconds.agent = ta.elapsed().as_secs_f64();
+                serde_json::to_value(&st).expect("stats serialise")
+            }
+            Explorer::Random { normalizer } => {
+                let tc = Instant::now();
+                let mut rng =
+                    RandomState::new(derive_seed(self.cfg.seed, "random-actions", r as u64));
+                let spec = &self.spec;
+                let segments =
+                    collect_segments(&mut envs, self.cfg.collect.n_steps, normalizer, |obs| {
+                        random_actions(spec, obs.len() / spec.obs_dim, &mut rng)
+                    })?;
+                seconds.collect = tc.elapsed().as_secs_f64();
+                absorbed = learner.absorb(&segments, normalizer, r)?;
+                segments_seen = segments;
+                serde_json::json!({})
+            }
+        };
+        seconds.dpt_train = absorbed.dpt_seconds;
+        seconds.intrinsic = absorbed.intrinsic_seconds;
+        self.round += 1;
+        self.steps += self.cfg.steps_per_round();
+        let normalizer = self.explorer.normalizer();
+        let (mlm_h, err_h, copy_h) = self.learner.probe.evaluate(
+            &self.learner.dpt.valid(),
+            normalizer,
+            &self.cfg.dpt_train.mask,
+        );
+        let all: Vec<f64> = absorbed
+            .rewards
+            .iter()
+            .flatten()
+            .map(|&x| x as f64)
+            .collect();
+        let mean = all.iter().sum::<f64>() / all.len().max(1) as f64;
+        let std =
+            (all.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / all.len().max(1) as f64).sqrt();
+        let mut task_mix = BTreeMap::new();
+        let mut truncations: BTreeMap<String, usize> =
+            ["time_limit", "dead_end", "terminated", "round_end"]
+                .iter()
+                .map(|k| (k.to_string(), 0))
+                .collect();
+        let mut actions = Vec::new();
+        let mut states = Vec::new();
+        for s in &segments_seen {
+            *task_mix
+                .entry(s.episode.task.name().to_string())
+                .or_insert(0) += 1;
+            let k = match s.episode.end {
+                Some(EndReason::TimeLimit) => "time_limit",
+                Some(EndReason::DeadEnd) => "dead_end",
+                Some(EndReason::Terminated) => "terminated",
+                None => "round_end",
+            };
+            *truncations.get_mut(k).expect("known key") += 1;
+            actions.extend(s.episode.actions.iter().map(|&a| a as f64));
+            for t in 0..s.episode.steps() {
+                states.push(s.episode.obs_at(t));
+            }
+        }
+        let ds = self.spec.obs_dim;
+        let mut crng = RandomState::new(derive_seed(self.cfg.seed, "coverage", r as u64));
+        let m = self.cfg.probe.coverage_states.min(states.len());
+        let mut pts = Vec::with_capacity(m * ds);
+        for _ in 0..m {
+            let o = states[crng.below(states.len())];
+            for j in 0..ds {
+                pts.push((o[j] as f64 - self.learner.probe.mean[j]) / self.learner.probe.std[j]);
+            }
+        }
+        let coverage = if m > self.cfg.probe.knn {
+            knn_entropy(&pts, ds, self.cfg.probe.knn)
+        } else {
+            f64::NAN
+        };
+        seconds.total = t0.elapsed().as_secs_f64();
+        let b = &self.learner.buffer;
+        Ok(RoundMetrics {
+            round: self.round,
+            step: self.steps,
+            dpt_updates: self.learner.updates,
+            mlm_loss_train: absorbed.mlm,
+            dpt_loss_train: absorbed.loss,
+            mlm_loss_heldout: mlm_h,
+            next_state_error_heldout: err_h,
+            copy_last_error_heldout: copy_h,
+            intrinsic_mean: mean,
+            intrinsic_std: std,
+            intrinsic_max: all.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            task_mix,
+            truncations,
+            action_saturation: saturation_fraction(&actions),
+            coverage_knn_entropy: coverage,
+            buffer_transitions: b.transitions(),
+            buffer_episodes: b.episodes().len(),
+            buffer_evicted: b.evicted(),
+            agent,
+            seconds,
+        })
+    }
+}
+
+fn io(path: &Path, e: impl std::fmt::Display) -> PipelineError {
+    PipelineError::file(path, e)
+}

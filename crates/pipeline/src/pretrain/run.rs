@@ -1,0 +1,116 @@
+//! A pretraining run directory: config, metrics, checkpoints, the DPT for fine-tuning; resumable.
+use super::*;
+use crate::error::PipelineError;
+use bsp_core::write_atomic;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// What the caller is told as the run goes.
+pub enum Event<'a> {
+    /// The run (re)starts at this round of `cfg.rounds`.
+    Start {
+        round: usize,
+    },
+    Round(&'a RoundMetrics),
+}
+
+/// Runs `cfg` into the new directory `out`, or, with `resume`, continues the run in `out` from its last checkpoint
+/// (its own config.toml; `cfg` is ignored). Directory: config.toml, metrics.jsonl (one line per round),
+/// checkpoints/round-NNNNN/ (the full state; `checkpoints/latest` names the newest), dpt/ (the latest DPT with its
+/// normaliser, for fine-tuning), buffer.json (buffer statistics).
+pub fn run(
+    cfg: Option<PretrainConfig>,
+    out: &Path,
+    resume: bool,
+    mut on_event: impl FnMut(Event),
+) -> Result<PathBuf, PipelineError> {
+    let metrics_path = out.join("metrics.jsonl");
+    let cfg_path = out.join("config.toml");
+    let (cfg, start) = if resume {
+        let text = std::fs::read_to_string(&cfg_path).map_err(|e| {
+            io(
+                &cfg_path,
+                format!("cannot read ({e}); is this a pretraining run directory?"),
+            )
+        })?;
+        let cfg = PretrainConfig::parse(&text, &[])?;
+        let latest = std::fs::read_to_string(out.join("checkpoints").join("latest")).ok();
+        (cfg, latest.map(|l| out.join("checkpoints").join(l.trim())))
+    } else {
+        let cfg = cfg.ok_or(PipelineError::Config("no configuration given".into()))?;
+        if metrics_path.exists() {
+            return Err(PipelineError::RunDir(format!(
+                "{} already holds a pretraining run; continue it with --resume, or choose another --out",
+                out.display()
+            )));
+        }
+        std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
+        write_atomic(&cfg_path, cfg.to_toml().as_bytes()).map_err(|e| io(&cfg_path, e))?;
+        (cfg, None)
+    };
+    let mut p = Pretrainer::new(cfg)?;
+    // Metrics lines past the checkpoint are from rounds that will be run again.
+    let mut kept = String::new();
+    if let Some(dir) = &start {
+        p.load(dir)?;
+        let text = std::fs::read_to_string(&metrics_path).unwrap_or_default();
+        for line in text.lines() {
+            let m: RoundMetrics = serde_json::from_str(line).map_err(|e| io(&metrics_path, e))?;
+            if m.round <= p.round {
+                kept.push_str(line);
+                kept.push('\n');
+            }
+        }
+    }
+    write_atomic(&metrics_path, kept.as_bytes()).map_err(|e| io(&metrics_path, e))?;
+    let mut metrics = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&metrics_path)
+        .map_err(|e| io(&metrics_path, e))?;
+    on_event(Event::Start { round: p.round });
+    let ckpts = out.join("checkpoints");
+    while p.round < p.cfg.rounds {
+        let m = p.round()?;
+        writeln!(
+            metrics,
+            "{}",
+            serde_json::to_string(&m).expect("serialises")
+        )
+        .map_err(|e| io(&metrics_path, e))?;
+        metrics.flush().map_err(|e| io(&metrics_path, e))?;
+        if p.round % p.cfg.checkpoint_every == 0 || p.round == p.cfg.rounds {
+            let name = format!("round-{:05}", p.round);
+            p.save(&ckpts.join(&name))?;
+            write_atomic(&ckpts.join("latest"), name.as_bytes()).map_err(|e| io(&ckpts, e))?;
+            for old in std::fs::read_dir(&ckpts)
+                .map_err(|e| io(&ckpts, e))?
+                .flatten()
+            {
+                let n = old.file_name().to_string_lossy().to_string();
+                if n.starts_with("round-") && n != name {
+                    std::fs::remove_dir_all(old.path()).map_err(|e| io(&old.path(), e))?;
+                }
+            }
+            // The DPT for fine-tuning, beside the checkpoint.
+            let dpt = out.join("dpt");
+            bsp_nn::checkpoint::save(p.dpt(), &p.dpt_config, &dpt)?;
+            p.normalizer().save(&dpt.join("normalizer.json"))?;
+        }
+        on_event(Event::Round(&m));
+    }
+    let b = p.buffer();
+    let stats = serde_json::json!({
+        "episodes": b.episodes().len(),
+        "transitions": b.transitions(),
+        "evicted": b.evicted(),
+        "bytes_per_transition": b.bytes_per_transition(),
+        "capacity": p.cfg.buffer_capacity,
+    });
+    let bpath = out.join("buffer.json");
+    write_atomic(
+        &bpath,
+        &serde_json::to_vec_pretty(&stats).expect("serialises"),
+    )
+    .map_err(|e| io(&bpath, e))?;
+    Ok(out.join("dpt"))
+}
