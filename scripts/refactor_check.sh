@@ -36,7 +36,8 @@ else
     touch crates/cli/src/main.rs
 fi
 
-# --- every command, short, into $work/<side>/
+# --- every command, short, into $work/<side>/; the report on a copy of every committed results directory (the
+# experiments themselves take hours: their aggregation and report are what this checks)
 run_all() {
     local bin=$1 out=$2
     mkdir -p "$out"
@@ -63,6 +64,13 @@ run_all() {
     "$bin" finetune --task walker-walk --init random --out "$out/finetune-random" "${fine[@]}" \
         --set finetune.freeze_backbone_updates=1 --log >/dev/null
     "$bin" env record --task walker --steps 1500 --out "$out/record" --seed 3 >/dev/null
+    local res
+    for res in results/*/; do
+        cp -r "$res" "$out/report-$(basename "$res")"
+        "$bin" report "$out/report-$(basename "$res")" >/dev/null
+    done
+    # The returns of `bsp rollout`, without its speed column.
+    "$bin" rollout --task walker-stand,humanoid-run --seed 3 | awk '{print $1, $2, $3}' >"$out/rollout.txt"
     "$bin" dpt train --data "$out/record" --out "$out/dpt-train" --steps 6 --batch 8 --eval-every 3 >/dev/null
 }
 echo "refactor check: running the commands with $rev's binary"
@@ -101,6 +109,13 @@ for rel in files:
         bad.append(f"{rel}: only in {'new' if b.exists() else 'base'}")
     elif content(a, base) != content(b, new):
         bad.append(f"{rel}: differs")
+# The working tree's report leaves every committed results file as it is.
+root = pathlib.Path.cwd() / "results"
+for res in sorted(p for p in root.iterdir() if p.is_dir()):
+    for f in sorted(p for p in res.rglob("*") if p.is_file()):
+        regenerated = new / f"report-{res.name}" / f.relative_to(res)
+        if regenerated.read_bytes() != f.read_bytes():
+            bad.append(f"results/{res.name}/{f.relative_to(res)}: changed by bsp report")
 print(f"refactor check: {len(files)} files compared, {len(bad)} differ")
 for line in bad:
     print("  " + line)

@@ -1,10 +1,8 @@
 //! `bsp dpt train`: the DPT trained by masked reconstruction on recorded trajectories.
-use anyhow::{Context, Result};
-use bsp_data::Dataset;
-use bsp_nn::{DptConfig, TrainConfig, Trainer};
-use burn::tensor::Device;
+use anyhow::Result;
+use bsp_nn::TrainConfig;
+use bsp_nn::run::Event;
 use clap::Subcommand;
-use std::io::Write;
 use std::path::PathBuf;
 
 #[derive(Subcommand)]
@@ -39,14 +37,6 @@ pub enum DptCommand {
     },
 }
 
-#[derive(serde::Serialize)]
-struct Resolved<'a> {
-    seed: u64,
-    data: String,
-    model: &'a DptConfig,
-    train: &'a TrainConfig,
-}
-
 pub fn run(cmd: DptCommand) -> Result<()> {
     let DptCommand::Train {
         data,
@@ -58,8 +48,6 @@ pub fn run(cmd: DptCommand) -> Result<()> {
         lr,
         next_state_weight,
     } = cmd;
-    let dataset = Dataset::load(&data)?;
-    let model_cfg = DptConfig::new(dataset.meta.obs_dim, dataset.meta.act_dim);
     let mut cfg = TrainConfig::default();
     cfg.steps = steps.unwrap_or(cfg.steps);
     cfg.batch = batch.unwrap_or(cfg.batch);
@@ -70,33 +58,6 @@ pub fn run(cmd: DptCommand) -> Result<()> {
         .file_name()
         .map_or("data".into(), |n| n.to_string_lossy().into_owned());
     let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/dpt-{name}-seed{seed}")));
-    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    let resolved = Resolved {
-        seed,
-        data: data.display().to_string(),
-        model: &model_cfg,
-        train: &cfg,
-    };
-    let cpath = out.join("config.toml");
-    bsp_core::write_atomic(&cpath, toml::to_string(&resolved)?.as_bytes())
-        .with_context(|| format!("cannot write {}", cpath.display()))?;
-    let episodes = dataset.episodes.len();
-    let mut trainer = Trainer::new(
-        &model_cfg,
-        cfg.clone(),
-        dataset.episodes,
-        seed,
-        Device::flex().autodiff(),
-    )?;
-    let (before, copy) = trainer.evaluate();
-    println!(
-        "{episodes} episodes; held-out next-state error before training {before:.4}, copy-last-state baseline {copy:.4}"
-    );
-    let mpath = out.join("metrics.jsonl");
-    let mut metrics = std::fs::File::create(&mpath)
-        .with_context(|| format!("cannot create {}", mpath.display()))?;
-    // The first failed write of a metrics line, reported as the command's error once training ends.
-    let mut write_error: Option<std::io::Error> = None;
     let bar = indicatif::ProgressBar::new(cfg.steps as u64).with_style(
         indicatif::ProgressStyle::with_template(
             "training {bar:40} {pos}/{len} updates ({per_sec}, eta {eta}) {msg}",
@@ -104,28 +65,25 @@ pub fn run(cmd: DptCommand) -> Result<()> {
         .expect("valid template"),
     );
     let start = std::time::Instant::now();
-    let last = trainer
-        .run(|e| {
+    let done = bsp_nn::run::train(&data, cfg, seed, &out, |e| match e {
+        Event::Start {
+            episodes,
+            before,
+            copy_last,
+        } => println!(
+            "{episodes} episodes; held-out next-state error before training {before:.4}, copy-last-state baseline {copy_last:.4}"
+        ),
+        Event::Eval(e) => {
             bar.set_position(e.step as u64);
-            bar.set_message(format!("held-out {:.4} (copy-last {:.4})", e.heldout_next_state_error, e.copy_last_error));
-            let line = serde_json::json!({"step": e.step, "train_loss": e.train_loss,
-                "heldout_next_state_error": e.heldout_next_state_error, "copy_last_error": e.copy_last_error,
-                "seconds": start.elapsed().as_secs_f64()});
-            if write_error.is_none()
-                && let Err(err) = writeln!(metrics, "{line}").and_then(|_| metrics.flush())
-            {
-                write_error = Some(err);
-            }
-        })
-        ?;
-    if let Some(e) = write_error {
-        return Err(e).with_context(|| format!("cannot write {}", mpath.display()));
-    }
+            bar.set_message(format!(
+                "held-out {:.4} (copy-last {:.4})",
+                e.heldout_next_state_error, e.copy_last_error
+            ));
+        }
+    })?;
     bar.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
-    let ckpt = out.join("checkpoints/final");
-    bsp_nn::checkpoint::save(&trainer.model, &model_cfg, &ckpt)?;
-    trainer.normalizer.save(&ckpt.join("normalizer.json"))?;
+    let last = &done.last;
     println!(
         "after {} updates ({:.0} s, {:.1} updates/s): held-out next-state error {:.4} vs copy-last-state {:.4} ({:.1}% of it); \
          metrics in {}, checkpoint in {}",
@@ -135,8 +93,8 @@ pub fn run(cmd: DptCommand) -> Result<()> {
         last.heldout_next_state_error,
         last.copy_last_error,
         100.0 * last.heldout_next_state_error / last.copy_last_error,
-        out.join("metrics.jsonl").display(),
-        ckpt.display()
+        done.metrics.display(),
+        done.checkpoint.display()
     );
     Ok(())
 }

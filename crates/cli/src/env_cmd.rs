@@ -55,70 +55,26 @@ pub struct RecordArgs {
 }
 
 fn record(args: RecordArgs) -> Result<()> {
-    use bsp_core::{RandomState, derive_seed};
-    use bsp_data::record::{DatasetMeta, EpisodeMeta};
-    use bsp_data::{Dataset, Episode};
-    use bsp_env::wrappers::EnvConfig;
-    use bsp_env::{load_model, model_dir};
-    anyhow::ensure!(args.steps >= 1, "--steps must be at least 1");
-    let cfg = EnvConfig {
-        task: args.task.clone(),
-        ..Default::default()
-    };
-    let (body, _) = cfg.tasks()?;
-    let mut env = cfg.build(
-        load_model(body, &model_dir())?,
-        derive_seed(args.seed, "record-env", 0),
-    )?;
-    let mut policy = RandomState::new(derive_seed(args.seed, "record-policy", 0));
-    let spec = env.spec().clone();
-    let mut meta = DatasetMeta::new(&args.task, "random", args.seed, &spec);
-    let mut episodes = Vec::new();
     let bar = indicatif::ProgressBar::new(args.steps as u64).with_style(
         indicatif::ProgressStyle::with_template(
             "recording {bar:40} {pos}/{len} steps ({per_sec}, eta {eta})",
         )
         .expect("valid template"),
     );
-    let mut action = vec![0.0; spec.act_dim];
-    let mut done_steps = 0;
-    while done_steps < args.steps {
-        let r = env.reset(None)?;
-        let mut ep = Episode::new(r.info.task, &r.obs, spec.act_dim);
-        while done_steps < args.steps {
-            for (a, (lo, hi)) in action
-                .iter_mut()
-                .zip(spec.action_low.iter().zip(&spec.action_high))
-            {
-                *a = policy.uniform(lo.max(-1.0), hi.min(1.0));
-            }
-            let t = env.step(&action)?;
-            ep.push(&action, t.reward, &t.obs);
-            done_steps += 1;
-            if t.done() {
-                ep.end = t.info.end;
-                break;
-            }
-        }
-        bar.set_position(done_steps as u64);
-        meta.episodes.push(EpisodeMeta {
-            task: ep.task.name().into(),
-            steps: ep.steps(),
-            end: ep.end,
-        });
-        episodes.push(ep);
-    }
+    let dataset = bsp_data::record::record_random(&args.task, args.steps, args.seed, |n| {
+        bar.set_position(n as u64)
+    })?;
     bar.finish_and_clear();
-    let complete: Vec<f64> = episodes
+    let complete: Vec<f64> = dataset
+        .episodes
         .iter()
         .filter(|e| e.end.is_some())
         .map(|e| e.rewards.iter().map(|&r| r as f64).sum())
         .collect();
-    let dataset = Dataset { meta, episodes };
     dataset.save(&args.out)?;
     println!(
         "recorded {} steps in {} episodes ({} complete, mean return {:.1}) to {}",
-        done_steps,
+        dataset.episodes.iter().map(|e| e.steps()).sum::<usize>(),
         dataset.episodes.len(),
         complete.len(),
         complete.iter().sum::<f64>() / complete.len().max(1) as f64,

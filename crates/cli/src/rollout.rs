@@ -1,9 +1,7 @@
 //! `bsp rollout`: uniform-random-policy episodes of every task, with returns and speed.
 use anyhow::Result;
-use bsp_core::{RandomState, derive_seed};
-use bsp_env::{ControlEnv, Env, TaskId};
+use bsp_env::TaskId;
 use clap::Args;
-use std::time::Instant;
 
 #[derive(Args)]
 pub struct RolloutArgs {
@@ -34,37 +32,15 @@ pub fn run(args: RolloutArgs) -> Result<()> {
         "task", "mean return", "min return", "env steps/s"
     );
     for (i, &task) in tasks.iter().enumerate() {
-        let mut env = ControlEnv::new(task, derive_seed(args.seed, "rollout-env", i as u64))?;
-        let mut policy = RandomState::new(derive_seed(args.seed, "rollout-policy", i as u64));
-        let act_dim = env.spec().act_dim;
-        let mut action = vec![0.0; act_dim];
-        let mut returns = Vec::with_capacity(args.episodes);
-        let (mut steps, start) = (0usize, Instant::now());
-        for _ in 0..args.episodes {
-            env.reset(None)?;
-            let mut ret = 0.0;
-            loop {
-                action
-                    .iter_mut()
-                    .for_each(|a| *a = policy.uniform(-1.0, 1.0));
-                let t = env.step(&action)?;
-                ret += t.reward;
-                steps += 1;
-                if t.done() {
-                    break;
-                }
-            }
-            returns.push(ret);
-        }
-        let secs = start.elapsed().as_secs_f64();
-        let mean = returns.iter().sum::<f64>() / returns.len() as f64;
-        let min = returns.iter().copied().fold(f64::INFINITY, f64::min);
+        let r = bsp_lab::rollout::random_rollouts(task, i as u64, args.episodes, args.seed)?;
+        let mean = r.returns.iter().sum::<f64>() / r.returns.len() as f64;
+        let min = r.returns.iter().copied().fold(f64::INFINITY, f64::min);
         println!(
             "{:<16} {:>12.2} {:>12.2} {:>14.0}",
             task.name(),
             mean,
             min,
-            steps as f64 / secs
+            r.steps_per_second
         );
     }
     Ok(())

@@ -23,6 +23,8 @@ pub enum DataError {
     /// A configuration value out of range (the message names it).
     #[error("{0}")]
     Config(String),
+    #[error(transparent)]
+    Env(#[from] bsp_env::EnvError),
 }
 
 /// What `meta.json` holds.
@@ -212,4 +214,64 @@ impl DatasetMeta {
             episodes: Vec::new(),
         }
     }
+}
+
+/// Records `steps` control steps of the uniform random policy (actions in the bounds, clipped to [-1, 1]) on
+/// `task` (a task, or a body to cycle its tasks per episode) as a dataset; the last episode is cut short if it
+/// does not fit. The env's stream is `("record-env", 0)` and the policy's `("record-policy", 0)` of `seed`;
+/// `progress` is told the steps recorded after each episode.
+pub fn record_random(
+    task: &str,
+    steps: usize,
+    seed: u64,
+    mut progress: impl FnMut(usize),
+) -> Result<Dataset, DataError> {
+    use bsp_core::{RandomState, derive_seed};
+    use bsp_env::wrappers::EnvConfig;
+    use bsp_env::{Env, load_model, model_dir};
+    if steps == 0 {
+        return Err(DataError::Config("--steps must be at least 1".into()));
+    }
+    let cfg = EnvConfig {
+        task: task.to_string(),
+        ..Default::default()
+    };
+    let (body, _) = cfg.tasks()?;
+    let mut env = cfg.build(
+        load_model(body, &model_dir())?,
+        derive_seed(seed, "record-env", 0),
+    )?;
+    let mut policy = RandomState::new(derive_seed(seed, "record-policy", 0));
+    let spec = env.spec().clone();
+    let mut meta = DatasetMeta::new(task, "random", seed, &spec);
+    let mut episodes = Vec::new();
+    let mut action = vec![0.0; spec.act_dim];
+    let mut done_steps = 0;
+    while done_steps < steps {
+        let r = env.reset(None)?;
+        let mut ep = Episode::new(r.info.task, &r.obs, spec.act_dim);
+        while done_steps < steps {
+            for (a, (lo, hi)) in action
+                .iter_mut()
+                .zip(spec.action_low.iter().zip(&spec.action_high))
+            {
+                *a = policy.uniform(lo.max(-1.0), hi.min(1.0));
+            }
+            let t = env.step(&action)?;
+            ep.push(&action, t.reward, &t.obs);
+            done_steps += 1;
+            if t.done() {
+                ep.end = t.info.end;
+                break;
+            }
+        }
+        progress(done_steps);
+        meta.episodes.push(EpisodeMeta {
+            task: ep.task.name().into(),
+            steps: ep.steps(),
+            end: ep.end,
+        });
+        episodes.push(ep);
+    }
+    Ok(Dataset { meta, episodes })
 }

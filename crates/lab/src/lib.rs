@@ -10,6 +10,7 @@ pub mod experiment_pretrain;
 pub mod jobs;
 pub mod report;
 pub mod results;
+pub mod rollout;
 
 use std::path::PathBuf;
 

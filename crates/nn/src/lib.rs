@@ -6,6 +6,7 @@ pub mod dpt;
 pub mod error;
 pub mod intrinsic;
 pub mod positional;
+pub mod run;
 pub mod simnorm;
 pub mod train;
 
