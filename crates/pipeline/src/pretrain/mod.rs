@@ -19,7 +19,10 @@ mod probe;
 mod run;
 
 pub use checkpoint::{load_module, save_module};
-pub use config::*;
+pub use config::{
+    Algo, CollectConfig, DptTrainConfig, IntrinsicConfig, PretrainConfig, ProbeConfig, preset,
+    resolve,
+};
 pub use coverage::knn_entropy;
 pub use run::{Event, run};
 
