@@ -1,5 +1,5 @@
 //! `bsp train --algo ppo --task T`: a PPO run into a run directory (see `bsp_agents::run`).
-use anyhow::{Context, Result, bail};
+use anyhow::Result;
 use bsp_agents::RunConfig;
 use bsp_agents::run::Event;
 use clap::{Args, ValueEnum};
@@ -31,25 +31,21 @@ pub struct TrainArgs {
     pub log: bool,
 }
 
-/// The base text of a run's configuration: the file given, or the task's preset.
-pub fn base_config(task: &str, config: Option<&PathBuf>) -> Result<String> {
-    match config {
-        Some(p) => std::fs::read_to_string(p)
-            .with_context(|| format!("cannot read the config {}", p.display())),
-        None => match bsp_agents::config::preset(task) {
-            Some(t) => Ok(t.to_string()),
-            None => bail!(
-                "no preset for task {task:?} (presets: walker-stand, walker-walk, walker-run); pass --config FILE"
-            ),
-        },
-    }
-}
-
 pub fn run(args: TrainArgs) -> Result<()> {
     let Algo::Ppo = args.algo;
     let mut sets = vec![format!("env.task={:?}", args.task)];
     sets.extend(args.sets.iter().cloned());
-    let cfg = RunConfig::parse(&base_config(&args.task, args.config.as_ref())?, &sets)?;
+    let text = bsp_pipeline::config_text(
+        args.config.as_deref(),
+        bsp_agents::config::preset(&args.task),
+        || {
+            format!(
+                "no preset for task {:?} (presets: walker-stand, walker-walk, walker-run); pass --config FILE",
+                args.task
+            )
+        },
+    )?;
+    let cfg = RunConfig::parse(&text, &sets)?;
     let out = args
         .out
         .unwrap_or_else(|| PathBuf::from(format!("runs/ppo-{}-seed{}", cfg.env.task, cfg.seed)));

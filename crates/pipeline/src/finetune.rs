@@ -29,20 +29,12 @@ pub fn config(
     config: Option<&Path>,
     sets: &[String],
 ) -> Result<RunConfig, PipelineError> {
-    let text = match config {
-        Some(p) => std::fs::read_to_string(p).map_err(|e| {
-            PipelineError::Config(format!("cannot read the config {}: {e}", p.display()))
-        })?,
-        None => match preset(task) {
-            Some(t) => t.to_string(),
-            None => {
-                return Err(PipelineError::Config(format!(
-                    "no fine-tuning preset for task {task:?} (presets: walker-stand, walker-walk, walker-run); pass \
-                     --config FILE"
-                )));
-            }
-        },
-    };
+    let text = crate::config_text(config, preset(task), || {
+        format!(
+            "no fine-tuning preset for task {task:?} (presets: walker-stand, walker-walk, walker-run); pass \
+             --config FILE"
+        )
+    })?;
     if init != "random" && !Path::new(init).join("dpt").join("model.json").exists() {
         return Err(PipelineError::RunDir(format!(
             "--init {init}: not a pretraining run directory (no dpt/model.json); run `bsp pretrain` first or pass \

@@ -6,3 +6,21 @@ pub mod finetune;
 pub mod pretrain;
 
 pub use error::PipelineError;
+
+use std::path::Path;
+
+/// The base text of a run's configuration: the file `config` if given, else `preset`; `no_preset` is the error
+/// message when there is neither.
+pub fn config_text(
+    config: Option<&Path>,
+    preset: Option<&'static str>,
+    no_preset: impl FnOnce() -> String,
+) -> Result<String, PipelineError> {
+    match (config, preset) {
+        (Some(p), _) => std::fs::read_to_string(p).map_err(|e| {
+            PipelineError::Config(format!("cannot read the config {}: {e}", p.display()))
+        }),
+        (None, Some(t)) => Ok(t.to_string()),
+        (None, None) => Err(PipelineError::Config(no_preset())),
+    }
+}

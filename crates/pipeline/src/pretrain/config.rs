@@ -373,19 +373,9 @@ pub fn resolve(
     config: Option<&Path>,
     sets: &[String],
 ) -> Result<PretrainConfig, PipelineError> {
-    let text = match config {
-        Some(p) => std::fs::read_to_string(p).map_err(|e| {
-            PipelineError::Config(format!("cannot read the config {}: {e}", p.display()))
-        })?,
-        None => match preset(body) {
-            Some(t) => t.to_string(),
-            None => {
-                return Err(PipelineError::Config(format!(
-                    "no preset for body {body:?} (presets: walker, humanoid); pass --config FILE"
-                )));
-            }
-        },
-    };
+    let text = crate::config_text(config, preset(body), || {
+        format!("no preset for body {body:?} (presets: walker, humanoid); pass --config FILE")
+    })?;
     let mut all = vec![
         format!("env.task={body:?}"),
         format!("algo={:?}", algo.name()),
