@@ -33,7 +33,9 @@ else
     # different paths, so their artifacts live side by side); only target/release/bsp is overwritten.
     (cd "$work/base-src" && CARGO_TARGET_DIR="$root/target" cargo build --release --locked --bin bsp)
     cp "$root/target/release/bsp" "$work/bsp-base"
+    # Put the working tree's binary back in target/release/.
     touch crates/cli/src/main.rs
+    cargo build --release --locked --bin bsp
 fi
 
 # --- every command, short, into $work/<side>/; the report on a copy of every committed results directory (the
