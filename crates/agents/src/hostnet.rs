@@ -15,83 +15,8 @@ use std::collections::HashMap;
 
 const LOG_2PI: f32 = 1.837_877_1;
 
-/// `c[m, n] (+)= a[m, k] b[k, n]`, `c` row-major; `a` and `b` addressed by (row stride, column stride), so
-/// transposed operands cost nothing. Single-threaded (deterministic).
-#[allow(clippy::too_many_arguments)]
-fn matmul(
-    m: usize,
-    n: usize,
-    k: usize,
-    c: &mut [f32],
-    accumulate: bool,
-    a: &[f32],
-    (a_rs, a_cs): (usize, usize),
-    b: &[f32],
-    (b_rs, b_cs): (usize, usize),
-) {
-    assert!(c.len() >= m * n, "matmul: output too small");
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            c[..m * n].fill(0.0);
-        }
-        return;
-    }
-    assert!(
-        a.len() > (m - 1) * a_rs + (k - 1) * a_cs,
-        "matmul: lhs too small"
-    );
-    assert!(
-        b.len() > (k - 1) * b_rs + (n - 1) * b_cs,
-        "matmul: rhs too small"
-    );
-    // SAFETY: the asserts above keep every index the kernel reads or writes inside the slices.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            c.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            a.as_ptr(),
-            a_cs as isize,
-            a_rs as isize,
-            b.as_ptr(),
-            b_cs as isize,
-            b_rs as isize,
-            1.0f32,
-            1.0f32,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        )
-    }
-}
-
-/// tanh as a rational function (Eigen's `ptanh` for float: odd degree-13 over even degree-6 polynomial on
-/// [-7.9053, 7.9053], saturating outside): branch-free, so loops over it vectorise, where libm's `tanhf` (through
-/// `expm1f`) was a third of an SB3-default PPO run's time. Within 5e-7 of the exact value, a few ulps (a test checks).
-#[inline]
-pub fn tanh(x: f32) -> f32 {
-    let x = x.clamp(-7.905_311, 7.905_311);
-    let x2 = x * x;
-    let mut p = x2 * -2.760_768_5e-16 + 2.000_188e-13;
-    p = p * x2 + -8.604_672e-11;
-    p = p * x2 + 5.122_297e-8;
-    p = p * x2 + 1.485_722_4e-5;
-    p = p * x2 + 6.372_619_3e-4;
-    p = p * x2 + 4.893_524_6e-3;
-    let p = x * p;
-    let mut q = x2 * 1.198_258_4e-6 + 1.185_347_1e-4;
-    q = q * x2 + 2.268_434_6e-3;
-    q = q * x2 + 4.893_525_2e-3;
-    p / q
-}
+use bsp_nn::host::kernels::matmul;
+pub use bsp_nn::host::kernels::tanh;
 
 /// One affine layer: `w` is `[d_in, d_out]` row-major (burn's `Linear` layout).
 #[derive(Clone, Debug)]
@@ -727,21 +652,6 @@ mod tests {
                 }
             }
         }
-    }
-
-    #[test]
-    fn rational_tanh_is_within_5e7_of_the_exact_value() {
-        let mut worst = 0.0f64;
-        for i in -2_000_000..=2_000_000 {
-            let x = i as f32 * 5e-6;
-            worst = worst.max((tanh(x) as f64 - (x as f64).tanh()).abs());
-        }
-        for x in [-1e30f32, -50.0, -9.0, 8.0, 20.0, 1e30] {
-            worst = worst.max((tanh(x) as f64 - (x as f64).tanh()).abs());
-        }
-        assert!(worst < 5e-7, "max error {worst}");
-        assert_eq!(tanh(0.0), 0.0);
-        assert!(tanh(f32::INFINITY) <= 1.0 && tanh(f32::NEG_INFINITY) >= -1.0);
     }
 
     #[test]

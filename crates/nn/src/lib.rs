@@ -4,6 +4,7 @@ pub mod batch;
 pub mod checkpoint;
 pub mod dpt;
 pub mod error;
+pub mod host;
 pub mod intrinsic;
 pub mod positional;
 pub mod run;

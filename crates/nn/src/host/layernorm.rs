@@ -1,0 +1,155 @@
+//! LayerNorm over the last dimension, `out = (x - mean) / sqrt(var + eps) * weight + bias` with the population
+//! variance (burn's and PyTorch's `LayerNorm`), forward and backward as in llm.c: the forward keeps each row's mean
+//! and reciprocal std for the backward, which accumulates into the gradient buffers.
+
+/// `inp`, `out`: `[rows, c]`; `weight`, `bias`: `[c]`; `mean`, `rstd`: `[rows]` (written, for the backward).
+#[allow(clippy::too_many_arguments)]
+pub fn layernorm_forward(
+    out: &mut [f32],
+    mean: &mut [f32],
+    rstd: &mut [f32],
+    inp: &[f32],
+    weight: &[f32],
+    bias: &[f32],
+    c: usize,
+    eps: f32,
+) {
+    let rows = inp.len() / c;
+    assert!(out.len() == rows * c && mean.len() == rows && rstd.len() == rows);
+    assert!(weight.len() == c && bias.len() == c);
+    for r in 0..rows {
+        let x = &inp[r * c..(r + 1) * c];
+        let m = x.iter().sum::<f32>() / c as f32;
+        let v = x.iter().map(|&xi| (xi - m) * (xi - m)).sum::<f32>() / c as f32;
+        let s = 1.0 / (v + eps).sqrt();
+        for (((o, &xi), &w), &b) in out[r * c..(r + 1) * c]
+            .iter_mut()
+            .zip(x)
+            .zip(weight)
+            .zip(bias)
+        {
+            *o = (xi - m) * s * w + b;
+        }
+        mean[r] = m;
+        rstd[r] = s;
+    }
+}
+
+/// Adds the gradients of a loss with `dout = dL/d out` to `dinp` (`[rows, c]`), `dweight` and `dbias` (`[c]`),
+/// given the forward's input and its `mean` and `rstd`.
+#[allow(clippy::too_many_arguments)]
+pub fn layernorm_backward(
+    dinp: &mut [f32],
+    dweight: &mut [f32],
+    dbias: &mut [f32],
+    dout: &[f32],
+    inp: &[f32],
+    weight: &[f32],
+    mean: &[f32],
+    rstd: &[f32],
+    c: usize,
+) {
+    let rows = inp.len() / c;
+    assert!(dinp.len() == rows * c && dout.len() == rows * c);
+    assert!(dweight.len() == c && dbias.len() == c && mean.len() == rows && rstd.len() == rows);
+    for r in 0..rows {
+        let (x, dy) = (&inp[r * c..(r + 1) * c], &dout[r * c..(r + 1) * c]);
+        let (m, s) = (mean[r], rstd[r]);
+        // The two reductions of the backward: mean(dnorm) and mean(dnorm * norm), dnorm = dout * weight.
+        let (mut dnorm_mean, mut dnorm_norm_mean) = (0.0f32, 0.0f32);
+        for j in 0..c {
+            let norm = (x[j] - m) * s;
+            let dnorm = weight[j] * dy[j];
+            dnorm_mean += dnorm;
+            dnorm_norm_mean += dnorm * norm;
+        }
+        dnorm_mean /= c as f32;
+        dnorm_norm_mean /= c as f32;
+        for j in 0..c {
+            let norm = (x[j] - m) * s;
+            let dnorm = weight[j] * dy[j];
+            dbias[j] += dy[j];
+            dweight[j] += norm * dy[j];
+            dinp[r * c + j] += (dnorm - dnorm_mean - norm * dnorm_norm_mean) * s;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::module::Param;
+    use burn::nn::LayerNormConfig;
+    use burn::tensor::{Device, Tensor, TensorData};
+
+    fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .unwrap()
+    }
+
+    fn close(name: &str, got: &[f32], want: &[f32], tol: f32) {
+        assert_eq!(got.len(), want.len(), "{name}: length");
+        let scale = want.iter().fold(0.0f32, |a, x| a.max(x.abs())).max(1e-3);
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!(
+                (g - w).abs() <= tol * scale,
+                "{name}[{i}]: host {g} burn {w} (scale {scale})"
+            );
+        }
+    }
+
+    #[test]
+    fn layernorm_forward_and_backward_match_burn_autodiff() {
+        let device = Device::flex().autodiff();
+        let (rows, c) = (7, 24);
+        let mut rng = bsp_core::RandomState::new(5);
+        let mut draw = |n: usize, lo: f64, hi: f64| -> Vec<f32> {
+            (0..n).map(|_| rng.uniform(lo, hi) as f32).collect()
+        };
+        // Rows with offsets and scales far from 0 and 1, where a careless variance loses digits.
+        let inp: Vec<f32> = draw(rows * c, -3.0, 3.0)
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| v * (1.0 + (i / c) as f32) + 2.0 * (i / c) as f32)
+            .collect();
+        let (weight, bias, dout) = (
+            draw(c, 0.5, 1.5),
+            draw(c, -0.5, 0.5),
+            draw(rows * c, -1.0, 1.0),
+        );
+
+        let mut ln = LayerNormConfig::new(c).init(&device);
+        ln.gamma = Param::from_tensor(
+            Tensor::<1>::from_data(TensorData::new(weight.clone(), [c]), &device).require_grad(),
+        );
+        ln.beta = Some(Param::from_tensor(
+            Tensor::<1>::from_data(TensorData::new(bias.clone(), [c]), &device).require_grad(),
+        ));
+        let x =
+            Tensor::<2>::from_data(TensorData::new(inp.clone(), [rows, c]), &device).require_grad();
+        let y = ln.forward(x.clone());
+        let g = Tensor::<2>::from_data(TensorData::new(dout.clone(), [rows, c]), &device);
+        let grads = (y.clone() * g).sum().backward();
+
+        let (mut out, mut mean, mut rstd) = (vec![0.0; rows * c], vec![0.0; rows], vec![0.0; rows]);
+        layernorm_forward(
+            &mut out, &mut mean, &mut rstd, &inp, &weight, &bias, c, 1e-5,
+        );
+        close("out", &out, &floats(y), 1e-5);
+        let (mut dinp, mut dw, mut db) = (vec![0.0; rows * c], vec![0.0; c], vec![0.0; c]);
+        layernorm_backward(
+            &mut dinp, &mut dw, &mut db, &dout, &inp, &weight, &mean, &rstd, c,
+        );
+        close("dinp", &dinp, &floats(x.grad(&grads).unwrap()), 1e-4);
+        close(
+            "dweight",
+            &dw,
+            &floats(ln.gamma.val().grad(&grads).unwrap()),
+            1e-4,
+        );
+        let beta = ln.beta.as_ref().unwrap().val();
+        close("dbias", &db, &floats(beta.grad(&grads).unwrap()), 1e-4);
+    }
+}
