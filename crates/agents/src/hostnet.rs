@@ -15,8 +15,8 @@ use std::collections::HashMap;
 
 const LOG_2PI: f32 = 1.837_877_1;
 
-use bsp_nn::host::kernels::matmul;
 pub use bsp_nn::host::kernels::tanh;
+use bsp_nn::host::linear::{linear_backward, linear_forward};
 
 /// One affine layer: `w` is `[d_in, d_out]` row-major (burn's `Linear` layout).
 #[derive(Clone, Debug)]
@@ -76,21 +76,8 @@ impl HostNet {
         for (k, l) in self.layers.iter().enumerate() {
             let input = if k == 0 { x } else { &outs[k - 1] };
             assert_eq!(input.len(), rows * l.d_in, "HostNet::forward: input shape");
-            let mut y = Vec::with_capacity(rows * l.d_out);
-            for _ in 0..rows {
-                y.extend_from_slice(&l.b);
-            }
-            matmul(
-                rows,
-                l.d_out,
-                l.d_in,
-                &mut y,
-                true,
-                input,
-                (l.d_in, 1),
-                &l.w,
-                (l.d_out, 1),
-            );
+            let mut y = vec![0.0f32; rows * l.d_out];
+            linear_forward(&mut y, input, &l.w, &l.b, l.d_in);
             if k < last {
                 if self.relu {
                     y.iter_mut().for_each(|v| *v = v.max(0.0));
@@ -122,39 +109,20 @@ impl HostNet {
         for k in (0..self.layers.len()).rev() {
             let l = &self.layers[k];
             let input = if k == 0 { x } else { &outs[k - 1] };
-            // dW = input^T dz: [d_in, rows] x [rows, d_out].
-            matmul(
-                l.d_in,
-                l.d_out,
-                rows,
-                &mut grads[2 * k],
-                true,
-                input,
-                (1, l.d_in),
-                &dz,
-                (l.d_out, 1),
-            );
-            let gb = &mut grads[2 * k + 1];
-            for row in dz.chunks_exact(l.d_out) {
-                for (g, d) in gb.iter_mut().zip(row) {
-                    *g += d;
-                }
-            }
+            let (gw, gb) = grads[2 * k..2 * k + 2].split_at_mut(1);
             if k == 0 {
+                linear_backward(None, &mut gw[0], &mut gb[0], &dz, input, &l.w, l.d_in);
                 break;
             }
-            // d input = dz W^T: [rows, d_out] x [d_out, d_in], then through the activation.
             let mut dh = vec![0.0f32; rows * l.d_in];
-            matmul(
-                rows,
-                l.d_in,
-                l.d_out,
-                &mut dh,
-                false,
+            linear_backward(
+                Some(&mut dh),
+                &mut gw[0],
+                &mut gb[0],
                 &dz,
-                (l.d_out, 1),
+                input,
                 &l.w,
-                (1, l.d_out),
+                l.d_in,
             );
             let h = &outs[k - 1];
             if self.relu {

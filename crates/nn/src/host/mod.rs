@@ -4,3 +4,5 @@
 //! the layers are the DPT host engine's building blocks (issue 14), each checked against burn's autodiff.
 pub mod kernels;
 pub mod layernorm;
+pub mod linear;
+pub mod softmax;

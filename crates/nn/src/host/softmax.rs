@@ -1,0 +1,94 @@
+//! Softmax over contiguous groups of `n` values (each row of attention scores; each SimNorm group, spec 4.4),
+//! forward and backward. The maximum is subtracted before [`exp`](super::kernels::exp), so its argument is <= 0.
+use super::kernels::exp;
+
+/// `out[g] = softmax(inp[g])` for every group `g` of `n` consecutive values (`inp.len()` a multiple of `n`).
+pub fn softmax_forward(out: &mut [f32], inp: &[f32], n: usize) {
+    assert!(n > 0 && inp.len().is_multiple_of(n) && out.len() == inp.len());
+    for (o, x) in out.chunks_exact_mut(n).zip(inp.chunks_exact(n)) {
+        let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0f32;
+        for (oi, &xi) in o.iter_mut().zip(x) {
+            *oi = exp(xi - max);
+            sum += *oi;
+        }
+        let inv = 1.0 / sum;
+        o.iter_mut().for_each(|v| *v *= inv);
+    }
+}
+
+/// Adds `dL/d inp` to `dinp` given `dout = dL/d out` and the forward's `out`: `out * (dout - sum(dout * out))` per
+/// group.
+pub fn softmax_backward(dinp: &mut [f32], dout: &[f32], out: &[f32], n: usize) {
+    assert!(
+        n > 0 && out.len().is_multiple_of(n) && dout.len() == out.len() && dinp.len() == out.len()
+    );
+    for ((d, dy), y) in dinp
+        .chunks_exact_mut(n)
+        .zip(dout.chunks_exact(n))
+        .zip(out.chunks_exact(n))
+    {
+        let dot: f32 = dy.iter().zip(y).map(|(a, b)| a * b).sum();
+        for ((di, &dyi), &yi) in d.iter_mut().zip(dy).zip(y) {
+            *di += yi * (dyi - dot);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Device, Tensor, TensorData};
+
+    fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .unwrap()
+    }
+
+    #[test]
+    fn simnorm_forward_and_backward_match_burn_autodiff() {
+        let device = Device::flex().autodiff();
+        let (b, t, d, group) = (3, 5, 32, 8);
+        let mut rng = bsp_core::RandomState::new(9);
+        let mut draw =
+            |n: usize, s: f64| -> Vec<f32> { (0..n).map(|_| rng.uniform(-s, s) as f32).collect() };
+        let (inp, dout) = (draw(b * t * d, 6.0), draw(b * t * d, 1.0));
+        let x =
+            Tensor::<3>::from_data(TensorData::new(inp.clone(), [b, t, d]), &device).require_grad();
+        let y = crate::simnorm::simnorm(x.clone(), group);
+        let g = Tensor::<3>::from_data(TensorData::new(dout.clone(), [b, t, d]), &device);
+        let grads = (y.clone() * g).sum().backward();
+        let mut out = vec![0.0; inp.len()];
+        softmax_forward(&mut out, &inp, group);
+        let mut dinp = vec![0.0; inp.len()];
+        softmax_backward(&mut dinp, &dout, &out, group);
+        let (want, dwant) = (floats(y), floats(x.grad(&grads).unwrap()));
+        for (i, (o, w)) in out.iter().zip(&want).enumerate() {
+            assert!((o - w).abs() <= 1e-6, "out[{i}]: host {o} burn {w}");
+        }
+        for (i, (o, w)) in dinp.iter().zip(&dwant).enumerate() {
+            assert!((o - w).abs() <= 1e-5, "dinp[{i}]: host {o} burn {w}");
+        }
+        // Every group sums to one.
+        for grp in out.chunks(group) {
+            assert!((grp.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn masked_scores_get_a_vanishing_weight_and_equal_scores_an_equal_one() {
+        // A key masked with -inf (padding) gets e^-87.3 relative weight: ~1e-38, never NaN.
+        let mut out = [0.0f32; 4];
+        softmax_forward(
+            &mut out,
+            &[0.0, f32::NEG_INFINITY, -1e4, f32::NEG_INFINITY],
+            4,
+        );
+        assert_eq!(out[0], 1.0);
+        assert!(out[1..].iter().all(|&w| w > 0.0 && w < 1e-37), "{out:?}");
+        softmax_forward(&mut out, &[3.0; 4], 4);
+        assert_eq!(out, [0.25; 4]);
+    }
+}
