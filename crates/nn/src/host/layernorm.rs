@@ -78,78 +78,52 @@ pub fn layernorm_backward(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::host::testing::{assert_close, floats, leaf, uniform};
     use burn::module::Param;
     use burn::nn::LayerNormConfig;
-    use burn::tensor::{Device, Tensor, TensorData};
-
-    fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .unwrap()
-    }
-
-    fn close(name: &str, got: &[f32], want: &[f32], tol: f32) {
-        assert_eq!(got.len(), want.len(), "{name}: length");
-        let scale = want.iter().fold(0.0f32, |a, x| a.max(x.abs())).max(1e-3);
-        for (i, (g, w)) in got.iter().zip(want).enumerate() {
-            assert!(
-                (g - w).abs() <= tol * scale,
-                "{name}[{i}]: host {g} burn {w} (scale {scale})"
-            );
-        }
-    }
+    use burn::tensor::Device;
 
     #[test]
     fn layernorm_forward_and_backward_match_burn_autodiff() {
         let device = Device::flex().autodiff();
         let (rows, c) = (7, 24);
         let mut rng = bsp_core::RandomState::new(5);
-        let mut draw = |n: usize, lo: f64, hi: f64| -> Vec<f32> {
-            (0..n).map(|_| rng.uniform(lo, hi) as f32).collect()
-        };
         // Rows with offsets and scales far from 0 and 1, where a careless variance loses digits.
-        let inp: Vec<f32> = draw(rows * c, -3.0, 3.0)
+        let inp: Vec<f32> = uniform(&mut rng, rows * c, -3.0, 3.0)
             .iter()
             .enumerate()
             .map(|(i, &v)| v * (1.0 + (i / c) as f32) + 2.0 * (i / c) as f32)
             .collect();
-        let (weight, bias, dout) = (
-            draw(c, 0.5, 1.5),
-            draw(c, -0.5, 0.5),
-            draw(rows * c, -1.0, 1.0),
-        );
+        let weight = uniform(&mut rng, c, 0.5, 1.5);
+        let bias = uniform(&mut rng, c, -0.5, 0.5);
+        let dout = uniform(&mut rng, rows * c, -1.0, 1.0);
 
         let mut ln = LayerNormConfig::new(c).init(&device);
-        ln.gamma = Param::from_tensor(
-            Tensor::<1>::from_data(TensorData::new(weight.clone(), [c]), &device).require_grad(),
-        );
-        ln.beta = Some(Param::from_tensor(
-            Tensor::<1>::from_data(TensorData::new(bias.clone(), [c]), &device).require_grad(),
-        ));
-        let x =
-            Tensor::<2>::from_data(TensorData::new(inp.clone(), [rows, c]), &device).require_grad();
+        ln.gamma = Param::from_tensor(leaf(&weight, [c], &device));
+        ln.beta = Some(Param::from_tensor(leaf(&bias, [c], &device)));
+        let x = leaf(&inp, [rows, c], &device);
         let y = ln.forward(x.clone());
-        let g = Tensor::<2>::from_data(TensorData::new(dout.clone(), [rows, c]), &device);
-        let grads = (y.clone() * g).sum().backward();
+        let grads = (y.clone() * leaf(&dout, [rows, c], &device))
+            .sum()
+            .backward();
 
         let (mut out, mut mean, mut rstd) = (vec![0.0; rows * c], vec![0.0; rows], vec![0.0; rows]);
         layernorm_forward(
             &mut out, &mut mean, &mut rstd, &inp, &weight, &bias, c, 1e-5,
         );
-        close("out", &out, &floats(y), 1e-5);
+        assert_close("out", &out, &floats(y), 1e-5);
         let (mut dinp, mut dw, mut db) = (vec![0.0; rows * c], vec![0.0; c], vec![0.0; c]);
         layernorm_backward(
             &mut dinp, &mut dw, &mut db, &dout, &inp, &weight, &mean, &rstd, c,
         );
-        close("dinp", &dinp, &floats(x.grad(&grads).unwrap()), 1e-4);
-        close(
+        assert_close("dinp", &dinp, &floats(x.grad(&grads).unwrap()), 1e-4);
+        assert_close(
             "dweight",
             &dw,
             &floats(ln.gamma.val().grad(&grads).unwrap()),
             1e-4,
         );
         let beta = ln.beta.as_ref().unwrap().val();
-        close("dbias", &db, &floats(beta.grad(&grads).unwrap()), 1e-4);
+        assert_close("dbias", &db, &floats(beta.grad(&grads).unwrap()), 1e-4);
     }
 }

@@ -73,43 +73,28 @@ pub fn linear_backward(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::host::testing::{assert_close, floats, leaf, uniform};
     use burn::module::Param;
     use burn::nn::LinearConfig;
-    use burn::tensor::{Device, Tensor, TensorData};
-
-    fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .unwrap()
-    }
+    use burn::tensor::Device;
 
     #[test]
     fn linear_forward_and_backward_match_burn_autodiff() {
         let device = Device::flex().autodiff();
         let (rows, d_in, d_out) = (9, 13, 6);
         let mut rng = bsp_core::RandomState::new(2);
-        let mut draw =
-            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.uniform(-1.0, 1.0) as f32).collect() };
-        let (inp, weight, bias, dout) = (
-            draw(rows * d_in),
-            draw(d_in * d_out),
-            draw(d_out),
-            draw(rows * d_out),
-        );
+        let inp = uniform(&mut rng, rows * d_in, -1.0, 1.0);
+        let weight = uniform(&mut rng, d_in * d_out, -1.0, 1.0);
+        let bias = uniform(&mut rng, d_out, -1.0, 1.0);
+        let dout = uniform(&mut rng, rows * d_out, -1.0, 1.0);
         let mut lin = LinearConfig::new(d_in, d_out).init(&device);
-        lin.weight = Param::from_tensor(
-            Tensor::<2>::from_data(TensorData::new(weight.clone(), [d_in, d_out]), &device)
-                .require_grad(),
-        );
-        lin.bias = Some(Param::from_tensor(
-            Tensor::<1>::from_data(TensorData::new(bias.clone(), [d_out]), &device).require_grad(),
-        ));
-        let x = Tensor::<2>::from_data(TensorData::new(inp.clone(), [rows, d_in]), &device)
-            .require_grad();
+        lin.weight = Param::from_tensor(leaf(&weight, [d_in, d_out], &device));
+        lin.bias = Some(Param::from_tensor(leaf(&bias, [d_out], &device)));
+        let x = leaf(&inp, [rows, d_in], &device);
         let y = lin.forward(x.clone());
-        let g = Tensor::<2>::from_data(TensorData::new(dout.clone(), [rows, d_out]), &device);
-        let grads = (y.clone() * g).sum().backward();
+        let grads = (y.clone() * leaf(&dout, [rows, d_out], &device))
+            .sum()
+            .backward();
         let mut out = vec![0.0; rows * d_out];
         linear_forward(&mut out, &inp, &weight, &bias, d_in);
         let (mut dinp, mut dw, mut db) = (
@@ -127,19 +112,14 @@ mod tests {
             d_in,
         );
         let bias_grad = lin.bias.as_ref().unwrap().val().grad(&grads).unwrap();
-        for (name, got, want) in [
-            ("out", out, floats(y)),
-            ("dinp", dinp, floats(x.grad(&grads).unwrap())),
-            (
-                "dweight",
-                dw,
-                floats(lin.weight.val().grad(&grads).unwrap()),
-            ),
-            ("dbias", db, floats(bias_grad)),
-        ] {
-            for (i, (a, b)) in got.iter().zip(&want).enumerate() {
-                assert!((a - b).abs() <= 1e-5, "{name}[{i}]: host {a} burn {b}");
-            }
-        }
+        assert_close("out", &out, &floats(y), 1e-5);
+        assert_close("dinp", &dinp, &floats(x.grad(&grads).unwrap()), 1e-5);
+        assert_close(
+            "dweight",
+            &dw,
+            &floats(lin.weight.val().grad(&grads).unwrap()),
+            1e-5,
+        );
+        assert_close("dbias", &db, &floats(bias_grad), 1e-5);
     }
 }

@@ -38,39 +38,27 @@ pub fn softmax_backward(dinp: &mut [f32], dout: &[f32], out: &[f32], n: usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use burn::tensor::{Device, Tensor, TensorData};
-
-    fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .unwrap()
-    }
+    use crate::host::testing::{assert_close, floats, leaf, uniform};
+    use burn::tensor::Device;
 
     #[test]
     fn simnorm_forward_and_backward_match_burn_autodiff() {
         let device = Device::flex().autodiff();
         let (b, t, d, group) = (3, 5, 32, 8);
         let mut rng = bsp_core::RandomState::new(9);
-        let mut draw =
-            |n: usize, s: f64| -> Vec<f32> { (0..n).map(|_| rng.uniform(-s, s) as f32).collect() };
-        let (inp, dout) = (draw(b * t * d, 6.0), draw(b * t * d, 1.0));
-        let x =
-            Tensor::<3>::from_data(TensorData::new(inp.clone(), [b, t, d]), &device).require_grad();
+        let inp = uniform(&mut rng, b * t * d, -6.0, 6.0);
+        let dout = uniform(&mut rng, b * t * d, -1.0, 1.0);
+        let x = leaf(&inp, [b, t, d], &device);
         let y = crate::simnorm::simnorm(x.clone(), group);
-        let g = Tensor::<3>::from_data(TensorData::new(dout.clone(), [b, t, d]), &device);
-        let grads = (y.clone() * g).sum().backward();
+        let grads = (y.clone() * leaf(&dout, [b, t, d], &device))
+            .sum()
+            .backward();
         let mut out = vec![0.0; inp.len()];
         softmax_forward(&mut out, &inp, group);
         let mut dinp = vec![0.0; inp.len()];
         softmax_backward(&mut dinp, &dout, &out, group);
-        let (want, dwant) = (floats(y), floats(x.grad(&grads).unwrap()));
-        for (i, (o, w)) in out.iter().zip(&want).enumerate() {
-            assert!((o - w).abs() <= 1e-6, "out[{i}]: host {o} burn {w}");
-        }
-        for (i, (o, w)) in dinp.iter().zip(&dwant).enumerate() {
-            assert!((o - w).abs() <= 1e-5, "dinp[{i}]: host {o} burn {w}");
-        }
+        assert_close("out", &out, &floats(y), 1e-6);
+        assert_close("dinp", &dinp, &floats(x.grad(&grads).unwrap()), 1e-5);
         // Every group sums to one.
         for grp in out.chunks(group) {
             assert!((grp.iter().sum::<f32>() - 1.0).abs() < 1e-6);
