@@ -493,8 +493,7 @@ mod tests {
         let (loss, stats) = crate::loss::tensor_loss(
             model,
             mb,
-            &ActorInput::Obs(obs.clone()),
-            obs,
+            &ActorInput::Obs(obs),
             Some((&rows, next)),
             c,
             device,

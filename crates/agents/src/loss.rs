@@ -60,20 +60,19 @@ pub fn log_std(model: &ActorCritic, bounds: Option<LogStdBounds>) -> Tensor<1> {
 }
 
 /// The tensor engine's loss on one minibatch: `policy + vf_coef value - ent_coef H + smooth_coef smoothness` as a
-/// burn graph, and its statistics. `input` and `obs` are the minibatch's actor input and normalised observations;
+/// burn graph, and its statistics. `input` is the minibatch's actor input (its observations or history windows);
 /// `next` the smoothness pairs (rows of this minibatch, and the actor input of the step after each), None when the
 /// term is off or no row has a successor in its episode.
 pub fn tensor_loss(
     model: &ActorCritic,
     mb: &Minibatch,
     input: &ActorInput,
-    obs: Tensor<2>,
     next: Option<(&[usize], ActorInput)>,
     c: &LossCoefs,
     device: &Device,
 ) -> (Tensor<1>, LossStats) {
     let m = mb.old_logp.len();
-    let da = mb.actions.len() / m.max(1);
+    let (ds, da) = (mb.obs.len() / m.max(1), mb.actions.len() / m.max(1));
     // policy loss
     let mean = model.actor.forward(input);
     let log_std = log_std(model, c.bounds);
@@ -89,7 +88,7 @@ pub fn tensor_loss(
     let s2 = ratio.clone().clamp(1.0 - c.clip_range, 1.0 + c.clip_range) * adv;
     let policy_loss = s1.min_pair(s2).mean().neg();
     // value loss
-    let v = model.value(obs);
+    let v = model.value(tensor2(mb.obs.to_vec(), m, ds, device));
     let old_v = tensor1(mb.old_values.to_vec(), device);
     let v = match c.clip_range_vf {
         Some(r) => old_v.clone() + (v - old_v).clamp(-r, r),

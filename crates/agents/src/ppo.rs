@@ -11,8 +11,7 @@ use crate::loss::{LossCoefs, Minibatch, tensor_loss};
 use crate::nets::{ActorCritic, ActorInput, ActorNet, DptActor, HostMlp, Mlp};
 use crate::policy::{host, randn, saturation_fraction, tensor1, tensor2};
 use crate::rollout::{Recorder, Segment};
-use bsp_core::{ObsNormalizer, Welford};
-use bsp_core::{RandomState, derive_seed};
+use bsp_core::{ObsNormalizer, RandomState, Welford, derive_seed};
 use bsp_env::wrappers::EnvConfig;
 use bsp_env::{TaskId, VecEnv};
 use bsp_nn::optim::HostAdam;
@@ -624,12 +623,11 @@ impl Ppo {
         }
     }
 
-    /// Minibatch input for rollout rows `rows`.
-    fn batch_input(&self, r: &Rollout, rows: &[usize], device: &Device) -> (ActorInput, Tensor<2>) {
-        let ds = self.obs_dim;
-        let obs = tensor2(gather_rows(&r.obs, rows, ds), rows.len(), ds, device);
-        let input = match &r.windows {
-            None => ActorInput::Obs(obs.clone()),
+    /// The actor's input for rollout rows `rows`, whose normalised observations are `obs` (gathered by the
+    /// caller): the observations themselves for the MLP actor, the history windows for the DPT actor.
+    fn actor_input(&self, r: &Rollout, rows: &[usize], obs: &[f32], device: &Device) -> ActorInput {
+        match &r.windows {
+            None => ActorInput::Obs(tensor2(obs.to_vec(), rows.len(), self.obs_dim, device)),
             Some(w) => {
                 let mut b = WindowBatchHost::new(w.horizon, w.obs_dim, w.act_dim);
                 for &i in rows {
@@ -637,8 +635,7 @@ impl Ppo {
                 }
                 ActorInput::Window(b.input(device))
             }
-        };
-        (input, obs)
+        }
     }
 
     /// One PPO iteration: collect a rollout, then epochs x minibatches of updates.
@@ -774,17 +771,16 @@ impl Ppo {
                         (stats, Step::Host(grads))
                     }
                     None => {
-                        let (input, obs) = self.batch_input(&r, rows, &dev);
+                        let input = self.actor_input(&r, rows, &obs, &dev);
                         let next = (!pairs.is_empty()).then(|| {
                             let js: Vec<usize> = pairs.iter().map(|&(_, j)| j).collect();
-                            self.batch_input(&r, &js, &dev).0
+                            self.actor_input(&r, &js, &gather_rows(&r.obs, &js, ds), &dev)
                         });
                         let ks: Vec<usize> = pairs.iter().map(|&(k, _)| k).collect();
                         let (loss, stats) = tensor_loss(
                             &self.model,
                             &mb,
                             &input,
-                            obs,
                             next.map(|n| (ks.as_slice(), n)),
                             &coefs,
                             &dev,

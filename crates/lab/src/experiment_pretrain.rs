@@ -6,8 +6,7 @@ use crate::experiment::{ExperimentArgs, recorded_config};
 use crate::jobs::{Job, run_jobs};
 use crate::results::{Curve, Entry, plot, write_readme, write_summary};
 use anyhow::{Context, Result, bail};
-use bsp_pipeline::pretrain::{Algo, resolve};
-use bsp_pipeline::pretrain::{PretrainConfig, RoundMetrics};
+use bsp_pipeline::pretrain::{Algo, PretrainConfig, RoundMetrics, resolve};
 use std::path::{Path, PathBuf};
 
 const NAME: &str = "pretrain-explorers";

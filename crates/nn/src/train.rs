@@ -6,9 +6,7 @@ use crate::error::NnError;
 use crate::objective::{
     MaskConfig, masked_reconstruction_loss, next_state_error, sample_token_mask,
 };
-use bsp_core::ObsNormalizer;
-use bsp_core::RandomState;
-use bsp_core::derive_seed;
+use bsp_core::{ObsNormalizer, RandomState, derive_seed};
 use bsp_data::{Episode, TrajectoryBuffer, Window, WindowLengths};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor};

@@ -1,11 +1,10 @@
 //! The state at a round boundary on disk (`checkpoints/round-NNNNN/`), and its restoration.
-use super::*;
+use super::{Explorer, Pretrainer, io};
 use crate::error::PipelineError;
 use bsp_agents::ddpg::Ddpg;
 use bsp_agents::nets::Mlp;
 use bsp_agents::ppo::Ppo;
-use bsp_core::ObsNormalizer;
-use bsp_core::write_atomic;
+use bsp_core::{ObsNormalizer, write_atomic};
 use bsp_data::record::{DatasetMeta, EpisodeMeta};
 use bsp_data::{Dataset, TrajectoryBuffer};
 use bsp_nn::optim::{load_moments, save_moments};

@@ -1,10 +1,9 @@
 //! The DPT side of a round: the buffer, the DPT's training and the intrinsic reward of every new transition.
-use super::*;
+use super::{PretrainConfig, Probe};
 use crate::error::PipelineError;
 use bsp_agents::ddpg::TransitionBatch;
 use bsp_agents::rollout::Segment;
-use bsp_core::{ObsNormalizer, Welford};
-use bsp_core::{RandomState, derive_seed};
+use bsp_core::{ObsNormalizer, RandomState, Welford, derive_seed};
 use bsp_data::{TrajectoryBuffer, Window};
 use bsp_env::EndReason;
 use bsp_nn::Dpt;

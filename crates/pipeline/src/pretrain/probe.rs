@@ -1,10 +1,9 @@
 //! The held-out probe: random-policy trajectories of the body with fixed windows and masks, the yardstick of
 //! every run of that body.
-use super::*;
+use super::PretrainConfig;
 use crate::error::PipelineError;
 use bsp_agents::rollout::{collect_segments, random_actions};
-use bsp_core::{ObsNormalizer, Welford};
-use bsp_core::{RandomState, derive_seed};
+use bsp_core::{ObsNormalizer, RandomState, Welford, derive_seed};
 use bsp_data::{TrajectoryBuffer, Window};
 use bsp_env::{EnvSpec, VecEnv};
 use bsp_nn::{

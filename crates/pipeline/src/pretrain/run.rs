@@ -1,5 +1,5 @@
 //! A pretraining run directory: config, metrics, checkpoints, the DPT for fine-tuning; resumable.
-use super::*;
+use super::{PretrainConfig, Pretrainer, RoundMetrics, io};
 use crate::error::PipelineError;
 use bsp_core::write_atomic;
 use std::io::Write;
