@@ -7,7 +7,10 @@
 #   bash scripts/refactor_check.sh [REV]       # REV defaults to HEAD
 #
 # Environment: BSP_BASE_BIN=PATH uses an already built binary of REV instead of building it; KEEP=1 keeps the
-# output directories (printed at the end). Needs the set-up of `scripts/setup.py` (the first README command).
+# output directories (printed at the end); NEW_PRETRAIN_ARGS and NEW_DPT_TRAIN_ARGS are extra arguments (split on
+# spaces) for the working tree's `bsp pretrain` and `bsp dpt train` only, for a change of default the check should
+# see through (e.g. NEW_PRETRAIN_ARGS='--set dpt_train.engine="burn"' NEW_DPT_TRAIN_ARGS='--engine burn' when the
+# DPT's default engine changed). Needs the set-up of `scripts/setup.py` (the first README command).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 root=$(pwd)
@@ -41,8 +44,13 @@ fi
 # --- every command, short, into $work/<side>/; the report on a copy of every committed results directory (the
 # experiments themselves take hours: their aggregation and report are what this checks)
 run_all() {
-    local bin=$1 out=$2
+    local bin=$1 out=$2 side=$3
     mkdir -p "$out"
+    local new_pre=() new_dpt=()
+    if [ "$side" = new ]; then
+        read -r -a new_pre <<<"${NEW_PRETRAIN_ARGS:-}"
+        read -r -a new_dpt <<<"${NEW_DPT_TRAIN_ARGS:-}"
+    fi
     local train=(--set total_steps=1024 --set ppo.n_envs=2 --set ppo.n_steps=128 --set ppo.minibatch_size=64
         --set ppo.epochs=2 --set eval.episodes=1 --set eval.every=512)
     "$bin" train --task walker-stand --out "$out/train-host" "${train[@]}" --log >/dev/null
@@ -54,7 +62,7 @@ run_all() {
     local pre=(--set rounds=2 --set collect.n_envs=2 --set collect.n_steps=100 --set ppo.minibatch_size=100
         --set ppo.epochs=2 --set dpt_train.updates_per_round=2 --set dpt_train.batch=8 --set probe.episodes=1
         --set probe.windows=16 --set probe.coverage_states=50 --set ddpg.updates_per_round=5
-        --set ddpg.batch_size=32)
+        --set ddpg.batch_size=32 "${new_pre[@]}")
     local algo
     for algo in ppo ddpg random; do
         "$bin" pretrain --body walker --algo "$algo" --out "$out/pretrain-$algo" "${pre[@]}" --log >/dev/null
@@ -73,12 +81,13 @@ run_all() {
     done
     # The returns of `bsp rollout`, without its speed column.
     "$bin" rollout --task walker-stand,humanoid-run --seed 3 | awk '{print $1, $2, $3}' >"$out/rollout.txt"
-    "$bin" dpt train --data "$out/record" --out "$out/dpt-train" --steps 6 --batch 8 --eval-every 3 >/dev/null
+    "$bin" dpt train --data "$out/record" --out "$out/dpt-train" --steps 6 --batch 8 --eval-every 3 \
+        "${new_dpt[@]}" >/dev/null
 }
 echo "refactor check: running the commands with $rev's binary"
-run_all "$work/bsp-base" "$work/base"
+run_all "$work/bsp-base" "$work/base" base
 echo "refactor check: running the commands with the working tree's binary"
-run_all "$work/bsp-new" "$work/new"
+run_all "$work/bsp-new" "$work/new" new
 
 # --- the diff: every file, metrics without wall-clock fields; paths that name the side are made the same
 python3 - "$work/base" "$work/new" <<'PY'

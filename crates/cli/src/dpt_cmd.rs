@@ -34,6 +34,13 @@ pub enum DptCommand {
         /// Weight of the next-state query's error (train.next_state_weight).
         #[arg(long)]
         next_state_weight: Option<f64>,
+        /// The engine that trains (train.engine): host (hand-written, default) or burn (burn autodiff, the
+        /// reference).
+        #[arg(long, value_parser = ["host", "burn"])]
+        engine: Option<String>,
+        /// Host engine worker threads (train.threads; results depend on it, default 2).
+        #[arg(long)]
+        threads: Option<usize>,
     },
 }
 
@@ -47,6 +54,8 @@ pub fn run(cmd: DptCommand) -> Result<()> {
         eval_every,
         lr,
         next_state_weight,
+        engine,
+        threads,
     } = cmd;
     let mut cfg = TrainConfig::default();
     cfg.steps = steps.unwrap_or(cfg.steps);
@@ -54,6 +63,12 @@ pub fn run(cmd: DptCommand) -> Result<()> {
     cfg.eval_every = eval_every.unwrap_or(cfg.eval_every);
     cfg.lr = lr.unwrap_or(cfg.lr);
     cfg.next_state_weight = next_state_weight.unwrap_or(cfg.next_state_weight);
+    cfg.threads = threads.unwrap_or(cfg.threads);
+    match engine.as_deref() {
+        Some("burn") => cfg.engine = bsp_nn::Engine::Burn,
+        Some(_) => cfg.engine = bsp_nn::Engine::Host,
+        None => {}
+    }
     let name = data
         .file_name()
         .map_or("data".into(), |n| n.to_string_lossy().into_owned());

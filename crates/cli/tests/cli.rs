@@ -254,15 +254,22 @@ fn bench_dpt_reports_inference_and_training_throughput() {
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let rows = v["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 2);
-    assert_eq!(
-        (rows[0]["kind"].as_str(), rows[1]["kind"].as_str()),
-        (Some("inference"), Some("train update"))
-    );
-    assert!(
-        rows.iter()
-            .all(|r| r["tokens_per_sec"].as_f64().unwrap() > 0.0)
-    );
+    // Each kind on burn-flex and on the host engine with 1 and 2 threads.
+    let got: Vec<(&str, &str)> = rows
+        .iter()
+        .map(|r| (r["kind"].as_str().unwrap(), r["engine"].as_str().unwrap()))
+        .collect();
+    let mut want = Vec::new();
+    for kind in ["inference", "train update"] {
+        for engine in ["burn-flex", "host 1 thread", "host 2 threads"] {
+            want.push((kind, engine));
+        }
+    }
+    assert_eq!(got, want);
+    assert!(rows.iter().all(
+        |r| r["tokens_per_sec"].as_f64().unwrap() > 0.0 && r["gflops"].as_f64().unwrap() > 0.0
+    ));
+    assert!(v["fma_peak_gflops"].as_f64().unwrap() > 0.0);
 }
 
 #[test]

@@ -53,18 +53,65 @@ pub struct DptBenchArgs {
     /// Python with torch (default .cache/sb3-venv/bin/python).
     #[arg(long)]
     python: Option<PathBuf>,
+    /// Which engines to time: all, burn or host (one engine alone, for a profile).
+    #[arg(long, default_value = "all", value_parser = ["all", "burn", "host"])]
+    engine: String,
 }
 
 #[derive(serde::Serialize)]
 struct DptBenchRow {
     kind: &'static str,
+    /// "burn-flex", "host 1 thread" or "host 2 threads".
+    engine: String,
     batch: usize,
     window: usize,
     seconds_median: f64,
     windows_per_sec: f64,
     tokens_per_sec: f64,
+    /// The full computation's matmul FLOPs per second (what PyTorch and burn execute; the host engine skips some).
+    gflops: f64,
     torch_windows_per_sec: Option<f64>,
     ratio_vs_torch: Option<f64>,
+}
+
+/// Matmul FLOPs (2 per multiply-add) of one window through the full DPT: a pass over `tokens` tokens of `steps`
+/// steps, heads on every state and action token (or the query only), times 3 for forward + backward when `train`.
+fn dpt_pass_flops(cfg: &bsp_nn::DptConfig, steps: usize, tokens: usize, query_only: bool) -> f64 {
+    let (d, f, t) = (
+        cfg.d_model as f64,
+        (cfg.d_model * cfg.mlp_ratio) as f64,
+        tokens as f64,
+    );
+    let (ds, da, l) = (cfg.obs_dim as f64, cfg.act_dim as f64, steps as f64);
+    let embed = l * (ds + da) * d;
+    let layer = t * 4.0 * d * d + 2.0 * t * t * d + t * 2.0 * d * f;
+    let heads = if query_only {
+        d * ds
+    } else {
+        l * d * (ds + da)
+    };
+    2.0 * (embed + cfg.layers as f64 * layer + heads)
+}
+
+/// The cores' f32 FMA peak in GFLOP/s as (value, how it was reckoned): cores x 2 FMA ports x SIMD lanes x 2 FLOPs x
+/// the nominal clock of /proc/cpuinfo's model name.
+fn fma_peak() -> (f64, String) {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let ghz = info
+        .lines()
+        .find(|l| l.starts_with("model name"))
+        .and_then(|l| l.rsplit('@').next())
+        .and_then(|s| s.trim().trim_end_matches("GHz").parse::<f64>().ok())
+        .unwrap_or(f64::NAN);
+    let lanes = bsp_nn::host::kernels::simd_lanes();
+    let peak = cores as f64 * 2.0 * lanes as f64 * 2.0 * ghz;
+    (
+        peak,
+        format!(
+            "{cores} cores x 2 FMA x {lanes} f32 lanes (the widest gemm dispatches to here) x 2 x {ghz} GHz"
+        ),
+    )
 }
 
 /// PyTorch's windows/s for each (kind, batch), from scripts/torch/dpt_bench.py; None if torch is not installed.
@@ -133,6 +180,8 @@ fn torch_dpt(args: &DptBenchArgs) -> Result<Option<(String, Vec<(String, usize, 
 }
 
 fn bench_dpt(args: DptBenchArgs) -> Result<()> {
+    use bsp_nn::host::adam::BlockAdam;
+    use bsp_nn::host::dpt::{HostDpt, LossWeights, Windows, Workspace};
     use bsp_nn::objective::bool_tensor;
     use bsp_nn::{
         DptConfig, DptInput, MaskConfig, masked_reconstruction_loss, next_state_error,
@@ -147,35 +196,55 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
     let cfg = DptConfig::new(24, 6);
     let l = args.window;
     let mut rng = RandomState::new(0);
-    let mut make = |b: usize, device: &Device, masked: bool| {
+    /// One batch on the host: states, actions, next states, the token mask.
+    struct Data {
+        b: usize,
+        states: Vec<f32>,
+        actions: Vec<f32>,
+        next: Vec<f32>,
+        mask: Vec<bool>,
+        valid: Vec<usize>,
+    }
+    let mut make = |b: usize| {
         let mut v = |n: usize| {
             (0..n)
                 .map(|_| rng.uniform(-1.0, 1.0) as f32)
                 .collect::<Vec<f32>>()
         };
-        let states = Tensor::from_data(TensorData::new(v(b * l * 24), [b, l, 24]), device);
-        let actions = Tensor::from_data(TensorData::new(v(b * l * 6), [b, l, 6]), device);
-        let next = Tensor::<2>::from_data(TensorData::new(v(b * 24), [b, 24]), device);
+        let (states, actions, next) = (v(b * l * 24), v(b * l * 6), v(b * 24));
         let mut r = RandomState::new(1);
-        let mask = masked.then(|| {
-            bool_tensor(
-                sample_token_mask(&vec![l; b], l, 0.3, || r.random_sample()),
-                b,
-                2 * l,
-                device,
-            )
-        });
+        let mask = sample_token_mask(&vec![l; b], l, 0.3, || r.random_sample());
+        Data {
+            b,
+            states,
+            actions,
+            next,
+            mask,
+            valid: vec![l; b],
+        }
+    };
+    let tensors = |x: &Data, device: &Device, masked: bool| {
+        let b = x.b;
         (
             DptInput {
-                states,
-                actions,
+                states: Tensor::from_data(TensorData::new(x.states.clone(), [b, l, 24]), device),
+                actions: Tensor::from_data(TensorData::new(x.actions.clone(), [b, l, 6]), device),
                 pad: bool_tensor(vec![false; b * l], b, l, device),
-                mask,
+                mask: masked.then(|| bool_tensor(x.mask.clone(), b, 2 * l, device)),
                 query_next: !masked,
             },
-            next,
+            Tensor::<2>::from_data(TensorData::new(x.next.clone(), [b, 24]), device),
         )
     };
+    fn windows(x: &Data, l: usize, masked: bool) -> Windows<'_> {
+        Windows {
+            len: l,
+            states: &x.states,
+            actions: &x.actions,
+            valid: &x.valid,
+            mask: masked.then_some(x.mask.as_slice()),
+        }
+    }
     let time = |reps: usize, f: &mut dyn FnMut()| -> f64 {
         f();
         median(
@@ -188,48 +257,92 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
                 .collect(),
         )
     };
+    let infer_flops = dpt_pass_flops(&cfg, l, 2 * l + 1, true);
+    let train_flops =
+        3.0 * (dpt_pass_flops(&cfg, l, 2 * l, false) + dpt_pass_flops(&cfg, l, 2 * l + 1, true));
     let mut rows = Vec::new();
+    let row = |kind, engine: &str, b: usize, secs: f64, tokens: usize, flops: f64| DptBenchRow {
+        kind,
+        engine: engine.to_string(),
+        batch: b,
+        window: l,
+        seconds_median: secs,
+        windows_per_sec: b as f64 / secs,
+        tokens_per_sec: (b * tokens) as f64 / secs,
+        gflops: b as f64 * flops / secs / 1e9,
+        torch_windows_per_sec: None,
+        ratio_vs_torch: None,
+    };
+    let engines = [("host 1 thread", 1usize), ("host 2 threads", 2)];
     let device = Device::flex();
     let model = cfg.init(0, &device)?;
+    let host = HostDpt::from_burn(&model, &cfg, true)?;
     for &b in &args.infer_batch {
-        let (x, next) = make(b, &device, false);
-        let secs = time(args.reps, &mut || {
-            let e = next_state_error(&model, &x, next.clone());
-            let _ = e.into_data();
-        });
-        rows.push(DptBenchRow {
-            kind: "inference",
-            batch: b,
-            window: l,
-            seconds_median: secs,
-            windows_per_sec: b as f64 / secs,
-            tokens_per_sec: (b * (2 * l + 1)) as f64 / secs,
-            torch_windows_per_sec: None,
-            ratio_vs_torch: None,
-        });
+        let data = make(b);
+        if args.engine != "host" {
+            let (x, next) = tensors(&data, &device, false);
+            let secs = time(args.reps, &mut || {
+                let e = next_state_error(&model, &x, next.clone());
+                let _ = e.into_data();
+            });
+            rows.push(row(
+                "inference",
+                "burn-flex",
+                b,
+                secs,
+                2 * l + 1,
+                infer_flops,
+            ));
+        }
+        for (name, threads) in engines.iter().copied().filter(|_| args.engine != "burn") {
+            let mut ws = Workspace::new(threads);
+            let win = windows(&data, l, false);
+            let secs = time(args.reps, &mut || {
+                let e = host.next_state_errors(&mut ws, &win, &data.next);
+                std::hint::black_box(e);
+            });
+            rows.push(row("inference", name, b, secs, 2 * l + 1, infer_flops));
+        }
     }
     let device = Device::flex().autodiff();
     for &b in &args.train_batch {
-        let mut model = cfg.init(0, &device)?;
-        let mut optim = AdamWConfig::new().with_epsilon(1e-8).init();
-        let (x, next) = make(b, &device, true);
-        let mask_cfg = MaskConfig::default();
-        let secs = time(args.reps, &mut || {
-            let loss = masked_reconstruction_loss(&model, &x, &mask_cfg)
-                + next_state_error(&model, &x, next.clone()).mean();
-            let grads = GradientsParams::from_grads(loss.backward(), &model);
-            model = optim.step(1e-4, model.clone(), grads);
-        });
-        rows.push(DptBenchRow {
-            kind: "train update",
-            batch: b,
-            window: l,
-            seconds_median: secs,
-            windows_per_sec: b as f64 / secs,
-            tokens_per_sec: (b * 2 * l) as f64 / secs,
-            torch_windows_per_sec: None,
-            ratio_vs_torch: None,
-        });
+        let data = make(b);
+        if args.engine != "host" {
+            let mut model = cfg.init(0, &device)?;
+            let mut optim = AdamWConfig::new().with_epsilon(1e-8).init();
+            let (x, next) = tensors(&data, &device, true);
+            let mask_cfg = MaskConfig::default();
+            let secs = time(args.reps, &mut || {
+                let loss = masked_reconstruction_loss(&model, &x, &mask_cfg)
+                    + next_state_error(&model, &x, next.clone()).mean();
+                let grads = GradientsParams::from_grads(loss.backward(), &model);
+                model = optim.step(1e-4, model.clone(), grads);
+            });
+            rows.push(row(
+                "train update",
+                "burn-flex",
+                b,
+                secs,
+                2 * l,
+                train_flops,
+            ));
+        }
+        for (name, threads) in engines.iter().copied().filter(|_| args.engine != "burn") {
+            let mut host = host.clone();
+            let mut ws = Workspace::new(threads);
+            let mut adam = BlockAdam::new(host.params.len(), 1e-8, 1e-4);
+            let win = windows(&data, l, true);
+            let w = LossWeights {
+                state: 1.0,
+                action: 1.0,
+                next_state: 1.0,
+            };
+            let secs = time(args.reps, &mut || {
+                host.training_grads(&mut ws, &win, &data.next, w);
+                adam.step(&mut host.params, &ws.grad, 1e-4, None);
+            });
+            rows.push(row("train update", name, b, secs, 2 * l, train_flops));
+        }
     }
     let torch = if args.vs_torch {
         torch_dpt(&args)?
@@ -245,35 +358,39 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
         }
     }
     let torch_label = torch.as_ref().map(|t| t.0.clone());
+    let (peak, peak_how) = fma_peak();
     if args.json {
         println!(
             "{}",
-            serde_json::to_string_pretty(
-                &serde_json::json!({"bench": "dpt", "model": cfg, "torch": torch_label, "rows": rows})
-            )?
+            serde_json::to_string_pretty(&serde_json::json!({
+                "bench": "dpt", "model": cfg, "torch": torch_label, "fma_peak_gflops": peak,
+                "fma_peak": peak_how, "rows": rows
+            }))?
         );
         return Ok(());
     }
     println!(
-        "DPT d_model {} layers {} heads {}, flex backend, window {l} steps",
+        "DPT d_model {} layers {} heads {}, window {l} steps; FMA peak {peak:.0} GFLOP/s ({peak_how})",
         cfg.d_model, cfg.layers, cfg.heads
     );
     if let Some(t) = &torch_label {
         println!("PyTorch: {t}");
     }
     println!(
-        "| what | batch | ms (median of {}) | windows/s | tokens/s | PyTorch windows/s | ratio |",
+        "| what | engine | batch | ms (median of {}) | windows/s | GFLOP/s (full computation) | % of peak | PyTorch windows/s | ratio |",
         args.reps
     );
-    println!("|---|---:|---:|---:|---:|---:|---:|");
+    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|");
     for r in &rows {
         println!(
-            "| {} | {} | {:.1} | {:.0} | {:.0} | {} | {} |",
+            "| {} | {} | {} | {:.2} | {:.0} | {:.1} | {:.0}% | {} | {} |",
             r.kind,
+            r.engine,
             r.batch,
             r.seconds_median * 1e3,
             r.windows_per_sec,
-            r.tokens_per_sec,
+            r.gflops,
+            100.0 * r.gflops / peak,
             r.torch_windows_per_sec
                 .map_or("-".into(), |w| format!("{w:.0}")),
             r.ratio_vs_torch.map_or("-".into(), |x| format!("{x:.2}x"))

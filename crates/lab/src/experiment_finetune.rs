@@ -88,9 +88,12 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let rounds = pretrain_steps
         .div_ceil(resolve("walker", Algo::Ppo, None, &args.pretrain_sets)?.steps_per_round());
     for seed in 0..seeds {
+        // The burn DPT engine, which made the committed results/finetune-walker (the preset's host engine computes
+        // the same function with other rounding, so it would not reproduce them).
         let mut sets = vec![
             format!("seed={seed}"),
             "collect.threads=1".into(),
+            "dpt_train.engine=\"burn\"".into(),
             format!("rounds={rounds}"),
         ];
         sets.extend(args.pretrain_sets.iter().cloned());

@@ -107,7 +107,12 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let mut rounds = 0;
     for (body, algo, variant) in CELLS {
         for seed in 0..seeds {
-            let mut sets = vec![format!("seed={seed}"), "collect.threads=1".to_string()];
+            // The burn DPT engine, which made the committed results/pretrain-explorers (see experiment_finetune).
+            let mut sets = vec![
+                format!("seed={seed}"),
+                "collect.threads=1".to_string(),
+                "dpt_train.engine=\"burn\"".to_string(),
+            ];
             let base = resolve(body, algo, None, &sets)?;
             rounds = steps.div_ceil(base.steps_per_round());
             sets.push(format!("rounds={rounds}"));

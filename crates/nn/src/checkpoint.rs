@@ -30,21 +30,29 @@ pub fn save(model: &Dpt, cfg: &DptConfig, dir: &Path) -> Result<(), CheckpointEr
         path: dir.to_path_buf(),
         reason,
     };
-    std::fs::create_dir_all(dir).map_err(|e| err(format!("cannot create the directory: {e}")))?;
     let mut store = SafetensorsStore::from_bytes(None);
     model
         .save_into(&mut store)
         .map_err(|e| err(e.to_string()))?;
     let bytes = store.get_bytes().map_err(|e| err(e.to_string()))?;
-    write_file(&dir.join(WEIGHTS), &bytes)?;
+    save_bytes(&bytes, cfg, dir)
+}
+
+/// Writes safetensors `weights` (either engine's) and the config as a checkpoint in `dir`.
+pub fn save_bytes(weights: &[u8], cfg: &DptConfig, dir: &Path) -> Result<(), CheckpointError> {
+    std::fs::create_dir_all(dir).map_err(|e| CheckpointError {
+        path: dir.to_path_buf(),
+        reason: format!("cannot create the directory: {e}"),
+    })?;
+    write_file(&dir.join(WEIGHTS), weights)?;
     write_file(
         &dir.join(CONFIG),
         &serde_json::to_vec_pretty(cfg).expect("config serialises"),
     )
 }
 
-/// Reads a checkpoint written by [`save`] onto `device`.
-pub fn load(dir: &Path, device: &Device) -> Result<(Dpt, DptConfig), CheckpointError> {
+/// A checkpoint's validated config, its weight bytes and their path.
+pub fn read_bytes(dir: &Path) -> Result<(DptConfig, Vec<u8>, PathBuf), CheckpointError> {
     let cfg_path = dir.join(CONFIG);
     let err = |path: &Path, reason: String| CheckpointError {
         path: path.to_path_buf(),
@@ -58,6 +66,17 @@ pub fn load(dir: &Path, device: &Device) -> Result<(Dpt, DptConfig), CheckpointE
     let path = dir.join(WEIGHTS);
     let bytes =
         std::fs::read(&path).map_err(|e| err(&path, format!("cannot read the weights: {e}")))?;
+    Ok((cfg, bytes, path))
+}
+
+/// Reads a checkpoint written by [`save`] onto `device`.
+pub fn load(dir: &Path, device: &Device) -> Result<(Dpt, DptConfig), CheckpointError> {
+    let (cfg, bytes, path) = read_bytes(dir)?;
+    let cfg_path = dir.join(CONFIG);
+    let err = |path: &Path, reason: String| CheckpointError {
+        path: path.to_path_buf(),
+        reason,
+    };
     let mut model = cfg
         .init(0, device)
         .map_err(|e| err(&cfg_path, e.to_string()))?;

@@ -23,4 +23,4 @@ pub use objective::{
     MaskConfig, masked_reconstruction_loss, next_state_error, next_state_prediction,
     sample_token_mask,
 };
-pub use train::{Eval, TrainConfig, Trainer, training_loss};
+pub use train::{Engine, Eval, HostLearner, TrainConfig, Trainer, training_loss};

@@ -146,7 +146,10 @@ impl HostAdam {
 
 /// The global L2 norm of gradients (summed in f64 in the order given) and the factor the clip at `max_norm`
 /// scales them by (1 when unclipped).
-fn clip<'a>(grads: impl Iterator<Item = &'a [f32]>, max_norm: Option<f64>) -> (f64, f64) {
+pub(crate) fn clip<'a>(
+    grads: impl Iterator<Item = &'a [f32]>,
+    max_norm: Option<f64>,
+) -> (f64, f64) {
     let norm = grads
         .flat_map(|g| g.iter())
         .map(|&x| (x as f64) * (x as f64))

@@ -33,6 +33,10 @@ pub struct TrainConfig {
     pub eval_windows: usize,
     /// Updates between evaluations.
     pub eval_every: usize,
+    /// `host` (the hand-written engine, AdamW on the host) or `burn` (burn autodiff and burn's AdamW).
+    pub engine: Engine,
+    /// Worker threads of the host engine (results depend on this number, never on scheduling).
+    pub threads: usize,
 }
 
 impl Default for TrainConfig {
@@ -49,14 +53,21 @@ impl Default for TrainConfig {
             holdout: 0.1,
             eval_windows: 1024,
             eval_every: 200,
+            engine: Engine::Host,
+            threads: 2,
         }
     }
 }
 
 impl TrainConfig {
     pub fn validate(&self) -> Result<(), NnError> {
-        if self.steps == 0 || self.batch == 0 || self.eval_windows == 0 || self.eval_every == 0 {
-            return Err(NnError::Config("train.steps, train.batch, train.eval_windows and train.eval_every must be at least 1".into()));
+        if self.steps == 0
+            || self.batch == 0
+            || self.eval_windows == 0
+            || self.eval_every == 0
+            || self.threads == 0
+        {
+            return Err(NnError::Config("train.steps, train.batch, train.eval_windows, train.eval_every and train.threads must be at least 1".into()));
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return Err(NnError::Config(format!(
@@ -171,6 +182,8 @@ pub struct Trainer {
     heldout_windows: Vec<Window>,
     rng: RandomState,
     device: Device,
+    /// The host engine when `engine = "host"` (then `model` is brought up to date at the end of `run`).
+    host: Option<HostLearner>,
 }
 
 impl Trainer {
@@ -212,7 +225,18 @@ impl Trainer {
         let mut eval_rng = RandomState::new(derive_seed(seed, "dpt-heldout", 0));
         let heldout_windows = heldout.sample(cfg.eval_windows, cfg.windows, &mut eval_rng);
         let model = model_cfg.init(seed, &device)?;
+        let host = match cfg.engine {
+            Engine::Host => Some(HostLearner::new(
+                &model,
+                model_cfg,
+                cfg.threads,
+                cfg.adam_eps,
+                cfg.weight_decay,
+            )?),
+            Engine::Burn => None,
+        };
         Ok(Self {
+            host,
             model,
             normalizer,
             rng: RandomState::new(derive_seed(seed, "dpt-train", 0)),
@@ -225,16 +249,24 @@ impl Trainer {
     }
 
     /// Held-out next-state error of the current model and of the copy-last-state baseline.
-    pub fn evaluate(&self) -> (f64, f64) {
+    pub fn evaluate(&mut self) -> (f64, f64) {
         let (mut model_err, mut copy_err, mut n) = (0.0, 0.0, 0usize);
         for chunk in self.heldout_windows.chunks(256) {
             let batch = WindowBatch::gather(&self.heldout, chunk, Some(&self.normalizer));
-            let input = batch.input(None, true, &self.device);
-            let err: Vec<f32> =
-                next_state_error(&self.model, &input, batch.next_states(&self.device))
-                    .into_data()
-                    .try_into_vec()
-                    .expect("f32 errors");
+            let err: Vec<f32> = match &mut self.host {
+                Some(h) => h.net.next_state_errors(
+                    &mut h.ws,
+                    &crate::host::dpt::Windows::of(&batch, None),
+                    &batch.next_states,
+                ),
+                None => {
+                    let input = batch.input(None, true, &self.device);
+                    next_state_error(&self.model, &input, batch.next_states(&self.device))
+                        .into_data()
+                        .try_into_vec()
+                        .expect("f32 errors")
+                }
+            };
             model_err += err.iter().map(|&e| e as f64).sum::<f64>();
             let (l, ds) = (batch.len, batch.obs_dim);
             for i in 0..batch.batch {
@@ -258,28 +290,47 @@ impl Trainer {
             .with_weight_decay(self.cfg.weight_decay as f32)
             .init();
         let mut last = None;
+        let mask = self.cfg.mask.clone();
         let spec = UpdateSpec {
             batch: self.cfg.batch,
             windows: self.cfg.windows,
-            mask: &self.cfg.mask,
+            mask: &mask,
             next_state_weight: self.cfg.next_state_weight,
         };
         for step in 1..=self.cfg.steps {
-            let update = dpt_update(
-                &self.model,
-                &self.train,
-                &self.normalizer,
-                &mut self.rng,
-                &spec,
-                &self.device,
-            )
-            .map_err(|value| {
+            let non_finite = |value: f64| {
                 NnError::NonFinite(format!(
                     "training loss became {value} at update {step}: lower train.lr"
                 ))
-            })?;
-            let value = update.loss;
-            self.model = optim.step(self.cfg.lr, self.model.clone(), update.grads);
+            };
+            let value = match &mut self.host {
+                Some(h) => {
+                    let (loss, _) = h
+                        .update(
+                            &self.train,
+                            &self.normalizer,
+                            &mut self.rng,
+                            &spec,
+                            self.cfg.lr,
+                            None,
+                        )
+                        .map_err(non_finite)?;
+                    loss
+                }
+                None => {
+                    let update = dpt_update(
+                        &self.model,
+                        &self.train,
+                        &self.normalizer,
+                        &mut self.rng,
+                        &spec,
+                        &self.device,
+                    )
+                    .map_err(non_finite)?;
+                    self.model = optim.step(self.cfg.lr, self.model.clone(), update.grads);
+                    update.loss
+                }
+            };
             if step % self.cfg.eval_every == 0 || step == self.cfg.steps {
                 let (heldout, copy) = self.evaluate();
                 let e = Eval {
@@ -292,6 +343,111 @@ impl Trainer {
                 last = Some(e);
             }
         }
+        if let Some(h) = &self.host {
+            self.model = h.sync(self.model.clone())?;
+        }
         Ok(last.expect("at least one evaluation"))
+    }
+}
+
+/// Which implementation runs the DPT: burn's autodiff (the reference, and the route to a GPU backend) or the
+/// hand-written host engine ([`crate::host::dpt`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Engine {
+    Burn,
+    Host,
+}
+
+/// The DPT on the host engine with its AdamW: what a training loop keeps when `engine = "host"`.
+pub struct HostLearner {
+    pub net: crate::host::dpt::HostDpt,
+    pub ws: crate::host::dpt::Workspace,
+    pub adam: crate::host::adam::BlockAdam,
+}
+
+impl HostLearner {
+    /// The host copy of `model` (same weights), `threads` worker threads, AdamW with `eps` and `weight_decay`.
+    pub fn new(
+        model: &Dpt,
+        cfg: &DptConfig,
+        threads: usize,
+        eps: f64,
+        weight_decay: f64,
+    ) -> Result<Self, NnError> {
+        if threads == 0 {
+            return Err(NnError::Config("threads must be at least 1".into()));
+        }
+        let net = crate::host::dpt::HostDpt::from_burn(model, cfg, true)?;
+        let adam = crate::host::adam::BlockAdam::new(net.params.len(), eps, weight_decay);
+        Ok(Self {
+            net,
+            ws: crate::host::dpt::Workspace::new(threads),
+            adam,
+        })
+    }
+
+    /// [`dpt_update`] on the host engine followed by the AdamW step (learning rate `lr`, global clip `max_norm`):
+    /// the same draws from `rng` (windows, then the token mask), the same loss. Returns (loss, reconstruction part);
+    /// a non-finite loss is `Err` with its value, before any step.
+    pub fn update(
+        &mut self,
+        buffer: &TrajectoryBuffer,
+        normalizer: &ObsNormalizer,
+        rng: &mut RandomState,
+        spec: &UpdateSpec,
+        lr: f64,
+        max_norm: Option<f64>,
+    ) -> Result<(f64, f64), f64> {
+        let windows = buffer.sample(spec.batch, spec.windows, rng);
+        let batch = WindowBatch::gather(buffer, &windows, Some(normalizer));
+        let mask = sample_token_mask(&batch.valid, batch.len, spec.mask.ratio, || {
+            rng.random_sample()
+        });
+        let ds = batch.obs_dim as f64;
+        let w = crate::host::dpt::LossWeights {
+            state: spec.mask.state_weight,
+            action: spec.mask.action_weight,
+            next_state: spec.next_state_weight / ds,
+        };
+        let parts = self.net.training_grads(
+            &mut self.ws,
+            &crate::host::dpt::Windows::of(&batch, Some(&mask)),
+            &batch.next_states,
+            w,
+        );
+        let loss = parts.recon + parts.next_state * w.next_state;
+        if !loss.is_finite() || !self.ws.grad.iter().all(|g| g.is_finite()) {
+            return Err(loss);
+        }
+        self.adam
+            .step(&mut self.net.params, &self.ws.grad, lr, max_norm);
+        Ok((loss, parts.recon))
+    }
+
+    /// The next-state error of each window's transition, `batch` windows at a time
+    /// ([`crate::intrinsic::rewards_for_windows`] on the host engine).
+    pub fn rewards(
+        &mut self,
+        buffer: &TrajectoryBuffer,
+        windows: &[Window],
+        normalizer: Option<&ObsNormalizer>,
+        batch: usize,
+    ) -> Vec<f32> {
+        let mut out = Vec::with_capacity(windows.len());
+        for chunk in windows.chunks(batch.max(1)) {
+            let b = WindowBatch::gather(buffer, chunk, normalizer);
+            out.extend(self.net.next_state_errors(
+                &mut self.ws,
+                &crate::host::dpt::Windows::of(&b, None),
+                &b.next_states,
+            ));
+        }
+        out
+    }
+
+    /// `model` with the host weights written into it.
+    pub fn sync(&self, model: Dpt) -> Result<Dpt, NnError> {
+        self.net.into_burn(model)
     }
 }

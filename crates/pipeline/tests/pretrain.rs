@@ -259,8 +259,11 @@ fn ddpg_exploration_noise_is_seeded() {
 #[test]
 fn a_killed_run_resumes_from_its_checkpoint_bit_identically() {
     let tmp = tempdir("resume");
-    for algo in ["ppo", "ddpg"] {
-        let cfg = tiny(algo, &["rounds=4", "checkpoint_every=2"]);
+    // The presets' host DPT engine under both explorers, and the burn engine.
+    for (algo, engine) in [("ppo", "host"), ("ddpg", "host"), ("ppo", "burn")] {
+        let set = format!("dpt_train.engine={engine:?}");
+        let cfg = tiny(algo, &["rounds=4", "checkpoint_every=2", &set]);
+        let algo = format!("{algo}-{engine}");
         let whole = tmp.join(format!("{algo}-whole"));
         run(Some(cfg.clone()), &whole, false, |_| {}).unwrap();
         // Killed after round 3: round 2's checkpoint is the latest, round 3's metrics line is past it.

@@ -10,17 +10,41 @@ pub fn matmul(
     c: &mut [f32],
     accumulate: bool,
     a: &[f32],
+    a_strides: (usize, usize),
+    b: &[f32],
+    b_strides: (usize, usize),
+) {
+    matmul_strided(m, n, k, c, n, accumulate, 1.0, a, a_strides, b, b_strides)
+}
+
+/// `c[m, n] (+)= scale * a[m, k] b[k, n]` with `c`'s rows `c_rs` apart (a block of a wider matrix, such as one
+/// attention head's columns), `a` and `b` as in [`matmul`].
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_strided(
+    m: usize,
+    n: usize,
+    k: usize,
+    c: &mut [f32],
+    c_rs: usize,
+    accumulate: bool,
+    scale: f32,
+    a: &[f32],
     (a_rs, a_cs): (usize, usize),
     b: &[f32],
     (b_rs, b_cs): (usize, usize),
 ) {
-    assert!(c.len() >= m * n, "matmul: output too small");
     if m == 0 || n == 0 {
         return;
     }
+    assert!(
+        c_rs >= n && c.len() >= (m - 1) * c_rs + n,
+        "matmul: output too small"
+    );
     if k == 0 {
         if !accumulate {
-            c[..m * n].fill(0.0);
+            for r in 0..m {
+                c[r * c_rs..r * c_rs + n].fill(0.0);
+            }
         }
         return;
     }
@@ -40,7 +64,7 @@ pub fn matmul(
             k,
             c.as_mut_ptr(),
             1,
-            n as isize,
+            c_rs as isize,
             accumulate,
             a.as_ptr(),
             a_cs as isize,
@@ -49,13 +73,119 @@ pub fn matmul(
             b_cs as isize,
             b_rs as isize,
             1.0f32,
-            1.0f32,
+            scale,
             false,
             false,
             false,
             gemm::Parallelism::None,
         )
     }
+}
+
+/// Defines a function whose body is compiled three times, for AVX-512, for AVX2 + FMA and for the baseline target,
+/// and picks one at run time by what the CPU has (`is_x86_feature_detected!` caches its answer): the element loops of
+/// the host engines then vectorise to the CPU's widest registers while the binary still runs on any x86-64. The body
+/// is plain Rust without fast-math, so every version computes the same bits (LLVM vectorises only what keeps the
+/// scalar order of operations, and Rust never fuses a multiply and an add on its own).
+macro_rules! simd_fn {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($a:ident : $t:ty),* $(,)?) $(-> $r:ty)? $body:block) => {
+        $(#[$m])*
+        $vis fn $name($($a: $t),*) $(-> $r)? {
+            #[inline(always)]
+            fn imp($($a: $t),*) $(-> $r)? $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512bw,avx512dq,avx2,fma")]
+                unsafe fn v4($($a: $t),*) $(-> $r)? { imp($($a),*) }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn v3($($a: $t),*) $(-> $r)? { imp($($a),*) }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the features v4 is compiled for.
+                    return unsafe { v4($($a),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                    // SAFETY: as above, for v3.
+                    return unsafe { v3($($a),*) };
+                }
+            }
+            imp($($a),*)
+        }
+    };
+}
+pub(crate) use simd_fn;
+
+simd_fn! {
+    /// `dst += src`, element by element.
+    pub fn add_assign(dst: &mut [f32], src: &[f32]) {
+        assert_eq!(dst.len(), src.len(), "add_assign: lengths");
+        dst.iter_mut().zip(src).for_each(|(d, &s)| *d += s);
+    }
+}
+
+simd_fn! {
+    /// `x = max(x, 0)` in place.
+    pub fn relu_inplace(x: &mut [f32]) {
+        x.iter_mut().for_each(|v| *v = if *v > 0.0 { *v } else { 0.0 });
+    }
+}
+
+simd_fn! {
+    /// Zeroes `grad` where the ReLU output `out` is 0 (the ReLU's backward, in place).
+    pub fn relu_backward(grad: &mut [f32], out: &[f32]) {
+        assert_eq!(grad.len(), out.len(), "relu_backward: lengths");
+        grad.iter_mut().zip(out).for_each(|(g, &o)| *g = if o > 0.0 { *g } else { 0.0 });
+    }
+}
+
+/// The sum of `x` in eight interleaved partial sums added pairwise at the end: a fixed order (so deterministic)
+/// that the compiler can keep in vector registers, where a single running sum serialises every addition.
+#[inline]
+pub fn sum8(x: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let mut chunks = x.chunks_exact(8);
+    for c in &mut chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += v;
+        }
+    }
+    for (a, &v) in acc.iter_mut().zip(chunks.remainder()) {
+        *a += v;
+    }
+    ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
+}
+
+/// The maximum of `x` (NEG_INFINITY when empty; NaN-free input), in eight lanes like [`sum8`].
+#[inline]
+pub fn max8(x: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; 8];
+    let mut chunks = x.chunks_exact(8);
+    for c in &mut chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a = if v > *a { v } else { *a };
+        }
+    }
+    for (a, &v) in acc.iter_mut().zip(chunks.remainder()) {
+        *a = if v > *a { v } else { *a };
+    }
+    acc.iter()
+        .copied()
+        .fold(f32::NEG_INFINITY, |m, v| if v > m { v } else { m })
+}
+
+/// f32 lanes of the widest vector unit `gemm` dispatches to on this CPU: 16 with AVX-512 when built with the
+/// `x86-v4` feature, 8 with AVX2 + FMA, 4 otherwise (SSE or NEON).
+pub fn simd_lanes() -> usize {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if cfg!(feature = "x86-v4") && std::arch::is_x86_feature_detected!("avx512f") {
+            return 16;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            return 8;
+        }
+    }
+    4
 }
 
 /// tanh as a rational function (Eigen's `ptanh` for float: odd degree-13 over even degree-6 polynomial on
@@ -88,7 +218,10 @@ pub fn exp(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
     let x = x.clamp(-87.3, 88.0);
-    let n = (x * std::f32::consts::LOG2_E).round();
+    // Round to nearest by the 1.5 * 2^23 shift (|x log2 e| < 2^22 here): branch-free, where `f32::round` is a
+    // libm call on the baseline x86-64 target and keeps the loop from vectorising.
+    const SHIFT: f32 = 12_582_912.0;
+    let n = (x * std::f32::consts::LOG2_E + SHIFT) - SHIFT;
     // r = x - n ln 2 in two steps (Cody-Waite), so the reduction loses no bits.
     let r = (x - n * LN2_HI) - n * LN2_LO;
     let mut p = 1.0 / 720.0;

@@ -1,76 +1,84 @@
 //! LayerNorm over the last dimension, `out = (x - mean) / sqrt(var + eps) * weight + bias` with the population
 //! variance (burn's and PyTorch's `LayerNorm`), forward and backward as in llm.c: the forward keeps each row's mean
 //! and reciprocal std for the backward, which accumulates into the gradient buffers.
+use super::kernels::{simd_fn, sum8};
 
-/// `inp`, `out`: `[rows, c]`; `weight`, `bias`: `[c]`; `mean`, `rstd`: `[rows]` (written, for the backward).
-#[allow(clippy::too_many_arguments)]
-pub fn layernorm_forward(
-    out: &mut [f32],
-    mean: &mut [f32],
-    rstd: &mut [f32],
-    inp: &[f32],
-    weight: &[f32],
-    bias: &[f32],
-    c: usize,
-    eps: f32,
-) {
-    let rows = inp.len() / c;
-    assert!(out.len() == rows * c && mean.len() == rows && rstd.len() == rows);
-    assert!(weight.len() == c && bias.len() == c);
-    for r in 0..rows {
-        let x = &inp[r * c..(r + 1) * c];
-        let m = x.iter().sum::<f32>() / c as f32;
-        let v = x.iter().map(|&xi| (xi - m) * (xi - m)).sum::<f32>() / c as f32;
-        let s = 1.0 / (v + eps).sqrt();
-        for (((o, &xi), &w), &b) in out[r * c..(r + 1) * c]
-            .iter_mut()
-            .zip(x)
-            .zip(weight)
-            .zip(bias)
-        {
-            *o = (xi - m) * s * w + b;
+simd_fn! {
+    /// `inp`, `out`: `[rows, c]`; `weight`, `bias`: `[c]`; `mean`, `rstd`: `[rows]` (written, for the backward).
+    pub fn layernorm_forward(
+        out: &mut [f32],
+        mean: &mut [f32],
+        rstd: &mut [f32],
+        inp: &[f32],
+        weight: &[f32],
+        bias: &[f32],
+        c: usize,
+        eps: f32,
+    ) {
+        let rows = inp.len() / c;
+        assert!(out.len() == rows * c && mean.len() == rows && rstd.len() == rows);
+        assert!(weight.len() == c && bias.len() == c);
+        for r in 0..rows {
+            let x = &inp[r * c..(r + 1) * c];
+            let m = sum8(x) / c as f32;
+            let mut acc = [0.0f32; 8];
+            for (i, &xi) in x.iter().enumerate() {
+                acc[i % 8] += (xi - m) * (xi - m);
+            }
+            let v = sum8(&acc) / c as f32;
+            let s = 1.0 / (v + eps).sqrt();
+            for (((o, &xi), &w), &b) in out[r * c..(r + 1) * c]
+                .iter_mut()
+                .zip(x)
+                .zip(weight)
+                .zip(bias)
+            {
+                *o = (xi - m) * s * w + b;
+            }
+            mean[r] = m;
+            rstd[r] = s;
         }
-        mean[r] = m;
-        rstd[r] = s;
     }
 }
 
-/// Adds the gradients of a loss with `dout = dL/d out` to `dinp` (`[rows, c]`), `dweight` and `dbias` (`[c]`),
-/// given the forward's input and its `mean` and `rstd`.
-#[allow(clippy::too_many_arguments)]
-pub fn layernorm_backward(
-    dinp: &mut [f32],
-    dweight: &mut [f32],
-    dbias: &mut [f32],
-    dout: &[f32],
-    inp: &[f32],
-    weight: &[f32],
-    mean: &[f32],
-    rstd: &[f32],
-    c: usize,
-) {
-    let rows = inp.len() / c;
-    assert!(dinp.len() == rows * c && dout.len() == rows * c);
-    assert!(dweight.len() == c && dbias.len() == c && mean.len() == rows && rstd.len() == rows);
-    for r in 0..rows {
-        let (x, dy) = (&inp[r * c..(r + 1) * c], &dout[r * c..(r + 1) * c]);
-        let (m, s) = (mean[r], rstd[r]);
-        // The two reductions of the backward: mean(dnorm) and mean(dnorm * norm), dnorm = dout * weight.
-        let (mut dnorm_mean, mut dnorm_norm_mean) = (0.0f32, 0.0f32);
-        for j in 0..c {
-            let norm = (x[j] - m) * s;
-            let dnorm = weight[j] * dy[j];
-            dnorm_mean += dnorm;
-            dnorm_norm_mean += dnorm * norm;
-        }
-        dnorm_mean /= c as f32;
-        dnorm_norm_mean /= c as f32;
-        for j in 0..c {
-            let norm = (x[j] - m) * s;
-            let dnorm = weight[j] * dy[j];
-            dbias[j] += dy[j];
-            dweight[j] += norm * dy[j];
-            dinp[r * c + j] += (dnorm - dnorm_mean - norm * dnorm_norm_mean) * s;
+simd_fn! {
+    /// Adds the gradients of a loss with `dout = dL/d out` to `dinp` (`[rows, c]`), `dweight` and `dbias` (`[c]`),
+    /// given the forward's input and its `mean` and `rstd`.
+    pub fn layernorm_backward(
+        dinp: &mut [f32],
+        dweight: &mut [f32],
+        dbias: &mut [f32],
+        dout: &[f32],
+        inp: &[f32],
+        weight: &[f32],
+        mean: &[f32],
+        rstd: &[f32],
+        c: usize,
+    ) {
+        let rows = inp.len() / c;
+        assert!(dinp.len() == rows * c && dout.len() == rows * c);
+        assert!(dweight.len() == c && dbias.len() == c && mean.len() == rows && rstd.len() == rows);
+        for r in 0..rows {
+            let (x, dy) = (&inp[r * c..(r + 1) * c], &dout[r * c..(r + 1) * c]);
+            let (m, s) = (mean[r], rstd[r]);
+            // The two reductions of the backward: mean(dnorm) and mean(dnorm * norm), dnorm = dout * weight.
+            let (mut a1, mut a2) = ([0.0f32; 8], [0.0f32; 8]);
+            for j in 0..c {
+                let norm = (x[j] - m) * s;
+                let dnorm = weight[j] * dy[j];
+                a1[j % 8] += dnorm;
+                a2[j % 8] += dnorm * norm;
+            }
+            let dnorm_mean = sum8(&a1) / c as f32;
+            let dnorm_norm_mean = sum8(&a2) / c as f32;
+            let di = &mut dinp[r * c..(r + 1) * c];
+            for j in 0..c {
+                let norm = (x[j] - m) * s;
+                let dnorm = weight[j] * dy[j];
+                dbias[j] += dy[j];
+                dweight[j] += norm * dy[j];
+                di[j] += (dnorm - dnorm_mean - norm * dnorm_norm_mean) * s;
+            }
         }
     }
 }

@@ -34,6 +34,22 @@ pub fn linear_backward(
     weight: &[f32],
     d_in: usize,
 ) {
+    linear_backward_into(dinp, false, dweight, dbias, dout, inp, weight, d_in)
+}
+
+/// [`linear_backward`], adding `dout W^T` to `dinp` instead of writing it when `accumulate` (a tensor that feeds
+/// several layers, such as the normalised input of attention's query, key and value).
+#[allow(clippy::too_many_arguments)]
+pub fn linear_backward_into(
+    dinp: Option<&mut [f32]>,
+    accumulate: bool,
+    dweight: &mut [f32],
+    dbias: &mut [f32],
+    dout: &[f32],
+    inp: &[f32],
+    weight: &[f32],
+    d_in: usize,
+) {
     let d_out = dbias.len();
     let rows = inp.len() / d_in;
     assert!(dout.len() == rows * d_out && dweight.len() == d_in * d_out);
@@ -61,7 +77,7 @@ pub fn linear_backward(
             d_in,
             d_out,
             dinp,
-            false,
+            accumulate,
             dout,
             (d_out, 1),
             weight,

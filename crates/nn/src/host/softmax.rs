@@ -1,36 +1,42 @@
 //! Softmax over contiguous groups of `n` values (each row of attention scores; each SimNorm group, spec 4.4),
 //! forward and backward. The maximum is subtracted before [`exp`](super::kernels::exp), so its argument is <= 0.
-use super::kernels::exp;
+use super::kernels::{exp, max8, simd_fn, sum8};
 
-/// `out[g] = softmax(inp[g])` for every group `g` of `n` consecutive values (`inp.len()` a multiple of `n`).
-pub fn softmax_forward(out: &mut [f32], inp: &[f32], n: usize) {
-    assert!(n > 0 && inp.len().is_multiple_of(n) && out.len() == inp.len());
-    for (o, x) in out.chunks_exact_mut(n).zip(inp.chunks_exact(n)) {
-        let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0.0f32;
-        for (oi, &xi) in o.iter_mut().zip(x) {
-            *oi = exp(xi - max);
-            sum += *oi;
+simd_fn! {
+    /// `out[g] = softmax(inp[g])` for every group `g` of `n` consecutive values (`inp.len()` a multiple of `n`).
+    pub fn softmax_forward(out: &mut [f32], inp: &[f32], n: usize) {
+        assert!(n > 0 && inp.len().is_multiple_of(n) && out.len() == inp.len());
+        for (o, x) in out.chunks_exact_mut(n).zip(inp.chunks_exact(n)) {
+            let max = max8(x);
+            for (oi, &xi) in o.iter_mut().zip(x) {
+                *oi = exp(xi - max);
+            }
+            let inv = 1.0 / sum8(o);
+            o.iter_mut().for_each(|v| *v *= inv);
         }
-        let inv = 1.0 / sum;
-        o.iter_mut().for_each(|v| *v *= inv);
     }
 }
 
-/// Adds `dL/d inp` to `dinp` given `dout = dL/d out` and the forward's `out`: `out * (dout - sum(dout * out))` per
-/// group.
-pub fn softmax_backward(dinp: &mut [f32], dout: &[f32], out: &[f32], n: usize) {
-    assert!(
-        n > 0 && out.len().is_multiple_of(n) && dout.len() == out.len() && dinp.len() == out.len()
-    );
-    for ((d, dy), y) in dinp
-        .chunks_exact_mut(n)
-        .zip(dout.chunks_exact(n))
-        .zip(out.chunks_exact(n))
-    {
-        let dot: f32 = dy.iter().zip(y).map(|(a, b)| a * b).sum();
-        for ((di, &dyi), &yi) in d.iter_mut().zip(dy).zip(y) {
-            *di += yi * (dyi - dot);
+simd_fn! {
+    /// Adds `dL/d inp` to `dinp` given `dout = dL/d out` and the forward's `out`: `out * (dout - sum(dout * out))`
+    /// per group.
+    pub fn softmax_backward(dinp: &mut [f32], dout: &[f32], out: &[f32], n: usize) {
+        assert!(
+            n > 0 && out.len().is_multiple_of(n) && dout.len() == out.len() && dinp.len() == out.len()
+        );
+        for ((d, dy), y) in dinp
+            .chunks_exact_mut(n)
+            .zip(dout.chunks_exact(n))
+            .zip(out.chunks_exact(n))
+        {
+            let mut acc = [0.0f32; 8];
+            for (i, (a, b)) in dy.iter().zip(y).enumerate() {
+                acc[i % 8] += a * b;
+            }
+            let dot = sum8(&acc);
+            for ((di, &dyi), &yi) in d.iter_mut().zip(dy).zip(y) {
+                *di += yi * (dyi - dot);
+            }
         }
     }
 }

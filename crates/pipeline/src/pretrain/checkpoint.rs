@@ -19,10 +19,12 @@ impl Pretrainer {
         bsp_nn::checkpoint::save(&self.learner.dpt, &self.dpt_config, &dir.join("dpt"))?;
         self.normalizer()
             .save(&dir.join("dpt").join("normalizer.json"))?;
-        save_moments(
-            &dir.join("dpt_optim.safetensors"),
-            &self.learner.optim.export(&self.learner.dpt),
-        )?;
+        // Either engine's moments, per tensor in the module's order.
+        let moments = match &self.learner.host {
+            Some(h) => h.adam.export(&h.net.layout.ranges()),
+            None => self.learner.optim.export(&self.learner.dpt),
+        };
+        save_moments(&dir.join("dpt_optim.safetensors"), &moments)?;
         let stats = serde_json::to_vec(&self.learner.intrinsic_stats).expect("serialises");
         write_atomic(&dir.join("intrinsic_stats.json"), &stats).map_err(|e| io(dir, e))?;
         let agent_updates = match &self.explorer {
@@ -93,9 +95,12 @@ impl Pretrainer {
         }
         let ds = self.spec.obs_dim;
         let normalizer = ObsNormalizer::load(&dir.join("dpt").join("normalizer.json"), ds)?;
-        self.learner
-            .optim
-            .import(&dpt, load_moments(&dir.join("dpt_optim.safetensors"))?)?;
+        let moments = load_moments(&dir.join("dpt_optim.safetensors"))?;
+        self.learner.host = super::learner::Learner::host_for(&self.cfg, &dpt, &self.dpt_config)?;
+        match &mut self.learner.host {
+            Some(h) => h.adam.import(&h.net.layout.ranges(), moments)?,
+            None => self.learner.optim.import(&dpt, moments)?,
+        }
         self.learner.dpt = dpt;
         self.learner.updates = state.dpt_updates;
         let p = dir.join("intrinsic_stats.json");

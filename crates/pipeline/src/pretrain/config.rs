@@ -69,6 +69,17 @@ pub struct DptTrainConfig {
     pub max_grad_norm: Option<f64>,
     pub windows: WindowLengths,
     pub mask: MaskConfig,
+    /// The engine of the DPT's updates and intrinsic rewards: `host` (hand-written, the presets' choice) or `burn`
+    /// (burn autodiff, the reference). A configuration that does not name it is `burn`, what every run before the
+    /// host engine used, so recorded configurations keep meaning what they ran.
+    #[serde(default = "burn_engine")]
+    pub engine: bsp_nn::Engine,
+    /// Host engine worker threads (results depend on this number, never on scheduling).
+    pub threads: usize,
+}
+
+fn burn_engine() -> bsp_nn::Engine {
+    bsp_nn::Engine::Burn
 }
 
 impl Default for DptTrainConfig {
@@ -83,6 +94,8 @@ impl Default for DptTrainConfig {
             max_grad_norm: None,
             windows: WindowLengths::default(),
             mask: MaskConfig::default(),
+            engine: bsp_nn::Engine::Burn,
+            threads: 2,
         }
     }
 }
@@ -292,6 +305,7 @@ impl PretrainConfig {
                 self.dpt_train.updates_per_round,
             ),
             ("dpt_train.batch", self.dpt_train.batch),
+            ("dpt_train.threads", self.dpt_train.threads),
             ("intrinsic.horizon", self.intrinsic.horizon),
             ("intrinsic.batch", self.intrinsic.batch),
             ("probe.episodes", self.probe.episodes),

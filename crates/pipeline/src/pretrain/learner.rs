@@ -6,10 +6,10 @@ use bsp_agents::rollout::Segment;
 use bsp_core::{ObsNormalizer, RandomState, Welford, derive_seed};
 use bsp_data::{TrajectoryBuffer, Window};
 use bsp_env::EndReason;
-use bsp_nn::Dpt;
 use bsp_nn::intrinsic::{rewards_for_windows, window_for};
 use bsp_nn::optim::HostAdam;
 use bsp_nn::train::{UpdateSpec, dpt_update};
+use bsp_nn::{Dpt, Engine, HostLearner};
 use burn::module::Module;
 use burn::tensor::Device;
 use std::time::Instant;
@@ -24,6 +24,9 @@ pub(super) struct Learner {
     pub(super) probe: Probe,
     pub(super) updates: usize,
     pub(super) device: Device,
+    /// The DPT on the host engine (`dpt_train.engine = "host"`), its AdamW in place of `optim`; `dpt` is brought up
+    /// to date after every round's updates.
+    pub(super) host: Option<HostLearner>,
 }
 
 /// What absorbing one round's episodes measured.
@@ -37,6 +40,25 @@ pub(super) struct Absorbed {
 }
 
 impl Learner {
+    /// The host engine of `dpt` when `dpt_train.engine` asks for it.
+    pub(super) fn host_for(
+        cfg: &PretrainConfig,
+        dpt: &Dpt,
+        dpt_config: &bsp_nn::DptConfig,
+    ) -> Result<Option<HostLearner>, PipelineError> {
+        let t = &cfg.dpt_train;
+        Ok(match t.engine {
+            Engine::Host => Some(HostLearner::new(
+                dpt,
+                dpt_config,
+                t.threads,
+                t.adam_eps,
+                t.weight_decay,
+            )?),
+            Engine::Burn => None,
+        })
+    }
+
     /// Steps (b)-(d) of a round: store the episodes (task reward dropped), train the DPT, then the intrinsic reward
     /// of every new transition under the trained DPT (raw, per segment).
     pub(super) fn absorb(
@@ -61,47 +83,58 @@ impl Learner {
             next_state_weight: tc.next_state_weight,
         };
         for _ in 0..tc.updates_per_round {
-            let update = dpt_update(
-                &self.dpt,
-                &self.buffer,
-                normalizer,
-                &mut rng,
-                &spec,
-                &self.device,
-            )
-            .map_err(|value| {
+            let non_finite = |value: f64| {
                 PipelineError::NonFinite(format!(
                     "DPT loss became {value} at update {} (round {}): lower dpt_train.lr or set \
                      dpt_train.max_grad_norm",
                     self.updates + 1,
                     round + 1
                 ))
-            })?;
-            let (dpt, _) = self
-                .optim
-                .step(tc.lr, self.dpt.clone(), update.grads, tc.max_grad_norm);
-            self.dpt = dpt;
+            };
+            let (loss, recon) = match &mut self.host {
+                Some(h) => h
+                    .update(
+                        &self.buffer,
+                        normalizer,
+                        &mut rng,
+                        &spec,
+                        tc.lr,
+                        tc.max_grad_norm,
+                    )
+                    .map_err(non_finite)?,
+                None => {
+                    let update = dpt_update(
+                        &self.dpt,
+                        &self.buffer,
+                        normalizer,
+                        &mut rng,
+                        &spec,
+                        &self.device,
+                    )
+                    .map_err(non_finite)?;
+                    let (dpt, _) =
+                        self.optim
+                            .step(tc.lr, self.dpt.clone(), update.grads, tc.max_grad_norm);
+                    self.dpt = dpt;
+                    (update.loss, update.recon)
+                }
+            };
             self.updates += 1;
-            out.loss += update.loss / tc.updates_per_round as f64;
-            out.mlm += update.recon / tc.updates_per_round as f64;
+            out.loss += loss / tc.updates_per_round as f64;
+            out.mlm += recon / tc.updates_per_round as f64;
+        }
+        if let Some(h) = &self.host {
+            self.dpt = h.sync(self.dpt.clone())?;
         }
         out.dpt_seconds = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
         let k = segments.len();
         let first = self.buffer.episodes().len() - k;
-        let model = self.dpt.valid();
         for (i, s) in segments.iter().enumerate() {
             let windows: Vec<Window> = (0..s.episode.steps())
                 .map(|t| window_for(first + i, t, self.cfg.intrinsic.horizon))
                 .collect();
-            let r = rewards_for_windows(
-                &model,
-                &self.buffer,
-                &windows,
-                Some(normalizer),
-                self.cfg.intrinsic.batch,
-                &Device::flex(),
-            )?;
+            let r = self.rewards(&windows, normalizer)?;
             for &x in &r {
                 self.intrinsic_stats.update(&[x as f64]);
             }
@@ -109,6 +142,26 @@ impl Learner {
         }
         out.intrinsic_seconds = t1.elapsed().as_secs_f64();
         Ok(out)
+    }
+
+    /// The raw intrinsic reward of each window's transition under the current DPT, on its engine.
+    fn rewards(
+        &mut self,
+        windows: &[Window],
+        normalizer: &ObsNormalizer,
+    ) -> Result<Vec<f32>, PipelineError> {
+        let batch = self.cfg.intrinsic.batch;
+        Ok(match &mut self.host {
+            Some(h) => h.rewards(&self.buffer, windows, Some(normalizer), batch),
+            None => rewards_for_windows(
+                &self.dpt.valid(),
+                &self.buffer,
+                windows,
+                Some(normalizer),
+                batch,
+                &Device::flex(),
+            )?,
+        })
     }
 
     /// The reward the agent is given for raw intrinsic reward `r`.
@@ -123,7 +176,7 @@ impl Learner {
     /// `b` transitions uniform over the buffer, observations normalised, rewards the intrinsic reward under the
     /// current DPT computed now (spec 3.2: "rewards replaced ... at sampling time").
     pub(super) fn sample_transitions(
-        &self,
+        &mut self,
         b: usize,
         normalizer: &ObsNormalizer,
         rng: &mut RandomState,
@@ -144,14 +197,8 @@ impl Learner {
             .iter()
             .map(|&(e, t)| window_for(e, t, self.cfg.intrinsic.horizon))
             .collect();
-        let raw = rewards_for_windows(
-            &self.dpt.valid(),
-            &self.buffer,
-            &windows,
-            Some(normalizer),
-            self.cfg.intrinsic.batch,
-            &Device::flex(),
-        )?;
+        let raw = self.rewards(&windows, normalizer)?;
+        let eps = self.buffer.episodes();
         let norm = |o: &[f32]| -> Vec<f32> {
             let mut x: Vec<f64> = o.iter().map(|&v| v as f64).collect();
             normalizer.normalize(&mut x);

@@ -179,7 +179,9 @@ impl Pretrainer {
             },
         };
         let probe = Probe::new(&cfg, &spec)?;
+        let host = Learner::host_for(&cfg, &dpt, &dpt_config)?;
         let learner = Learner {
+            host,
             optim: HostAdam::new(cfg.dpt_train.adam_eps)
                 .with_weight_decay(cfg.dpt_train.weight_decay),
             buffer: TrajectoryBuffer::new(cfg.buffer_capacity),
