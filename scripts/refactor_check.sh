@@ -7,10 +7,11 @@
 #   bash scripts/refactor_check.sh [REV]       # REV defaults to HEAD
 #
 # Environment: BSP_BASE_BIN=PATH uses an already built binary of REV instead of building it; KEEP=1 keeps the
-# output directories (printed at the end); NEW_PRETRAIN_ARGS and NEW_DPT_TRAIN_ARGS are extra arguments (split on
-# spaces) for the working tree's `bsp pretrain` and `bsp dpt train` only, for a change of default the check should
-# see through (e.g. NEW_PRETRAIN_ARGS='--set dpt_train.engine="burn"' NEW_DPT_TRAIN_ARGS='--engine burn' when the
-# DPT's default engine changed). Needs the set-up of `scripts/setup.py` (the first README command).
+# output directories (printed at the end); NEW_PRETRAIN_ARGS, NEW_DPT_TRAIN_ARGS and NEW_DPT_ACTOR_ARGS are extra
+# arguments (split on spaces) for the working tree's `bsp pretrain`, `bsp dpt train`, and its DPT-actor `bsp train`
+# and `bsp finetune` only, for a change of default the check should see through (e.g.
+# NEW_PRETRAIN_ARGS='--set dpt_train.engine="burn"' NEW_DPT_TRAIN_ARGS='--engine burn'
+# NEW_DPT_ACTOR_ARGS='--set actor.engine="burn"' when the DPT's default engine changed). Needs the set-up of `scripts/setup.py` (the first README command).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 root=$(pwd)
@@ -46,19 +47,26 @@ fi
 run_all() {
     local bin=$1 out=$2 side=$3
     mkdir -p "$out"
-    local new_pre=() new_dpt=()
+    local new_pre=() new_dpt=() new_actor=()
     if [ "$side" = new ]; then
         read -r -a new_pre <<<"${NEW_PRETRAIN_ARGS:-}"
         read -r -a new_dpt <<<"${NEW_DPT_TRAIN_ARGS:-}"
+        read -r -a new_actor <<<"${NEW_DPT_ACTOR_ARGS:-}"
     fi
     local train=(--set total_steps=1024 --set ppo.n_envs=2 --set ppo.n_steps=128 --set ppo.minibatch_size=64
         --set ppo.epochs=2 --set eval.episodes=1 --set eval.every=512)
     "$bin" train --task walker-stand --out "$out/train-host" "${train[@]}" --log >/dev/null
     "$bin" train --task walker-walk --out "$out/train-tensor" "${train[@]}" --set 'ppo.engine="tensor"' \
         --set ppo.smooth_coef=0.1 --log >/dev/null
-    "$bin" train --task walker-stand --config configs/finetune/walker-stand.toml --out "$out/train-dpt" \
+    # The fine-tuning preset as each side's revision has it (a binary refuses keys added after it).
+    if [ "$side" = base ]; then
+        git show "$rev:configs/finetune/walker-stand.toml" >"$out-ft.toml"
+    else
+        cp configs/finetune/walker-stand.toml "$out-ft.toml"
+    fi
+    "$bin" train --task walker-stand --config "$out-ft.toml" --out "$out/train-dpt" \
         --set total_steps=256 --set ppo.n_envs=2 --set ppo.n_steps=64 --set ppo.minibatch_size=64 \
-        --set ppo.epochs=1 --set eval.episodes=1 --set eval.every=0 --set actor.history=4 --log >/dev/null
+        --set ppo.epochs=1 --set eval.episodes=1 --set eval.every=0 --set actor.history=4 "${new_actor[@]}" --log >/dev/null
     local pre=(--set rounds=2 --set collect.n_envs=2 --set collect.n_steps=100 --set ppo.minibatch_size=100
         --set ppo.epochs=2 --set dpt_train.updates_per_round=2 --set dpt_train.batch=8 --set probe.episodes=1
         --set probe.windows=16 --set probe.coverage_states=50 --set ddpg.updates_per_round=5
@@ -68,7 +76,7 @@ run_all() {
         "$bin" pretrain --body walker --algo "$algo" --out "$out/pretrain-$algo" "${pre[@]}" --log >/dev/null
     done
     local fine=(--set total_steps=256 --set ppo.n_envs=2 --set ppo.n_steps=64 --set ppo.minibatch_size=64
-        --set ppo.epochs=1 --set eval.episodes=1 --set eval.every=128 --set actor.history=4)
+        --set ppo.epochs=1 --set eval.episodes=1 --set eval.every=128 --set actor.history=4 "${new_actor[@]}")
     "$bin" finetune --task walker-stand --init "$out/pretrain-ppo" --out "$out/finetune-pretrained" "${fine[@]}" \
         --set finetune.backbone_lr=1e-4 --log >/dev/null
     "$bin" finetune --task walker-walk --init random --out "$out/finetune-random" "${fine[@]}" \

@@ -229,6 +229,10 @@ pub struct ActorConfig {
     /// Steps of history the DPT actor sees (H, current step included).
     pub history: usize,
     pub pooling: Pooling,
+    /// The DPT actor's engine: `burn` (the reference; what a configuration that does not name it gets, so recorded
+    /// configurations keep meaning what ran) or `host` (the DPT host engine for acting and for the actor's part of
+    /// each update; `ppo.threads` threads). The MLP actor ignores it (`ppo.engine` is its engine).
+    pub engine: bsp_nn::Engine,
 }
 
 impl Default for ActorConfig {
@@ -239,6 +243,7 @@ impl Default for ActorConfig {
             dpt: DptArch::default(),
             history: 16,
             pooling: Pooling::Last,
+            engine: bsp_nn::Engine::Burn,
         }
     }
 }

@@ -3,6 +3,7 @@
 //! run's files: stage 2 hands a pretrained backbone in (`bsp_pipeline::finetune`).
 pub mod config;
 pub mod ddpg;
+pub mod dpt_host;
 pub mod error;
 pub mod gae;
 pub mod history;

@@ -3,6 +3,7 @@
 //! the method's additions: the tanh soft-clipped log-std (spec 4.5), the entropy and smoothness terms of spec 4.2,
 //! Welford observation normalisation (spec 4.1) and a DPT actor over per-env history.
 use crate::config::{ActorKind, Engine, RunConfig, Schedule};
+use crate::dpt_host::HostDptActor;
 use crate::error::AgentError;
 use crate::gae::{GaeInput, explained_variance, gae};
 use crate::history::{History, WindowBatchHost};
@@ -89,30 +90,38 @@ impl HostCopy {
     }
 }
 
-/// The networks as used for acting: host copies of MLPs, the tensor model for the DPT actor.
+/// The networks as used for acting: host copies of MLPs, the tensor model or the DPT host engine for the DPT actor.
 struct Acting {
     model: ActorCritic,
     actor: Option<HostCopy>,
+    dpt: Option<HostDptActor>,
     critic: HostCopy,
 }
 
 impl Acting {
-    fn new(model: &ActorCritic, engine: Engine) -> Self {
+    fn new(model: &ActorCritic, engine: Engine, dpt: Option<HostDptActor>) -> Self {
         let model = model.valid();
         Self {
             actor: match &model.actor {
                 ActorNet::Mlp(m) => Some(HostCopy::new(m, engine)),
                 ActorNet::Dpt(_) => None,
             },
+            dpt,
             critic: HostCopy::new(&model.critic, engine),
             model,
         }
     }
 
-    fn means(&self, norm: &[f32], input: impl FnOnce() -> ActorInput) -> Vec<f32> {
-        match &self.actor {
-            Some(m) => m.forward(norm),
-            None => host(self.model.actor.forward(&input())),
+    fn means(
+        &mut self,
+        norm: &[f32],
+        window: Option<&WindowBatchHost>,
+        input: impl FnOnce() -> ActorInput,
+    ) -> Vec<f32> {
+        match (&self.actor, &mut self.dpt) {
+            (Some(m), _) => m.forward(norm),
+            (None, Some(d)) => d.means(window.expect("DPT windows"), 0),
+            (None, None) => host(self.model.actor.forward(&input())),
         }
     }
 
@@ -125,7 +134,8 @@ impl Acting {
 /// graph (its gradients by autodiff).
 enum Step {
     Host(Vec<Vec<f32>>),
-    Tensor(Tensor<1>),
+    /// The loss, and the DPT host engine's action means (the minibatch's, its successors') when it computed them.
+    Tensor(Tensor<1>, Option<[Option<Tensor<2>>; 2]>),
 }
 
 /// A rollout of `T` steps of `N` envs, time-major.
@@ -487,7 +497,7 @@ impl Ppo {
         let mut recorder = self
             .record
             .then(|| Recorder::start(&self.obs, &self.tasks, ds, da));
-        let infer = Acting::new(&self.model, self.cfg.ppo.engine);
+        let mut infer = Acting::new(&self.model, self.cfg.ppo.engine, self.host_dpt()?);
         let dev = Device::flex();
         let log_std: Vec<f64> = host(self.log_std(&infer.model))
             .iter()
@@ -515,7 +525,7 @@ impl Ppo {
         for t in 0..t_len {
             let norm = self.normalise(&self.obs);
             let window = self.windows(&norm, self.history.as_ref());
-            let mean = infer.means(&norm, || {
+            let mean = infer.means(&norm, window.as_ref(), || {
                 ActorInput::Window(window.as_ref().expect("DPT windows").input(&dev))
             });
             let value = infer.values(&norm);
@@ -625,16 +635,47 @@ impl Ppo {
 
     /// The actor's input for rollout rows `rows`, whose normalised observations are `obs` (gathered by the
     /// caller): the observations themselves for the MLP actor, the history windows for the DPT actor.
-    fn actor_input(&self, r: &Rollout, rows: &[usize], obs: &[f32], device: &Device) -> ActorInput {
+    /// With the DPT host engine (`dpt`), the means it computes for those windows (kept in workspace `slot`) as a
+    /// leaf tensor, returned beside the input so the update can read its gradient.
+    fn actor_input(
+        &self,
+        r: &Rollout,
+        rows: &[usize],
+        obs: &[f32],
+        device: &Device,
+        dpt: Option<(&mut HostDptActor, usize)>,
+    ) -> (ActorInput, Option<Tensor<2>>) {
         match &r.windows {
-            None => ActorInput::Obs(tensor2(obs.to_vec(), rows.len(), self.obs_dim, device)),
+            None => (
+                ActorInput::Obs(tensor2(obs.to_vec(), rows.len(), self.obs_dim, device)),
+                None,
+            ),
             Some(w) => {
                 let mut b = WindowBatchHost::new(w.horizon, w.obs_dim, w.act_dim);
                 for &i in rows {
                     b.push_from(w, i);
                 }
-                ActorInput::Window(b.input(device))
+                match dpt {
+                    Some((d, slot)) => {
+                        let means = d.means(&b, slot);
+                        let leaf = tensor2(means, rows.len(), self.act_dim, device).require_grad();
+                        (ActorInput::Means(leaf.clone()), Some(leaf))
+                    }
+                    None => (ActorInput::Window(b.input(device)), None),
+                }
             }
+        }
+    }
+
+    /// The DPT actor's host engine copy when `actor.engine = "host"`.
+    fn host_dpt(&self) -> Result<Option<HostDptActor>, AgentError> {
+        match (&self.model.actor, self.cfg.actor.engine) {
+            (ActorNet::Dpt(a), bsp_nn::Engine::Host) => Ok(Some(HostDptActor::of(
+                a,
+                &self.cfg.actor.dpt.config(self.obs_dim, self.act_dim),
+                self.cfg.ppo.threads,
+            )?)),
+            _ => Ok(None),
         }
     }
 
@@ -700,6 +741,7 @@ impl Ppo {
             ))?),
             Engine::Tensor => None,
         };
+        let mut dpt_host = self.host_dpt()?;
         let coefs = LossCoefs::of(&p);
         let updates = self.updates;
         // Non-finite statistics are an error; Ok(true): the target-KL stop.
@@ -771,21 +813,35 @@ impl Ppo {
                         (stats, Step::Host(grads))
                     }
                     None => {
-                        let input = self.actor_input(&r, rows, &obs, &dev);
+                        let (input, leaf) = self.actor_input(
+                            &r,
+                            rows,
+                            &obs,
+                            &dev,
+                            dpt_host.as_mut().map(|d| (d, 0)),
+                        );
                         let next = (!pairs.is_empty()).then(|| {
                             let js: Vec<usize> = pairs.iter().map(|&(_, j)| j).collect();
-                            self.actor_input(&r, &js, &gather_rows(&r.obs, &js, ds), &dev)
+                            self.actor_input(
+                                &r,
+                                &js,
+                                &gather_rows(&r.obs, &js, ds),
+                                &dev,
+                                dpt_host.as_mut().map(|d| (d, 1)),
+                            )
                         });
+                        let next_leaf = next.as_ref().and_then(|(_, l)| l.clone());
                         let ks: Vec<usize> = pairs.iter().map(|&(k, _)| k).collect();
                         let (loss, stats) = tensor_loss(
                             &self.model,
                             &mb,
                             &input,
-                            next.map(|n| (ks.as_slice(), n)),
+                            next.map(|(n, _)| (ks.as_slice(), n)),
                             &coefs,
                             &dev,
                         );
-                        (stats, Step::Tensor(loss))
+                        let leaves = dpt_host.is_some().then_some([leaf, next_leaf]);
+                        (stats, Step::Tensor(loss, leaves))
                     }
                 };
                 if check(&stats)? {
@@ -798,8 +854,15 @@ impl Ppo {
                         self.optim
                             .step_host(lr, h.params_mut(), &grads, Some(p.max_grad_norm))
                     }
-                    Step::Tensor(loss) => {
-                        let mut grads = GradientsParams::from_grads(loss.backward(), &self.model);
+                    Step::Tensor(loss, leaves) => {
+                        let g = loss.backward();
+                        // The host engine's means: their gradient, carried through the DPT on the host.
+                        let dmeans =
+                            leaves.map(|l| l.map(|t| t.and_then(|t| t.grad(&g)).map(host)));
+                        let mut grads = GradientsParams::from_grads(g, &self.model);
+                        if let (Some(d), Some([a, b])) = (dpt_host.as_mut(), dmeans.as_ref()) {
+                            d.register(&mut grads, [a.as_deref(), b.as_deref()]);
+                        }
                         if self.updates < self.cfg.finetune.freeze_backbone_updates {
                             bsp_nn::optim::drop_grads(&mut grads, &self.backbone_params);
                         }
@@ -807,6 +870,10 @@ impl Ppo {
                             self.optim
                                 .step(lr, self.model.clone(), grads, Some(p.max_grad_norm));
                         self.model = model;
+                        if let (Some(d), ActorNet::Dpt(a)) = (dpt_host.as_mut(), &self.model.actor)
+                        {
+                            d.refresh(a)?;
+                        }
                         norm
                     }
                 };
@@ -857,7 +924,7 @@ impl Ppo {
     pub fn evaluate(&mut self) -> Result<EvalResult, AgentError> {
         let k = self.eval_envs.len();
         let (ds, da) = (self.obs_dim, self.act_dim);
-        let infer = Acting::new(&self.model, self.cfg.ppo.engine);
+        let mut infer = Acting::new(&self.model, self.cfg.ppo.engine, self.host_dpt()?);
         let dev = Device::flex();
         let (mut obs, _) = self.eval_envs.reset()?;
         let mut history = self
@@ -869,7 +936,7 @@ impl Ppo {
         while open.iter().any(|&o| o) {
             let norm = self.normalise(&obs);
             let window = self.windows(&norm, history.as_ref());
-            let mean = infer.means(&norm, || {
+            let mean = infer.means(&norm, window.as_ref(), || {
                 ActorInput::Window(window.as_ref().expect("DPT windows").input(&dev))
             });
             let act: Vec<f64> = mean

@@ -140,7 +140,19 @@ fn host_engine_learns_the_toy_task_and_computes_the_tensor_engines_update() {
     let mut host = ppo(config(&all));
     let before = host.evaluate().unwrap().mean;
     let (a, b) = (tensor.iterate().unwrap(), host.iterate().unwrap());
-    for (name, x, y) in [
+    assert_same_update(&a, &b, &[], "tensor vs host");
+    train_and_check_it_learned(&mut host, before, "host engine");
+}
+
+/// Two engines' first iterations from one seed: every logged loss, the gradient norm, the log-std and `extra` within
+/// 1e-3 (relative to 1 + |x|), and the same number of minibatches.
+fn assert_same_update(
+    a: &bsp_agents::UpdateStats,
+    b: &bsp_agents::UpdateStats,
+    extra: &[(&str, f64, f64)],
+    what: &str,
+) {
+    let logged = [
         ("policy_loss", a.policy_loss, b.policy_loss),
         ("value_loss", a.value_loss, b.value_loss),
         ("entropy_loss", a.entropy_loss, b.entropy_loss),
@@ -148,14 +160,14 @@ fn host_engine_learns_the_toy_task_and_computes_the_tensor_engines_update() {
         ("approx_kl", a.approx_kl, b.approx_kl),
         ("grad_norm", a.grad_norm, b.grad_norm),
         ("log_std_mean", a.log_std_mean, b.log_std_mean),
-    ] {
+    ];
+    for &(name, x, y) in logged.iter().chain(extra) {
         assert!(
             (x - y).abs() <= 1e-3 * (1.0 + x.abs()),
-            "{name}: tensor {x} host {y}"
+            "{what}, {name}: {x} vs {y}"
         );
     }
-    assert_eq!(a.minibatches, b.minibatches);
-    train_and_check_it_learned(&mut host, before, "host engine");
+    assert_eq!(a.minibatches, b.minibatches, "{what}: minibatches");
 }
 
 #[test]
@@ -325,4 +337,47 @@ fn host_adam_clips_the_global_norm_and_takes_torch_steps() {
     // And the updated module still trains: its parameters take gradients.
     let g2 = grads_of(&m2);
     assert!(g2.get::<2>(m2.layers[0].weight.id).is_some());
+}
+
+/// The DPT actor's settings of the tests (a small DPT, both regularisers, the mean pooling).
+const DPT_ACTOR: [&str; 10] = [
+    "actor.kind=\"dpt\"",
+    "actor.history=4",
+    "actor.dpt.d_model=16",
+    "actor.dpt.layers=2",
+    "actor.dpt.heads=2",
+    "actor.dpt.action_hidden=16",
+    "actor.pooling=\"mean\"",
+    "ppo.smooth_coef=0.5",
+    "ppo.ent_coef=0.01",
+    "total_steps=512",
+];
+
+#[test]
+fn dpt_actor_on_the_host_engine_computes_the_burn_engines_update_and_repeats_itself() {
+    // The first iteration from the same seed: the same rollout up to the last bits of the means, so the logged
+    // losses and the gradient norm agree closely; two threads as one.
+    let run = |engine: &str, threads: &str| {
+        let mut sets = DPT_ACTOR.to_vec();
+        let engine = format!("actor.engine=\"{engine}\"");
+        let threads = format!("ppo.threads={threads}");
+        sets.push(&engine);
+        sets.push(&threads);
+        let mut p = ppo(config(&sets));
+        let s = p.iterate().unwrap();
+        let eval = p.evaluate().unwrap().mean;
+        (s, eval)
+    };
+    let (a, ea) = run("burn", "1");
+    for threads in ["1", "2"] {
+        let (b, eb) = run("host", threads);
+        let what = format!("DPT actor on burn vs host, {threads} threads");
+        assert_same_update(&a, &b, &[("eval", ea, eb)], &what);
+        // Same seed and thread count, same bits.
+        let (c, ec) = run("host", threads);
+        assert_eq!(
+            (b.policy_loss, b.grad_norm, b.approx_kl, eb),
+            (c.policy_loss, c.grad_norm, c.approx_kl, ec)
+        );
+    }
 }

@@ -228,18 +228,25 @@ pub fn bench_ppo(args: PpoBenchArgs) -> Result<()> {
             });
         }
     }
-    let dpt = config("preset", args.dpt_steps, true, "tensor")?;
-    let d: Vec<f64> = (0..1)
-        .map(|_| bsp_sps(dpt.clone()))
-        .collect::<Result<_>>()?;
-    rows.push(Row {
-        config: "preset",
-        actor: "dpt",
-        engine: "tensor",
-        bsp_sps: median(d),
-        sb3_sps: None,
-        ratio_vs_sb3: None,
-    });
+    // The DPT actor on each of its engines (the PPO loss on the tensor engine either way).
+    for (label, dpt_engine) in [
+        ("tensor, DPT on burn", "burn"),
+        ("tensor, DPT on host", "host"),
+    ] {
+        let mut dpt = config("preset", args.dpt_steps, true, "tensor")?;
+        dpt.actor.engine = match dpt_engine {
+            "host" => bsp_nn::Engine::Host,
+            _ => bsp_nn::Engine::Burn,
+        };
+        rows.push(Row {
+            config: "preset",
+            actor: "dpt",
+            engine: label,
+            bsp_sps: bsp_sps(dpt)?,
+            sb3_sps: None,
+            ratio_vs_sb3: None,
+        });
+    }
     if args.json {
         // The headline ratio: the preset with the faster engine (the host engine, where it is faster).
         let ratio = rows

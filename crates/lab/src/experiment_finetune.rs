@@ -178,6 +178,9 @@ fn run_spec(
             (want, args_with_sets(a, &common))
         }
         _ => {
+            // The DPT actor on burn, which made the committed results (the presets' host engine computes the same
+            // function with other rounding).
+            sets.insert(common.len(), "actor.engine=\"burn\"".into());
             let init = if variant == "random" {
                 "random".to_string()
             } else {

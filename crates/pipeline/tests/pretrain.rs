@@ -474,7 +474,11 @@ fn a_frozen_backbone_gets_no_step_while_the_head_does() {
         let after = actor_tensors(&ppo.model, &tmp, "after");
         let (mut seen_backbone, mut seen_head) = (0, 0);
         for (k, v) in &before {
-            if k.starts_with("actor.Dpt.backbone.encoder") {
+            // The key bias's gradient is zero but for rounding (a softmax ignores a score shift common to every
+            // key), so whether Adam moves it is rounding's choice: it is checked only for staying put.
+            if k.starts_with("actor.Dpt.backbone.encoder")
+                && (frozen || !k.ends_with("mha.key.bias"))
+            {
                 assert_eq!(frozen, v == &after[k], "{sets:?}: {k}");
                 seen_backbone += 1;
             }

@@ -1286,6 +1286,12 @@ impl HostDpt {
         require_all: bool,
     ) -> Result<Self, NnError> {
         use burn::store::{ModuleSnapshot, SafetensorsStore};
+        if cfg.dropout != 0.0 {
+            return Err(NnError::Config(format!(
+                "the host DPT engine has no dropout (model.dropout = {}): set it to 0 or use engine = \"burn\"",
+                cfg.dropout
+            )));
+        }
         let mut store = SafetensorsStore::from_bytes(None);
         model
             .save_into(&mut store)
