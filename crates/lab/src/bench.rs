@@ -94,15 +94,28 @@ fn dpt_pass_flops(cfg: &bsp_nn::DptConfig, steps: usize, tokens: usize, query_on
 }
 
 /// The cores' f32 FMA peak in GFLOP/s as (value, how it was reckoned): cores x 2 FMA ports x SIMD lanes x 2 FLOPs x
-/// the nominal clock of /proc/cpuinfo's model name.
+/// the nominal clock of /proc/cpuinfo's model name (its `cpu MHz` where the name gives none).
 fn fma_peak() -> (f64, String) {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let ghz = info
-        .lines()
-        .find(|l| l.starts_with("model name"))
-        .and_then(|l| l.rsplit('@').next())
-        .and_then(|s| s.trim().trim_end_matches("GHz").parse::<f64>().ok())
+    // The nominal clock of the model name ("... @ 2.00GHz"), else the current one ("cpu MHz").
+    let field = |key: &str| {
+        info.lines()
+            .find(|l| l.starts_with(key))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+    };
+    let ghz = field("model name")
+        .and_then(|n| {
+            n.rsplit_once('@')
+                .map(|(_, g)| g.trim().trim_end_matches("GHz").to_string())
+        })
+        .and_then(|g| g.parse::<f64>().ok())
+        .or_else(|| {
+            field("cpu MHz")
+                .and_then(|m| m.parse::<f64>().ok())
+                .map(|m| m / 1e3)
+        })
         .unwrap_or(f64::NAN);
     let lanes = bsp_nn::host::kernels::simd_lanes();
     let peak = cores as f64 * 2.0 * lanes as f64 * 2.0 * ghz;
