@@ -8,6 +8,7 @@ use crate::error::AgentError;
 use crate::history::WindowBatchHost;
 use crate::nets::DptActor;
 use bsp_nn::host::dpt::{HostDpt, Windows, Workspace};
+use bsp_nn::host::kernels::add_assign;
 use bsp_nn::{DptConfig, Pooling};
 use burn::module::ParamId;
 use burn::optim::GradientsParams;
@@ -15,13 +16,11 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 pub struct HostDptActor {
     pub net: HostDpt,
-    cfg: DptConfig,
     pooling: Pooling,
     /// The actor's parameters in module order: (id, index of its tensor in the host layout).
     params: Vec<(ParamId, usize)>,
     /// One workspace per batch of windows whose activations an update keeps (the minibatch, its successors).
     ws: [Workspace; 2],
-    mask: Vec<bool>,
     valid: Vec<usize>,
 }
 
@@ -46,26 +45,23 @@ impl HostDptActor {
         Ok(Self {
             params: ids.into_iter().map(|(id, _)| id).zip(tensors).collect(),
             net,
-            cfg: cfg.clone(),
             pooling: if actor.mean_pool {
                 Pooling::Mean
             } else {
                 Pooling::Last
             },
             ws: [Workspace::new(threads), Workspace::new(threads)],
-            mask: Vec::new(),
             valid: Vec::new(),
         })
     }
 
     /// Takes `actor`'s current weights (after an optimiser step on the burn module).
     pub fn refresh(&mut self, actor: &DptActor) -> Result<(), AgentError> {
-        self.net = HostDpt::from_burn(actor, &self.cfg, false)?;
-        Ok(())
+        Ok(self.net.load_burn(actor, false)?)
     }
 
     /// `[B, act_dim]` action means of the windows `w` (each masks its newest action), activations kept in
-    /// workspace `slot` for [`HostDptActor::backward`].
+    /// workspace `slot` for [`HostDptActor::register`].
     pub fn means(&mut self, w: &WindowBatchHost, slot: usize) -> Vec<f32> {
         let h = w.horizon;
         self.valid.clear();
@@ -74,15 +70,13 @@ impl HostDptActor {
                 .chunks_exact(h)
                 .map(|p| p.iter().filter(|&&x| !x).count()),
         );
-        self.mask.clear();
-        self.mask
-            .extend((0..w.batch).flat_map(|_| (0..2 * h).map(move |t| t == 2 * h - 1)));
+        let mask = w.newest_action_mask();
         let win = Windows {
             len: h,
             states: &w.states,
             actions: &w.actions,
             valid: &self.valid,
-            mask: Some(&self.mask),
+            mask: Some(&mask),
         };
         self.net
             .actor_forward(&mut self.ws[slot], &win, self.pooling)
@@ -95,13 +89,10 @@ impl HostDptActor {
         for (slot, dmean) in dmeans.iter().enumerate() {
             let Some(dmean) = dmean else { continue };
             self.net
-                .actor_backward(&mut self.ws[slot], dmean, self.pooling, true);
+                .actor_backward(&mut self.ws[slot], dmean, self.pooling);
             match &mut total {
                 None => total = Some(self.ws[slot].grad.clone()),
-                Some(t) => t
-                    .iter_mut()
-                    .zip(&self.ws[slot].grad)
-                    .for_each(|(a, &b)| *a += b),
+                Some(t) => add_assign(t, &self.ws[slot].grad),
             }
         }
         let Some(total) = total else { return };

@@ -92,13 +92,18 @@ impl WindowBatchHost {
         self.batch += 1;
     }
 
+    /// `[B * 2H]`: each window's newest action token (the one not yet chosen) masked, nothing else.
+    pub fn newest_action_mask(&self) -> Vec<bool> {
+        let h = self.horizon;
+        (0..self.batch)
+            .flat_map(|_| (0..2 * h).map(move |t| t == 2 * h - 1))
+            .collect()
+    }
+
     /// The model input: the last action token of every window masked, no next-state query.
     pub fn input(&self, device: &Device) -> DptInput {
         let (b, h) = (self.batch, self.horizon);
-        let mut mask = vec![false; b * 2 * h];
-        for i in 0..b {
-            mask[i * 2 * h + 2 * h - 1] = true;
-        }
+        let mask = self.newest_action_mask();
         DptInput {
             states: Tensor::from_data(
                 TensorData::new(self.states.clone(), [b, h, self.obs_dim]),

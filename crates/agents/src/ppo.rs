@@ -134,8 +134,8 @@ impl Acting {
 /// graph (its gradients by autodiff).
 enum Step {
     Host(Vec<Vec<f32>>),
-    /// The loss, and the DPT host engine's action means (the minibatch's, its successors') when it computed them.
-    Tensor(Tensor<1>, Option<[Option<Tensor<2>>; 2]>),
+    /// The loss, and the DPT host engine's action means (the minibatch's, its successors') where it computed them.
+    Tensor(Tensor<1>, [Option<Tensor<2>>; 2]),
 }
 
 /// A rollout of `T` steps of `N` envs, time-major.
@@ -840,8 +840,7 @@ impl Ppo {
                             &coefs,
                             &dev,
                         );
-                        let leaves = dpt_host.is_some().then_some([leaf, next_leaf]);
-                        (stats, Step::Tensor(loss, leaves))
+                        (stats, Step::Tensor(loss, [leaf, next_leaf]))
                     }
                 };
                 if check(&stats)? {
@@ -857,10 +856,9 @@ impl Ppo {
                     Step::Tensor(loss, leaves) => {
                         let g = loss.backward();
                         // The host engine's means: their gradient, carried through the DPT on the host.
-                        let dmeans =
-                            leaves.map(|l| l.map(|t| t.and_then(|t| t.grad(&g)).map(host)));
+                        let [a, b] = leaves.map(|t| t.and_then(|t| t.grad(&g)).map(host));
                         let mut grads = GradientsParams::from_grads(g, &self.model);
-                        if let (Some(d), Some([a, b])) = (dpt_host.as_mut(), dmeans.as_ref()) {
+                        if let Some(d) = dpt_host.as_mut() {
                             d.register(&mut grads, [a.as_deref(), b.as_deref()]);
                         }
                         if self.updates < self.cfg.finetune.freeze_backbone_updates {

@@ -195,13 +195,12 @@ fn torch_dpt(args: &DptBenchArgs) -> Result<Option<(String, Vec<(String, usize, 
 fn bench_dpt(args: DptBenchArgs) -> Result<()> {
     use bsp_nn::host::adam::BlockAdam;
     use bsp_nn::host::dpt::{HostDpt, LossWeights, Windows, Workspace};
-    use bsp_nn::objective::bool_tensor;
     use bsp_nn::{
-        DptConfig, DptInput, MaskConfig, masked_reconstruction_loss, next_state_error,
+        DptConfig, MaskConfig, WindowBatch, masked_reconstruction_loss, next_state_error,
         sample_token_mask,
     };
     use burn::optim::{AdamWConfig, GradientsParams};
-    use burn::tensor::{Device, Tensor, TensorData};
+    use burn::tensor::Device;
     anyhow::ensure!(
         args.reps >= 1 && args.window >= 1,
         "need reps >= 1 and window >= 1"
@@ -209,55 +208,29 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
     let cfg = DptConfig::new(24, 6);
     let l = args.window;
     let mut rng = RandomState::new(0);
-    /// One batch on the host: states, actions, next states, the token mask.
-    struct Data {
-        b: usize,
-        states: Vec<f32>,
-        actions: Vec<f32>,
-        next: Vec<f32>,
-        mask: Vec<bool>,
-        valid: Vec<usize>,
-    }
+    // One batch of full windows and its token mask.
     let mut make = |b: usize| {
         let mut v = |n: usize| {
             (0..n)
                 .map(|_| rng.uniform(-1.0, 1.0) as f32)
                 .collect::<Vec<f32>>()
         };
-        let (states, actions, next) = (v(b * l * 24), v(b * l * 6), v(b * 24));
+        let (states, actions, next_states) = (v(b * l * 24), v(b * l * 6), v(b * 24));
         let mut r = RandomState::new(1);
         let mask = sample_token_mask(&vec![l; b], l, 0.3, || r.random_sample());
-        Data {
-            b,
+        let batch = WindowBatch {
+            batch: b,
+            len: l,
+            obs_dim: 24,
+            act_dim: 6,
             states,
             actions,
-            next,
-            mask,
+            pad: vec![false; b * l],
+            next_states,
             valid: vec![l; b],
-        }
+        };
+        (batch, mask)
     };
-    let tensors = |x: &Data, device: &Device, masked: bool| {
-        let b = x.b;
-        (
-            DptInput {
-                states: Tensor::from_data(TensorData::new(x.states.clone(), [b, l, 24]), device),
-                actions: Tensor::from_data(TensorData::new(x.actions.clone(), [b, l, 6]), device),
-                pad: bool_tensor(vec![false; b * l], b, l, device),
-                mask: masked.then(|| bool_tensor(x.mask.clone(), b, 2 * l, device)),
-                query_next: !masked,
-            },
-            Tensor::<2>::from_data(TensorData::new(x.next.clone(), [b, 24]), device),
-        )
-    };
-    fn windows(x: &Data, l: usize, masked: bool) -> Windows<'_> {
-        Windows {
-            len: l,
-            states: &x.states,
-            actions: &x.actions,
-            valid: &x.valid,
-            mask: masked.then_some(x.mask.as_slice()),
-        }
-    }
     let time = |reps: usize, f: &mut dyn FnMut()| -> f64 {
         f();
         median(
@@ -291,9 +264,9 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
     let model = cfg.init(0, &device)?;
     let host = HostDpt::from_burn(&model, &cfg, true)?;
     for &b in &args.infer_batch {
-        let data = make(b);
+        let (data, _) = make(b);
         if args.engine != "host" {
-            let (x, next) = tensors(&data, &device, false);
+            let (x, next) = (data.input(None, true, &device), data.next_states(&device));
             let secs = time(args.reps, &mut || {
                 let e = next_state_error(&model, &x, next.clone());
                 let _ = e.into_data();
@@ -309,9 +282,9 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
         }
         for (name, threads) in engines.iter().copied().filter(|_| args.engine != "burn") {
             let mut ws = Workspace::new(threads);
-            let win = windows(&data, l, false);
+            let win = Windows::of(&data, None);
             let secs = time(args.reps, &mut || {
-                let e = host.next_state_errors(&mut ws, &win, &data.next);
+                let e = host.next_state_errors(&mut ws, &win, &data.next_states);
                 std::hint::black_box(e);
             });
             rows.push(row("inference", name, b, secs, 2 * l + 1, infer_flops));
@@ -319,11 +292,14 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
     }
     let device = Device::flex().autodiff();
     for &b in &args.train_batch {
-        let data = make(b);
+        let (data, mask) = make(b);
         if args.engine != "host" {
             let mut model = cfg.init(0, &device)?;
             let mut optim = AdamWConfig::new().with_epsilon(1e-8).init();
-            let (x, next) = tensors(&data, &device, true);
+            let (x, next) = (
+                data.input(Some(mask.clone()), false, &device),
+                data.next_states(&device),
+            );
             let mask_cfg = MaskConfig::default();
             let secs = time(args.reps, &mut || {
                 let loss = masked_reconstruction_loss(&model, &x, &mask_cfg)
@@ -344,14 +320,14 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
             let mut host = host.clone();
             let mut ws = Workspace::new(threads);
             let mut adam = BlockAdam::new(host.params.len(), 1e-8, 1e-4);
-            let win = windows(&data, l, true);
+            let win = Windows::of(&data, Some(&mask));
             let w = LossWeights {
                 state: 1.0,
                 action: 1.0,
                 next_state: 1.0,
             };
             let secs = time(args.reps, &mut || {
-                host.training_grads(&mut ws, &win, &data.next, w);
+                host.training_grads(&mut ws, &win, &data.next_states, w);
                 adam.step(&mut host.params, &ws.grad, 1e-4, None);
             });
             rows.push(row("train update", name, b, secs, 2 * l, train_flops));

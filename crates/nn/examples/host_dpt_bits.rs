@@ -6,7 +6,7 @@ use bsp_nn::host::dpt::{HostDpt, LossWeights, Windows, Workspace};
 
 fn main() {
     let cfg = DptConfig::new(24, 6);
-    let mut host = HostDpt::zeros(&cfg);
+    let mut host = HostDpt::new(&cfg).expect("default config");
     let mut rng = bsp_core::RandomState::new(11);
     host.params
         .iter_mut()

@@ -138,6 +138,22 @@ pub struct UpdateSpec<'a> {
 /// The one DPT update of every training loop: `spec.batch` windows sampled from `buffer` with `rng` (observations
 /// normalised by `normalizer`), a token mask from the same stream, [`training_loss`] and its gradients. A
 /// non-finite loss is `Err` with its value (the caller names the fix).
+/// What one DPT update trains on: `spec.batch` windows sampled from `buffer` with `rng` (observations normalised
+/// by `normalizer`), then their token mask from the same stream. Both engines' updates draw through this.
+fn sample_batch(
+    buffer: &TrajectoryBuffer,
+    normalizer: &ObsNormalizer,
+    rng: &mut RandomState,
+    spec: &UpdateSpec,
+) -> (WindowBatch, Vec<bool>) {
+    let windows = buffer.sample(spec.batch, spec.windows, rng);
+    let batch = WindowBatch::gather(buffer, &windows, Some(normalizer));
+    let mask = sample_token_mask(&batch.valid, batch.len, spec.mask.ratio, || {
+        rng.random_sample()
+    });
+    (batch, mask)
+}
+
 pub fn dpt_update(
     model: &Dpt,
     buffer: &TrajectoryBuffer,
@@ -146,11 +162,7 @@ pub fn dpt_update(
     spec: &UpdateSpec,
     device: &Device,
 ) -> Result<Update, f64> {
-    let windows = buffer.sample(spec.batch, spec.windows, rng);
-    let batch = WindowBatch::gather(buffer, &windows, Some(normalizer));
-    let mask = sample_token_mask(&batch.valid, batch.len, spec.mask.ratio, || {
-        rng.random_sample()
-    });
+    let (batch, mask) = sample_batch(buffer, normalizer, rng, spec);
     let (loss, recon) = training_loss(
         model,
         &batch,
@@ -225,16 +237,14 @@ impl Trainer {
         let mut eval_rng = RandomState::new(derive_seed(seed, "dpt-heldout", 0));
         let heldout_windows = heldout.sample(cfg.eval_windows, cfg.windows, &mut eval_rng);
         let model = model_cfg.init(seed, &device)?;
-        let host = match cfg.engine {
-            Engine::Host => Some(HostLearner::new(
-                &model,
-                model_cfg,
-                cfg.threads,
-                cfg.adam_eps,
-                cfg.weight_decay,
-            )?),
-            Engine::Burn => None,
-        };
+        let host = HostLearner::for_engine(
+            cfg.engine,
+            &model,
+            model_cfg,
+            cfg.threads,
+            cfg.adam_eps,
+            cfg.weight_decay,
+        )?;
         Ok(Self {
             host,
             model,
@@ -387,6 +397,21 @@ impl HostLearner {
         })
     }
 
+    /// The host learner when `engine` is the host engine (None for burn), as [`HostLearner::new`].
+    pub fn for_engine(
+        engine: Engine,
+        model: &Dpt,
+        cfg: &DptConfig,
+        threads: usize,
+        eps: f64,
+        weight_decay: f64,
+    ) -> Result<Option<Self>, NnError> {
+        match engine {
+            Engine::Host => Self::new(model, cfg, threads, eps, weight_decay).map(Some),
+            Engine::Burn => Ok(None),
+        }
+    }
+
     /// [`dpt_update`] on the host engine followed by the AdamW step (learning rate `lr`, global clip `max_norm`):
     /// the same draws from `rng` (windows, then the token mask), the same loss. Returns (loss, reconstruction part);
     /// a non-finite loss is `Err` with its value, before any step.
@@ -399,11 +424,7 @@ impl HostLearner {
         lr: f64,
         max_norm: Option<f64>,
     ) -> Result<(f64, f64), f64> {
-        let windows = buffer.sample(spec.batch, spec.windows, rng);
-        let batch = WindowBatch::gather(buffer, &windows, Some(normalizer));
-        let mask = sample_token_mask(&batch.valid, batch.len, spec.mask.ratio, || {
-            rng.random_sample()
-        });
+        let (batch, mask) = sample_batch(buffer, normalizer, rng, spec);
         let ds = batch.obs_dim as f64;
         let w = crate::host::dpt::LossWeights {
             state: spec.mask.state_weight,

@@ -235,7 +235,7 @@ fn action_head_outputs_and_gradients_equal_burn_autodiff_for_both_poolings() {
             let mut ws = Workspace::new(threads);
             let got = host.actor_forward(&mut ws, &Windows::of(&b, Some(&mask)), pooling);
             close(&got, &floats(mean.clone()), 1e-5, &what);
-            host.actor_backward(&mut ws, &dmean, pooling, true);
+            host.actor_backward(&mut ws, &dmean, pooling);
             assert_grads(&host, &ws.grad, &burn_grads, 1e-4, &what);
         }
     }

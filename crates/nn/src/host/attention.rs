@@ -20,6 +20,11 @@ impl Shape {
         self.heads * self.dh
     }
 
+    /// The score scale, `1 / sqrt(dh)` (burn divides the scores by `sqrt(d_k)`).
+    fn scale(&self) -> f32 {
+        1.0 / (self.dh as f32).sqrt()
+    }
+
     /// Length of the window's attention weights, `[heads, rq, n]`.
     pub fn probs(&self) -> usize {
         self.heads * self.rq * self.n
@@ -78,7 +83,7 @@ pub fn attention_forward(
     s: Shape,
 ) {
     let (d, dh, n, rq) = (s.d(), s.dh, s.n, s.rq);
-    let scale = 1.0 / (dh as f32).sqrt();
+    let scale = s.scale();
     for h in 0..s.heads {
         let p = &mut probs[h * rq * n..(h + 1) * rq * n];
         // p = scale * q_h k_h^T: [rq, dh] x [dh, n].
@@ -129,7 +134,7 @@ pub fn attention_backward(
     s: Shape,
 ) {
     let (d, dh, n, rq) = (s.d(), s.dh, s.n, s.rq);
-    let scale = 1.0 / (dh as f32).sqrt();
+    let scale = s.scale();
     let ds = &mut scratch[..rq * n];
     for h in 0..s.heads {
         let p = &probs[h * rq * n..(h + 1) * rq * n];

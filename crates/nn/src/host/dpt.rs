@@ -366,7 +366,6 @@ pub struct Workspace {
     /// The gradient of the last [`HostDpt::training_grads`] or backward, in the block's layout.
     pub grad: Vec<f32>,
     pe: Vec<f32>,
-    pe_rows: usize,
 }
 
 impl Workspace {
@@ -376,28 +375,18 @@ impl Workspace {
             lanes: (0..threads.max(1)).map(|_| Lane::default()).collect(),
             grad: Vec::new(),
             pe: Vec::new(),
-            pe_rows: 0,
         }
-    }
-
-    pub fn threads(&self) -> usize {
-        self.lanes.len()
     }
 
     /// The sinusoidal table of [`crate::positional::sinusoidal_from_end`], row p = distance p, grown to `rows`.
     fn ensure_pe(&mut self, rows: usize, d: usize) {
-        if rows <= self.pe_rows {
+        if self.pe.len() >= rows * d {
             return;
         }
         self.pe = vec![0.0; rows * d];
-        for p in 0..rows {
-            for j in 0..d / 2 {
-                let angle = p as f64 / 10000f64.powf(2.0 * j as f64 / d as f64);
-                self.pe[p * d + 2 * j] = angle.sin() as f32;
-                self.pe[p * d + 2 * j + 1] = angle.cos() as f32;
-            }
+        for (p, row) in self.pe.chunks_exact_mut(d).enumerate() {
+            crate::positional::sinusoidal_row(p, row);
         }
-        self.pe_rows = rows;
     }
 }
 
@@ -456,14 +445,22 @@ pub struct LossParts {
 }
 
 impl HostDpt {
-    /// A block of zeros in `cfg`'s layout (fill `params` before use).
-    pub fn zeros(cfg: &DptConfig) -> Self {
+    /// A block of zeros in `cfg`'s layout (fill `params` before use). Refuses a configuration the engine cannot
+    /// run: an invalid one, or dropout, which it does not implement.
+    pub fn new(cfg: &DptConfig) -> Result<Self, NnError> {
+        cfg.validate()?;
+        if cfg.dropout != 0.0 {
+            return Err(NnError::Config(format!(
+                "the host DPT engine has no dropout (model.dropout = {}): set it to 0 or use engine = \"burn\"",
+                cfg.dropout
+            )));
+        }
         let layout = Layout::new(cfg);
-        Self {
+        Ok(Self {
             cfg: cfg.clone(),
             params: vec![0.0; layout.size],
             layout,
-        }
+        })
     }
 
     /// Splits `[0, b)` in `threads` contiguous parts.
@@ -655,12 +652,7 @@ impl HostDpt {
             match sel {
                 Some(rows) => {
                     for (i, &r) in rows.iter().enumerate() {
-                        for (m, &x) in a.mid[i * d..(i + 1) * d]
-                            .iter_mut()
-                            .zip(&a.x[r * d..(r + 1) * d])
-                        {
-                            *m += x;
-                        }
+                        add_assign(&mut a.mid[i * d..(i + 1) * d], &a.x[r * d..(r + 1) * d]);
                     }
                 }
                 None => add_assign(&mut a.mid, &a.x),
@@ -706,29 +698,22 @@ impl HostDpt {
         let g = &mut lane.grad;
         // SimNorm, then the final LayerNorm: dx = d(last layer's output).
         zeros(&mut lane.dx, r_out * d);
-        if cfg.simnorm {
+        let dlnf = if cfg.simnorm {
             zeros(&mut lane.dln1, r_out * d);
             softmax_backward(&mut lane.dln1, &lane.dy, &lane.y, cfg.simnorm_group);
-            lay.norm.backward(
-                p,
-                g,
-                &mut lane.dx,
-                &lane.dln1,
-                &lane.out,
-                &lane.lnf_mean,
-                &lane.lnf_rstd,
-            );
+            &lane.dln1
         } else {
-            lay.norm.backward(
-                p,
-                g,
-                &mut lane.dx,
-                &lane.dy,
-                &lane.out,
-                &lane.lnf_mean,
-                &lane.lnf_rstd,
-            );
-        }
+            &lane.dy
+        };
+        lay.norm.backward(
+            p,
+            g,
+            &mut lane.dx,
+            dlnf,
+            &lane.out,
+            &lane.lnf_mean,
+            &lane.lnf_rstd,
+        );
         for li in (0..lay.layers.len()).rev() {
             let last = li + 1 == lay.layers.len();
             let idx = lay.layers[li];
@@ -796,15 +781,8 @@ impl HostDpt {
                         .backward(p, g, Some(&mut lane.dln1_sel), false, &lane.dq, &a.ln1_sel);
                     for (i, &r) in rows.iter().enumerate() {
                         let (from, to) = (i * d..(i + 1) * d, r * d..(r + 1) * d);
-                        for (x, &dm) in lane.dx2[to.clone()]
-                            .iter_mut()
-                            .zip(&lane.dmid[from.clone()])
-                        {
-                            *x += dm;
-                        }
-                        for (x, &dl) in lane.dln1[to].iter_mut().zip(&lane.dln1_sel[from]) {
-                            *x += dl;
-                        }
+                        add_assign(&mut lane.dx2[to.clone()], &lane.dmid[from.clone()]);
+                        add_assign(&mut lane.dln1[to], &lane.dln1_sel[from]);
                     }
                 }
                 None => {
@@ -835,7 +813,7 @@ impl HostDpt {
                 Src::Action(s) => &mut lane.dea[s * d..(s + 1) * d],
                 Src::Mask => &mut g[mt..mt + d],
             };
-            to.iter_mut().zip(row).for_each(|(t, &x)| *t += x);
+            add_assign(to, row);
         }
         lay.state_embed
             .backward(p, g, None, false, &lane.des, &lane.states);
@@ -881,6 +859,7 @@ impl HostDpt {
         let b_total = win.batch();
         let pe = &ws.pe;
         let ds = self.cfg.obs_dim;
+        let coef = w.next_state / b_total as f64;
         let used = Self::each_lane(&mut ws.lanes, b_total, |lane, w0, w1| {
             zeros(&mut lane.grad, self.layout.size);
             let (mut recon, mut next_state) = (0.0, 0.0);
@@ -889,11 +868,10 @@ impl HostDpt {
                 let c1 = (c0 + MICRO).min(w1);
                 self.plan(lane, win, c0, c1, false, Keep::Masked);
                 self.forward(lane, pe);
-                recon += self.recon_head(lane, win, w, (counts_s, counts_a), true);
+                recon += self.recon_head(lane, w, (counts_s, counts_a), true);
                 self.backward(lane);
                 self.plan(lane, win, c0, c1, true, Keep::Newest);
                 self.forward(lane, pe);
-                let coef = w.next_state / b_total as f64;
                 next_state += self.query_head(lane, &next[c0 * ds..c1 * ds], Some(coef));
                 self.backward(lane);
             }
@@ -930,7 +908,7 @@ impl HostDpt {
         let used = Self::each_lane(&mut ws.lanes, win.batch(), |lane, w0, w1| {
             self.plan(lane, win, w0, w1, false, Keep::Masked);
             self.forward(lane, pe);
-            lane.loss.recon = self.recon_head(lane, win, w, counts, false);
+            lane.loss.recon = self.recon_head(lane, w, counts, false);
         });
         ws.lanes[..used].iter().map(|l| l.loss.recon).sum()
     }
@@ -980,9 +958,9 @@ impl HostDpt {
             .collect()
     }
 
-    /// Adds to `ws.grad` (zeroed first when `fresh`) the gradient of a loss whose gradient with respect to the last
+    /// Writes to `ws.grad` the gradient of a loss whose gradient with respect to the last
     /// [`HostDpt::actor_forward`]'s output is `dmean` (`[B, act_dim]`).
-    pub fn actor_backward(&self, ws: &mut Workspace, dmean: &[f32], pooling: Pooling, fresh: bool) {
+    pub fn actor_backward(&self, ws: &mut Workspace, dmean: &[f32], pooling: Pooling) {
         let b = dmean.len() / self.cfg.act_dim;
         let da = self.cfg.act_dim;
         let used = Self::each_lane(&mut ws.lanes, b, |lane, w0, w1| {
@@ -990,13 +968,7 @@ impl HostDpt {
             self.action_head_backward(lane, &dmean[w0 * da..w1 * da], pooling);
             self.backward(lane);
         });
-        if fresh || ws.grad.len() != self.layout.size {
-            self.reduce_grads(ws, used);
-        } else {
-            for lane in &ws.lanes[..used] {
-                add_assign(&mut ws.grad, &lane.grad);
-            }
-        }
+        self.reduce_grads(ws, used);
     }
 
     /// The reconstruction heads on lane's masked rows: returns the lane's share of the weighted loss and, when
@@ -1004,7 +976,6 @@ impl HostDpt {
     fn recon_head(
         &self,
         lane: &mut Lane,
-        win: &Windows,
         w: LossWeights,
         (cs, ca): (usize, usize),
         grad: bool,
@@ -1035,7 +1006,6 @@ impl HostDpt {
         if grad {
             zeros(&mut lane.dy, r_out * d);
         }
-        let _ = win;
         let mut loss = 0.0;
         for (at, head, truth, dim, weight, count) in [
             (&lane.at_s, lay.recon_state, &lane.states, ds, w.state, cs),
@@ -1134,9 +1104,7 @@ impl HostDpt {
                     let out = &mut lane.hs[b * d..(b + 1) * d];
                     out.fill(0.0);
                     for r in r0..r0 + n {
-                        out.iter_mut()
-                            .zip(&lane.y[r * d..(r + 1) * d])
-                            .for_each(|(o, &y)| *o += y);
+                        add_assign(out, &lane.y[r * d..(r + 1) * d]);
                     }
                     out.iter_mut().for_each(|o| *o /= n as f32);
                 }
@@ -1246,17 +1214,13 @@ impl HostDpt {
         Ok(())
     }
 
-    /// The block as safetensors bytes under burn's names (tensors whose name starts with one of `prefixes`; every
-    /// tensor when empty).
-    pub fn to_safetensors(&self, prefixes: &[&str]) -> Vec<u8> {
+    /// The block as safetensors bytes under burn's names.
+    pub fn to_safetensors(&self) -> Vec<u8> {
         use safetensors::tensor::{Dtype, TensorView};
         let data: Vec<(&String, &Vec<usize>, Vec<u8>)> = self
             .layout
             .tensors
             .iter()
-            .filter(|(name, _, _)| {
-                prefixes.is_empty() || prefixes.iter().any(|p| name.starts_with(p))
-            })
             .map(|(name, shape, off)| {
                 let n: usize = shape.iter().product();
                 (
@@ -1285,13 +1249,18 @@ impl HostDpt {
         cfg: &DptConfig,
         require_all: bool,
     ) -> Result<Self, NnError> {
+        let mut host = Self::new(cfg)?;
+        host.load_burn(model, require_all)?;
+        Ok(host)
+    }
+
+    /// Takes the weights of a burn module holding (some of) these tensors (as [`HostDpt::from_burn`], in place).
+    pub fn load_burn<M: burn::module::Module>(
+        &mut self,
+        model: &M,
+        require_all: bool,
+    ) -> Result<(), NnError> {
         use burn::store::{ModuleSnapshot, SafetensorsStore};
-        if cfg.dropout != 0.0 {
-            return Err(NnError::Config(format!(
-                "the host DPT engine has no dropout (model.dropout = {}): set it to 0 or use engine = \"burn\"",
-                cfg.dropout
-            )));
-        }
         let mut store = SafetensorsStore::from_bytes(None);
         model
             .save_into(&mut store)
@@ -1299,16 +1268,14 @@ impl HostDpt {
         let bytes = store
             .get_bytes()
             .map_err(|e| NnError::Mismatch(e.to_string()))?;
-        let mut host = Self::zeros(cfg);
-        host.load_tensors(&bytes, require_all)?;
-        Ok(host)
+        self.load_tensors(&bytes, require_all)
     }
 
     /// Writes the block into a burn module with (some of) these tensor names, returning it.
     pub fn into_burn<M: burn::module::Module>(&self, mut model: M) -> Result<M, NnError> {
         use burn::store::{ModuleSnapshot, SafetensorsStore};
         let mut store =
-            SafetensorsStore::from_bytes(Some(self.to_safetensors(&[]))).allow_partial(true);
+            SafetensorsStore::from_bytes(Some(self.to_safetensors())).allow_partial(true);
         let result = model
             .load_from(&mut store)
             .map_err(|e| NnError::Mismatch(e.to_string()))?;
@@ -1326,13 +1293,17 @@ impl HostDpt {
     /// Writes a checkpoint [`crate::checkpoint::load`] reads (`model.safetensors` under burn's names and
     /// `model.json`, each atomically).
     pub fn save(&self, dir: &std::path::Path) -> Result<(), crate::checkpoint::CheckpointError> {
-        crate::checkpoint::save_bytes(&self.to_safetensors(&[]), &self.cfg, dir)
+        crate::checkpoint::save_bytes(&self.to_safetensors(), &self.cfg, dir)
     }
 
     /// Reads a checkpoint written by either engine.
     pub fn load(dir: &std::path::Path) -> Result<Self, crate::checkpoint::CheckpointError> {
         let (cfg, bytes, path) = crate::checkpoint::read_bytes(dir)?;
-        let mut host = Self::zeros(&cfg);
+        let checkpoint_error = |e: NnError| crate::checkpoint::CheckpointError {
+            path: path.clone(),
+            reason: e.to_string(),
+        };
+        let mut host = Self::new(&cfg).map_err(checkpoint_error)?;
         host.load_tensors(&bytes, true)
             .map_err(|e| crate::checkpoint::CheckpointError {
                 path,
@@ -1359,7 +1330,7 @@ mod tests {
             simnorm_group: 4,
             ..DptConfig::new(4, 2)
         };
-        let mut host = HostDpt::zeros(&cfg);
+        let mut host = HostDpt::new(&cfg).unwrap();
         let mut rng = bsp_core::RandomState::new(3);
         host.params
             .iter_mut()

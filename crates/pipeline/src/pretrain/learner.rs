@@ -9,7 +9,7 @@ use bsp_env::EndReason;
 use bsp_nn::intrinsic::{rewards_for_windows, window_for};
 use bsp_nn::optim::HostAdam;
 use bsp_nn::train::{UpdateSpec, dpt_update};
-use bsp_nn::{Dpt, Engine, HostLearner};
+use bsp_nn::{Dpt, HostLearner};
 use burn::module::Module;
 use burn::tensor::Device;
 use std::time::Instant;
@@ -47,16 +47,14 @@ impl Learner {
         dpt_config: &bsp_nn::DptConfig,
     ) -> Result<Option<HostLearner>, PipelineError> {
         let t = &cfg.dpt_train;
-        Ok(match t.engine {
-            Engine::Host => Some(HostLearner::new(
-                dpt,
-                dpt_config,
-                t.threads,
-                t.adam_eps,
-                t.weight_decay,
-            )?),
-            Engine::Burn => None,
-        })
+        Ok(HostLearner::for_engine(
+            t.engine,
+            dpt,
+            dpt_config,
+            t.threads,
+            t.adam_eps,
+            t.weight_decay,
+        )?)
     }
 
     /// Steps (b)-(d) of a round: store the episodes (task reward dropped), train the DPT, then the intrinsic reward
