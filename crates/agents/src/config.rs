@@ -183,6 +183,8 @@ pub struct DptArch {
     pub simnorm: bool,
     pub simnorm_group: usize,
     pub action_hidden: usize,
+    /// The next-state query predicts the change from the newest state ([`DptConfig::next_state_residual`]).
+    pub next_state_residual: bool,
 }
 
 impl Default for DptArch {
@@ -197,6 +199,7 @@ impl Default for DptArch {
             simnorm: d.simnorm,
             simnorm_group: d.simnorm_group,
             action_hidden: d.action_hidden,
+            next_state_residual: d.next_state_residual,
         }
     }
 }
@@ -214,6 +217,7 @@ impl DptArch {
             simnorm: self.simnorm,
             simnorm_group: self.simnorm_group,
             action_hidden: self.action_hidden,
+            next_state_residual: self.next_state_residual,
         }
     }
 }

@@ -281,7 +281,11 @@ impl Ppo {
             (Some(p), Some(_)) => {
                 // Stage 2 (spec 3.3): the pretrained backbone and the normaliser it was trained with; the action
                 // head and the critic stay fresh.
-                let want = cfg.actor.dpt.config(ds, da);
+                // The next-state query's parameterisation is not the actor's business (it reads the backbone only).
+                let want = DptConfig {
+                    next_state_residual: p.config.next_state_residual,
+                    ..cfg.actor.dpt.config(ds, da)
+                };
                 if p.config != want {
                     return Err(AgentError::Config(format!(
                         "{}: the pretrained DPT is {:?}, but actor.dpt describes {want:?}; set actor.dpt to the \

@@ -41,10 +41,81 @@ pub enum DptCommand {
         /// Host engine worker threads (train.threads; results depend on it, default 2).
         #[arg(long)]
         threads: Option<usize>,
+        /// The next-state query predicts the change from the newest state (model.next_state_residual).
+        #[arg(long)]
+        residual: bool,
+        /// Learning-rate schedule (train.lr_schedule): constant, or cosine to --lr-final after --warmup updates.
+        #[arg(long, value_parser = ["constant", "cosine"])]
+        lr_schedule: Option<String>,
+        #[arg(long)]
+        lr_final: Option<f64>,
+        #[arg(long)]
+        warmup: Option<usize>,
+        /// Train the next-state query on the masked windows (train.query_masked; the behaviour before issue 15).
+        #[arg(long)]
+        query_masked: bool,
+    },
+    /// How well a DPT checkpoint knows a body: next-state error 1 step and k steps ahead open loop beside
+    /// copy-last, on trajectories `bsp env record` wrote, in units of that data's per-dimension std.
+    Eval {
+        /// A checkpoint directory (model.json, model.safetensors, normalizer.json), a `bsp dpt train` run or a
+        /// `bsp pretrain` run (its newest checkpoint).
+        #[arg(long)]
+        model: PathBuf,
+        /// Recorded trajectories (`bsp env record --out DIR`) of the model's body.
+        #[arg(long)]
+        data: PathBuf,
+        /// Windows evaluated (lengths drawn as in training).
+        #[arg(long, default_value_t = 1024)]
+        windows: usize,
+        /// Steps of the open-loop prediction.
+        #[arg(long, default_value_t = 10)]
+        k: usize,
+        /// Seed of the windows drawn.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
     },
 }
 
 pub fn run(cmd: DptCommand) -> Result<()> {
+    if let DptCommand::Eval {
+        model,
+        data,
+        windows,
+        k,
+        seed,
+        threads,
+        json,
+    } = cmd
+    {
+        let r = bsp_nn::probe::evaluate_checkpoint(&model, &data, windows, k, seed, threads)?;
+        if json {
+            println!("{}", serde_json::to_string_pretty(&r)?);
+        } else {
+            let e = &r.errors;
+            println!(
+                "{} on {} ({} windows; errors summed over dimensions in units of the data's std):",
+                r.model, r.data, e.windows
+            );
+            println!(
+                "  1 step:  {:.4} vs copy-last {:.4} ({:.3}x)",
+                e.next_state, e.copy_last, r.ratio
+            );
+            println!(
+                "  {k} steps open loop ({} windows): {:.4} vs copy-last {:.4} ({:.3}x)",
+                e.k_windows,
+                e.k_step.last().copied().unwrap_or(f64::NAN),
+                e.k_copy_last.last().copied().unwrap_or(f64::NAN),
+                r.k_ratio
+            );
+        }
+        return Ok(());
+    }
     let DptCommand::Train {
         data,
         out,
@@ -56,7 +127,15 @@ pub fn run(cmd: DptCommand) -> Result<()> {
         next_state_weight,
         engine,
         threads,
-    } = cmd;
+        residual,
+        lr_schedule,
+        lr_final,
+        warmup,
+        query_masked,
+    } = cmd
+    else {
+        unreachable!("eval handled above")
+    };
     let mut cfg = TrainConfig::default();
     cfg.steps = steps.unwrap_or(cfg.steps);
     cfg.batch = batch.unwrap_or(cfg.batch);
@@ -64,6 +143,16 @@ pub fn run(cmd: DptCommand) -> Result<()> {
     cfg.lr = lr.unwrap_or(cfg.lr);
     cfg.next_state_weight = next_state_weight.unwrap_or(cfg.next_state_weight);
     cfg.threads = threads.unwrap_or(cfg.threads);
+    cfg.lr_final = lr_final.unwrap_or(cfg.lr_final);
+    cfg.warmup = warmup.unwrap_or(cfg.warmup);
+    cfg.query_masked = query_masked;
+    if let Some(s) = lr_schedule {
+        cfg.lr_schedule = if s == "cosine" {
+            bsp_nn::LrSchedule::Cosine
+        } else {
+            bsp_nn::LrSchedule::Constant
+        };
+    }
     match engine.as_deref() {
         Some("burn") => cfg.engine = bsp_nn::Engine::Burn,
         Some(_) => cfg.engine = bsp_nn::Engine::Host,
@@ -80,7 +169,7 @@ pub fn run(cmd: DptCommand) -> Result<()> {
         .expect("valid template"),
     );
     let start = std::time::Instant::now();
-    let done = bsp_nn::run::train(&data, cfg, seed, &out, |e| match e {
+    let done = bsp_nn::run::train(&data, cfg, residual, seed, &out, |e| match e {
         Event::Start {
             episodes,
             before,

@@ -468,7 +468,10 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     let res = results.join("finetune-walker");
     let pre = std::fs::read_to_string(res.join("config-walker-stand-pretrained.toml")).unwrap();
     let rnd = std::fs::read_to_string(res.join("config-walker-stand-random.toml")).unwrap();
-    assert!(pre.contains("pretrain-seed0") && rnd.contains("init = \"random\""));
+    // The pretrained arm loads pretrain-explorers' walker-ppo run of its seed (shared by the two experiments).
+    assert!(
+        pre.contains("pretrain-explorers/walker-ppo-seed0") && rnd.contains("init = \"random\"")
+    );
     // The two arms' resolved configs differ only in finetune.init.
     let diff: Vec<(&str, &str)> = pre
         .lines()

@@ -67,6 +67,13 @@ impl RandomState {
         low + (high - low) * self.random_sample()
     }
 
+    /// A standard normal draw by Box-Muller from two `random_sample`s (bsp's own, not numpy's `standard_normal`).
+    pub fn normal(&mut self) -> f64 {
+        let u1 = 1.0 - self.random_sample();
+        let u2 = self.random_sample();
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+
     /// An index uniform in `0..n`, for choices made by bsp itself (not a port of a numpy method).
     pub fn below(&mut self, n: usize) -> usize {
         assert!(n > 0, "RandomState::below(0)");

@@ -325,6 +325,7 @@ fn bench_dpt(args: DptBenchArgs) -> Result<()> {
                 state: 1.0,
                 action: 1.0,
                 next_state: 1.0,
+                query_masked: false,
             };
             let secs = time(args.reps, &mut || {
                 host.training_grads(&mut ws, &win, &data.next_states, w);

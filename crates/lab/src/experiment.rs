@@ -39,6 +39,10 @@ pub struct ExperimentArgs {
     /// Where the results go (results/NAME).
     #[arg(long, default_value = "results")]
     pub results: PathBuf,
+    /// pretrain-explorers: only these cells (`<body>-<variant>`, e.g. walker-ppo,walker-random-gaussian; default
+    /// all).
+    #[arg(long, value_delimiter = ',')]
+    pub cells: Vec<String>,
     /// Extra configuration overrides for every seed (key=value).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,

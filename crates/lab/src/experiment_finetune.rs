@@ -1,21 +1,21 @@
 //! `bsp experiment finetune-walker` (spec 5.4, Figure 6): for each walker task, the DPT actor fine-tuned with PPO
 //! from a pretrained backbone (`pretrained`) and from a random one (`random`), and the PPO-MLP baseline (`ppo-mlp`,
 //! `configs/ppo/<task>.toml` at the same budget); 5 seeds each. Seed S of `pretrained` loads the pretraining run of
-//! seed S (`pretrain-seedS`, the walker preset). Runs go to `runs/experiments/finetune-walker/`, finished ones are
+//! seed S, pretrain-explorers' `walker-ppo-seedS` (the walker preset, shared with that experiment). Runs go to `runs/experiments/finetune-walker/`, finished ones are
 //! kept (if their configuration is this invocation's), unfinished pretraining runs resume from their checkpoint,
 //! unfinished fine-tuning runs restart. Results in `results/finetune-walker/`.
 use crate::experiment::{ExperimentArgs, csv_rows, last_step, read_evals, recorded_config};
-use crate::experiment_pretrain::{pretrain_job, rounds_done};
+use crate::experiment_pretrain::{WALKER_PPO, cell_run, pretrain_job, rounds_done};
 use crate::jobs::{Job, run_jobs};
 use crate::results::{Curve, Entry, plot, write_readme, write_summary};
 use anyhow::{Context, Result, bail};
 use bsp_agents::RunConfig;
-use bsp_pipeline::pretrain::{Algo, resolve};
 use std::path::{Path, PathBuf};
 
 pub const NAME: &str = "finetune-walker";
 const STEPS: usize = 100_000;
-const PRETRAIN_STEPS: usize = 240_000;
+/// pretrain-explorers' budget, so its walker-ppo runs are these backbones.
+const PRETRAIN_STEPS: usize = 160_000;
 const TASKS: [&str; 3] = ["walker-stand", "walker-walk", "walker-run"];
 /// Variants in plotting order (colours: blue, red, green).
 const VARIANTS: [&str; 3] = ["random", "ppo-mlp", "pretrained"];
@@ -52,6 +52,12 @@ fn check_run(dir: &Path, want: &RunConfig, label: &str) -> Result<bool> {
     Ok(true)
 }
 
+/// The pretraining run seed `seed` of `pretrained` loads.
+fn pretrain_dir(args: &ExperimentArgs, seed: u64) -> Result<PathBuf> {
+    let steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
+    Ok(cell_run(&args.runs, WALKER_PPO, seed, steps, &args.pretrain_sets)?.0)
+}
+
 fn args_with_sets(mut a: Vec<String>, sets: &[String]) -> Vec<String> {
     for s in sets {
         a.push("--set".into());
@@ -83,22 +89,17 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let runs = args.runs.join(NAME);
     std::fs::create_dir_all(&runs)?;
     let runs = runs.canonicalize()?;
-    // Phase 1: one pretraining run per seed.
+    // Phase 1: one pretraining run per seed, pretrain-explorers' walker-ppo run of that seed (shared: a run one
+    // experiment finished is kept by the other).
     let mut phase1 = Vec::new();
-    let rounds = pretrain_steps
-        .div_ceil(resolve("walker", Algo::Ppo, None, &args.pretrain_sets)?.steps_per_round());
     for seed in 0..seeds {
-        // The burn DPT engine, which made the committed results/finetune-walker (the preset's host engine computes
-        // the same function with other rounding, so it would not reproduce them).
-        let mut sets = vec![
-            format!("seed={seed}"),
-            "collect.threads=1".into(),
-            "dpt_train.engine=\"burn\"".into(),
-            format!("rounds={rounds}"),
-        ];
-        sets.extend(args.pretrain_sets.iter().cloned());
-        let want = resolve("walker", Algo::Ppo, None, &sets)?;
-        let dir = runs.join(format!("pretrain-seed{seed}"));
+        let (dir, want, sets, rounds) = cell_run(
+            &args.runs,
+            WALKER_PPO,
+            seed,
+            pretrain_steps,
+            &args.pretrain_sets,
+        )?;
         phase1.extend(pretrain_job(
             &dir,
             &want,
@@ -178,15 +179,10 @@ fn run_spec(
             (want, args_with_sets(a, &common))
         }
         _ => {
-            // The DPT actor on burn, which made the committed results (the presets' host engine computes the same
-            // function with other rounding).
-            sets.insert(common.len(), "actor.engine=\"burn\"".into());
             let init = if variant == "random" {
                 "random".to_string()
             } else {
-                runs.join(format!("pretrain-seed{seed}"))
-                    .display()
-                    .to_string()
+                pretrain_dir(args, seed)?.display().to_string()
             };
             let want = bsp_pipeline::finetune::config(task, &init, None, &sets)?;
             let a = vec![
@@ -213,7 +209,7 @@ fn carried(
 ) -> Result<bool> {
     let recorded = std::fs::read_to_string(out.join("config-pretrain.toml")).ok();
     if recorded.is_none()
-        || recorded != std::fs::read_to_string(runs.join("pretrain-seed0").join("config.toml")).ok()
+        || recorded != std::fs::read_to_string(pretrain_dir(args, 0)?.join("config.toml")).ok()
     {
         return Ok(false);
     }
@@ -335,7 +331,7 @@ fn aggregate(
         by_task.push((task.clone(), curves));
     }
     std::fs::copy(
-        runs.join("pretrain-seed0").join("config.toml"),
+        pretrain_dir(args, 0)?.join("config.toml"),
         out.join("config-pretrain.toml"),
     )?;
     std::fs::write(out.join("eval_curves.csv"), long)?;

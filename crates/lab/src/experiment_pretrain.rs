@@ -10,17 +10,96 @@ use bsp_pipeline::pretrain::{Algo, PretrainConfig, RoundMetrics, resolve};
 use std::path::{Path, PathBuf};
 
 const NAME: &str = "pretrain-explorers";
-/// Environment steps per run: 30 rounds of 8 envs x 1000 steps (750 DPT updates of 64 windows).
-const STEPS: usize = 240_000;
+/// Environment steps per run: 20 rounds of 8 envs x 1000 steps (2,000 DPT updates of 64 windows at the presets).
+const STEPS: usize = 160_000;
 
-/// (body, algo, variant name) of every cell.
-const CELLS: [(&str, Algo, &str); 5] = [
-    ("walker", Algo::Ppo, "ppo"),
-    ("walker", Algo::Ddpg, "ddpg"),
-    ("walker", Algo::Random, "random"),
-    ("humanoid", Algo::Ppo, "ppo"),
-    ("humanoid", Algo::Ddpg, "ddpg"),
+/// (body, algo, variant name, the variant's overrides of the preset) of a cell.
+pub(crate) type Cell = (&'static str, Algo, &'static str, &'static [&'static str]);
+
+/// Every cell.
+const CELLS: [Cell; 8] = [
+    ("walker", Algo::Ppo, "ppo", &[]),
+    (
+        "walker",
+        Algo::Random,
+        "random-gaussian",
+        &["random.actions=\"gaussian\""],
+    ),
+    (
+        "walker",
+        Algo::Random,
+        "random-uniform",
+        &["random.actions=\"uniform\""],
+    ),
+    ("walker", Algo::Ddpg, "ddpg", &[]),
+    // SB3's DDPG: one update of 256 per environment step (8,000 per round).
+    (
+        "walker",
+        Algo::Ddpg,
+        "ddpg-sb3",
+        &["ddpg.updates_per_round=8000", "ddpg.batch_size=256"],
+    ),
+    ("humanoid", Algo::Ppo, "ppo", &[]),
+    (
+        "humanoid",
+        Algo::Random,
+        "random-gaussian",
+        &["random.actions=\"gaussian\""],
+    ),
+    ("humanoid", Algo::Ddpg, "ddpg", &[]),
 ];
+
+/// The `bsp pretrain` run of `cell` and `seed` at `steps` environment steps with the user's `user_sets`: its
+/// directory (`root/pretrain-explorers/<body>-<variant>-seedS`, absolute), configuration, overrides and rounds.
+/// finetune-walker's pretrained backbones are the walker-ppo runs of this experiment.
+pub(crate) fn cell_run(
+    root: &Path,
+    cell: Cell,
+    seed: u64,
+    steps: usize,
+    user_sets: &[String],
+) -> Result<(PathBuf, PretrainConfig, Vec<String>, usize)> {
+    let (body, algo, variant, extra) = cell;
+    // One thread per run for everything: runs go two at a time on this machine's two cores, and a run's numbers
+    // depend on its thread count, so it is fixed whatever --jobs says.
+    let mut sets = vec![
+        format!("seed={seed}"),
+        "collect.threads=1".to_string(),
+        "dpt_train.threads=1".to_string(),
+    ];
+    sets.extend(extra.iter().map(|x| x.to_string()));
+    let rounds = steps.div_ceil(resolve(body, algo, None, &sets)?.steps_per_round());
+    sets.push(format!("rounds={rounds}"));
+    sets.extend(user_sets.iter().cloned());
+    let want = resolve(body, algo, None, &sets)?;
+    let dir = root.join(NAME).join(format!("{body}-{variant}-seed{seed}"));
+    Ok((std::path::absolute(&dir)?, want, sets, rounds))
+}
+
+/// The walker PPO-curiosity cell (finetune-walker's pretraining).
+pub(crate) const WALKER_PPO: Cell = ("walker", Algo::Ppo, "ppo", &[]);
+
+/// The cells `--cells` selects, in its order (all without it); an unknown name is an error listing the known ones.
+fn selected(args: &ExperimentArgs) -> Result<Vec<Cell>> {
+    let name = |c: &(&str, Algo, &str, &[&str])| format!("{}-{}", c.0, c.2);
+    for want in &args.cells {
+        if !CELLS.iter().any(|c| &name(c) == want) {
+            bail!(
+                "unknown cell {want:?}; the cells: {}",
+                CELLS.iter().map(name).collect::<Vec<_>>().join(", ")
+            );
+        }
+    }
+    if args.cells.is_empty() {
+        return Ok(CELLS.to_vec());
+    }
+    // In the order given: the runs go in that order.
+    Ok(args
+        .cells
+        .iter()
+        .filter_map(|want| CELLS.iter().find(|c| &name(c) == want).copied())
+        .collect())
+}
 
 /// The `bsp pretrain` job of `dir` for configuration `want` (`sets` applied to the `variant` explorer's preset):
 /// None when a finished run with that configuration is there; a resume when an unfinished one has a checkpoint;
@@ -103,28 +182,27 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let steps = args.steps.unwrap_or(STEPS);
     let runs = args.runs.join(NAME);
     std::fs::create_dir_all(&runs)?;
+    let runs = runs.canonicalize()?;
     let mut jobs = Vec::new();
     let mut rounds = 0;
-    for (body, algo, variant) in CELLS {
+    let cells = selected(args)?;
+    for &cell in &cells {
         for seed in 0..seeds {
-            // The burn DPT engine, which made the committed results/pretrain-explorers (see experiment_finetune).
-            let mut sets = vec![
-                format!("seed={seed}"),
-                "collect.threads=1".to_string(),
-                "dpt_train.engine=\"burn\"".to_string(),
-            ];
-            let base = resolve(body, algo, None, &sets)?;
-            rounds = steps.div_ceil(base.steps_per_round());
-            sets.push(format!("rounds={rounds}"));
-            sets.extend(args.sets.iter().cloned());
-            let want = resolve(body, algo, None, &sets)?;
-            let dir = runs.join(format!("{body}-{variant}-seed{seed}"));
-            let label = format!("{body} {variant} seed {seed}");
-            jobs.extend(pretrain_job(&dir, &want, variant, &sets, label, rounds)?);
+            let (dir, want, sets, r) = cell_run(&args.runs, cell, seed, steps, &args.sets)?;
+            rounds = r;
+            let label = format!("{} {} seed {seed}", cell.0, cell.2);
+            jobs.extend(pretrain_job(
+                &dir,
+                &want,
+                cell.1.name(),
+                &sets,
+                label,
+                rounds,
+            )?);
         }
     }
     run_jobs(NAME, "rounds", jobs, args.jobs, rounds_done)?;
-    aggregate(args, &runs, seeds, steps, rounds)
+    aggregate(args, &cells, &runs, seeds, steps, rounds)
 }
 
 /// One metric of a round, by name.
@@ -134,6 +212,10 @@ fn metric(m: &RoundMetrics, name: &str) -> f64 {
         "mlm_loss_train" => m.mlm_loss_train,
         "mlm_loss_heldout" => m.mlm_loss_heldout,
         "next_state_error_heldout" => m.next_state_error_heldout,
+        "next_state_ratio" => m.next_state_error_heldout / m.copy_last_error_heldout,
+        "k_step_ratio" => m.next_state_k_heldout / m.copy_last_k_heldout,
+        "explained_variance" => m.agent["explained_variance"].as_f64().unwrap_or(f64::NAN),
+        "grad_norm" => m.agent["grad_norm"].as_f64().unwrap_or(f64::NAN),
         "action_saturation" => m.action_saturation,
         "coverage_knn_entropy" => m.coverage_knn_entropy,
         _ => unreachable!("known metric"),
@@ -141,12 +223,12 @@ fn metric(m: &RoundMetrics, name: &str) -> f64 {
 }
 
 /// (file stem, metric, title, y axis) of every plot, each drawn per body.
-const PLOTS: [(&str, &str, &str, &str); 6] = [
+const PLOTS: [(&str, &str, &str, &str); 9] = [
     (
         "intrinsic",
         "intrinsic_mean",
         "intrinsic reward = DPT next-state error on the agent's own transitions (Figure 4)",
-        "mean intrinsic reward per transition",
+        "mean raw intrinsic reward per transition",
     ),
     (
         "mlm_loss",
@@ -162,9 +244,15 @@ const PLOTS: [(&str, &str, &str, &str); 6] = [
     ),
     (
         "heldout_next_state",
-        "next_state_error_heldout",
-        "DPT next-state error on held-out random-policy data",
-        "squared error (held-out std units)",
+        "next_state_ratio",
+        "held-out 1-step next-state error / copy-last",
+        "error in units of copy-last",
+    ),
+    (
+        "heldout_k_step",
+        "k_step_ratio",
+        "held-out k-step open-loop next-state error / copy-last at k",
+        "error in units of copy-last",
     ),
     (
         "action_saturation",
@@ -178,10 +266,23 @@ const PLOTS: [(&str, &str, &str, &str); 6] = [
         "state coverage: k-NN entropy of the round's states",
         "entropy estimate (nats)",
     ),
+    (
+        "explained_variance",
+        "explained_variance",
+        "PPO explorer: explained variance of its value function",
+        "explained variance",
+    ),
+    (
+        "grad_norm",
+        "grad_norm",
+        "PPO explorer: gradient norm before clipping",
+        "global grad norm",
+    ),
 ];
 
 fn aggregate(
     args: &ExperimentArgs,
+    cells: &[Cell],
     runs: &Path,
     seeds: u64,
     steps: usize,
@@ -191,12 +292,12 @@ fn aggregate(
     std::fs::create_dir_all(&out)?;
     let mut long = String::from(
         "body,variant,seed,round,step,dpt_updates,mlm_loss_train,mlm_loss_heldout,next_state_error_heldout,\
-         copy_last_error_heldout,intrinsic_mean,intrinsic_std,action_saturation,coverage_knn_entropy,dead_end,\
-         time_limit,round_end,seconds\n",
+         copy_last_error_heldout,next_state_k_heldout,copy_last_k_heldout,intrinsic_mean,intrinsic_std,\
+         action_saturation,coverage_knn_entropy,explained_variance,grad_norm,dead_end,time_limit,round_end,seconds\n",
     );
     // (body, variant) -> per seed metrics
     let mut all: Vec<(&str, &str, Vec<Vec<RoundMetrics>>)> = Vec::new();
-    for (body, _, variant) in CELLS {
+    for &(body, _, variant, _) in cells {
         let mut per = Vec::new();
         for seed in 0..seeds {
             let dir = runs.join(format!("{body}-{variant}-seed{seed}"));
@@ -211,7 +312,7 @@ fn aggregate(
             csv.push('\n');
             for m in &ms {
                 let row = format!(
-                    "{body},{variant},{seed},{},{},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.4},{},{},{},{:.1}\n",
+                    "{body},{variant},{seed},{},{},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4},{},{},{},{:.1}\n",
                     m.round,
                     m.step,
                     m.dpt_updates,
@@ -219,10 +320,14 @@ fn aggregate(
                     m.mlm_loss_heldout,
                     m.next_state_error_heldout,
                     m.copy_last_error_heldout,
+                    m.next_state_k_heldout,
+                    m.copy_last_k_heldout,
                     m.intrinsic_mean,
                     m.intrinsic_std,
                     m.action_saturation,
                     m.coverage_knn_entropy,
+                    metric(m, "explained_variance"),
+                    metric(m, "grad_norm"),
                     m.truncations["dead_end"],
                     m.truncations["time_limit"],
                     m.truncations["round_end"],
@@ -258,9 +363,12 @@ fn aggregate(
         };
     let mut summary = Vec::new();
     for (body, variant, per) in &all {
-        summary.extend(entries_of(per, body, variant, "next_state_error_heldout"));
+        summary.extend(entries_of(per, body, variant, "next_state_ratio"));
     }
     let mut command = format!("bsp experiment {NAME} --seeds {seeds} --steps {steps}");
+    if !args.cells.is_empty() {
+        command.push_str(&format!(" --cells {}", args.cells.join(",")));
+    }
     for x in &args.sets {
         command.push_str(&format!(" --set {x}"));
     }
@@ -270,12 +378,18 @@ fn aggregate(
             let curves: Vec<Curve> = all
                 .iter()
                 .filter(|(b, _, _)| *b == body)
+                .filter(|(_, v, _)| {
+                    !matches!(name, "explained_variance" | "grad_norm") || *v == "ppo"
+                })
                 .map(|(b, v, per)| {
                     let e = entries_of(per, b, v, name);
                     let refs: Vec<&Entry> = e.iter().collect();
                     Curve::from_entries(v, &refs, true)
                 })
                 .collect();
+            if curves.is_empty() {
+                continue;
+            }
             plot(
                 &out.join(format!("{stem}_{body}")),
                 &format!("{body}: {title}"),
@@ -286,8 +400,9 @@ fn aggregate(
     }
     // The table of final values.
     let mut table = String::from(
-        "| body | explorer | held-out next-state error | copy-last | held-out MLM loss | MLM loss (train) | \
-         intrinsic reward | saturation | coverage (nats) | dead-end truncations |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| body | explorer | 1-step error / copy-last | k-step / copy-last | 1-step error | copy-last | held-out MLM \
+         loss | intrinsic reward (raw) | saturation | coverage (nats) | PPO explained variance | dead-end truncations |\n\
+         |---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for (body, variant, per) in &all {
         let f = |name: &str| {
@@ -299,6 +414,9 @@ fn aggregate(
                     .map(|ms| metric(ms.last().unwrap(), name))
                     .collect(),
             );
+            if e.iqm.is_nan() {
+                return "-".to_string();
+            }
             format!("{:.3} [{:.3}, {:.3}]", e.iqm, e.ci95[0], e.ci95[1])
         };
         let copy = per
@@ -311,32 +429,47 @@ fn aggregate(
             .flat_map(|ms| ms.iter().map(|m| m.truncations["dead_end"]))
             .sum();
         table.push_str(&format!(
-            "| {body} | {variant} | {} | {copy:.2} | {} | {} | {} | {} | {} | {dead} |\n",
+            "| {body} | {variant} | {} | {} | {} | {copy:.2} | {} | {} | {} | {} | {} | {dead} |\n",
+            f("next_state_ratio"),
+            f("k_step_ratio"),
             f("next_state_error_heldout"),
             f("mlm_loss_heldout"),
-            f("mlm_loss_train"),
             f("intrinsic_mean"),
             f("action_saturation"),
             f("coverage_knn_entropy"),
+            f("explained_variance"),
         ));
     }
+    let k = recorded_k(runs, all.first().map(|(b, v, _)| format!("{b}-{v}-seed0")));
     let readme = format!(
-        "# {NAME}\n\nSpec 5.1: PPO vs DDPG as the curiosity agent of stage 1 (`bsp pretrain`), on walker and humanoid, \
-         with the random-action control on walker; {seeds} seeds each, {rounds} rounds = {steps} environment steps \
-         and {} DPT updates per run (presets `configs/pretrain/<body>.toml`; resolved: `config-<body>-<explorer>.toml`).\n\n\
-         Command: `{command}`\n\nFinal round, mean over seeds (with {seeds} seeds the IQM is the mean) and 95% \
+        "# {NAME}\n\nSpec 5.1 and issue 15: the curiosity agent of stage 1 (`bsp pretrain`: PPO, DDPG at the \
+         preset's budget and at SB3's setting) against the random-action controls (`random-gaussian`: PPO's initial \
+         action distribution, N(0, 1) clipped; `random-uniform`: uniform in the bounds); {seeds} seeds each, {rounds} \
+         rounds = {steps} environment steps and {} DPT updates per run (presets `configs/pretrain/<body>.toml`; \
+         resolved: `config-<body>-<variant>.toml`).\n\n\
+         Command: `{command}`\n\nFinal round, IQM over seeds (with {seeds} seeds the IQM is the mean) and 95% \
          bootstrap interval:\n\n{table}\n\
-         Held-out next-state error: squared error of the DPT's next-state query on fixed random-policy walker/humanoid \
-         windows (`probe` section; the same windows for every run of a body), in units of that set's per-dimension \
-         std; `copy-last` predicts no change. Coverage: Kozachenko-Leonenko k-NN (k = 5) entropy estimate of 1000 \
-         states sampled from each round's, standardised by the held-out set's statistics.\n\n\
-         Files: `<body>-<explorer>-seedS.csv` (every round of every run), `rounds.csv` (all, long format), \
-         `summary.json` (held-out next-state error per body x explorer x round), plots `<metric>_<body>.png/.svg` \
-         (mean over seeds with the 95% band, thin lines: seeds): `intrinsic` (Figure 4), `action_saturation` \
-         (Figure 5), `mlm_loss`, `mlm_loss_heldout`, `heldout_next_state`, `coverage`.\n",
+         Held-out next-state error: squared error of the DPT's next-state query on fixed random-policy (uniform) \
+         windows of the body (`probe` section; the same windows for every run of a body), summed over dimensions in \
+         units of that set's per-dimension std; `copy-last` predicts no change; k-step: {k} steps open loop (the \
+         model's predictions fed back, true actions), against copy-last at {k} steps. Coverage: Kozachenko-Leonenko \
+         k-NN (k = 5) entropy estimate of 1000 states sampled from each round's, standardised by the held-out set's \
+         statistics.\n\n\
+         Files: `<body>-<variant>-seedS.csv` (every round of every run), `rounds.csv` (all, long format), \
+         `summary.json` (held-out 1-step next-state error in units of copy-last per body x variant x round), plots \
+         `<metric>_<body>.png/.svg` (IQM over seeds with the 95% band, thin lines: seeds): `intrinsic` (Figure 4), \
+         `action_saturation` (Figure 5), `heldout_next_state`, `heldout_k_step` (the scaling curves against \
+         reward-free steps, the DPT updates growing with them), `mlm_loss`, `mlm_loss_heldout`, `coverage`, and the \
+         PPO explorer's `explained_variance` and `grad_norm`.\n",
         all[0].2[0].last().map_or(0, |m| m.dpt_updates)
     );
     write_readme(&out, readme)?;
     println!("{NAME}: results in {}", out.display());
     Ok(())
+}
+
+/// `probe.k` of the run in `runs/<name>` (10 if it cannot be read).
+fn recorded_k(runs: &Path, name: Option<String>) -> usize {
+    name.and_then(|n| recorded_config(&runs.join(n), |t| PretrainConfig::parse(t, &[])).ok())
+        .map_or(10, |c| c.probe.k)
 }

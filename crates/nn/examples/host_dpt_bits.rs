@@ -29,6 +29,8 @@ fn main() {
         state: 1.0,
         action: 1.0,
         next_state: 10.0 / 24.0,
+        // The batch the checksums in docs/dpt.md were taken on (issue 14): the query on the masked windows.
+        query_masked: true,
     };
     for threads in [1, 2] {
         let mut ws = Workspace::new(threads);

@@ -45,6 +45,11 @@ pub struct DptConfig {
     /// Hidden width of the action head's MLP.
     #[serde(default = "defaults::action_hidden")]
     pub action_hidden: usize,
+    /// The next-state query predicts the change from the window's newest state: its output is added to that state
+    /// (copy-last is the zero output). Off: the query's output is s_{t+1} itself (what every model before issue 15
+    /// was, so a `model.json` that does not name it keeps meaning what it trained).
+    #[serde(default)]
+    pub next_state_residual: bool,
 }
 
 mod defaults {
@@ -94,6 +99,7 @@ impl DptConfig {
             simnorm: true,
             simnorm_group: defaults::simnorm_group(),
             action_hidden: defaults::action_hidden(),
+            next_state_residual: false,
         }
     }
 
@@ -159,6 +165,7 @@ impl DptConfig {
         let recon = ReconstructionHead {
             state: LinearConfig::new(d, self.obs_dim).init(device),
             action: LinearConfig::new(d, self.act_dim).init(device),
+            residual: self.next_state_residual,
         };
         let action_head = ActionHead {
             hidden: LinearConfig::new(d, self.action_hidden).init(device),
@@ -263,6 +270,8 @@ impl Backbone {
 pub struct ReconstructionHead {
     pub state: Linear,
     pub action: Linear,
+    /// The next-state query's output is a change added to the newest state ([`DptConfig::next_state_residual`]).
+    pub residual: bool,
 }
 
 impl ReconstructionHead {

@@ -7,6 +7,7 @@ pub mod error;
 pub mod host;
 pub mod intrinsic;
 pub mod positional;
+pub mod probe;
 pub mod run;
 pub mod simnorm;
 pub mod train;
@@ -23,4 +24,6 @@ pub use objective::{
     MaskConfig, masked_reconstruction_loss, next_state_error, next_state_prediction,
     sample_token_mask,
 };
-pub use train::{Engine, Eval, HostLearner, TrainConfig, Trainer, training_loss};
+pub use train::{
+    Engine, Eval, HostLearner, LrSchedule, TrainConfig, Trainer, scheduled_lr, training_loss,
+};

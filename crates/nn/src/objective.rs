@@ -112,7 +112,8 @@ pub fn next_state_error(model: &Dpt, input: &DptInput, next_states: Tensor<2>) -
     (pred - next_states).powi_scalar(2).sum_dim(1).reshape([b])
 }
 
-/// `[B, obs_dim]`: the next-state query's prediction of s_{t+1} for each window (in the DPT's normalised units).
+/// `[B, obs_dim]`: the next-state query's prediction of s_{t+1} for each window (in the DPT's normalised units);
+/// with `next_state_residual` the query's output plus the window's newest state as given in `input.states`.
 pub fn next_state_prediction(model: &Dpt, input: &DptInput) -> Tensor<2> {
     let input = DptInput {
         query_next: true,
@@ -120,9 +121,15 @@ pub fn next_state_prediction(model: &Dpt, input: &DptInput) -> Tensor<2> {
     };
     let h = model.backbone.forward(&input);
     let [b, t, d] = h.dims();
-    model
+    let out = model
         .recon
-        .next_state(h.narrow(1, t - 1, 1).reshape([b, d]))
+        .next_state(h.narrow(1, t - 1, 1).reshape([b, d]));
+    if model.recon.residual {
+        let [_, l, ds] = input.states.dims();
+        out + input.states.narrow(1, l - 1, 1).reshape([b, ds])
+    } else {
+        out
+    }
 }
 
 /// A `[rows, cols]` bool tensor from row-major values.

@@ -43,17 +43,19 @@ fn file(path: &Path, e: impl std::fmt::Display) -> NnError {
     }
 }
 
-/// Trains a DPT (default architecture for the dataset's dimensions, initialised from `seed`) on the recorded
-/// trajectories in `data` into the run directory `out`.
+/// Trains a DPT (default architecture for the dataset's dimensions, a residual next-state query when `residual`,
+/// initialised from `seed`) on the recorded trajectories in `data` into the run directory `out`.
 pub fn train(
     data: &Path,
     cfg: TrainConfig,
+    residual: bool,
     seed: u64,
     out: &Path,
     mut on_event: impl FnMut(Event),
 ) -> Result<Finished, NnError> {
     let dataset = Dataset::load(data)?;
-    let model_cfg = DptConfig::new(dataset.meta.obs_dim, dataset.meta.act_dim);
+    let mut model_cfg = DptConfig::new(dataset.meta.obs_dim, dataset.meta.act_dim);
+    model_cfg.next_state_residual = residual;
     std::fs::create_dir_all(out).map_err(|e| file(out, format!("cannot create: {e}")))?;
     let resolved = Resolved {
         seed,

@@ -1,7 +1,7 @@
 //! Training the DPT on recorded trajectories by masked reconstruction plus the next-state query (spec 3.2.1,
 //! 3.2.3), with a held-out next-state error against the copy-last-state baseline.
 use crate::batch::WindowBatch;
-use crate::dpt::{Dpt, DptConfig};
+use crate::dpt::{Dpt, DptConfig, DptInput};
 use crate::error::NnError;
 use crate::objective::{
     MaskConfig, masked_reconstruction_loss, next_state_error, sample_token_mask,
@@ -37,6 +37,66 @@ pub struct TrainConfig {
     pub engine: Engine,
     /// Worker threads of the host engine (results depend on this number, never on scheduling).
     pub threads: usize,
+    /// The next-state pass trains on the masked windows (the behaviour before issue 15, and so what a recorded
+    /// configuration that does not name it gets); false (`bsp dpt train`'s default): on the windows unmasked, as
+    /// the query is used.
+    #[serde(default = "masked")]
+    pub query_masked: bool,
+    /// The learning rate over the updates: `constant`, or `cosine` from `lr` to `lr_final` after `warmup` linear
+    /// warm-up updates.
+    pub lr_schedule: LrSchedule,
+    pub lr_final: f64,
+    pub warmup: usize,
+}
+
+fn masked() -> bool {
+    true
+}
+
+/// How the learning rate moves over a run's updates ([`scheduled_lr`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    Constant,
+    Cosine,
+}
+
+/// The learning rate of update `step` (0-based) of `total`: `lr` throughout (`Constant`), or a linear warm-up over
+/// the first `warmup` updates to `lr` followed by a half cosine down to `lr_final` at the last update (`Cosine`).
+pub fn scheduled_lr(
+    schedule: LrSchedule,
+    lr: f64,
+    lr_final: f64,
+    warmup: usize,
+    step: usize,
+    total: usize,
+) -> f64 {
+    match schedule {
+        LrSchedule::Constant => lr,
+        LrSchedule::Cosine => {
+            if step < warmup {
+                return lr * (step + 1) as f64 / warmup as f64;
+            }
+            let span = total.saturating_sub(warmup + 1).max(1) as f64;
+            let p = ((step - warmup) as f64 / span).min(1.0);
+            lr_final + 0.5 * (lr - lr_final) * (1.0 + (std::f64::consts::PI * p).cos())
+        }
+    }
+}
+
+/// Checks a schedule's numbers (`what` names the section in the message).
+pub fn validate_schedule(what: &str, lr: f64, lr_final: f64) -> Result<(), NnError> {
+    if !(lr > 0.0 && lr.is_finite()) {
+        return Err(NnError::Config(format!(
+            "{what}.lr must be a positive number, got {lr}"
+        )));
+    }
+    if !(lr_final >= 0.0 && lr_final <= lr) {
+        return Err(NnError::Config(format!(
+            "{what}.lr_final must be in [0, {what}.lr = {lr}], got {lr_final}"
+        )));
+    }
+    Ok(())
 }
 
 impl Default for TrainConfig {
@@ -55,6 +115,10 @@ impl Default for TrainConfig {
             eval_every: 200,
             engine: Engine::Host,
             threads: 2,
+            query_masked: false,
+            lr_schedule: LrSchedule::Constant,
+            lr_final: 0.0,
+            warmup: 0,
         }
     }
 }
@@ -69,12 +133,7 @@ impl TrainConfig {
         {
             return Err(NnError::Config("train.steps, train.batch, train.eval_windows, train.eval_every and train.threads must be at least 1".into()));
         }
-        if !(self.lr > 0.0 && self.lr.is_finite()) {
-            return Err(NnError::Config(format!(
-                "train.lr must be a positive number, got {}",
-                self.lr
-            )));
-        }
+        validate_schedule("train", self.lr, self.lr_final)?;
         if !(self.holdout > 0.0 && self.holdout < 1.0) {
             return Err(NnError::Config(format!(
                 "train.holdout must be in (0, 1), got {}",
@@ -97,19 +156,29 @@ pub struct Eval {
 }
 
 /// The DPT's training loss on one batch: the masked-reconstruction loss under `mask` plus the next-state query's
-/// squared error (on the same masked window, in a second pass) times `next_state_weight / obs_dim`. Returns
-/// (that total, the masked-reconstruction part alone).
+/// squared error (in a second pass, on the windows unmasked as the query is used, or with `query_masked` on the
+/// same masked windows) times `next_state_weight / obs_dim`. Returns (that total, the masked-reconstruction part
+/// alone).
 pub fn training_loss(
     model: &Dpt,
     batch: &WindowBatch,
     mask: Vec<bool>,
     mask_cfg: &MaskConfig,
     next_state_weight: f64,
+    query_masked: bool,
     device: &Device,
 ) -> (Tensor<1>, Tensor<1>) {
     let input = batch.input(Some(mask), false, device);
     let recon = masked_reconstruction_loss(model, &input, mask_cfg);
-    let next = next_state_error(model, &input, batch.next_states(device)).mean();
+    let query = if query_masked {
+        input
+    } else {
+        DptInput {
+            mask: None,
+            ..input
+        }
+    };
+    let next = next_state_error(model, &query, batch.next_states(device)).mean();
     (
         recon.clone() + next * (next_state_weight / batch.obs_dim as f64),
         recon,
@@ -133,6 +202,8 @@ pub struct UpdateSpec<'a> {
     pub windows: WindowLengths,
     pub mask: &'a MaskConfig,
     pub next_state_weight: f64,
+    /// The next-state pass on the masked windows ([`training_loss`]).
+    pub query_masked: bool,
 }
 
 /// The one DPT update of every training loop: `spec.batch` windows sampled from `buffer` with `rng` (observations
@@ -169,6 +240,7 @@ pub fn dpt_update(
         mask,
         spec.mask,
         spec.next_state_weight,
+        spec.query_masked,
         device,
     );
     let values: Vec<f32> = Tensor::cat(vec![loss.clone(), recon.detach()], 0)
@@ -306,8 +378,11 @@ impl Trainer {
             windows: self.cfg.windows,
             mask: &mask,
             next_state_weight: self.cfg.next_state_weight,
+            query_masked: self.cfg.query_masked,
         };
         for step in 1..=self.cfg.steps {
+            let c = &self.cfg;
+            let lr = scheduled_lr(c.lr_schedule, c.lr, c.lr_final, c.warmup, step - 1, c.steps);
             let non_finite = |value: f64| {
                 NnError::NonFinite(format!(
                     "training loss became {value} at update {step}: lower train.lr"
@@ -321,7 +396,7 @@ impl Trainer {
                             &self.normalizer,
                             &mut self.rng,
                             &spec,
-                            self.cfg.lr,
+                            lr,
                             None,
                         )
                         .map_err(non_finite)?;
@@ -337,7 +412,7 @@ impl Trainer {
                         &self.device,
                     )
                     .map_err(non_finite)?;
-                    self.model = optim.step(self.cfg.lr, self.model.clone(), update.grads);
+                    self.model = optim.step(lr, self.model.clone(), update.grads);
                     update.loss
                 }
             };
@@ -430,6 +505,7 @@ impl HostLearner {
             state: spec.mask.state_weight,
             action: spec.mask.action_weight,
             next_state: spec.next_state_weight / ds,
+            query_masked: spec.query_masked,
         };
         let parts = self.net.training_grads(
             &mut self.ws,

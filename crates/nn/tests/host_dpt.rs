@@ -18,7 +18,12 @@ fn values(n: usize, seed: u32) -> Vec<f32> {
 }
 
 fn config(simnorm: bool) -> DptConfig {
+    config_with(simnorm, false)
+}
+
+fn config_with(simnorm: bool, residual: bool) -> DptConfig {
     DptConfig {
+        next_state_residual: residual,
         d_model: 16,
         heads: 2,
         layers: 2,
@@ -134,14 +139,22 @@ fn training_loss_and_every_gradient_equal_burn_autodiff() {
         action_weight: 0.5,
         ..MaskConfig::default()
     };
-    for simnorm in [true, false] {
-        let cfg = config(simnorm);
-        let m = model(simnorm, &device);
+    // (SimNorm, residual next-state query, query on the masked windows)
+    for (simnorm, residual, query_masked) in [
+        (true, false, true),
+        (false, false, true),
+        (true, false, false),
+        (true, true, false),
+        (false, true, true),
+    ] {
+        let cfg = config_with(simnorm, residual);
+        let m = cfg.init(7, &device).unwrap();
         let host = HostDpt::from_burn(&m, &cfg, true).unwrap();
         let b = batch(11);
         let mask = mask_of(&b, 3);
         let nsw = 10.0;
-        let (total, recon) = training_loss(&m, &b, mask.clone(), &mask_cfg, nsw, &device);
+        let (total, recon) =
+            training_loss(&m, &b, mask.clone(), &mask_cfg, nsw, query_masked, &device);
         let want_total = floats(total.clone())[0] as f64;
         let want_recon = floats(recon)[0] as f64;
         let burn_grads = module_grads(&m, &total.backward());
@@ -151,10 +164,13 @@ fn training_loss_and_every_gradient_equal_burn_autodiff() {
                 state: mask_cfg.state_weight,
                 action: mask_cfg.action_weight,
                 next_state: nsw / DS as f64,
+                query_masked,
             };
             let parts =
                 host.training_grads(&mut ws, &Windows::of(&b, Some(&mask)), &b.next_states, w);
-            let what = format!("simnorm {simnorm}, {threads} threads");
+            let what = format!(
+                "simnorm {simnorm}, residual {residual}, query masked {query_masked}, {threads} threads"
+            );
             assert!(
                 (parts.recon - want_recon).abs() < 1e-4 * want_recon.max(1.0),
                 "{what}: recon {parts:?} vs {want_recon}"
@@ -173,9 +189,9 @@ fn training_loss_and_every_gradient_equal_burn_autodiff() {
 fn inference_and_reconstruction_loss_equal_burn() {
     let device = Device::flex();
     let mask_cfg = MaskConfig::default();
-    for simnorm in [true, false] {
-        let cfg = config(simnorm);
-        let m = model(simnorm, &device);
+    for (simnorm, residual) in [(true, false), (false, false), (true, true)] {
+        let cfg = config_with(simnorm, residual);
+        let m = cfg.init(7, &device).unwrap();
         let host = HostDpt::from_burn(&m, &cfg, true).unwrap();
         let b = batch(21);
         let mask = mask_of(&b, 4);
@@ -292,6 +308,7 @@ fn the_same_input_twice_gives_the_same_bits() {
         state: 1.0,
         action: 1.0,
         next_state: 2.0,
+        query_masked: false,
     };
     for threads in [1, 2] {
         let run = || {
@@ -311,6 +328,53 @@ fn the_same_input_twice_gives_the_same_bits() {
                 .zip(&b_.1)
                 .all(|(x, y)| x.to_bits() == y.to_bits()),
             "{threads} threads: gradients"
+        );
+    }
+}
+
+/// Issue 15: the next-state query is trained on the windows as it is used (the intrinsic reward and the probes run
+/// it unmasked): the training loss's next-state part is exactly the mean error of the unmasked query, on both
+/// engines, and on the masked windows (the old behaviour, `query_masked`) it is not.
+#[test]
+fn the_query_is_trained_on_windows_masked_as_at_use() {
+    let device = Device::flex().autodiff();
+    let mask_cfg = MaskConfig::default();
+    let cfg = config_with(true, true);
+    let m = cfg.init(7, &device).unwrap();
+    let host = HostDpt::from_burn(&m, &cfg, true).unwrap();
+    let b = batch(61);
+    let mask = mask_of(&b, 5);
+    let nsw = 10.0;
+    // At use: the reward's window, no mask (bsp_nn::intrinsic, the probes).
+    let at_use = floats(bsp_nn::next_state_error(
+        &m,
+        &b.input(None, true, &device),
+        b.next_states(&device),
+    ));
+    let at_use = at_use.iter().map(|&e| e as f64).sum::<f64>() / b.batch as f64;
+    for query_masked in [false, true] {
+        let (total, recon) =
+            training_loss(&m, &b, mask.clone(), &mask_cfg, nsw, query_masked, &device);
+        let next = (floats(total)[0] as f64 - floats(recon)[0] as f64) * DS as f64 / nsw;
+        let mut ws = Workspace::new(2);
+        let w = LossWeights {
+            state: 1.0,
+            action: 1.0,
+            next_state: nsw / DS as f64,
+            query_masked,
+        };
+        let parts = host.training_grads(&mut ws, &Windows::of(&b, Some(&mask)), &b.next_states, w);
+        let same = |x: f64| (x - at_use).abs() < 1e-4 * at_use.max(1.0);
+        assert_eq!(
+            same(next),
+            !query_masked,
+            "burn, query masked {query_masked}: trained {next} vs at use {at_use}"
+        );
+        assert_eq!(
+            same(parts.next_state),
+            !query_masked,
+            "host, query masked {query_masked}: trained {} vs at use {at_use}",
+            parts.next_state
         );
     }
 }

@@ -496,3 +496,106 @@ fn a_frozen_backbone_gets_no_step_while_the_head_does() {
     .unwrap_err();
     assert!(e.to_string().contains("actor.kind"), "{e}");
 }
+
+/// Issue 15: with `intrinsic.score = "before_update"` a round's new transitions are scored by the DPT as it was
+/// before the round's updates (which then train on them), as ICM scores a transition; `after_update` (the old
+/// order) by the DPT after them. Checked by recomputing the round's mean reward with each set of weights.
+#[test]
+fn a_transition_is_scored_by_the_weights_from_before_the_update_on_it() {
+    for (score, before) in [("before_update", true), ("after_update", false)] {
+        let cfg = tiny(
+            "random",
+            &[
+                &format!("intrinsic.score={score:?}"),
+                "dpt_train.engine=\"burn\"",
+                "dpt_train.lr=1e-2",
+            ],
+        );
+        let batch = cfg.intrinsic.batch;
+        let horizon = cfg.intrinsic.horizon;
+        let mut p = Pretrainer::new(cfg).unwrap();
+        p.round().unwrap();
+        let old = p.dpt().valid();
+        let m = p.round().unwrap();
+        let new = p.dpt().valid();
+        let segments: usize = m.task_mix.values().sum();
+        let eps = p.buffer().episodes();
+        let first = eps.len() - segments;
+        let mean_under = |model: &bsp_nn::Dpt| {
+            let mut all = Vec::new();
+            for (e, ep) in eps.iter().enumerate().skip(first) {
+                let windows: Vec<_> = (0..ep.steps())
+                    .map(|t| bsp_nn::intrinsic::window_for(e, t, horizon))
+                    .collect();
+                all.extend(
+                    bsp_nn::intrinsic::rewards_for_windows(
+                        model,
+                        p.buffer(),
+                        &windows,
+                        Some(p.normalizer()),
+                        batch,
+                        &Device::flex(),
+                    )
+                    .unwrap(),
+                );
+            }
+            all.iter().map(|&x| x as f64).sum::<f64>() / all.len() as f64
+        };
+        let (under_old, under_new) = (mean_under(&old), mean_under(&new));
+        assert!(
+            (under_old - under_new).abs() > 1e-4 * under_new.abs(),
+            "{score}: the round's updates did not move the reward ({under_old} vs {under_new})"
+        );
+        let (want, other) = if before {
+            (under_old, under_new)
+        } else {
+            (under_new, under_old)
+        };
+        let close = |x: f64| (x - m.intrinsic_mean).abs() <= 1e-9 * x.abs().max(1.0);
+        assert!(
+            close(want) && !close(other),
+            "{score}: logged mean {} vs old weights {under_old}, new {under_new}",
+            m.intrinsic_mean
+        );
+    }
+}
+
+/// Issue 15: the intrinsic-reward normaliser on a known sequence: `reward` divides by the running std of the raw
+/// rewards, `return` by that of the discounted return R_t = gamma R_{t-1} + r_t (RND), `none` leaves it.
+#[test]
+fn the_intrinsic_normaliser_divides_by_the_running_std_it_should() {
+    use bsp_pipeline::pretrain::{IntrinsicConfig, RewardNorm, observe_rewards, scaled_reward};
+    let rewards = [1.0f32, 1.0, 1.0, 3.0];
+    let pop_std = |xs: &[f64]| {
+        let m = xs.iter().sum::<f64>() / xs.len() as f64;
+        (xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / xs.len() as f64).sqrt()
+    };
+    for (norm, seen) in [
+        (RewardNorm::Reward, vec![1.0, 1.0, 1.0, 3.0]),
+        // gamma 0.5: 1, 1.5, 1.75, 3.875
+        (RewardNorm::Return, vec![1.0, 1.5, 1.75, 3.875]),
+    ] {
+        let cfg = IntrinsicConfig {
+            normalize: norm,
+            gamma: 0.5,
+            ..IntrinsicConfig::default()
+        };
+        let mut stats = bsp_core::Welford::new(1);
+        observe_rewards(&mut stats, &rewards, &cfg);
+        let std = (pop_std(&seen).powi(2) + 1e-8).sqrt();
+        let got = scaled_reward(&stats, 2.0, norm) as f64;
+        assert!(
+            (got - 2.0 / std).abs() < 1e-6,
+            "{norm:?}: {got} vs {}",
+            2.0 / std
+        );
+    }
+    let stats = bsp_core::Welford::new(1);
+    assert_eq!(scaled_reward(&stats, 2.5, RewardNorm::None), 2.5);
+    // The older boolean still reads.
+    let c: IntrinsicConfig = toml::from_str("normalize = true").unwrap();
+    assert_eq!(c.normalize, RewardNorm::Reward);
+    let c: IntrinsicConfig = toml::from_str("normalize = \"return\"").unwrap();
+    assert_eq!(c.normalize, RewardNorm::Return);
+    assert!(toml::from_str::<IntrinsicConfig>("normalize = \"rnd\"").is_err());
+}

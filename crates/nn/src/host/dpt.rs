@@ -829,11 +829,36 @@ pub struct LossWeights {
     pub action: f64,
     /// Coefficient of the mean next-state squared error (`next_state_weight / obs_dim` in training).
     pub next_state: f64,
+    /// The next-state pass sees the reconstruction pass's masked windows (what training did before issue 15);
+    /// false: the windows unmasked, as the query is used (intrinsic reward, probes).
+    pub query_masked: bool,
 }
 
 impl HostDpt {
     fn ensure(&self, ws: &mut Workspace, win: &Windows) {
         ws.ensure_pe(2 * win.len + 1, self.cfg.d_model);
+    }
+
+    /// `[B, obs_dim]`: each window's newest state (windows are left-padded, so it is row `L - 1`).
+    fn newest_states(&self, win: &Windows) -> Vec<f32> {
+        let (l, ds) = (win.len, self.cfg.obs_dim);
+        (0..win.batch())
+            .flat_map(|i| {
+                win.states[(i * l + l - 1) * ds..(i * l + l) * ds]
+                    .iter()
+                    .copied()
+            })
+            .collect()
+    }
+
+    /// What the query head's output is trained towards: s_{t+1}, or its change from the newest state when the
+    /// model is residual.
+    fn query_targets<'n>(&self, win: &Windows, next: &'n [f32]) -> std::borrow::Cow<'n, [f32]> {
+        if !self.cfg.next_state_residual {
+            return std::borrow::Cow::Borrowed(next);
+        }
+        let last = self.newest_states(win);
+        std::borrow::Cow::Owned(next.iter().zip(&last).map(|(n, s)| n - s).collect())
     }
 
     /// Sums the lanes' gradients into `ws.grad` in lane order.
@@ -845,8 +870,9 @@ impl HostDpt {
     }
 
     /// The masked-reconstruction loss and the next-state query's error of one batch, and their gradient (in
-    /// `ws.grad`): [`crate::train::training_loss`]'s two passes, the second with the query appended to the same
-    /// masked windows. `next: [B, obs_dim]`. Returns the unweighted parts (recon already weighted by state/action).
+    /// `ws.grad`): [`crate::train::training_loss`]'s two passes, the second with the query appended to the
+    /// windows unmasked (or to the same masked windows, `w.query_masked`). `next: [B, obs_dim]`. Returns the
+    /// unweighted parts (recon already weighted by state/action).
     pub fn training_grads(
         &self,
         ws: &mut Workspace,
@@ -860,6 +886,11 @@ impl HostDpt {
         let pe = &ws.pe;
         let ds = self.cfg.obs_dim;
         let coef = w.next_state / b_total as f64;
+        let target = self.query_targets(win, next);
+        let query = Windows {
+            mask: if w.query_masked { win.mask } else { None },
+            ..*win
+        };
         let used = Self::each_lane(&mut ws.lanes, b_total, |lane, w0, w1| {
             zeros(&mut lane.grad, self.layout.size);
             let (mut recon, mut next_state) = (0.0, 0.0);
@@ -870,9 +901,9 @@ impl HostDpt {
                 self.forward(lane, pe);
                 recon += self.recon_head(lane, w, (counts_s, counts_a), true);
                 self.backward(lane);
-                self.plan(lane, win, c0, c1, true, Keep::Newest);
+                self.plan(lane, &query, c0, c1, true, Keep::Newest);
                 self.forward(lane, pe);
-                next_state += self.query_head(lane, &next[c0 * ds..c1 * ds], Some(coef));
+                next_state += self.query_head(lane, &target[c0 * ds..c1 * ds], Some(coef));
                 self.backward(lane);
             }
             lane.loss = LossParts {
@@ -903,6 +934,7 @@ impl HostDpt {
             state: state_weight,
             action: action_weight,
             next_state: 0.0,
+            query_masked: false,
         };
         let pe = &ws.pe;
         let used = Self::each_lane(&mut ws.lanes, win.batch(), |lane, w0, w1| {
@@ -913,7 +945,8 @@ impl HostDpt {
         ws.lanes[..used].iter().map(|l| l.loss.recon).sum()
     }
 
-    /// `[B, obs_dim]`: the next-state query's prediction for each window ([`crate::next_state_prediction`]).
+    /// `[B, obs_dim]`: the next-state query's prediction for each window ([`crate::next_state_prediction`]; with
+    /// `next_state_residual` the query's output plus the newest state).
     pub fn next_state_prediction(&self, ws: &mut Workspace, win: &Windows) -> Vec<f32> {
         self.ensure(ws, win);
         let pe = &ws.pe;
@@ -922,10 +955,14 @@ impl HostDpt {
             self.forward(lane, pe);
             self.query_head(lane, &[], None);
         });
-        ws.lanes[..used]
+        let mut out: Vec<f32> = ws.lanes[..used]
             .iter()
             .flat_map(|l| l.ps.iter().copied())
-            .collect()
+            .collect();
+        if self.cfg.next_state_residual {
+            add_assign(&mut out, &self.newest_states(win));
+        }
+        out
     }
 
     /// `[B]`: `||prediction - next||^2` per window ([`crate::next_state_error`]).

@@ -76,6 +76,20 @@ pub struct DptTrainConfig {
     pub engine: bsp_nn::Engine,
     /// Host engine worker threads (results depend on this number, never on scheduling).
     pub threads: usize,
+    /// The next-state pass trains on the reconstruction pass's masked windows, while the query is used on
+    /// unmasked ones (what every run before issue 15 did, and so what a configuration that does not name it
+    /// gets); the presets say false: the query trained as it is used.
+    #[serde(default = "yes")]
+    pub query_masked: bool,
+    /// The learning rate over the run's `rounds x updates_per_round` updates: `constant` or `cosine` (to
+    /// `lr_final` after `warmup` linear warm-up updates).
+    pub lr_schedule: bsp_nn::LrSchedule,
+    pub lr_final: f64,
+    pub warmup: usize,
+}
+
+fn yes() -> bool {
+    true
 }
 
 fn burn_engine() -> bsp_nn::Engine {
@@ -96,6 +110,84 @@ impl Default for DptTrainConfig {
             mask: MaskConfig::default(),
             engine: bsp_nn::Engine::Burn,
             threads: 2,
+            query_masked: true,
+            lr_schedule: bsp_nn::LrSchedule::Constant,
+            lr_final: 0.0,
+            warmup: 0,
+        }
+    }
+}
+
+/// Which model scores a round's new transitions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Score {
+    /// The DPT as it was before the round's updates, which have not seen these transitions (ICM's order; the
+    /// presets).
+    BeforeUpdate,
+    /// The DPT after the round's updates, trained on these transitions already (every run before issue 15, and
+    /// so what a configuration that does not name it gets).
+    AfterUpdate,
+}
+
+/// How the intrinsic reward is scaled before the agent sees it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RewardNorm {
+    /// The spec's reward as it is.
+    None,
+    /// Divided by the running std of all raw rewards so far.
+    Reward,
+    /// Divided by the running std of the discounted intrinsic return (`gamma`), RND's normaliser (Burda et al.
+    /// 2018, `RewardForwardFilter` + `RunningMeanStd`): the value targets stay O(1) whatever the error's scale.
+    Return,
+}
+
+impl<'de> serde::Deserialize<'de> for RewardNorm {
+    /// `"none" | "reward" | "return"`, or the boolean of older configurations (false = none, true = reward).
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(serde::Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Flag(bool),
+            Name(String),
+        }
+        match Raw::deserialize(d)? {
+            Raw::Flag(false) => Ok(RewardNorm::None),
+            Raw::Flag(true) => Ok(RewardNorm::Reward),
+            Raw::Name(n) => match n.as_str() {
+                "none" => Ok(RewardNorm::None),
+                "reward" => Ok(RewardNorm::Reward),
+                "return" => Ok(RewardNorm::Return),
+                _ => Err(serde::de::Error::custom(format!(
+                    "intrinsic.normalize must be \"none\", \"reward\" or \"return\", got {n:?}"
+                ))),
+            },
+        }
+    }
+}
+
+/// The random-action control's actions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RandomActions {
+    /// Uniform in the action bounds.
+    Uniform,
+    /// The PPO explorer's initial action distribution: N(0, exp(ppo.log_std_init)) per component, clipped to the
+    /// bounds (the initial policy's mean is within 0.01 of zero: its output layer is initialised with gain 0.01).
+    Gaussian,
+}
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RandomConfig {
+    pub actions: RandomActions,
+}
+
+impl Default for RandomConfig {
+    fn default() -> Self {
+        Self {
+            actions: RandomActions::Uniform,
         }
     }
 }
@@ -108,8 +200,17 @@ pub struct IntrinsicConfig {
     pub horizon: usize,
     /// Windows per DPT evaluation.
     pub batch: usize,
-    /// Divide by the running std of all intrinsic rewards so far (off: the spec's reward as it is).
-    pub normalize: bool,
+    /// The scale the agent sees (`none`: the spec's reward as it is; the older boolean still reads).
+    pub normalize: RewardNorm,
+    /// Discount of the return whose running std `normalize = "return"` divides by.
+    pub gamma: f64,
+    /// Which model scores each round's new transitions.
+    #[serde(default = "after_update")]
+    pub score: Score,
+}
+
+fn after_update() -> Score {
+    Score::AfterUpdate
 }
 
 impl Default for IntrinsicConfig {
@@ -117,7 +218,9 @@ impl Default for IntrinsicConfig {
         Self {
             horizon: 16,
             batch: 256,
-            normalize: false,
+            normalize: RewardNorm::None,
+            gamma: 0.99,
+            score: Score::AfterUpdate,
         }
     }
 }
@@ -134,6 +237,8 @@ pub struct ProbeConfig {
     /// States per round (sampled from the round's) in the k-nearest-neighbour entropy estimate.
     pub coverage_states: usize,
     pub knn: usize,
+    /// Steps of the open-loop next-state probe (`heldout_k_*`).
+    pub k: usize,
 }
 
 impl Default for ProbeConfig {
@@ -144,6 +249,7 @@ impl Default for ProbeConfig {
             windows: 512,
             coverage_states: 1000,
             knn: 5,
+            k: 10,
         }
     }
 }
@@ -184,6 +290,9 @@ pub struct PretrainConfig {
     pub intrinsic: IntrinsicConfig,
     #[serde(default)]
     pub probe: ProbeConfig,
+    /// The random-action control (`algo = "random"`).
+    #[serde(default)]
+    pub random: RandomConfig,
 }
 
 mod defaults {
@@ -280,6 +389,19 @@ impl PretrainConfig {
         self.collect.n_envs * self.collect.n_steps * self.env.action_repeat
     }
 
+    /// The learning rate of the DPT's update `step` (0-based over the whole run).
+    pub fn dpt_lr(&self, step: usize) -> f64 {
+        let t = &self.dpt_train;
+        bsp_nn::scheduled_lr(
+            t.lr_schedule,
+            t.lr,
+            t.lr_final,
+            t.warmup,
+            step,
+            self.rounds * t.updates_per_round,
+        )
+    }
+
     pub fn validate(&self) -> Result<(), PipelineError> {
         self.body()?;
         self.env.validate()?;
@@ -311,6 +433,7 @@ impl PretrainConfig {
             ("probe.episodes", self.probe.episodes),
             ("probe.windows", self.probe.windows),
             ("probe.knn", self.probe.knn),
+            ("probe.k", self.probe.k),
         ];
         if let Some((k, _)) = counts.iter().find(|(_, v)| *v == 0) {
             return Err(PipelineError::Config(format!("{k} must be at least 1")));
@@ -326,6 +449,14 @@ impl PretrainConfig {
             ));
         }
         let t = &self.dpt_train;
+        bsp_nn::train::validate_schedule("dpt_train", t.lr, t.lr_final)
+            .map_err(|e| PipelineError::Config(e.to_string()))?;
+        if !(self.intrinsic.gamma >= 0.0 && self.intrinsic.gamma < 1.0) {
+            return Err(PipelineError::Config(format!(
+                "intrinsic.gamma must be in [0, 1), got {}",
+                self.intrinsic.gamma
+            )));
+        }
         for (k, v) in [("dpt_train.lr", t.lr), ("dpt_train.adam_eps", t.adam_eps)] {
             if !(v > 0.0 && v.is_finite()) {
                 return Err(PipelineError::Config(format!(

@@ -1,5 +1,5 @@
 //! The DPT side of a round: the buffer, the DPT's training and the intrinsic reward of every new transition.
-use super::{PretrainConfig, Probe};
+use super::{IntrinsicConfig, PretrainConfig, Probe, RewardNorm, Score};
 use crate::error::PipelineError;
 use bsp_agents::ddpg::TransitionBatch;
 use bsp_agents::rollout::Segment;
@@ -57,19 +57,41 @@ impl Learner {
         )?)
     }
 
-    /// Steps (b)-(d) of a round: store the episodes (task reward dropped), train the DPT, then the intrinsic reward
-    /// of every new transition under the trained DPT (raw, per segment).
+    /// Steps (b)-(d) of a round: store the episodes (task reward dropped), train the DPT, and the intrinsic reward
+    /// of every new transition (raw, per segment) under the DPT from before those updates
+    /// (`intrinsic.score = "before_update"`) or after them.
     pub(super) fn absorb(
         &mut self,
         segments: &[Segment],
         normalizer: &ObsNormalizer,
         round: usize,
     ) -> Result<Absorbed, PipelineError> {
+        self.absorb_with(segments, normalizer, round, |_| Ok(()))
+            .map(|(a, ())| a)
+    }
+
+    /// [`Learner::absorb`] with `agent` run on the learner between scoring and the DPT's updates when the
+    /// rewards are scored before them (DDPG's updates, whose sampled rewards then come from the DPT that has
+    /// not trained on the round's transitions either), after the updates otherwise.
+    pub(super) fn absorb_with<T>(
+        &mut self,
+        segments: &[Segment],
+        normalizer: &ObsNormalizer,
+        round: usize,
+        agent: impl FnOnce(&mut Self) -> Result<T, PipelineError>,
+    ) -> Result<(Absorbed, T), PipelineError> {
         let mut out = Absorbed::default();
         for s in segments {
             let mut e = s.episode.clone();
             e.rewards.iter_mut().for_each(|r| *r = 0.0);
             self.buffer.push(e)?;
+        }
+        let before = self.cfg.intrinsic.score == Score::BeforeUpdate;
+        let mut agent = Some(agent);
+        let mut done = None;
+        if before {
+            self.score(segments, normalizer, &mut out)?;
+            done = Some((agent.take().expect("agent runs once"))(self)?);
         }
         let t0 = Instant::now();
         let tc = self.cfg.dpt_train.clone();
@@ -79,6 +101,7 @@ impl Learner {
             windows: tc.windows,
             mask: &tc.mask,
             next_state_weight: tc.next_state_weight,
+            query_masked: tc.query_masked,
         };
         for _ in 0..tc.updates_per_round {
             let non_finite = |value: f64| {
@@ -89,6 +112,7 @@ impl Learner {
                     round + 1
                 ))
             };
+            let lr = self.cfg.dpt_lr(self.updates);
             let (loss, recon) = match &mut self.host {
                 Some(h) => h
                     .update(
@@ -96,7 +120,7 @@ impl Learner {
                         normalizer,
                         &mut rng,
                         &spec,
-                        tc.lr,
+                        lr,
                         tc.max_grad_norm,
                     )
                     .map_err(non_finite)?,
@@ -112,7 +136,7 @@ impl Learner {
                     .map_err(non_finite)?;
                     let (dpt, _) =
                         self.optim
-                            .step(tc.lr, self.dpt.clone(), update.grads, tc.max_grad_norm);
+                            .step(lr, self.dpt.clone(), update.grads, tc.max_grad_norm);
                     self.dpt = dpt;
                     (update.loss, update.recon)
                 }
@@ -125,6 +149,25 @@ impl Learner {
             self.dpt = h.sync(self.dpt.clone())?;
         }
         out.dpt_seconds = t0.elapsed().as_secs_f64();
+        if !before {
+            self.score(segments, normalizer, &mut out)?;
+        }
+        let done = match (done, agent) {
+            (Some(d), _) => d,
+            (None, Some(a)) => a(self)?,
+            (None, None) => unreachable!("the agent ran or is still to run"),
+        };
+        Ok((out, done))
+    }
+
+    /// The raw intrinsic reward of every transition of the round's `segments` (the buffer's newest episodes) under
+    /// the DPT as it is now, into `out`; the normaliser's statistics take them in (`intrinsic.normalize`).
+    fn score(
+        &mut self,
+        segments: &[Segment],
+        normalizer: &ObsNormalizer,
+        out: &mut Absorbed,
+    ) -> Result<(), PipelineError> {
         let t1 = Instant::now();
         let k = segments.len();
         let first = self.buffer.episodes().len() - k;
@@ -133,13 +176,11 @@ impl Learner {
                 .map(|t| window_for(first + i, t, self.cfg.intrinsic.horizon))
                 .collect();
             let r = self.rewards(&windows, normalizer)?;
-            for &x in &r {
-                self.intrinsic_stats.update(&[x as f64]);
-            }
+            observe_rewards(&mut self.intrinsic_stats, &r, &self.cfg.intrinsic);
             out.rewards.push(r);
         }
         out.intrinsic_seconds = t1.elapsed().as_secs_f64();
-        Ok(out)
+        Ok(())
     }
 
     /// The raw intrinsic reward of each window's transition under the current DPT, on its engine.
@@ -164,11 +205,7 @@ impl Learner {
 
     /// The reward the agent is given for raw intrinsic reward `r`.
     pub(super) fn scale(&self, r: f32) -> f32 {
-        if self.cfg.intrinsic.normalize {
-            (r as f64 / (self.intrinsic_stats.variance()[0] + 1e-8).sqrt()) as f32
-        } else {
-            r
-        }
+        scaled_reward(&self.intrinsic_stats, r, self.cfg.intrinsic.normalize)
     }
 
     /// `b` transitions uniform over the buffer, observations normalised, rewards the intrinsic reward under the
@@ -221,5 +258,35 @@ impl Learner {
             out.continues.push(!last);
         }
         Ok(out)
+    }
+}
+
+/// Takes one segment's raw rewards (in order) into the normaliser's running statistics: the rewards themselves
+/// (`reward`), or the discounted intrinsic return after each of them, `R_t = gamma R_{t-1} + r_t` from `R = 0` at
+/// the segment's start (`return`, RND's `RewardForwardFilter`). `none` keeps the rewards' statistics too (read by
+/// nothing, kept so that checkpoints stay what they were).
+pub fn observe_rewards(stats: &mut Welford, rewards: &[f32], cfg: &IntrinsicConfig) {
+    match cfg.normalize {
+        RewardNorm::None | RewardNorm::Reward => {
+            rewards.iter().for_each(|&r| stats.update(&[r as f64]))
+        }
+        RewardNorm::Return => {
+            let mut ret = 0.0f64;
+            for &r in rewards {
+                ret = cfg.gamma * ret + r as f64;
+                stats.update(&[ret]);
+            }
+        }
+    }
+}
+
+/// `r` as the agent sees it: divided by the running std of `stats` (the population std, plus 1e-8 under the root),
+/// or as it is for `none`.
+pub fn scaled_reward(stats: &Welford, r: f32, norm: RewardNorm) -> f32 {
+    match norm {
+        RewardNorm::None => r,
+        RewardNorm::Reward | RewardNorm::Return => {
+            (r as f64 / (stats.variance()[0] + 1e-8).sqrt()) as f32
+        }
     }
 }

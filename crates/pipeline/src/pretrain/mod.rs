@@ -20,10 +20,11 @@ mod run;
 
 pub use checkpoint::{load_module, save_module};
 pub use config::{
-    Algo, CollectConfig, DptTrainConfig, IntrinsicConfig, PretrainConfig, ProbeConfig, preset,
-    resolve,
+    Algo, CollectConfig, DptTrainConfig, IntrinsicConfig, PretrainConfig, ProbeConfig,
+    RandomActions, RandomConfig, RewardNorm, Score, preset, resolve,
 };
 pub use coverage::knn_entropy;
+pub use learner::{observe_rewards, scaled_reward};
 pub use run::{Event, run};
 
 use crate::error::PipelineError;
@@ -34,6 +35,7 @@ use bsp_agents::rollout::{collect_segments, random_actions};
 use bsp_core::{ObsNormalizer, RandomState, Welford, derive_seed};
 use bsp_data::TrajectoryBuffer;
 use bsp_env::{EndReason, EnvSpec, VecEnv};
+use bsp_nn::host::dpt::{HostDpt, Workspace};
 use bsp_nn::optim::HostAdam;
 use bsp_nn::{Dpt, DptConfig};
 use burn::module::Module;
@@ -60,6 +62,12 @@ pub struct RoundMetrics {
     /// per-dimension std (the same yardstick for every run of the body), and of predicting "no change".
     pub next_state_error_heldout: f64,
     pub copy_last_error_heldout: f64,
+    /// The same `probe.k` steps ahead open loop ([`bsp_nn::probe`]), on the held-out windows with k steps after
+    /// them, and copy-last at k.
+    #[serde(default)]
+    pub next_state_k_heldout: f64,
+    #[serde(default)]
+    pub copy_last_k_heldout: f64,
     /// The round's intrinsic rewards (after the DPT's training, before any normalisation).
     pub intrinsic_mean: f64,
     pub intrinsic_std: f64,
@@ -266,26 +274,30 @@ impl Pretrainer {
                         agent.explore(&acting, obs, &mut noise)
                     })?;
                 seconds.collect = tc.elapsed().as_secs_f64();
-                absorbed = learner.absorb(&segments, normalizer, r)?;
+                let cfg = &self.cfg;
+                let (a, (st, secs)) = learner.absorb_with(&segments, normalizer, r, |learner| {
+                    let ta = Instant::now();
+                    let mut rng = RandomState::new(derive_seed(cfg.seed, "ddpg-sample", r as u64));
+                    let mut st = DdpgStats::default();
+                    let n = cfg.ddpg.updates_per_round;
+                    for _ in 0..n {
+                        let b = learner.sample_transitions(
+                            cfg.ddpg.batch_size,
+                            normalizer,
+                            &mut rng,
+                        )?;
+                        let [c, a, q, s] = agent.update(&b)?;
+                        st.critic_loss += c / n as f64;
+                        st.actor_loss += a / n as f64;
+                        st.q_mean += q / n as f64;
+                        st.smoothness_loss += s / n as f64;
+                    }
+                    st.updates = agent.updates;
+                    Ok((st, ta.elapsed().as_secs_f64()))
+                })?;
+                absorbed = a;
                 segments_seen = segments;
-                let ta = Instant::now();
-                let mut rng = RandomState::new(derive_seed(self.cfg.seed, "ddpg-sample", r as u64));
-                let mut st = DdpgStats::default();
-                let n = self.cfg.ddpg.updates_per_round;
-                for _ in 0..n {
-                    let b = learner.sample_transitions(
-                        self.cfg.ddpg.batch_size,
-                        normalizer,
-                        &mut rng,
-                    )?;
-                    let [c, a, q, s] = agent.update(&b)?;
-                    st.critic_loss += c / n as f64;
-                    st.actor_loss += a / n as f64;
-                    st.q_mean += q / n as f64;
-                    st.smoothness_loss += s / n as f64;
-                }
-                st.updates = agent.updates;
-                seconds.agent = ta.elapsed().as_secs_f64();
+                seconds.agent = secs;
                 serde_json::to_value(&st).expect("stats serialise")
             }
             Explorer::Random { normalizer } => {
@@ -293,9 +305,14 @@ impl Pretrainer {
                 let mut rng =
                     RandomState::new(derive_seed(self.cfg.seed, "random-actions", r as u64));
                 let spec = &self.spec;
+                let (kind, std) = (self.cfg.random.actions, self.cfg.ppo.log_std_init.exp());
                 let segments =
                     collect_segments(&mut envs, self.cfg.collect.n_steps, normalizer, |obs| {
-                        random_actions(spec, obs.len() / spec.obs_dim, &mut rng)
+                        let rows = obs.len() / spec.obs_dim;
+                        match kind {
+                            RandomActions::Uniform => random_actions(spec, rows, &mut rng),
+                            RandomActions::Gaussian => gaussian_actions(spec, rows, std, &mut rng),
+                        }
                     })?;
                 seconds.collect = tc.elapsed().as_secs_f64();
                 absorbed = learner.absorb(&segments, normalizer, r)?;
@@ -308,10 +325,29 @@ impl Pretrainer {
         self.round += 1;
         self.steps += self.cfg.steps_per_round();
         let normalizer = self.explorer.normalizer();
-        let (mlm_h, err_h, copy_h) = self.learner.probe.evaluate(
-            &self.learner.dpt.valid(),
-            normalizer,
-            &self.cfg.dpt_train.mask,
+        let probed = {
+            let l = &mut self.learner;
+            let valid = l.dpt.valid();
+            match &mut l.host {
+                Some(h) => l.probe.evaluate(
+                    &valid,
+                    &h.net,
+                    &mut h.ws,
+                    normalizer,
+                    &self.cfg.dpt_train.mask,
+                ),
+                None => {
+                    let host = HostDpt::from_burn(&valid, &self.dpt_config, true)?;
+                    let mut ws = Workspace::new(self.cfg.dpt_train.threads);
+                    l.probe
+                        .evaluate(&valid, &host, &mut ws, normalizer, &self.cfg.dpt_train.mask)
+                }
+            }
+        };
+        let (mlm_h, err_h, copy_h) = (
+            probed.mlm,
+            probed.errors.next_state,
+            probed.errors.copy_last,
         );
         let all: Vec<f64> = absorbed
             .rewards
@@ -372,6 +408,8 @@ impl Pretrainer {
             mlm_loss_heldout: mlm_h,
             next_state_error_heldout: err_h,
             copy_last_error_heldout: copy_h,
+            next_state_k_heldout: *probed.errors.k_step.last().expect("k >= 1"),
+            copy_last_k_heldout: *probed.errors.k_copy_last.last().expect("k >= 1"),
             intrinsic_mean: mean,
             intrinsic_std: std,
             intrinsic_max: all.iter().copied().fold(f64::NEG_INFINITY, f64::max),
@@ -386,6 +424,17 @@ impl Pretrainer {
             seconds,
         })
     }
+}
+
+/// `rows` actions with every component N(0, std^2) clipped to its bounds: the PPO explorer's initial action
+/// distribution (`random.actions = "gaussian"`).
+pub fn gaussian_actions(spec: &EnvSpec, rows: usize, std: f64, rng: &mut RandomState) -> Vec<f64> {
+    (0..rows * spec.act_dim)
+        .map(|i| {
+            let j = i % spec.act_dim;
+            (std * rng.normal()).clamp(spec.action_low[j], spec.action_high[j])
+        })
+        .collect()
 }
 
 fn io(path: &Path, e: impl std::fmt::Display) -> PipelineError {
