@@ -230,6 +230,44 @@ fn dpt_train_runs_on_recorded_data_and_writes_metrics() {
         config.contains("[model]") && config.contains("[train]"),
         "{config}"
     );
+    // bsp dpt eval on the run (its checkpoints/final/) and the same data: 1-step and k-step beside copy-last.
+    let ev = bsp(&[
+        "dpt",
+        "eval",
+        "--model",
+        run.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--windows",
+        "64",
+        "--k",
+        "3",
+        "--json",
+    ]);
+    assert!(
+        ev.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ev.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&ev.stdout).unwrap();
+    assert_eq!(r["k_step"].as_array().unwrap().len(), 3);
+    assert_eq!(r["windows"].as_u64(), Some(64));
+    let (e, c) = (
+        r["next_state"].as_f64().unwrap(),
+        r["copy_last"].as_f64().unwrap(),
+    );
+    assert!(e.is_finite() && c > 0.0 && (r["ratio"].as_f64().unwrap() - e / c).abs() < 1e-12);
+    // A directory without a checkpoint is a clear error naming what it looked for.
+    let bad = bsp(&[
+        "dpt",
+        "eval",
+        "--model",
+        data.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+    ]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("no DPT checkpoint here"));
 }
 
 #[test]
