@@ -18,7 +18,7 @@ pub(crate) type Cell = (&'static str, Algo, &'static str, &'static [&'static str
 
 /// Every cell.
 const CELLS: [Cell; 8] = [
-    ("walker", Algo::Ppo, "ppo", &[]),
+    WALKER_PPO,
     (
         "walker",
         Algo::Random,
@@ -81,24 +81,26 @@ pub(crate) const WALKER_PPO: Cell = ("walker", Algo::Ppo, "ppo", &[]);
 
 /// The cells `--cells` selects, in its order (all without it); an unknown name is an error listing the known ones.
 fn selected(args: &ExperimentArgs) -> Result<Vec<Cell>> {
-    let name = |c: &(&str, Algo, &str, &[&str])| format!("{}-{}", c.0, c.2);
-    for want in &args.cells {
-        if !CELLS.iter().any(|c| &name(c) == want) {
-            bail!(
-                "unknown cell {want:?}; the cells: {}",
-                CELLS.iter().map(name).collect::<Vec<_>>().join(", ")
-            );
-        }
-    }
+    let name = |c: &Cell| format!("{}-{}", c.0, c.2);
     if args.cells.is_empty() {
         return Ok(CELLS.to_vec());
     }
     // In the order given: the runs go in that order.
-    Ok(args
-        .cells
+    args.cells
         .iter()
-        .filter_map(|want| CELLS.iter().find(|c| &name(c) == want).copied())
-        .collect())
+        .map(|want| {
+            CELLS
+                .iter()
+                .find(|c| &name(c) == want)
+                .copied()
+                .with_context(|| {
+                    format!(
+                        "unknown cell {want:?}; the cells: {}",
+                        CELLS.iter().map(name).collect::<Vec<_>>().join(", ")
+                    )
+                })
+        })
+        .collect()
 }
 
 /// The `bsp pretrain` job of `dir` for configuration `want` (`sets` applied to the `variant` explorer's preset):

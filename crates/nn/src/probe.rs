@@ -256,6 +256,11 @@ pub fn evaluate_checkpoint(
     seed: u64,
     threads: usize,
 ) -> Result<EvalReport, NnError> {
+    if windows == 0 || k == 0 || threads == 0 {
+        return Err(NnError::Config(
+            "--windows, --k and --threads must be at least 1".into(),
+        ));
+    }
     let dir = find_checkpoint(model)?;
     let net = HostDpt::load(&dir)?;
     let normalizer =
@@ -278,11 +283,6 @@ pub fn evaluate_checkpoint(
             net.cfg.obs_dim,
             net.cfg.act_dim
         )));
-    }
-    if windows == 0 || k == 0 || threads == 0 {
-        return Err(NnError::Config(
-            "--windows, --k and --threads must be at least 1".into(),
-        ));
     }
     let total: usize = dataset.episodes.iter().map(|e| e.steps()).sum();
     let mut buffer = TrajectoryBuffer::new(total.max(1));

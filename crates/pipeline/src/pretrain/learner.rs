@@ -86,13 +86,26 @@ impl Learner {
             e.rewards.iter_mut().for_each(|r| *r = 0.0);
             self.buffer.push(e)?;
         }
-        let before = self.cfg.intrinsic.score == Score::BeforeUpdate;
-        let mut agent = Some(agent);
-        let mut done = None;
-        if before {
+        let done = if self.cfg.intrinsic.score == Score::BeforeUpdate {
             self.score(segments, normalizer, &mut out)?;
-            done = Some((agent.take().expect("agent runs once"))(self)?);
-        }
+            let done = agent(self)?;
+            self.train_dpt(normalizer, round, &mut out)?;
+            done
+        } else {
+            self.train_dpt(normalizer, round, &mut out)?;
+            self.score(segments, normalizer, &mut out)?;
+            agent(self)?
+        };
+        Ok((out, done))
+    }
+
+    /// The round's `dpt_train.updates_per_round` DPT updates on the buffer; their mean losses and time into `out`.
+    fn train_dpt(
+        &mut self,
+        normalizer: &ObsNormalizer,
+        round: usize,
+        out: &mut Absorbed,
+    ) -> Result<(), PipelineError> {
         let t0 = Instant::now();
         let tc = self.cfg.dpt_train.clone();
         let mut rng = RandomState::new(derive_seed(self.cfg.seed, "dpt-train", round as u64));
@@ -149,15 +162,7 @@ impl Learner {
             self.dpt = h.sync(self.dpt.clone())?;
         }
         out.dpt_seconds = t0.elapsed().as_secs_f64();
-        if !before {
-            self.score(segments, normalizer, &mut out)?;
-        }
-        let done = match (done, agent) {
-            (Some(d), _) => d,
-            (None, Some(a)) => a(self)?,
-            (None, None) => unreachable!("the agent ran or is still to run"),
-        };
-        Ok((out, done))
+        Ok(())
     }
 
     /// The raw intrinsic reward of every transition of the round's `segments` (the buffer's newest episodes) under

@@ -344,11 +344,6 @@ impl Pretrainer {
                 }
             }
         };
-        let (mlm_h, err_h, copy_h) = (
-            probed.mlm,
-            probed.errors.next_state,
-            probed.errors.copy_last,
-        );
         let all: Vec<f64> = absorbed
             .rewards
             .iter()
@@ -389,7 +384,8 @@ impl Pretrainer {
         for _ in 0..m {
             let o = states[crng.below(states.len())];
             for j in 0..ds {
-                pts.push((o[j] as f64 - self.learner.probe.mean[j]) / self.learner.probe.std[j]);
+                let units = &self.learner.probe.body;
+                pts.push((o[j] as f64 - units.mean[j]) / units.std[j]);
             }
         }
         let coverage = if m > self.cfg.probe.knn {
@@ -405,9 +401,9 @@ impl Pretrainer {
             dpt_updates: self.learner.updates,
             mlm_loss_train: absorbed.mlm,
             dpt_loss_train: absorbed.loss,
-            mlm_loss_heldout: mlm_h,
-            next_state_error_heldout: err_h,
-            copy_last_error_heldout: copy_h,
+            mlm_loss_heldout: probed.mlm,
+            next_state_error_heldout: probed.errors.next_state,
+            copy_last_error_heldout: probed.errors.copy_last,
             next_state_k_heldout: *probed.errors.k_step.last().expect("k >= 1"),
             copy_last_k_heldout: *probed.errors.k_copy_last.last().expect("k >= 1"),
             intrinsic_mean: mean,

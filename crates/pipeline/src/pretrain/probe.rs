@@ -17,8 +17,6 @@ pub(super) struct Probe {
     pub(super) body: BodyProbe,
     /// The masked-reconstruction windows (the same windows) with their fixed masks.
     pub(super) chunks: Vec<(Vec<Window>, Vec<bool>)>,
-    pub(super) mean: Vec<f64>,
-    pub(super) std: Vec<f64>,
 }
 
 /// What the probe measured of a model.
@@ -55,12 +53,7 @@ impl Probe {
                 (c.to_vec(), mask)
             })
             .collect();
-        Ok(Self {
-            mean: body.mean.clone(),
-            std: body.std.clone(),
-            body,
-            chunks,
-        })
+        Ok(Self { body, chunks })
     }
 
     /// The held-out MLM loss (burn) and next-state errors (the host engine, `host`: the model's weights) of
