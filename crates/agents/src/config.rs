@@ -275,6 +275,7 @@ impl RunConfig {
     /// unsets an optional key) and validates the result.
     pub fn parse(text: &str, sets: &[String]) -> Result<Self, AgentError> {
         let cfg: RunConfig = parse_with_sets(text, sets)?;
+        refuse_required_unsets(&cfg, sets)?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -282,8 +283,51 @@ impl RunConfig {
         toml::to_string_pretty(self).expect("config serialises")
     }
 
+    /// The biggest buffers this configuration allocates (bytes), for [`bsp_core::memory::check_fits`]: the
+    /// rollout, and with the DPT actor the rollout's history windows and the attention scores of a training
+    /// minibatch (every layer's kept for the backward pass) and of a rollout step.
+    pub fn memory_needs(&self) -> Result<Vec<bsp_core::memory::Need>, AgentError> {
+        use bsp_core::memory::Need;
+        let (body, _) = self.env.tasks()?;
+        let ds = body.obs_parts().iter().map(|p| p.1).sum::<usize>() as f64;
+        let da = body.act_dim() as f64;
+        let p = &self.ppo;
+        let rows = (p.n_envs * p.n_steps) as f64;
+        let mut needs = vec![Need {
+            what: "the rollout",
+            keys: "ppo.n_envs x ppo.n_steps",
+            bytes: rows * (ds + 2.0 * da + 8.0) * 4.0,
+        }];
+        if self.actor.kind == ActorKind::Dpt {
+            let h = self.actor.history as f64;
+            let (heads, layers) = (self.actor.dpt.heads as f64, self.actor.dpt.layers as f64);
+            let tokens = 2.0 * h;
+            needs.push(Need {
+                what: "the rollout's history windows",
+                keys: "actor.history x ppo.n_envs x ppo.n_steps",
+                bytes: rows * h * (ds + da + 1.0) * 4.0,
+            });
+            needs.push(Need {
+                what: "the attention scores of a training minibatch",
+                keys: "actor.history (squared) x ppo.minibatch_size x actor.dpt.heads x actor.dpt.layers",
+                bytes: p.minibatch_size as f64 * heads * layers * tokens * tokens * 4.0 * 2.0,
+            });
+            needs.push(Need {
+                what: "the attention scores of a rollout step",
+                keys: "actor.history (squared) x ppo.n_envs x actor.dpt.heads",
+                bytes: p.n_envs as f64 * heads * tokens * tokens * 4.0,
+            });
+        }
+        Ok(needs)
+    }
+
+    fn check_memory(&self) -> Result<(), AgentError> {
+        Ok(bsp_core::memory::check_fits(&self.memory_needs()?, None)?)
+    }
+
     pub fn validate(&self) -> Result<(), AgentError> {
         self.env.validate()?;
+        self.check_memory()?;
         let p = &self.ppo;
         let counts = [
             ("total_steps", self.total_steps),
@@ -431,6 +475,36 @@ pub fn parse_with_sets<T: serde::de::DeserializeOwned>(
         .map_err(|e| AgentError::Config(format!("config: {e}")))
 }
 
+/// Refuses `--set KEY=none` for a key that is not optional: `none` removed it and the parsed `cfg` still has it,
+/// so it silently fell back to its default (an optional key set to none is absent from the serialised config).
+pub fn refuse_required_unsets(
+    cfg: &impl serde::Serialize,
+    sets: &[String],
+) -> Result<(), AgentError> {
+    let table = toml::Table::try_from(cfg).expect("config serialises");
+    for set in sets {
+        let Some((key, value)) = set.split_once('=') else {
+            continue;
+        };
+        if value.trim() != "none" {
+            continue;
+        }
+        let mut at: Option<&toml::Value> = None;
+        let mut tab = Some(&table);
+        for part in key.trim().split('.') {
+            at = tab.and_then(|t| t.get(part));
+            tab = at.and_then(|v| v.as_table());
+        }
+        if at.is_some() {
+            return Err(AgentError::Config(format!(
+                "--set {set}: {key} is not optional, so `none` cannot unset it (it would silently take its \
+                 default); give it a value"
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// The preset configuration of a task, if there is one (`configs/ppo/<task>.toml`).
 pub fn preset(task: &str) -> Option<&'static str> {
     match task {
@@ -467,6 +541,10 @@ mod tests {
         )
         .unwrap();
         assert_eq!(c.ppo.target_kl, None);
+        for set in ["seed=none", "ppo.lr=none"] {
+            let e = RunConfig::parse("total_steps = 100\n", &[set.into()]).unwrap_err();
+            assert!(e.to_string().contains("not optional"), "{set}: {e}");
+        }
         let e =
             RunConfig::parse("total_steps = 100\n", &["ppo.learning_rate=1".into()]).unwrap_err();
         assert!(e.to_string().contains("learning_rate"), "{e}");

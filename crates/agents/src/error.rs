@@ -12,6 +12,9 @@ pub enum AgentError {
     /// Training produced a NaN or an infinity (the message says where and what to change).
     #[error("{0}")]
     NonFinite(String),
+    /// A stop signal ended the run after writing a checkpoint (the message says how to continue).
+    #[error("{0}")]
+    Stopped(String),
     #[error("{path}: {reason}")]
     File { path: PathBuf, reason: String },
     #[error(transparent)]

@@ -35,6 +35,31 @@ impl History {
         q.push_back((state.to_vec(), action.to_vec()));
     }
 
+    /// Every env's (state, action) pairs, oldest first (for a checkpoint).
+    pub fn pairs(&self) -> Vec<Vec<(Vec<f32>, Vec<f32>)>> {
+        self.pairs
+            .iter()
+            .map(|q| q.iter().cloned().collect())
+            .collect()
+    }
+
+    /// Puts back [`History::pairs`], checking their counts and sizes.
+    pub fn set_pairs(&mut self, pairs: Vec<Vec<(Vec<f32>, Vec<f32>)>>) -> Result<(), String> {
+        if pairs.len() != self.pairs.len() {
+            return Err(format!("history of {} envs", pairs.len()));
+        }
+        for q in &pairs {
+            if q.len() >= self.horizon.max(1)
+                || q.iter()
+                    .any(|(s, a)| s.len() != self.obs_dim || a.len() != self.act_dim)
+            {
+                return Err("history windows".into());
+            }
+        }
+        self.pairs = pairs.into_iter().map(VecDeque::from).collect();
+        Ok(())
+    }
+
     /// Forgets env `e`'s history (its episode ended).
     pub fn reset(&mut self, e: usize) {
         self.pairs[e].clear();

@@ -53,7 +53,7 @@ pub struct UpdateStats {
 }
 
 /// One evaluation: deterministic policy, one episode per eval env.
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct EvalResult {
     pub step: usize,
     pub returns: Vec<f64>,
@@ -153,6 +153,7 @@ struct Rollout {
 }
 
 /// SB3 VecNormalize's reward scaling: divide by the running std of the discounted return.
+#[derive(serde::Serialize, serde::Deserialize)]
 struct ReturnScaler {
     ret: Vec<f64>,
     stats: Welford,
@@ -191,6 +192,26 @@ pub struct Pretrained {
     pub normalizer: ObsNormalizer,
     /// Where it came from, for error messages.
     pub source: String,
+}
+
+/// Everything of a [`Ppo`] between two iterations that its weights, optimiser moments and normaliser do not hold:
+/// counters, the current observations and episode tallies, every random stream, the reward scaler, the DPT actor's
+/// histories and both vector envs' full state. With those three files it resumes the run bit for bit.
+#[derive(serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PpoState {
+    pub steps: usize,
+    pub updates: usize,
+    obs: Vec<f64>,
+    tasks: Vec<TaskId>,
+    ep_return: Vec<f64>,
+    ep_len: Vec<usize>,
+    noise: RandomState,
+    shuffle: RandomState,
+    scaler: Option<ReturnScaler>,
+    history: Option<Vec<Vec<(Vec<f32>, Vec<f32>)>>>,
+    envs: (Vec<bsp_env::EnvSnapshot>, bool),
+    eval_envs: (Vec<bsp_env::EnvSnapshot>, bool),
 }
 
 pub struct Ppo {
@@ -286,11 +307,46 @@ impl Ppo {
                     next_state_residual: p.config.next_state_residual,
                     ..cfg.actor.dpt.config(ds, da)
                 };
-                if p.config != want {
+                if (p.config.obs_dim, p.config.act_dim) != (ds, da) {
+                    let body = |o: usize, a: usize| {
+                        bsp_env::Body::ALL
+                            .iter()
+                            .find(|b| {
+                                b.obs_parts().iter().map(|x| x.1).sum::<usize>() == o
+                                    && b.act_dim() == a
+                            })
+                            .map_or("another body".to_string(), |b| format!("the {b} body"))
+                    };
                     return Err(AgentError::Config(format!(
-                        "{}: the pretrained DPT is {:?}, but actor.dpt describes {want:?}; set actor.dpt to the \
+                        "{}: this DPT was pretrained on {} ({} observation, {} action values), but {} is a task of \
+                         {} ({ds}, {da}): a backbone only transfers within its body; pretrain on this task's body \
+                         (`bsp pretrain --body {}`)",
+                        p.source,
+                        body(p.config.obs_dim, p.config.act_dim),
+                        p.config.obs_dim,
+                        p.config.act_dim,
+                        cfg.env.task,
+                        body(ds, da),
+                        spec.body
+                    )));
+                }
+                if p.config != want {
+                    let (a, b) = (
+                        serde_json::to_value(&p.config).expect("serialises"),
+                        serde_json::to_value(&want).expect("serialises"),
+                    );
+                    let diff: Vec<String> = a
+                        .as_object()
+                        .expect("a struct")
+                        .iter()
+                        .filter(|(k, v)| b.get(k.as_str()) != Some(v))
+                        .map(|(k, v)| format!("{k}: pretrained {v}, actor.dpt {}", b[k.as_str()]))
+                        .collect();
+                    return Err(AgentError::Config(format!(
+                        "{}: the pretrained DPT's architecture differs from actor.dpt ({}); set actor.dpt to the \
                          pretraining run's [dpt] section",
-                        p.source, p.config
+                        p.source,
+                        diff.join("; ")
                     )));
                 }
                 let ActorNet::Dpt(a) = &mut model.actor else {
@@ -383,6 +439,21 @@ impl Ppo {
         Ok(())
     }
 
+    /// The observations the next rollout starts from (raw, env-major).
+    pub fn current_obs(&self) -> &[f64] {
+        &self.obs
+    }
+
+    /// The training envs' spec.
+    pub fn envs_spec(&self) -> &bsp_env::EnvSpec {
+        self.envs.spec()
+    }
+
+    /// The (autodiff) device the model lives on.
+    pub fn device(&self) -> Device {
+        self.device.clone()
+    }
+
     pub fn optimizer(&self) -> &HostAdam {
         &self.optim
     }
@@ -401,6 +472,68 @@ impl Ppo {
         self.normalizer = normalizer;
         self.steps = steps;
         self.updates = updates;
+        Ok(())
+    }
+
+    /// The run state besides weights, moments and normaliser (see [`PpoState`]).
+    pub fn state(&self) -> Result<PpoState, AgentError> {
+        Ok(PpoState {
+            steps: self.steps,
+            updates: self.updates,
+            obs: self.obs.clone(),
+            tasks: self.tasks.clone(),
+            ep_return: self.ep_return.clone(),
+            ep_len: self.ep_len.clone(),
+            noise: self.noise.clone(),
+            shuffle: self.shuffle.clone(),
+            scaler: self.scaler.as_ref().map(|s| ReturnScaler {
+                ret: s.ret.clone(),
+                stats: s.stats.clone(),
+                gamma: s.gamma,
+                clip: s.clip,
+            }),
+            history: self.history.as_ref().map(|h| h.pairs()),
+            envs: self.envs.snapshot()?,
+            eval_envs: self.eval_envs.snapshot()?,
+        })
+    }
+
+    /// Puts back a [`Ppo::state`] (after [`Ppo::restore`] has put back weights, moments and normaliser).
+    pub fn set_state(&mut self, s: PpoState) -> Result<(), AgentError> {
+        let n = self.cfg.ppo.n_envs;
+        let bad = |what: &str| {
+            AgentError::RunDir(format!(
+                "the checkpoint's {what} does not fit this configuration (ppo.n_envs = {n}); resume with the \
+                 run's own config.toml"
+            ))
+        };
+        if s.ep_return.len() != n || s.ep_len.len() != n {
+            return Err(bad("episode tallies"));
+        }
+        if !(s.obs.is_empty() || s.obs.len() == n * self.obs_dim)
+            || s.tasks.len() * self.obs_dim != s.obs.len()
+        {
+            return Err(bad("observations"));
+        }
+        if s.scaler.is_some() != self.scaler.is_some() {
+            return Err(bad("reward scaler"));
+        }
+        match (&mut self.history, s.history) {
+            (Some(h), Some(p)) => h.set_pairs(p).map_err(|e| bad(&e))?,
+            (None, None) => {}
+            _ => return Err(bad("actor history")),
+        }
+        self.envs.restore(&s.envs.0, s.envs.1)?;
+        self.eval_envs.restore(&s.eval_envs.0, s.eval_envs.1)?;
+        self.steps = s.steps;
+        self.updates = s.updates;
+        self.obs = s.obs;
+        self.tasks = s.tasks;
+        self.ep_return = s.ep_return;
+        self.ep_len = s.ep_len;
+        self.noise = s.noise;
+        self.shuffle = s.shuffle;
+        self.scaler = s.scaler;
         Ok(())
     }
 
@@ -533,6 +666,15 @@ impl Ppo {
                 ActorInput::Window(window.as_ref().expect("DPT windows").input(&dev))
             });
             let value = infer.values(&norm);
+            if let Some(i) = mean.iter().position(|m| !m.is_finite()) {
+                return Err(AgentError::NonFinite(format!(
+                    "the policy's action mean is non-finite (env {}, component {}) at step {}: the actor's weights \
+                     or the observation diverged",
+                    i / da,
+                    i % da,
+                    self.steps + t * n * self.cfg.env.action_repeat
+                )));
+            }
             let mut env_action = vec![0.0f64; n * da];
             for e in 0..n {
                 let mut sq = 0.0;

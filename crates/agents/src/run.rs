@@ -1,19 +1,58 @@
-//! A training run on disk: `config.toml` (the resolved configuration), `metrics.jsonl` (one line per update),
-//! `eval.csv` (one row per evaluation), `checkpoints/final/` (weights as safetensors, the observation normaliser,
-//! the configuration) and `final_eval.json`.
+//! A training run on disk: `bsp-run.json` (the marker that bsp made it), `config.toml` (the resolved
+//! configuration), `metrics.jsonl` (one line per update), `eval.csv` (one row per evaluation),
+//! `checkpoints/step-NNNNNNNNNN/` (the full state every `checkpoint_every` seconds and on SIGINT/SIGTERM, the last
+//! [`RunOptions::keep`] kept), `checkpoints/final/` (weights as safetensors, the observation normaliser, the
+//! configuration) and `final_eval.json`.
+//!
+//! A step checkpoint holds the weights, the optimiser moments, the normaliser, [`PpoState`] (counters, every random
+//! stream, the reward scaler, the DPT histories and both vector envs' MuJoCo states) and the loggers' byte offsets;
+//! [`train`] with `resume` truncates the logs to those offsets and continues bit for bit as the uninterrupted run.
 use crate::RunConfig;
 use crate::error::AgentError;
-use crate::ppo::{EvalResult, Ppo, Pretrained, UpdateStats};
+use crate::ppo::{EvalResult, Ppo, PpoState, Pretrained, UpdateStats};
 use bsp_core::write_atomic;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// What the caller is told as the run goes.
 pub enum Event<'a> {
+    /// The run starts (step 0) or resumes at this step; `note` says what was done to the directory, if anything.
+    Start {
+        step: usize,
+        note: Option<String>,
+    },
     Update(&'a UpdateStats),
     Eval(&'a EvalResult),
+    /// A checkpoint was written at this step.
+    Checkpoint {
+        step: usize,
+    },
+}
+
+/// How [`train`] treats its directory and when it checkpoints.
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    /// The command that owns the directory (`train`, `finetune`): its marker kind.
+    pub kind: &'static str,
+    /// Continue the run in the directory from its newest checkpoint (a run with none starts again in place).
+    pub resume: bool,
+    /// Wall seconds between step checkpoints (0: after every update). A stop signal checkpoints at once.
+    pub checkpoint_every: f64,
+    /// Step checkpoints kept (the newest ones).
+    pub keep: usize,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        Self {
+            kind: "train",
+            resume: false,
+            checkpoint_every: 300.0,
+            keep: 2,
+        }
+    }
 }
 
 fn io(path: &Path, e: impl std::fmt::Display) -> AgentError {
@@ -33,50 +72,339 @@ pub fn save_checkpoint(ppo: &Ppo, dir: &Path) -> Result<(), AgentError> {
     write_atomic(&c, ppo.cfg.to_toml().as_bytes()).map_err(|e| io(&c, e))
 }
 
-/// Trains `cfg` into the new directory `out` (refused if it already holds a run); `pretrained` is stage 2's
-/// backbone (see [`Ppo::new`]).
+/// The newest complete step checkpoint in `out/checkpoints` (complete ones are renamed into place last).
+pub fn latest_checkpoint(out: &Path) -> Result<Option<PathBuf>, AgentError> {
+    Ok(step_checkpoints(out)?.pop())
+}
+
+fn step_checkpoints(out: &Path) -> Result<Vec<PathBuf>, AgentError> {
+    let dir = out.join("checkpoints");
+    let mut found: Vec<PathBuf> = match std::fs::read_dir(&dir) {
+        Ok(it) => it
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| {
+                p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with("step-"))
+            })
+            .collect(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+        Err(e) => return Err(io(&dir, e)),
+    };
+    found.sort();
+    Ok(found)
+}
+
+/// The loggers' positions and the evaluation schedule at a checkpoint.
+#[derive(serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Progress {
+    metrics_bytes: u64,
+    eval_bytes: u64,
+    next_eval: usize,
+    last: EvalResult,
+}
+
+const STATE: &str = "ppo_state.json";
+const PROGRESS: &str = "progress.json";
+
+fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<(), AgentError> {
+    write_atomic(path, &serde_json::to_vec(v).expect("serialises")).map_err(|e| io(path, e))
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, AgentError> {
+    let text = std::fs::read_to_string(path).map_err(|e| io(path, format!("cannot read: {e}")))?;
+    serde_json::from_str(&text).map_err(|e| {
+        io(
+            path,
+            format!("corrupt checkpoint file ({e}); resume from the other kept checkpoint by removing this one"),
+        )
+    })
+}
+
+/// Writes the full state into `out/checkpoints/step-<steps>` (built beside it, renamed into place) and keeps the
+/// newest `keep`.
+fn save_step(ppo: &Ppo, out: &Path, progress: &Progress, keep: usize) -> Result<(), AgentError> {
+    let ckpts = out.join("checkpoints");
+    let name = format!("step-{:010}", ppo.steps);
+    let tmp = ckpts.join(format!(".partial-{name}"));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
+    }
+    save_checkpoint(ppo, &tmp)?;
+    bsp_nn::optim::save_moments(
+        &tmp.join("optim.safetensors"),
+        &ppo.optimizer().export(&ppo.model),
+    )?;
+    write_json(&tmp.join(STATE), &ppo.state()?)?;
+    write_json(&tmp.join(PROGRESS), progress)?;
+    let dest = ckpts.join(&name);
+    if dest.exists() {
+        std::fs::remove_dir_all(&dest).map_err(|e| io(&dest, e))?;
+    }
+    std::fs::rename(&tmp, &dest).map_err(|e| io(&dest, e))?;
+    let all = step_checkpoints(out)?;
+    for old in &all[..all.len().saturating_sub(keep.max(1))] {
+        std::fs::remove_dir_all(old).map_err(|e| io(old, e))?;
+    }
+    Ok(())
+}
+
+/// Puts the state of checkpoint `dir` into `ppo` (built from the run's configuration).
+fn load_step(ppo: &mut Ppo, dir: &Path) -> Result<Progress, AgentError> {
+    let ds = ppo.envs_spec().obs_dim;
+    let da = ppo.envs_spec().act_dim;
+    let fresh = Ppo::init_model(&ppo.cfg, ds, da, &ppo.device())?;
+    let model = bsp_nn::checkpoint::load_module(fresh, &dir.join("model.safetensors"))
+        .map_err(bsp_nn::NnError::from)?;
+    let moments = bsp_nn::optim::load_moments(&dir.join("optim.safetensors"))?;
+    let normalizer = bsp_core::ObsNormalizer::load(&dir.join("normalizer.json"), ds)?;
+    let state: PpoState = read_json(&dir.join(STATE))?;
+    let (steps, updates) = (state.steps, state.updates);
+    ppo.restore(model, moments, normalizer, steps, updates)?;
+    ppo.set_state(state)?;
+    read_json(&dir.join(PROGRESS))
+}
+
+/// Cuts `path` back to `len` bytes (the lines past a checkpoint are from updates that will run again).
+fn truncate(path: &Path, len: u64) -> Result<(), AgentError> {
+    let f = std::fs::OpenOptions::new()
+        .write(true)
+        .open(path)
+        .map_err(|e| io(path, e))?;
+    let have = f.metadata().map_err(|e| io(path, e))?.len();
+    if have < len {
+        return Err(io(
+            path,
+            format!(
+                "holds {have} bytes, but the checkpoint was taken at {len}: the log was cut; cannot resume"
+            ),
+        ));
+    }
+    f.set_len(len).map_err(|e| io(path, e))
+}
+
+/// The divergence guard after an update: its gradient norm, every parameter and the observations it leaves must
+/// be finite (a non-finite loss is caught inside the update). Returns the stats, or which tensor went bad.
+fn check_finite_update(ppo: &Ppo, stats: UpdateStats) -> Result<UpdateStats, AgentError> {
+    if !stats.grad_norm.is_finite() {
+        return Err(AgentError::NonFinite(format!(
+            "gradient: update {} had a non-finite gradient norm ({})",
+            stats.update, stats.grad_norm
+        )));
+    }
+    let mut store = SafetensorsStore::from_bytes(None);
+    ppo.model
+        .save_into(&mut store)
+        .map_err(|e| io(Path::new("model"), e))?;
+    let bytes = store.get_bytes().map_err(|e| io(Path::new("model"), e))?;
+    if let Err(e) = bsp_nn::checkpoint::check_finite(&bytes, Path::new("model")) {
+        return Err(AgentError::NonFinite(format!(
+            "parameter: after update {}, {}",
+            stats.update, e.reason
+        )));
+    }
+    if let Some(i) = ppo.current_obs().iter().position(|v| !v.is_finite()) {
+        let ds = ppo.envs_spec().obs_dim;
+        return Err(AgentError::NonFinite(format!(
+            "observation: after update {}, env {} observation component {} is non-finite",
+            stats.update,
+            i / ds,
+            i % ds
+        )));
+    }
+    Ok(stats)
+}
+
+/// Writes `out/diverged.json` (what went non-finite and where, the step, the last finite update's statistics and
+/// the checkpoint to go back to) and returns the error that ends the run.
+fn diverged(out: &Path, ppo: &Ppo, msg: &str, last: Option<&UpdateStats>) -> AgentError {
+    let checkpoint = latest_checkpoint(out).ok().flatten();
+    let report = serde_json::json!({
+        "what": msg,
+        "step": ppo.steps,
+        "update": ppo.updates,
+        "last_finite_update": last,
+        "last_checkpoint": checkpoint.as_ref().map(|c| c.display().to_string()),
+    });
+    let path = out.join("diverged.json");
+    let written = write_atomic(
+        &path,
+        serde_json::to_string_pretty(&report)
+            .expect("serialises")
+            .as_bytes(),
+    );
+    let resume = match &checkpoint {
+        Some(c) => format!("the last good checkpoint is {}", c.display()),
+        None => "no checkpoint was written before it".into(),
+    };
+    AgentError::NonFinite(format!(
+        "training diverged at step {}: {msg}; diagnostics in {}{}; {resume}. Lower ppo.lr, or check the \
+         observations and rewards",
+        ppo.steps,
+        path.display(),
+        if written.is_err() {
+            " (could not be written)"
+        } else {
+            ""
+        },
+    ))
+}
+
+/// Whether `out` holds anything besides bsp's marker and lock.
+fn holds_files(out: &Path) -> Result<bool, AgentError> {
+    let it = std::fs::read_dir(out).map_err(|e| io(out, e))?;
+    Ok(it.flatten().any(|e| {
+        let n = e.file_name();
+        n != bsp_core::rundir::MARKER && n != ".lock"
+    }))
+}
+
+/// Trains `cfg` into `out` (see the module docs); `pretrained` is stage 2's backbone (see [`Ppo::new`]).
+///
+/// A new run needs `out` missing, empty or a bsp `opts.kind` directory that failed before its first checkpoint
+/// with this same configuration (it is then started again in place). With `opts.resume` it continues from the
+/// newest checkpoint; `cfg` must be the run's recorded configuration. SIGINT/SIGTERM (see
+/// [`bsp_core::rundir::request_stop`]) write a checkpoint and end the run with [`AgentError::Stopped`].
 pub fn train(
     cfg: RunConfig,
     out: &Path,
     pretrained: Option<Pretrained>,
+    opts: &RunOptions,
     mut on_event: impl FnMut(Event),
 ) -> Result<EvalResult, AgentError> {
-    if out.join("metrics.jsonl").exists() {
+    let _lock = bsp_core::rundir::claim(out, opts.kind)?;
+    let cpath = out.join("config.toml");
+    let toml = cfg.to_toml();
+    let recorded = std::fs::read_to_string(&cpath).ok();
+    let fpath = out.join("final_eval.json");
+    let resume_msg = format!("bsp {} --resume {}", opts.kind, out.display());
+    if fpath.exists() {
         return Err(AgentError::RunDir(format!(
-            "{} already holds a run; choose another --out or remove it",
+            "{} holds a finished run (final_eval.json); choose another --out",
             out.display()
         )));
     }
-    std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
-    let cpath = out.join("config.toml");
-    write_atomic(&cpath, cfg.to_toml().as_bytes()).map_err(|e| io(&cpath, e))?;
+    let latest = latest_checkpoint(out)?;
+    let mut note = None;
+    if opts.resume {
+        match &recorded {
+            None => {
+                return Err(AgentError::RunDir(format!(
+                    "{}: no config.toml, so nothing to resume; start the run with --out instead",
+                    out.display()
+                )));
+            }
+            Some(r) if *r != toml => {
+                return Err(AgentError::RunDir(format!(
+                    "{}: the configuration to resume is not the run's recorded config.toml",
+                    out.display()
+                )));
+            }
+            Some(_) => {}
+        }
+        if latest.is_none() {
+            note = Some(
+                "no checkpoint yet (the run ended before its first one): starting it again in place".to_string(),
+            );
+        }
+    } else if holds_files(out)? {
+        if let Some(l) = &latest {
+            return Err(AgentError::RunDir(format!(
+                "{} holds an unfinished run with a checkpoint ({}); continue it with `{resume_msg}`, or choose \
+                 another --out",
+                out.display(),
+                l.file_name().unwrap_or_default().to_string_lossy()
+            )));
+        }
+        if recorded.as_deref() != Some(toml.as_str()) {
+            return Err(AgentError::RunDir(format!(
+                "{} holds an unfinished run of another configuration (no checkpoint to resume); choose another \
+                 --out, or remove the directory",
+                out.display()
+            )));
+        }
+        note = Some(
+            "the directory holds this configuration's run that ended before its first checkpoint: starting it \
+             again in place"
+                .to_string(),
+        );
+    }
+    let start_from = if opts.resume { latest } else { None };
+    if start_from.is_none() {
+        bsp_core::rundir::clear(&_lock, opts.kind)?;
+        write_atomic(&cpath, toml.as_bytes()).map_err(|e| io(&cpath, e))?;
+    }
     let mut ppo = Ppo::new(cfg, Device::flex().autodiff(), pretrained)?;
     let mpath = out.join("metrics.jsonl");
-    let mut metrics = std::fs::File::create(&mpath).map_err(|e| io(&mpath, e))?;
     let epath = out.join("eval.csv");
-    let mut evals = std::fs::File::create(&epath).map_err(|e| io(&epath, e))?;
-    let k = ppo.cfg.eval.episodes;
-    let header: Vec<String> = (0..k).map(|i| format!("return_{i}")).collect();
-    writeln!(evals, "step,mean,{}", header.join(",")).map_err(|e| io(&epath, e))?;
+    let every = ppo.cfg.eval.every;
+    let (mut next_eval, mut last) = match &start_from {
+        Some(dir) => {
+            let p = load_step(&mut ppo, dir)?;
+            truncate(&mpath, p.metrics_bytes)?;
+            truncate(&epath, p.eval_bytes)?;
+            (p.next_eval, p.last)
+        }
+        None => {
+            let k = ppo.cfg.eval.episodes;
+            let header: Vec<String> = (0..k).map(|i| format!("return_{i}")).collect();
+            std::fs::write(&epath, format!("step,mean,{}\n", header.join(",")))
+                .map_err(|e| io(&epath, e))?;
+            std::fs::write(&mpath, "").map_err(|e| io(&mpath, e))?;
+            // Placeholder until the first evaluation below.
+            (
+                0,
+                EvalResult {
+                    step: 0,
+                    returns: Vec::new(),
+                    mean: f64::NAN,
+                },
+            )
+        }
+    };
+    let append = |p: &Path| {
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(p)
+            .map_err(|e| io(p, e))
+    };
+    let mut metrics = append(&mpath)?;
+    let mut evals = append(&epath)?;
     let mut write_eval = |e: &EvalResult| -> Result<(), AgentError> {
         let cols: Vec<String> = e.returns.iter().map(|r| format!("{r:.6}")).collect();
         writeln!(evals, "{},{:.6},{}", e.step, e.mean, cols.join(","))
             .and_then(|_| evals.flush())
             .map_err(|x| io(&epath, x))
     };
-    let every = ppo.cfg.eval.every;
-    let first = ppo.evaluate()?;
-    write_eval(&first)?;
-    on_event(Event::Eval(&first));
-    let mut next_eval = every;
-    let mut last = first;
+    on_event(Event::Start {
+        step: ppo.steps,
+        note,
+    });
+    if start_from.is_none() {
+        let first = ppo.evaluate()?;
+        write_eval(&first)?;
+        on_event(Event::Eval(&first));
+        next_eval = every;
+        last = first;
+    }
+    let mut last_checkpoint = std::time::Instant::now();
+    let mut last_stats: Option<UpdateStats> = None;
     while ppo.steps < ppo.cfg.total_steps {
-        let stats = ppo.iterate()?;
+        let stats = match ppo.iterate().and_then(|s| check_finite_update(&ppo, s)) {
+            Ok(s) => s,
+            Err(AgentError::NonFinite(msg)) => {
+                return Err(diverged(out, &ppo, &msg, last_stats.as_ref()));
+            }
+            Err(e) => return Err(e),
+        };
         let line = serde_json::to_string(&stats).expect("stats serialise");
         writeln!(metrics, "{line}")
             .and_then(|_| metrics.flush())
             .map_err(|e| io(&mpath, e))?;
         on_event(Event::Update(&stats));
+        last_stats = Some(stats);
         let end = ppo.steps >= ppo.cfg.total_steps;
         if (every > 0 && ppo.steps >= next_eval) || end {
             while every > 0 && next_eval <= ppo.steps {
@@ -86,9 +414,26 @@ pub fn train(
             write_eval(&last)?;
             on_event(Event::Eval(&last));
         }
+        let stop = bsp_core::rundir::stop_requested();
+        if !end && (stop || last_checkpoint.elapsed().as_secs_f64() >= opts.checkpoint_every) {
+            let progress = Progress {
+                metrics_bytes: std::fs::metadata(&mpath).map_err(|e| io(&mpath, e))?.len(),
+                eval_bytes: std::fs::metadata(&epath).map_err(|e| io(&epath, e))?.len(),
+                next_eval,
+                last: last.clone(),
+            };
+            save_step(&ppo, out, &progress, opts.keep)?;
+            on_event(Event::Checkpoint { step: ppo.steps });
+            last_checkpoint = std::time::Instant::now();
+            if stop {
+                return Err(AgentError::Stopped(format!(
+                    "stopped by a signal at step {}; checkpoint written; continue with `{resume_msg}`",
+                    ppo.steps
+                )));
+            }
+        }
     }
     save_checkpoint(&ppo, &out.join("checkpoints").join("final"))?;
-    let fpath = out.join("final_eval.json");
     write_atomic(
         &fpath,
         serde_json::to_string_pretty(&last)

@@ -164,7 +164,7 @@ pub fn run(cmd: DptCommand) -> Result<()> {
     let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/dpt-{name}-seed{seed}")));
     let bar = indicatif::ProgressBar::new(cfg.steps as u64).with_style(
         indicatif::ProgressStyle::with_template(
-            "training {bar:40} {pos}/{len} updates ({per_sec}, eta {eta}) {msg}",
+            "training {bar:40} {pos}/{len} updates (eta {eta}) {msg}",
         )
         .expect("valid template"),
     );

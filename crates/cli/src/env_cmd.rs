@@ -55,11 +55,15 @@ pub struct RecordArgs {
 }
 
 fn record(args: RecordArgs) -> Result<()> {
+    if !bsp_core::rundir::is_empty_dir(&args.out)? {
+        anyhow::bail!(
+            "--out {}: the directory exists and is not empty; bsp env record does not overwrite, choose another",
+            args.out.display()
+        );
+    }
     let bar = indicatif::ProgressBar::new(args.steps as u64).with_style(
-        indicatif::ProgressStyle::with_template(
-            "recording {bar:40} {pos}/{len} steps ({per_sec}, eta {eta})",
-        )
-        .expect("valid template"),
+        indicatif::ProgressStyle::with_template("recording {bar:40} {pos}/{len} steps (eta {eta})")
+            .expect("valid template"),
     );
     let dataset = bsp_data::record::record_random(&args.task, args.steps, args.seed, |n| {
         bar.set_position(n as u64)
@@ -116,6 +120,9 @@ pub fn run(cmd: EnvCommand) -> Result<()> {
             println!("{out}");
         }
         EnvCommand::Replay { trace, tol, json } => {
+            if !(tol.is_finite() && tol >= 0.0) {
+                anyhow::bail!("--tol {tol}: give a finite tolerance >= 0 (e.g. 1e-9)");
+            }
             let r = replay(&trace)?;
             let ok = r.max_diff() <= tol && r.episode_end_matches;
             if json {

@@ -48,8 +48,19 @@ enum Command {
     Bench(bench::BenchCommand),
 }
 
+/// SIGINT and SIGTERM ask the running command to stop at its next checkpoint (a second one ends it at once).
+fn install_stop_handlers() {
+    let flag = bsp_core::rundir::stop_handle();
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        // Registered first, so it sees the flag as the previous signal left it: set means this is the second.
+        let _ = signal_hook::flag::register_conditional_shutdown(sig, 130, flag.clone());
+        let _ = signal_hook::flag::register(sig, flag.clone());
+    }
+}
+
 fn main() {
     let cli = Cli::parse();
+    install_stop_handlers();
     let result = match cli.command {
         Command::Rollout(args) => rollout::run(args),
         Command::Env(cmd) => env_cmd::run(cmd),
@@ -62,6 +73,10 @@ fn main() {
         Command::Experiment(args) => experiment::run(args),
     };
     if let Err(e) = result {
+        if bsp_core::rundir::stop_requested() {
+            eprintln!("stopped: {e:#}");
+            std::process::exit(130);
+        }
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }

@@ -14,11 +14,13 @@ pub enum Algo {
 
 #[derive(Args)]
 pub struct PretrainArgs {
-    /// Body whose tasks are cycled; its preset (configs/pretrain/<body>.toml) is the base unless --config is given.
-    #[arg(long, default_value = "walker")]
-    pub body: String,
-    #[arg(long, value_enum, default_value = "ppo")]
-    pub algo: Algo,
+    /// Body whose tasks are cycled (default walker); its preset (configs/pretrain/<body>.toml) is the base unless
+    /// --config is given.
+    #[arg(long)]
+    pub body: Option<String>,
+    /// The explorer (default ppo).
+    #[arg(long, value_enum)]
+    pub algo: Option<Algo>,
     /// A TOML configuration file (replaces the preset).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -29,9 +31,9 @@ pub struct PretrainArgs {
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Continue the run in this directory from its last checkpoint (its own config; other options ignored).
-    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "sets", "out"])]
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["body", "algo", "config", "sets", "out"])]
     pub resume: Option<PathBuf>,
-    /// Print one line per round instead of a progress bar.
+    /// Print one line per round instead of a progress bar (the default when stderr is not a terminal).
     #[arg(long)]
     pub log: bool,
 }
@@ -51,8 +53,8 @@ pub fn run(args: PretrainArgs) -> Result<()> {
         Some(dir) => (None, dir.clone(), true),
         None => {
             let cfg = resolve(
-                &args.body,
-                args.algo.into(),
+                args.body.as_deref().unwrap_or("walker"),
+                args.algo.unwrap_or(Algo::Ppo).into(),
                 args.config.as_deref(),
                 &args.sets,
             )?;
@@ -73,6 +75,16 @@ pub fn run(args: PretrainArgs) -> Result<()> {
             format!("pretrain {} {} seed {}", c.env.task, c.algo.name(), c.seed),
         ),
         None => {
+            if let Some(m) = bsp_core::rundir::marker(&out)?
+                && m.kind != "pretrain"
+            {
+                anyhow::bail!(
+                    "{} holds a `bsp {}` run, not a pretraining run; resume it with `bsp {} --resume`",
+                    out.display(),
+                    m.kind,
+                    m.kind
+                );
+            }
             let text = std::fs::read_to_string(out.join("config.toml"))
                 .with_context(|| format!("{} is not a pretraining run directory", out.display()))?;
             let c = PretrainConfig::parse(&text, &[])?;
@@ -87,7 +99,11 @@ pub fn run(args: PretrainArgs) -> Result<()> {
             )
         }
     };
-    let bar = if args.log {
+    let log = {
+        use std::io::IsTerminal;
+        args.log || !std::io::stderr().is_terminal()
+    };
+    let bar = if log {
         indicatif::ProgressBar::hidden()
     } else {
         indicatif::ProgressBar::new(rounds as u64).with_style(
@@ -98,7 +114,6 @@ pub fn run(args: PretrainArgs) -> Result<()> {
         )
     };
     bar.set_prefix(label);
-    let log = args.log;
     let start = std::time::Instant::now();
     let dpt = bsp_pipeline::pretrain::run(cfg, &out, resume, |e| match e {
         Event::Start { round } => {

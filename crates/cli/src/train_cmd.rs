@@ -1,7 +1,7 @@
 //! `bsp train --algo ppo --task T`: a PPO run into a run directory (see `bsp_agents::run`).
-use anyhow::Result;
+use anyhow::{Context, Result};
 use bsp_agents::RunConfig;
-use bsp_agents::run::Event;
+use bsp_agents::run::{Event, RunOptions};
 use clap::{Args, ValueEnum};
 use std::path::PathBuf;
 
@@ -26,13 +26,80 @@ pub struct TrainArgs {
     /// Run directory; default runs/ppo-<task>-seed<seed>.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Print one line per update instead of a progress bar.
+    #[command(flatten)]
+    pub run: RunFlags,
+}
+
+/// What `bsp train` and `bsp finetune` share: resuming, checkpointing, logging.
+#[derive(Args)]
+pub struct RunFlags {
+    /// Continue the run in this directory from its newest checkpoint, with its own config.toml (task, --config,
+    /// --set and --out are refused beside it).
+    #[arg(long, value_name = "RUN_DIR")]
+    pub resume: Option<PathBuf>,
+    /// Wall seconds between checkpoints (0: after every update); SIGINT/SIGTERM also write one and stop.
+    #[arg(long, value_name = "SECONDS", default_value_t = 300.0)]
+    pub checkpoint_every: f64,
+    /// Print one line per update instead of a progress bar (the default when stderr is not a terminal).
     #[arg(long)]
     pub log: bool,
 }
 
+impl RunFlags {
+    fn options(&self, kind: &'static str) -> Result<RunOptions> {
+        if !(self.checkpoint_every.is_finite() && self.checkpoint_every >= 0.0) {
+            anyhow::bail!(
+                "--checkpoint-every {}: give a number of seconds >= 0",
+                self.checkpoint_every
+            );
+        }
+        Ok(RunOptions {
+            kind,
+            resume: self.resume.is_some(),
+            checkpoint_every: self.checkpoint_every,
+            ..RunOptions::default()
+        })
+    }
+
+    fn log(&self) -> bool {
+        use std::io::IsTerminal;
+        self.log || !std::io::stderr().is_terminal()
+    }
+}
+
+/// The recorded configuration of the run in `dir`, for `--resume` (refusing the options that would change it).
+fn resumed_config(dir: &std::path::Path, given: &[(&str, bool)]) -> Result<RunConfig> {
+    if let Some((flag, _)) = given.iter().find(|(_, set)| *set) {
+        anyhow::bail!(
+            "--resume continues a run with its own config.toml; {flag} cannot be given beside it"
+        );
+    }
+    let p = dir.join("config.toml");
+    let text = std::fs::read_to_string(&p).with_context(|| {
+        format!(
+            "{}: cannot read the run's config.toml; is {} a bsp train/finetune run directory?",
+            p.display(),
+            dir.display()
+        )
+    })?;
+    Ok(RunConfig::parse(&text, &[]).with_context(|| format!("{}", p.display()))?)
+}
+
 pub fn run(args: TrainArgs) -> Result<()> {
     let Algo::Ppo = args.algo;
+    let opts = args.run.options("train")?;
+    if let Some(dir) = &args.run.resume {
+        let cfg = resumed_config(
+            dir,
+            &[
+                ("--config", args.config.is_some()),
+                ("--set", !args.sets.is_empty()),
+                ("--out", args.out.is_some()),
+            ],
+        )?;
+        return train_into(cfg, dir, &opts, args.run.log(), "ppo");
+    }
+    bsp_pipeline::finetune::refuse_flag_keys(&args.sets, &[("env.task", "--task")])?;
     let mut sets = vec![format!("env.task={:?}", args.task)];
     sets.extend(args.sets.iter().cloned());
     let text = bsp_pipeline::config_text(
@@ -49,7 +116,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let out = args
         .out
         .unwrap_or_else(|| PathBuf::from(format!("runs/ppo-{}-seed{}", cfg.env.task, cfg.seed)));
-    train_into(cfg, &out, args.log, "ppo")
+    train_into(cfg, &out, &opts, args.run.log(), "ppo")
 }
 
 #[derive(Args)]
@@ -58,8 +125,8 @@ pub struct FinetuneArgs {
     #[arg(long, default_value = "walker-stand")]
     pub task: String,
     /// A pretraining run directory (its dpt/ is loaded), or `random` for a fresh backbone.
-    #[arg(long)]
-    pub init: String,
+    #[arg(long, required_unless_present = "resume")]
+    pub init: Option<String>,
     /// A TOML configuration file (replaces the preset).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -69,15 +136,30 @@ pub struct FinetuneArgs {
     /// Run directory; default runs/finetune-<task>-<pretrained|random>-seed<seed>.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Print one line per update instead of a progress bar.
-    #[arg(long)]
-    pub log: bool,
+    #[command(flatten)]
+    pub run: RunFlags,
 }
 
 pub fn finetune(args: FinetuneArgs) -> Result<()> {
-    let cfg =
-        bsp_pipeline::finetune::config(&args.task, &args.init, args.config.as_deref(), &args.sets)?;
-    let arm = if args.init == "random" {
+    let opts = args.run.options("finetune")?;
+    if let Some(dir) = &args.run.resume {
+        let cfg = resumed_config(
+            dir,
+            &[
+                ("--init", args.init.is_some()),
+                ("--config", args.config.is_some()),
+                ("--set", !args.sets.is_empty()),
+                ("--out", args.out.is_some()),
+            ],
+        )?;
+        return train_into(cfg, dir, &opts, args.run.log(), "finetune");
+    }
+    let init = args
+        .init
+        .as_deref()
+        .expect("clap requires --init without --resume");
+    let cfg = bsp_pipeline::finetune::config(&args.task, init, args.config.as_deref(), &args.sets)?;
+    let arm = if init == "random" {
         "random"
     } else {
         "pretrained"
@@ -88,18 +170,24 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
             cfg.env.task, cfg.seed
         ))
     });
-    train_into(cfg, &out, args.log, arm)
+    train_into(cfg, &out, &opts, args.run.log(), arm)
 }
 
 /// Trains `cfg` into `out` with a progress bar (or one line per update with `log`).
-fn train_into(cfg: RunConfig, out: &std::path::Path, log: bool, label: &str) -> Result<()> {
+fn train_into(
+    cfg: RunConfig,
+    out: &std::path::Path,
+    opts: &RunOptions,
+    log: bool,
+    label: &str,
+) -> Result<()> {
     let total = cfg.total_steps as u64;
     let bar = if log {
         indicatif::ProgressBar::hidden()
     } else {
         indicatif::ProgressBar::new(total).with_style(
             indicatif::ProgressStyle::with_template(
-                "{prefix} {bar:30} {pos}/{len} steps ({per_sec}, eta {eta}) {msg}",
+                "{prefix} {bar:30} {pos}/{len} steps (eta {eta}) {msg}",
             )
             .expect("valid template"),
         )
@@ -108,7 +196,21 @@ fn train_into(cfg: RunConfig, out: &std::path::Path, log: bool, label: &str) -> 
     let mut last_eval = f64::NAN;
     let start = std::time::Instant::now();
     // The pipeline's train: it loads the backbone when finetune.init names a pretraining run.
-    let result = bsp_pipeline::finetune::train(cfg, out, |e| match e {
+    let result = bsp_pipeline::finetune::train(cfg, out, opts, |e| match e {
+        Event::Start { step, note } => {
+            bar.set_position(step as u64);
+            if let Some(n) = note {
+                eprintln!("{}: {n}", out.display());
+            }
+            if step > 0 {
+                eprintln!("{}: resuming at step {step}", out.display());
+            }
+        }
+        Event::Checkpoint { step } => {
+            if log {
+                println!("checkpoint at step {step}");
+            }
+        }
         Event::Update(s) => {
             bar.set_position(s.step as u64);
             let ret = s.episodic_return.map_or("-".into(), |r| format!("{r:.1}"));

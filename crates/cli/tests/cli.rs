@@ -371,7 +371,7 @@ fn train_writes_a_run_directory_and_refuses_unknown_keys() {
     // The same directory again is refused rather than overwritten.
     let again = bsp(&args);
     assert!(!again.status.success());
-    assert!(String::from_utf8_lossy(&again.stderr).contains("already holds a run"));
+    assert!(String::from_utf8_lossy(&again.stderr).contains("holds a finished run"));
     let bad = bsp(&[
         "train",
         "--task",
@@ -569,8 +569,20 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     let runs2 = tmp.join("runs2");
     let i = other.iter().position(|a| *a == "--runs").unwrap();
     other[i + 1] = runs2.to_str().unwrap();
+    // Into the same results directory it is refused (another configuration), and replaces it whole with --force.
+    let o = bsp(&other);
+    assert!(
+        !o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--force"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    other.push("--force");
     let o = bsp(&other);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let summary = std::fs::read_to_string(res.join("summary.json")).unwrap();
     assert!(!summary.contains("walker-stand"), "carried across budgets");
+    assert!(
+        !res.join("walker-stand-random-seed0.csv").exists(),
+        "a file of the old configuration kept"
+    );
 }

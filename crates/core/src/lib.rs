@@ -1,10 +1,12 @@
 //! The bottom of bsp's crate stack: what every other crate shares and nothing else. Named seed streams from one
-//! root seed ([`rng`]), atomic file writes ([`fs`]), Welford observation statistics ([`normalize`]) and the error
+//! root seed ([`rng`]), atomic file writes ([`fs`]), run directories bsp owns and the stop flag ([`rundir`]), Welford observation statistics ([`normalize`]) and the error
 //! type of these ([`CoreError`]). Depends on no other bsp crate.
 pub mod error;
 pub mod fs;
+pub mod memory;
 pub mod normalize;
 pub mod rng;
+pub mod rundir;
 
 pub use error::CoreError;
 pub use fs::write_atomic;

@@ -11,11 +11,45 @@ const MATRIX_A: u32 = 0x9908_b0df;
 const UPPER_MASK: u32 = 0x8000_0000;
 const LOWER_MASK: u32 = 0x7fff_ffff;
 
-/// numpy's `RandomState(seed)` for an integer seed: MT19937 in its legacy seeding.
-#[derive(Clone, Debug)]
+/// numpy's `RandomState(seed)` for an integer seed: MT19937 in its legacy seeding. Serialises as its whole state
+/// (the 624 key words and the position), so a checkpointed stream continues bit for bit.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(into = "RngSnapshot", try_from = "RngSnapshot")]
 pub struct RandomState {
     key: [u32; N],
     pos: usize,
+}
+
+/// The serialised form of a [`RandomState`].
+#[derive(serde::Serialize, serde::Deserialize)]
+struct RngSnapshot {
+    key: Vec<u32>,
+    pos: usize,
+}
+
+impl From<RandomState> for RngSnapshot {
+    fn from(r: RandomState) -> Self {
+        Self {
+            key: r.key.to_vec(),
+            pos: r.pos,
+        }
+    }
+}
+
+impl TryFrom<RngSnapshot> for RandomState {
+    type Error = String;
+    fn try_from(s: RngSnapshot) -> Result<Self, String> {
+        let key: [u32; N] = s.key.try_into().map_err(|k: Vec<u32>| {
+            format!("a random stream's state has {} key words, not {N}", k.len())
+        })?;
+        if s.pos > N {
+            return Err(format!(
+                "a random stream's position {} is past its {N} key words",
+                s.pos
+            ));
+        }
+        Ok(Self { key, pos: s.pos })
+    }
 }
 
 impl RandomState {
@@ -129,6 +163,22 @@ mod tests {
             r.uniform(-std::f64::consts::PI, std::f64::consts::PI),
             -0.788287681898749
         );
+    }
+
+    #[test]
+    fn a_serialised_stream_continues_where_it_stopped() {
+        let mut a = RandomState::new(7);
+        for _ in 0..1000 {
+            a.next_u32();
+        }
+        let json = serde_json::to_string(&a).unwrap();
+        let mut b: RandomState = serde_json::from_str(&json).unwrap();
+        for _ in 0..2000 {
+            assert_eq!(a.next_u32(), b.next_u32());
+        }
+        let bad = json.replacen("[", "[1,", 1);
+        let err = serde_json::from_str::<RandomState>(&bad).unwrap_err();
+        assert!(err.to_string().contains("625 key words"), "{err}");
     }
 
     #[test]

@@ -86,6 +86,26 @@ impl EnvSpec {
     }
 }
 
+/// An environment's whole state between two steps, to checkpoint a run mid-episode: MuJoCo's integration state
+/// (`mj_getState(mjSTATE_INTEGRATION)`: time, qpos, qvel, act, warm start, controls and applied forces), the random
+/// streams, the step counter and each wrapper's own counters. Restoring it into an environment of the same
+/// configuration and stepping gives the same bits as the original would have.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvSnapshot {
+    pub task: String,
+    pub physics: Vec<f64>,
+    pub random: RandomState,
+    pub step_count: usize,
+    pub needs_reset: bool,
+    /// The task-cycling stream ([`crate::wrappers::TaskCycling`]).
+    #[serde(default)]
+    pub cycle: Option<RandomState>,
+    /// The dead-end counters ([`crate::wrappers::DeadEndTruncation`]): last norm, run length, run reward, ended.
+    #[serde(default)]
+    pub dead_end: Option<(f64, usize, f64, bool)>,
+}
+
 /// An environment: the narrow interface every wrapper and agent sees.
 pub trait Env: Send {
     fn spec(&self) -> &EnvSpec;
@@ -95,6 +115,18 @@ pub trait Env: Send {
     fn reset(&mut self, seed: Option<u32>) -> Result<Reset, EnvError>;
     /// Applies `action` (length `act_dim`) for one step.
     fn step(&mut self, action: &[f64]) -> Result<Transition, EnvError>;
+    /// The whole state, for a checkpoint (see [`EnvSnapshot`]); environments that cannot say refuse.
+    fn snapshot(&self) -> Result<EnvSnapshot, EnvError> {
+        Err(EnvError::Config(
+            "this environment cannot be checkpointed (no snapshot)".into(),
+        ))
+    }
+    /// Puts back a state [`Env::snapshot`] took from an environment of the same configuration.
+    fn restore(&mut self, _snapshot: &EnvSnapshot) -> Result<(), EnvError> {
+        Err(EnvError::Config(
+            "this environment cannot be restored from a checkpoint".into(),
+        ))
+    }
 }
 
 impl<E: Env + ?Sized> Env for Box<E> {
@@ -106,6 +138,12 @@ impl<E: Env + ?Sized> Env for Box<E> {
     }
     fn step(&mut self, action: &[f64]) -> Result<Transition, EnvError> {
         (**self).step(action)
+    }
+    fn snapshot(&self) -> Result<EnvSnapshot, EnvError> {
+        (**self).snapshot()
+    }
+    fn restore(&mut self, snapshot: &EnvSnapshot) -> Result<(), EnvError> {
+        (**self).restore(snapshot)
     }
 }
 
@@ -292,5 +330,47 @@ impl Env for ControlEnv {
                 end,
             },
         })
+    }
+
+    fn snapshot(&self) -> Result<EnvSnapshot, EnvError> {
+        Ok(EnvSnapshot {
+            task: self.task.id().name().into(),
+            physics: self.physics.state(),
+            random: self.random.clone(),
+            step_count: self.step_count,
+            needs_reset: self.needs_reset,
+            cycle: None,
+            dead_end: None,
+        })
+    }
+
+    fn restore(&mut self, s: &EnvSnapshot) -> Result<(), EnvError> {
+        // Each wrapper takes its own part off on the way down; what is left belongs to a wrapper this stack lacks.
+        if s.cycle.is_some() || s.dead_end.is_some() {
+            return Err(EnvError::Config(format!(
+                "the checkpointed environment had {}, this one does not: restore into the run's own [env] \
+                 configuration",
+                if s.cycle.is_some() {
+                    "task cycling"
+                } else {
+                    "dead-end truncation"
+                }
+            )));
+        }
+        let task: TaskId = s.task.parse()?;
+        if task.body() != self.spec.body {
+            return Err(EnvError::Config(format!(
+                "the checkpointed environment runs {}, a task of another body than {}",
+                s.task, self.spec.body
+            )));
+        }
+        if task != self.task.id() {
+            self.task = task.build(self.physics.model())?;
+        }
+        self.physics.restore(&s.physics)?;
+        self.random = s.random.clone();
+        self.step_count = s.step_count;
+        self.needs_reset = s.needs_reset;
+        Ok(())
     }
 }

@@ -12,7 +12,9 @@ pub mod trace;
 pub mod vector;
 pub mod wrappers;
 
-pub use control::{ControlEnv, EndReason, Env, EnvSpec, Info, Reset, TIME_LIMIT_STEPS, Transition};
+pub use control::{
+    ControlEnv, EndReason, Env, EnvSnapshot, EnvSpec, Info, Reset, TIME_LIMIT_STEPS, Transition,
+};
 pub use error::EnvError;
 /// The MuJoCo model type, re-exported so callers that share models need not depend on mujoco-rs.
 pub use mujoco_rs::prelude::MjModel;

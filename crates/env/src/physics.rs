@@ -5,7 +5,7 @@
 //! [`EnvError::Physics`], as dm_control's `check_invalid_state` turns them into `PhysicsError`.
 use crate::error::EnvError;
 use crate::task::Body;
-use mujoco_rs::mujoco_c::mjtWarning;
+use mujoco_rs::mujoco_c::{mjtState, mjtWarning};
 use mujoco_rs::prelude::{MjData, MjLogMessage, MjModel, MjtLogLevel, MjtObjBase, set_log_handler};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Once};
@@ -189,6 +189,39 @@ impl Physics {
         }
         self.data.qpos_mut().copy_from_slice(qpos);
         self.data.qvel_mut().copy_from_slice(qvel);
+        Ok(())
+    }
+
+    /// MuJoCo's integration state (`mj_getState(mjSTATE_INTEGRATION)`), everything a step reads.
+    pub fn state(&self) -> Vec<f64> {
+        self.data
+            .state(mjtState::mjSTATE_INTEGRATION as u32)
+            .into_vec()
+    }
+
+    /// Puts back a [`Physics::state`] and recomputes what the last step's `mj_step1` left in the data (positions,
+    /// velocities, sensors: functions of the state alone), so the next [`Physics::step`] gives the same bits as it
+    /// would have on the original.
+    pub fn restore(&mut self, state: &[f64]) -> Result<(), EnvError> {
+        let want = self
+            .model()
+            .state_size(mjtState::mjSTATE_INTEGRATION as u32);
+        if state.len() != want {
+            return Err(EnvError::StateLength {
+                what: "integration state",
+                expected: want,
+                got: state.len(),
+            });
+        }
+        if state.iter().any(|v| !v.is_finite()) {
+            return Err(EnvError::Config(
+                "the checkpointed physics state holds a NaN or infinity".into(),
+            ));
+        }
+        self.data
+            .set_state(state, mjtState::mjSTATE_INTEGRATION as u32)
+            .map_err(|e| EnvError::Config(format!("cannot restore the physics state: {e}")))?;
+        self.data.step1();
         Ok(())
     }
 

@@ -54,6 +54,14 @@ impl Body {
     }
 
     /// Physics steps per control step: dm_control's control timestep 0.025 s over the model's timestep.
+    /// Actuators (action values) of the body's model.
+    pub fn act_dim(self) -> usize {
+        match self {
+            Body::Walker => 6,
+            Body::Humanoid => 21,
+        }
+    }
+
     pub fn n_sub_steps(self) -> usize {
         match self {
             Body::Walker => 10,
@@ -81,7 +89,8 @@ impl FromStr for Body {
 }
 
 /// The six tasks, registered by their names `walker-stand` ... `humanoid-run`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum TaskId {
     WalkerStand,
     WalkerWalk,

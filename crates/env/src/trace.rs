@@ -49,10 +49,14 @@ impl ReplayReport {
     }
 }
 
+/// The largest |a - b| (a NaN on either side counts as infinitely far; the lengths are checked by the caller).
 fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
     a.iter()
         .zip(b)
-        .map(|(x, y)| (x - y).abs())
+        .map(|(x, y)| {
+            let d = (x - y).abs();
+            if d.is_nan() { f64::INFINITY } else { d }
+        })
         .fold(0.0, f64::max)
 }
 
@@ -97,6 +101,15 @@ pub fn replay(path: &Path) -> Result<ReplayReport, EnvError> {
         }
         let step: StepLine = serde_json::from_str(&line)
             .map_err(|e| file_err(format!("line {} is not a trace step: {e}", i + 1)))?;
+        let (ds, da) = (env.spec().obs_dim, env.spec().act_dim);
+        if step.obs.len() != ds || step.action.len() != da {
+            return Err(file_err(format!(
+                "line {}: a {task} step has {da} action and {ds} obs values, this one has {} and {}",
+                i + 1,
+                step.action.len(),
+                step.obs.len()
+            )));
+        }
         if ended_at.is_some() {
             report.episode_end_matches = false;
             break;
@@ -107,13 +120,18 @@ pub fn replay(path: &Path) -> Result<ReplayReport, EnvError> {
         if d_obs > report.max_obs_diff {
             (report.max_obs_diff, report.max_obs_diff_step) = (d_obs, report.steps);
         }
-        let d_rew = (t.reward - step.reward).abs();
+        let d_rew = max_abs_diff(&[t.reward], &[step.reward]);
         if d_rew > report.max_reward_diff || d_rew.is_nan() {
             (report.max_reward_diff, report.max_reward_diff_step) = (d_rew, report.steps);
         }
         if t.done() {
             ended_at = Some(report.steps);
         }
+    }
+    if report.steps == 0 {
+        return Err(file_err(
+            "the trace has a header but no steps: nothing to compare".into(),
+        ));
     }
     if report.steps == env.spec().time_limit {
         report.episode_end_matches &= ended_at == Some(report.steps);

@@ -2,7 +2,7 @@
 //!
 //! Every environment owns its random stream, so what each one does depends only on its seed and its actions:
 //! results are identical whatever the number of threads.
-use crate::control::{Env, EnvSpec, Info};
+use crate::control::{Env, EnvSnapshot, EnvSpec, Info};
 use crate::error::EnvError;
 use crate::physics::{load_model, model_dir};
 use crate::pool::Pool;
@@ -111,6 +111,32 @@ impl<E: Env> VecEnv<E> {
         self.started = true;
         let tasks = resets.iter().map(|r| r.info.task).collect();
         Ok((resets.into_iter().flat_map(|r| r.obs).collect(), tasks))
+    }
+
+    /// Every environment's state and whether the vector has started ([`Env::snapshot`]).
+    pub fn snapshot(&self) -> Result<(Vec<EnvSnapshot>, bool), EnvError> {
+        let snaps = self
+            .envs
+            .iter()
+            .map(|e| e.snapshot())
+            .collect::<Result<_, _>>()?;
+        Ok((snaps, self.started))
+    }
+
+    /// Puts back a [`VecEnv::snapshot`] of a vector env of the same configuration and size.
+    pub fn restore(&mut self, snaps: &[EnvSnapshot], started: bool) -> Result<(), EnvError> {
+        if snaps.len() != self.envs.len() {
+            return Err(EnvError::Config(format!(
+                "the checkpoint holds {} environments, this run has {}",
+                snaps.len(),
+                self.envs.len()
+            )));
+        }
+        for (e, s) in self.envs.iter_mut().zip(snaps) {
+            e.restore(s)?;
+        }
+        self.started = started;
+        Ok(())
     }
 
     /// Steps every environment with its slice of `actions` (`len() * act_dim` values), resetting those whose

@@ -399,3 +399,59 @@ fn vector_env_auto_resets_and_keeps_the_final_observation() {
             .contains("2 envs x 6 actions")
     );
 }
+
+/// A snapshot taken mid-episode and restored into a fresh env (another seed, another task of the body) continues
+/// bit for bit: observations, rewards and ends, through the next resets (the random streams come back too), for the
+/// full wrapper stack (task cycling, dead-end truncation, action repeat) of both bodies.
+#[test]
+fn a_restored_snapshot_continues_bit_for_bit_through_resets() {
+    for task in ["walker", "humanoid-walk"] {
+        let cfg = EnvConfig {
+            task: task.into(),
+            action_repeat: 2,
+            dead_end: dead_end(20, None),
+        };
+        let (body, _) = cfg.tasks().unwrap();
+        let model = bsp_env::load_model(body, &bsp_env::model_dir()).unwrap();
+        let mut a = cfg.build(model.clone(), 3).unwrap();
+        let mut r = RandomState::new(11);
+        a.reset(None).unwrap();
+        let act = a.spec().act_dim;
+        for _ in 0..137 {
+            if a.step(&random_actions(&mut r, act)).unwrap().done() {
+                a.reset(None).unwrap();
+            }
+        }
+        let snap = a.snapshot().unwrap();
+        let json = serde_json::to_string(&snap).unwrap();
+        let mut b = cfg.build(model, 99).unwrap();
+        b.reset(None).unwrap();
+        b.restore(&serde_json::from_str(&json).unwrap()).unwrap();
+        let mut resets = 0;
+        for _ in 0..1200 {
+            let x = random_actions(&mut r, act);
+            let (ta, tb) = (a.step(&x).unwrap(), b.step(&x).unwrap());
+            assert_eq!(ta.obs, tb.obs, "{task}");
+            assert_eq!(ta.reward.to_bits(), tb.reward.to_bits(), "{task}");
+            assert_eq!(ta.info, tb.info, "{task}");
+            if ta.done() {
+                resets += 1;
+                assert_eq!(a.reset(None).unwrap().obs, b.reset(None).unwrap().obs);
+            }
+        }
+        assert!(
+            resets >= 1,
+            "{task}: no episode ended, so no reset was compared"
+        );
+        let mut plain = EnvConfig {
+            task: task.into(),
+            ..EnvConfig::default()
+        };
+        plain.dead_end.enabled = false;
+        let mut c = plain
+            .build(bsp_env::load_model(body, &bsp_env::model_dir()).unwrap(), 1)
+            .unwrap();
+        let err = c.restore(&snap).unwrap_err().to_string();
+        assert!(err.contains("checkpointed environment"), "{task}: {err}");
+    }
+}

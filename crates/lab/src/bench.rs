@@ -27,6 +27,8 @@ pub enum BenchCommand {
     /// PPO steps per second end to end (collection + updates), MLP and DPT actors; `--vs-sb3` runs
     /// Stable-Baselines3 with the same hyperparameters and prints the ratio.
     Ppo(crate::bench_ppo::PpoBenchArgs),
+    /// Resident memory of a bsp command sampled over its run (CSV, plot, summary JSON).
+    Memory(crate::bench_memory::MemoryArgs),
 }
 
 #[derive(Args)]
@@ -649,6 +651,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         BenchCommand::Env(args) => bench_env(args),
         BenchCommand::Dpt(args) => bench_dpt(args),
         BenchCommand::Ppo(args) => crate::bench_ppo::bench_ppo(args),
+        BenchCommand::Memory(args) => crate::bench_memory::bench_memory(args),
     }
 }
 

@@ -1,9 +1,10 @@
 //! `bsp experiment NAME`: the committed experiments. Each seed is a `bsp train` run of its own (in
-//! `runs/experiments/NAME/seedS`, at most `--jobs` at a time, one env thread each); finished seeds are kept, so an
-//! interrupted experiment resumes where it stopped (a seed cut off mid-run restarts). The results land in
-//! `results/NAME/` under the results contract.
+//! `runs/experiments/NAME/seedS`, at most `--jobs` at a time, one env thread each); finished seeds are kept and an
+//! unfinished one continues from its checkpoint, so an interrupted experiment resumes where it stopped. Nothing
+//! bsp did not create is deleted. The results land in `DIR/NAME/` (`--results`, default `runs/results`; the
+//! committed ones: `--results results`) under the results contract, replacing that directory whole.
 use crate::jobs::{Job, run_jobs};
-use crate::results::{Curve, Entry, plot, write_readme, write_summary};
+use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use std::path::{Path, PathBuf};
@@ -36,9 +37,13 @@ pub struct ExperimentArgs {
     /// Where the seeds' run directories go.
     #[arg(long, default_value = "runs/experiments")]
     pub runs: PathBuf,
-    /// Where the results go (results/NAME).
-    #[arg(long, default_value = "results")]
+    /// Where the results go (DIR/NAME). The default keeps ad-hoc runs under runs/; regenerating the committed
+    /// results is `--results results`.
+    #[arg(long, default_value = "runs/results")]
     pub results: PathBuf,
+    /// Replace a results directory that holds another configuration's (or anything else's) files, whole.
+    #[arg(long)]
+    pub force: bool,
     /// pretrain-explorers: only these cells (`<body>-<variant>`, e.g. walker-ppo,walker-random-gaussian; default
     /// all).
     #[arg(long, value_delimiter = ',')]
@@ -158,21 +163,22 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     let steps = args.steps.unwrap_or(s.steps);
     let runs = args.runs.join(s.name);
     std::fs::create_dir_all(&runs)?;
-    let mut pending: Vec<u64> = Vec::new();
+    let preset = bsp_agents::config::preset(s.task).context("experiment task has no preset")?;
+    let mut jobs = Vec::new();
     for seed in 0..seeds {
         let dir = runs.join(format!("seed{seed}"));
-        if dir.join("final_eval.json").exists() {
-            // Keep a finished seed only if it ran exactly the configuration this invocation would run.
-            let mut sets = vec![
-                format!("env.task={:?}", s.task),
-                format!("seed={seed}"),
-                format!("total_steps={steps}"),
-                "ppo.threads=1".to_string(),
-            ];
-            sets.extend(args.sets.iter().cloned());
-            let preset =
-                bsp_agents::config::preset(s.task).context("experiment task has no preset")?;
-            let want = bsp_agents::RunConfig::parse(preset, &sets)?;
+        let mut sets = vec![
+            format!("seed={seed}"),
+            format!("total_steps={steps}"),
+            "ppo.threads=1".to_string(),
+        ];
+        sets.extend(args.sets.iter().cloned());
+        let mut want_sets = vec![format!("env.task={:?}", s.task)];
+        want_sets.extend(sets.iter().cloned());
+        let want = bsp_agents::RunConfig::parse(preset, &want_sets)
+            .with_context(|| format!("the configuration of seed {seed} (--set)"))?;
+        if dir.join("config.toml").exists() {
+            // Keep (or continue) a run only if it has exactly the configuration this invocation would run.
             let got = recorded_config(&dir, |t| bsp_agents::RunConfig::parse(t, &[]))?;
             if got != want {
                 bail!(
@@ -181,53 +187,47 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                     dir.display()
                 );
             }
-            println!("seed {seed}: done earlier, kept ({})", dir.display());
-        } else {
-            if dir.exists() {
-                println!(
-                    "seed {seed}: unfinished run in {}, restarting it",
-                    dir.display()
-                );
-                std::fs::remove_dir_all(&dir)?;
-            }
-            pending.push(seed);
         }
+        if dir.join("final_eval.json").exists() {
+            println!("seed {seed}: done earlier, kept ({})", dir.display());
+            continue;
+        }
+        let mut fresh: Vec<String> = ["train", "--algo", "ppo", "--task", s.task, "--log", "--out"]
+            .iter()
+            .map(|x| x.to_string())
+            .collect();
+        fresh.push(dir.display().to_string());
+        for x in sets {
+            fresh.push("--set".into());
+            fresh.push(x);
+        }
+        let a = crate::jobs::continue_args(&dir, "train", fresh)?;
+        if a.contains(&"--resume".to_string()) {
+            println!("seed {seed}: unfinished, resuming from its checkpoint");
+        }
+        jobs.push(Job {
+            label: format!("seed {seed}"),
+            dir: dir.clone(),
+            log: runs.join(format!("seed{seed}.log")),
+            args: a,
+            total: steps as u64,
+        });
     }
-    let jobs = pending
-        .iter()
-        .map(|&seed| {
-            let mut a: Vec<String> = ["train", "--algo", "ppo", "--task", s.task, "--log", "--out"]
-                .iter()
-                .map(|x| x.to_string())
-                .collect();
-            a.push(runs.join(format!("seed{seed}")).display().to_string());
-            for x in [
-                format!("seed={seed}"),
-                format!("total_steps={steps}"),
-                "ppo.threads=1".into(),
-            ]
-            .into_iter()
-            .chain(args.sets.iter().cloned())
-            {
-                a.push("--set".into());
-                a.push(x);
-            }
-            Job {
-                label: format!("seed {seed}"),
-                dir: runs.join(format!("seed{seed}")),
-                log: runs.join(format!("seed{seed}.log")),
-                args: a,
-                total: steps as u64,
-            }
-        })
-        .collect();
     run_jobs(s.name, "steps", jobs, args.jobs, |d| last_step(d) as u64)?;
     aggregate(&s, &runs, &args, seeds, steps)
 }
 
 fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, seeds: u64, steps: usize) -> Result<()> {
-    let out = args.results.join(s.name);
-    std::fs::create_dir_all(&out)?;
+    let mut command = format!(
+        "bsp experiment {} --seeds {} --steps {steps}",
+        s.name, seeds
+    );
+    for x in &args.sets {
+        command.push_str(&format!(" --set {x}"));
+    }
+    command.push_str(&format!(" --results {}", args.results.display()));
+    let staged = stage(&args.results.join(s.name), s.name, &command, args.force)?;
+    let out = staged.dir.clone();
     let mut curves: Vec<Vec<(usize, f64)>> = Vec::new();
     let mut long = String::from("variant,seed,step,eval_return\n");
     for seed in 0..seeds {
@@ -266,13 +266,11 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, seeds: u64, steps: us
             )
         })
         .collect();
-    let mut command = format!(
-        "bsp experiment {} --seeds {} --steps {steps}",
-        s.name, seeds
-    );
-    for x in &args.sets {
-        command.push_str(&format!(" --set {x}"));
-    }
+    // What the README says of the schedule comes from the configuration the seeds ran.
+    let cfg = recorded_config(&runs.join("seed0"), |t| {
+        bsp_agents::RunConfig::parse(t, &[])
+    })?;
+    let (every, episodes) = (cfg.eval.every, cfg.eval.episodes);
     write_summary(&out, s.name, &command, &entries)?;
     let refs: Vec<&Entry> = entries.iter().collect();
     plot(
@@ -281,7 +279,7 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, seeds: u64, steps: us
             "{}: {} eval return (IQM, 95% CI, {} seeds)",
             s.task, s.variant, seeds
         ),
-        "eval return (10 deterministic episodes)",
+        &format!("eval return ({episodes} deterministic episodes)"),
         &[Curve::from_entries(s.variant, &refs, true)],
     )?;
     let last = entries.last().context("no evaluations")?;
@@ -329,11 +327,12 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, seeds: u64, steps: us
     );
     let readme = format!(
         "# {name}\n\nPPO with the MLP actor (variant `{variant}`) on {task}, {seeds} seeds x {steps} environment \
-         steps, evaluated every 10k steps on 10 deterministic episodes of separately seeded envs. Configuration: \
-         `configs/ppo/{task}.toml` (resolved: `config-seed0.toml`).\n\nCommand: `{command}`\n\n\
+         steps, evaluated every {every} steps (0: at the start and the end only) on {episodes} deterministic \
+         episodes of separately seeded envs. Configuration: `configs/ppo/{task}.toml` (resolved: \
+         `config-seed0.toml`).\n\nCommand: `{command}`\n\n\
          Final IQM over seeds: **{iqm:.1}** (95% bootstrap CI [{lo:.1}, {hi:.1}]) at step {step}; goal >= 600: \
-         {verdict}. {smooth}\n\n{table}\nFiles: `{variant}-seedS.csv` (every evaluation of seed S, with the 10 episode \
-         returns), `eval_curves.csv` (all seeds, long format), `summary.json` (one entry per eval step), \
+         {verdict}. {smooth}\n\n{table}\nFiles: `{variant}-seedS.csv` (every evaluation of seed S, with the {episodes} \
+         episode returns), `eval_curves.csv` (all seeds, long format), `summary.json` (one entry per eval step), \
          `learning_curve.png`/`.svg` (IQM with its 95% band, thin lines: seeds).\n",
         name = s.name,
         variant = s.variant,
@@ -345,7 +344,7 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, seeds: u64, steps: us
         step = last.step,
         verdict = if last.iqm >= 600.0 { "met" } else { "not met" },
     );
-    write_readme(&out, readme)?;
+    let out = staged.commit(readme)?;
     println!(
         "{}: final IQM {:.1} [{:.1}, {:.1}] over {} seeds; results in {}",
         s.name,

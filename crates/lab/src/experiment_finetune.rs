@@ -7,7 +7,7 @@
 use crate::experiment::{ExperimentArgs, csv_rows, last_step, read_evals, recorded_config};
 use crate::experiment_pretrain::{WALKER_PPO, cell_run, pretrain_job, rounds_done};
 use crate::jobs::{Job, run_jobs};
-use crate::results::{Curve, Entry, plot, write_readme, write_summary};
+use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result, bail};
 use bsp_agents::RunConfig;
 use std::path::{Path, PathBuf};
@@ -29,13 +29,16 @@ fn thresholds(task: &str) -> [f64; 3] {
     }
 }
 
-/// Keeps a finished run whose configuration is `want`, refuses one with another, clears an unfinished one.
-/// Returns whether it still has to run.
-fn check_run(dir: &Path, want: &RunConfig, label: &str) -> Result<bool> {
-    if !dir.exists() {
-        return Ok(true);
-    }
-    if dir.join("final_eval.json").exists() {
+/// The arguments that (continue to) make the run in `dir` from `fresh` (this experiment's `bsp` arguments for it),
+/// or None when a finished run with configuration `want` is there. A run of another configuration is refused; an
+/// unfinished one resumes from its checkpoint ([`crate::jobs::continue_args`]).
+fn check_run(
+    dir: &Path,
+    want: &RunConfig,
+    label: &str,
+    fresh: Vec<String>,
+) -> Result<Option<Vec<String>>> {
+    if dir.join("config.toml").exists() {
         let got = recorded_config(dir, |t| RunConfig::parse(t, &[]))?;
         if &got != want {
             bail!(
@@ -44,12 +47,17 @@ fn check_run(dir: &Path, want: &RunConfig, label: &str) -> Result<bool> {
                 dir.display()
             );
         }
-        println!("{label}: done earlier, kept");
-        return Ok(false);
     }
-    println!("{label}: unfinished, restarting it");
-    std::fs::remove_dir_all(dir)?;
-    Ok(true)
+    if dir.join("final_eval.json").exists() {
+        println!("{label}: done earlier, kept");
+        return Ok(None);
+    }
+    let kind = fresh[0].clone();
+    let a = crate::jobs::continue_args(dir, &kind, fresh)?;
+    if a.contains(&"--resume".to_string()) {
+        println!("{label}: unfinished, resuming from its checkpoint");
+    }
+    Ok(Some(a))
 }
 
 /// The pretraining run seed `seed` of `pretrained` loads.
@@ -126,8 +134,8 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
                 }
                 let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
                 let label = format!("{task} {variant} seed {seed}");
-                let (want, a) = run_spec(args, &runs, task, variant, seed, steps)?;
-                if check_run(&dir, &want, &label)? {
+                let (want, fresh) = run_spec(args, &runs, task, variant, seed, steps)?;
+                if let Some(a) = check_run(&dir, &want, &label, fresh)? {
                     phase2.push(Job {
                         label,
                         log: runs.join(format!("{task}-{variant}-seed{seed}.log")),
@@ -256,8 +264,21 @@ fn aggregate(
     steps: usize,
     pretrain_steps: usize,
 ) -> Result<()> {
-    let out: PathBuf = args.results.join(NAME);
-    std::fs::create_dir_all(&out)?;
+    let old: PathBuf = args.results.join(NAME);
+    let mut command = format!(
+        "bsp experiment {NAME} --seeds {seeds} --steps {steps} --pretrain-steps {pretrain_steps}"
+    );
+    if args.no_baseline {
+        command.push_str(" --no-baseline");
+    }
+    for x in &args.pretrain_sets {
+        command.push_str(&format!(" --pretrain-set {x}"));
+    }
+    for x in &args.sets {
+        command.push_str(&format!(" --set {x}"));
+    }
+    let staged = stage(&old, NAME, &command, args.force)?;
+    let out = staged.dir.clone();
     let mut long = String::from("task,variant,seed,step,eval_return\n");
     let mut entries = Vec::new();
     let mut by_task: Vec<(String, Curves)> = Vec::new();
@@ -273,7 +294,7 @@ fn aggregate(
         let here = tasks.iter().any(|x| x == t);
         if here {
             all.push(t.to_string());
-        } else if carried(args, runs, &out, t, &variants, seeds, steps)? {
+        } else if !args.force && carried(args, runs, &old, t, &variants, seeds, steps)? {
             println!(
                 "{t}: results of an earlier sitting in {}, carried over",
                 out.display()
@@ -288,11 +309,11 @@ fn aggregate(
             let mut per_seed = Vec::new();
             for seed in 0..seeds {
                 let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
-                let csv_path = out.join(format!("{task}-{variant}-seed{seed}.csv"));
+                let csv_name = format!("{task}-{variant}-seed{seed}.csv");
                 let evals = if here {
                     read_evals(&dir.join("eval.csv"))?
                 } else {
-                    read_result_csv(&csv_path)?
+                    read_result_csv(&old.join(&csv_name))?
                 };
                 let mut csv = String::from("step,eval_return,episode_returns\n");
                 for (step, mean, eps) in &evals {
@@ -300,14 +321,15 @@ fn aggregate(
                     csv.push_str(&format!("{step},{mean:.3},{}\n", e.join(" ")));
                     long.push_str(&format!("{task},{variant},{seed},{step},{mean:.3}\n"));
                 }
-                if here {
-                    std::fs::write(&csv_path, csv)?;
-                    if seed == 0 {
-                        std::fs::copy(
-                            dir.join("config.toml"),
-                            out.join(format!("config-{task}-{variant}.toml")),
-                        )?;
-                    }
+                std::fs::write(out.join(&csv_name), csv)?;
+                if seed == 0 {
+                    let name = format!("config-{task}-{variant}.toml");
+                    let from = if here {
+                        dir.join("config.toml")
+                    } else {
+                        old.join(&name)
+                    };
+                    std::fs::copy(from, out.join(name))?;
                 }
                 per_seed.push(evals.iter().map(|e| (e.0, e.1)).collect::<Vec<_>>());
             }
@@ -335,21 +357,10 @@ fn aggregate(
         out.join("config-pretrain.toml"),
     )?;
     std::fs::write(out.join("eval_curves.csv"), long)?;
-    let mut command = format!(
-        "bsp experiment {NAME} --seeds {seeds} --steps {steps} --pretrain-steps {pretrain_steps}"
-    );
     if all.len() != TASKS.len() {
         command.push_str(&format!(" --tasks {}", all.join(",")));
     }
-    if args.no_baseline {
-        command.push_str(" --no-baseline");
-    }
-    for x in &args.pretrain_sets {
-        command.push_str(&format!(" --pretrain-set {x}"));
-    }
-    for x in &args.sets {
-        command.push_str(&format!(" --set {x}"));
-    }
+    command.push_str(&format!(" --results {}", args.results.display()));
     write_summary(&out, NAME, &command, &entries)?;
     let mut table = String::from(
         "| task | variant | IQM at 50k | IQM at 100k | IQM at the final step | per seed (final) |\n|---|---|---|---|---|---|\n",
@@ -357,6 +368,11 @@ fn aggregate(
     let mut thresh = String::from(
         "| task | variant | threshold | seeds reaching it | median steps to reach it (of those) |\n|---|---|---:|---:|---:|\n",
     );
+    let first = RunConfig::parse(
+        &std::fs::read_to_string(out.join(format!("config-{}-random.toml", all[0])))?,
+        &[],
+    )?;
+    let (every, episodes) = (first.eval.every, first.eval.episodes);
     for (task, curves) in &by_task {
         let of = |v: &str| -> Vec<&Entry> {
             entries
@@ -371,7 +387,7 @@ fn aggregate(
         plot(
             &out.join(format!("learning_curve_{task}")),
             &format!("{task}: eval return (IQM, 95% CI, {seeds} seeds)"),
-            "eval return (10 deterministic episodes)",
+            &format!("eval return ({episodes} deterministic episodes)"),
             &drawn,
         )?;
         for (v, per_seed) in curves {
@@ -411,11 +427,6 @@ fn aggregate(
             }
         }
     }
-    let first = RunConfig::parse(
-        &std::fs::read_to_string(out.join(format!("config-{}-random.toml", all[0])))?,
-        &[],
-    )?;
-    let (every, episodes) = (first.eval.every, first.eval.episodes);
     let readme = format!(
         "# {NAME}\n\nSpec 5.4 / Figure 6: PPO with the DPT as the actor backbone, from a pretrained backbone \
          (`pretrained`: seed S loads `bsp pretrain --body walker` seed S, {pretrain_steps} reward-free steps) and \
@@ -424,11 +435,11 @@ fn aggregate(
          `configs/ppo/<task>.toml` at the same budget). {seeds} seed(s) x {steps} environment steps per run, \
          evaluated every {every} steps (0: at the start and the end only) on {episodes} deterministic episodes.\n\nCommand: `{command}`\n\nIQM over seeds with 95% bootstrap \
          intervals:\n\n{table}\nSteps to reach a return threshold (first evaluation at or above it):\n\n{thresh}\n\
-         Files: `<task>-<variant>-seedS.csv` (every evaluation, with the 10 episode returns), `eval_curves.csv` (all, \
+         Files: `<task>-<variant>-seedS.csv` (every evaluation, with the {episodes} episode returns), `eval_curves.csv` (all, \
          long format), `summary.json` (task x variant x eval step), `learning_curve_<task>.png/.svg` (IQM with its \
          95% band, thin lines: seeds). `bsp report results/{NAME}` draws them with the published anchors.\n"
     );
-    write_readme(&out, readme)?;
+    let out = staged.commit(readme)?;
     println!("{NAME}: results in {}", out.display());
     Ok(())
 }

@@ -4,7 +4,7 @@
 //! finished ones kept if their configuration is this invocation's). Results in `results/pretrain-explorers/`.
 use crate::experiment::{ExperimentArgs, recorded_config};
 use crate::jobs::{Job, run_jobs};
-use crate::results::{Curve, Entry, plot, write_readme, write_summary};
+use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result, bail};
 use bsp_pipeline::pretrain::{Algo, PretrainConfig, RoundMetrics, resolve};
 use std::path::{Path, PathBuf};
@@ -131,9 +131,14 @@ pub(crate) fn pretrain_job(
         if dir.join("checkpoints").join("latest").exists() {
             println!("{label}: unfinished, resuming from its checkpoint");
             a.extend(["--resume".into(), dir.display().to_string()]);
-        } else {
-            std::fs::remove_dir_all(dir)?;
         }
+        // Else it ended before its first checkpoint: `bsp pretrain --out` starts it again in place (it refuses a
+        // directory bsp did not make).
+    } else if !bsp_core::rundir::is_empty_dir(dir)? && bsp_core::rundir::marker(dir)?.is_none() {
+        bail!(
+            "{} exists but is not a bsp run directory; bsp will not write into or delete it: move it away",
+            dir.display()
+        );
     }
     if a.len() == 2 {
         a.extend([
@@ -290,8 +295,16 @@ fn aggregate(
     steps: usize,
     rounds: usize,
 ) -> Result<()> {
-    let out: PathBuf = args.results.join(NAME);
-    std::fs::create_dir_all(&out)?;
+    let mut command = format!("bsp experiment {NAME} --seeds {seeds} --steps {steps}");
+    if !args.cells.is_empty() {
+        command.push_str(&format!(" --cells {}", args.cells.join(",")));
+    }
+    for x in &args.sets {
+        command.push_str(&format!(" --set {x}"));
+    }
+    command.push_str(&format!(" --results {}", args.results.display()));
+    let staged = stage(&args.results.join(NAME), NAME, &command, args.force)?;
+    let out = staged.dir.clone();
     let mut long = String::from(
         "body,variant,seed,round,step,dpt_updates,mlm_loss_train,mlm_loss_heldout,next_state_error_heldout,\
          copy_last_error_heldout,next_state_k_heldout,copy_last_k_heldout,intrinsic_mean,intrinsic_std,\
@@ -366,13 +379,6 @@ fn aggregate(
     let mut summary = Vec::new();
     for (body, variant, per) in &all {
         summary.extend(entries_of(per, body, variant, "next_state_ratio"));
-    }
-    let mut command = format!("bsp experiment {NAME} --seeds {seeds} --steps {steps}");
-    if !args.cells.is_empty() {
-        command.push_str(&format!(" --cells {}", args.cells.join(",")));
-    }
-    for x in &args.sets {
-        command.push_str(&format!(" --set {x}"));
     }
     write_summary(&out, NAME, &command, &summary)?;
     for (stem, name, title, y) in PLOTS {
@@ -465,7 +471,7 @@ fn aggregate(
          PPO explorer's `explained_variance` and `grad_norm`.\n",
         all[0].2[0].last().map_or(0, |m| m.dpt_updates)
     );
-    write_readme(&out, readme)?;
+    let out = staged.commit(readme)?;
     println!("{NAME}: results in {}", out.display());
     Ok(())
 }

@@ -15,6 +15,39 @@ pub struct Job {
     pub total: u64,
 }
 
+/// The arguments that continue the unfinished `bsp <kind>` run in `dir` (`kind`: train or finetune): a resume
+/// when it has a checkpoint, else `fresh` (which starts it again in place: the command itself refuses a directory
+/// holding another configuration). A directory that bsp did not make is refused, never deleted.
+pub fn continue_args(dir: &Path, kind: &str, fresh: Vec<String>) -> Result<Vec<String>> {
+    if bsp_core::rundir::is_empty_dir(dir)? {
+        return Ok(fresh);
+    }
+    match bsp_core::rundir::marker(dir)? {
+        None => bail!(
+            "{} exists but is not a bsp run directory (no {}); bsp will not write into or delete it: move it \
+             away",
+            dir.display(),
+            bsp_core::rundir::MARKER
+        ),
+        Some(m) if m.kind != kind => bail!(
+            "{} holds a `bsp {}` run, not a `bsp {kind}` one: move it away",
+            dir.display(),
+            m.kind
+        ),
+        Some(_) => {}
+    }
+    if bsp_agents::run::latest_checkpoint(dir)?.is_some() {
+        Ok(vec![
+            kind.to_string(),
+            "--resume".into(),
+            dir.display().to_string(),
+            "--log".into(),
+        ])
+    } else {
+        Ok(fresh)
+    }
+}
+
 /// Runs `jobs`, `parallel` at a time; `progress(dir)` reads how far a running job is. Fails on the first job that
 /// fails, naming its log.
 pub fn run_jobs(

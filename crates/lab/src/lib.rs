@@ -3,6 +3,7 @@
 //! (IQM with bootstrap intervals), the HTML + Markdown report with the published anchors, and the speed benchmarks
 //! against the Python peers. Above the pipeline; below only the command line.
 pub mod bench;
+pub mod bench_memory;
 pub mod bench_ppo;
 pub mod experiment;
 pub mod experiment_finetune;

@@ -176,7 +176,13 @@ pub fn run(args: ReportArgs) -> Result<()> {
         })?)
         .with_context(|| format!("{} is not a results summary", spath.display()))?;
     let out = args.out.clone().unwrap_or_else(|| dir.clone());
-    std::fs::create_dir_all(&out)?;
+    if out.exists() && !out.is_dir() {
+        anyhow::bail!(
+            "--out {}: is a file; the report needs a directory to write report.html, report.md and the plots into",
+            out.display()
+        );
+    }
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let anchor_stems = anchor_plots(&out, &summary.entries)?;
     let mut pngs: Vec<PathBuf> = std::fs::read_dir(&out)?
         .flatten()

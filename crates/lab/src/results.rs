@@ -1,9 +1,9 @@
 //! The results contract shared by every experiment: per-seed CSVs, `summary.json` entries (IQM over seeds with a
 //! 95% bootstrap interval), and learning-curve plots as PNG and SVG.
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use bsp_core::RandomState;
 use plotters::prelude::*;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// The interquartile mean: the mean of the values left after cutting `floor(n / 4)` from each end (scipy's
 /// `trim_mean(x, 0.25)`, which rliable uses).
@@ -65,15 +65,126 @@ pub fn write_summary(dir: &Path, experiment: &str, command: &str, entries: &[Ent
         .with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// Writes an experiment's `README.md` from `text`, keeping the `## Reading` section (and what follows it) that a
-/// person wrote into the previous one.
-pub fn write_readme(dir: &Path, text: String) -> Result<()> {
-    let path = dir.join("README.md");
-    let keep = std::fs::read_to_string(&path)
-        .ok()
-        .and_then(|t| t.find("\n## Reading").map(|i| t[i..].to_string()))
-        .unwrap_or_default();
-    std::fs::write(&path, text + &keep).with_context(|| format!("cannot write {}", path.display()))
+/// A results directory being written: every file goes into a staging directory beside the target, which replaces
+/// the target whole on [`Staged::commit`], so a results directory never mixes two runs' files. A target holding
+/// another experiment's results, or this experiment's under another configuration, is refused unless `force`.
+pub struct Staged {
+    /// Where to write the files now.
+    pub dir: PathBuf,
+    target: PathBuf,
+    /// The `## Reading` section a person wrote into the target's README, carried over when the configuration is
+    /// the same (dropped with `--force`: it is about other numbers).
+    reading: String,
+}
+
+/// `command` without the options that say where results go and which tasks a sitting of finetune-walker runs (it
+/// carries the others over): `--results`, `--tasks`. Two commands that agree on the rest describe the same
+/// configuration.
+pub fn identity(command: &str) -> String {
+    let mut out = Vec::new();
+    let mut skip = false;
+    for w in command.split_whitespace() {
+        if skip {
+            skip = false;
+            continue;
+        }
+        if matches!(w, "--tasks" | "--results") {
+            skip = true;
+            continue;
+        }
+        out.push(w);
+    }
+    out.join(" ")
+}
+
+/// Starts writing the results of `experiment` (made by `command`) to `target`; see [`Staged`].
+pub fn stage(target: &Path, experiment: &str, command: &str, force: bool) -> Result<Staged> {
+    let name = target
+        .file_name()
+        .context("a results directory needs a name")?
+        .to_string_lossy()
+        .to_string();
+    let mut reading = String::new();
+    let nonempty = std::fs::read_dir(target)
+        .map(|mut d| d.next().is_some())
+        .unwrap_or(false);
+    if nonempty {
+        let old: Option<serde_json::Value> = std::fs::read_to_string(target.join("summary.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok());
+        let refuse = |why: String| -> Result<Staged> {
+            bail!(
+                "{} {why}; pass --force to replace the whole directory, or choose another --results",
+                target.display()
+            )
+        };
+        match old {
+            _ if force => {}
+            None => {
+                return refuse(
+                    "holds files but no readable summary.json (not an experiment's results)".into(),
+                );
+            }
+            Some(v) if v["experiment"].as_str() != Some(experiment) => {
+                return refuse(format!(
+                    "holds the results of experiment {}, not {experiment}",
+                    v["experiment"]
+                ));
+            }
+            Some(v) if identity(v["command"].as_str().unwrap_or_default()) != identity(command) => {
+                return refuse(format!(
+                    "holds results of another configuration (made by `{}`; this is `{command}`)",
+                    v["command"].as_str().unwrap_or_default()
+                ));
+            }
+            Some(_) => {
+                reading = std::fs::read_to_string(target.join("README.md"))
+                    .ok()
+                    .and_then(|t| t.find("\n## Reading").map(|i| t[i..].to_string()))
+                    .unwrap_or_default();
+            }
+        }
+    }
+    let dir = target.with_file_name(format!(".{name}.staging"));
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).with_context(|| format!("cannot clear {}", dir.display()))?;
+    }
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    Ok(Staged {
+        dir,
+        target: target.to_path_buf(),
+        reading,
+    })
+}
+
+impl Staged {
+    /// Writes `README.md` from `text` (with the carried `## Reading` section) and puts the staged directory in the
+    /// target's place; the old one goes only after the new one is complete.
+    pub fn commit(self, readme: String) -> Result<PathBuf> {
+        let path = self.dir.join("README.md");
+        std::fs::write(&path, readme + &self.reading)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        let name = self
+            .target
+            .file_name()
+            .expect("named")
+            .to_string_lossy()
+            .to_string();
+        let old = self.target.with_file_name(format!(".{name}.old"));
+        if old.exists() {
+            std::fs::remove_dir_all(&old)?;
+        }
+        if self.target.exists() {
+            std::fs::rename(&self.target, &old)
+                .with_context(|| format!("cannot move {} aside", self.target.display()))?;
+        }
+        std::fs::rename(&self.dir, &self.target)
+            .with_context(|| format!("cannot move the results into {}", self.target.display()))?;
+        if old.exists() {
+            std::fs::remove_dir_all(&old)?;
+        }
+        Ok(self.target)
+    }
 }
 
 /// One curve to draw: IQM and its interval per step, and optionally each seed's own curve.
@@ -124,6 +235,7 @@ const COLORS: [RGBColor; 10] = [
 fn draw<DB: DrawingBackend>(
     root: DrawingArea<DB, plotters::coord::Shift>,
     title: &str,
+    x_axis: XAxis,
     y_desc: &str,
     curves: &[Curve],
 ) -> Result<(), Box<dyn std::error::Error>>
@@ -158,9 +270,15 @@ where
         .build_cartesian_2d(0.0..xmax * 1.02, ymin..ymax)?;
     chart
         .configure_mesh()
-        .x_desc("environment steps")
+        .x_desc(x_axis.desc)
         .y_desc(y_desc)
-        .x_label_formatter(&|x| format!("{:.0}k", x / 1000.0))
+        .x_label_formatter(&|x| {
+            if x_axis.thousands {
+                format!("{:.0}k", x / 1000.0)
+            } else {
+                format!("{x:.0}")
+            }
+        })
         .draw()?;
     for (i, c) in curves.iter().enumerate() {
         let color = COLORS[i % COLORS.len()];
@@ -195,13 +313,37 @@ where
     Ok(())
 }
 
-/// Writes `stem.png` and `stem.svg`.
+/// The x axis of a plot: its label, and whether its ticks read in thousands (environment steps).
+#[derive(Clone, Copy)]
+pub struct XAxis {
+    pub desc: &'static str,
+    pub thousands: bool,
+}
+
+const STEPS: XAxis = XAxis {
+    desc: "environment steps",
+    thousands: true,
+};
+
+/// Writes `stem.png` and `stem.svg` against environment steps.
 pub fn plot(stem: &Path, title: &str, y_desc: &str, curves: &[Curve]) -> Result<()> {
+    plot_on(stem, title, STEPS, y_desc, curves)
+}
+
+/// Writes `stem.png` and `stem.svg` against `x_axis`.
+pub fn plot_on(
+    stem: &Path,
+    title: &str,
+    x_axis: XAxis,
+    y_desc: &str,
+    curves: &[Curve],
+) -> Result<()> {
     let png = stem.with_extension("png");
     let svg = stem.with_extension("svg");
     draw(
         BitMapBackend::new(&png, (900, 540)).into_drawing_area(),
         title,
+        x_axis,
         y_desc,
         curves,
     )
@@ -209,6 +351,7 @@ pub fn plot(stem: &Path, title: &str, y_desc: &str, curves: &[Curve]) -> Result<
     draw(
         SVGBackend::new(&svg, (900, 540)).into_drawing_area(),
         title,
+        x_axis,
         y_desc,
         curves,
     )

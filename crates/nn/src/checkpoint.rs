@@ -26,16 +26,20 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
 
 /// Writes `dir/model.safetensors` and `dir/model.json`, each atomically, creating `dir`.
 pub fn save(model: &Dpt, cfg: &DptConfig, dir: &Path) -> Result<(), CheckpointError> {
+    save_bytes(&module_bytes(model, dir)?, cfg, dir)
+}
+
+/// A module's weights as safetensors bytes (`at` names the destination in errors).
+fn module_bytes<M: burn::module::Module>(model: &M, at: &Path) -> Result<Vec<u8>, CheckpointError> {
     let err = |reason: String| CheckpointError {
-        path: dir.to_path_buf(),
+        path: at.to_path_buf(),
         reason,
     };
     let mut store = SafetensorsStore::from_bytes(None);
     model
         .save_into(&mut store)
         .map_err(|e| err(e.to_string()))?;
-    let bytes = store.get_bytes().map_err(|e| err(e.to_string()))?;
-    save_bytes(&bytes, cfg, dir)
+    store.get_bytes().map_err(|e| err(e.to_string()))
 }
 
 /// Writes safetensors `weights` (either engine's) and the config as a checkpoint in `dir`.
@@ -66,6 +70,7 @@ pub fn read_bytes(dir: &Path) -> Result<(DptConfig, Vec<u8>, PathBuf), Checkpoin
     let path = dir.join(WEIGHTS);
     let bytes =
         std::fs::read(&path).map_err(|e| err(&path, format!("cannot read the weights: {e}")))?;
+    check_finite(&bytes, &path)?;
     Ok((cfg, bytes, path))
 }
 
@@ -101,4 +106,66 @@ pub fn load(dir: &Path, device: &Device) -> Result<(Dpt, DptConfig), CheckpointE
         ));
     }
     Ok((model, cfg))
+}
+
+/// Refuses safetensors `bytes` (of `path`) holding a NaN or an infinity in any float tensor, naming the tensor: a
+/// checkpoint of a diverged run would otherwise surface much later as a physics error.
+pub fn check_finite(bytes: &[u8], path: &Path) -> Result<(), CheckpointError> {
+    use safetensors::tensor::{Dtype, SafeTensors};
+    let err = |reason: String| CheckpointError {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let st = SafeTensors::deserialize(bytes).map_err(|e| {
+        err(format!(
+            "not a complete safetensors file ({e}); was it cut off?"
+        ))
+    })?;
+    for (name, t) in st.tensors() {
+        let bad = match t.dtype() {
+            Dtype::F32 => t
+                .data()
+                .chunks_exact(4)
+                .position(|c| !f32::from_le_bytes(c.try_into().unwrap()).is_finite()),
+            Dtype::F64 => t
+                .data()
+                .chunks_exact(8)
+                .position(|c| !f64::from_le_bytes(c.try_into().unwrap()).is_finite()),
+            _ => None,
+        };
+        if let Some(i) = bad {
+            return Err(err(format!(
+                "tensor `{name}` holds a NaN or infinity (element {i}): these weights are from a diverged run; \
+                 use an earlier checkpoint"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// A module's weights as safetensors (module-path names), atomically.
+pub fn save_module<M: burn::module::Module>(model: &M, path: &Path) -> Result<(), CheckpointError> {
+    write_file(path, &module_bytes(model, path)?)
+}
+
+/// Loads weights written by [`save_module`] into `model` (same architecture; every tensor must fit, and be finite).
+pub fn load_module<M: burn::module::Module>(
+    mut model: M,
+    path: &Path,
+) -> Result<M, CheckpointError> {
+    let err = |reason: String| CheckpointError {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let bytes = std::fs::read(path).map_err(|e| err(format!("cannot read the weights: {e}")))?;
+    check_finite(&bytes, path)?;
+    let mut store = SafetensorsStore::from_bytes(Some(bytes))
+        .validate(true)
+        .allow_partial(false);
+    model.load_from(&mut store).map_err(|e| {
+        err(format!(
+            "weights do not fit the configuration (or the file is cut off): {e}"
+        ))
+    })?;
+    Ok(model)
 }

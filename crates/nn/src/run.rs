@@ -53,10 +53,18 @@ pub fn train(
     out: &Path,
     mut on_event: impl FnMut(Event),
 ) -> Result<Finished, NnError> {
+    let lock = bsp_core::rundir::claim(out, "dpt-train")?;
+    if out.join("metrics.jsonl").exists() || out.join("checkpoints").exists() {
+        return Err(file(
+            out,
+            "already holds a `bsp dpt train` run; choose another --out (it is not overwritten)",
+        ));
+    }
+    // Anything else there is a start that failed before training: cleared (bsp's own directory only).
+    bsp_core::rundir::clear(&lock, "dpt-train")?;
     let dataset = Dataset::load(data)?;
     let mut model_cfg = DptConfig::new(dataset.meta.obs_dim, dataset.meta.act_dim);
     model_cfg.next_state_residual = residual;
-    std::fs::create_dir_all(out).map_err(|e| file(out, format!("cannot create: {e}")))?;
     let resolved = Resolved {
         seed,
         data: data.display().to_string(),

@@ -6,7 +6,7 @@
 use crate::error::PipelineError;
 use bsp_agents::RunConfig;
 use bsp_agents::ppo::{EvalResult, Pretrained};
-use bsp_agents::run::Event;
+use bsp_agents::run::{Event, RunOptions};
 use bsp_core::ObsNormalizer;
 use burn::tensor::Device;
 use std::path::Path;
@@ -41,12 +41,26 @@ pub fn config(
              random"
         )));
     }
+    refuse_flag_keys(sets, &[("env.task", "--task"), ("finetune.init", "--init")])?;
     let mut all = vec![
         format!("env.task={task:?}"),
         format!("finetune.init={init:?}"),
     ];
     all.extend(sets.iter().cloned());
     Ok(RunConfig::parse(&text, &all)?)
+}
+
+/// Refuses a `--set` of a key that a flag of the command sets (it would silently override the flag).
+pub fn refuse_flag_keys(sets: &[String], keys: &[(&str, &str)]) -> Result<(), PipelineError> {
+    for set in sets {
+        let key = set.split_once('=').map_or(set.as_str(), |(k, _)| k).trim();
+        if let Some((k, flag)) = keys.iter().find(|(k, _)| *k == key) {
+            return Err(PipelineError::Config(format!(
+                "--set {set}: {k} is what {flag} sets; give it with {flag} instead"
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// The backbone and normaliser of the pretraining run `run` (its `dpt/`), on `device`.
@@ -73,12 +87,16 @@ pub fn pretrained_for(
         .transpose()
 }
 
-/// Fine-tunes `cfg` into the new run directory `out` (`bsp_agents::run::train` with the backbone handed in).
+/// Trains or fine-tunes `cfg` into the run directory `out` (`bsp_agents::run::train` with the backbone handed in;
+/// `opts` says whether to resume and how often to checkpoint).
 pub fn train(
     cfg: RunConfig,
     out: &Path,
+    opts: &RunOptions,
     on_event: impl FnMut(Event),
 ) -> Result<EvalResult, PipelineError> {
     let pretrained = pretrained_for(&cfg, &Device::flex().autodiff())?;
-    Ok(bsp_agents::run::train(cfg, out, pretrained, on_event)?)
+    Ok(bsp_agents::run::train(
+        cfg, out, pretrained, opts, on_event,
+    )?)
 }

@@ -1,5 +1,5 @@
 //! Action repeat: each action is applied `repeat` times, rewards summed, stopping early if the episode ends.
-use crate::control::{Env, EnvSpec, Reset, Transition};
+use crate::control::{Env, EnvSnapshot, EnvSpec, Reset, Transition};
 use crate::error::EnvError;
 
 pub struct ActionRepeat<E: Env> {
@@ -43,5 +43,11 @@ impl<E: Env> Env for ActionRepeat<E> {
             };
         }
         Ok(t)
+    }
+    fn snapshot(&self) -> Result<EnvSnapshot, EnvError> {
+        self.env.snapshot()
+    }
+    fn restore(&mut self, s: &EnvSnapshot) -> Result<(), EnvError> {
+        self.env.restore(s)
     }
 }

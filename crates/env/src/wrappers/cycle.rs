@@ -1,5 +1,5 @@
 //! Task cycling for one body (spec, Implementation): every episode runs a task of the body drawn uniformly.
-use crate::control::{ControlEnv, Env, EnvSpec, Reset, Transition};
+use crate::control::{ControlEnv, Env, EnvSnapshot, EnvSpec, Reset, Transition};
 use crate::error::EnvError;
 use crate::task::TaskId;
 use bsp_core::rng::{RandomState, derive_seed};
@@ -55,5 +55,26 @@ impl Env for TaskCycling {
 
     fn step(&mut self, action: &[f64]) -> Result<Transition, EnvError> {
         self.env.step(action)
+    }
+
+    fn snapshot(&self) -> Result<EnvSnapshot, EnvError> {
+        Ok(EnvSnapshot {
+            cycle: Some(self.random.clone()),
+            ..self.env.snapshot()?
+        })
+    }
+
+    fn restore(&mut self, s: &EnvSnapshot) -> Result<(), EnvError> {
+        let cycle = s.cycle.clone().ok_or_else(|| {
+            EnvError::Config(
+                "the checkpointed environment did not cycle tasks, this one does".into(),
+            )
+        })?;
+        self.env.restore(&EnvSnapshot {
+            cycle: None,
+            ..s.clone()
+        })?;
+        self.random = cycle;
+        Ok(())
     }
 }

@@ -1,5 +1,5 @@
 //! Explicit dead-end truncation (spec 4.3): ends an episode once it has sat still, earning nothing, for K steps.
-use crate::control::{EndReason, Env, EnvSpec, Reset, Transition};
+use crate::control::{EndReason, Env, EnvSnapshot, EnvSpec, Reset, Transition};
 use crate::error::EnvError;
 
 /// When an episode counts as a dead end.
@@ -129,5 +129,27 @@ impl<E: Env> Env for DeadEndTruncation<E> {
             self.ended = true;
         }
         Ok(t)
+    }
+
+    fn snapshot(&self) -> Result<EnvSnapshot, EnvError> {
+        Ok(EnvSnapshot {
+            dead_end: Some((self.last_norm, self.run_len, self.run_reward, self.ended)),
+            ..self.env.snapshot()?
+        })
+    }
+
+    fn restore(&mut self, s: &EnvSnapshot) -> Result<(), EnvError> {
+        let (last_norm, run_len, run_reward, ended) = s.dead_end.ok_or_else(|| {
+            EnvError::Config(
+                "the checkpointed environment had no dead-end truncation, this one has".into(),
+            )
+        })?;
+        self.env.restore(&EnvSnapshot {
+            dead_end: None,
+            ..s.clone()
+        })?;
+        (self.last_norm, self.run_len, self.run_reward, self.ended) =
+            (last_norm, run_len, run_reward, ended);
+        Ok(())
     }
 }

@@ -9,7 +9,6 @@ use bsp_data::record::{DatasetMeta, EpisodeMeta};
 use bsp_data::{Dataset, TrajectoryBuffer};
 use bsp_nn::optim::{load_moments, save_moments};
 use burn::module::Module;
-use burn::store::{ModuleSnapshot, SafetensorsStore};
 use std::path::Path;
 
 impl Pretrainer {
@@ -183,26 +182,12 @@ impl DdpgNets {
     }
 }
 
-/// A module's weights as safetensors (module-path names), atomically.
+/// A module's weights as safetensors (module-path names), atomically ([`bsp_nn::checkpoint::save_module`]).
 pub fn save_module<M: Module>(model: &M, path: &Path) -> Result<(), PipelineError> {
-    let mut store = SafetensorsStore::from_bytes(None);
-    model.save_into(&mut store).map_err(|e| io(path, e))?;
-    let bytes = store.get_bytes().map_err(|e| io(path, e))?;
-    write_atomic(path, &bytes).map_err(|e| io(path, e))
+    Ok(bsp_nn::checkpoint::save_module(model, path).map_err(bsp_nn::NnError::from)?)
 }
 
-/// Loads weights written by [`save_module`] into `model` (same architecture; every tensor must fit).
-pub fn load_module<M: Module>(mut model: M, path: &Path) -> Result<M, PipelineError> {
-    let bytes =
-        std::fs::read(path).map_err(|e| io(path, format!("cannot read the weights: {e}")))?;
-    let mut store = SafetensorsStore::from_bytes(Some(bytes))
-        .validate(true)
-        .allow_partial(false);
-    model.load_from(&mut store).map_err(|e| {
-        io(
-            path,
-            format!("weights do not fit the configuration (or the file is cut off): {e}"),
-        )
-    })?;
-    Ok(model)
+/// Loads weights written by [`save_module`] into `model` ([`bsp_nn::checkpoint::load_module`]).
+pub fn load_module<M: Module>(model: M, path: &Path) -> Result<M, PipelineError> {
+    Ok(bsp_nn::checkpoint::load_module(model, path).map_err(bsp_nn::NnError::from)?)
 }

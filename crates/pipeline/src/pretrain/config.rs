@@ -367,6 +367,7 @@ impl PretrainConfig {
             }
         }
         (cfg.ppo.n_envs, cfg.ppo.n_steps, cfg.ppo.threads) = (c.n_envs, c.n_steps, c.threads);
+        bsp_agents::config::refuse_required_unsets(&cfg, sets)?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -400,6 +401,47 @@ impl PretrainConfig {
             step,
             self.rounds * t.updates_per_round,
         )
+    }
+
+    /// The biggest buffers of a pretraining run (bytes): the trajectory buffer, and the attention scores of a DPT
+    /// training batch (every layer's kept for the backward pass) and of an intrinsic-scoring batch.
+    pub fn memory_needs(&self) -> Result<Vec<bsp_core::memory::Need>, PipelineError> {
+        use bsp_core::memory::Need;
+        let body = self.body()?;
+        let ds = body.obs_parts().iter().map(|p| p.1).sum::<usize>() as f64;
+        let da = body.act_dim() as f64;
+        let (heads, layers) = (self.dpt.heads as f64, self.dpt.layers as f64);
+        let train_tokens = 2.0 * self.dpt_train.windows.h_max as f64;
+        let score_tokens = 2.0 * self.intrinsic.horizon as f64;
+        Ok(vec![
+            Need {
+                what: "the trajectory buffer",
+                keys: "buffer_capacity",
+                bytes: self.buffer_capacity as f64 * (ds + da + 2.0) * 4.0,
+            },
+            Need {
+                what: "the attention scores of a DPT training batch",
+                keys: "dpt_train.windows.h_max (squared) x dpt_train.batch x dpt.heads x dpt.layers",
+                bytes: self.dpt_train.batch as f64
+                    * heads
+                    * layers
+                    * train_tokens
+                    * train_tokens
+                    * 4.0
+                    * 2.0,
+            },
+            Need {
+                what: "the attention scores of an intrinsic-scoring batch",
+                keys: "intrinsic.horizon (squared) x intrinsic.batch x dpt.heads",
+                bytes: self.intrinsic.batch as f64 * heads * score_tokens * score_tokens * 4.0,
+            },
+        ])
+    }
+
+    fn check_memory(&self) -> Result<(), PipelineError> {
+        let mut needs = self.memory_needs()?;
+        needs.extend(self.run_config().memory_needs()?);
+        Ok(bsp_core::memory::check_fits(&needs, None).map_err(bsp_agents::AgentError::from)?)
     }
 
     pub fn validate(&self) -> Result<(), PipelineError> {
@@ -443,6 +485,7 @@ impl PretrainConfig {
                 "probe.coverage_states must exceed probe.knn".into(),
             ));
         }
+        self.check_memory()?;
         if self.collect.n_steps > self.buffer_capacity {
             return Err(PipelineError::Config(
                 "buffer_capacity must hold at least one round's episode (collect.n_steps)".into(),

@@ -15,17 +15,25 @@ pub enum Event<'a> {
 }
 
 /// Runs `cfg` into the new directory `out`, or, with `resume`, continues the run in `out` from its last checkpoint
-/// (its own config.toml; `cfg` is ignored). Directory: config.toml, metrics.jsonl (one line per round),
-/// checkpoints/round-NNNNN/ (the full state; `checkpoints/latest` names the newest), dpt/ (the latest DPT with its
-/// normaliser, for fine-tuning), buffer.json (buffer statistics).
+/// (its own config.toml; `cfg` is ignored). Directory: bsp-run.json (bsp's marker), config.toml, metrics.jsonl (one
+/// line per round), checkpoints/round-NNNNN/ (the full state, the newest two kept; `checkpoints/latest` names the
+/// newest), dpt/ (the latest DPT with its normaliser, for fine-tuning), buffer.json (buffer statistics, written at
+/// the end). A directory holding this configuration's run that ended before its first checkpoint is started again
+/// in place; SIGINT/SIGTERM checkpoint after the current round and stop.
 pub fn run(
     cfg: Option<PretrainConfig>,
     out: &Path,
     resume: bool,
     mut on_event: impl FnMut(Event),
 ) -> Result<PathBuf, PipelineError> {
+    let _lock = bsp_core::rundir::claim(out, "pretrain")?;
     let metrics_path = out.join("metrics.jsonl");
     let cfg_path = out.join("config.toml");
+    let ckpts = out.join("checkpoints");
+    let latest = std::fs::read_to_string(ckpts.join("latest"))
+        .ok()
+        .map(|l| ckpts.join(l.trim()))
+        .filter(|d| d.is_dir());
     let (cfg, start) = if resume {
         let text = std::fs::read_to_string(&cfg_path).map_err(|e| {
             io(
@@ -34,17 +42,25 @@ pub fn run(
             )
         })?;
         let cfg = PretrainConfig::parse(&text, &[])?;
-        let latest = std::fs::read_to_string(out.join("checkpoints").join("latest")).ok();
-        (cfg, latest.map(|l| out.join("checkpoints").join(l.trim())))
+        (cfg, latest)
     } else {
         let cfg = cfg.ok_or(PipelineError::Config("no configuration given".into()))?;
-        if metrics_path.exists() {
+        let recorded = std::fs::read_to_string(&cfg_path).ok();
+        if latest.is_some() || out.join("buffer.json").exists() {
             return Err(PipelineError::RunDir(format!(
                 "{} already holds a pretraining run; continue it with --resume, or choose another --out",
                 out.display()
             )));
         }
-        std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
+        if recorded.is_some() && recorded.as_deref() != Some(cfg.to_toml().as_str()) {
+            return Err(PipelineError::RunDir(format!(
+                "{} holds an unfinished pretraining run of another configuration (no checkpoint to resume); \
+                 choose another --out, or remove the directory",
+                out.display()
+            )));
+        }
+        // Empty, or this configuration's run that ended before its first checkpoint: start (again) in place.
+        bsp_core::rundir::clear(&_lock, "pretrain")?;
         write_atomic(&cfg_path, cfg.to_toml().as_bytes()).map_err(|e| io(&cfg_path, e))?;
         (cfg, None)
     };
@@ -68,7 +84,6 @@ pub fn run(
         .open(&metrics_path)
         .map_err(|e| io(&metrics_path, e))?;
     on_event(Event::Start { round: p.round });
-    let ckpts = out.join("checkpoints");
     while p.round < p.cfg.rounds {
         let m = p.round()?;
         writeln!(
@@ -78,18 +93,35 @@ pub fn run(
         )
         .map_err(|e| io(&metrics_path, e))?;
         metrics.flush().map_err(|e| io(&metrics_path, e))?;
-        if p.round % p.cfg.checkpoint_every == 0 || p.round == p.cfg.rounds {
+        let stop = bsp_core::rundir::stop_requested();
+        if p.round % p.cfg.checkpoint_every == 0 || p.round == p.cfg.rounds || stop {
             let name = format!("round-{:05}", p.round);
-            p.save(&ckpts.join(&name))?;
+            // Built beside its final name and renamed into place, so a kill mid-write leaves the older ones.
+            let tmp = ckpts.join(format!(".partial-{name}"));
+            if tmp.exists() {
+                std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
+            }
+            p.save(&tmp)?;
+            let dest = ckpts.join(&name);
+            if dest.exists() {
+                std::fs::remove_dir_all(&dest).map_err(|e| io(&dest, e))?;
+            }
+            std::fs::rename(&tmp, &dest).map_err(|e| io(&dest, e))?;
             write_atomic(&ckpts.join("latest"), name.as_bytes()).map_err(|e| io(&ckpts, e))?;
-            for old in std::fs::read_dir(&ckpts)
+            // The newest two are kept.
+            let mut rounds: Vec<_> = std::fs::read_dir(&ckpts)
                 .map_err(|e| io(&ckpts, e))?
                 .flatten()
-            {
-                let n = old.file_name().to_string_lossy().to_string();
-                if n.starts_with("round-") && n != name {
-                    std::fs::remove_dir_all(old.path()).map_err(|e| io(&old.path(), e))?;
-                }
+                .map(|e| e.path())
+                .filter(|p| {
+                    p.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.starts_with("round-"))
+                })
+                .collect();
+            rounds.sort();
+            for old in &rounds[..rounds.len().saturating_sub(2)] {
+                std::fs::remove_dir_all(old).map_err(|e| io(old, e))?;
             }
             // The DPT for fine-tuning, beside the checkpoint.
             let dpt = out.join("dpt");
@@ -97,6 +129,13 @@ pub fn run(
             p.normalizer().save(&dpt.join("normalizer.json"))?;
         }
         on_event(Event::Round(&m));
+        if stop && p.round < p.cfg.rounds {
+            return Err(PipelineError::RunDir(format!(
+                "stopped by a signal after round {}; checkpoint written; continue with `bsp pretrain --resume {}`",
+                p.round,
+                out.display()
+            )));
+        }
     }
     let b = p.buffer();
     let stats = serde_json::json!({

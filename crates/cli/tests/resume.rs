@@ -1,0 +1,356 @@
+//! Runs killed at random points and resumed: `bsp train`, `bsp finetune` and `bsp pretrain` are SIGKILLed (and
+//! once SIGTERMed) several times at pseudo-random moments, resumed with `--resume` each time, and must end with the
+//! same metrics (wall-clock fields aside), evaluations and weights as one uninterrupted run.
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn exe() -> &'static str {
+    env!("CARGO_BIN_EXE_bsp")
+}
+
+fn spawn(args: &[String]) -> Child {
+    Command::new(exe())
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("run bsp")
+}
+
+/// Runs `args` to the end; returns how long it took.
+fn finish(args: &[String]) -> Duration {
+    let start = Instant::now();
+    let o = Command::new(exe()).args(args).output().expect("run bsp");
+    assert!(
+        o.status.success(),
+        "bsp {args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    start.elapsed()
+}
+
+/// A small deterministic stream of kill points, different per test.
+struct Lcg(u64);
+impl Lcg {
+    fn next(&mut self) -> f64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (self.0 >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+fn lines(path: &Path) -> usize {
+    std::fs::read_to_string(path).map_or(0, |t| t.lines().count())
+}
+
+/// Starts `fresh`, then kills and resumes it `kills` times, the third kill a SIGTERM (which must end it with 130
+/// after a checkpoint), and lets the last resume finish. Each kill point is pseudo-random but inside the run: after
+/// 1-2 more lines of `log` (updates or rounds) than the last kill saw, plus up to `jitter` more. Returns how many
+/// kills hit a live process.
+fn run_interrupted(
+    fresh: &[String],
+    resume: &[String],
+    kills: usize,
+    rng: &mut Lcg,
+    log: &Path,
+    jitter: Duration,
+) -> usize {
+    let mut live = 0;
+    let mut args = fresh.to_vec();
+    let mut seen = 0;
+    for k in 0..kills {
+        let mut child = spawn(&args);
+        let target = seen + 1 + (rng.next() * 2.0) as usize;
+        let extra = jitter.mul_f64(rng.next());
+        let mut reached: Option<Instant> = None;
+        let mut done = None;
+        loop {
+            if let Some(s) = child.try_wait().unwrap() {
+                done = Some(s);
+                break;
+            }
+            if reached.is_none() && lines(log) >= target {
+                reached = Some(Instant::now());
+            }
+            if reached.is_some_and(|t| t.elapsed() >= extra) {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        seen = lines(log);
+        if let Some(status) = done {
+            // It ended before the kill: only a finished run may do that.
+            let mut err = String::new();
+            std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
+            assert!(status.success(), "{args:?} failed: {err}");
+            return live;
+        }
+        live += 1;
+        if k == 2 {
+            let pid = child.id().to_string();
+            assert!(
+                Command::new("kill")
+                    .args(["-TERM", &pid])
+                    .status()
+                    .unwrap()
+                    .success()
+            );
+            let status = child.wait().unwrap();
+            let mut err = String::new();
+            std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
+            assert_eq!(status.code(), Some(130), "SIGTERM: {err}");
+            assert!(err.contains("--resume"), "{err}");
+        } else {
+            child.kill().unwrap();
+            child.wait().unwrap();
+        }
+        args = resume.to_vec();
+    }
+    finish(&args);
+    live
+}
+
+/// Runs `fresh(a)` uninterrupted, then `fresh(b)` killed four times and resumed (`bsp <kind> --resume b` with
+/// `extra`), with kill jitter up to 1/`jitter_div` of the uninterrupted run's time; requires three kills to hit a
+/// live process.
+fn reference_and_killed(
+    kind: &str,
+    fresh: &dyn Fn(&Path) -> Vec<String>,
+    a: &Path,
+    b: &Path,
+    extra: &[&str],
+    rng: &mut Lcg,
+    jitter_div: u32,
+) {
+    let whole = finish(&fresh(a));
+    let mut resume = strings(&[kind, "--resume", b.to_str().unwrap(), "--log"]);
+    resume.extend(strings(extra));
+    let live = run_interrupted(
+        &fresh(b),
+        &resume,
+        4,
+        rng,
+        &b.join("metrics.jsonl"),
+        whole / jitter_div,
+    );
+    assert!(
+        live >= 3,
+        "only {live} kills hit a running bsp {kind}: the runs are too short for the test"
+    );
+}
+
+/// Metrics lines with the wall-clock fields taken out.
+fn metrics(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            let o = v.as_object_mut().unwrap();
+            for k in ["sps", "collect_seconds", "update_seconds", "seconds"] {
+                o.remove(k);
+            }
+            if let Some(a) = o.get_mut("agent").and_then(|a| a.as_object_mut()) {
+                for k in ["sps", "collect_seconds", "update_seconds"] {
+                    a.remove(k);
+                }
+            }
+            v
+        })
+        .collect()
+}
+
+/// Every tensor of two safetensors files, by name, bit for bit.
+fn same_tensors(a: &Path, b: &Path) {
+    let (x, y) = (std::fs::read(a).unwrap(), std::fs::read(b).unwrap());
+    let (x, y) = (
+        safetensors::SafeTensors::deserialize(&x).unwrap(),
+        safetensors::SafeTensors::deserialize(&y).unwrap(),
+    );
+    let mut names = x.names();
+    names.sort();
+    let mut other = y.names();
+    other.sort();
+    assert_eq!(names, other, "{}", a.display());
+    for n in names {
+        assert_eq!(
+            x.tensor(n).unwrap().data(),
+            y.tensor(n).unwrap().data(),
+            "{n} of {} differs",
+            a.display()
+        );
+    }
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("bsp-resume-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn strings(v: &[&str]) -> Vec<String> {
+    v.iter().map(|s| s.to_string()).collect()
+}
+
+fn with_sets(mut a: Vec<String>, sets: &[&str]) -> Vec<String> {
+    for s in sets {
+        a.extend(["--set".to_string(), s.to_string()]);
+    }
+    a
+}
+
+const PPO_SMALL: [&str; 7] = [
+    "total_steps=16384",
+    "ppo.n_envs=2",
+    "ppo.n_steps=256",
+    "ppo.minibatch_size=256",
+    "ppo.epochs=2",
+    "eval.episodes=1",
+    "eval.every=2048",
+];
+
+#[test]
+fn train_and_finetune_resume_bit_identically_after_kills() {
+    let root = tmp("ppo");
+    let mut rng = Lcg(7);
+    // bsp train (MLP actor).
+    let (a, b) = (root.join("train-a"), root.join("train-b"));
+    let fresh = |d: &Path| {
+        with_sets(
+            strings(&[
+                "train",
+                "--task",
+                "walker-stand",
+                "--log",
+                "--checkpoint-every",
+                "0",
+                "--out",
+                d.to_str().unwrap(),
+            ]),
+            &PPO_SMALL,
+        )
+    };
+    reference_and_killed(
+        "train",
+        &fresh,
+        &a,
+        &b,
+        &["--checkpoint-every", "0"],
+        &mut rng,
+        20,
+    );
+    // bsp finetune (DPT actor with its history) from a small pretraining run.
+    let pre = root.join("pretrain");
+    finish(&with_sets(
+        strings(&[
+            "pretrain",
+            "--body",
+            "walker",
+            "--log",
+            "--out",
+            pre.to_str().unwrap(),
+        ]),
+        &PRETRAIN_SMALL,
+    ));
+    let (fa, fb) = (root.join("ft-a"), root.join("ft-b"));
+    let fresh_ft = |d: &Path| {
+        with_sets(
+            strings(&[
+                "finetune",
+                "--task",
+                "walker-stand",
+                "--init",
+                pre.to_str().unwrap(),
+                "--log",
+                "--checkpoint-every",
+                "0",
+                "--out",
+                d.to_str().unwrap(),
+            ]),
+            &[&PPO_SMALL[..], &["actor.history=4", "total_steps=8192"]].concat(),
+        )
+    };
+    reference_and_killed(
+        "finetune",
+        &fresh_ft,
+        &fa,
+        &fb,
+        &["--checkpoint-every", "0"],
+        &mut rng,
+        20,
+    );
+    for (x, y) in [(&a, &b), (&fa, &fb)] {
+        assert_eq!(
+            metrics(&x.join("metrics.jsonl")),
+            metrics(&y.join("metrics.jsonl")),
+            "{}",
+            y.display()
+        );
+        assert_eq!(
+            std::fs::read_to_string(x.join("eval.csv")).unwrap(),
+            std::fs::read_to_string(y.join("eval.csv")).unwrap()
+        );
+        same_tensors(
+            &x.join("checkpoints/final/model.safetensors"),
+            &y.join("checkpoints/final/model.safetensors"),
+        );
+        assert_eq!(
+            std::fs::read_to_string(x.join("checkpoints/final/normalizer.json")).unwrap(),
+            std::fs::read_to_string(y.join("checkpoints/final/normalizer.json")).unwrap()
+        );
+        // At most the last two step checkpoints are kept.
+        let steps = std::fs::read_dir(y.join("checkpoints"))
+            .unwrap()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with("step-"))
+            .count();
+        assert!(steps <= 2, "{steps} step checkpoints kept");
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+const PRETRAIN_SMALL: [&str; 10] = [
+    "collect.n_envs=2",
+    "collect.n_steps=200",
+    "ppo.minibatch_size=200",
+    "ppo.epochs=2",
+    "dpt_train.updates_per_round=4",
+    "dpt_train.batch=8",
+    "probe.episodes=1",
+    "probe.windows=16",
+    "probe.coverage_states=50",
+    "rounds=8",
+];
+
+#[test]
+fn pretrain_resumes_bit_identically_after_kills() {
+    let root = tmp("pretrain");
+    let mut rng = Lcg(11);
+    let (a, b) = (root.join("a"), root.join("b"));
+    let fresh = |d: &Path| {
+        with_sets(
+            strings(&[
+                "pretrain",
+                "--body",
+                "walker",
+                "--log",
+                "--out",
+                d.to_str().unwrap(),
+            ]),
+            &PRETRAIN_SMALL,
+        )
+    };
+    reference_and_killed("pretrain", &fresh, &a, &b, &[], &mut rng, 10);
+    assert_eq!(
+        metrics(&a.join("metrics.jsonl")),
+        metrics(&b.join("metrics.jsonl"))
+    );
+    same_tensors(
+        &a.join("dpt/model.safetensors"),
+        &b.join("dpt/model.safetensors"),
+    );
+    let _ = std::fs::remove_dir_all(&root);
+}
