@@ -84,6 +84,8 @@ run_all() {
     "$bin" env record --task walker --steps 1500 --out "$out/record" --seed 3 >/dev/null
     local res
     for res in results/*/; do
+        # Experiment results only (results/memory is a benchmark's figures, without a summary.json).
+        [ -f "$res/summary.json" ] || continue
         cp -r "$res" "$out/report-$(basename "$res")"
         "$bin" report "$out/report-$(basename "$res")" >/dev/null
     done
@@ -130,7 +132,7 @@ for rel in files:
         bad.append(f"{rel}: differs")
 # The working tree's report leaves every committed results file as it is.
 root = pathlib.Path.cwd() / "results"
-for res in sorted(p for p in root.iterdir() if p.is_dir()):
+for res in sorted(p for p in root.iterdir() if p.is_dir() and (p / "summary.json").exists()):
     for f in sorted(p for p in res.rglob("*") if p.is_file()):
         regenerated = new / f"report-{res.name}" / f.relative_to(res)
         if regenerated.read_bytes() != f.read_bytes():
