@@ -448,11 +448,22 @@ fn aggregate(
             f("explained_variance"),
         ));
     }
-    let k = recorded_k(runs, all.first().map(|(b, v, _)| format!("{b}-{v}-seed0")));
+    // The probe and the random control as the first cell's run recorded them.
+    let first = all
+        .first()
+        .and_then(|(b, v, _)| {
+            recorded_config(&runs.join(format!("{b}-{v}-seed0")), |t| {
+                PretrainConfig::parse(t, &[])
+            })
+            .ok()
+        })
+        .context("no recorded configuration to describe")?;
+    let (k, knn, states) = (first.probe.k, first.probe.knn, first.probe.coverage_states);
+    let std = first.ppo.log_std_init.exp();
     let readme = format!(
         "# {NAME}\n\nSpec 5.1 and issue 15: the curiosity agent of stage 1 (`bsp pretrain`: PPO, DDPG at the \
          preset's budget and at SB3's setting) against the random-action controls (`random-gaussian`: PPO's initial \
-         action distribution, N(0, 1) clipped; `random-uniform`: uniform in the bounds); {seeds} seeds each, {rounds} \
+         action distribution, N(0, {std:.3}^2) clipped; `random-uniform`: uniform in the bounds); {seeds} seeds each, {rounds} \
          rounds = {steps} environment steps and {} DPT updates per run (presets `configs/pretrain/<body>.toml`; \
          resolved: `config-<body>-<variant>.toml`).\n\n\
          Command: `{command}`\n\nFinal round, IQM over seeds (with {seeds} seeds the IQM is the mean) and 95% \
@@ -461,7 +472,7 @@ fn aggregate(
          windows of the body (`probe` section; the same windows for every run of a body), summed over dimensions in \
          units of that set's per-dimension std; `copy-last` predicts no change; k-step: {k} steps open loop (the \
          model's predictions fed back, true actions), against copy-last at {k} steps. Coverage: Kozachenko-Leonenko \
-         k-NN (k = 5) entropy estimate of 1000 states sampled from each round's, standardised by the held-out set's \
+         k-NN (k = {knn}) entropy estimate of {states} states sampled from each round's, standardised by the held-out set's \
          statistics.\n\n\
          Files: `<body>-<variant>-seedS.csv` (every round of every run), `rounds.csv` (all, long format), \
          `summary.json` (held-out 1-step next-state error in units of copy-last per body x variant x round), plots \
@@ -474,10 +485,4 @@ fn aggregate(
     let out = staged.commit(readme)?;
     println!("{NAME}: results in {}", out.display());
     Ok(())
-}
-
-/// `probe.k` of the run in `runs/<name>` (10 if it cannot be read).
-fn recorded_k(runs: &Path, name: Option<String>) -> usize {
-    name.and_then(|n| recorded_config(&runs.join(n), |t| PretrainConfig::parse(t, &[])).ok())
-        .map_or(10, |c| c.probe.k)
 }
