@@ -73,7 +73,11 @@ pub fn run_jobs(
         while running.len() < parallel.max(1) {
             let Some(job) = queue.next() else { break };
             std::fs::create_dir_all(job.dir.parent().unwrap_or(Path::new(".")))?;
-            let log = std::fs::File::create(&job.log)?;
+            // Appended to: a resumed seed's log keeps what its earlier sittings wrote.
+            let log = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&job.log)?;
             let child = Command::new(&exe)
                 .args(&job.args)
                 .stdout(log.try_clone()?)
@@ -89,6 +93,22 @@ pub fn run_jobs(
             break;
         }
         std::thread::sleep(std::time::Duration::from_secs(2));
+        if bsp_core::rundir::stop_requested() {
+            // Passed on to every running seed (a terminal's Ctrl-C reaches them already; a SIGTERM sent to this
+            // process alone does not): each writes a checkpoint and stops, and the same command resumes them.
+            for (_, child) in &running {
+                let _ = Command::new("kill")
+                    .args(["-TERM", &child.id().to_string()])
+                    .status();
+            }
+            for (_, mut child) in running {
+                let _ = child.wait();
+            }
+            bar.finish_and_clear();
+            bail!(
+                "stopped by a signal; the running seeds checkpointed: run the same command again to resume them"
+            );
+        }
         let mut still = Vec::new();
         for (job, mut child) in running {
             match child.try_wait()? {
