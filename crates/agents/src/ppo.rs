@@ -153,7 +153,7 @@ struct Rollout {
 }
 
 /// SB3 VecNormalize's reward scaling: divide by the running std of the discounted return.
-#[derive(serde::Serialize, serde::Deserialize)]
+#[derive(Clone, serde::Serialize, serde::Deserialize)]
 struct ReturnScaler {
     ret: Vec<f64>,
     stats: Welford,
@@ -311,10 +311,7 @@ impl Ppo {
                     let body = |o: usize, a: usize| {
                         bsp_env::Body::ALL
                             .iter()
-                            .find(|b| {
-                                b.obs_parts().iter().map(|x| x.1).sum::<usize>() == o
-                                    && b.act_dim() == a
-                            })
+                            .find(|b| b.obs_dim() == o && b.act_dim() == a)
                             .map_or("another body".to_string(), |b| format!("the {b} body"))
                     };
                     return Err(AgentError::Config(format!(
@@ -486,12 +483,7 @@ impl Ppo {
             ep_len: self.ep_len.clone(),
             noise: self.noise.clone(),
             shuffle: self.shuffle.clone(),
-            scaler: self.scaler.as_ref().map(|s| ReturnScaler {
-                ret: s.ret.clone(),
-                stats: s.stats.clone(),
-                gamma: s.gamma,
-                clip: s.clip,
-            }),
+            scaler: self.scaler.clone(),
             history: self.history.as_ref().map(|h| h.pairs()),
             envs: self.envs.snapshot()?,
             eval_envs: self.eval_envs.snapshot()?,

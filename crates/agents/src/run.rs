@@ -11,7 +11,6 @@ use crate::RunConfig;
 use crate::error::AgentError;
 use crate::ppo::{EvalResult, Ppo, PpoState, Pretrained, UpdateStats};
 use bsp_core::write_atomic;
-use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -62,11 +61,8 @@ fn io(path: &Path, e: impl std::fmt::Display) -> AgentError {
 /// Saves the agent's weights, normaliser and configuration into `dir`, each file atomically.
 pub fn save_checkpoint(ppo: &Ppo, dir: &Path) -> Result<(), AgentError> {
     std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
-    let mut store = SafetensorsStore::from_bytes(None);
-    ppo.model.save_into(&mut store).map_err(|e| io(dir, e))?;
-    let bytes = store.get_bytes().map_err(|e| io(dir, e))?;
-    let w = dir.join("model.safetensors");
-    write_atomic(&w, &bytes).map_err(|e| io(&w, e))?;
+    bsp_nn::checkpoint::save_module(&ppo.model, &dir.join("model.safetensors"))
+        .map_err(bsp_nn::NnError::from)?;
     ppo.normalizer.save(&dir.join("normalizer.json"))?;
     let c = dir.join("config.toml");
     write_atomic(&c, ppo.cfg.to_toml().as_bytes()).map_err(|e| io(&c, e))
@@ -74,27 +70,11 @@ pub fn save_checkpoint(ppo: &Ppo, dir: &Path) -> Result<(), AgentError> {
 
 /// The newest complete step checkpoint in `out/checkpoints` (complete ones are renamed into place last).
 pub fn latest_checkpoint(out: &Path) -> Result<Option<PathBuf>, AgentError> {
-    Ok(step_checkpoints(out)?.pop())
+    Ok(bsp_core::rundir::checkpoints(&out.join("checkpoints"), STEP)?.pop())
 }
 
-fn step_checkpoints(out: &Path) -> Result<Vec<PathBuf>, AgentError> {
-    let dir = out.join("checkpoints");
-    let mut found: Vec<PathBuf> = match std::fs::read_dir(&dir) {
-        Ok(it) => it
-            .flatten()
-            .map(|e| e.path())
-            .filter(|p| {
-                p.file_name()
-                    .and_then(|n| n.to_str())
-                    .is_some_and(|n| n.starts_with("step-"))
-            })
-            .collect(),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
-        Err(e) => return Err(io(&dir, e)),
-    };
-    found.sort();
-    Ok(found)
-}
+/// The name prefix of step checkpoints.
+const STEP: &str = "step-";
 
 /// The loggers' positions and the evaluation schedule at a checkpoint.
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -126,29 +106,16 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, AgentErro
 /// Writes the full state into `out/checkpoints/step-<steps>` (built beside it, renamed into place) and keeps the
 /// newest `keep`.
 fn save_step(ppo: &Ppo, out: &Path, progress: &Progress, keep: usize) -> Result<(), AgentError> {
-    let ckpts = out.join("checkpoints");
-    let name = format!("step-{:010}", ppo.steps);
-    let tmp = ckpts.join(format!(".partial-{name}"));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
-    }
-    save_checkpoint(ppo, &tmp)?;
-    bsp_nn::optim::save_moments(
-        &tmp.join("optim.safetensors"),
-        &ppo.optimizer().export(&ppo.model),
-    )?;
-    write_json(&tmp.join(STATE), &ppo.state()?)?;
-    write_json(&tmp.join(PROGRESS), progress)?;
-    let dest = ckpts.join(&name);
-    if dest.exists() {
-        std::fs::remove_dir_all(&dest).map_err(|e| io(&dest, e))?;
-    }
-    std::fs::rename(&tmp, &dest).map_err(|e| io(&dest, e))?;
-    let all = step_checkpoints(out)?;
-    for old in &all[..all.len().saturating_sub(keep.max(1))] {
-        std::fs::remove_dir_all(old).map_err(|e| io(old, e))?;
-    }
-    Ok(())
+    let name = format!("{STEP}{:010}", ppo.steps);
+    bsp_core::rundir::write_checkpoint(&out.join("checkpoints"), &name, STEP, keep, |tmp| {
+        save_checkpoint(ppo, tmp)?;
+        bsp_nn::optim::save_moments(
+            &tmp.join("optim.safetensors"),
+            &ppo.optimizer().export(&ppo.model),
+        )?;
+        write_json(&tmp.join(STATE), &ppo.state()?)?;
+        write_json(&tmp.join(PROGRESS), progress)
+    })
 }
 
 /// Puts the state of checkpoint `dir` into `ppo` (built from the run's configuration).
@@ -194,12 +161,9 @@ fn check_finite_update(ppo: &Ppo, stats: UpdateStats) -> Result<UpdateStats, Age
             stats.update, stats.grad_norm
         )));
     }
-    let mut store = SafetensorsStore::from_bytes(None);
-    ppo.model
-        .save_into(&mut store)
-        .map_err(|e| io(Path::new("model"), e))?;
-    let bytes = store.get_bytes().map_err(|e| io(Path::new("model"), e))?;
-    if let Err(e) = bsp_nn::checkpoint::check_finite(&bytes, Path::new("model")) {
+    let at = Path::new("model");
+    let bytes = bsp_nn::checkpoint::module_bytes(&ppo.model, at).map_err(bsp_nn::NnError::from)?;
+    if let Err(e) = bsp_nn::checkpoint::check_finite(&bytes, at) {
         return Err(AgentError::NonFinite(format!(
             "parameter: after update {}, {}",
             stats.update, e.reason
@@ -252,15 +216,6 @@ fn diverged(out: &Path, ppo: &Ppo, msg: &str, last: Option<&UpdateStats>) -> Age
     ))
 }
 
-/// Whether `out` holds anything besides bsp's marker and lock.
-fn holds_files(out: &Path) -> Result<bool, AgentError> {
-    let it = std::fs::read_dir(out).map_err(|e| io(out, e))?;
-    Ok(it.flatten().any(|e| {
-        let n = e.file_name();
-        n != bsp_core::rundir::MARKER && n != ".lock"
-    }))
-}
-
 /// Trains `cfg` into `out` (see the module docs); `pretrained` is stage 2's backbone (see [`Ppo::new`]).
 ///
 /// A new run needs `out` missing, empty or a bsp `opts.kind` directory that failed before its first checkpoint
@@ -274,7 +229,7 @@ pub fn train(
     opts: &RunOptions,
     mut on_event: impl FnMut(Event),
 ) -> Result<EvalResult, AgentError> {
-    let _lock = bsp_core::rundir::claim(out, opts.kind)?;
+    let lock = bsp_core::rundir::claim(out, opts.kind)?;
     let cpath = out.join("config.toml");
     let toml = cfg.to_toml();
     let recorded = std::fs::read_to_string(&cpath).ok();
@@ -309,7 +264,7 @@ pub fn train(
                 "no checkpoint yet (the run ended before its first one): starting it again in place".to_string(),
             );
         }
-    } else if holds_files(out)? {
+    } else if bsp_core::rundir::holds_files(out)? {
         if let Some(l) = &latest {
             return Err(AgentError::RunDir(format!(
                 "{} holds an unfinished run with a checkpoint ({}); continue it with `{resume_msg}`, or choose \
@@ -333,7 +288,7 @@ pub fn train(
     }
     let start_from = if opts.resume { latest } else { None };
     if start_from.is_none() {
-        bsp_core::rundir::clear(&_lock, opts.kind)?;
+        bsp_core::rundir::clear(&lock, opts.kind)?;
         write_atomic(&cpath, toml.as_bytes()).map_err(|e| io(&cpath, e))?;
     }
     let mut ppo = Ppo::new(cfg, Device::flex().autodiff(), pretrained)?;

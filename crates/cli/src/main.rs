@@ -48,6 +48,13 @@ enum Command {
     Bench(bench::BenchCommand),
 }
 
+/// Whether a long command prints one line per update or round: asked for (`--log`), or stderr is not a terminal
+/// (where a progress bar would show nothing until the end).
+fn line_log(asked: bool) -> bool {
+    use std::io::IsTerminal;
+    asked || !std::io::stderr().is_terminal()
+}
+
 /// SIGINT and SIGTERM ask the running command to stop at its next checkpoint (a second one ends it at once).
 fn install_stop_handlers() {
     let flag = bsp_core::rundir::stop_handle();

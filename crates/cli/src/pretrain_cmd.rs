@@ -75,16 +75,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
             format!("pretrain {} {} seed {}", c.env.task, c.algo.name(), c.seed),
         ),
         None => {
-            if let Some(m) = bsp_core::rundir::marker(&out)?
-                && m.kind != "pretrain"
-            {
-                anyhow::bail!(
-                    "{} holds a `bsp {}` run, not a pretraining run; resume it with `bsp {} --resume`",
-                    out.display(),
-                    m.kind,
-                    m.kind
-                );
-            }
+            bsp_core::rundir::check_ours(&out, "pretrain")?;
             let text = std::fs::read_to_string(out.join("config.toml"))
                 .with_context(|| format!("{} is not a pretraining run directory", out.display()))?;
             let c = PretrainConfig::parse(&text, &[])?;
@@ -99,10 +90,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
             )
         }
     };
-    let log = {
-        use std::io::IsTerminal;
-        args.log || !std::io::stderr().is_terminal()
-    };
+    let log = crate::line_log(args.log);
     let bar = if log {
         indicatif::ProgressBar::hidden()
     } else {

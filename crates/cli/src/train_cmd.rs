@@ -62,8 +62,7 @@ impl RunFlags {
     }
 
     fn log(&self) -> bool {
-        use std::io::IsTerminal;
-        self.log || !std::io::stderr().is_terminal()
+        crate::line_log(self.log)
     }
 }
 

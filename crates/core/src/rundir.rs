@@ -88,45 +88,65 @@ impl RunLock {
     }
 }
 
-/// Makes `dir` a run directory of `kind` and locks it: a missing or empty directory gets the marker; one that
-/// already has a marker of the same kind is reused; anything else is refused (a directory of the user's, or another
-/// command's run) and left as it is.
-pub fn claim(dir: &Path, kind: &str) -> Result<RunLock, CoreError> {
+/// Whether `dir` may become (or already is) a run directory of `kind`: missing, empty, or marked as `kind`. A
+/// directory of the user's (no marker, not empty) or of another command is refused by name. Writes nothing.
+pub fn check_ours(dir: &Path, kind: &str) -> Result<(), CoreError> {
     match marker(dir)? {
-        Some(m) if m.kind == kind => {}
-        Some(m) => {
-            return Err(file_err(
-                dir,
-                format!(
-                    "holds a `bsp {}` run, not a `bsp {kind}` one; choose another directory",
-                    m.kind
-                ),
-            ));
+        Some(m) if m.kind == kind => Ok(()),
+        Some(m) => Err(file_err(
+            dir,
+            format!(
+                "holds a `bsp {}` run, not a `bsp {kind}` one; choose another directory",
+                m.kind
+            ),
+        )),
+        None if !is_empty_dir(dir)? => Err(file_err(
+            dir,
+            format!(
+                "exists and is not a bsp run directory (no {MARKER}); bsp will not write into or delete it: \
+                 choose another directory"
+            ),
+        )),
+        None => Ok(()),
+    }
+}
+
+/// Whether `dir` holds anything besides bsp's marker and lock.
+pub fn holds_files(dir: &Path) -> Result<bool, CoreError> {
+    Ok(!own_entries(dir)?.is_empty())
+}
+
+/// The entries of `dir` other than the marker and the lock.
+fn own_entries(dir: &Path) -> Result<Vec<std::fs::DirEntry>, CoreError> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(|e| file_err(dir, e))? {
+        let entry = entry.map_err(|e| file_err(dir, e))?;
+        let name = entry.file_name();
+        if name != MARKER && name != LOCK {
+            out.push(entry);
         }
-        None if !is_empty_dir(dir)? => {
-            return Err(file_err(
-                dir,
-                format!(
-                    "exists and is not a bsp run directory (no {MARKER}); bsp will not write into or delete it: \
-                     choose another directory"
-                ),
-            ));
-        }
-        None => {
-            std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
-            let m = Marker {
-                kind: kind.into(),
-                bsp_version: env!("CARGO_PKG_VERSION").into(),
-            };
-            let p = dir.join(MARKER);
-            write_atomic(
-                &p,
-                serde_json::to_string_pretty(&m)
-                    .expect("serialises")
-                    .as_bytes(),
-            )
-            .map_err(|e| file_err(&p, e))?;
-        }
+    }
+    Ok(out)
+}
+
+/// Makes `dir` a run directory of `kind` and locks it: a missing or empty directory gets the marker; one that
+/// already has a marker of the same kind is reused; anything else is refused ([`check_ours`]) and left as it is.
+pub fn claim(dir: &Path, kind: &str) -> Result<RunLock, CoreError> {
+    check_ours(dir, kind)?;
+    if marker(dir)?.is_none() {
+        std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+        let m = Marker {
+            kind: kind.into(),
+            bsp_version: env!("CARGO_PKG_VERSION").into(),
+        };
+        let p = dir.join(MARKER);
+        write_atomic(
+            &p,
+            serde_json::to_string_pretty(&m)
+                .expect("serialises")
+                .as_bytes(),
+        )
+        .map_err(|e| file_err(&p, e))?;
     }
     RunLock::acquire(dir)
 }
@@ -144,12 +164,7 @@ pub fn clear(lock: &RunLock, kind: &str) -> Result<(), CoreError> {
             ));
         }
     }
-    for entry in std::fs::read_dir(dir).map_err(|e| file_err(dir, e))? {
-        let entry = entry.map_err(|e| file_err(dir, e))?;
-        let name = entry.file_name();
-        if name == MARKER || name == LOCK {
-            continue;
-        }
+    for entry in own_entries(dir)? {
         let p = entry.path();
         let r = if entry.file_type().map_err(|e| file_err(&p, e))?.is_dir() {
             std::fs::remove_dir_all(&p)
@@ -157,6 +172,55 @@ pub fn clear(lock: &RunLock, kind: &str) -> Result<(), CoreError> {
             std::fs::remove_file(&p)
         };
         r.map_err(|e| file_err(&p, e))?;
+    }
+    Ok(())
+}
+
+/// The checkpoints `prefix*` in `ckpts`, oldest first (names sort by their zero-padded counters; the partial ones
+/// being written are `.partial-*` and not listed).
+pub fn checkpoints(ckpts: &Path, prefix: &str) -> Result<Vec<PathBuf>, CoreError> {
+    let mut found: Vec<PathBuf> = match std::fs::read_dir(ckpts) {
+        Ok(it) => it
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| {
+                p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with(prefix))
+            })
+            .collect(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+        Err(e) => return Err(file_err(ckpts, e)),
+    };
+    found.sort();
+    Ok(found)
+}
+
+/// Writes the checkpoint `ckpts/name` with `write` (into `ckpts/.partial-name`, renamed into place when complete,
+/// so a kill mid-write leaves the older ones intact), then keeps only the newest `keep` of those named
+/// `prefix*`.
+pub fn write_checkpoint<E: From<CoreError>>(
+    ckpts: &Path,
+    name: &str,
+    prefix: &str,
+    keep: usize,
+    write: impl FnOnce(&Path) -> Result<(), E>,
+) -> Result<(), E> {
+    let tmp = ckpts.join(format!(".partial-{name}"));
+    let dest = ckpts.join(name);
+    let remove = |d: &Path| -> Result<(), CoreError> {
+        if d.exists() {
+            std::fs::remove_dir_all(d).map_err(|e| file_err(d, e))?;
+        }
+        Ok(())
+    };
+    remove(&tmp)?;
+    write(&tmp)?;
+    remove(&dest)?;
+    std::fs::rename(&tmp, &dest).map_err(|e| file_err(&dest, e))?;
+    let all = checkpoints(ckpts, prefix)?;
+    for old in &all[..all.len().saturating_sub(keep.max(1))] {
+        remove(old)?;
     }
     Ok(())
 }

@@ -173,7 +173,7 @@ impl ControlEnv {
             m.nq as usize,
             m.nv as usize,
         );
-        let obs_dim: usize = body.obs_parts().iter().map(|p| p.1).sum();
+        let obs_dim = body.obs_dim();
         let expected_obs = match body {
             Body::Walker => 2 * (nbody - 1) + 1 + nv,
             Body::Humanoid => (nq - 7) + 1 + 12 + 3 + 3 + nv,

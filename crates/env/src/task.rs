@@ -54,6 +54,11 @@ impl Body {
     }
 
     /// Physics steps per control step: dm_control's control timestep 0.025 s over the model's timestep.
+    /// Values of the body's flat observation (the sum of [`Body::obs_parts`]).
+    pub fn obs_dim(self) -> usize {
+        self.obs_parts().iter().map(|p| p.1).sum()
+    }
+
     /// Actuators (action values) of the body's model.
     pub fn act_dim(self) -> usize {
         match self {

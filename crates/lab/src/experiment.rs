@@ -5,7 +5,7 @@
 //! committed ones: `--results results`) under the results contract, replacing that directory whole.
 use crate::jobs::{Job, run_jobs};
 use crate::results::{Curve, Entry, plot, stage, write_summary};
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use std::path::{Path, PathBuf};
 
@@ -177,21 +177,6 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         want_sets.extend(sets.iter().cloned());
         let want = bsp_agents::RunConfig::parse(preset, &want_sets)
             .with_context(|| format!("the configuration of seed {seed} (--set)"))?;
-        if dir.join("config.toml").exists() {
-            // Keep (or continue) a run only if it has exactly the configuration this invocation would run.
-            let got = recorded_config(&dir, |t| bsp_agents::RunConfig::parse(t, &[]))?;
-            if got != want {
-                bail!(
-                    "{} was trained with another configuration than this experiment's (preset, --steps, --set); \
-                     move it away or pass the same options",
-                    dir.display()
-                );
-            }
-        }
-        if dir.join("final_eval.json").exists() {
-            println!("seed {seed}: done earlier, kept ({})", dir.display());
-            continue;
-        }
         let mut fresh: Vec<String> = ["train", "--algo", "ppo", "--task", s.task, "--log", "--out"]
             .iter()
             .map(|x| x.to_string())
@@ -201,10 +186,9 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
             fresh.push("--set".into());
             fresh.push(x);
         }
-        let a = crate::jobs::continue_args(&dir, "train", fresh)?;
-        if a.contains(&"--resume".to_string()) {
-            println!("seed {seed}: unfinished, resuming from its checkpoint");
-        }
+        let Some(a) = crate::jobs::run_args(&dir, &want, &format!("seed {seed}"), fresh)? else {
+            continue;
+        };
         jobs.push(Job {
             label: format!("seed {seed}"),
             dir: dir.clone(),

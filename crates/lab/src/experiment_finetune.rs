@@ -4,11 +4,11 @@
 //! seed S, pretrain-explorers' `walker-ppo-seedS` (the walker preset, shared with that experiment). Runs go to `runs/experiments/finetune-walker/`, finished ones are
 //! kept (if their configuration is this invocation's), unfinished pretraining runs resume from their checkpoint,
 //! unfinished fine-tuning runs restart. Results in `results/finetune-walker/`.
-use crate::experiment::{ExperimentArgs, csv_rows, last_step, read_evals, recorded_config};
+use crate::experiment::{ExperimentArgs, csv_rows, last_step, read_evals};
 use crate::experiment_pretrain::{WALKER_PPO, cell_run, pretrain_job, rounds_done};
 use crate::jobs::{Job, run_jobs};
 use crate::results::{Curve, Entry, plot, stage, write_summary};
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use bsp_agents::RunConfig;
 use std::path::{Path, PathBuf};
 
@@ -27,37 +27,6 @@ fn thresholds(task: &str) -> [f64; 3] {
         "walker-walk" => [300.0, 500.0, 700.0],
         _ => [150.0, 250.0, 350.0],
     }
-}
-
-/// The arguments that (continue to) make the run in `dir` from `fresh` (this experiment's `bsp` arguments for it),
-/// or None when a finished run with configuration `want` is there. A run of another configuration is refused; an
-/// unfinished one resumes from its checkpoint ([`crate::jobs::continue_args`]).
-fn check_run(
-    dir: &Path,
-    want: &RunConfig,
-    label: &str,
-    fresh: Vec<String>,
-) -> Result<Option<Vec<String>>> {
-    if dir.join("config.toml").exists() {
-        let got = recorded_config(dir, |t| RunConfig::parse(t, &[]))?;
-        if &got != want {
-            bail!(
-                "{} was run with another configuration than this experiment's (--steps, --set, --runs); move it away \
-                 or pass the same options",
-                dir.display()
-            );
-        }
-    }
-    if dir.join("final_eval.json").exists() {
-        println!("{label}: done earlier, kept");
-        return Ok(None);
-    }
-    let kind = fresh[0].clone();
-    let a = crate::jobs::continue_args(dir, &kind, fresh)?;
-    if a.contains(&"--resume".to_string()) {
-        println!("{label}: unfinished, resuming from its checkpoint");
-    }
-    Ok(Some(a))
 }
 
 /// The pretraining run seed `seed` of `pretrained` loads.
@@ -135,7 +104,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
                 let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
                 let label = format!("{task} {variant} seed {seed}");
                 let (want, fresh) = run_spec(args, &runs, task, variant, seed, steps)?;
-                if let Some(a) = check_run(&dir, &want, &label, fresh)? {
+                if let Some(a) = crate::jobs::run_args(&dir, &want, &label, fresh)? {
                     phase2.push(Job {
                         label,
                         log: runs.join(format!("{task}-{variant}-seed{seed}.log")),

@@ -134,11 +134,8 @@ pub(crate) fn pretrain_job(
         }
         // Else it ended before its first checkpoint: `bsp pretrain --out` starts it again in place (it refuses a
         // directory bsp did not make).
-    } else if !bsp_core::rundir::is_empty_dir(dir)? && bsp_core::rundir::marker(dir)?.is_none() {
-        bail!(
-            "{} exists but is not a bsp run directory; bsp will not write into or delete it: move it away",
-            dir.display()
-        );
+    } else {
+        bsp_core::rundir::check_ours(dir, "pretrain")?;
     }
     if a.len() == 2 {
         a.extend([

@@ -15,36 +15,43 @@ pub struct Job {
     pub total: u64,
 }
 
-/// The arguments that continue the unfinished `bsp <kind>` run in `dir` (`kind`: train or finetune): a resume
-/// when it has a checkpoint, else `fresh` (which starts it again in place: the command itself refuses a directory
-/// holding another configuration). A directory that bsp did not make is refused, never deleted.
-pub fn continue_args(dir: &Path, kind: &str, fresh: Vec<String>) -> Result<Vec<String>> {
-    if bsp_core::rundir::is_empty_dir(dir)? {
-        return Ok(fresh);
+/// The arguments that (continue to) make the `bsp train` / `bsp finetune` run in `dir` from `fresh` (this
+/// experiment's arguments for it, `fresh[0]` the command), or None when a finished run with configuration `want`
+/// is there. A run of another configuration is refused; an unfinished one resumes from its checkpoint (or, without
+/// one, `fresh` starts it again in place); a directory that bsp did not make is refused, never deleted.
+pub fn run_args(
+    dir: &Path,
+    want: &bsp_agents::RunConfig,
+    label: &str,
+    fresh: Vec<String>,
+) -> Result<Option<Vec<String>>> {
+    if dir.join("config.toml").exists() {
+        let got =
+            crate::experiment::recorded_config(dir, |t| bsp_agents::RunConfig::parse(t, &[]))?;
+        if &got != want {
+            bail!(
+                "{} was run with another configuration than this experiment's (--steps, --set and the other \
+                 options); move it away or pass the same options",
+                dir.display()
+            );
+        }
     }
-    match bsp_core::rundir::marker(dir)? {
-        None => bail!(
-            "{} exists but is not a bsp run directory (no {}); bsp will not write into or delete it: move it \
-             away",
-            dir.display(),
-            bsp_core::rundir::MARKER
-        ),
-        Some(m) if m.kind != kind => bail!(
-            "{} holds a `bsp {}` run, not a `bsp {kind}` one: move it away",
-            dir.display(),
-            m.kind
-        ),
-        Some(_) => {}
+    if dir.join("final_eval.json").exists() {
+        println!("{label}: done earlier, kept ({})", dir.display());
+        return Ok(None);
     }
+    let kind = fresh[0].clone();
+    bsp_core::rundir::check_ours(dir, &kind)?;
     if bsp_agents::run::latest_checkpoint(dir)?.is_some() {
-        Ok(vec![
-            kind.to_string(),
+        println!("{label}: unfinished, resuming from its checkpoint");
+        Ok(Some(vec![
+            kind,
             "--resume".into(),
             dir.display().to_string(),
             "--log".into(),
-        ])
+        ]))
     } else {
-        Ok(fresh)
+        Ok(Some(fresh))
     }
 }
 

@@ -30,7 +30,10 @@ pub fn save(model: &Dpt, cfg: &DptConfig, dir: &Path) -> Result<(), CheckpointEr
 }
 
 /// A module's weights as safetensors bytes (`at` names the destination in errors).
-fn module_bytes<M: burn::module::Module>(model: &M, at: &Path) -> Result<Vec<u8>, CheckpointError> {
+pub fn module_bytes<M: burn::module::Module>(
+    model: &M,
+    at: &Path,
+) -> Result<Vec<u8>, CheckpointError> {
     let err = |reason: String| CheckpointError {
         path: at.to_path_buf(),
         reason,

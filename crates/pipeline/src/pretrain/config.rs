@@ -408,7 +408,7 @@ impl PretrainConfig {
     pub fn memory_needs(&self) -> Result<Vec<bsp_core::memory::Need>, PipelineError> {
         use bsp_core::memory::Need;
         let body = self.body()?;
-        let ds = body.obs_parts().iter().map(|p| p.1).sum::<usize>() as f64;
+        let ds = body.obs_dim() as f64;
         let da = body.act_dim() as f64;
         let (heads, layers) = (self.dpt.heads as f64, self.dpt.layers as f64);
         let train_tokens = 2.0 * self.dpt_train.windows.h_max as f64;

@@ -26,7 +26,7 @@ pub fn run(
     resume: bool,
     mut on_event: impl FnMut(Event),
 ) -> Result<PathBuf, PipelineError> {
-    let _lock = bsp_core::rundir::claim(out, "pretrain")?;
+    let lock = bsp_core::rundir::claim(out, "pretrain")?;
     let metrics_path = out.join("metrics.jsonl");
     let cfg_path = out.join("config.toml");
     let ckpts = out.join("checkpoints");
@@ -60,7 +60,7 @@ pub fn run(
             )));
         }
         // Empty, or this configuration's run that ended before its first checkpoint: start (again) in place.
-        bsp_core::rundir::clear(&_lock, "pretrain")?;
+        bsp_core::rundir::clear(&lock, "pretrain")?;
         write_atomic(&cfg_path, cfg.to_toml().as_bytes()).map_err(|e| io(&cfg_path, e))?;
         (cfg, None)
     };
@@ -96,33 +96,9 @@ pub fn run(
         let stop = bsp_core::rundir::stop_requested();
         if p.round % p.cfg.checkpoint_every == 0 || p.round == p.cfg.rounds || stop {
             let name = format!("round-{:05}", p.round);
-            // Built beside its final name and renamed into place, so a kill mid-write leaves the older ones.
-            let tmp = ckpts.join(format!(".partial-{name}"));
-            if tmp.exists() {
-                std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
-            }
-            p.save(&tmp)?;
-            let dest = ckpts.join(&name);
-            if dest.exists() {
-                std::fs::remove_dir_all(&dest).map_err(|e| io(&dest, e))?;
-            }
-            std::fs::rename(&tmp, &dest).map_err(|e| io(&dest, e))?;
+            // The newest two are kept; a kill mid-write leaves the older ones.
+            bsp_core::rundir::write_checkpoint(&ckpts, &name, "round-", 2, |tmp| p.save(tmp))?;
             write_atomic(&ckpts.join("latest"), name.as_bytes()).map_err(|e| io(&ckpts, e))?;
-            // The newest two are kept.
-            let mut rounds: Vec<_> = std::fs::read_dir(&ckpts)
-                .map_err(|e| io(&ckpts, e))?
-                .flatten()
-                .map(|e| e.path())
-                .filter(|p| {
-                    p.file_name()
-                        .and_then(|n| n.to_str())
-                        .is_some_and(|n| n.starts_with("round-"))
-                })
-                .collect();
-            rounds.sort();
-            for old in &rounds[..rounds.len().saturating_sub(2)] {
-                std::fs::remove_dir_all(old).map_err(|e| io(old, e))?;
-            }
             // The DPT for fine-tuning, beside the checkpoint.
             let dpt = out.join("dpt");
             bsp_nn::checkpoint::save(p.dpt(), &p.dpt_config, &dpt)?;
