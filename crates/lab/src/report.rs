@@ -27,8 +27,9 @@ fn anchors_dir() -> PathBuf {
     crate::repo_root().join("anchors")
 }
 
-/// Mean over seeds per step of an anchor CSV (`step,reward,seed`), steps converted to control steps (x2: the
-/// TD-MPC2 results count policy steps with action repeat 2).
+/// Mean over seeds per step of an anchor CSV (`step,reward,seed`). The TD-MPC2 authors' steps already count
+/// environment control steps (their action repeat of 2 is multiplied back in before the CSVs are written;
+/// nicklashansen/tdmpc2 issue #45), the unit of our `step`: they are used as they are.
 fn anchor_curve(path: &Path) -> Result<Vec<(f64, f64)>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
@@ -42,7 +43,7 @@ fn anchor_curve(path: &Path) -> Result<Vec<(f64, f64)>> {
         let r: f64 = f[1]
             .parse()
             .with_context(|| format!("{}: reward", path.display()))?;
-        let e = by.entry((step * 2.0) as u64).or_insert((0.0, 0));
+        let e = by.entry(step as u64).or_insert((0.0, 0));
         e.0 += r;
         e.1 += 1;
     }
@@ -241,8 +242,8 @@ pub fn run(args: ReportArgs) -> Result<()> {
     configs.sort();
     let readme = std::fs::read_to_string(dir.join("README.md")).unwrap_or_default();
     let anchors_text = "Published anchors (from `anchors/`, not produced here): TD-MPC2 and SAC curves are the TD-MPC2 \
-        authors' per-seed results averaged over seeds; their steps count policy steps with action repeat 2 and are \
-        doubled here to control steps. URLB's ICM and CIC numbers are returns after 2M reward-free pretraining steps \
+        authors' per-seed results averaged over seeds; their steps count environment control steps (action \
+        repeat multiplied in by the authors), the unit of the curves here. URLB's ICM and CIC numbers are returns after 2M reward-free pretraining steps \
         and 100k DDPG fine-tuning steps, drawn as horizontal lines.";
     // Markdown.
     let mut md = format!(
@@ -332,6 +333,28 @@ pub fn run(args: ReportArgs) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
+    /// The TD-MPC2 authors' SAC on walker-stand: rows `100000,209.7,3`, `100000,424.5,2`, `100000,390.1,1` (341.4
+    /// on average, the issue's "341 at 100k"). Their steps are environment steps: the mean lands at 100k, not 200k.
+    #[test]
+    fn anchor_steps_are_environment_steps_as_written() {
+        let path = super::anchors_dir().join("tdmpc2-results/sac/walker-stand.csv");
+        let curve = super::anchor_curve(&path).unwrap();
+        let at = |s: f64| curve.iter().find(|p| p.0 == s).map(|p| p.1);
+        let y = at(100_000.0).expect("a point at step 100000");
+        assert!((y - (209.7 + 424.5 + 390.1) / 3.0).abs() < 1e-9, "{y}");
+        assert_eq!(
+            curve.last().map(|p| p.0),
+            Some(4_000_000.0),
+            "the CSV's last row is at 4M"
+        );
+        let tdmpc2 = super::anchor_curve(
+            &super::anchors_dir().join("tdmpc2-results/tdmpc2/walker-stand.csv"),
+        )
+        .unwrap();
+        let y = tdmpc2.iter().find(|p| p.0 == 100_000.0).unwrap().1;
+        assert!((y - 981.2).abs() < 0.1, "TD-MPC2 walker-stand at 100k: {y}");
+    }
+
     #[test]
     fn base64_matches_the_rfc_examples() {
         for (i, o) in [
