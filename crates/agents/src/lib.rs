@@ -12,8 +12,10 @@ pub mod loss;
 pub mod nets;
 pub mod policy;
 pub mod ppo;
+pub mod qnet;
 pub mod rollout;
 pub mod run;
+pub mod sac;
 
 pub use config::{Engine, RunConfig};
 pub use error::AgentError;

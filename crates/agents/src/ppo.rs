@@ -194,6 +194,63 @@ pub struct Pretrained {
     pub source: String,
 }
 
+/// Refuses a pretrained backbone that does not fit the actor: another body's (named, with the command that
+/// pretrains this one) or another architecture (each differing key named). `want` is the actor's DPT
+/// configuration for the task's dimensions.
+pub fn check_pretrained(
+    p: &Pretrained,
+    want: &DptConfig,
+    task: &str,
+    body: bsp_env::Body,
+) -> Result<(), AgentError> {
+    let (ds, da) = (want.obs_dim, want.act_dim);
+    // The next-state query's parameterisation is not the actor's business (it reads the backbone only).
+    let want = DptConfig {
+        next_state_residual: p.config.next_state_residual,
+        ..want.clone()
+    };
+    if (p.config.obs_dim, p.config.act_dim) != (ds, da) {
+        let body_of = |o: usize, a: usize| {
+            bsp_env::Body::ALL
+                .iter()
+                .find(|b| b.obs_dim() == o && b.act_dim() == a)
+                .map_or("another body".to_string(), |b| format!("the {b} body"))
+        };
+        return Err(AgentError::Config(format!(
+            "{}: this DPT was pretrained on {} ({} observation, {} action values), but {} is a task of \
+             {} ({ds}, {da}): a backbone only transfers within its body; pretrain on this task's body \
+             (`bsp pretrain --body {}`)",
+            p.source,
+            body_of(p.config.obs_dim, p.config.act_dim),
+            p.config.obs_dim,
+            p.config.act_dim,
+            task,
+            body_of(ds, da),
+            body
+        )));
+    }
+    if p.config != want {
+        let (a, b) = (
+            serde_json::to_value(&p.config).expect("serialises"),
+            serde_json::to_value(&want).expect("serialises"),
+        );
+        let diff: Vec<String> = a
+            .as_object()
+            .expect("a struct")
+            .iter()
+            .filter(|(k, v)| b.get(k.as_str()) != Some(v))
+            .map(|(k, v)| format!("{k}: pretrained {v}, actor.dpt {}", b[k.as_str()]))
+            .collect();
+        return Err(AgentError::Config(format!(
+            "{}: the pretrained DPT's architecture differs from actor.dpt ({}); set actor.dpt to the \
+             pretraining run's [dpt] section",
+            p.source,
+            diff.join("; ")
+        )));
+    }
+    Ok(())
+}
+
 /// Everything of a [`Ppo`] between two iterations that its weights, optimiser moments and normaliser do not hold:
 /// counters, the current observations and episode tallies, every random stream, the reward scaler, the DPT actor's
 /// histories and both vector envs' full state. With those three files it resumes the run bit for bit.
@@ -302,50 +359,7 @@ impl Ppo {
             (Some(p), Some(_)) => {
                 // Stage 2 (spec 3.3): the pretrained backbone and the normaliser it was trained with; the action
                 // head and the critic stay fresh.
-                // The next-state query's parameterisation is not the actor's business (it reads the backbone only).
-                let want = DptConfig {
-                    next_state_residual: p.config.next_state_residual,
-                    ..cfg.actor.dpt.config(ds, da)
-                };
-                if (p.config.obs_dim, p.config.act_dim) != (ds, da) {
-                    let body = |o: usize, a: usize| {
-                        bsp_env::Body::ALL
-                            .iter()
-                            .find(|b| b.obs_dim() == o && b.act_dim() == a)
-                            .map_or("another body".to_string(), |b| format!("the {b} body"))
-                    };
-                    return Err(AgentError::Config(format!(
-                        "{}: this DPT was pretrained on {} ({} observation, {} action values), but {} is a task of \
-                         {} ({ds}, {da}): a backbone only transfers within its body; pretrain on this task's body \
-                         (`bsp pretrain --body {}`)",
-                        p.source,
-                        body(p.config.obs_dim, p.config.act_dim),
-                        p.config.obs_dim,
-                        p.config.act_dim,
-                        cfg.env.task,
-                        body(ds, da),
-                        spec.body
-                    )));
-                }
-                if p.config != want {
-                    let (a, b) = (
-                        serde_json::to_value(&p.config).expect("serialises"),
-                        serde_json::to_value(&want).expect("serialises"),
-                    );
-                    let diff: Vec<String> = a
-                        .as_object()
-                        .expect("a struct")
-                        .iter()
-                        .filter(|(k, v)| b.get(k.as_str()) != Some(v))
-                        .map(|(k, v)| format!("{k}: pretrained {v}, actor.dpt {}", b[k.as_str()]))
-                        .collect();
-                    return Err(AgentError::Config(format!(
-                        "{}: the pretrained DPT's architecture differs from actor.dpt ({}); set actor.dpt to the \
-                         pretraining run's [dpt] section",
-                        p.source,
-                        diff.join("; ")
-                    )));
-                }
+                check_pretrained(&p, &cfg.actor.dpt.config(ds, da), &cfg.env.task, spec.body)?;
                 let ActorNet::Dpt(a) = &mut model.actor else {
                     return Err(AgentError::Config(
                         "a pretrained backbone needs actor.kind = \"dpt\"".into(),

@@ -10,10 +10,185 @@
 use crate::RunConfig;
 use crate::error::AgentError;
 use crate::ppo::{EvalResult, Ppo, PpoState, Pretrained, UpdateStats};
+use crate::sac::{Sac, SacRunConfig, SacStats};
 use bsp_core::write_atomic;
 use burn::tensor::Device;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+
+/// What an agent's iteration logged, as the run loop and the command line read it.
+pub trait RunStats {
+    /// Environment control steps so far.
+    fn step(&self) -> usize;
+    /// Mean return of the episodes that ended during the iteration.
+    fn episodic_return(&self) -> Option<f64>;
+    fn sps(&self) -> f64;
+    /// One line for `--log`.
+    fn line(&self) -> String;
+}
+
+impl RunStats for UpdateStats {
+    fn step(&self) -> usize {
+        self.step
+    }
+    fn episodic_return(&self) -> Option<f64> {
+        self.episodic_return
+    }
+    fn sps(&self) -> f64 {
+        self.sps
+    }
+    fn line(&self) -> String {
+        let ret = self
+            .episodic_return
+            .map_or("-".into(), |r| format!("{r:.1}"));
+        format!(
+            "update {} step {} return {ret} sps {:.0} kl {:.4} clip {:.3} ev {:.3} log_std {:.3} sat {:.3}",
+            self.update,
+            self.step,
+            self.sps,
+            self.approx_kl,
+            self.clip_fraction,
+            self.explained_variance,
+            self.log_std_mean,
+            self.action_saturation
+        )
+    }
+}
+
+impl RunStats for SacStats {
+    fn step(&self) -> usize {
+        self.step
+    }
+    fn episodic_return(&self) -> Option<f64> {
+        self.episodic_return
+    }
+    fn sps(&self) -> f64 {
+        self.sps
+    }
+    fn line(&self) -> String {
+        let ret = self
+            .episodic_return
+            .map_or("-".into(), |r| format!("{r:.1}"));
+        format!(
+            "iteration {} step {} return {ret} sps {:.0} critic {:.4} actor {:.3} alpha {:.4} q {:.2} entropy {:.3}",
+            self.update,
+            self.step,
+            self.sps,
+            self.critic_loss,
+            self.actor_loss,
+            self.alpha,
+            self.q_mean,
+            self.entropy
+        )
+    }
+}
+
+/// What the run loop needs of an agent: iterations, evaluations, its state in and out of a checkpoint directory.
+pub trait Agent {
+    type Stats: RunStats + serde::Serialize;
+    fn steps(&self) -> usize;
+    fn updates(&self) -> usize;
+    fn total_steps(&self) -> usize;
+    /// Control steps between evaluations (0: only at the end).
+    fn eval_every(&self) -> usize;
+    fn eval_episodes(&self) -> usize;
+    fn iterate(&mut self) -> Result<Self::Stats, AgentError>;
+    /// The divergence guard after an iteration (a non-finite loss is caught inside it).
+    fn check_finite(&self, stats: &Self::Stats) -> Result<(), AgentError>;
+    fn evaluate(&mut self) -> Result<EvalResult, AgentError>;
+    /// `checkpoints/final/`: weights, normaliser, configuration.
+    fn save_final(&self, dir: &Path) -> Result<(), AgentError>;
+    /// A step checkpoint's agent files.
+    fn save_state(&self, dir: &Path) -> Result<(), AgentError>;
+    fn load_state(&mut self, dir: &Path) -> Result<(), AgentError>;
+    /// What to change when training diverged.
+    fn divergence_hint(&self) -> &'static str;
+}
+
+impl Agent for Ppo {
+    type Stats = UpdateStats;
+    fn steps(&self) -> usize {
+        self.steps
+    }
+    fn updates(&self) -> usize {
+        self.updates
+    }
+    fn total_steps(&self) -> usize {
+        self.cfg.total_steps
+    }
+    fn eval_every(&self) -> usize {
+        self.cfg.eval.every
+    }
+    fn eval_episodes(&self) -> usize {
+        self.cfg.eval.episodes
+    }
+    fn iterate(&mut self) -> Result<UpdateStats, AgentError> {
+        Ppo::iterate(self)
+    }
+    fn check_finite(&self, stats: &UpdateStats) -> Result<(), AgentError> {
+        check_finite_update(self, stats)
+    }
+    fn evaluate(&mut self) -> Result<EvalResult, AgentError> {
+        Ppo::evaluate(self)
+    }
+    fn save_final(&self, dir: &Path) -> Result<(), AgentError> {
+        save_checkpoint(self, dir)
+    }
+    fn save_state(&self, tmp: &Path) -> Result<(), AgentError> {
+        save_checkpoint(self, tmp)?;
+        bsp_nn::optim::save_moments(
+            &tmp.join("optim.safetensors"),
+            &self.optimizer().export(&self.model),
+        )?;
+        write_json(&tmp.join(STATE), &self.state()?)
+    }
+    fn load_state(&mut self, dir: &Path) -> Result<(), AgentError> {
+        load_step(self, dir)
+    }
+    fn divergence_hint(&self) -> &'static str {
+        "Lower ppo.lr"
+    }
+}
+
+impl Agent for Sac {
+    type Stats = SacStats;
+    fn steps(&self) -> usize {
+        self.steps
+    }
+    fn updates(&self) -> usize {
+        self.gradient_steps
+    }
+    fn total_steps(&self) -> usize {
+        self.cfg.total_steps
+    }
+    fn eval_every(&self) -> usize {
+        self.cfg.eval.every
+    }
+    fn eval_episodes(&self) -> usize {
+        self.cfg.eval.episodes
+    }
+    fn iterate(&mut self) -> Result<SacStats, AgentError> {
+        Sac::iterate(self)
+    }
+    fn check_finite(&self, _: &SacStats) -> Result<(), AgentError> {
+        Sac::check_finite(self)
+    }
+    fn evaluate(&mut self) -> Result<EvalResult, AgentError> {
+        Sac::evaluate(self)
+    }
+    fn save_final(&self, dir: &Path) -> Result<(), AgentError> {
+        self.save_weights(dir)
+    }
+    fn save_state(&self, dir: &Path) -> Result<(), AgentError> {
+        Sac::save_state(self, dir)
+    }
+    fn load_state(&mut self, dir: &Path) -> Result<(), AgentError> {
+        Sac::load_state(self, dir)
+    }
+    fn divergence_hint(&self) -> &'static str {
+        "Lower sac.critic_lr / sac.actor_lr"
+    }
+}
 
 /// What the caller is told as the run goes.
 pub enum Event<'a> {
@@ -22,7 +197,7 @@ pub enum Event<'a> {
         step: usize,
         note: Option<String>,
     },
-    Update(&'a UpdateStats),
+    Update(&'a dyn RunStats),
     Eval(&'a EvalResult),
     /// A checkpoint was written at this step.
     Checkpoint {
@@ -105,21 +280,21 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, AgentErro
 
 /// Writes the full state into `out/checkpoints/step-<steps>` (built beside it, renamed into place) and keeps the
 /// newest `keep`.
-fn save_step(ppo: &Ppo, out: &Path, progress: &Progress, keep: usize) -> Result<(), AgentError> {
-    let name = format!("{STEP}{:010}", ppo.steps);
+fn save_step<A: Agent>(
+    agent: &A,
+    out: &Path,
+    progress: &Progress,
+    keep: usize,
+) -> Result<(), AgentError> {
+    let name = format!("{STEP}{:010}", agent.steps());
     bsp_core::rundir::write_checkpoint(&out.join("checkpoints"), &name, STEP, keep, |tmp| {
-        save_checkpoint(ppo, tmp)?;
-        bsp_nn::optim::save_moments(
-            &tmp.join("optim.safetensors"),
-            &ppo.optimizer().export(&ppo.model),
-        )?;
-        write_json(&tmp.join(STATE), &ppo.state()?)?;
+        agent.save_state(tmp)?;
         write_json(&tmp.join(PROGRESS), progress)
     })
 }
 
 /// Puts the state of checkpoint `dir` into `ppo` (built from the run's configuration).
-fn load_step(ppo: &mut Ppo, dir: &Path) -> Result<Progress, AgentError> {
+fn load_step(ppo: &mut Ppo, dir: &Path) -> Result<(), AgentError> {
     let ds = ppo.envs_spec().obs_dim;
     let da = ppo.envs_spec().act_dim;
     let fresh = Ppo::init_model(&ppo.cfg, ds, da, &ppo.device())?;
@@ -130,8 +305,7 @@ fn load_step(ppo: &mut Ppo, dir: &Path) -> Result<Progress, AgentError> {
     let state: PpoState = read_json(&dir.join(STATE))?;
     let (steps, updates) = (state.steps, state.updates);
     ppo.restore(model, moments, normalizer, steps, updates)?;
-    ppo.set_state(state)?;
-    read_json(&dir.join(PROGRESS))
+    ppo.set_state(state)
 }
 
 /// Cuts `path` back to `len` bytes (the lines past a checkpoint are from updates that will run again).
@@ -154,7 +328,7 @@ fn truncate(path: &Path, len: u64) -> Result<(), AgentError> {
 
 /// The divergence guard after an update: its gradient norm, every parameter and the observations it leaves must
 /// be finite (a non-finite loss is caught inside the update). Returns the stats, or which tensor went bad.
-fn check_finite_update(ppo: &Ppo, stats: UpdateStats) -> Result<UpdateStats, AgentError> {
+fn check_finite_update(ppo: &Ppo, stats: &UpdateStats) -> Result<(), AgentError> {
     if !stats.grad_norm.is_finite() {
         return Err(AgentError::NonFinite(format!(
             "gradient: update {} had a non-finite gradient norm ({})",
@@ -178,17 +352,17 @@ fn check_finite_update(ppo: &Ppo, stats: UpdateStats) -> Result<UpdateStats, Age
             i % ds
         )));
     }
-    Ok(stats)
+    Ok(())
 }
 
 /// Writes `out/diverged.json` (what went non-finite and where, the step, the last finite update's statistics and
 /// the checkpoint to go back to) and returns the error that ends the run.
-fn diverged(out: &Path, ppo: &Ppo, msg: &str, last: Option<&UpdateStats>) -> AgentError {
+fn diverged<A: Agent>(out: &Path, ppo: &A, msg: &str, last: Option<&A::Stats>) -> AgentError {
     let checkpoint = latest_checkpoint(out).ok().flatten();
     let report = serde_json::json!({
         "what": msg,
-        "step": ppo.steps,
-        "update": ppo.updates,
+        "step": ppo.steps(),
+        "update": ppo.updates(),
         "last_finite_update": last,
         "last_checkpoint": checkpoint.as_ref().map(|c| c.display().to_string()),
     });
@@ -204,15 +378,16 @@ fn diverged(out: &Path, ppo: &Ppo, msg: &str, last: Option<&UpdateStats>) -> Age
         None => "no checkpoint was written before it".into(),
     };
     AgentError::NonFinite(format!(
-        "training diverged at step {}: {msg}; diagnostics in {}{}; {resume}. Lower ppo.lr, or check the \
-         observations and rewards",
-        ppo.steps,
+        "training diverged at step {}: {msg}; diagnostics in {}{}; {resume}. {}, or check the observations \
+         and rewards",
+        ppo.steps(),
         path.display(),
         if written.is_err() {
             " (could not be written)"
         } else {
             ""
         },
+        ppo.divergence_hint(),
     ))
 }
 
@@ -227,11 +402,41 @@ pub fn train(
     out: &Path,
     pretrained: Option<Pretrained>,
     opts: &RunOptions,
+    on_event: impl FnMut(Event),
+) -> Result<EvalResult, AgentError> {
+    let toml = cfg.to_toml();
+    run(
+        out,
+        toml,
+        opts,
+        || Ppo::new(cfg, Device::flex().autodiff(), pretrained),
+        on_event,
+    )
+}
+
+/// [`train`] for a SAC run (`bsp_agents::sac`): the same directory, logs, checkpoints and resume.
+pub fn train_sac(
+    cfg: SacRunConfig,
+    out: &Path,
+    pretrained: Option<Pretrained>,
+    opts: &RunOptions,
+    on_event: impl FnMut(Event),
+) -> Result<EvalResult, AgentError> {
+    let toml = cfg.to_toml();
+    run(out, toml, opts, || Sac::new(cfg, pretrained), on_event)
+}
+
+/// The run loop of every agent: `toml` is the resolved configuration, `build` makes the agent from it (called
+/// once the directory is claimed and checked).
+fn run<A: Agent>(
+    out: &Path,
+    toml: String,
+    opts: &RunOptions,
+    build: impl FnOnce() -> Result<A, AgentError>,
     mut on_event: impl FnMut(Event),
 ) -> Result<EvalResult, AgentError> {
     let lock = bsp_core::rundir::claim(out, opts.kind)?;
     let cpath = out.join("config.toml");
-    let toml = cfg.to_toml();
     let recorded = std::fs::read_to_string(&cpath).ok();
     let fpath = out.join("final_eval.json");
     let resume_msg = format!("bsp {} --resume {}", opts.kind, out.display());
@@ -291,19 +496,20 @@ pub fn train(
         bsp_core::rundir::clear(&lock, opts.kind)?;
         write_atomic(&cpath, toml.as_bytes()).map_err(|e| io(&cpath, e))?;
     }
-    let mut ppo = Ppo::new(cfg, Device::flex().autodiff(), pretrained)?;
+    let mut ppo = build()?;
     let mpath = out.join("metrics.jsonl");
     let epath = out.join("eval.csv");
-    let every = ppo.cfg.eval.every;
+    let every = ppo.eval_every();
     let (mut next_eval, mut last) = match &start_from {
         Some(dir) => {
-            let p = load_step(&mut ppo, dir)?;
+            ppo.load_state(dir)?;
+            let p: Progress = read_json(&dir.join(PROGRESS))?;
             truncate(&mpath, p.metrics_bytes)?;
             truncate(&epath, p.eval_bytes)?;
             (p.next_eval, p.last)
         }
         None => {
-            let k = ppo.cfg.eval.episodes;
+            let k = ppo.eval_episodes();
             let header: Vec<String> = (0..k).map(|i| format!("return_{i}")).collect();
             std::fs::write(&epath, format!("step,mean,{}\n", header.join(",")))
                 .map_err(|e| io(&epath, e))?;
@@ -334,7 +540,7 @@ pub fn train(
             .map_err(|x| io(&epath, x))
     };
     on_event(Event::Start {
-        step: ppo.steps,
+        step: ppo.steps(),
         note,
     });
     if start_from.is_none() {
@@ -345,9 +551,9 @@ pub fn train(
         last = first;
     }
     let mut last_checkpoint = std::time::Instant::now();
-    let mut last_stats: Option<UpdateStats> = None;
-    while ppo.steps < ppo.cfg.total_steps {
-        let stats = match ppo.iterate().and_then(|s| check_finite_update(&ppo, s)) {
+    let mut last_stats: Option<A::Stats> = None;
+    while ppo.steps() < ppo.total_steps() {
+        let stats = match ppo.iterate().and_then(|s| ppo.check_finite(&s).map(|()| s)) {
             Ok(s) => s,
             Err(AgentError::NonFinite(msg)) => {
                 return Err(diverged(out, &ppo, &msg, last_stats.as_ref()));
@@ -360,9 +566,9 @@ pub fn train(
             .map_err(|e| io(&mpath, e))?;
         on_event(Event::Update(&stats));
         last_stats = Some(stats);
-        let end = ppo.steps >= ppo.cfg.total_steps;
-        if (every > 0 && ppo.steps >= next_eval) || end {
-            while every > 0 && next_eval <= ppo.steps {
+        let end = ppo.steps() >= ppo.total_steps();
+        if (every > 0 && ppo.steps() >= next_eval) || end {
+            while every > 0 && next_eval <= ppo.steps() {
                 next_eval += every;
             }
             last = ppo.evaluate()?;
@@ -378,17 +584,17 @@ pub fn train(
                 last: last.clone(),
             };
             save_step(&ppo, out, &progress, opts.keep)?;
-            on_event(Event::Checkpoint { step: ppo.steps });
+            on_event(Event::Checkpoint { step: ppo.steps() });
             last_checkpoint = std::time::Instant::now();
             if stop {
                 return Err(AgentError::Stopped(format!(
                     "stopped by a signal at step {}; checkpoint written; continue with `{resume_msg}`",
-                    ppo.steps
+                    ppo.steps()
                 )));
             }
         }
     }
-    save_checkpoint(&ppo, &out.join("checkpoints").join("final"))?;
+    ppo.save_final(&out.join("checkpoints").join("final"))?;
     write_atomic(
         &fpath,
         serde_json::to_string_pretty(&last)

@@ -1,20 +1,51 @@
-//! `bsp train --algo ppo --task T`: a PPO run into a run directory (see `bsp_agents::run`).
+//! `bsp train --algo ppo|sac --task T`: a PPO or SAC run into a run directory (see `bsp_agents::run`);
+//! `bsp finetune --algo ppo|sac`: the same with a DPT actor from a pretraining run or random init.
 use anyhow::{Context, Result};
 use bsp_agents::RunConfig;
 use bsp_agents::run::{Event, RunOptions};
+use bsp_agents::sac::SacRunConfig;
 use clap::{Args, ValueEnum};
 use std::path::PathBuf;
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum Algo {
     Ppo,
+    Sac,
+}
+
+/// A resolved configuration of either algorithm.
+pub enum Cfg {
+    Ppo(RunConfig),
+    Sac(SacRunConfig),
+}
+
+impl Cfg {
+    fn task(&self) -> &str {
+        match self {
+            Cfg::Ppo(c) => &c.env.task,
+            Cfg::Sac(c) => &c.env.task,
+        }
+    }
+    fn seed(&self) -> u64 {
+        match self {
+            Cfg::Ppo(c) => c.seed,
+            Cfg::Sac(c) => c.seed,
+        }
+    }
+    fn total_steps(&self) -> usize {
+        match self {
+            Cfg::Ppo(c) => c.total_steps,
+            Cfg::Sac(c) => c.total_steps,
+        }
+    }
 }
 
 #[derive(Args)]
 pub struct TrainArgs {
     #[arg(long, value_enum, default_value = "ppo")]
     pub algo: Algo,
-    /// Task; its preset (configs/ppo/<task>.toml) is the base configuration unless --config is given.
+    /// Task; its preset (configs/ppo/<task>.toml, configs/sac/<task>.toml) is the base configuration unless
+    /// --config is given.
     #[arg(long, default_value = "walker-stand")]
     pub task: String,
     /// A TOML configuration file (replaces the preset).
@@ -23,7 +54,7 @@ pub struct TrainArgs {
     /// Overrides, e.g. --set ppo.lr=1e-4 --set seed=3 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
-    /// Run directory; default runs/ppo-<task>-seed<seed>.
+    /// Run directory; default runs/<algo>-<task>-seed<seed>.
     #[arg(long)]
     pub out: Option<PathBuf>,
     #[command(flatten)]
@@ -67,7 +98,7 @@ impl RunFlags {
 }
 
 /// The recorded configuration of the run in `dir`, for `--resume` (refusing the options that would change it).
-fn resumed_config(dir: &std::path::Path, given: &[(&str, bool)]) -> Result<RunConfig> {
+fn resumed_config(dir: &std::path::Path, given: &[(&str, bool)]) -> Result<Cfg> {
     if let Some((flag, _)) = given.iter().find(|(_, set)| *set) {
         anyhow::bail!(
             "--resume continues a run with its own config.toml; {flag} cannot be given beside it"
@@ -81,11 +112,15 @@ fn resumed_config(dir: &std::path::Path, given: &[(&str, bool)]) -> Result<RunCo
             dir.display()
         )
     })?;
-    Ok(RunConfig::parse(&text, &[]).with_context(|| format!("{}", p.display()))?)
+    let at = || format!("{}", p.display());
+    Ok(if bsp_agents::sac::is_sac(&text) {
+        Cfg::Sac(SacRunConfig::parse(&text, &[]).with_context(at)?)
+    } else {
+        Cfg::Ppo(RunConfig::parse(&text, &[]).with_context(at)?)
+    })
 }
 
 pub fn run(args: TrainArgs) -> Result<()> {
-    let Algo::Ppo = args.algo;
     let opts = args.run.options("train")?;
     if let Some(dir) = &args.run.resume {
         let cfg = resumed_config(
@@ -96,31 +131,41 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 ("--out", args.out.is_some()),
             ],
         )?;
-        return train_into(cfg, dir, &opts, args.run.log(), "ppo");
+        let label = match cfg {
+            Cfg::Ppo(_) => "ppo",
+            Cfg::Sac(_) => "sac",
+        };
+        return train_into(cfg, dir, &opts, args.run.log(), label);
     }
     bsp_pipeline::finetune::refuse_flag_keys(&args.sets, &[("env.task", "--task")])?;
     let mut sets = vec![format!("env.task={:?}", args.task)];
     sets.extend(args.sets.iter().cloned());
-    let text = bsp_pipeline::config_text(
-        args.config.as_deref(),
-        bsp_agents::config::preset(&args.task),
-        || {
-            format!(
-                "no preset for task {:?} (presets: walker-stand, walker-walk, walker-run); pass --config FILE",
-                args.task
-            )
-        },
-    )?;
-    let cfg = RunConfig::parse(&text, &sets)?;
-    let out = args
-        .out
-        .unwrap_or_else(|| PathBuf::from(format!("runs/ppo-{}-seed{}", cfg.env.task, cfg.seed)));
-    train_into(cfg, &out, &opts, args.run.log(), "ppo")
+    let (preset, label) = match args.algo {
+        Algo::Ppo => (bsp_agents::config::preset(&args.task), "ppo"),
+        Algo::Sac => (bsp_agents::sac::preset(&args.task), "sac"),
+    };
+    let text = bsp_pipeline::config_text(args.config.as_deref(), preset, || {
+        format!(
+            "no {label} preset for task {:?} (presets: walker-stand, walker-walk, walker-run); pass --config FILE",
+            args.task
+        )
+    })?;
+    let cfg = match args.algo {
+        Algo::Ppo => Cfg::Ppo(RunConfig::parse(&text, &sets)?),
+        Algo::Sac => Cfg::Sac(SacRunConfig::parse(&text, &sets)?),
+    };
+    let out = args.out.unwrap_or_else(|| {
+        PathBuf::from(format!("runs/{label}-{}-seed{}", cfg.task(), cfg.seed()))
+    });
+    train_into(cfg, &out, &opts, args.run.log(), label)
 }
 
 #[derive(Args)]
 pub struct FinetuneArgs {
-    /// Task; its preset (configs/finetune/<task>.toml) is the base configuration unless --config is given.
+    /// The fine-tuning algorithm: PPO (preset configs/finetune/<task>.toml) or SAC (configs/finetune/sac/<task>.toml).
+    #[arg(long, value_enum, default_value = "ppo")]
+    pub algo: Algo,
+    /// Task; its preset is the base configuration unless --config is given.
     #[arg(long, default_value = "walker-stand")]
     pub task: String,
     /// A pretraining run directory (its dpt/ is loaded), or `random` for a fresh backbone.
@@ -132,7 +177,8 @@ pub struct FinetuneArgs {
     /// Overrides, e.g. --set finetune.freeze_backbone_updates=5 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
-    /// Run directory; default runs/finetune-<task>-<pretrained|random>-seed<seed>.
+    /// Run directory; default runs/finetune-<task>-<pretrained|random>-seed<seed> (with SAC:
+    /// runs/finetune-sac-...).
     #[arg(long)]
     pub out: Option<PathBuf>,
     #[command(flatten)]
@@ -157,7 +203,19 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         .init
         .as_deref()
         .expect("clap requires --init without --resume");
-    let cfg = bsp_pipeline::finetune::config(&args.task, init, args.config.as_deref(), &args.sets)?;
+    let (task, config, sets) = (&args.task, args.config.as_deref(), &args.sets);
+    let (cfg, algo) = match args.algo {
+        Algo::Ppo => (
+            Cfg::Ppo(bsp_pipeline::finetune::config(task, init, config, sets)?),
+            "",
+        ),
+        Algo::Sac => (
+            Cfg::Sac(bsp_pipeline::finetune::sac_config(
+                task, init, config, sets,
+            )?),
+            "sac-",
+        ),
+    };
     let arm = if init == "random" {
         "random"
     } else {
@@ -165,8 +223,9 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
     };
     let out = args.out.unwrap_or_else(|| {
         PathBuf::from(format!(
-            "runs/finetune-{}-{arm}-seed{}",
-            cfg.env.task, cfg.seed
+            "runs/finetune-{algo}{}-{arm}-seed{}",
+            cfg.task(),
+            cfg.seed()
         ))
     });
     train_into(cfg, &out, &opts, args.run.log(), arm)
@@ -174,13 +233,13 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
 
 /// Trains `cfg` into `out` with a progress bar (or one line per update with `log`).
 fn train_into(
-    cfg: RunConfig,
+    cfg: Cfg,
     out: &std::path::Path,
     opts: &RunOptions,
     log: bool,
     label: &str,
 ) -> Result<()> {
-    let total = cfg.total_steps as u64;
+    let total = cfg.total_steps() as u64;
     let bar = if log {
         indicatif::ProgressBar::hidden()
     } else {
@@ -191,11 +250,11 @@ fn train_into(
             .expect("valid template"),
         )
     };
-    bar.set_prefix(format!("{label} {} seed {}", cfg.env.task, cfg.seed));
+    bar.set_prefix(format!("{label} {} seed {}", cfg.task(), cfg.seed()));
     let mut last_eval = f64::NAN;
     let start = std::time::Instant::now();
     // The pipeline's train: it loads the backbone when finetune.init names a pretraining run.
-    let result = bsp_pipeline::finetune::train(cfg, out, opts, |e| match e {
+    let on_event = |e: Event| match e {
         Event::Start { step, note } => {
             bar.set_position(step as u64);
             if let Some(n) = note {
@@ -211,21 +270,16 @@ fn train_into(
             }
         }
         Event::Update(s) => {
-            bar.set_position(s.step as u64);
-            let ret = s.episodic_return.map_or("-".into(), |r| format!("{r:.1}"));
-            bar.set_message(format!("return {ret} eval {last_eval:.1} sps {:.0}", s.sps));
+            bar.set_position(s.step() as u64);
+            let ret = s
+                .episodic_return()
+                .map_or("-".into(), |r| format!("{r:.1}"));
+            bar.set_message(format!(
+                "return {ret} eval {last_eval:.1} sps {:.0}",
+                s.sps()
+            ));
             if log {
-                println!(
-                    "update {} step {} return {ret} sps {:.0} kl {:.4} clip {:.3} ev {:.3} log_std {:.3} sat {:.3}",
-                    s.update,
-                    s.step,
-                    s.sps,
-                    s.approx_kl,
-                    s.clip_fraction,
-                    s.explained_variance,
-                    s.log_std_mean,
-                    s.action_saturation
-                );
+                println!("{}", s.line());
             }
         }
         Event::Eval(r) => {
@@ -234,7 +288,11 @@ fn train_into(
                 println!("eval step {} mean return {:.1}", r.step, r.mean);
             }
         }
-    })?;
+    };
+    let result = match cfg {
+        Cfg::Ppo(c) => bsp_pipeline::finetune::train(c, out, opts, on_event)?,
+        Cfg::Sac(c) => bsp_pipeline::finetune::train_sac(c, out, opts, on_event)?,
+    };
     bar.finish_and_clear();
     println!(
         "final eval at {} steps: mean return {:.1} over {} episodes ({:.0} s); run directory {}",

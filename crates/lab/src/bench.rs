@@ -29,6 +29,8 @@ pub enum BenchCommand {
     Ppo(crate::bench_ppo::PpoBenchArgs),
     /// Resident memory of a bsp command sampled over its run (CSV, plot, summary JSON).
     Memory(crate::bench_memory::MemoryArgs),
+    /// SAC env steps per second against Stable-Baselines3's SAC at its defaults.
+    Sac(crate::bench_sac::SacBenchArgs),
 }
 
 #[derive(Args)]
@@ -652,6 +654,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         BenchCommand::Dpt(args) => bench_dpt(args),
         BenchCommand::Ppo(args) => crate::bench_ppo::bench_ppo(args),
         BenchCommand::Memory(args) => crate::bench_memory::bench_memory(args),
+        BenchCommand::Sac(args) => crate::bench_sac::bench_sac(args),
     }
 }
 

@@ -5,6 +5,7 @@
 pub mod bench;
 pub mod bench_memory;
 pub mod bench_ppo;
+pub mod bench_sac;
 pub mod experiment;
 pub mod experiment_finetune;
 pub mod experiment_pretrain;

@@ -172,3 +172,84 @@ pub fn load_module<M: burn::module::Module>(
     })?;
     Ok(model)
 }
+
+/// Named f32 tensors (`(name, shape, values)`) as one safetensors file, atomically: the host engines' blocks, a
+/// replay buffer.
+pub fn save_f32(
+    path: &Path,
+    tensors: &[(String, Vec<usize>, &[f32])],
+) -> Result<(), CheckpointError> {
+    use safetensors::tensor::{Dtype, TensorView};
+    let err = |reason: String| CheckpointError {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, _, v)| v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        .collect();
+    let mut views = Vec::with_capacity(tensors.len());
+    for ((name, shape, v), b) in tensors.iter().zip(&bytes) {
+        if shape.iter().product::<usize>() != v.len() {
+            return Err(err(format!(
+                "tensor {name}: shape {shape:?} does not hold {} values",
+                v.len()
+            )));
+        }
+        views.push((
+            name.clone(),
+            TensorView::new(Dtype::F32, shape.clone(), b).map_err(|e| err(e.to_string()))?,
+        ));
+    }
+    let out = safetensors::serialize(views, None).map_err(|e| err(e.to_string()))?;
+    write_file(path, &out)
+}
+
+/// Reads a file of [`save_f32`]: every named tensor, which must be present with the shape `expect` gives it (each
+/// `(name, shape)`); a missing, misshapen, non-f32 or non-finite tensor is refused by name. Tensors not asked for
+/// are refused too (a file of another configuration).
+pub fn load_f32(
+    path: &Path,
+    expect: &[(String, Vec<usize>)],
+    finite: bool,
+) -> Result<Vec<Vec<f32>>, CheckpointError> {
+    use safetensors::tensor::{Dtype, SafeTensors};
+    let err = |reason: String| CheckpointError {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let bytes = std::fs::read(path).map_err(|e| err(format!("cannot read: {e}")))?;
+    if finite {
+        check_finite(&bytes, path)?;
+    }
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| {
+        err(format!(
+            "not a complete safetensors file ({e}); was it cut off?"
+        ))
+    })?;
+    let names: std::collections::BTreeSet<&str> = expect.iter().map(|(n, _)| n.as_str()).collect();
+    if let Some(extra) = st.names().into_iter().find(|n| !names.contains(*n)) {
+        return Err(err(format!(
+            "tensor {extra} is not part of this configuration's state (a checkpoint of another configuration?)"
+        )));
+    }
+    expect
+        .iter()
+        .map(|(name, shape)| {
+            let t = st
+                .tensor(name)
+                .map_err(|_| err(format!("tensor {name} is missing")))?;
+            if t.dtype() != Dtype::F32 || t.shape() != shape.as_slice() {
+                return Err(err(format!(
+                    "tensor {name} is {:?} {:?}, the configuration needs F32 {shape:?}",
+                    t.dtype(),
+                    t.shape()
+                )));
+            }
+            Ok(t.data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+                .collect())
+        })
+        .collect()
+}

@@ -7,6 +7,7 @@ use crate::error::PipelineError;
 use bsp_agents::RunConfig;
 use bsp_agents::ppo::{EvalResult, Pretrained};
 use bsp_agents::run::{Event, RunOptions};
+use bsp_agents::sac::SacRunConfig;
 use bsp_core::ObsNormalizer;
 use burn::tensor::Device;
 use std::path::Path;
@@ -21,6 +22,22 @@ pub fn preset(task: &str) -> Option<&'static str> {
     }
 }
 
+/// The SAC fine-tuning preset of a task (`configs/finetune/sac/<task>.toml`): SAC with the frozen DPT actor.
+pub fn sac_preset(task: &str) -> Option<&'static str> {
+    match task {
+        "walker-stand" => Some(include_str!(
+            "../../../configs/finetune/sac/walker-stand.toml"
+        )),
+        "walker-walk" => Some(include_str!(
+            "../../../configs/finetune/sac/walker-walk.toml"
+        )),
+        "walker-run" => Some(include_str!(
+            "../../../configs/finetune/sac/walker-run.toml"
+        )),
+        _ => None,
+    }
+}
+
 /// The configuration `bsp finetune` runs: `config`'s text (or the task's preset) with the task, the init (a
 /// pretraining run directory or `random`) and `sets` applied.
 pub fn config(
@@ -29,7 +46,30 @@ pub fn config(
     config: Option<&Path>,
     sets: &[String],
 ) -> Result<RunConfig, PipelineError> {
-    let text = crate::config_text(config, preset(task), || {
+    let (text, all) = config_parts(task, init, config, preset(task), sets)?;
+    Ok(RunConfig::parse(&text, &all)?)
+}
+
+/// [`config`] for `bsp finetune --algo sac` (the preset `configs/finetune/sac/<task>.toml`).
+pub fn sac_config(
+    task: &str,
+    init: &str,
+    config: Option<&Path>,
+    sets: &[String],
+) -> Result<SacRunConfig, PipelineError> {
+    let (text, all) = config_parts(task, init, config, sac_preset(task), sets)?;
+    Ok(SacRunConfig::parse(&text, &all)?)
+}
+
+/// The base text and the overrides of a fine-tuning configuration.
+fn config_parts(
+    task: &str,
+    init: &str,
+    config: Option<&Path>,
+    preset: Option<&'static str>,
+    sets: &[String],
+) -> Result<(String, Vec<String>), PipelineError> {
+    let text = crate::config_text(config, preset, || {
         format!(
             "no fine-tuning preset for task {task:?} (presets: walker-stand, walker-walk, walker-run); pass \
              --config FILE"
@@ -47,7 +87,7 @@ pub fn config(
         format!("finetune.init={init:?}"),
     ];
     all.extend(sets.iter().cloned());
-    Ok(RunConfig::parse(&text, &all)?)
+    Ok((text, all))
 }
 
 /// Refuses a `--set` of a key that a flag of the command sets (it would silently override the flag).
@@ -81,8 +121,15 @@ pub fn pretrained_for(
     cfg: &RunConfig,
     device: &Device,
 ) -> Result<Option<Pretrained>, PipelineError> {
-    cfg.finetune
-        .pretrained()
+    pretrained_of(&cfg.finetune, device)
+}
+
+/// The backbone a `[finetune]` section names (None for a random init or plain training).
+pub fn pretrained_of(
+    f: &bsp_agents::config::FinetuneConfig,
+    device: &Device,
+) -> Result<Option<Pretrained>, PipelineError> {
+    f.pretrained()
         .map(|run| load_pretrained(Path::new(run), device))
         .transpose()
 }
@@ -97,6 +144,19 @@ pub fn train(
 ) -> Result<EvalResult, PipelineError> {
     let pretrained = pretrained_for(&cfg, &Device::flex().autodiff())?;
     Ok(bsp_agents::run::train(
+        cfg, out, pretrained, opts, on_event,
+    )?)
+}
+
+/// [`train`] for a SAC run: the backbone `cfg.finetune.init` names is handed to the frozen DPT actor.
+pub fn train_sac(
+    cfg: SacRunConfig,
+    out: &Path,
+    opts: &RunOptions,
+    on_event: impl FnMut(Event),
+) -> Result<EvalResult, PipelineError> {
+    let pretrained = pretrained_of(&cfg.finetune, &Device::flex())?;
+    Ok(bsp_agents::run::train_sac(
         cfg, out, pretrained, opts, on_event,
     )?)
 }

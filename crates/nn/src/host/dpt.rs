@@ -425,6 +425,8 @@ enum Keep {
     Newest,
     /// The masked tokens.
     Masked,
+    /// The two newest tokens of each window (the current state's and the masked action's).
+    NewestPair,
 }
 
 /// The DPT on the host: its configuration, its layout and its parameter block.
@@ -554,6 +556,11 @@ impl HostDpt {
             p.dist.extend((0..n).rev());
             if keep == Keep::Newest {
                 sel.as_mut().unwrap().push(rows + n - 1);
+            }
+            if keep == Keep::NewestPair {
+                let s = sel.as_mut().unwrap();
+                s.push(rows + n.max(2) - 2);
+                s.push(rows + n - 1);
             }
             rows += n;
             steps += v;
@@ -972,6 +979,26 @@ impl HostDpt {
         pred.chunks_exact(ds)
             .zip(next.chunks_exact(ds))
             .map(|(p, t)| p.iter().zip(t).map(|(a, b)| (a - b) * (a - b)).sum())
+            .collect()
+    }
+
+    /// `[B, 2 d_model]`: the backbone's output at each window's two newest tokens, the current state's and the
+    /// masked action's (`win.mask` must mask each window's newest action), for an actor that reads the DPT as fixed
+    /// features (SAC's frozen DPT actor). No activations are kept for a backward pass.
+    pub fn features(&self, ws: &mut Workspace, win: &Windows) -> Vec<f32> {
+        self.ensure(ws, win);
+        let pe = &ws.pe;
+        let used = Self::each_lane(&mut ws.lanes, win.batch(), |lane, w0, w1| {
+            self.plan(lane, win, w0, w1, false, Keep::NewestPair);
+            self.forward(lane, pe);
+        });
+        ws.lanes[..used]
+            .iter()
+            .flat_map(|l| {
+                l.y[..l.plan.sel.as_ref().map_or(0, Vec::len) * self.cfg.d_model]
+                    .iter()
+                    .copied()
+            })
             .collect()
     }
 

@@ -1,0 +1,341 @@
+//! The host networks of SAC (`bsp_agents::sac`): a multilayer perceptron whose parameters are one flat block
+//! (so Adam, Polyak averaging and checkpoints work on one slice), ReLU hidden layers with an optional LayerNorm
+//! before each activation (the critic blocks of BRO and CrossQ), forward and backward by hand on `gemm`.
+use bsp_core::RandomState;
+use bsp_nn::host::kernels::matmul;
+use bsp_nn::host::layernorm::{layernorm_backward, layernorm_forward};
+use bsp_nn::host::linear::{linear_backward, linear_forward};
+
+/// One affine layer's place in the block, and its LayerNorm's (hidden layers only).
+#[derive(Clone, Debug, PartialEq)]
+struct Layer {
+    d_in: usize,
+    d_out: usize,
+    w: usize,
+    b: usize,
+    ln: Option<usize>,
+}
+
+/// An MLP `d_in -> hidden... -> d_out` over a flat parameter block.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Net {
+    pub params: Vec<f32>,
+    layers: Vec<Layer>,
+}
+
+/// What a forward pass keeps for the backward: per hidden layer the LayerNorm input (the affine output), its row
+/// statistics and the activation; the output.
+#[derive(Clone, Debug, Default)]
+pub struct Acts {
+    pub rows: usize,
+    z: Vec<Vec<f32>>,
+    mean: Vec<Vec<f32>>,
+    rstd: Vec<Vec<f32>>,
+    h: Vec<Vec<f32>>,
+    pub out: Vec<f32>,
+}
+
+const LN_EPS: f32 = 1e-5;
+
+impl Net {
+    /// PyTorch's default initialisation of `nn.Linear` (Stable-Baselines3's SAC networks): weights and biases
+    /// uniform in +-1/sqrt(fan_in); LayerNorm gains 1 and shifts 0. Drawn from `rng` layer by layer.
+    pub fn new(
+        d_in: usize,
+        hidden: &[usize],
+        d_out: usize,
+        layer_norm: bool,
+        rng: &mut RandomState,
+    ) -> Self {
+        let dims: Vec<usize> = std::iter::once(d_in)
+            .chain(hidden.iter().copied())
+            .chain(std::iter::once(d_out))
+            .collect();
+        let mut params = Vec::new();
+        let mut layers = Vec::new();
+        for k in 0..dims.len() - 1 {
+            let (i, o) = (dims[k], dims[k + 1]);
+            let bound = 1.0 / (i as f64).sqrt();
+            let w = params.len();
+            params.extend((0..i * o).map(|_| rng.uniform(-bound, bound) as f32));
+            let b = params.len();
+            params.extend((0..o).map(|_| rng.uniform(-bound, bound) as f32));
+            let ln = (layer_norm && k + 2 < dims.len()).then(|| {
+                let at = params.len();
+                params.extend(std::iter::repeat_n(1.0, o));
+                params.extend(std::iter::repeat_n(0.0, o));
+                at
+            });
+            layers.push(Layer {
+                d_in: i,
+                d_out: o,
+                w,
+                b,
+                ln,
+            });
+        }
+        Self { params, layers }
+    }
+
+    pub fn d_in(&self) -> usize {
+        self.layers[0].d_in
+    }
+
+    pub fn d_out(&self) -> usize {
+        self.layers.last().expect("a layer").d_out
+    }
+
+    /// Named tensors in block order: `(name, shape, offset)` (`l0.weight` `[d_in, d_out]`, `l0.bias`, `l0.ln.weight`,
+    /// `l0.ln.bias`, ...), for checkpoints and the optimiser's per-tensor moments.
+    pub fn tensors(&self) -> Vec<(String, Vec<usize>, usize)> {
+        let mut t = Vec::new();
+        for (k, l) in self.layers.iter().enumerate() {
+            t.push((format!("l{k}.weight"), vec![l.d_in, l.d_out], l.w));
+            t.push((format!("l{k}.bias"), vec![l.d_out], l.b));
+            if let Some(g) = l.ln {
+                t.push((format!("l{k}.ln.weight"), vec![l.d_out], g));
+                t.push((format!("l{k}.ln.bias"), vec![l.d_out], g + l.d_out));
+            }
+        }
+        t
+    }
+
+    /// `(offset, length)` of each tensor of [`Net::tensors`].
+    pub fn ranges(&self) -> Vec<(usize, usize)> {
+        self.tensors()
+            .into_iter()
+            .map(|(_, s, o)| (o, s.iter().product()))
+            .collect()
+    }
+
+    fn slice(&self, at: usize, n: usize) -> &[f32] {
+        &self.params[at..at + n]
+    }
+
+    /// `x: [rows, d_in]` -> the output `[rows, d_out]`, keeping what [`Net::backward`] needs in `acts`.
+    pub fn forward(&self, x: &[f32], acts: &mut Acts) {
+        let rows = x.len() / self.d_in();
+        assert_eq!(x.len(), rows * self.d_in(), "Net::forward: input shape");
+        let hidden = self.layers.len() - 1;
+        acts.rows = rows;
+        acts.z.resize(hidden, Vec::new());
+        acts.mean.resize(hidden, Vec::new());
+        acts.rstd.resize(hidden, Vec::new());
+        acts.h.resize(hidden, Vec::new());
+        for (k, l) in self.layers.iter().enumerate() {
+            let input: &[f32] = if k == 0 { x } else { &acts.h[k - 1] };
+            let mut y = vec![0.0f32; rows * l.d_out];
+            linear_forward(
+                &mut y,
+                input,
+                self.slice(l.w, l.d_in * l.d_out),
+                self.slice(l.b, l.d_out),
+                l.d_in,
+            );
+            if k == hidden {
+                acts.out = y;
+                break;
+            }
+            let mut h = match l.ln {
+                Some(g) => {
+                    let mut n = vec![0.0f32; rows * l.d_out];
+                    acts.mean[k].resize(rows, 0.0);
+                    acts.rstd[k].resize(rows, 0.0);
+                    layernorm_forward(
+                        &mut n,
+                        &mut acts.mean[k],
+                        &mut acts.rstd[k],
+                        &y,
+                        self.slice(g, l.d_out),
+                        self.slice(g + l.d_out, l.d_out),
+                        l.d_out,
+                        LN_EPS,
+                    );
+                    n
+                }
+                None => y.clone(),
+            };
+            h.iter_mut().for_each(|v| *v = v.max(0.0));
+            acts.z[k] = y;
+            acts.h[k] = h;
+        }
+    }
+
+    /// The output for `x` without keeping anything.
+    pub fn output(&self, x: &[f32]) -> Vec<f32> {
+        let mut a = Acts::default();
+        self.forward(x, &mut a);
+        a.out
+    }
+
+    /// Backward of a loss with `dy = dL/d output` through the last [`Net::forward`] of input `x`: adds the parameter
+    /// gradients to `grad` (the block's layout; None: input gradient only, no weight products) and returns
+    /// `dL/dx` when `want_input`.
+    pub fn backward(
+        &self,
+        x: &[f32],
+        acts: &Acts,
+        dy: &[f32],
+        mut grad: Option<&mut [f32]>,
+        want_input: bool,
+    ) -> Option<Vec<f32>> {
+        let rows = acts.rows;
+        let mut dz = dy.to_vec();
+        for k in (0..self.layers.len()).rev() {
+            let l = &self.layers[k];
+            let input: &[f32] = if k == 0 { x } else { &acts.h[k - 1] };
+            let w = self.slice(l.w, l.d_in * l.d_out);
+            let need_dinp = k > 0 || want_input;
+            let mut dinp = need_dinp.then(|| vec![0.0f32; rows * l.d_in]);
+            match grad.as_deref_mut() {
+                Some(g) => {
+                    let (gw, rest) = g[l.w..].split_at_mut(l.d_in * l.d_out);
+                    debug_assert_eq!(l.b, l.w + l.d_in * l.d_out);
+                    let gb = &mut rest[..l.d_out];
+                    linear_backward(dinp.as_deref_mut(), gw, gb, &dz, input, w, l.d_in);
+                }
+                None => {
+                    if let Some(di) = dinp.as_deref_mut() {
+                        matmul(
+                            rows,
+                            l.d_in,
+                            l.d_out,
+                            di,
+                            false,
+                            &dz,
+                            (l.d_out, 1),
+                            w,
+                            (1, l.d_out),
+                        );
+                    }
+                }
+            }
+            if k == 0 {
+                return dinp;
+            }
+            let mut dh = dinp.expect("hidden layers pass a gradient down");
+            // Through the ReLU of layer k - 1, then its LayerNorm.
+            let p = &self.layers[k - 1];
+            for (d, &h) in dh.iter_mut().zip(&acts.h[k - 1]) {
+                *d = if h <= 0.0 { 0.0 } else { *d };
+            }
+            dz = match p.ln {
+                Some(gofs) => {
+                    let mut dzz = vec![0.0f32; rows * p.d_out];
+                    let (mut dg, mut db) = (vec![0.0f32; p.d_out], vec![0.0f32; p.d_out]);
+                    layernorm_backward(
+                        &mut dzz,
+                        &mut dg,
+                        &mut db,
+                        &dh,
+                        &acts.z[k - 1],
+                        self.slice(gofs, p.d_out),
+                        &acts.mean[k - 1],
+                        &acts.rstd[k - 1],
+                        p.d_out,
+                    );
+                    if let Some(g) = grad.as_deref_mut() {
+                        for (a, b) in g[gofs..gofs + p.d_out].iter_mut().zip(&dg) {
+                            *a += b;
+                        }
+                        for (a, b) in g[gofs + p.d_out..gofs + 2 * p.d_out].iter_mut().zip(&db) {
+                            *a += b;
+                        }
+                    }
+                    dzz
+                }
+                None => dh,
+            };
+        }
+        None
+    }
+
+    /// `self <- (1 - tau) self + tau online` (Polyak averaging of a target network).
+    pub fn polyak_from(&mut self, online: &Net, tau: f64) {
+        assert_eq!(self.layers, online.layers, "polyak: same architecture");
+        let t = tau as f32;
+        for (a, &b) in self.params.iter_mut().zip(&online.params) {
+            *a = (1.0 - t) * *a + t * b;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn loss(net: &Net, x: &[f32], w: &[f32]) -> f64 {
+        net.output(x)
+            .iter()
+            .zip(w)
+            .map(|(&o, &c)| (o * c) as f64)
+            .sum()
+    }
+
+    /// Parameter and input gradients against central differences, with and without LayerNorm.
+    #[test]
+    fn gradients_match_finite_differences() {
+        for ln in [false, true] {
+            let mut rng = RandomState::new(3);
+            let net = Net::new(5, &[7, 6], 3, ln, &mut rng);
+            let rows = 4;
+            let x: Vec<f32> = (0..rows * 5)
+                .map(|_| rng.uniform(-1.0, 1.0) as f32)
+                .collect();
+            let c: Vec<f32> = (0..rows * 3)
+                .map(|_| rng.uniform(-1.0, 1.0) as f32)
+                .collect();
+            let mut acts = Acts::default();
+            net.forward(&x, &mut acts);
+            let mut g = vec![0.0f32; net.params.len()];
+            let dx = net.backward(&x, &acts, &c, Some(&mut g), true).unwrap();
+            let dx_only = net.backward(&x, &acts, &c, None, true).unwrap();
+            for (a, b) in dx.iter().zip(&dx_only) {
+                assert!(
+                    (a - b).abs() < 1e-6,
+                    "input gradient with and without weights"
+                );
+            }
+            let h = 1e-2f32;
+            for i in (0..net.params.len()).step_by(3) {
+                let (mut p, mut m) = (net.clone(), net.clone());
+                p.params[i] += h;
+                m.params[i] -= h;
+                let num = (loss(&p, &x, &c) - loss(&m, &x, &c)) / (2.0 * h as f64);
+                assert!(
+                    (num - g[i] as f64).abs() < 2e-3 * (1.0 + num.abs()),
+                    "ln {ln} param {i}: numeric {num} analytic {}",
+                    g[i]
+                );
+            }
+            for i in 0..x.len() {
+                let (mut xp, mut xm) = (x.clone(), x.clone());
+                xp[i] += h;
+                xm[i] -= h;
+                let num = (loss(&net, &xp, &c) - loss(&net, &xm, &c)) / (2.0 * h as f64);
+                assert!(
+                    (num - dx[i] as f64).abs() < 2e-3 * (1.0 + num.abs()),
+                    "ln {ln} input {i}: numeric {num} analytic {}",
+                    dx[i]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn polyak_with_tau_one_copies_and_tau_zero_keeps() {
+        let mut rng = RandomState::new(1);
+        let online = Net::new(4, &[8], 2, true, &mut rng);
+        let start = Net::new(4, &[8], 2, true, &mut rng);
+        let mut t = start.clone();
+        t.polyak_from(&online, 0.0);
+        assert_eq!(t.params, start.params);
+        t.polyak_from(&online, 1.0);
+        assert_eq!(t.params, online.params);
+        let mut half = start.clone();
+        half.polyak_from(&online, 0.25);
+        for ((h, s), o) in half.params.iter().zip(&start.params).zip(&online.params) {
+            assert!((h - (0.75 * s + 0.25 * o)).abs() < 1e-6);
+        }
+    }
+}

@@ -1,0 +1,330 @@
+//! SAC (`bsp_agents::sac`): the twin-Q target, the temperature, the tanh log-prob and the actor's gradient checked
+//! against their definitions, seeded replay sampling, a small problem learnt quickly, same seed same run.
+use bsp_agents::qnet::Acts;
+use bsp_agents::sac::{Batch, Sac, SacRunConfig, squash};
+use bsp_core::RandomState;
+
+fn config(extra: &[&str]) -> SacRunConfig {
+    let mut sets: Vec<String> = [
+        "total_steps=400",
+        "sac.learning_starts=100",
+        "sac.batch_size=32",
+        "sac.log_every=100",
+        "actor.mlp.hidden=[32, 32]",
+        "critic.hidden=[32, 32]",
+        "eval.every=200",
+        "eval.episodes=2",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    sets.extend(extra.iter().map(|s| s.to_string()));
+    SacRunConfig::parse(bsp_agents::sac::preset("walker-stand").unwrap(), &sets).unwrap()
+}
+
+/// A batch of `n` random rows for an agent with `ds` observation and `da` action values.
+fn random_batch(n: usize, ds: usize, da: usize, rng: &mut RandomState, terminal: f32) -> Batch {
+    let mut r = |k: usize, lo: f64, hi: f64| -> Vec<f32> {
+        (0..k).map(|_| rng.uniform(lo, hi) as f32).collect()
+    };
+    let obs = r(n * ds, -1.0, 1.0);
+    let next_obs = r(n * ds, -1.0, 1.0);
+    Batch {
+        actor_in: obs.clone(),
+        next_actor_in: next_obs.clone(),
+        obs,
+        next_obs,
+        actions: r(n * da, -1.0, 1.0),
+        rewards: r(n, -1.0, 1.0),
+        terminal: vec![terminal; n],
+    }
+}
+
+fn normals(n: usize, rng: &mut RandomState) -> Vec<f32> {
+    (0..n).map(|_| rng.normal() as f32).collect()
+}
+
+#[test]
+fn twin_q_target_takes_the_smaller_target_critic_and_the_current_temperature() {
+    let mut sac = Sac::new(config(&[]), None).unwrap();
+    let (ds, da) = (sac.obs_dim(), sac.act_dim());
+    let mut rng = RandomState::new(1);
+    let mut b = random_batch(16, ds, da, &mut rng, 0.0);
+    b.terminal[3] = 1.0;
+    let next_a: Vec<f32> = (0..16 * da)
+        .map(|_| rng.uniform(-1.0, 1.0) as f32)
+        .collect();
+    let next_lp: Vec<f32> = (0..16).map(|_| rng.uniform(-3.0, 3.0) as f32).collect();
+    // Target critic 1 = target critic 0 + 5 everywhere (its output bias shifted): the minimum is critic 0's.
+    sac.q_target[1] = sac.q_target[0].clone();
+    let bias = sac.q_target[1].tensors().last().unwrap().2;
+    sac.q_target[1].params[bias] += 5.0;
+    let x: Vec<f32> = (0..16)
+        .flat_map(|i| {
+            b.next_obs[i * ds..(i + 1) * ds]
+                .iter()
+                .chain(&next_a[i * da..(i + 1) * da])
+                .copied()
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let q0 = sac.q_target[0].output(&x);
+    for alpha in [0.0f32, 0.3] {
+        let y = sac.targets(&b, &next_a, &next_lp, alpha);
+        for i in 0..16 {
+            let want = if i == 3 {
+                b.rewards[i]
+            } else {
+                b.rewards[i] + 0.99 * (q0[i] - alpha * next_lp[i])
+            };
+            assert!(
+                (y[i] - want).abs() < 1e-5,
+                "row {i} alpha {alpha}: {} vs {want}",
+                y[i]
+            );
+        }
+    }
+    // And the other way round: critic 1 lower.
+    sac.q_target[1].params[bias] -= 10.0;
+    let y = sac.targets(&b, &next_a, &next_lp, 0.0);
+    assert!((y[0] - (b.rewards[0] + 0.99 * (q0[0] - 5.0))).abs() < 1e-4);
+    // A gradient step bootstraps with the temperature before its own temperature step.
+    let before = sac.alpha();
+    let eps = normals(16 * da, &mut rng);
+    let eps2 = normals(16 * da, &mut rng);
+    let info = sac.update_on(&b, &eps, &eps2).unwrap();
+    assert_eq!(info.alpha as f32, before as f32);
+    assert_ne!(sac.alpha(), before);
+}
+
+#[test]
+fn the_temperature_moves_toward_its_target_entropy_on_a_fixed_batch() {
+    for (target, falls) in [(None, true), (Some(30.0), false)] {
+        let extra = target.map(|t| format!("sac.target_entropy={t}"));
+        let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
+        let mut sac = Sac::new(config(&extra), None).unwrap();
+        let (ds, da) = (sac.obs_dim(), sac.act_dim());
+        let mut rng = RandomState::new(2);
+        let b = random_batch(32, ds, da, &mut rng, 0.0);
+        let mut alphas = vec![sac.alpha()];
+        for _ in 0..20 {
+            let eps = normals(32 * da, &mut rng);
+            let eps2 = normals(32 * da, &mut rng);
+            let info = sac.update_on(&b, &eps, &eps2).unwrap();
+            // The policy's entropy (~4 nats for 6 dims at log-std ~0) is above -|A| = -6 and below 30.
+            assert!(
+                info.entropy > -6.0 && info.entropy < 30.0,
+                "{}",
+                info.entropy
+            );
+            alphas.push(sac.alpha());
+        }
+        for w in alphas.windows(2) {
+            assert_eq!(w[1] < w[0], falls, "target {target:?}: {alphas:?}");
+        }
+    }
+}
+
+/// `log_prob` of the squashed sample is the density of `a = tanh(u)`, `u ~ N(mu, std)`: the Gaussian log-density of
+/// `u` minus `log |da/du|`, here with `da/du` by central differences of tanh.
+#[test]
+fn the_tanh_log_prob_correction_matches_a_numerical_jacobian() {
+    let mut rng = RandomState::new(3);
+    let da = 3;
+    let out: Vec<f32> = (0..4 * 2 * da)
+        .map(|_| rng.uniform(-1.5, 1.5) as f32)
+        .collect();
+    let eps = normals(4 * da, &mut rng);
+    let s = squash(&out, Some(&eps), da, (-20.0, 2.0));
+    for r in 0..4 {
+        let mut lp = 0.0f64;
+        for j in 0..da {
+            let mu = out[r * 2 * da + j] as f64;
+            let ls = out[r * 2 * da + da + j] as f64;
+            let u = mu + ls.exp() * eps[r * da + j] as f64;
+            let z = (u - mu) / ls.exp();
+            let gauss = -0.5 * z * z - ls - 0.5 * (2.0 * std::f64::consts::PI).ln();
+            let h = 1e-5;
+            let jac = ((u + h).tanh() - (u - h).tanh()) / (2.0 * h);
+            lp += gauss - jac.ln();
+            assert!(((u.tanh() as f32) - s.actions[r * da + j]).abs() < 1e-5);
+        }
+        assert!(
+            (lp - s.log_prob[r] as f64).abs() < 1e-3,
+            "row {r}: {lp} vs {}",
+            s.log_prob[r]
+        );
+    }
+    // Clamped log-stds: the std is exp of the bound, and the row is flagged.
+    let wide = vec![0.0f32, 5.0, 0.0, -30.0];
+    let s = squash(&wide, Some(&[0.5, 0.5]), 1, (-20.0, 2.0));
+    assert!((s.std[0] - 2f32.exp()).abs() < 1e-5 && s.clamped[0]);
+    assert!((s.std[1] - (-20f32).exp()).abs() < 1e-12 && s.clamped[1]);
+}
+
+/// The actor's hand-written gradient (through the tanh, the log-prob and the minimum of the twin critics) against
+/// central differences of the actor loss in the actor's parameters, at fixed noise.
+#[test]
+fn the_actor_gradient_matches_finite_differences() {
+    let sac = Sac::new(
+        config(&["actor.mlp.hidden=[8, 8]", "critic.hidden=[8, 8]"]),
+        None,
+    )
+    .unwrap();
+    let (ds, da) = (sac.obs_dim(), sac.act_dim());
+    let mut rng = RandomState::new(4);
+    let b = random_batch(6, ds, da, &mut rng, 0.0);
+    let eps = normals(6 * da, &mut rng);
+    let alpha = 0.7f32;
+    let loss_grad = |actor: &bsp_agents::qnet::Net| {
+        let mut probe = Sac::new(
+            config(&["actor.mlp.hidden=[8, 8]", "critic.hidden=[8, 8]"]),
+            None,
+        )
+        .unwrap();
+        probe.actor = actor.clone();
+        probe.q = sac.q.clone();
+        let mut acts = Acts::default();
+        probe.actor.forward(&b.actor_in, &mut acts);
+        let pi = squash(&acts.out, Some(&eps), da, (-20.0, 2.0));
+        let x: Vec<f32> = (0..6)
+            .flat_map(|i| {
+                b.obs[i * ds..(i + 1) * ds]
+                    .iter()
+                    .chain(&pi.actions[i * da..(i + 1) * da])
+                    .copied()
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let (mut q1, mut q2) = (Acts::default(), Acts::default());
+        probe.q[0].forward(&x, &mut q1);
+        probe.q[1].forward(&x, &mut q2);
+        probe.actor_grad(&b, &acts, &pi, &eps, alpha, [&q1, &q2])
+    };
+    let (_, g) = loss_grad(&sac.actor);
+    let h = 1e-2f32;
+    let mut checked = 0;
+    for i in (0..sac.actor.params.len()).step_by(7) {
+        let (mut p, mut m) = (sac.actor.clone(), sac.actor.clone());
+        p.params[i] += h;
+        m.params[i] -= h;
+        let num = (loss_grad(&p).0 - loss_grad(&m).0) / (2.0 * h as f64);
+        assert!(
+            (num - g[i] as f64).abs() < 5e-3 * (1.0 + num.abs()),
+            "parameter {i}: numeric {num}, analytic {}",
+            g[i]
+        );
+        checked += 1;
+    }
+    assert!(checked > 50);
+}
+
+#[test]
+fn replay_sampling_is_seeded() {
+    let mut rb = bsp_agents::sac::Replay::new(100, 2, 1, 0);
+    for i in 0..50 {
+        rb.push(&[i as f32, 0.0], &[0.0], 0.0, false, &[0.0, 0.0], &[], &[]);
+    }
+    let draw = |seed| rb.sample(64, &mut RandomState::new(seed));
+    assert_eq!(draw(5), draw(5));
+    assert_ne!(draw(5), draw(6));
+    assert!(draw(5).iter().all(|&i| i < 50));
+    // Full: the oldest rows are overwritten in place.
+    for i in 50..130 {
+        rb.push(&[i as f32, 0.0], &[0.0], 0.0, false, &[0.0, 0.0], &[], &[]);
+    }
+    assert_eq!((rb.len, rb.pos), (100, 30));
+    assert_eq!(rb.obs[0], 100.0);
+}
+
+/// A one-step problem: reward -(a - 0.3)^2 summed over the action dimensions, every transition terminal. SAC's
+/// deterministic action must reach 0.3 within a few hundred gradient steps.
+#[test]
+fn sac_learns_a_small_problem_quickly() {
+    let mut sac = Sac::new(
+        config(&[
+            "actor.mlp.hidden=[64, 64]",
+            "critic.hidden=[64, 64]",
+            "sac.actor_lr=1e-3",
+            "sac.critic_lr=1e-3",
+        ]),
+        None,
+    )
+    .unwrap();
+    let (ds, da) = (sac.obs_dim(), sac.act_dim());
+    let mut rng = RandomState::new(9);
+    for _ in 0..600 {
+        let mut b = random_batch(64, ds, da, &mut rng, 1.0);
+        for i in 0..64 {
+            b.rewards[i] = -b.actions[i * da..(i + 1) * da]
+                .iter()
+                .map(|a| (a - 0.3) * (a - 0.3))
+                .sum::<f32>();
+        }
+        let eps = normals(64 * da, &mut rng);
+        let eps2 = normals(64 * da, &mut rng);
+        sac.update_on(&b, &eps, &eps2).unwrap();
+    }
+    let obs: Vec<f32> = (0..8 * ds).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+    let a = squash(&sac.actor.output(&obs), None, da, (-20.0, 2.0)).actions;
+    let worst = a.iter().map(|x| (x - 0.3).abs()).fold(0.0f32, f32::max);
+    assert!(worst < 0.15, "deterministic actions {a:?}");
+}
+
+/// Two runs of one configuration give the same bits (evaluations and final weights), whatever the thread count.
+#[test]
+fn same_seed_same_run_at_any_thread_count() {
+    let run = |threads: &str| {
+        let mut sac = Sac::new(config(&[threads]), None).unwrap();
+        let mut evals = Vec::new();
+        while sac.steps < sac.cfg.total_steps {
+            sac.iterate().unwrap();
+            evals.push(sac.evaluate().unwrap().returns);
+        }
+        (
+            evals,
+            sac.actor.params.clone(),
+            sac.q[1].params.clone(),
+            sac.alpha(),
+        )
+    };
+    let a = run("sac.threads=2");
+    assert_eq!(a, run("sac.threads=2"));
+    assert_eq!(a, run("sac.threads=1"));
+    let b = {
+        let mut sac = Sac::new(config(&["seed=1"]), None).unwrap();
+        sac.iterate().unwrap();
+        sac.iterate().unwrap();
+        sac.actor.params.clone()
+    };
+    assert_ne!(a.1, b);
+}
+
+#[test]
+fn bad_sac_settings_are_refused_by_name() {
+    let base = bsp_agents::sac::preset("walker-stand").unwrap();
+    for (set, key) in [
+        ("sac.batch_size=0", "sac.batch_size"),
+        ("sac.tau=1.5", "sac.tau"),
+        ("sac.critic_lr=-1", "sac.critic_lr"),
+        ("sac.log_std_min=3", "sac.log_std_min"),
+        ("critic.activation=\"tanh\"", "critic.activation"),
+        ("sac.learning_rate=1", "learning_rate"),
+        ("actor.kind=\"dpt\"", "sac.obs_norm"),
+        ("finetune.backbone_lr=1e-4", "finetune.backbone_lr"),
+    ] {
+        let e = SacRunConfig::parse(base, &[set.to_string()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(key), "{set}: {e}");
+    }
+    let sets = [
+        "total_steps=100000000000".to_string(),
+        "sac.buffer_size=100000000000".into(),
+    ];
+    let e = SacRunConfig::parse(base, &sets).unwrap_err().to_string();
+    assert!(
+        e.contains("the replay buffer") && e.contains("sac.buffer_size"),
+        "{e}"
+    );
+}

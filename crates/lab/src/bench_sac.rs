@@ -1,0 +1,174 @@
+//! `bsp bench sac`: SAC environment steps per second end to end (collection + one gradient step per transition)
+//! on walker-stand at Stable-Baselines3's SAC defaults (`configs/sac/walker-stand.toml`: 256x256 ReLU actor and
+//! twin critics, batch 256, one env), against SB3's SAC with the same numbers (`--vs-sb3`, through
+//! `scripts/sb3/sac.py bench`). Both sides are timed after a warm-up past `learning_starts`, so every timed step
+//! carries its update; the two alternate round by round and each figure is the median over rounds. Both use the
+//! same thread count (`--threads`: bsp's `sac.threads`, torch's `set_num_threads`).
+use crate::bench::median;
+use crate::bench_ppo::sb3_python;
+use crate::repo_root;
+use anyhow::{Context, Result, bail};
+use bsp_agents::sac::{Sac, SacRunConfig};
+use clap::Args;
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Instant;
+
+#[derive(Args)]
+pub struct SacBenchArgs {
+    /// Also run Stable-Baselines3 (needs the venv of scripts/sb3/setup_venv.sh) and print the ratio.
+    #[arg(long)]
+    vs_sb3: bool,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Timed environment steps per round (each with its gradient step).
+    #[arg(long, default_value_t = 1000)]
+    steps: usize,
+    /// Steps past learning_starts before the clock starts.
+    #[arg(long, default_value_t = 200)]
+    warmup: usize,
+    /// Timed rounds; medians are reported.
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
+    /// Threads on both sides.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Python with stable-baselines3 (default .cache/sb3-venv/bin/python).
+    #[arg(long)]
+    python: Option<PathBuf>,
+}
+
+#[derive(serde::Serialize)]
+struct Report {
+    config: &'static str,
+    threads: usize,
+    steps: usize,
+    rounds: usize,
+    bsp_sps: f64,
+    bsp_rounds: Vec<f64>,
+    sb3_sps: Option<f64>,
+    sb3_rounds: Vec<f64>,
+    ratio_vs_sb3: Option<f64>,
+}
+
+fn config(args: &SacBenchArgs) -> Result<SacRunConfig> {
+    let preset = bsp_agents::sac::preset("walker-stand").expect("walker-stand SAC preset");
+    let cfg = SacRunConfig::parse(
+        preset,
+        &[
+            format!("total_steps={}", 1_000_000),
+            format!("sac.threads={}", args.threads),
+            "sac.log_every=1".into(),
+            "eval.episodes=1".into(),
+        ],
+    )?;
+    Ok(cfg)
+}
+
+fn bsp_sps(cfg: &SacRunConfig, args: &SacBenchArgs) -> Result<f64> {
+    let mut sac = Sac::new(cfg.clone(), None)?;
+    while sac.transitions < cfg.sac.learning_starts + args.warmup {
+        sac.iterate()?;
+    }
+    let (s0, start) = (sac.steps, Instant::now());
+    while sac.steps < s0 + args.steps {
+        sac.iterate()?;
+    }
+    Ok((sac.steps - s0) as f64 / start.elapsed().as_secs_f64())
+}
+
+fn sb3_sps(python: &PathBuf, cfg: &SacRunConfig, args: &SacBenchArgs) -> Result<f64> {
+    let s = &cfg.sac;
+    let mut cmd = Command::new(python);
+    cmd.arg(repo_root().join("scripts/sb3/sac.py"))
+        .arg("bench")
+        .args(["--task", &cfg.env.task])
+        .args(["--steps", &args.steps.to_string()])
+        .args(["--warmup", &args.warmup.to_string()])
+        .args(["--threads", &args.threads.to_string()])
+        .args(["--batch-size", &s.batch_size.to_string()])
+        .args(["--learning-starts", &s.learning_starts.to_string()])
+        .args(["--utd", &s.utd.to_string()])
+        .arg("--hidden")
+        .args(cfg.actor.mlp.hidden.iter().map(|h| h.to_string()));
+    let out = cmd
+        .output()
+        .with_context(|| format!("cannot run {}", python.display()))?;
+    if !out.status.success() {
+        bail!(
+            "SB3 SAC benchmark failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
+        );
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .last()
+        .context("SB3 SAC benchmark printed nothing")?;
+    let v: serde_json::Value =
+        serde_json::from_str(line).context("SB3 SAC benchmark output is not JSON")?;
+    v["sps"].as_f64().context("SB3 output lacks sps")
+}
+
+pub fn bench_sac(args: SacBenchArgs) -> Result<()> {
+    anyhow::ensure!(
+        args.rounds >= 1 && args.steps >= 1 && args.threads >= 1,
+        "need --rounds, --steps and --threads >= 1"
+    );
+    let python = sb3_python(args.python.as_ref());
+    if args.vs_sb3 && !python.exists() {
+        bail!(
+            "{} not found: run `bash scripts/sb3/setup_venv.sh` (installs torch + stable-baselines3, ~6 GB) first",
+            python.display()
+        );
+    }
+    let cfg = config(&args)?;
+    let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+    for round in 0..args.rounds {
+        ours.push(bsp_sps(&cfg, &args)?);
+        if args.vs_sb3 {
+            theirs.push(sb3_sps(&python, &cfg, &args)?);
+        }
+        if !args.json {
+            eprintln!(
+                "round {}: bsp {:.1} steps/s{}",
+                round + 1,
+                ours[round],
+                theirs
+                    .get(round)
+                    .map_or(String::new(), |s| format!(", SB3 {s:.1} steps/s"))
+            );
+        }
+    }
+    let b = median(ours.clone());
+    let s = (!theirs.is_empty()).then(|| median(theirs.clone()));
+    let report = Report {
+        config: "walker-stand, SB3 SAC defaults (256x256, batch 256, 1 env, 1 gradient step per step)",
+        threads: args.threads,
+        steps: args.steps,
+        rounds: args.rounds,
+        bsp_sps: b,
+        bsp_rounds: ours,
+        sb3_sps: s,
+        sb3_rounds: theirs,
+        ratio_vs_sb3: s.map(|s| b / s),
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "SAC walker-stand, {} threads: bsp {:.1} env steps/s{}",
+            args.threads,
+            b,
+            match s {
+                Some(s) => format!(", SB3 {s:.1} env steps/s, ratio {:.2}x", b / s),
+                None => String::new(),
+            }
+        );
+    }
+    Ok(())
+}
