@@ -9,5 +9,5 @@ cd "$(dirname "$0")/.."
 python3 scripts/setup.py
 cargo build --release --locked --bin bsp
 target/release/bsp experiment finetune-walker --tasks walker-stand --seeds 1 --steps 50000 \
-    --pretrain-steps 80000 --no-baseline --runs runs/main --results runs/main/results "$@"
+    --pretrain-steps 80000 --no-baseline --variants ppo-pretrained,ppo-random --runs runs/main --results runs/main/results "$@"
 target/release/bsp report runs/main/results/finetune-walker

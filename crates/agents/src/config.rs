@@ -43,6 +43,11 @@ pub struct FinetuneConfig {
     /// Keep the observation normaliser at its loaded statistics instead of updating it with the task's
     /// observations.
     pub freeze_normalizer: bool,
+    /// Where the observation normaliser starts: unset, from the pretraining run `init` names (a fresh one for
+    /// `init = "random"`); "fresh" for fresh statistics whatever the init; or a pretraining run directory whose
+    /// `dpt/normalizer.json` to start from (the random-init arm with a pretraining's normaliser).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub normalizer: Option<String>,
 }
 
 impl FinetuneConfig {
@@ -233,6 +238,10 @@ pub struct ActorConfig {
     /// Steps of history the DPT actor sees (H, current step included).
     pub history: usize,
     pub pooling: Pooling,
+    /// Scale of the DPT actor's fresh action-head output layer at init (unset: burn's default init); 0.01 starts
+    /// the policy means near zero as the MLP actor's orthogonal init with gain 0.01 does.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub head_gain: Option<f64>,
     /// The DPT actor's engine: `burn` (the reference; what a configuration that does not name it gets, so recorded
     /// configurations keep meaning what ran) or `host` (the DPT host engine for acting and for the actor's part of
     /// each update; `ppo.threads` threads). The MLP actor ignores it (`ppo.engine` is its engine).
@@ -247,6 +256,7 @@ impl Default for ActorConfig {
             dpt: DptArch::default(),
             history: 16,
             pooling: Pooling::Last,
+            head_gain: None,
             engine: bsp_nn::Engine::Burn,
         }
     }
@@ -414,6 +424,18 @@ impl RunConfig {
         {
             return Err(AgentError::Config(format!(
                 "finetune.backbone_lr must be >= 0, got {lr}"
+            )));
+        }
+        if f.normalizer.is_some() && !(self.actor.kind == ActorKind::Dpt && p.obs_norm) {
+            return Err(AgentError::Config(
+                "finetune.normalizer needs the DPT actor and ppo.obs_norm = true".into(),
+            ));
+        }
+        if let Some(g) = self.actor.head_gain
+            && !(g > 0.0 && g.is_finite())
+        {
+            return Err(AgentError::Config(format!(
+                "actor.head_gain must be a positive number, got {g}"
             )));
         }
         if f.freeze_normalizer && !p.obs_norm {

@@ -45,11 +45,7 @@ impl HostDptActor {
         Ok(Self {
             params: ids.into_iter().map(|(id, _)| id).zip(tensors).collect(),
             net,
-            pooling: if actor.mean_pool {
-                Pooling::Mean
-            } else {
-                Pooling::Last
-            },
+            pooling: actor.pooling(),
             ws: [Workspace::new(threads), Workspace::new(threads)],
             valid: Vec::new(),
         })

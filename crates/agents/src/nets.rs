@@ -121,6 +121,8 @@ pub struct DptActor {
     pub action_head: ActionHead,
     /// Pool by the mean over valid tokens instead of the newest one.
     pub mean_pool: bool,
+    /// Read the current state's token instead of the newest (the masked action's).
+    pub state_pool: bool,
 }
 
 impl DptActor {
@@ -135,7 +137,30 @@ impl DptActor {
             backbone: dpt.backbone,
             action_head: dpt.action_head,
             mean_pool: pooling == Pooling::Mean,
+            state_pool: pooling == Pooling::State,
         })
+    }
+
+    /// How the action head pools the backbone's outputs.
+    pub fn pooling(&self) -> Pooling {
+        if self.mean_pool {
+            Pooling::Mean
+        } else if self.state_pool {
+            Pooling::State
+        } else {
+            Pooling::Last
+        }
+    }
+
+    /// Scales the action head's output layer (weights and bias) by `gain`: a small gain starts the policy's means
+    /// near zero, as the MLP actor's orthogonal init with gain 0.01 does.
+    pub fn scale_head_output(mut self, gain: f64) -> Self {
+        let out = &mut self.action_head.out;
+        out.weight = Param::from_tensor((out.weight.val() * gain).detach()).set_require_grad(true);
+        if let Some(b) = out.bias.take() {
+            out.bias = Some(Param::from_tensor((b.val() * gain).detach()).set_require_grad(true));
+        }
+        self
     }
 
     /// `input.mask` must mask each window's last action token (see [`crate::history::WindowBatchHost`]).
@@ -144,12 +169,7 @@ impl DptActor {
         let [b, l] = input.pad.dims();
         let pad: Tensor<2, Bool> =
             Tensor::stack::<3>(vec![input.pad.clone(), input.pad.clone()], 2).reshape([b, 2 * l]);
-        let pooling = if self.mean_pool {
-            Pooling::Mean
-        } else {
-            Pooling::Last
-        };
-        self.action_head.forward(h, pad, pooling)
+        self.action_head.forward(h, pad, self.pooling())
     }
 }
 

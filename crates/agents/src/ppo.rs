@@ -366,7 +366,9 @@ impl Ppo {
                     ));
                 };
                 a.backbone = p.backbone;
-                normalizer = p.normalizer;
+                if cfg.finetune.normalizer.as_deref() != Some("fresh") {
+                    normalizer = p.normalizer;
+                }
             }
             (None, None) => {}
             (None, Some(run)) => {
@@ -556,12 +558,18 @@ impl Ppo {
                 let m = &cfg.actor.mlp;
                 ActorNet::Mlp(Mlp::new(ds, &m.hidden, da, m.activation, 0.01, device))
             }),
-            ActorKind::Dpt => ActorNet::Dpt(DptActor::new(
-                &cfg.actor.dpt.config(ds, da),
-                cfg.actor.pooling,
-                actor_seed,
-                device,
-            )?),
+            ActorKind::Dpt => {
+                let a = DptActor::new(
+                    &cfg.actor.dpt.config(ds, da),
+                    cfg.actor.pooling,
+                    actor_seed,
+                    device,
+                )?;
+                ActorNet::Dpt(match cfg.actor.head_gain {
+                    Some(g) => a.scale_head_output(g),
+                    None => a,
+                })
+            }
         };
         let critic = bsp_nn::seeded(device, derive_seed(cfg.seed, "critic", 0) as u64, || {
             Mlp::new(

@@ -1,6 +1,8 @@
 //! The host networks of SAC (`bsp_agents::sac`): a multilayer perceptron whose parameters are one flat block
 //! (so Adam, Polyak averaging and checkpoints work on one slice), ReLU hidden layers with an optional LayerNorm
-//! before each activation (the critic blocks of BRO and CrossQ), forward and backward by hand on `gemm`.
+//! before each activation (the critic blocks of BRO and CrossQ), or SimBa's residual network (an input layer,
+//! blocks `h + W2 relu(W1 LN(h))` with a 4x inner width, a final LayerNorm and the output layer); forward and
+//! backward by hand on `gemm`.
 use bsp_core::RandomState;
 use bsp_nn::host::kernels::matmul;
 use bsp_nn::host::layernorm::{layernorm_backward, layernorm_forward};
@@ -16,11 +18,21 @@ struct Layer {
     ln: Option<usize>,
 }
 
-/// An MLP `d_in -> hidden... -> d_out` over a flat parameter block.
+/// An MLP `d_in -> hidden... -> d_out` over a flat parameter block, or with `res` SimBa's residual network.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Net {
     pub params: Vec<f32>,
     layers: Vec<Layer>,
+    res: Option<Res>,
+}
+
+/// The residual network's parts: `layers[0]` the input layer, `layers[1 + 2k]` and `layers[2 + 2k]` block k's two
+/// affine layers (`ln[k]` its LayerNorm's offset), the last layer the output, `ln[blocks]` the final LayerNorm.
+#[derive(Clone, Debug, PartialEq)]
+struct Res {
+    width: usize,
+    blocks: usize,
+    ln: Vec<usize>,
 }
 
 /// What a forward pass keeps for the backward: per hidden layer the LayerNorm input (the affine output), its row
@@ -74,7 +86,59 @@ impl Net {
                 ln,
             });
         }
-        Self { params, layers }
+        Self {
+            params,
+            layers,
+            res: None,
+        }
+    }
+
+    /// SimBa's residual network (Lee et al. 2024): `d_in -> width`, then `blocks` blocks
+    /// `h <- h + W2 relu(W1 LN(h))` (`W1: width -> 4 width`), a final LayerNorm and `width -> d_out`; affine layers
+    /// with PyTorch's default initialisation as [`Net::new`], LayerNorms with gains 1 and shifts 0.
+    pub fn residual(
+        d_in: usize,
+        width: usize,
+        blocks: usize,
+        d_out: usize,
+        rng: &mut RandomState,
+    ) -> Self {
+        let mut params = Vec::new();
+        let mut layers = Vec::new();
+        let mut dense = |params: &mut Vec<f32>, i: usize, o: usize| {
+            let bound = 1.0 / (i as f64).sqrt();
+            let w = params.len();
+            params.extend((0..i * o).map(|_| rng.uniform(-bound, bound) as f32));
+            let b = params.len();
+            params.extend((0..o).map(|_| rng.uniform(-bound, bound) as f32));
+            Layer {
+                d_in: i,
+                d_out: o,
+                w,
+                b,
+                ln: None,
+            }
+        };
+        let norm = |params: &mut Vec<f32>| {
+            let at = params.len();
+            params.extend(std::iter::repeat_n(1.0, width));
+            params.extend(std::iter::repeat_n(0.0, width));
+            at
+        };
+        layers.push(dense(&mut params, d_in, width));
+        let mut ln = Vec::new();
+        for _ in 0..blocks {
+            ln.push(norm(&mut params));
+            layers.push(dense(&mut params, width, 4 * width));
+            layers.push(dense(&mut params, 4 * width, width));
+        }
+        ln.push(norm(&mut params));
+        layers.push(dense(&mut params, width, d_out));
+        Self {
+            params,
+            layers,
+            res: Some(Res { width, blocks, ln }),
+        }
     }
 
     pub fn d_in(&self) -> usize {
@@ -89,6 +153,17 @@ impl Net {
     /// `l0.ln.bias`, ...), for checkpoints and the optimiser's per-tensor moments.
     pub fn tensors(&self) -> Vec<(String, Vec<usize>, usize)> {
         let mut t = Vec::new();
+        if let Some(r) = &self.res {
+            for (k, &g) in r.ln.iter().enumerate() {
+                let name = if k < r.blocks {
+                    format!("block{k}.ln")
+                } else {
+                    "final_ln".into()
+                };
+                t.push((format!("{name}.weight"), vec![r.width], g));
+                t.push((format!("{name}.bias"), vec![r.width], g + r.width));
+            }
+        }
         for (k, l) in self.layers.iter().enumerate() {
             t.push((format!("l{k}.weight"), vec![l.d_in, l.d_out], l.w));
             t.push((format!("l{k}.bias"), vec![l.d_out], l.b));
@@ -114,6 +189,9 @@ impl Net {
 
     /// `x: [rows, d_in]` -> the output `[rows, d_out]`, keeping what [`Net::backward`] needs in `acts`.
     pub fn forward(&self, x: &[f32], acts: &mut Acts) {
+        if self.res.is_some() {
+            return self.forward_res(x, acts);
+        }
         let rows = x.len() / self.d_in();
         assert_eq!(x.len(), rows * self.d_in(), "Net::forward: input shape");
         let hidden = self.layers.len() - 1;
@@ -179,37 +257,22 @@ impl Net {
         mut grad: Option<&mut [f32]>,
         want_input: bool,
     ) -> Option<Vec<f32>> {
+        if self.res.is_some() {
+            return self.backward_res(x, acts, dy, grad, want_input);
+        }
         let rows = acts.rows;
         let mut dz = dy.to_vec();
         for k in (0..self.layers.len()).rev() {
             let l = &self.layers[k];
             let input: &[f32] = if k == 0 { x } else { &acts.h[k - 1] };
-            let w = self.slice(l.w, l.d_in * l.d_out);
-            let need_dinp = k > 0 || want_input;
-            let mut dinp = need_dinp.then(|| vec![0.0f32; rows * l.d_in]);
-            match grad.as_deref_mut() {
-                Some(g) => {
-                    let (gw, rest) = g[l.w..].split_at_mut(l.d_in * l.d_out);
-                    debug_assert_eq!(l.b, l.w + l.d_in * l.d_out);
-                    let gb = &mut rest[..l.d_out];
-                    linear_backward(dinp.as_deref_mut(), gw, gb, &dz, input, w, l.d_in);
-                }
-                None => {
-                    if let Some(di) = dinp.as_deref_mut() {
-                        matmul(
-                            rows,
-                            l.d_in,
-                            l.d_out,
-                            di,
-                            false,
-                            &dz,
-                            (l.d_out, 1),
-                            w,
-                            (1, l.d_out),
-                        );
-                    }
-                }
-            }
+            let dinp = self.affine_back(
+                l,
+                input,
+                &dz,
+                rows,
+                grad.as_deref_mut(),
+                k > 0 || want_input,
+            );
             if k == 0 {
                 return dinp;
             }
@@ -250,9 +313,193 @@ impl Net {
         None
     }
 
+    fn affine(&self, l: &Layer, x: &[f32], rows: usize) -> Vec<f32> {
+        let mut y = vec![0.0f32; rows * l.d_out];
+        linear_forward(
+            &mut y,
+            x,
+            self.slice(l.w, l.d_in * l.d_out),
+            self.slice(l.b, l.d_out),
+            l.d_in,
+        );
+        y
+    }
+
+    /// `dL/dx` of an affine layer (and its parameter gradients into `grad` when given).
+    fn affine_back(
+        &self,
+        l: &Layer,
+        x: &[f32],
+        dz: &[f32],
+        rows: usize,
+        grad: Option<&mut [f32]>,
+        want_input: bool,
+    ) -> Option<Vec<f32>> {
+        let w = self.slice(l.w, l.d_in * l.d_out);
+        let mut dinp = want_input.then(|| vec![0.0f32; rows * l.d_in]);
+        match grad {
+            Some(g) => {
+                let (gw, rest) = g[l.w..].split_at_mut(l.d_in * l.d_out);
+                linear_backward(
+                    dinp.as_deref_mut(),
+                    gw,
+                    &mut rest[..l.d_out],
+                    dz,
+                    x,
+                    w,
+                    l.d_in,
+                );
+            }
+            None => {
+                if let Some(di) = dinp.as_deref_mut() {
+                    matmul(
+                        rows,
+                        l.d_in,
+                        l.d_out,
+                        di,
+                        false,
+                        dz,
+                        (l.d_out, 1),
+                        w,
+                        (1, l.d_out),
+                    );
+                }
+            }
+        }
+        dinp
+    }
+
+    /// LayerNorm (offset `g`, width `c`) of `x`, with its row statistics.
+    fn norm(&self, g: usize, c: usize, x: &[f32], rows: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let (mut n, mut m, mut r) = (
+            vec![0.0f32; rows * c],
+            vec![0.0f32; rows],
+            vec![0.0f32; rows],
+        );
+        layernorm_forward(
+            &mut n,
+            &mut m,
+            &mut r,
+            x,
+            self.slice(g, c),
+            self.slice(g + c, c),
+            c,
+            LN_EPS,
+        );
+        (n, m, r)
+    }
+
+    /// The residual network's forward. `acts` keeps per block: z = [h_k, LN(h_k), relu(W1 .)] and the row
+    /// statistics, then the final LayerNorm's input and output.
+    fn forward_res(&self, x: &[f32], acts: &mut Acts) {
+        let r = self.res.as_ref().expect("residual");
+        let rows = x.len() / self.d_in();
+        assert_eq!(x.len(), rows * self.d_in(), "Net::forward: input shape");
+        acts.rows = rows;
+        acts.z.clear();
+        acts.mean.clear();
+        acts.rstd.clear();
+        acts.h.clear();
+        let mut h = self.affine(&self.layers[0], x, rows);
+        for k in 0..r.blocks {
+            let (n, m, s) = self.norm(r.ln[k], r.width, &h, rows);
+            let mut a = self.affine(&self.layers[1 + 2 * k], &n, rows);
+            a.iter_mut().for_each(|v| *v = v.max(0.0));
+            let d = self.affine(&self.layers[2 + 2 * k], &a, rows);
+            let next: Vec<f32> = h.iter().zip(&d).map(|(x, y)| x + y).collect();
+            acts.z.push(h);
+            acts.z.push(n);
+            acts.h.push(a);
+            acts.mean.push(m);
+            acts.rstd.push(s);
+            h = next;
+        }
+        let (n, m, s) = self.norm(r.ln[r.blocks], r.width, &h, rows);
+        acts.out = self.affine(self.layers.last().expect("output layer"), &n, rows);
+        acts.z.push(h);
+        acts.z.push(n);
+        acts.mean.push(m);
+        acts.rstd.push(s);
+    }
+
+    fn backward_res(
+        &self,
+        x: &[f32],
+        acts: &Acts,
+        dy: &[f32],
+        mut grad: Option<&mut [f32]>,
+        want_input: bool,
+    ) -> Option<Vec<f32>> {
+        let r = self.res.as_ref().expect("residual");
+        let (rows, c, nb) = (acts.rows, r.width, r.blocks);
+        let ln_back = |grad: &mut Option<&mut [f32]>,
+                       g: usize,
+                       dn: &[f32],
+                       x: &[f32],
+                       m: &[f32],
+                       s: &[f32]| {
+            let mut dx = vec![0.0f32; rows * c];
+            let (mut dg, mut db) = (vec![0.0f32; c], vec![0.0f32; c]);
+            layernorm_backward(&mut dx, &mut dg, &mut db, dn, x, self.slice(g, c), m, s, c);
+            if let Some(gr) = grad.as_deref_mut() {
+                gr[g..g + c].iter_mut().zip(&dg).for_each(|(a, b)| *a += b);
+                gr[g + c..g + 2 * c]
+                    .iter_mut()
+                    .zip(&db)
+                    .for_each(|(a, b)| *a += b);
+            }
+            dx
+        };
+        let last = self.layers.last().expect("output layer");
+        let dn = self
+            .affine_back(
+                last,
+                &acts.z[2 * nb + 1],
+                dy,
+                rows,
+                grad.as_deref_mut(),
+                true,
+            )
+            .expect("input gradient");
+        let mut dh = ln_back(
+            &mut grad,
+            r.ln[nb],
+            &dn,
+            &acts.z[2 * nb],
+            &acts.mean[nb],
+            &acts.rstd[nb],
+        );
+        for k in (0..nb).rev() {
+            let (l1, l2) = (&self.layers[1 + 2 * k], &self.layers[2 + 2 * k]);
+            let mut da = self
+                .affine_back(l2, &acts.h[k], &dh, rows, grad.as_deref_mut(), true)
+                .expect("input gradient");
+            for (d, &a) in da.iter_mut().zip(&acts.h[k]) {
+                *d = if a <= 0.0 { 0.0 } else { *d };
+            }
+            let dn = self
+                .affine_back(l1, &acts.z[2 * k + 1], &da, rows, grad.as_deref_mut(), true)
+                .expect("input gradient");
+            let dx = ln_back(
+                &mut grad,
+                r.ln[k],
+                &dn,
+                &acts.z[2 * k],
+                &acts.mean[k],
+                &acts.rstd[k],
+            );
+            // The skip: the block's input gets the output's gradient as well.
+            dh.iter_mut().zip(&dx).for_each(|(a, b)| *a += b);
+        }
+        self.affine_back(&self.layers[0], x, &dh, rows, grad, want_input)
+    }
+
     /// `self <- (1 - tau) self + tau online` (Polyak averaging of a target network).
     pub fn polyak_from(&mut self, online: &Net, tau: f64) {
-        assert_eq!(self.layers, online.layers, "polyak: same architecture");
+        assert!(
+            self.layers == online.layers && self.res == online.res,
+            "polyak: same architecture"
+        );
         let t = tau as f32;
         for (a, &b) in self.params.iter_mut().zip(&online.params) {
             *a = (1.0 - t) * *a + t * b;
@@ -275,9 +522,13 @@ mod tests {
     /// Parameter and input gradients against central differences, with and without LayerNorm.
     #[test]
     fn gradients_match_finite_differences() {
-        for ln in [false, true] {
+        for (ln, res) in [(false, false), (true, false), (false, true)] {
             let mut rng = RandomState::new(3);
-            let net = Net::new(5, &[7, 6], 3, ln, &mut rng);
+            let net = if res {
+                Net::residual(5, 6, 2, 3, &mut rng)
+            } else {
+                Net::new(5, &[7, 6], 3, ln, &mut rng)
+            };
             let rows = 4;
             let x: Vec<f32> = (0..rows * 5)
                 .map(|_| rng.uniform(-1.0, 1.0) as f32)
@@ -296,7 +547,7 @@ mod tests {
                     "input gradient with and without weights"
                 );
             }
-            let h = 1e-2f32;
+            let h = if res { 2e-3f32 } else { 1e-2f32 };
             for i in (0..net.params.len()).step_by(3) {
                 let (mut p, mut m) = (net.clone(), net.clone());
                 p.params[i] += h;
@@ -304,7 +555,7 @@ mod tests {
                 let num = (loss(&p, &x, &c) - loss(&m, &x, &c)) / (2.0 * h as f64);
                 assert!(
                     (num - g[i] as f64).abs() < 2e-3 * (1.0 + num.abs()),
-                    "ln {ln} param {i}: numeric {num} analytic {}",
+                    "ln {ln} res {res} param {i}: numeric {num} analytic {}",
                     g[i]
                 );
             }
@@ -315,7 +566,7 @@ mod tests {
                 let num = (loss(&net, &xp, &c) - loss(&net, &xm, &c)) / (2.0 * h as f64);
                 assert!(
                     (num - dx[i] as f64).abs() < 2e-3 * (1.0 + num.abs()),
-                    "ln {ln} input {i}: numeric {num} analytic {}",
+                    "ln {ln} res {res} input {i}: numeric {num} analytic {}",
                     dx[i]
                 );
             }

@@ -404,14 +404,47 @@ pub fn train(
     opts: &RunOptions,
     on_event: impl FnMut(Event),
 ) -> Result<EvalResult, AgentError> {
+    train_from(cfg, out, pretrained, None, opts, on_event)
+}
+
+/// [`train`] with the observation normaliser starting at `normalizer` (`finetune.normalizer` naming a pretraining
+/// run; stage 2 reads it).
+pub fn train_from(
+    cfg: RunConfig,
+    out: &Path,
+    pretrained: Option<Pretrained>,
+    normalizer: Option<bsp_core::ObsNormalizer>,
+    opts: &RunOptions,
+    on_event: impl FnMut(Event),
+) -> Result<EvalResult, AgentError> {
     let toml = cfg.to_toml();
     run(
         out,
         toml,
         opts,
-        || Ppo::new(cfg, Device::flex().autodiff(), pretrained),
+        || {
+            let mut ppo = Ppo::new(cfg, Device::flex().autodiff(), pretrained)?;
+            if let Some(n) = normalizer {
+                ppo.normalizer = start_normalizer(n, ppo.envs_spec().obs_dim)?;
+            }
+            Ok(ppo)
+        },
         on_event,
     )
+}
+
+/// A normaliser to start from, checked against the observation size.
+fn start_normalizer(
+    n: bsp_core::ObsNormalizer,
+    obs_dim: usize,
+) -> Result<bsp_core::ObsNormalizer, AgentError> {
+    if n.stats.dim() != obs_dim {
+        return Err(AgentError::Config(format!(
+            "finetune.normalizer: that run's normaliser has {} dimensions, this task's observations {obs_dim}",
+            n.stats.dim()
+        )));
+    }
+    Ok(n)
 }
 
 /// [`train`] for a SAC run (`bsp_agents::sac`): the same directory, logs, checkpoints and resume.
@@ -419,11 +452,19 @@ pub fn train_sac(
     cfg: SacRunConfig,
     out: &Path,
     pretrained: Option<Pretrained>,
+    normalizer: Option<bsp_core::ObsNormalizer>,
     opts: &RunOptions,
     on_event: impl FnMut(Event),
 ) -> Result<EvalResult, AgentError> {
     let toml = cfg.to_toml();
-    run(out, toml, opts, || Sac::new(cfg, pretrained), on_event)
+    let build = || {
+        let mut sac = Sac::new(cfg, pretrained)?;
+        if let Some(n) = normalizer {
+            sac.normalizer = start_normalizer(n, sac.obs_dim())?;
+        }
+        Ok(sac)
+    };
+    run(out, toml, opts, build, on_event)
 }
 
 /// The run loop of every agent: `toml` is the resolved configuration, `build` makes the agent from it (called

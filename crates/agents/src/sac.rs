@@ -88,6 +88,9 @@ pub struct SacConfig {
     pub target_entropy: Option<f64>,
     /// LayerNorm after each hidden affine layer of the critics, before the ReLU.
     pub critic_layer_norm: bool,
+    /// 0: the critics are the MLP `critic.hidden`. N > 0: SimBa's residual critic instead, N blocks
+    /// `h + W2 relu(W1 LN(h))` of width `critic.hidden[0]` (inner 4x), a final LayerNorm and the output layer.
+    pub critic_blocks: usize,
     /// Welford observation normalisation (applied when sampling, with the current statistics; SB3's SAC has none).
     /// The DPT actor needs it (its backbone reads normalised states).
     pub obs_norm: bool,
@@ -118,6 +121,7 @@ impl Default for SacConfig {
             init_alpha: 1.0,
             target_entropy: None,
             critic_layer_norm: false,
+            critic_blocks: 0,
             obs_norm: false,
             obs_clip: 10.0,
             log_std_min: -20.0,
@@ -255,6 +259,13 @@ impl SacRunConfig {
                 )));
             }
         }
+        if s.critic_blocks > 0 && (self.critic.hidden.is_empty() || s.critic_layer_norm) {
+            return Err(AgentError::Config(
+                "sac.critic_blocks: the residual critic takes its width from critic.hidden[0] and has its own \
+                 LayerNorms (leave sac.critic_layer_norm off)"
+                    .into(),
+            ));
+        }
         let f = &self.finetune;
         if self.actor.kind == ActorKind::Dpt {
             if !s.obs_norm {
@@ -277,6 +288,11 @@ impl SacRunConfig {
                 "finetune.freeze_backbone_updates and finetune.backbone_lr are PPO's: SAC's DPT actor is frozen \
                  (its features are computed once per transition)"
                     .into(),
+            ));
+        }
+        if f.normalizer.is_some() && !(self.actor.kind == ActorKind::Dpt && s.obs_norm) {
+            return Err(AgentError::Config(
+                "finetune.normalizer needs the DPT actor and sac.obs_norm = true".into(),
             ));
         }
         if f.freeze_normalizer && !s.obs_norm {
@@ -655,7 +671,9 @@ impl Sac {
                     (Some(p), Some(_)) => {
                         crate::ppo::check_pretrained(&p, &dcfg, &cfg.env.task, spec.body)?;
                         actor.backbone = p.backbone;
-                        normalizer = p.normalizer;
+                        if cfg.finetune.normalizer.as_deref() != Some("fresh") {
+                            normalizer = p.normalizer;
+                        }
                         bsp_nn::DptConfig {
                             next_state_residual: p.config.next_state_residual,
                             ..dcfg

@@ -303,6 +303,24 @@ fn same_seed_same_run_at_any_thread_count() {
 #[test]
 fn bad_sac_settings_are_refused_by_name() {
     let base = bsp_agents::sac::preset("walker-stand").unwrap();
+    // critic.hidden=[] matters only with residual blocks.
+    let blocks = SacRunConfig::parse(
+        base,
+        &["sac.critic_blocks=2".into(), "critic.hidden=[]".into()],
+    );
+    assert!(
+        blocks
+            .unwrap_err()
+            .to_string()
+            .contains("sac.critic_blocks")
+    );
+    let ok = SacRunConfig::parse(
+        base,
+        &["sac.critic_blocks=2".into(), "critic.hidden=[64]".into()],
+    )
+    .unwrap();
+    let sac = Sac::new(ok, None).unwrap();
+    assert_eq!(sac.q[0].d_out(), 1);
     for (set, key) in [
         ("sac.batch_size=0", "sac.batch_size"),
         ("sac.tau=1.5", "sac.tau"),

@@ -478,6 +478,8 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
         "--pretrain-steps",
         "1",
         "--no-baseline",
+        "--variants",
+        "ppo-pretrained,ppo-random,sac-pretrained",
     ];
     let runs = tmp.join("runs");
     let results = tmp.join("results");
@@ -501,11 +503,30 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     ] {
         args.extend(["--set", s]);
     }
+    for s in [
+        "eval.episodes=1",
+        "eval.every=0",
+        "sac.batch_size=16",
+        "actor.history=4",
+        "actor.mlp.hidden=[16, 16]",
+        "critic.hidden=[16, 16]",
+    ] {
+        args.extend(["--sac-set", s]);
+    }
     let o = bsp(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let res = results.join("finetune-walker");
-    let pre = std::fs::read_to_string(res.join("config-walker-stand-pretrained.toml")).unwrap();
-    let rnd = std::fs::read_to_string(res.join("config-walker-stand-random.toml")).unwrap();
+    let pre = std::fs::read_to_string(res.join("config-walker-stand-ppo-pretrained.toml")).unwrap();
+    let rnd = std::fs::read_to_string(res.join("config-walker-stand-ppo-random.toml")).unwrap();
+    // SAC's pretrained arm reads the same pretraining run through its frozen DPT actor.
+    let sac = std::fs::read_to_string(res.join("config-walker-stand-sac-pretrained.toml")).unwrap();
+    assert!(sac.contains("algo = \"sac\"") && sac.contains("pretrain-explorers/walker-ppo-seed0"));
+    // The cells this sitting did not run are listed as not run yet.
+    let readme = std::fs::read_to_string(res.join("README.md")).unwrap();
+    assert!(
+        readme.contains("**Partial**") && readme.contains("walker-run sac-random"),
+        "{readme}"
+    );
     // The pretrained arm loads pretrain-explorers' walker-ppo run of its seed (shared by the two experiments).
     assert!(
         pre.contains("pretrain-explorers/walker-ppo-seed0") && rnd.contains("init = \"random\"")
@@ -527,8 +548,8 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     assert!(html.contains("TD-MPC2") && res.join("report.md").exists());
     // A later sitting runs another task: walker-stand's results (same configuration) are carried over from the
     // CSVs, with its run directories gone.
-    let stand_csv = std::fs::read_to_string(res.join("walker-stand-random-seed0.csv")).unwrap();
-    for v in ["random", "pretrained"] {
+    let stand_csv = std::fs::read_to_string(res.join("walker-stand-ppo-random-seed0.csv")).unwrap();
+    for v in ["ppo-random", "ppo-pretrained", "sac-pretrained"] {
         std::fs::remove_dir_all(
             runs.join("finetune-walker")
                 .join(format!("walker-stand-{v}-seed0")),
@@ -540,7 +561,9 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     let o = bsp(&walk);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(
-        String::from_utf8_lossy(&o.stdout).contains("walker-stand: results of an earlier sitting")
+        String::from_utf8_lossy(&o.stdout).contains(
+            "walker-stand ppo-random: 1 seed(s) finished earlier, carried into the results"
+        )
     );
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(res.join("summary.json")).unwrap()).unwrap();
@@ -551,14 +574,14 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
         .map(|e| e["task"].as_str().unwrap())
         .collect();
     assert_eq!(tasks, ["walker-stand", "walker-walk"].into_iter().collect());
+    // The command regenerates the whole experiment (every task and variant).
+    let command = summary["command"].as_str().unwrap();
     assert!(
-        summary["command"]
-            .as_str()
-            .unwrap()
-            .contains("--tasks walker-stand,walker-walk")
+        !command.contains("--tasks") && !command.contains("--variants"),
+        "{command}"
     );
     assert_eq!(
-        std::fs::read_to_string(res.join("walker-stand-random-seed0.csv")).unwrap(),
+        std::fs::read_to_string(res.join("walker-stand-ppo-random-seed0.csv")).unwrap(),
         stand_csv
     );
     assert!(res.join("learning_curve_walker-walk.png").exists());
@@ -582,7 +605,7 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     let summary = std::fs::read_to_string(res.join("summary.json")).unwrap();
     assert!(!summary.contains("walker-stand"), "carried across budgets");
     assert!(
-        !res.join("walker-stand-random-seed0.csv").exists(),
+        !res.join("walker-stand-ppo-random-seed0.csv").exists(),
         "a file of the old configuration kept"
     );
 }

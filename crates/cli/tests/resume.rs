@@ -185,6 +185,24 @@ fn same_tensors(a: &Path, b: &Path) {
     }
 }
 
+/// Two run directories with the same metrics (wall-clock fields aside), evaluations and final weights.
+fn same_run(x: &Path, y: &Path) {
+    assert_eq!(
+        metrics(&x.join("metrics.jsonl")),
+        metrics(&y.join("metrics.jsonl")),
+        "{}",
+        y.display()
+    );
+    assert_eq!(
+        std::fs::read_to_string(x.join("eval.csv")).unwrap(),
+        std::fs::read_to_string(y.join("eval.csv")).unwrap()
+    );
+    same_tensors(
+        &x.join("checkpoints/final/model.safetensors"),
+        &y.join("checkpoints/final/model.safetensors"),
+    );
+}
+
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("bsp-resume-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -283,20 +301,7 @@ fn train_and_finetune_resume_bit_identically_after_kills() {
         20,
     );
     for (x, y) in [(&a, &b), (&fa, &fb)] {
-        assert_eq!(
-            metrics(&x.join("metrics.jsonl")),
-            metrics(&y.join("metrics.jsonl")),
-            "{}",
-            y.display()
-        );
-        assert_eq!(
-            std::fs::read_to_string(x.join("eval.csv")).unwrap(),
-            std::fs::read_to_string(y.join("eval.csv")).unwrap()
-        );
-        same_tensors(
-            &x.join("checkpoints/final/model.safetensors"),
-            &y.join("checkpoints/final/model.safetensors"),
-        );
+        same_run(x, y);
         assert_eq!(
             std::fs::read_to_string(x.join("checkpoints/final/normalizer.json")).unwrap(),
             std::fs::read_to_string(y.join("checkpoints/final/normalizer.json")).unwrap()
@@ -308,6 +313,88 @@ fn train_and_finetune_resume_bit_identically_after_kills() {
             .filter(|e| e.file_name().to_string_lossy().starts_with("step-"))
             .count();
         assert!(steps <= 2, "{steps} step checkpoints kept");
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+const SAC_SMALL: [&str; 9] = [
+    "total_steps=2000",
+    "sac.learning_starts=100",
+    "sac.batch_size=32",
+    "sac.log_every=100",
+    "actor.mlp.hidden=[32, 32]",
+    "critic.hidden=[32, 32]",
+    "actor.history=4",
+    "eval.episodes=1",
+    "eval.every=500",
+];
+
+/// SAC's state (networks, Adam moments, temperature, the replay buffer with its DPT features, every stream, both
+/// vector envs) survives kills: `bsp train --algo sac` and `bsp finetune --algo sac` (the frozen DPT actor) end as
+/// one uninterrupted run.
+#[test]
+fn sac_train_and_finetune_resume_bit_identically_after_kills() {
+    let root = tmp("sac");
+    let mut rng = Lcg(11);
+    let pre = root.join("pretrain");
+    finish(&with_sets(
+        strings(&[
+            "pretrain",
+            "--body",
+            "walker",
+            "--log",
+            "--out",
+            pre.to_str().unwrap(),
+        ]),
+        &PRETRAIN_SMALL,
+    ));
+    let mut pairs = Vec::new();
+    for (name, head) in [
+        (
+            "train",
+            vec!["train", "--algo", "sac", "--task", "walker-stand"],
+        ),
+        (
+            "finetune",
+            vec![
+                "finetune",
+                "--algo",
+                "sac",
+                "--task",
+                "walker-stand",
+                "--init",
+                pre.to_str().unwrap(),
+            ],
+        ),
+    ] {
+        let (a, b) = (
+            root.join(format!("{name}-a")),
+            root.join(format!("{name}-b")),
+        );
+        let fresh = |d: &Path| {
+            let mut v = strings(&head);
+            v.extend(strings(&[
+                "--log",
+                "--checkpoint-every",
+                "0",
+                "--out",
+                d.to_str().unwrap(),
+            ]));
+            with_sets(v, &SAC_SMALL)
+        };
+        reference_and_killed(
+            name,
+            &fresh,
+            &a,
+            &b,
+            &["--checkpoint-every", "0"],
+            &mut rng,
+            20,
+        );
+        pairs.push((a, b));
+    }
+    for (x, y) in &pairs {
+        same_run(x, y);
     }
     let _ = std::fs::remove_dir_all(&root);
 }

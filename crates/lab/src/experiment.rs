@@ -60,9 +60,18 @@ pub struct ExperimentArgs {
     /// finetune-walker: overrides for the pretraining runs (key=value, repeatable).
     #[arg(long = "pretrain-set", value_name = "KEY=VALUE")]
     pub pretrain_sets: Vec<String>,
-    /// finetune-walker: leave out the PPO-MLP baseline runs.
+    /// finetune-walker: leave out the from-scratch baselines (ppo-mlp, sac-mlp, sb3-sac).
     #[arg(long)]
     pub no_baseline: bool,
+    /// finetune-walker: only these variants this sitting (default all; the others' finished results are kept).
+    #[arg(long, value_delimiter = ',')]
+    pub variants: Vec<String>,
+    /// finetune-walker: overrides for the SAC variants' runs (key=value, repeatable; `--set` is for the PPO ones).
+    #[arg(long = "sac-set", value_name = "KEY=VALUE")]
+    pub sac_sets: Vec<String>,
+    /// finetune-walker: start no run; write the results from the runs finished so far (marked partial).
+    #[arg(long)]
+    pub collect_only: bool,
 }
 
 struct Spec {
@@ -151,8 +160,12 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         args.tasks.is_empty()
             && args.pretrain_steps.is_none()
             && !args.no_baseline
+            && args.variants.is_empty()
+            && args.sac_sets.is_empty()
+            && !args.collect_only
             && args.pretrain_sets.is_empty(),
-        "--tasks, --pretrain-steps, --pretrain-set and --no-baseline are options of finetune-walker"
+        "--tasks, --variants, --pretrain-steps, --pretrain-set, --sac-set, --collect-only and --no-baseline are \
+         options of finetune-walker"
     );
     let s = spec(args.name);
     let seeds = args.seeds.unwrap_or(5);
@@ -190,6 +203,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
             continue;
         };
         jobs.push(Job {
+            program: None,
             label: format!("seed {seed}"),
             dir: dir.clone(),
             log: runs.join(format!("seed{seed}.log")),

@@ -1,15 +1,28 @@
-//! `bsp experiment finetune-walker` (spec 5.4, Figure 6): for each walker task, the DPT actor fine-tuned with PPO
-//! from a pretrained backbone (`pretrained`) and from a random one (`random`), and the PPO-MLP baseline (`ppo-mlp`,
-//! `configs/ppo/<task>.toml` at the same budget); 5 seeds each. Seed S of `pretrained` loads the pretraining run of
-//! seed S, pretrain-explorers' `walker-ppo-seedS` (the walker preset, shared with that experiment). Runs go to `runs/experiments/finetune-walker/`, finished ones are
-//! kept (if their configuration is this invocation's), unfinished pretraining runs resume from their checkpoint,
-//! unfinished fine-tuning runs restart. Results in `results/finetune-walker/`.
+//! `bsp experiment finetune-walker` (spec 5.4, Figure 6; issue 17): for each walker task, the DPT actor from a
+//! pretrained backbone and from a random one, and a from-scratch baseline, with two algorithms:
+//!
+//! - `ppo-pretrained`, `ppo-random`, `ppo-mlp`: PPO, one configuration for all three (`configs/finetune/<task>.toml`;
+//!   the MLP arm is that file with `actor.kind = "mlp"`);
+//! - `sac-pretrained`, `sac-random`: SAC with the frozen DPT actor (`configs/finetune/sac/<task>.toml`), and
+//!   `sac-mlp`: SAC from scratch at Stable-Baselines3's defaults (`configs/sac/<task>.toml`);
+//! - `sb3-sac` (walker-stand): Stable-Baselines3's SAC itself, through `scripts/sb3/sac.py` in the SB3 venv;
+//! - `ppo-pretrained-fresh-norm`, `ppo-random-pretrained-norm` (walker-stand): the other two cells of the 2x2
+//!   {pretrained, random} backbone x {pretraining's, fresh} normaliser.
+//!
+//! Seed S of a pretrained arm loads the pretraining run of seed S, pretrain-explorers' `walker-ppo-seedS`. Seeds:
+//! 5 per variant on walker-stand and 3 on walker-walk and walker-run (sb3-sac: 3), or `--seeds N` for all. Runs go
+//! to `runs/experiments/finetune-walker/`; finished ones are kept (if their configuration is this invocation's),
+//! unfinished ones resume from their checkpoint (the SB3 peer restarts). `--variants` and `--tasks` choose what this
+//! sitting runs; every other cell whose runs finished earlier (or whose results an earlier sitting left) is carried
+//! into the results, and the cells still missing are listed in the README as not run yet.
 use crate::experiment::{ExperimentArgs, csv_rows, last_step, read_evals};
 use crate::experiment_pretrain::{WALKER_PPO, cell_run, pretrain_job, rounds_done};
-use crate::jobs::{Job, run_jobs};
+use crate::jobs::{Job, run_args_of, run_jobs};
 use crate::results::{Curve, Entry, plot, stage, write_summary};
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use bsp_agents::RunConfig;
+use bsp_agents::sac::SacRunConfig;
+use bsp_core::RandomState;
 use std::path::{Path, PathBuf};
 
 pub const NAME: &str = "finetune-walker";
@@ -17,10 +30,29 @@ const STEPS: usize = 100_000;
 /// pretrain-explorers' budget, so its walker-ppo runs are these backbones.
 const PRETRAIN_STEPS: usize = 160_000;
 const TASKS: [&str; 3] = ["walker-stand", "walker-walk", "walker-run"];
-/// Variants in plotting order (colours: blue, red, green).
-const VARIANTS: [&str; 3] = ["random", "ppo-mlp", "pretrained"];
+/// Variants in plotting order.
+pub const VARIANTS: [&str; 9] = [
+    "ppo-random",
+    "ppo-pretrained",
+    "ppo-mlp",
+    "sac-random",
+    "sac-pretrained",
+    "sac-mlp",
+    "sb3-sac",
+    "ppo-pretrained-fresh-norm",
+    "ppo-random-pretrained-norm",
+];
+/// The comparisons of the probability-of-improvement table: (X, Y) reads P(X > Y).
+const COMPARE: [(&str, &str); 6] = [
+    ("ppo-pretrained", "ppo-random"),
+    ("sac-pretrained", "sac-random"),
+    ("sac-pretrained", "sac-mlp"),
+    ("ppo-pretrained", "ppo-mlp"),
+    ("sac-mlp", "sb3-sac"),
+    ("ppo-pretrained", "ppo-pretrained-fresh-norm"),
+];
 
-/// Return thresholds per task for the steps-to-threshold table.
+/// Return thresholds per task for the steps-to-threshold table (fixed in issue 6, before any of these runs).
 fn thresholds(task: &str) -> [f64; 3] {
     match task {
         "walker-stand" => [500.0, 700.0, 900.0],
@@ -29,7 +61,36 @@ fn thresholds(task: &str) -> [f64; 3] {
     }
 }
 
-/// The pretraining run seed `seed` of `pretrained` loads.
+/// Variants run on walker-stand only.
+fn stand_only(variant: &str) -> bool {
+    variant == "sb3-sac" || variant.ends_with("-norm")
+}
+
+/// The from-scratch baselines `--no-baseline` leaves out.
+fn baseline(variant: &str) -> bool {
+    matches!(variant, "ppo-mlp" | "sac-mlp" | "sb3-sac")
+}
+
+fn applies(task: &str, variant: &str) -> bool {
+    task == "walker-stand" || !stand_only(variant)
+}
+
+/// Seeds of a cell.
+fn seeds_of(args: &ExperimentArgs, task: &str, variant: &str) -> u64 {
+    args.seeds
+        .unwrap_or(if variant == "sb3-sac" || task != "walker-stand" {
+            3
+        } else {
+            5
+        })
+}
+
+/// Whether a variant's seeds load the pretraining run of their seed (for the backbone or the normaliser).
+fn uses_pretraining(variant: &str) -> bool {
+    variant.contains("pretrained")
+}
+
+/// The pretraining run seed `seed` of a pretrained arm loads.
 fn pretrain_dir(args: &ExperimentArgs, seed: u64) -> Result<PathBuf> {
     let steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
     Ok(cell_run(&args.runs, WALKER_PPO, seed, steps, &args.pretrain_sets)?.0)
@@ -43,33 +104,380 @@ fn args_with_sets(mut a: Vec<String>, sets: &[String]) -> Vec<String> {
     a
 }
 
-pub fn run(args: &ExperimentArgs) -> Result<()> {
-    let seeds = args.seeds.unwrap_or(5);
-    anyhow::ensure!(
-        seeds >= 1 && args.jobs >= 1,
-        "need --seeds >= 1 and --jobs >= 1"
-    );
-    let steps = args.steps.unwrap_or(STEPS);
-    let pretrain_steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
-    let tasks: Vec<String> = if args.tasks.is_empty() {
-        TASKS.iter().map(|t| t.to_string()).collect()
-    } else {
-        args.tasks.clone()
+/// What a run of a variant is: its resolved configuration (bsp's PPO or SAC, or the peer's JSON).
+#[derive(Clone, Debug, PartialEq)]
+enum Want {
+    Ppo(RunConfig),
+    Sac(SacRunConfig),
+    Peer(serde_json::Value),
+}
+
+/// `[finetune]` without the paths of this machine's pretraining runs.
+fn portable_finetune(f: &mut bsp_agents::config::FinetuneConfig) {
+    f.init = f.init.take().filter(|i| i == "random");
+    f.normalizer = f.normalizer.take().filter(|n| n == "fresh");
+}
+
+impl Want {
+    /// The configuration with the run-directory paths of this machine (`finetune.init`, `finetune.normalizer`)
+    /// taken out, for comparing a carried cell's recorded configuration.
+    fn portable(&self) -> Self {
+        match self {
+            Want::Ppo(c) => {
+                let mut c = c.clone();
+                c.seed = 0;
+                portable_finetune(&mut c.finetune);
+                Want::Ppo(c)
+            }
+            Want::Sac(c) => {
+                let mut c = c.clone();
+                c.seed = 0;
+                portable_finetune(&mut c.finetune);
+                Want::Sac(c)
+            }
+            Want::Peer(v) => {
+                let mut v = v.clone();
+                v["seed"] = 0.into();
+                Want::Peer(v)
+            }
+        }
+    }
+
+    /// `config-<task>-<variant>.<ext>`.
+    fn ext(&self) -> &'static str {
+        match self {
+            Want::Peer(_) => "json",
+            _ => "toml",
+        }
+    }
+
+    /// Reads a recorded configuration of this kind.
+    fn parse_like(&self, text: &str) -> Option<Want> {
+        match self {
+            Want::Ppo(_) => RunConfig::parse(text, &[]).ok().map(Want::Ppo),
+            Want::Sac(_) => SacRunConfig::parse(text, &[]).ok().map(Want::Sac),
+            Want::Peer(_) => serde_json::from_str(text).ok().map(Want::Peer),
+        }
+    }
+
+    fn eval(&self) -> (usize, usize) {
+        match self {
+            Want::Ppo(c) => (c.eval.every, c.eval.episodes),
+            Want::Sac(c) => (c.eval.every, c.eval.episodes),
+            Want::Peer(v) => (
+                v["eval_every"].as_u64().unwrap_or(0) as usize,
+                v["eval_episodes"].as_u64().unwrap_or(0) as usize,
+            ),
+        }
+    }
+}
+
+/// One run of the experiment: what it must be and the command that makes it.
+struct RunSpec {
+    want: Want,
+    program: Option<PathBuf>,
+    args: Vec<String>,
+}
+
+/// The peer's recorded configuration (what `scripts/sb3/sac.py train` writes to config.json).
+fn peer_config(
+    python: &Path,
+    task: &str,
+    seed: u64,
+    steps: usize,
+    eval: (usize, usize),
+) -> Result<serde_json::Value> {
+    let versions = std::process::Command::new(python)
+        .args([
+            "-c",
+            "import stable_baselines3, torch, json; print(json.dumps([stable_baselines3.__version__, torch.__version__]))",
+        ])
+        .output()
+        .with_context(|| format!("cannot run {}", python.display()))?;
+    let v: serde_json::Value = serde_json::from_slice(&versions.stdout).with_context(|| {
+        format!(
+            "{} cannot import stable_baselines3 and torch",
+            python.display()
+        )
+    })?;
+    Ok(serde_json::json!({
+        "peer": "stable-baselines3 SAC, MlpPolicy, defaults",
+        "sb3": v[0],
+        "torch": v[1],
+        "task": task,
+        "seed": seed,
+        "steps": steps,
+        "eval_every": eval.0,
+        "eval_episodes": eval.1,
+        "threads": 1,
+    }))
+}
+
+/// The configuration of one run of this experiment and the command that makes it.
+fn run_spec(
+    args: &ExperimentArgs,
+    runs: &Path,
+    task: &str,
+    variant: &str,
+    seed: u64,
+    steps: usize,
+) -> Result<RunSpec> {
+    let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
+    let out = dir.display().to_string();
+    let mut ppo_sets = vec![
+        format!("seed={seed}"),
+        format!("total_steps={steps}"),
+        "ppo.threads=1".into(),
+    ];
+    ppo_sets.extend(args.sets.iter().cloned());
+    let mut sac_sets = vec![
+        format!("seed={seed}"),
+        format!("total_steps={steps}"),
+        "sac.threads=1".into(),
+    ];
+    sac_sets.extend(args.sac_sets.iter().cloned());
+    let cmd = |a: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = a.iter().map(|s| s.to_string()).collect();
+        v.extend(["--log".into(), "--out".into(), out.clone()]);
+        v
     };
-    for t in &tasks {
+    let pretrained = || -> Result<String> { Ok(pretrain_dir(args, seed)?.display().to_string()) };
+    // SAC from scratch: the task's SAC preset with the experiment's overrides.
+    let sac_mlp = || -> Result<SacRunConfig> {
+        let preset = bsp_agents::sac::preset(task).context("task has no SAC preset")?;
+        let mut all = vec![format!("env.task={task:?}")];
+        all.extend(sac_sets.iter().cloned());
+        Ok(SacRunConfig::parse(preset, &all)?)
+    };
+    Ok(match variant {
+        "ppo-mlp" => {
+            // The fine-tuning preset's PPO with the MLP actor (the same PPO configuration as the DPT arms).
+            let file = crate::repo_root().join(format!("configs/finetune/{task}.toml"));
+            let mut sets = vec![
+                "actor.kind=\"mlp\"".to_string(),
+                "ppo.engine=\"host\"".into(),
+                "finetune.init=none".into(),
+            ];
+            sets.extend(ppo_sets);
+            let preset =
+                bsp_pipeline::finetune::preset(task).context("task has no fine-tuning preset")?;
+            let mut all = vec![format!("env.task={task:?}")];
+            all.extend(sets.iter().cloned());
+            let file_s = file.display().to_string();
+            RunSpec {
+                want: Want::Ppo(RunConfig::parse(preset, &all)?),
+                program: None,
+                args: args_with_sets(
+                    cmd(&[
+                        "train", "--algo", "ppo", "--task", task, "--config", &file_s,
+                    ]),
+                    &sets,
+                ),
+            }
+        }
+        "ppo-random"
+        | "ppo-pretrained"
+        | "ppo-pretrained-fresh-norm"
+        | "ppo-random-pretrained-norm" => {
+            let init = if variant.starts_with("ppo-random") {
+                "random".to_string()
+            } else {
+                pretrained()?
+            };
+            let mut sets = ppo_sets;
+            match variant {
+                "ppo-pretrained-fresh-norm" => sets.push("finetune.normalizer=\"fresh\"".into()),
+                "ppo-random-pretrained-norm" => {
+                    sets.push(format!("finetune.normalizer={:?}", pretrained()?))
+                }
+                _ => {}
+            }
+            RunSpec {
+                want: Want::Ppo(bsp_pipeline::finetune::config(task, &init, None, &sets)?),
+                program: None,
+                args: args_with_sets(
+                    cmd(&["finetune", "--algo", "ppo", "--task", task, "--init", &init]),
+                    &sets,
+                ),
+            }
+        }
+        "sac-mlp" => RunSpec {
+            want: Want::Sac(sac_mlp()?),
+            program: None,
+            args: args_with_sets(cmd(&["train", "--algo", "sac", "--task", task]), &sac_sets),
+        },
+        "sac-random" | "sac-pretrained" => {
+            let init = if variant == "sac-random" {
+                "random".to_string()
+            } else {
+                pretrained()?
+            };
+            RunSpec {
+                want: Want::Sac(bsp_pipeline::finetune::sac_config(
+                    task, &init, None, &sac_sets,
+                )?),
+                program: None,
+                args: args_with_sets(
+                    cmd(&["finetune", "--algo", "sac", "--task", task, "--init", &init]),
+                    &sac_sets,
+                ),
+            }
+        }
+        "sb3-sac" => {
+            // SB3 at its defaults; only the budget, the seed and the evaluation schedule are the experiment's (those
+            // of the SAC preset after --sac-set).
+            let c = sac_mlp()?;
+            let eval = (c.eval.every, c.eval.episodes);
+            let python = crate::bench_ppo::sb3_python(None);
+            if !python.exists() {
+                bail!(
+                    "sb3-sac needs the Stable-Baselines3 venv ({} not found): run `bash scripts/sb3/setup_venv.sh`, \
+                     or leave the variant out (--variants, --no-baseline)",
+                    python.display()
+                );
+            }
+            let script = crate::repo_root().join("scripts/sb3/sac.py");
+            let a: Vec<String> = vec![
+                script.display().to_string(),
+                "train".into(),
+                "--task".into(),
+                task.into(),
+                "--seed".into(),
+                seed.to_string(),
+                "--steps".into(),
+                steps.to_string(),
+                "--eval-every".into(),
+                eval.0.to_string(),
+                "--eval-episodes".into(),
+                eval.1.to_string(),
+                "--threads".into(),
+                "1".into(),
+                "--out".into(),
+                out,
+            ];
+            RunSpec {
+                want: Want::Peer(peer_config(&python, task, seed, steps, eval)?),
+                program: Some(python),
+                args: a,
+            }
+        }
+        v => bail!("unknown variant {v}"),
+    })
+}
+
+/// The job that (continues to) make one run, or None when it is finished with this configuration.
+fn job_for(
+    spec: RunSpec,
+    dir: &Path,
+    label: &str,
+    log: PathBuf,
+    steps: usize,
+) -> Result<Option<Job>> {
+    let args = match &spec.want {
+        Want::Ppo(c) => run_args_of(dir, c, |t| RunConfig::parse(t, &[]), label, spec.args)?,
+        Want::Sac(c) => run_args_of(dir, c, |t| SacRunConfig::parse(t, &[]), label, spec.args)?,
+        Want::Peer(want) => {
+            let cpath = dir.join("config.json");
+            if cpath.exists() {
+                let got: serde_json::Value =
+                    serde_json::from_str(&std::fs::read_to_string(&cpath)?).with_context(|| {
+                        format!(
+                            "{} is not JSON; move the run directory away",
+                            cpath.display()
+                        )
+                    })?;
+                if &got != want {
+                    bail!(
+                        "{} was run with another configuration than this experiment's; move it away",
+                        dir.display()
+                    );
+                }
+            }
+            if dir.join("final_eval.json").exists() {
+                println!("{label}: done earlier, kept ({})", dir.display());
+                None
+            } else {
+                Some(spec.args)
+            }
+        }
+    };
+    Ok(args.map(|a| Job {
+        program: spec.program,
+        label: label.to_string(),
+        log,
+        dir: dir.to_path_buf(),
+        args: a,
+        total: steps as u64,
+    }))
+}
+
+/// The (task, variant) cells of this sitting.
+fn selected(args: &ExperimentArgs) -> Result<Vec<(String, String)>> {
+    for t in &args.tasks {
         anyhow::ensure!(
             TASKS.contains(&t.as_str()),
             "--tasks: {t} is not a walker task ({})",
             TASKS.join(", ")
         );
     }
+    for v in &args.variants {
+        anyhow::ensure!(
+            VARIANTS.contains(&v.as_str()),
+            "--variants: {v} is not a variant ({})",
+            VARIANTS.join(", ")
+        );
+        anyhow::ensure!(
+            !(args.no_baseline && baseline(v)),
+            "--variants {v} and --no-baseline: {v} is a baseline"
+        );
+    }
+    let mut cells = Vec::new();
+    for t in TASKS {
+        if !(args.tasks.is_empty() || args.tasks.iter().any(|x| x == t)) {
+            continue;
+        }
+        for v in VARIANTS {
+            let chosen = if args.variants.is_empty() {
+                !(args.no_baseline && baseline(v))
+            } else {
+                args.variants.iter().any(|x| x == v)
+            };
+            if chosen && applies(t, v) {
+                cells.push((t.to_string(), v.to_string()));
+            }
+        }
+    }
+    anyhow::ensure!(
+        !cells.is_empty(),
+        "no cell to run: --variants and --tasks select nothing (the stand-only variants run on walker-stand)"
+    );
+    Ok(cells)
+}
+
+pub fn run(args: &ExperimentArgs) -> Result<()> {
+    anyhow::ensure!(
+        args.seeds != Some(0) && args.jobs >= 1,
+        "need --seeds >= 1 and --jobs >= 1"
+    );
+    let steps = args.steps.unwrap_or(STEPS);
+    let pretrain_steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
+    let cells = selected(args)?;
     let runs = args.runs.join(NAME);
     std::fs::create_dir_all(&runs)?;
     let runs = runs.canonicalize()?;
-    // Phase 1: one pretraining run per seed, pretrain-explorers' walker-ppo run of that seed (shared: a run one
-    // experiment finished is kept by the other).
+    if args.collect_only {
+        return aggregate(args, &runs, &[], steps, pretrain_steps);
+    }
+    // Phase 1: one pretraining run per seed the pretrained arms need, pretrain-explorers' walker-ppo run of that
+    // seed (shared: a run one experiment finished is kept by the other).
+    let pre_seeds = cells
+        .iter()
+        .filter(|(_, v)| uses_pretraining(v))
+        .map(|(t, v)| seeds_of(args, t, v))
+        .max()
+        .unwrap_or(0);
     let mut phase1 = Vec::new();
-    for seed in 0..seeds {
+    for seed in 0..pre_seeds {
         let (dir, want, sets, rounds) = cell_run(
             &args.runs,
             WALKER_PPO,
@@ -93,27 +501,24 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         args.jobs,
         rounds_done,
     )?;
-    // Phase 2: fine-tuning from both inits, and the baseline.
+    // Phase 2: the cells' runs, seed-major (every cell's seed 0 first), so that a sitting cut short leaves whole
+    // comparisons rather than one variant's seeds.
     let mut phase2 = Vec::new();
-    for task in &tasks {
-        for seed in 0..seeds {
-            for variant in VARIANTS {
-                if variant == "ppo-mlp" && args.no_baseline {
-                    continue;
-                }
-                let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
-                let label = format!("{task} {variant} seed {seed}");
-                let (want, fresh) = run_spec(args, &runs, task, variant, seed, steps)?;
-                if let Some(a) = crate::jobs::run_args(&dir, &want, &label, fresh)? {
-                    phase2.push(Job {
-                        label,
-                        log: runs.join(format!("{task}-{variant}-seed{seed}.log")),
-                        dir,
-                        args: a,
-                        total: steps as u64,
-                    });
-                }
+    let most = cells
+        .iter()
+        .map(|(t, v)| seeds_of(args, t, v))
+        .max()
+        .unwrap_or(0);
+    for seed in 0..most {
+        for (task, variant) in &cells {
+            if seed >= seeds_of(args, task, variant) {
+                continue;
             }
+            let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
+            let label = format!("{task} {variant} seed {seed}");
+            let spec = run_spec(args, &runs, task, variant, seed, steps)?;
+            let log = runs.join(format!("{task}-{variant}-seed{seed}.log"));
+            phase2.extend(job_for(spec, &dir, &label, log, steps)?);
         }
     }
     run_jobs(
@@ -123,90 +528,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         args.jobs,
         |d| last_step(d) as u64,
     )?;
-    aggregate(args, &runs, &tasks, seeds, steps, pretrain_steps)
-}
-
-/// The configuration of one fine-tuning run of this experiment and the `bsp` arguments that make it.
-fn run_spec(
-    args: &ExperimentArgs,
-    runs: &Path,
-    task: &str,
-    variant: &str,
-    seed: u64,
-    steps: usize,
-) -> Result<(RunConfig, Vec<String>)> {
-    let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
-    let common = vec![
-        format!("seed={seed}"),
-        format!("total_steps={steps}"),
-        "ppo.threads=1".into(),
-    ];
-    let mut sets = common.clone();
-    sets.extend(args.sets.iter().cloned());
-    Ok(match variant {
-        "ppo-mlp" => {
-            // The baseline keeps its own preset; only the budget and the seed are the experiment's (no --set).
-            let mut base = vec![format!("env.task={task:?}")];
-            base.extend(common.iter().cloned());
-            let preset = bsp_agents::config::preset(task).context("task has no PPO preset")?;
-            let want = RunConfig::parse(preset, &base)?;
-            let a = vec!["train", "--algo", "ppo", "--task", task, "--log", "--out"];
-            let mut a: Vec<String> = a.into_iter().map(String::from).collect();
-            a.push(dir.display().to_string());
-            (want, args_with_sets(a, &common))
-        }
-        _ => {
-            let init = if variant == "random" {
-                "random".to_string()
-            } else {
-                pretrain_dir(args, seed)?.display().to_string()
-            };
-            let want = bsp_pipeline::finetune::config(task, &init, None, &sets)?;
-            let a = vec![
-                "finetune", "--task", task, "--init", &init, "--log", "--out",
-            ];
-            let mut a: Vec<String> = a.into_iter().map(String::from).collect();
-            a.push(dir.display().to_string());
-            (want, args_with_sets(a, &sets))
-        }
-    })
-}
-
-/// Whether `task`'s results are in `out` from an earlier sitting (this invocation does not run it): every
-/// variant's seed CSVs there, and the recorded configurations (fine-tuning, up to where the pretraining run lay,
-/// and pretraining) this invocation's.
-fn carried(
-    args: &ExperimentArgs,
-    runs: &Path,
-    out: &Path,
-    task: &str,
-    variants: &[&str],
-    seeds: u64,
-    steps: usize,
-) -> Result<bool> {
-    let recorded = std::fs::read_to_string(out.join("config-pretrain.toml")).ok();
-    if recorded.is_none()
-        || recorded != std::fs::read_to_string(pretrain_dir(args, 0)?.join("config.toml")).ok()
-    {
-        return Ok(false);
-    }
-    for &v in variants {
-        if (0..seeds).any(|s| !out.join(format!("{task}-{v}-seed{s}.csv")).exists()) {
-            return Ok(false);
-        }
-        let text = std::fs::read_to_string(out.join(format!("config-{task}-{v}.toml")))
-            .unwrap_or_default();
-        let Ok(mut got) = RunConfig::parse(&text, &[]) else {
-            return Ok(false);
-        };
-        let (mut want, _) = run_spec(args, runs, task, v, 0, steps)?;
-        got.finetune.init = None;
-        want.finetune.init = None;
-        if got != want {
-            return Ok(false);
-        }
-    }
-    Ok(true)
+    aggregate(args, &runs, &cells, steps, pretrain_steps)
 }
 
 /// A results CSV written by [`aggregate`]: `step,eval_return,episode_returns` (returns space-separated).
@@ -222,21 +544,164 @@ fn read_result_csv(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
     })
 }
 
-/// Per variant, per seed: (step, mean eval return) of every evaluation.
-type Curves = Vec<(String, Vec<Vec<(usize, f64)>>)>;
+/// Where one seed's evaluations come from: its finished run directory (this sitting's or an earlier one's), or the
+/// CSV an earlier sitting left in the results directory (the cell's recorded configuration this invocation's).
+#[derive(Clone, Copy, PartialEq)]
+enum Source {
+    Runs,
+    Carried,
+}
+
+/// Each seed's source, None for a seed not finished (or of another configuration).
+fn sources(
+    args: &ExperimentArgs,
+    runs: &Path,
+    old: &Path,
+    task: &str,
+    variant: &str,
+    steps: usize,
+) -> Result<Vec<Option<Source>>> {
+    let n = seeds_of(args, task, variant);
+    if uses_pretraining(variant)
+        && !pretrain_dir(args, 0)?
+            .join("dpt")
+            .join("model.json")
+            .exists()
+    {
+        // No pretraining run yet (a sitting that ran only other variants): nothing of this cell can be finished.
+        return Ok(vec![None; n as usize]);
+    }
+    let want0 = run_spec(args, runs, task, variant, 0, steps)?.want;
+    let cfg_name = if want0.ext() == "json" {
+        "config.json"
+    } else {
+        "config.toml"
+    };
+    let recorded = |path: PathBuf| -> Option<Want> {
+        std::fs::read_to_string(path)
+            .ok()
+            .and_then(|t| want0.parse_like(&t))
+    };
+    // The CSVs of an earlier sitting count when the cell's recorded configuration is this invocation's (paths of
+    // this machine's run directories and the seed aside) and, for the pretrained arms, so is the pretraining's.
+    let carried_ok = !args.force
+        && recorded(old.join(format!("config-{task}-{variant}.{}", want0.ext())))
+            .map(|g| g.portable())
+            == Some(want0.portable())
+        && (!uses_pretraining(variant) || {
+            let pre = std::fs::read_to_string(old.join("config-pretrain.toml")).ok();
+            pre.is_some()
+                && pre == std::fs::read_to_string(pretrain_dir(args, 0)?.join("config.toml")).ok()
+        });
+    let mut out = Vec::new();
+    for seed in 0..n {
+        let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
+        let finished = dir.join("final_eval.json").exists()
+            && recorded(dir.join(cfg_name))
+                == Some(run_spec(args, runs, task, variant, seed, steps)?.want);
+        out.push(if finished {
+            Some(Source::Runs)
+        } else if carried_ok
+            && old
+                .join(format!("{task}-{variant}-seed{seed}.csv"))
+                .exists()
+        {
+            Some(Source::Carried)
+        } else {
+            None
+        });
+    }
+    Ok(out)
+}
+
+/// Per seed: (step, mean eval return) of every evaluation.
+type SeedCurves = Vec<Vec<(usize, f64)>>;
+
+/// rliable's probability of improvement P(X > Y) over seeds (ties count one half), with a 95% percentile bootstrap
+/// interval (each side's seeds resampled with replacement, 2000 times, from a fixed stream).
+fn probability_of_improvement(x: &[f64], y: &[f64], seed: u32) -> (f64, [f64; 2]) {
+    let p = |x: &[f64], y: &[f64]| {
+        let mut s = 0.0;
+        for a in x {
+            for b in y {
+                s += if a > b {
+                    1.0
+                } else if a == b {
+                    0.5
+                } else {
+                    0.0
+                };
+            }
+        }
+        s / (x.len() * y.len()) as f64
+    };
+    let mut rng = RandomState::new(seed);
+    let mut stats: Vec<f64> = (0..2000)
+        .map(|_| {
+            let xs: Vec<f64> = (0..x.len()).map(|_| x[rng.below(x.len())]).collect();
+            let ys: Vec<f64> = (0..y.len()).map(|_| y[rng.below(y.len())]).collect();
+            p(&xs, &ys)
+        })
+        .collect();
+    stats.sort_by(f64::total_cmp);
+    let at = |q: f64| stats[((q * (stats.len() - 1) as f64).round()) as usize];
+    (p(x, y), [at(0.025), at(0.975)])
+}
+
+/// Steps to reach `th` per seed (None: not within the run), their median (unreached seeds count as never) and a
+/// 95% bootstrap interval of the median.
+fn steps_to(curves: &SeedCurves, th: f64, seed: u32) -> (Vec<Option<usize>>, f64, [f64; 2]) {
+    let per: Vec<Option<usize>> = curves
+        .iter()
+        .map(|c| c.iter().find(|(_, r)| *r >= th).map(|(s, _)| *s))
+        .collect();
+    let v: Vec<f64> = per
+        .iter()
+        .map(|s| s.map_or(f64::INFINITY, |s| s as f64))
+        .collect();
+    let median = |v: &[f64]| {
+        let mut w = v.to_vec();
+        w.sort_by(f64::total_cmp);
+        let n = w.len();
+        if n % 2 == 1 {
+            w[n / 2]
+        } else {
+            0.5 * (w[n / 2 - 1] + w[n / 2])
+        }
+    };
+    let mut rng = RandomState::new(seed);
+    let mut stats: Vec<f64> = (0..2000)
+        .map(|_| {
+            let s: Vec<f64> = (0..v.len()).map(|_| v[rng.below(v.len())]).collect();
+            median(&s)
+        })
+        .collect();
+    stats.sort_by(f64::total_cmp);
+    let at = |q: f64| stats[((q * (stats.len() - 1) as f64).round()) as usize];
+    (per, median(&v), [at(0.025), at(0.975)])
+}
+
+fn steps_text(s: f64) -> String {
+    if s.is_finite() {
+        format!("{s:.0}")
+    } else {
+        "never".into()
+    }
+}
 
 fn aggregate(
     args: &ExperimentArgs,
     runs: &Path,
-    tasks: &[String],
-    seeds: u64,
+    cells: &[(String, String)],
     steps: usize,
     pretrain_steps: usize,
 ) -> Result<()> {
     let old: PathBuf = args.results.join(NAME);
-    let mut command = format!(
-        "bsp experiment {NAME} --seeds {seeds} --steps {steps} --pretrain-steps {pretrain_steps}"
-    );
+    let mut command =
+        format!("bsp experiment {NAME} --steps {steps} --pretrain-steps {pretrain_steps}");
+    if let Some(s) = args.seeds {
+        command.push_str(&format!(" --seeds {s}"));
+    }
     if args.no_baseline {
         command.push_str(" --no-baseline");
     }
@@ -246,43 +711,52 @@ fn aggregate(
     for x in &args.sets {
         command.push_str(&format!(" --set {x}"));
     }
+    for x in &args.sac_sets {
+        command.push_str(&format!(" --sac-set {x}"));
+    }
     let staged = stage(&old, NAME, &command, args.force)?;
     let out = staged.dir.clone();
     let mut long = String::from("task,variant,seed,step,eval_return\n");
     let mut entries = Vec::new();
-    let mut by_task: Vec<(String, Curves)> = Vec::new();
-    let variants: Vec<&str> = VARIANTS
-        .iter()
-        .copied()
-        .filter(|v| !(args.no_baseline && *v == "ppo-mlp"))
-        .collect();
-    // Tasks this invocation did not run whose results an earlier sitting left in `out` (same configuration) are
-    // carried over from their CSVs, so that the summary, plots and tables cover every task done so far.
-    let mut all: Vec<String> = Vec::new();
-    for t in TASKS {
-        let here = tasks.iter().any(|x| x == t);
-        if here {
-            all.push(t.to_string());
-        } else if !args.force && carried(args, runs, &old, t, &variants, seeds, steps)? {
-            println!(
-                "{t}: results of an earlier sitting in {}, carried over",
-                out.display()
-            );
-            all.push(t.to_string());
-        }
-    }
-    for task in &all {
-        let here = tasks.contains(task);
-        let mut curves: Curves = Vec::new();
-        for &variant in &variants {
-            let mut per_seed = Vec::new();
-            for seed in 0..seeds {
+    let mut present: Vec<(String, String, SeedCurves)> = Vec::new();
+    let mut missing: Vec<String> = Vec::new();
+    let mut eval_schedule = None;
+    for task in TASKS {
+        for variant in VARIANTS {
+            if !applies(task, variant) || (args.no_baseline && baseline(variant)) {
+                continue;
+            }
+            let here = cells.iter().any(|(t, v)| t == task && v == variant);
+            let srcs = sources(args, runs, &old, task, variant, steps)?;
+            let done = srcs.iter().filter(|s| s.is_some()).count();
+            if here {
+                anyhow::ensure!(
+                    done == srcs.len(),
+                    "{task} {variant}: this sitting's runs did not finish"
+                );
+            }
+            if done < srcs.len() {
+                missing.push(format!("{task} {variant} ({done} of {} seeds)", srcs.len()));
+            }
+            if done == 0 {
+                continue;
+            }
+            if !here {
+                println!(
+                    "{task} {variant}: {done} seed(s) finished earlier, carried into the results"
+                );
+            }
+            let spec0 = run_spec(args, runs, task, variant, 0, steps)?;
+            eval_schedule.get_or_insert(spec0.want.eval());
+            let mut per_seed: SeedCurves = Vec::new();
+            let mut config_written = false;
+            for (seed, src) in srcs.iter().enumerate() {
+                let Some(src) = *src else { continue };
                 let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
                 let csv_name = format!("{task}-{variant}-seed{seed}.csv");
-                let evals = if here {
-                    read_evals(&dir.join("eval.csv"))?
-                } else {
-                    read_result_csv(&old.join(&csv_name))?
+                let evals = match src {
+                    Source::Runs => read_evals(&dir.join("eval.csv"))?,
+                    Source::Carried => read_result_csv(&old.join(&csv_name))?,
                 };
                 let mut csv = String::from("step,eval_return,episode_returns\n");
                 for (step, mean, eps) in &evals {
@@ -291,16 +765,21 @@ fn aggregate(
                     long.push_str(&format!("{task},{variant},{seed},{step},{mean:.3}\n"));
                 }
                 std::fs::write(out.join(&csv_name), csv)?;
-                if seed == 0 {
-                    let name = format!("config-{task}-{variant}.toml");
-                    let from = if here {
-                        dir.join("config.toml")
-                    } else {
-                        old.join(&name)
+                if !config_written {
+                    let ext = spec0.want.ext();
+                    let name = format!("config-{task}-{variant}.{ext}");
+                    let from = match src {
+                        Source::Runs => dir.join(if ext == "json" {
+                            "config.json"
+                        } else {
+                            "config.toml"
+                        }),
+                        Source::Carried => old.join(&name),
                     };
                     std::fs::copy(from, out.join(name))?;
+                    config_written = true;
                 }
-                per_seed.push(evals.iter().map(|e| (e.0, e.1)).collect::<Vec<_>>());
+                per_seed.push(evals.iter().map(|e| (e.0, e.1)).collect());
             }
             let n = per_seed.iter().map(Vec::len).min().unwrap_or(0);
             anyhow::ensure!(n > 0, "{task} {variant}: no evaluations");
@@ -317,96 +796,174 @@ fn aggregate(
                     per_seed.iter().map(|c| c[i].1).collect(),
                 ));
             }
-            curves.push((variant.to_string(), per_seed));
+            present.push((task.to_string(), variant.to_string(), per_seed));
         }
-        by_task.push((task.clone(), curves));
     }
-    std::fs::copy(
-        pretrain_dir(args, 0)?.join("config.toml"),
-        out.join("config-pretrain.toml"),
-    )?;
+    anyhow::ensure!(!present.is_empty(), "no finished cell to report");
+    if present.iter().any(|(_, v, _)| uses_pretraining(v)) {
+        std::fs::copy(
+            pretrain_dir(args, 0)?.join("config.toml"),
+            out.join("config-pretrain.toml"),
+        )?;
+    }
     std::fs::write(out.join("eval_curves.csv"), long)?;
-    if all.len() != TASKS.len() {
-        command.push_str(&format!(" --tasks {}", all.join(",")));
-    }
     command.push_str(&format!(" --results {}", args.results.display()));
     write_summary(&out, NAME, &command, &entries)?;
+    let (every, episodes) = eval_schedule.unwrap_or((0, 0));
+    let of = |task: &str, v: &str| -> Vec<&Entry> {
+        entries
+            .iter()
+            .filter(|e| e.task == task && e.variant == v)
+            .collect()
+    };
+    let fmt = |e: &Entry| format!("{:.1} [{:.1}, {:.1}]", e.iqm, e.ci95[0], e.ci95[1]);
     let mut table = String::from(
-        "| task | variant | IQM at 50k | IQM at 100k | IQM at the final step | per seed (final) |\n|---|---|---|---|---|---|\n",
+        "| task | variant | seeds | IQM at 30k | IQM at 50k | IQM at 100k | final (step) | per seed (final) |\n\
+         |---|---|---:|---|---|---|---|---|\n",
     );
     let mut thresh = String::from(
-        "| task | variant | threshold | seeds reaching it | median steps to reach it (of those) |\n|---|---|---:|---:|---:|\n",
+        "| task | variant | threshold | seeds reaching it | steps per seed | median [95% CI] |\n|---|---|---:|---:|---|---|\n",
     );
-    let first = RunConfig::parse(
-        &std::fs::read_to_string(out.join(format!("config-{}-random.toml", all[0])))?,
-        &[],
-    )?;
-    let (every, episodes) = (first.eval.every, first.eval.episodes);
-    for (task, curves) in &by_task {
-        let of = |v: &str| -> Vec<&Entry> {
-            entries
+    for task in TASKS {
+        let here: Vec<&(String, String, SeedCurves)> =
+            present.iter().filter(|p| p.0 == task).collect();
+        if here.is_empty() {
+            continue;
+        }
+        for (name, pick) in [
+            (
+                "learning_curve",
+                &(|v: &str| !v.ends_with("-norm")) as &dyn Fn(&str) -> bool,
+            ),
+            ("normaliser", &|v: &str| {
+                v.ends_with("-norm") || v == "ppo-pretrained" || v == "ppo-random"
+            }),
+        ] {
+            let drawn: Vec<Curve> = here
                 .iter()
-                .filter(|e| &e.task == task && e.variant == v)
-                .collect()
-        };
-        let drawn: Vec<Curve> = curves
-            .iter()
-            .map(|(v, _)| Curve::from_entries(v, &of(v), true))
-            .collect();
-        plot(
-            &out.join(format!("learning_curve_{task}")),
-            &format!("{task}: eval return (IQM, 95% CI, {seeds} seeds)"),
-            &format!("eval return ({episodes} deterministic episodes)"),
-            &drawn,
-        )?;
-        for (v, per_seed) in curves {
-            let es = of(v);
+                .filter(|p| pick(&p.1))
+                .map(|p| Curve::from_entries(&p.1, &of(task, &p.1), true))
+                .collect();
+            if name == "normaliser" && !here.iter().any(|p| p.1.ends_with("-norm")) {
+                continue;
+            }
+            plot(
+                &out.join(format!("{name}_{task}")),
+                &format!("{task}: eval return (IQM, 95% CI)"),
+                &format!("eval return ({episodes} deterministic episodes)"),
+                &drawn,
+            )?;
+        }
+        for (_, v, per_seed) in &here {
+            let es = of(task, v);
             let at = |k: usize| {
                 es.iter()
                     .find(|e| e.step >= k)
-                    .map_or("-".to_string(), |e| {
-                        format!("{:.1} [{:.1}, {:.1}]", e.iqm, e.ci95[0], e.ci95[1])
-                    })
+                    .map_or("-".to_string(), |e| fmt(e))
             };
             let last = es.last().expect("entries");
             let ps: Vec<String> = last.per_seed.iter().map(|x| format!("{x:.0}")).collect();
             table.push_str(&format!(
-                "| {task} | {v} | {} | {} | {} (step {}) | {} |\n",
+                "| {task} | {v} | {} | {} | {} | {} | {} (step {}) | {} |\n",
+                last.seeds,
+                at(30_000),
                 at(50_000),
                 at(100_000),
-                format_args!("{:.1} [{:.1}, {:.1}]", last.iqm, last.ci95[0], last.ci95[1]),
+                fmt(last),
                 last.step,
                 ps.join(", ")
             ));
             for th in thresholds(task) {
-                let mut reached: Vec<f64> = per_seed
+                let (per, med, ci) = steps_to(per_seed, th, th as u32);
+                let reached = per.iter().filter(|s| s.is_some()).count();
+                let each: Vec<String> = per
                     .iter()
-                    .filter_map(|c| c.iter().find(|(_, r)| *r >= th).map(|(s, _)| *s as f64))
+                    .map(|s| s.map_or("never".into(), |s| s.to_string()))
                     .collect();
-                reached.sort_by(f64::total_cmp);
-                let med = if reached.is_empty() {
-                    "-".to_string()
-                } else {
-                    format!("{:.0}", reached[reached.len() / 2])
-                };
                 thresh.push_str(&format!(
-                    "| {task} | {v} | {th:.0} | {}/{seeds} | {med} |\n",
-                    reached.len()
+                    "| {task} | {v} | {th:.0} | {reached}/{} | {} | {} [{}, {}] |\n",
+                    per.len(),
+                    each.join(", "),
+                    steps_text(med),
+                    steps_text(ci[0]),
+                    steps_text(ci[1])
                 ));
             }
         }
     }
+    // Probability of improvement at 30k, 50k, 100k (the final evaluation at or after each).
+    let mut poi = String::from(
+        "| task | X | Y | step | P(X > Y) [95% CI] | IQM X | IQM Y |\n|---|---|---|---:|---|---|---|\n",
+    );
+    let mut poi_json = Vec::new();
+    for task in TASKS {
+        for (x, y) in COMPARE {
+            let (ex, ey) = (of(task, x), of(task, y));
+            if ex.is_empty() || ey.is_empty() {
+                continue;
+            }
+            for k in [30_000, 50_000, 100_000] {
+                let (Some(a), Some(b)) = (
+                    ex.iter().find(|e| e.step >= k),
+                    ey.iter().find(|e| e.step >= k),
+                ) else {
+                    continue;
+                };
+                let (p, ci) = probability_of_improvement(&a.per_seed, &b.per_seed, k as u32);
+                poi.push_str(&format!(
+                    "| {task} | {x} | {y} | {} | {p:.2} [{:.2}, {:.2}] | {} | {} |\n",
+                    a.step,
+                    ci[0],
+                    ci[1],
+                    fmt(a),
+                    fmt(b)
+                ));
+                poi_json.push(serde_json::json!({
+                    "task": task, "x": x, "y": y, "step": a.step, "probability_of_improvement": p, "ci95": ci,
+                    "iqm_x": a.iqm, "iqm_y": b.iqm,
+                }));
+            }
+        }
+    }
+    bsp_core::write_atomic(
+        &out.join("comparisons.json"),
+        serde_json::to_string_pretty(&serde_json::json!({"probability_of_improvement": poi_json}))?
+            .as_bytes(),
+    )?;
+    let status = if missing.is_empty() {
+        "Every cell is done.".to_string()
+    } else {
+        format!(
+            "**Partial**: {} cell(s) not complete ({}); the tables below hold the finished seeds (the `seeds` \
+             column), an interval over fewer seeds than planned is wider than the final one. The same command \
+             continues (finished runs are kept, unfinished ones resumed).",
+            missing.len(),
+            missing.join(", ")
+        )
+    };
     let readme = format!(
-        "# {NAME}\n\nSpec 5.4 / Figure 6: PPO with the DPT as the actor backbone, from a pretrained backbone \
-         (`pretrained`: seed S loads `bsp pretrain --body walker` seed S, {pretrain_steps} reward-free steps) and \
-         from a random one (`random`), with identical fine-tuning hyperparameters (`configs/finetune/<task>.toml`; \
-         resolved: `config-<task>-<variant>.toml`, `config-pretrain.toml`), and the PPO-MLP baseline (`ppo-mlp`, \
-         `configs/ppo/<task>.toml` at the same budget). {seeds} seed(s) x {steps} environment steps per run, \
-         evaluated every {every} steps (0: at the start and the end only) on {episodes} deterministic episodes.\n\nCommand: `{command}`\n\nIQM over seeds with 95% bootstrap \
-         intervals:\n\n{table}\nSteps to reach a return threshold (first evaluation at or above it):\n\n{thresh}\n\
-         Files: `<task>-<variant>-seedS.csv` (every evaluation, with the {episodes} episode returns), `eval_curves.csv` (all, \
+        "# {NAME}\n\nSpec 5.4 / Figure 6 with issue 17's arms, at {steps} environment steps per run, evaluated \
+         every {every} steps on {episodes} deterministic episodes:\n\n\
+         - `ppo-pretrained` / `ppo-random`: PPO with the DPT actor from a pretrained backbone (seed S loads `bsp \
+         pretrain --body walker` seed S, {pretrain_steps} reward-free steps, pretrain-explorers' walker-ppo run) or a \
+         random one, `configs/finetune/<task>.toml`; `ppo-mlp`: the same PPO configuration with the MLP actor.\n\
+         - `sac-pretrained` / `sac-random`: SAC with the frozen DPT actor (`configs/finetune/sac/<task>.toml`); \
+         `sac-mlp`: SAC from scratch at Stable-Baselines3's defaults (`configs/sac/<task>.toml`).\n\
+         - `sb3-sac` (walker-stand): Stable-Baselines3's SAC itself at its defaults (`scripts/sb3/sac.py`), the live \
+         peer on this machine.\n\
+         - `ppo-pretrained-fresh-norm`, `ppo-random-pretrained-norm` (walker-stand): the other cells of the 2x2 \
+         {{pretrained, random}} backbone x {{pretraining's, fresh}} observation normaliser.\n\n\
+         Seeds: 5 per variant on walker-stand, 3 on walker-walk and walker-run and for sb3-sac (unless `--seeds`), \
+         fixed before the runs. Resolved configurations: `config-<task>-<variant>.toml` (`.json` for the peer), \
+         `config-pretrain.toml`.\n\n{status}\n\nCommand: `{command}`\n\nIQM over seeds with 95% bootstrap \
+         intervals:\n\n{table}\nSteps to reach a return threshold (first evaluation at or above it; thresholds fixed \
+         before the runs), per seed, and their median with a 95% bootstrap interval (a seed that never reaches it \
+         counts as never):\n\n{thresh}\nProbability of improvement (rliable: P(X > Y) over pairs of seeds, ties \
+         one half; 95% bootstrap interval; also in `comparisons.json`):\n\n{poi}\n\
+         Files: `<task>-<variant>-seedS.csv` (every evaluation, with the episode returns), `eval_curves.csv` (all, \
          long format), `summary.json` (task x variant x eval step), `learning_curve_<task>.png/.svg` (IQM with its \
-         95% band, thin lines: seeds). `bsp report results/{NAME}` draws them with the published anchors.\n"
+         95% band, thin lines: seeds), `normaliser_walker-stand.png/.svg` (the 2x2). `bsp report results/{NAME}` \
+         draws them with the published anchors.\n"
     );
     let out = staged.commit(readme)?;
     println!("{NAME}: results in {}", out.display());

@@ -151,6 +151,7 @@ pub(crate) fn pretrain_job(
     }
     let log = dir.with_extension("log");
     Ok(Some(Job {
+        program: None,
         label,
         log,
         dir: dir.to_path_buf(),

@@ -9,7 +9,8 @@ pub struct Job {
     /// The run directory (passed to `progress`).
     pub dir: PathBuf,
     pub log: PathBuf,
-    /// Arguments to this executable.
+    /// The program to run (None: this `bsp` executable) and its arguments.
+    pub program: Option<PathBuf>,
     pub args: Vec<String>,
     /// Progress units the job is worth when finished.
     pub total: u64,
@@ -25,9 +26,25 @@ pub fn run_args(
     label: &str,
     fresh: Vec<String>,
 ) -> Result<Option<Vec<String>>> {
+    run_args_of(
+        dir,
+        want,
+        |t| bsp_agents::RunConfig::parse(t, &[]),
+        label,
+        fresh,
+    )
+}
+
+/// [`run_args`] for a configuration type read by `parse` (a PPO or a SAC run's).
+pub fn run_args_of<T: PartialEq, E: std::fmt::Display>(
+    dir: &Path,
+    want: &T,
+    parse: impl Fn(&str) -> Result<T, E>,
+    label: &str,
+    fresh: Vec<String>,
+) -> Result<Option<Vec<String>>> {
     if dir.join("config.toml").exists() {
-        let got =
-            crate::experiment::recorded_config(dir, |t| bsp_agents::RunConfig::parse(t, &[]))?;
+        let got = crate::experiment::recorded_config(dir, parse)?;
         if &got != want {
             bail!(
                 "{} was run with another configuration than this experiment's (--steps, --set and the other \
@@ -85,7 +102,7 @@ pub fn run_jobs(
                 .create(true)
                 .append(true)
                 .open(&job.log)?;
-            let child = Command::new(&exe)
+            let child = Command::new(job.program.as_ref().unwrap_or(&exe))
                 .args(&job.args)
                 .stdout(log.try_clone()?)
                 .stderr(log)

@@ -80,10 +80,13 @@ mod defaults {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Pooling {
-    /// The newest token.
+    /// The newest token (for the actor: the masked token of the action being chosen).
     Last,
     /// The mean over valid (unpadded) tokens.
     Mean,
+    /// The second newest token: for the actor, the current state's (whose output carries that state through the
+    /// residual stream, where the masked action token sees it only through attention).
+    State,
 }
 
 impl DptConfig {
@@ -303,6 +306,7 @@ impl ActionHead {
         let [b, t, d] = h.dims();
         let pooled: Tensor<2> = match pooling {
             Pooling::Last => h.narrow(1, t - 1, 1).reshape([b, d]),
+            Pooling::State => h.narrow(1, t - 2, 1).reshape([b, d]),
             Pooling::Mean => {
                 let valid = pad.bool_not().float().unsqueeze_dim::<3>(2);
                 let sum: Tensor<2> = (h * valid.clone()).sum_dim(1).reshape([b, d]);

@@ -143,9 +143,34 @@ pub fn train(
     on_event: impl FnMut(Event),
 ) -> Result<EvalResult, PipelineError> {
     let pretrained = pretrained_for(&cfg, &Device::flex().autodiff())?;
-    Ok(bsp_agents::run::train(
-        cfg, out, pretrained, opts, on_event,
+    let normalizer = start_normalizer(&cfg.finetune)?;
+    Ok(bsp_agents::run::train_from(
+        cfg, out, pretrained, normalizer, opts, on_event,
     )?)
+}
+
+/// The normaliser `finetune.normalizer` names when it names a pretraining run (its `dpt/normalizer.json`).
+pub fn start_normalizer(
+    f: &bsp_agents::config::FinetuneConfig,
+) -> Result<Option<ObsNormalizer>, PipelineError> {
+    match f.normalizer.as_deref() {
+        None | Some("fresh") => Ok(None),
+        Some(run) => {
+            let dir = Path::new(run).join("dpt");
+            let model = dir.join("model.json");
+            if !model.exists() {
+                return Err(PipelineError::RunDir(format!(
+                    "finetune.normalizer = {run:?}: not a pretraining run directory (no dpt/model.json); give a \
+                     `bsp pretrain` run, or \"fresh\""
+                )));
+            }
+            let (cfg, _, _) = bsp_nn::checkpoint::read_bytes(&dir)?;
+            Ok(Some(ObsNormalizer::load(
+                &dir.join("normalizer.json"),
+                cfg.obs_dim,
+            )?))
+        }
+    }
 }
 
 /// [`train`] for a SAC run: the backbone `cfg.finetune.init` names is handed to the frozen DPT actor.
@@ -156,7 +181,8 @@ pub fn train_sac(
     on_event: impl FnMut(Event),
 ) -> Result<EvalResult, PipelineError> {
     let pretrained = pretrained_of(&cfg.finetune, &Device::flex())?;
+    let normalizer = start_normalizer(&cfg.finetune)?;
     Ok(bsp_agents::run::train_sac(
-        cfg, out, pretrained, opts, on_event,
+        cfg, out, pretrained, normalizer, opts, on_event,
     )?)
 }

@@ -427,6 +427,8 @@ enum Keep {
     Masked,
     /// The two newest tokens of each window (the current state's and the masked action's).
     NewestPair,
+    /// The second newest token of each window (the current state's, for [`Pooling::State`]).
+    SecondNewest,
 }
 
 /// The DPT on the host: its configuration, its layout and its parameter block.
@@ -556,6 +558,9 @@ impl HostDpt {
             p.dist.extend((0..n).rev());
             if keep == Keep::Newest {
                 sel.as_mut().unwrap().push(rows + n - 1);
+            }
+            if keep == Keep::SecondNewest {
+                sel.as_mut().unwrap().push(rows + n.max(2) - 2);
             }
             if keep == Keep::NewestPair {
                 let s = sel.as_mut().unwrap();
@@ -1009,6 +1014,7 @@ impl HostDpt {
         let pe = &ws.pe;
         let keep = match pooling {
             Pooling::Last => Keep::Newest,
+            Pooling::State => Keep::SecondNewest,
             Pooling::Mean => Keep::All,
         };
         let used = Self::each_lane(&mut ws.lanes, win.batch(), |lane, w0, w1| {
@@ -1161,7 +1167,7 @@ impl HostDpt {
         let nb = plan.windows();
         fit(&mut lane.hs, nb * d);
         match pooling {
-            Pooling::Last => lane.hs.copy_from_slice(&lane.y[..nb * d]),
+            Pooling::Last | Pooling::State => lane.hs.copy_from_slice(&lane.y[..nb * d]),
             Pooling::Mean => {
                 for b in 0..nb {
                     let (r0, n) = (plan.row0[b], plan.n[b]);
@@ -1207,7 +1213,7 @@ impl HostDpt {
         let r_out = lane.plan.out_rows();
         zeros(&mut lane.dy, r_out * d);
         match pooling {
-            Pooling::Last => lane.dy.copy_from_slice(&lane.dp),
+            Pooling::Last | Pooling::State => lane.dy.copy_from_slice(&lane.dp),
             Pooling::Mean => {
                 for b in 0..nb {
                     let (r0, n) = (lane.plan.row0[b], lane.plan.n[b]);
@@ -1429,6 +1435,8 @@ mod tests {
             (true, Keep::Newest),
             (false, Keep::Masked),
             (false, Keep::Newest),
+            (false, Keep::SecondNewest),
+            (false, Keep::NewestPair),
         ] {
             let (all, _) = y_of(&mut ws, query, Keep::All);
             let (kept, sel) = y_of(&mut ws, query, keep);
