@@ -138,12 +138,19 @@ fn sb3_sps(python: &PathBuf, cfg: &RunConfig) -> Result<f64> {
     if p.reward_norm {
         cmd.arg("--norm-reward");
     }
+    sb3_output_sps(cmd, python, "SB3 benchmark")
+}
+
+/// The Python of the venv made by scripts/sb3/setup_venv.sh (torch + stable-baselines3), unless one is given.
+/// Runs an SB3 benchmark script (`cmd`, through `python`) and reads `sps` from the JSON line it prints last;
+/// `what` names it in errors.
+pub fn sb3_output_sps(mut cmd: Command, python: &PathBuf, what: &str) -> Result<f64> {
     let out = cmd
         .output()
         .with_context(|| format!("cannot run {}", python.display()))?;
     if !out.status.success() {
         bail!(
-            "SB3 benchmark failed: {}",
+            "{what} failed: {}",
             String::from_utf8_lossy(&out.stderr)
                 .lines()
                 .last()
@@ -154,13 +161,12 @@ fn sb3_sps(python: &PathBuf, cfg: &RunConfig) -> Result<f64> {
     let line = text
         .lines()
         .last()
-        .context("SB3 benchmark printed nothing")?;
+        .with_context(|| format!("{what} printed nothing"))?;
     let v: serde_json::Value =
-        serde_json::from_str(line).context("SB3 benchmark output is not JSON")?;
+        serde_json::from_str(line).with_context(|| format!("{what} output is not JSON"))?;
     v["sps"].as_f64().context("SB3 output lacks sps")
 }
 
-/// The Python of the venv made by scripts/sb3/setup_venv.sh (torch + stable-baselines3), unless one is given.
 pub fn sb3_python(given: Option<&PathBuf>) -> PathBuf {
     given
         .cloned()

@@ -7,7 +7,7 @@
 use crate::bench::median;
 use crate::bench_ppo::sb3_python;
 use crate::repo_root;
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use bsp_agents::sac::{Sac, SacRunConfig};
 use clap::Args;
 use std::path::PathBuf;
@@ -92,26 +92,7 @@ fn sb3_sps(python: &PathBuf, cfg: &SacRunConfig, args: &SacBenchArgs) -> Result<
         .args(["--utd", &s.utd.to_string()])
         .arg("--hidden")
         .args(cfg.actor.mlp.hidden.iter().map(|h| h.to_string()));
-    let out = cmd
-        .output()
-        .with_context(|| format!("cannot run {}", python.display()))?;
-    if !out.status.success() {
-        bail!(
-            "SB3 SAC benchmark failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-                .lines()
-                .last()
-                .unwrap_or("")
-        );
-    }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let line = text
-        .lines()
-        .last()
-        .context("SB3 SAC benchmark printed nothing")?;
-    let v: serde_json::Value =
-        serde_json::from_str(line).context("SB3 SAC benchmark output is not JSON")?;
-    v["sps"].as_f64().context("SB3 output lacks sps")
+    crate::bench_ppo::sb3_output_sps(cmd, python, "SB3 SAC benchmark")
 }
 
 pub fn bench_sac(args: SacBenchArgs) -> Result<()> {
