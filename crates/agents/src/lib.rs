@@ -16,6 +16,7 @@ pub mod qnet;
 pub mod rollout;
 pub mod run;
 pub mod sac;
+pub mod tdmpc2;
 
 pub use config::{Engine, RunConfig};
 pub use error::AgentError;

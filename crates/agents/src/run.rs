@@ -11,6 +11,7 @@ use crate::RunConfig;
 use crate::error::AgentError;
 use crate::ppo::{EvalResult, Ppo, PpoState, Pretrained, UpdateStats};
 use crate::sac::{Sac, SacRunConfig, SacStats};
+use crate::tdmpc2::{TdMpc2, TdRunConfig, TdStats};
 use bsp_core::write_atomic;
 use burn::tensor::Device;
 use std::io::Write;
@@ -79,6 +80,37 @@ impl RunStats for SacStats {
             self.alpha,
             self.q_mean,
             self.entropy
+        )
+    }
+}
+
+impl RunStats for TdStats {
+    fn step(&self) -> usize {
+        self.step
+    }
+    fn episodic_return(&self) -> Option<f64> {
+        self.episodic_return
+    }
+    fn sps(&self) -> f64 {
+        self.sps
+    }
+    fn line(&self) -> String {
+        let ret = self
+            .episodic_return
+            .map_or("-".into(), |r| format!("{r:.1}"));
+        format!(
+            "iteration {} step {} return {ret} sps {:.1} consistency {:.4} reward {:.4} value {:.4} pi {:.3} \
+             scale {:.2} plan {:.1}s update {:.1}s",
+            self.update,
+            self.step,
+            self.sps,
+            self.consistency_loss,
+            self.reward_loss,
+            self.value_loss,
+            self.pi_loss,
+            self.pi_scale,
+            self.plan_seconds,
+            self.update_seconds
         )
     }
 }
@@ -187,6 +219,46 @@ impl Agent for Sac {
     }
     fn divergence_hint(&self) -> &'static str {
         "Lower sac.critic_lr / sac.actor_lr"
+    }
+}
+
+impl Agent for TdMpc2 {
+    type Stats = TdStats;
+    fn steps(&self) -> usize {
+        self.steps
+    }
+    fn updates(&self) -> usize {
+        self.gradient_steps
+    }
+    fn total_steps(&self) -> usize {
+        self.cfg.total_steps
+    }
+    fn eval_every(&self) -> usize {
+        self.cfg.eval.every
+    }
+    fn eval_episodes(&self) -> usize {
+        self.cfg.eval.episodes
+    }
+    fn iterate(&mut self) -> Result<TdStats, AgentError> {
+        TdMpc2::iterate(self)
+    }
+    fn check_finite(&self, _: &TdStats) -> Result<(), AgentError> {
+        TdMpc2::check_finite(self)
+    }
+    fn evaluate(&mut self) -> Result<EvalResult, AgentError> {
+        TdMpc2::evaluate(self)
+    }
+    fn save_final(&self, dir: &Path) -> Result<(), AgentError> {
+        self.save_weights(dir)
+    }
+    fn save_state(&self, dir: &Path) -> Result<(), AgentError> {
+        TdMpc2::save_state(self, dir)
+    }
+    fn load_state(&mut self, dir: &Path) -> Result<(), AgentError> {
+        TdMpc2::load_state(self, dir)
+    }
+    fn divergence_hint(&self) -> &'static str {
+        "Lower tdmpc2.lr"
     }
 }
 
@@ -465,6 +537,17 @@ pub fn train_sac(
         Ok(sac)
     };
     run(out, toml, opts, build, on_event)
+}
+
+/// [`train`] for a TD-MPC2 run (`bsp_agents::tdmpc2`): the same directory, logs, checkpoints and resume.
+pub fn train_tdmpc2(
+    cfg: TdRunConfig,
+    out: &Path,
+    opts: &RunOptions,
+    on_event: impl FnMut(Event),
+) -> Result<EvalResult, AgentError> {
+    let toml = cfg.to_toml();
+    run(out, toml, opts, || TdMpc2::new(cfg), on_event)
 }
 
 /// The run loop of every agent: `toml` is the resolved configuration, `build` makes the agent from it (called

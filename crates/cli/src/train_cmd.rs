@@ -1,9 +1,11 @@
-//! `bsp train --algo ppo|sac --task T`: a PPO or SAC run into a run directory (see `bsp_agents::run`);
+//! `bsp train --algo ppo|sac|tdmpc2 --task T`: a PPO, SAC or TD-MPC2 run into a run directory (see
+//! `bsp_agents::run`);
 //! `bsp finetune --algo ppo|sac`: the same with a DPT actor from a pretraining run or random init.
 use anyhow::{Context, Result};
 use bsp_agents::RunConfig;
 use bsp_agents::run::{Event, RunOptions};
 use bsp_agents::sac::SacRunConfig;
+use bsp_agents::tdmpc2::TdRunConfig;
 use clap::{Args, ValueEnum};
 use std::path::PathBuf;
 
@@ -11,12 +13,15 @@ use std::path::PathBuf;
 pub enum Algo {
     Ppo,
     Sac,
+    /// TD-MPC2 from scratch (`bsp train` only).
+    Tdmpc2,
 }
 
 /// A resolved configuration of either algorithm.
 pub enum Cfg {
     Ppo(RunConfig),
     Sac(SacRunConfig),
+    Tdmpc2(TdRunConfig),
 }
 
 impl Cfg {
@@ -24,18 +29,21 @@ impl Cfg {
         match self {
             Cfg::Ppo(c) => &c.env.task,
             Cfg::Sac(c) => &c.env.task,
+            Cfg::Tdmpc2(c) => &c.env.task,
         }
     }
     fn seed(&self) -> u64 {
         match self {
             Cfg::Ppo(c) => c.seed,
             Cfg::Sac(c) => c.seed,
+            Cfg::Tdmpc2(c) => c.seed,
         }
     }
     fn total_steps(&self) -> usize {
         match self {
             Cfg::Ppo(c) => c.total_steps,
             Cfg::Sac(c) => c.total_steps,
+            Cfg::Tdmpc2(c) => c.total_steps,
         }
     }
 }
@@ -44,8 +52,8 @@ impl Cfg {
 pub struct TrainArgs {
     #[arg(long, value_enum, default_value = "ppo")]
     pub algo: Algo,
-    /// Task; its preset (configs/ppo/<task>.toml, configs/sac/<task>.toml) is the base configuration unless
-    /// --config is given.
+    /// Task; its preset (configs/ppo/<task>.toml, configs/sac/<task>.toml, configs/tdmpc2/<task>.toml) is the base
+    /// configuration unless --config is given.
     #[arg(long, default_value = "walker-stand")]
     pub task: String,
     /// A TOML configuration file (replaces the preset).
@@ -115,6 +123,8 @@ fn resumed_config(dir: &std::path::Path, given: &[(&str, bool)]) -> Result<Cfg> 
     let at = || format!("{}", p.display());
     Ok(if bsp_agents::sac::is_sac(&text) {
         Cfg::Sac(SacRunConfig::parse(&text, &[]).with_context(at)?)
+    } else if bsp_agents::tdmpc2::is_tdmpc2(&text) {
+        Cfg::Tdmpc2(TdRunConfig::parse(&text, &[]).with_context(at)?)
     } else {
         Cfg::Ppo(RunConfig::parse(&text, &[]).with_context(at)?)
     })
@@ -134,6 +144,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         let label = match cfg {
             Cfg::Ppo(_) => "ppo",
             Cfg::Sac(_) => "sac",
+            Cfg::Tdmpc2(_) => "tdmpc2",
         };
         return train_into(cfg, dir, &opts, args.run.log(), label);
     }
@@ -143,6 +154,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let (preset, label) = match args.algo {
         Algo::Ppo => (bsp_agents::config::preset(&args.task), "ppo"),
         Algo::Sac => (bsp_agents::sac::preset(&args.task), "sac"),
+        Algo::Tdmpc2 => (bsp_agents::tdmpc2::preset(&args.task), "tdmpc2"),
     };
     let text = bsp_pipeline::config_text(args.config.as_deref(), preset, || {
         format!(
@@ -153,6 +165,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let cfg = match args.algo {
         Algo::Ppo => Cfg::Ppo(RunConfig::parse(&text, &sets)?),
         Algo::Sac => Cfg::Sac(SacRunConfig::parse(&text, &sets)?),
+        Algo::Tdmpc2 => Cfg::Tdmpc2(TdRunConfig::parse(&text, &sets)?),
     };
     let out = args.out.unwrap_or_else(|| {
         PathBuf::from(format!("runs/{label}-{}-seed{}", cfg.task(), cfg.seed()))
@@ -214,6 +227,9 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
                 task, init, config, sets,
             )?),
             "sac-",
+        ),
+        Algo::Tdmpc2 => anyhow::bail!(
+            "--algo tdmpc2 trains from scratch: use `bsp train --algo tdmpc2` (fine-tuning takes ppo or sac)"
         ),
     };
     let arm = if init == "random" {
@@ -292,6 +308,7 @@ fn train_into(
     let result = match cfg {
         Cfg::Ppo(c) => bsp_pipeline::finetune::train(c, out, opts, on_event)?,
         Cfg::Sac(c) => bsp_pipeline::finetune::train_sac(c, out, opts, on_event)?,
+        Cfg::Tdmpc2(c) => bsp_agents::run::train_tdmpc2(c, out, opts, on_event)?,
     };
     bar.finish_and_clear();
     println!(

@@ -150,7 +150,13 @@ fn metrics(path: &Path) -> Vec<serde_json::Value> {
         .map(|l| {
             let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
             let o = v.as_object_mut().unwrap();
-            for k in ["sps", "collect_seconds", "update_seconds", "seconds"] {
+            for k in [
+                "sps",
+                "collect_seconds",
+                "update_seconds",
+                "plan_seconds",
+                "seconds",
+            ] {
                 o.remove(k);
             }
             if let Some(a) = o.get_mut("agent").and_then(|a| a.as_object_mut()) {
@@ -396,6 +402,55 @@ fn sac_train_and_finetune_resume_bit_identically_after_kills() {
     for (x, y) in &pairs {
         same_run(x, y);
     }
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+const TDMPC2_SMALL: [&str; 15] = [
+    "total_steps=3000",
+    "tdmpc2.seed_steps=200",
+    "tdmpc2.enc_dim=32",
+    "tdmpc2.mlp_dim=32",
+    "tdmpc2.latent_dim=16",
+    "tdmpc2.num_q=3",
+    "tdmpc2.batch_size=16",
+    "tdmpc2.num_samples=32",
+    "tdmpc2.num_elites=8",
+    "tdmpc2.num_pi_trajs=4",
+    "tdmpc2.iterations=2",
+    "tdmpc2.log_every=50",
+    "eval.episodes=1",
+    "eval.every=1000",
+    "seed=2",
+];
+
+/// TD-MPC2's state (six networks and their targets, seven Adam states, the running scale, the replay's episodes
+/// and the one in progress, the planner's warm start, every stream, both vector envs) survives kills.
+#[test]
+fn tdmpc2_train_resumes_bit_identically_after_kills() {
+    let root = tmp("tdmpc2");
+    let mut rng = Lcg(13);
+    let (a, b) = (root.join("a"), root.join("b"));
+    let fresh = |d: &Path| {
+        let mut v = strings(&["train", "--algo", "tdmpc2", "--task", "walker-stand"]);
+        v.extend(strings(&[
+            "--log",
+            "--checkpoint-every",
+            "0",
+            "--out",
+            d.to_str().unwrap(),
+        ]));
+        with_sets(v, &TDMPC2_SMALL)
+    };
+    reference_and_killed(
+        "train",
+        &fresh,
+        &a,
+        &b,
+        &["--checkpoint-every", "0"],
+        &mut rng,
+        20,
+    );
+    same_run(&a, &b);
     let _ = std::fs::remove_dir_all(&root);
 }
 

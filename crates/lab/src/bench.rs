@@ -31,6 +31,8 @@ pub enum BenchCommand {
     Memory(crate::bench_memory::MemoryArgs),
     /// SAC env steps per second against Stable-Baselines3's SAC at its defaults.
     Sac(crate::bench_sac::SacBenchArgs),
+    /// TD-MPC2's plan and update times per model size, their multiply-adds and the env steps per second they allow.
+    Tdmpc2(crate::bench_tdmpc2::TdBenchArgs),
 }
 
 #[derive(Args)]
@@ -655,6 +657,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         BenchCommand::Ppo(args) => crate::bench_ppo::bench_ppo(args),
         BenchCommand::Memory(args) => crate::bench_memory::bench_memory(args),
         BenchCommand::Sac(args) => crate::bench_sac::bench_sac(args),
+        BenchCommand::Tdmpc2(args) => crate::bench_tdmpc2::bench_tdmpc2(args),
     }
 }
 

@@ -19,6 +19,9 @@ pub enum Experiment {
     /// Stage 2 (spec 5.4): pretrained vs random-init DPT actor on walker-stand/walk/run, with the PPO-MLP baseline;
     /// 5 seeds x 100k fine-tuning steps, one pretraining run per seed.
     FinetuneWalker,
+    /// TD-MPC2 from scratch on walker-stand and walker-walk (authors' settings, 1M model), 3 seeds x 100k steps,
+    /// against the authors' published results.
+    Tdmpc2Walker,
 }
 
 #[derive(Args)]
@@ -51,7 +54,8 @@ pub struct ExperimentArgs {
     /// Extra configuration overrides for every seed (key=value).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
-    /// finetune-walker: the tasks (default walker-stand,walker-walk,walker-run).
+    /// finetune-walker: the tasks (default walker-stand,walker-walk,walker-run); tdmpc2-walker: (default
+    /// walker-stand,walker-walk).
     #[arg(long, value_delimiter = ',')]
     pub tasks: Vec<String>,
     /// finetune-walker: environment steps of each pretraining run (default 240000).
@@ -69,7 +73,7 @@ pub struct ExperimentArgs {
     /// finetune-walker: overrides for the SAC variants' runs (key=value, repeatable; `--set` is for the PPO ones).
     #[arg(long = "sac-set", value_name = "KEY=VALUE")]
     pub sac_sets: Vec<String>,
-    /// finetune-walker: start no run; write the results from the runs finished so far (marked partial).
+    /// finetune-walker, tdmpc2-walker: start no run; write the results from the runs so far (marked partial).
     #[arg(long)]
     pub collect_only: bool,
 }
@@ -83,7 +87,7 @@ struct Spec {
 
 fn spec(e: Experiment) -> Spec {
     match e {
-        Experiment::PretrainExplorers | Experiment::FinetuneWalker => {
+        Experiment::PretrainExplorers | Experiment::FinetuneWalker | Experiment::Tdmpc2Walker => {
             unreachable!("not a PPO experiment")
         }
         Experiment::PpoWalkerStand => Spec {
@@ -154,6 +158,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     match args.name {
         Experiment::PretrainExplorers => return crate::experiment_pretrain::run(&args),
         Experiment::FinetuneWalker => return crate::experiment_finetune::run(&args),
+        Experiment::Tdmpc2Walker => return crate::experiment_tdmpc2::run(&args),
         Experiment::PpoWalkerStand => {}
     }
     anyhow::ensure!(

@@ -14,6 +14,22 @@ pub struct ReportArgs {
     /// Where report.html and report.md go (default: DIR).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Other experiments' results directories whose entries join this report's table and plots (e.g.
+    /// results/tdmpc2-walker beside results/finetune-walker), repeatable.
+    #[arg(long = "with", value_name = "DIR")]
+    pub with: Vec<PathBuf>,
+}
+
+fn read_summary(dir: &Path) -> Result<Summary> {
+    let spath = dir.join("summary.json");
+    serde_json::from_str(&std::fs::read_to_string(&spath).with_context(|| {
+        format!(
+            "cannot read {}; is {} a results directory?",
+            spath.display(),
+            dir.display()
+        )
+    })?)
+    .with_context(|| format!("{} is not a results summary", spath.display()))
 }
 
 #[derive(serde::Deserialize)]
@@ -92,6 +108,7 @@ fn anchor_plots(dir: &Path, entries: &[Entry]) -> Result<Vec<String>> {
             .context("anchors/published.json")?,
     )?;
     let mut tasks: Vec<&str> = entries.iter().map(|e| e.task.as_str()).collect();
+    tasks.sort();
     tasks.dedup();
     let mut out = Vec::new();
     for task in tasks {
@@ -166,16 +183,13 @@ fn anchor_plots(dir: &Path, entries: &[Entry]) -> Result<Vec<String>> {
 
 pub fn run(args: ReportArgs) -> Result<()> {
     let dir = &args.dir;
-    let spath = dir.join("summary.json");
-    let summary: Summary =
-        serde_json::from_str(&std::fs::read_to_string(&spath).with_context(|| {
-            format!(
-                "cannot read {}; is {} a results directory?",
-                spath.display(),
-                dir.display()
-            )
-        })?)
-        .with_context(|| format!("{} is not a results summary", spath.display()))?;
+    let mut summary = read_summary(dir)?;
+    let mut joined = Vec::new();
+    for w in &args.with {
+        let other = read_summary(w)?;
+        joined.push(format!("`{}` (`{}`)", other.experiment, other.command));
+        summary.entries.extend(other.entries);
+    }
     let out = args.out.clone().unwrap_or_else(|| dir.clone());
     if out.exists() && !out.is_dir() {
         anyhow::bail!(
@@ -255,6 +269,12 @@ pub fn run(args: ReportArgs) -> Result<()> {
     );
     for r in &rows {
         md.push_str(&format!("| {} |\n", r.join(" | ")));
+    }
+    if !joined.is_empty() {
+        md.push_str(&format!(
+            "\nJoined from other experiments: {}.\n",
+            joined.join("; ")
+        ));
     }
     md.push_str(&format!("\nIQM over seeds with 95% bootstrap intervals (from `summary.json`).\n\n## Plots\n\n{anchors_text}\n\n"));
     for p in &pngs {
@@ -353,6 +373,48 @@ mod tests {
         .unwrap();
         let y = tdmpc2.iter().find(|p| p.0 == 100_000.0).unwrap().1;
         assert!((y - 981.2).abs() < 0.1, "TD-MPC2 walker-stand at 100k: {y}");
+    }
+
+    /// `--with` adds another experiment's entries to the table and to the anchor plots of their task.
+    #[test]
+    fn joined_experiments_appear_in_the_table_and_plots() {
+        use crate::results::{Entry, write_summary};
+        let root = std::env::temp_dir().join(format!("bsp-report-with-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let (a, b) = (root.join("finetune"), root.join("tdmpc2"));
+        for d in [&a, &b] {
+            std::fs::create_dir_all(d).unwrap();
+        }
+        let e =
+            |v: &str, s: usize, x: f64| Entry::new("walker-stand", v, s, vec![x, x + 1.0, x + 2.0]);
+        write_summary(
+            &a,
+            "finetune-walker",
+            "bsp experiment finetune-walker",
+            &[e("sac-mlp", 0, 10.0), e("sac-mlp", 50_000, 500.0)],
+        )
+        .unwrap();
+        write_summary(
+            &b,
+            "tdmpc2-walker",
+            "bsp experiment tdmpc2-walker",
+            &[e("tdmpc2", 0, 20.0), e("tdmpc2", 50_000, 800.0)],
+        )
+        .unwrap();
+        super::run(super::ReportArgs {
+            dir: a.clone(),
+            out: None,
+            with: vec![b.clone()],
+        })
+        .unwrap();
+        let md = std::fs::read_to_string(a.join("report.md")).unwrap();
+        assert!(
+            md.contains("| walker-stand | sac-mlp |") && md.contains("| walker-stand | tdmpc2 |"),
+            "{md}"
+        );
+        assert!(md.contains("Joined from other experiments: `tdmpc2-walker`"));
+        assert!(a.join("report_walker-stand.png").exists());
+        let _ = std::fs::remove_dir_all(&root);
     }
 
     #[test]

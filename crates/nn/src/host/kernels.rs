@@ -221,7 +221,8 @@ pub fn exp(x: f32) -> f32 {
     // Round to nearest by the 1.5 * 2^23 shift (|x log2 e| < 2^22 here): branch-free, where `f32::round` is a
     // libm call on the baseline x86-64 target and keeps the loop from vectorising.
     const SHIFT: f32 = 12_582_912.0;
-    let n = (x * std::f32::consts::LOG2_E + SHIFT) - SHIFT;
+    let t = x * std::f32::consts::LOG2_E + SHIFT;
+    let n = t - SHIFT;
     // r = x - n ln 2 in two steps (Cody-Waite), so the reduction loses no bits.
     let r = (x - n * LN2_HI) - n * LN2_LO;
     let mut p = 1.0 / 720.0;
@@ -231,7 +232,10 @@ pub fn exp(x: f32) -> f32 {
     p = p * r + 0.5;
     p = p * r + 1.0;
     p = p * r + 1.0;
-    f32::from_bits(((n as i32 + 127) as u32) << 23) * p
+    // 2^n from the integer in t's low mantissa bits (t's ulp is 1 on [2^23, 2^24)): integer arithmetic on the
+    // bits, where `n as i32` (a saturating float-to-int conversion) kept the loops from vectorising.
+    let k = t.to_bits().wrapping_sub(SHIFT.to_bits()) as i32;
+    f32::from_bits(((k + 127) as u32) << 23) * p
 }
 
 #[cfg(test)]
@@ -251,6 +255,22 @@ mod tests {
         assert!(worst < 5e-7, "max error {worst}");
         assert_eq!(tanh(0.0), 0.0);
         assert!(tanh(f32::INFINITY) <= 1.0 && tanh(f32::NEG_INFINITY) >= -1.0);
+    }
+
+    #[test]
+    fn the_exponent_from_the_bits_equals_the_converted_one() {
+        const SHIFT: f32 = 12_582_912.0;
+        let mut x = -87.3f32;
+        while x <= 88.0 {
+            let t = x * std::f32::consts::LOG2_E + SHIFT;
+            let n = t - SHIFT;
+            assert_eq!(
+                t.to_bits().wrapping_sub(SHIFT.to_bits()) as i32,
+                n as i32,
+                "x = {x}"
+            );
+            x += 0.000_37;
+        }
     }
 
     #[test]

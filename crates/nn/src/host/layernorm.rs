@@ -21,9 +21,16 @@ simd_fn! {
         for r in 0..rows {
             let x = &inp[r * c..(r + 1) * c];
             let m = sum8(x) / c as f32;
+            // Element i into lane i % 8, in order (as eight-wide chunks, so the loop vectorises).
             let mut acc = [0.0f32; 8];
-            for (i, &xi) in x.iter().enumerate() {
-                acc[i % 8] += (xi - m) * (xi - m);
+            let mut chunks = x.chunks_exact(8);
+            for ch in &mut chunks {
+                for (a, &xi) in acc.iter_mut().zip(ch) {
+                    *a += (xi - m) * (xi - m);
+                }
+            }
+            for (a, &xi) in acc.iter_mut().zip(chunks.remainder()) {
+                *a += (xi - m) * (xi - m);
             }
             let v = sum8(&acc) / c as f32;
             let s = 1.0 / (v + eps).sqrt();
@@ -90,6 +97,39 @@ mod tests {
     use burn::module::Param;
     use burn::nn::LayerNormConfig;
     use burn::tensor::Device;
+
+    /// The variance loop in eight-wide chunks gives the bits of the per-element `acc[i % 8]` loop it replaced.
+    #[test]
+    fn the_chunked_variance_keeps_the_bits_of_the_indexed_one() {
+        let mut rng = bsp_core::RandomState::new(9);
+        for c in [5usize, 8, 24, 37, 384] {
+            let rows = 6;
+            let x: Vec<f32> = (0..rows * c)
+                .map(|_| (rng.normal() * 3.0 + 1.5) as f32)
+                .collect();
+            let (w, b) = (
+                uniform(&mut rng, c, 0.5, 1.5),
+                uniform(&mut rng, c, -0.5, 0.5),
+            );
+            let mut out = vec![0.0f32; rows * c];
+            let (mut m, mut r) = (vec![0.0f32; rows], vec![0.0f32; rows]);
+            layernorm_forward(&mut out, &mut m, &mut r, &x, &w, &b, c, 1e-5);
+            for row in 0..rows {
+                let xr = &x[row * c..(row + 1) * c];
+                let mean = sum8(xr) / c as f32;
+                let mut acc = [0.0f32; 8];
+                for (i, &xi) in xr.iter().enumerate() {
+                    acc[i % 8] += (xi - mean) * (xi - mean);
+                }
+                let s = 1.0 / (sum8(&acc) / c as f32 + 1e-5).sqrt();
+                assert_eq!(r[row].to_bits(), s.to_bits(), "c = {c}, row {row}");
+                for i in 0..c {
+                    let want = (xr[i] - mean) * s * w[i] + b[i];
+                    assert_eq!(out[row * c + i].to_bits(), want.to_bits());
+                }
+            }
+        }
+    }
 
     #[test]
     fn layernorm_forward_and_backward_match_burn_autodiff() {

@@ -3,6 +3,7 @@
 //! comments, buffers the caller allocates once). The kernels here serve the PPO MLP engine (`bsp_agents::hostnet`)
 //! and the DPT host engine (`dpt`, issue 14), whose layers (`linear`, `layernorm`, `softmax`, `attention`) are each
 //! checked against burn's autodiff; `adam` is AdamW over a parameter block.
+pub mod act;
 pub mod adam;
 pub mod attention;
 pub mod dpt;
