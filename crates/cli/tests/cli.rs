@@ -609,3 +609,85 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
         "a file of the old configuration kept"
     );
 }
+
+/// `bsp experiment tdmpc2-walker` with a small model: the seeds run as jobs, the results follow the contract
+/// (per-seed CSVs, summary.json with one entry per eval step, plots, README with the settings and the cost), and
+/// `--collect-only` rewrites them from the finished runs without starting any.
+#[test]
+fn tdmpc2_experiment_writes_the_results_contract() {
+    let tmp = std::env::temp_dir().join(format!("bsp-tdmpc2-exp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
+    let mut args = vec![
+        "experiment".to_string(),
+        "tdmpc2-walker".into(),
+        "--tasks".into(),
+        "walker-stand".into(),
+        "--seeds".into(),
+        "2".into(),
+        "--steps".into(),
+        "600".into(),
+        "--runs".into(),
+        runs.display().to_string(),
+        "--results".into(),
+        results.display().to_string(),
+    ];
+    for s in [
+        "tdmpc2.seed_steps=100",
+        "tdmpc2.enc_dim=32",
+        "tdmpc2.mlp_dim=32",
+        "tdmpc2.latent_dim=16",
+        "tdmpc2.batch_size=16",
+        "tdmpc2.num_samples=32",
+        "tdmpc2.num_elites=8",
+        "tdmpc2.num_pi_trajs=4",
+        "tdmpc2.iterations=2",
+        "tdmpc2.log_every=50",
+        "eval.episodes=1",
+        "eval.every=300",
+    ] {
+        args.extend(["--set".to_string(), s.to_string()]);
+    }
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let o = bsp(&refs);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let dir = results.join("tdmpc2-walker");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let entries = summary["entries"].as_array().unwrap();
+    let steps: Vec<u64> = entries
+        .iter()
+        .map(|e| e["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(steps, [0, 300, 600]);
+    assert!(
+        entries
+            .iter()
+            .all(|e| e["seeds"] == 2 && e["variant"] == "tdmpc2")
+    );
+    for f in [
+        "walker-stand-tdmpc2-seed0.csv",
+        "walker-stand-tdmpc2-seed1.csv",
+        "learning_curve_walker-stand.png",
+        "learning_curve_walker-stand.svg",
+        "eval_curves.csv",
+        "config-walker-stand-seed0.toml",
+    ] {
+        assert!(dir.join(f).exists(), "{f} missing");
+    }
+    let readme = std::fs::read_to_string(dir.join("README.md")).unwrap();
+    assert!(
+        readme.contains("Complete.") && readme.contains("MPPI 2 iterations x 32 samples"),
+        "{readme}"
+    );
+    assert!(readme.contains("The authors at 100000 environment steps (3 seeds)"));
+    args.push("--collect-only".into());
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let again = bsp(&refs);
+    assert!(
+        again.status.success(),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+    let _ = std::fs::remove_dir_all(&tmp);
+}
