@@ -206,11 +206,14 @@ fn collect(
             let (p, u, at) = costs(&dir);
             if at > 0 {
                 cost_lines.push(format!(
-                    "{task} seed {seed}: {at} steps so far, {:.2} h planning + {:.2} h updates ({:.2} env steps/s \
-                     while training, evaluations aside)",
+                    "{task} seed {seed}: {at} steps so far (the first {} of random actions), {:.2} h planning + \
+                     {:.2} h updates, evaluations aside",
+                    2 * recorded_config(&dir, |t| TdRunConfig::parse(t, &[]))?
+                        .tdmpc2
+                        .seed_steps
+                        .unwrap_or(2500),
                     p / 3600.0,
                     u / 3600.0,
-                    at as f64 / (p + u).max(1e-9)
                 ));
             }
             curves.push((seed, evals.iter().map(|e| (e.0, e.1)).collect()));
@@ -233,6 +236,7 @@ fn collect(
             es.push(Entry::new(task, VARIANT, s, per));
         }
         if es.is_empty() {
+            partial.push(format!("{task} (0 of {seeds} seeds)"));
             continue;
         }
         let refs: Vec<&Entry> = es.iter().collect();
