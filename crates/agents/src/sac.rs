@@ -609,7 +609,7 @@ fn both<A: Send, B: Send>(
 }
 
 /// `[B, x | y]` from row-major `x` `[B, dx]` and `y` `[B, dy]`.
-fn concat_rows(x: &[f32], dx: usize, y: &[f32], dy: usize) -> Vec<f32> {
+pub(crate) fn concat_rows(x: &[f32], dx: usize, y: &[f32], dy: usize) -> Vec<f32> {
     let b = if dx > 0 { x.len() / dx } else { y.len() / dy };
     let mut out = Vec::with_capacity(b * (dx + dy));
     for r in 0..b {

@@ -22,6 +22,7 @@ pub mod net;
 use crate::config::EvalConfig;
 use crate::error::AgentError;
 use crate::ppo::EvalResult;
+use crate::sac::concat_rows;
 use bsp_core::{RandomState, derive_seed};
 use bsp_env::VecEnv;
 use bsp_env::wrappers::EnvConfig;
@@ -543,17 +544,6 @@ pub struct TdMpc2 {
 
 /// `0.5 ln(2 pi)`, the authors' constant in the Gaussian log-prob.
 const HALF_LOG_2PI: f32 = 0.918_938_5;
-
-/// Rows of `[rows, da]` and `[rows, db]` side by side.
-fn concat_rows(a: &[f32], da: usize, b: &[f32], db: usize) -> Vec<f32> {
-    let rows = if da > 0 { a.len() / da } else { b.len() / db };
-    let mut out = Vec::with_capacity(rows * (da + db));
-    for r in 0..rows {
-        out.extend_from_slice(&a[r * da..(r + 1) * da]);
-        out.extend_from_slice(&b[r * db..(r + 1) * db]);
-    }
-    out
-}
 
 impl TdMpc2 {
     pub fn new(cfg: TdRunConfig) -> Result<Self, AgentError> {
