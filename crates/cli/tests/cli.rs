@@ -479,7 +479,7 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
         "1",
         "--no-baseline",
         "--variants",
-        "ppo-pretrained,ppo-random,sac-pretrained",
+        "ppo-pretrained,ppo-random,sac-pretrained,ppo-pretrained-fresh-norm,ppo-random-pretrained-norm",
     ];
     let runs = tmp.join("runs");
     let results = tmp.join("results");
@@ -585,6 +585,48 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
         stand_csv
     );
     assert!(res.join("learning_curve_walker-walk.png").exists());
+    // A later session on a fresh machine (no run directory outlives a session, pretraining's included): the
+    // seeds in the committed results are not run again, the pretrained arms' included, and nothing changes.
+    let pre_cfg = std::fs::read_to_string(res.join("config-pretrain.toml")).unwrap();
+    std::fs::remove_dir_all(&runs).unwrap();
+    let o = bsp(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = String::from_utf8_lossy(&o.stdout);
+    for v in [
+        "ppo-random",
+        "ppo-pretrained",
+        "sac-pretrained",
+        "ppo-pretrained-fresh-norm",
+        "ppo-random-pretrained-norm",
+    ] {
+        assert!(
+            out.contains(&format!(
+                "walker-stand {v} seed 0: in the committed results, kept"
+            )),
+            "{out}"
+        );
+    }
+    assert!(
+        !runs.join("pretrain-explorers").exists()
+            && !runs
+                .join("finetune-walker")
+                .join("walker-stand-ppo-random-seed0")
+                .exists(),
+        "a carried seed was run again"
+    );
+    assert_eq!(
+        std::fs::read_to_string(res.join("walker-stand-ppo-random-seed0.csv")).unwrap(),
+        stand_csv
+    );
+    assert_eq!(
+        std::fs::read_to_string(res.join("config-pretrain.toml")).unwrap(),
+        pre_cfg
+    );
+    assert!(
+        std::fs::read_to_string(res.join("config-walker-stand-sac-pretrained.toml"))
+            .unwrap()
+            .contains("pretrain-explorers/walker-ppo-seed0")
+    );
     // Another budget is another experiment: nothing is carried, and walker-stand is not in the summary.
     let mut other = walk.clone();
     let i = other.iter().position(|a| *a == "128").unwrap();

@@ -58,13 +58,13 @@ pub struct ExperimentArgs {
     /// walker-stand,walker-walk).
     #[arg(long, value_delimiter = ',')]
     pub tasks: Vec<String>,
-    /// finetune-walker: environment steps of each pretraining run (default 240000).
+    /// finetune-walker: environment steps of each pretraining run (default 160000).
     #[arg(long)]
     pub pretrain_steps: Option<usize>,
     /// finetune-walker: overrides for the pretraining runs (key=value, repeatable).
     #[arg(long = "pretrain-set", value_name = "KEY=VALUE")]
     pub pretrain_sets: Vec<String>,
-    /// finetune-walker: leave out the from-scratch baselines (ppo-mlp, sac-mlp, sb3-sac).
+    /// finetune-walker: leave out the from-scratch baselines (ppo-mlp, sac-mlp, sac-mlp-norm, sb3-sac).
     #[arg(long)]
     pub no_baseline: bool,
     /// finetune-walker: only these variants this sitting (default all; the others' finished results are kept).

@@ -7,7 +7,9 @@
 //!   `sac-mlp`: SAC from scratch at Stable-Baselines3's defaults (`configs/sac/<task>.toml`);
 //! - `sb3-sac` (walker-stand): Stable-Baselines3's SAC itself, through `scripts/sb3/sac.py` in the SB3 venv;
 //! - `ppo-pretrained-fresh-norm`, `ppo-random-pretrained-norm` (walker-stand): the other two cells of the 2x2
-//!   {pretrained, random} backbone x {pretraining's, fresh} normaliser.
+//!   {pretrained, random} backbone x {pretraining's, fresh} normaliser;
+//! - `sac-mlp-norm` (walker-stand): `sac-mlp` with the DPT arms' observation normalisation, which separates what
+//!   the frozen-DPT SAC arms gain from their normaliser from what they gain from the DPT's features.
 //!
 //! Seed S of a pretrained arm loads the pretraining run of seed S, pretrain-explorers' `walker-ppo-seedS`. Seeds:
 //! 5 per variant on walker-stand and 3 on walker-walk and walker-run (sb3-sac: 3), or `--seeds N` for all. Runs go
@@ -31,7 +33,7 @@ const STEPS: usize = 100_000;
 const PRETRAIN_STEPS: usize = 160_000;
 const TASKS: [&str; 3] = ["walker-stand", "walker-walk", "walker-run"];
 /// Variants in plotting order.
-pub const VARIANTS: [&str; 9] = [
+pub const VARIANTS: [&str; 10] = [
     "ppo-random",
     "ppo-pretrained",
     "ppo-mlp",
@@ -41,15 +43,18 @@ pub const VARIANTS: [&str; 9] = [
     "sb3-sac",
     "ppo-pretrained-fresh-norm",
     "ppo-random-pretrained-norm",
+    "sac-mlp-norm",
 ];
 /// The comparisons of the probability-of-improvement table: (X, Y) reads P(X > Y).
-const COMPARE: [(&str, &str); 6] = [
+const COMPARE: [(&str, &str); 8] = [
     ("ppo-pretrained", "ppo-random"),
     ("sac-pretrained", "sac-random"),
     ("sac-pretrained", "sac-mlp"),
     ("ppo-pretrained", "ppo-mlp"),
     ("sac-mlp", "sb3-sac"),
     ("ppo-pretrained", "ppo-pretrained-fresh-norm"),
+    ("sac-random", "sac-mlp-norm"),
+    ("sac-mlp-norm", "sac-mlp"),
 ];
 
 /// Return thresholds per task for the steps-to-threshold table (fixed in issue 6, before any of these runs).
@@ -68,7 +73,7 @@ fn stand_only(variant: &str) -> bool {
 
 /// The from-scratch baselines `--no-baseline` leaves out.
 fn baseline(variant: &str) -> bool {
-    matches!(variant, "ppo-mlp" | "sac-mlp" | "sb3-sac")
+    matches!(variant, "ppo-mlp" | "sac-mlp" | "sb3-sac" | "sac-mlp-norm")
 }
 
 fn applies(task: &str, variant: &str) -> bool {
@@ -94,6 +99,19 @@ fn uses_pretraining(variant: &str) -> bool {
 fn pretrain_dir(args: &ExperimentArgs, seed: u64) -> Result<PathBuf> {
     let steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
     Ok(cell_run(&args.runs, WALKER_PPO, seed, steps, &args.pretrain_sets)?.0)
+}
+
+/// Whether the pretraining run of `seed` is in this sitting's run directories.
+fn pretraining_done(args: &ExperimentArgs, seed: u64) -> Result<bool> {
+    Ok(pretrain_dir(args, seed)?
+        .join("dpt")
+        .join("model.json")
+        .exists())
+}
+
+/// The run directory of one seed of a cell.
+fn run_dir(runs: &Path, task: &str, variant: &str, seed: u64) -> PathBuf {
+    runs.join(format!("{task}-{variant}-seed{seed}"))
 }
 
 fn args_with_sets(mut a: Vec<String>, sets: &[String]) -> Vec<String> {
@@ -148,6 +166,14 @@ impl Want {
         match self {
             Want::Peer(_) => "json",
             _ => "toml",
+        }
+    }
+
+    /// The configuration file a run directory of this kind records.
+    fn run_config(&self) -> &'static str {
+        match self {
+            Want::Peer(_) => "config.json",
+            _ => "config.toml",
         }
     }
 
@@ -222,8 +248,7 @@ fn run_spec(
     seed: u64,
     steps: usize,
 ) -> Result<RunSpec> {
-    let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
-    let out = dir.display().to_string();
+    let out = run_dir(runs, task, variant, seed).display().to_string();
     let mut ppo_sets = vec![
         format!("seed={seed}"),
         format!("total_steps={steps}"),
@@ -306,6 +331,20 @@ fn run_spec(
             program: None,
             args: args_with_sets(cmd(&["train", "--algo", "sac", "--task", task]), &sac_sets),
         },
+        "sac-mlp-norm" => {
+            // sac-mlp with the DPT arms' Welford observation normalisation (actor and critics read normalised
+            // states): what the frozen-DPT arms gain from the normaliser alone.
+            let mut sets = sac_sets.clone();
+            sets.push("sac.obs_norm=true".into());
+            let preset = bsp_agents::sac::preset(task).context("task has no SAC preset")?;
+            let mut all = vec![format!("env.task={task:?}")];
+            all.extend(sets.iter().cloned());
+            RunSpec {
+                want: Want::Sac(SacRunConfig::parse(preset, &all)?),
+                program: None,
+                args: args_with_sets(cmd(&["train", "--algo", "sac", "--task", task]), &sets),
+            }
+        }
         "sac-random" | "sac-pretrained" => {
             let init = if variant == "sac-random" {
                 "random".to_string()
@@ -328,14 +367,8 @@ fn run_spec(
             // of the SAC preset after --sac-set).
             let c = sac_mlp()?;
             let eval = (c.eval.every, c.eval.episodes);
+            // The venv is needed to run it (checked in `job_for`), not to compare a recorded configuration.
             let python = crate::bench_ppo::sb3_python(None);
-            if !python.exists() {
-                bail!(
-                    "sb3-sac needs the Stable-Baselines3 venv ({} not found): run `bash scripts/sb3/setup_venv.sh`, \
-                     or leave the variant out (--variants, --no-baseline)",
-                    python.display()
-                );
-            }
             let script = crate::repo_root().join("scripts/sb3/sac.py");
             let a: Vec<String> = vec![
                 script.display().to_string(),
@@ -377,6 +410,13 @@ fn job_for(
         Want::Ppo(c) => run_args_of(dir, c, |t| RunConfig::parse(t, &[]), label, spec.args)?,
         Want::Sac(c) => run_args_of(dir, c, |t| SacRunConfig::parse(t, &[]), label, spec.args)?,
         Want::Peer(want) => {
+            if let Some(python) = spec.program.as_ref().filter(|p| !p.exists()) {
+                bail!(
+                    "sb3-sac needs the Stable-Baselines3 venv ({} not found): run `bash scripts/sb3/setup_venv.sh`, \
+                     or leave the variant out (--variants, --no-baseline)",
+                    python.display()
+                );
+            }
             let cpath = dir.join("config.json");
             if cpath.exists() {
                 let got: serde_json::Value =
@@ -468,16 +508,29 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     if args.collect_only {
         return aggregate(args, &runs, &[], steps, pretrain_steps);
     }
-    // Phase 1: one pretraining run per seed the pretrained arms need, pretrain-explorers' walker-ppo run of that
-    // seed (shared: a run one experiment finished is kept by the other).
-    let pre_seeds = cells
+    // Seeds an earlier sitting finished are in the committed results (`--results`): they are not run again.
+    let old = args.results.join(NAME);
+    let mut srcs = Vec::new();
+    for (task, variant) in &cells {
+        srcs.push(sources(args, &runs, &old, task, variant, steps)?);
+    }
+    let to_run = |i: usize, seed: u64| -> bool {
+        srcs[i]
+            .get(seed as usize)
+            .is_some_and(|s| *s != Some(Source::Carried))
+    };
+    // Phase 1: one pretraining run per seed that a pretrained arm still has to run, pretrain-explorers' walker-ppo
+    // run of that seed (shared: a run one experiment finished is kept by the other).
+    let most = cells
         .iter()
-        .filter(|(_, v)| uses_pretraining(v))
         .map(|(t, v)| seeds_of(args, t, v))
         .max()
         .unwrap_or(0);
     let mut phase1 = Vec::new();
-    for seed in 0..pre_seeds {
+    for seed in 0..most {
+        if !(0..cells.len()).any(|i| uses_pretraining(&cells[i].1) && to_run(i, seed)) {
+            continue;
+        }
         let (dir, want, sets, rounds) = cell_run(
             &args.runs,
             WALKER_PPO,
@@ -504,17 +557,15 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     // Phase 2: the cells' runs, seed-major (every cell's seed 0 first), so that a sitting cut short leaves whole
     // comparisons rather than one variant's seeds.
     let mut phase2 = Vec::new();
-    let most = cells
-        .iter()
-        .map(|(t, v)| seeds_of(args, t, v))
-        .max()
-        .unwrap_or(0);
     for seed in 0..most {
-        for (task, variant) in &cells {
-            if seed >= seeds_of(args, task, variant) {
+        for (i, (task, variant)) in cells.iter().enumerate() {
+            if !to_run(i, seed) {
+                if seed < seeds_of(args, task, variant) {
+                    println!("{task} {variant} seed {seed}: in the committed results, kept");
+                }
                 continue;
             }
-            let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
+            let dir = run_dir(&runs, task, variant, seed);
             let label = format!("{task} {variant} seed {seed}");
             let spec = run_spec(args, &runs, task, variant, seed, steps)?;
             let log = runs.join(format!("{task}-{variant}-seed{seed}.log"));
@@ -552,6 +603,49 @@ enum Source {
     Carried,
 }
 
+/// A cell's configuration with this machine's paths and the seed taken out ([`Want::portable`]), the form an earlier
+/// sitting's `config-<task>-<variant>` is compared in. It needs no pretraining run: for a pretrained arm whose
+/// pretraining run is not (yet) in this sitting's run directories it is the random-init sibling's configuration
+/// with the pretrained arm's `[finetune]` (the configurations differ only there).
+fn portable_want(
+    args: &ExperimentArgs,
+    runs: &Path,
+    task: &str,
+    variant: &str,
+    steps: usize,
+) -> Result<Want> {
+    if !uses_pretraining(variant) || pretraining_done(args, 0)? {
+        return Ok(run_spec(args, runs, task, variant, 0, steps)?
+            .want
+            .portable());
+    }
+    let (sibling, init, normalizer) = match variant {
+        "ppo-pretrained" => ("ppo-random", None, None),
+        "ppo-pretrained-fresh-norm" => ("ppo-random", None, Some("fresh".to_string())),
+        "ppo-random-pretrained-norm" => ("ppo-random", Some("random".to_string()), None),
+        "sac-pretrained" => ("sac-random", None, None),
+        v => bail!("{v}: no random-init sibling"),
+    };
+    Ok(
+        match run_spec(args, runs, task, sibling, 0, steps)?
+            .want
+            .portable()
+        {
+            Want::Ppo(mut c) => {
+                c.finetune.init = init;
+                c.finetune.normalizer = normalizer;
+                Want::Ppo(c)
+            }
+            Want::Sac(mut c) => {
+                c.finetune.init = init;
+                c.finetune.normalizer = normalizer;
+                Want::Sac(c)
+            }
+            Want::Peer(_) => bail!("{variant}: not a bsp run"),
+        },
+    )
+}
+
 /// Each seed's source, None for a seed not finished (or of another configuration).
 fn sources(
     args: &ExperimentArgs,
@@ -561,47 +655,47 @@ fn sources(
     variant: &str,
     steps: usize,
 ) -> Result<Vec<Option<Source>>> {
-    let n = seeds_of(args, task, variant);
-    if uses_pretraining(variant)
-        && !pretrain_dir(args, 0)?
-            .join("dpt")
-            .join("model.json")
-            .exists()
-    {
-        // No pretraining run yet (a sitting that ran only other variants): nothing of this cell can be finished.
-        return Ok(vec![None; n as usize]);
-    }
-    let want0 = run_spec(args, runs, task, variant, 0, steps)?.want;
-    let cfg_name = if want0.ext() == "json" {
-        "config.json"
-    } else {
-        "config.toml"
+    // The per-seed CSVs an earlier sitting left in `old` (the committed results directory) count when the cell's
+    // recorded configuration is this invocation's (paths of that machine's run directories and the seed aside)
+    // and, for the pretrained arms, so is the recorded pretraining's. Run directories do not outlive a session, so
+    // these CSVs are what an experiment run across sittings accumulates: a carried seed is not run again.
+    let carried = !args.force && {
+        let want = portable_want(args, runs, task, variant, steps)?;
+        let recorded =
+            std::fs::read_to_string(old.join(format!("config-{task}-{variant}.{}", want.ext())))
+                .ok()
+                .and_then(|t| want.parse_like(&t))
+                .map(|g| g.portable());
+        recorded == Some(want)
+            && (!uses_pretraining(variant) || {
+                let steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
+                let pre = cell_run(&args.runs, WALKER_PPO, 0, steps, &args.pretrain_sets)?.1;
+                std::fs::read_to_string(old.join("config-pretrain.toml"))
+                    .ok()
+                    .and_then(|t| bsp_pipeline::pretrain::PretrainConfig::parse(&t, &[]).ok())
+                    == Some(pre)
+            })
     };
-    let recorded = |path: PathBuf| -> Option<Want> {
-        std::fs::read_to_string(path)
+    // Finished in this sitting's run directories with this invocation's configuration (a pretrained arm whose
+    // pretraining run is gone cannot be checked against it).
+    let finished = |seed: u64| -> Result<bool> {
+        let dir = run_dir(runs, task, variant, seed);
+        if !dir.join("final_eval.json").exists()
+            || (uses_pretraining(variant) && !pretraining_done(args, seed)?)
+        {
+            return Ok(false);
+        }
+        let want = run_spec(args, runs, task, variant, seed, steps)?.want;
+        Ok(std::fs::read_to_string(dir.join(want.run_config()))
             .ok()
-            .and_then(|t| want0.parse_like(&t))
+            .and_then(|t| want.parse_like(&t))
+            == Some(want))
     };
-    // The CSVs of an earlier sitting count when the cell's recorded configuration is this invocation's (paths of
-    // this machine's run directories and the seed aside) and, for the pretrained arms, so is the pretraining's.
-    let carried_ok = !args.force
-        && recorded(old.join(format!("config-{task}-{variant}.{}", want0.ext())))
-            .map(|g| g.portable())
-            == Some(want0.portable())
-        && (!uses_pretraining(variant) || {
-            let pre = std::fs::read_to_string(old.join("config-pretrain.toml")).ok();
-            pre.is_some()
-                && pre == std::fs::read_to_string(pretrain_dir(args, 0)?.join("config.toml")).ok()
-        });
     let mut out = Vec::new();
-    for seed in 0..n {
-        let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
-        let finished = dir.join("final_eval.json").exists()
-            && recorded(dir.join(cfg_name))
-                == Some(run_spec(args, runs, task, variant, seed, steps)?.want);
-        out.push(if finished {
+    for seed in 0..seeds_of(args, task, variant) {
+        out.push(if finished(seed)? {
             Some(Source::Runs)
-        } else if carried_ok
+        } else if carried
             && old
                 .join(format!("{task}-{variant}-seed{seed}.csv"))
                 .exists()
@@ -746,13 +840,13 @@ fn aggregate(
                     "{task} {variant}: {done} seed(s) finished earlier, carried into the results"
                 );
             }
-            let spec0 = run_spec(args, runs, task, variant, 0, steps)?;
-            eval_schedule.get_or_insert(spec0.want.eval());
+            let want0 = portable_want(args, runs, task, variant, steps)?;
+            eval_schedule.get_or_insert(want0.eval());
             let mut per_seed: SeedCurves = Vec::new();
             let mut config_written = false;
             for (seed, src) in srcs.iter().enumerate() {
                 let Some(src) = *src else { continue };
-                let dir = runs.join(format!("{task}-{variant}-seed{seed}"));
+                let dir = run_dir(runs, task, variant, seed as u64);
                 let csv_name = format!("{task}-{variant}-seed{seed}.csv");
                 let evals = match src {
                     Source::Runs => read_evals(&dir.join("eval.csv"))?,
@@ -766,14 +860,10 @@ fn aggregate(
                 }
                 std::fs::write(out.join(&csv_name), csv)?;
                 if !config_written {
-                    let ext = spec0.want.ext();
+                    let ext = want0.ext();
                     let name = format!("config-{task}-{variant}.{ext}");
                     let from = match src {
-                        Source::Runs => dir.join(if ext == "json" {
-                            "config.json"
-                        } else {
-                            "config.toml"
-                        }),
+                        Source::Runs => dir.join(want0.run_config()),
                         Source::Carried => old.join(&name),
                     };
                     std::fs::copy(from, out.join(name))?;
@@ -801,10 +891,11 @@ fn aggregate(
     }
     anyhow::ensure!(!present.is_empty(), "no finished cell to report");
     if present.iter().any(|(_, v, _)| uses_pretraining(v)) {
-        std::fs::copy(
-            pretrain_dir(args, 0)?.join("config.toml"),
-            out.join("config-pretrain.toml"),
-        )?;
+        // The pretraining configuration of seed 0 (the run directory's `config.toml` is this same text); the
+        // seeds differ only in `seed`.
+        let steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
+        let want = cell_run(&args.runs, WALKER_PPO, 0, steps, &args.pretrain_sets)?.1;
+        std::fs::write(out.join("config-pretrain.toml"), want.to_toml())?;
     }
     std::fs::write(out.join("eval_curves.csv"), long)?;
     command.push_str(&format!(" --results {}", args.results.display()));
@@ -952,7 +1043,9 @@ fn aggregate(
          - `sb3-sac` (walker-stand): Stable-Baselines3's SAC itself at its defaults (`scripts/sb3/sac.py`), the live \
          peer on this machine.\n\
          - `ppo-pretrained-fresh-norm`, `ppo-random-pretrained-norm` (walker-stand): the other cells of the 2x2 \
-         {{pretrained, random}} backbone x {{pretraining's, fresh}} observation normaliser.\n\n\
+         {{pretrained, random}} backbone x {{pretraining's, fresh}} observation normaliser.\n\
+         - `sac-mlp-norm` (walker-stand): `sac-mlp` with the DPT arms' observation normalisation \
+         (`sac.obs_norm = true`): what the frozen-DPT arms owe to the normaliser alone.\n\n\
          Seeds: 5 per variant on walker-stand, 3 on walker-walk and walker-run and for sb3-sac (unless `--seeds`), \
          fixed before the runs. Resolved configurations: `config-<task>-<variant>.toml` (`.json` for the peer), \
          `config-pretrain.toml`.\n\n{status}\n\nCommand: `{command}`\n\nIQM over seeds with 95% bootstrap \
