@@ -137,8 +137,8 @@ fn portable_finetune(f: &mut bsp_agents::config::FinetuneConfig) {
 }
 
 impl Want {
-    /// The configuration with the run-directory paths of this machine (`finetune.init`, `finetune.normalizer`)
-    /// taken out, for comparing a carried cell's recorded configuration.
+    /// The configuration with the run-directory paths of this machine (`finetune.init`, `finetune.normalizer`),
+    /// the seed and the peer's library versions taken out, for comparing a carried cell's recorded configuration.
     fn portable(&self) -> Self {
         match self {
             Want::Ppo(c) => {
@@ -154,8 +154,14 @@ impl Want {
                 Want::Sac(c)
             }
             Want::Peer(v) => {
+                // The versions too: the venv's pins (scripts/sb3/setup_venv.sh) fix them, and a session without
+                // the venv cannot read them.
                 let mut v = v.clone();
                 v["seed"] = 0.into();
+                if let Some(m) = v.as_object_mut() {
+                    m.remove("sb3");
+                    m.remove("torch");
+                }
                 Want::Peer(v)
             }
         }
@@ -213,6 +219,17 @@ fn peer_config(
     steps: usize,
     eval: (usize, usize),
 ) -> Result<serde_json::Value> {
+    // Without the venv (a session that only collects, or runs other variants) the versions are unknown: such a
+    // configuration matches recorded ones only in its portable form, which leaves the versions out.
+    if !python.exists() {
+        return Ok(peer_json(
+            task,
+            seed,
+            steps,
+            eval,
+            serde_json::json!([null, null]),
+        ));
+    }
     let versions = std::process::Command::new(python)
         .args([
             "-c",
@@ -226,7 +243,17 @@ fn peer_config(
             python.display()
         )
     })?;
-    Ok(serde_json::json!({
+    Ok(peer_json(task, seed, steps, eval, v))
+}
+
+fn peer_json(
+    task: &str,
+    seed: u64,
+    steps: usize,
+    eval: (usize, usize),
+    v: serde_json::Value,
+) -> serde_json::Value {
+    serde_json::json!({
         "peer": "stable-baselines3 SAC, MlpPolicy, defaults",
         "sb3": v[0],
         "torch": v[1],
@@ -236,7 +263,7 @@ fn peer_config(
         "eval_every": eval.0,
         "eval_episodes": eval.1,
         "threads": 1,
-    }))
+    })
 }
 
 /// The configuration of one run of this experiment and the command that makes it.
@@ -926,8 +953,17 @@ fn aggregate(
                 "learning_curve",
                 &(|v: &str| !v.ends_with("-norm")) as &dyn Fn(&str) -> bool,
             ),
+            // PPO's 2x2 backbone x normaliser.
             ("normaliser", &|v: &str| {
-                v.ends_with("-norm") || v == "ppo-pretrained" || v == "ppo-random"
+                v.starts_with("ppo-")
+                    && (v.ends_with("-norm") || v == "ppo-pretrained" || v == "ppo-random")
+            }),
+            // SAC from scratch with and without the DPT arms' normaliser, beside those arms.
+            ("sac_normaliser", &|v: &str| {
+                matches!(
+                    v,
+                    "sac-mlp" | "sac-mlp-norm" | "sac-random" | "sac-pretrained"
+                )
             }),
         ] {
             let drawn: Vec<Curve> = here
@@ -935,7 +971,9 @@ fn aggregate(
                 .filter(|p| pick(&p.1))
                 .map(|p| Curve::from_entries(&p.1, &of(task, &p.1), true))
                 .collect();
-            if name == "normaliser" && !here.iter().any(|p| p.1.ends_with("-norm")) {
+            // The two ablation plots only where their ablation arms ran.
+            let ablation = |v: &str| v.ends_with("-norm") && pick(v);
+            if name != "learning_curve" && !here.iter().any(|p| ablation(&p.1)) {
                 continue;
             }
             plot(
@@ -1055,10 +1093,45 @@ fn aggregate(
          one half; 95% bootstrap interval; also in `comparisons.json`):\n\n{poi}\n\
          Files: `<task>-<variant>-seedS.csv` (every evaluation, with the episode returns), `eval_curves.csv` (all, \
          long format), `summary.json` (task x variant x eval step), `learning_curve_<task>.png/.svg` (IQM with its \
-         95% band, thin lines: seeds), `normaliser_walker-stand.png/.svg` (the 2x2). `bsp report results/{NAME}` \
+         95% band, thin lines: seeds), `normaliser_walker-stand.png/.svg` (PPO's 2x2), `sac_normaliser_walker-stand.png/.svg` (SAC \
+         from scratch with and without the normaliser, beside the frozen-DPT arms). `bsp report results/{NAME}` \
          draws them with the published anchors.\n"
     );
     let out = staged.commit(readme)?;
     println!("{NAME}: results in {}", out.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A session without the SB3 venv still recognises the peer's committed results: its configuration, versions
+    /// unknown, matches the recorded one (versions known) in portable form, and only there.
+    #[test]
+    fn peer_results_are_recognised_without_the_venv() {
+        let missing = Path::new("/nonexistent/sb3-venv/bin/python");
+        let here =
+            Want::Peer(peer_config(missing, "walker-stand", 2, 100_000, (10_000, 10)).unwrap());
+        let mut recorded = peer_json(
+            "walker-stand",
+            0,
+            100_000,
+            (10_000, 10),
+            serde_json::json!(["2.9.2", "2.15.0+cu132"]),
+        );
+        assert_ne!(Want::Peer(recorded.clone()), here);
+        assert!(Want::Peer(recorded.clone()).portable() == here.portable());
+        // Another budget or evaluation schedule is another configuration.
+        recorded["steps"] = 50_000.into();
+        assert!(Want::Peer(recorded).portable() != here.portable());
+        let other = peer_json(
+            "walker-stand",
+            0,
+            100_000,
+            (10_000, 5),
+            serde_json::json!([null, null]),
+        );
+        assert!(Want::Peer(other).portable() != here.portable());
+    }
 }

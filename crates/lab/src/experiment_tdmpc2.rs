@@ -291,8 +291,8 @@ fn collect(
         "Complete.".to_string()
     } else {
         format!(
-            "**Partial**: the runs continue across sittings (`{}` without `--collect-only` resumes them); cells \
-             with fewer seeds than planned: {}.",
+            "**Partial**: `{}` without `--collect-only` resumes the runs from their checkpoints, while their run \
+             directories are there; cells with fewer seeds than planned: {}.",
             command.replace(" --collect-only", ""),
             partial.join("; ")
         )
