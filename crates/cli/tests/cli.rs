@@ -627,6 +627,41 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
             .unwrap()
             .contains("pretrain-explorers/walker-ppo-seed0")
     );
+    // --sitting-seeds: a sitting runs the first seeds only; the experiment keeps its seed count and lists the rest.
+    let mut first = args.clone();
+    let i = first.iter().position(|a| *a == "--seeds").unwrap();
+    first[i + 1] = "2";
+    let results2 = tmp.join("results2");
+    let i = first.iter().position(|a| *a == "--results").unwrap();
+    first[i + 1] = results2.to_str().unwrap();
+    first.extend(["--sitting-seeds", "1"]);
+    let o = bsp(&first);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        !runs
+            .join("finetune-walker")
+            .join("walker-stand-ppo-random-seed1")
+            .exists()
+            && !runs
+                .join("pretrain-explorers")
+                .join("walker-ppo-seed1")
+                .exists()
+    );
+    let readme2 =
+        std::fs::read_to_string(results2.join("finetune-walker").join("README.md")).unwrap();
+    assert!(
+        readme2.contains("walker-stand ppo-random (1 of 2 seeds)"),
+        "{readme2}"
+    );
+    let s2: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(results2.join("finetune-walker").join("summary.json")).unwrap(),
+    )
+    .unwrap();
+    let c2 = s2["command"].as_str().unwrap();
+    assert!(
+        c2.contains("--seeds 2") && !c2.contains("--sitting-seeds"),
+        "{c2}"
+    );
     // Another budget is another experiment: nothing is carried, and walker-stand is not in the summary.
     let mut other = walk.clone();
     let i = other.iter().position(|a| *a == "128").unwrap();

@@ -70,6 +70,10 @@ pub struct ExperimentArgs {
     /// finetune-walker: only these variants this sitting (default all; the others' finished results are kept).
     #[arg(long, value_delimiter = ',')]
     pub variants: Vec<String>,
+    /// finetune-walker: this sitting runs only seeds below N of each chosen cell (a sitting's choice, like
+    /// --tasks and --variants: the experiment keeps its seed count, and the results list the rest as not run yet).
+    #[arg(long, value_name = "N")]
+    pub sitting_seeds: Option<u64>,
     /// finetune-walker: overrides for the SAC variants' runs (key=value, repeatable; `--set` is for the PPO ones).
     #[arg(long = "sac-set", value_name = "KEY=VALUE")]
     pub sac_sets: Vec<String>,
@@ -166,11 +170,12 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
             && args.pretrain_steps.is_none()
             && !args.no_baseline
             && args.variants.is_empty()
+            && args.sitting_seeds.is_none()
             && args.sac_sets.is_empty()
             && !args.collect_only
             && args.pretrain_sets.is_empty(),
-        "--tasks, --variants, --pretrain-steps, --pretrain-set, --sac-set, --collect-only and --no-baseline are \
-         options of finetune-walker"
+        "--tasks, --variants, --sitting-seeds, --pretrain-steps, --pretrain-set, --sac-set, --collect-only and \
+         --no-baseline are options of finetune-walker"
     );
     let s = spec(args.name);
     let seeds = args.seeds.unwrap_or(5);

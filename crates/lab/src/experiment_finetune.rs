@@ -14,9 +14,10 @@
 //! Seed S of a pretrained arm loads the pretraining run of seed S, pretrain-explorers' `walker-ppo-seedS`. Seeds:
 //! 5 per variant on walker-stand and 3 on walker-walk and walker-run (sb3-sac: 3), or `--seeds N` for all. Runs go
 //! to `runs/experiments/finetune-walker/`; finished ones are kept (if their configuration is this invocation's),
-//! unfinished ones resume from their checkpoint (the SB3 peer restarts). `--variants` and `--tasks` choose what this
-//! sitting runs; every other cell whose runs finished earlier (or whose results an earlier sitting left) is carried
-//! into the results, and the cells still missing are listed in the README as not run yet.
+//! unfinished ones resume from their checkpoint (the SB3 peer restarts). `--variants`, `--tasks` and
+//! `--sitting-seeds N` (seeds below N) choose what this sitting runs; every other cell whose runs finished earlier
+//! (or whose results an earlier sitting left) is carried into the results, and the cells still missing are listed
+//! in the README as not run yet.
 use crate::experiment::{ExperimentArgs, csv_rows, last_step, read_evals};
 use crate::experiment_pretrain::{WALKER_PPO, cell_run, pretrain_job, rounds_done};
 use crate::jobs::{Job, run_args_of, run_jobs};
@@ -523,8 +524,8 @@ fn selected(args: &ExperimentArgs) -> Result<Vec<(String, String)>> {
 
 pub fn run(args: &ExperimentArgs) -> Result<()> {
     anyhow::ensure!(
-        args.seeds != Some(0) && args.jobs >= 1,
-        "need --seeds >= 1 and --jobs >= 1"
+        args.seeds != Some(0) && args.sitting_seeds != Some(0) && args.jobs >= 1,
+        "need --seeds >= 1, --sitting-seeds >= 1 and --jobs >= 1"
     );
     let steps = args.steps.unwrap_or(STEPS);
     let pretrain_steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
@@ -542,9 +543,10 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         srcs.push(sources(args, &runs, &old, task, variant, steps)?);
     }
     let to_run = |i: usize, seed: u64| -> bool {
-        srcs[i]
-            .get(seed as usize)
-            .is_some_and(|s| *s != Some(Source::Carried))
+        seed < args.sitting_seeds.unwrap_or(u64::MAX)
+            && srcs[i]
+                .get(seed as usize)
+                .is_some_and(|s| *s != Some(Source::Carried))
     };
     // Phase 1: one pretraining run per seed that a pretrained arm still has to run, pretrain-explorers' walker-ppo
     // run of that seed (shared: a run one experiment finished is kept by the other).
@@ -851,8 +853,11 @@ fn aggregate(
             let srcs = sources(args, runs, &old, task, variant, steps)?;
             let done = srcs.iter().filter(|s| s.is_some()).count();
             if here {
+                let sitting = srcs
+                    .len()
+                    .min(args.sitting_seeds.unwrap_or(u64::MAX) as usize);
                 anyhow::ensure!(
-                    done == srcs.len(),
+                    srcs[..sitting].iter().all(Option::is_some),
                     "{task} {variant}: this sitting's runs did not finish"
                 );
             }

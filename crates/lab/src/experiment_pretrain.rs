@@ -184,6 +184,10 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         seeds >= 1 && args.jobs >= 1,
         "need --seeds >= 1 and --jobs >= 1"
     );
+    anyhow::ensure!(
+        args.sitting_seeds.is_none(),
+        "--sitting-seeds is an option of finetune-walker"
+    );
     let steps = args.steps.unwrap_or(STEPS);
     let runs = args.runs.join(NAME);
     std::fs::create_dir_all(&runs)?;

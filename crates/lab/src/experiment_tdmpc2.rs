@@ -64,6 +64,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         args.pretrain_steps.is_none()
             && !args.no_baseline
             && args.variants.is_empty()
+            && args.sitting_seeds.is_none()
             && args.sac_sets.is_empty()
             && args.pretrain_sets.is_empty()
             && args.cells.is_empty(),
