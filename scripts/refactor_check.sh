@@ -81,6 +81,25 @@ run_all() {
         --set finetune.backbone_lr=1e-4 --log >/dev/null
     "$bin" finetune --task walker-walk --init random --out "$out/finetune-random" "${fine[@]}" \
         --set finetune.freeze_backbone_updates=1 --log >/dev/null
+    # SAC (MLP actor with SimBa's residual critic; the frozen DPT actor from the PPO pretraining run) and TD-MPC2
+    # (planning and the policy prior), where the revision has them.
+    if git -C "$root" cat-file -e "$rev:configs/sac/walker-stand.toml" 2>/dev/null; then
+        local sac=(--set total_steps=400 --set sac.learning_starts=100 --set sac.batch_size=32 --set eval.episodes=1
+            --set eval.every=200 --set 'actor.mlp.hidden=[32, 32]' --set 'critic.hidden=[32, 32]')
+        "$bin" train --algo sac --task walker-stand --out "$out/train-sac" "${sac[@]}" --set sac.critic_blocks=1 \
+            --log >/dev/null
+        "$bin" finetune --algo sac --task walker-stand --init "$out/pretrain-ppo" --out "$out/finetune-sac" \
+            "${sac[@]}" --set actor.history=4 --log >/dev/null
+    fi
+    if git -C "$root" cat-file -e "$rev:configs/tdmpc2/walker-stand.toml" 2>/dev/null; then
+        local td=(--set total_steps=800 --set tdmpc2.seed_steps=200 --set tdmpc2.enc_dim=32 --set tdmpc2.mlp_dim=32
+            --set tdmpc2.latent_dim=16 --set tdmpc2.num_q=3 --set tdmpc2.batch_size=16 --set tdmpc2.num_samples=32
+            --set tdmpc2.num_elites=8 --set tdmpc2.num_pi_trajs=4 --set tdmpc2.iterations=2 --set tdmpc2.log_every=100
+            --set eval.episodes=1 --set eval.every=400)
+        "$bin" train --algo tdmpc2 --task walker-stand --out "$out/train-tdmpc2" "${td[@]}" --log >/dev/null
+        "$bin" train --algo tdmpc2 --task walker-walk --out "$out/train-tdmpc2-prior" "${td[@]}" \
+            --set tdmpc2.plan=false --log >/dev/null
+    fi
     "$bin" env record --task walker --steps 1500 --out "$out/record" --seed 3 >/dev/null
     local res
     for res in results/*/; do
@@ -103,7 +122,7 @@ run_all "$work/bsp-new" "$work/new" new
 python3 - "$work/base" "$work/new" <<'PY'
 import json, pathlib, sys
 base, new = (pathlib.Path(p) for p in sys.argv[1:])
-CLOCK = {"sps", "collect_seconds", "update_seconds", "seconds"}
+CLOCK = {"sps", "collect_seconds", "update_seconds", "plan_seconds", "seconds"}
 def content(p, side):
     data = p.read_bytes()
     if p.suffix == ".safetensors":

@@ -5,6 +5,7 @@ pub mod config;
 pub mod ddpg;
 pub mod dpt_host;
 pub mod error;
+mod flat;
 pub mod gae;
 pub mod history;
 pub mod hostnet;

@@ -18,6 +18,7 @@
 //! (stage 2) or a random one from the run's seed; it is never trained here.
 use crate::config::{ActorConfig, ActorKind, EvalConfig, FinetuneConfig, MlpConfig};
 use crate::error::AgentError;
+use crate::flat::FlatNet;
 use crate::history::{History, WindowBatchHost};
 use crate::nets::{Activation, DptActor};
 use crate::ppo::{EvalResult, Pretrained};
@@ -1232,10 +1233,10 @@ impl Sac {
         })
     }
 
-    /// The networks as named tensors (`actor.*`, `q0.*`, `q1.*`, `q0_target.*`, `q1_target.*`).
-    fn nets(&self) -> Vec<(String, &Net)> {
+    /// The networks by name (`actor`, `q0`, `q1`, `q0_target`, `q1_target`; their tensors are `<net>.<tensor>`).
+    fn nets(&self) -> Vec<(String, &dyn FlatNet)> {
         vec![
-            ("actor".into(), &self.actor),
+            ("actor".into(), &self.actor as &dyn FlatNet),
             ("q0".into(), &self.q[0]),
             ("q1".into(), &self.q[1]),
             ("q0_target".into(), &self.q_target[0]),
@@ -1243,22 +1244,23 @@ impl Sac {
         ]
     }
 
+    /// [`Sac::nets`], mutable, in the same order.
+    fn nets_mut(&mut self) -> Vec<(String, &mut dyn FlatNet)> {
+        let names: Vec<String> = self.nets().into_iter().map(|(n, _)| n).collect();
+        let [q0, q1] = &mut self.q;
+        let [t0, t1] = &mut self.q_target;
+        let nets: [&mut dyn FlatNet; 5] = [&mut self.actor, q0, q1, t0, t1];
+        names.into_iter().zip(nets).collect()
+    }
+
     fn net_tensors(&self) -> Vec<(String, Vec<usize>, &[f32])> {
-        let mut t = Vec::new();
-        for (name, net) in self.nets() {
-            for (n, shape, off) in net.tensors() {
-                let len: usize = shape.iter().product();
-                t.push((format!("{name}.{n}"), shape, &net.params[off..off + len]));
-            }
-        }
-        t
+        crate::flat::named_tensors(&self.nets())
     }
 
     /// Weights (`model.safetensors`), normaliser and configuration into `dir`: what `checkpoints/final/` holds.
     pub fn save_weights(&self, dir: &Path) -> Result<(), AgentError> {
         std::fs::create_dir_all(dir).map_err(|e| AgentError::file(dir, e))?;
-        bsp_nn::checkpoint::save_f32(&dir.join("model.safetensors"), &self.net_tensors())
-            .map_err(bsp_nn::NnError::from)?;
+        crate::flat::save(&dir.join("model.safetensors"), &self.nets())?;
         self.normalizer.save(&dir.join("normalizer.json"))?;
         let c = dir.join("config.toml");
         bsp_core::write_atomic(&c, self.cfg.to_toml().as_bytes())
@@ -1266,26 +1268,7 @@ impl Sac {
     }
 
     fn load_weights(&mut self, dir: &Path) -> Result<(), AgentError> {
-        let path = dir.join("model.safetensors");
-        let expect: Vec<(String, Vec<usize>)> = self
-            .net_tensors()
-            .into_iter()
-            .map(|(n, s, _)| (n, s))
-            .collect();
-        let values =
-            bsp_nn::checkpoint::load_f32(&path, &expect, true).map_err(bsp_nn::NnError::from)?;
-        let mut it = values.into_iter();
-        let mut nets: Vec<&mut Net> = vec![&mut self.actor];
-        let [q0, q1] = &mut self.q;
-        let [t0, t1] = &mut self.q_target;
-        nets.extend([q0, q1, t0, t1]);
-        for net in nets {
-            for (_, shape, off) in net.tensors() {
-                let len: usize = shape.iter().product();
-                net.params[off..off + len]
-                    .copy_from_slice(&it.next().expect("one value per tensor"));
-            }
-        }
+        crate::flat::load(&dir.join("model.safetensors"), self.nets_mut())?;
         self.normalizer = ObsNormalizer::load(&dir.join("normalizer.json"), self.obs_dim)?;
         Ok(())
     }

@@ -21,6 +21,7 @@ pub mod net;
 
 use crate::config::EvalConfig;
 use crate::error::AgentError;
+use crate::flat::FlatNet;
 use crate::ppo::EvalResult;
 use crate::sac::concat_rows;
 use bsp_core::{RandomState, derive_seed};
@@ -1255,78 +1256,54 @@ impl TdMpc2 {
         })
     }
 
-    /// The networks by name (`encoder`, `dynamics`, `reward`, `pi`, `q{i}`, `q{i}_target`).
-    fn nets(&self) -> Vec<(String, &TdNet)> {
-        let mut v = vec![
+    /// The networks by name (`encoder`, `dynamics`, `reward`, `pi`, `q{i}`, `q{i}_target`; their tensors are
+    /// `<net>.<tensor>`).
+    fn nets(&self) -> Vec<(String, &dyn FlatNet)> {
+        let mut v: Vec<(String, &dyn FlatNet)> = vec![
             ("encoder".to_string(), &self.enc),
             ("dynamics".into(), &self.dynamics),
             ("reward".into(), &self.reward),
             ("pi".into(), &self.pi),
         ];
-        v.extend(
-            self.qs
-                .iter()
-                .enumerate()
-                .map(|(i, q)| (format!("q{i}"), q)),
-        );
-        v.extend(
-            self.q_target
-                .iter()
-                .enumerate()
-                .map(|(i, q)| (format!("q{i}_target"), q)),
-        );
+        for (i, q) in self.qs.iter().enumerate() {
+            v.push((format!("q{i}"), q));
+        }
+        for (i, q) in self.q_target.iter().enumerate() {
+            v.push((format!("q{i}_target"), q));
+        }
         v
     }
 
-    fn nets_mut(&mut self) -> Vec<&mut TdNet> {
-        let mut v: Vec<&mut TdNet> = vec![
+    /// [`TdMpc2::nets`], mutable, in the same order.
+    fn nets_mut(&mut self) -> Vec<(String, &mut dyn FlatNet)> {
+        let names: Vec<String> = self.nets().into_iter().map(|(n, _)| n).collect();
+        let mut v: Vec<&mut dyn FlatNet> = vec![
             &mut self.enc,
             &mut self.dynamics,
             &mut self.reward,
             &mut self.pi,
         ];
-        v.extend(self.qs.iter_mut());
-        v.extend(self.q_target.iter_mut());
-        v
+        for q in self.qs.iter_mut().chain(self.q_target.iter_mut()) {
+            v.push(q);
+        }
+        names.into_iter().zip(v).collect()
     }
 
     fn net_tensors(&self) -> Vec<(String, Vec<usize>, &[f32])> {
-        let mut t = Vec::new();
-        for (name, net) in self.nets() {
-            for (n, shape, off) in net.tensors() {
-                let len: usize = shape.iter().product();
-                t.push((format!("{name}.{n}"), shape, &net.params[off..off + len]));
-            }
-        }
-        t
+        crate::flat::named_tensors(&self.nets())
     }
 
     /// Weights (`model.safetensors`) and configuration into `dir`.
     pub fn save_weights(&self, dir: &Path) -> Result<(), AgentError> {
         std::fs::create_dir_all(dir).map_err(|e| AgentError::file(dir, e))?;
-        bsp_nn::checkpoint::save_f32(&dir.join("model.safetensors"), &self.net_tensors())
-            .map_err(bsp_nn::NnError::from)?;
+        crate::flat::save(&dir.join("model.safetensors"), &self.nets())?;
         let c = dir.join("config.toml");
         bsp_core::write_atomic(&c, self.cfg.to_toml().as_bytes())
             .map_err(|e| AgentError::file(&c, e))
     }
 
     fn load_weights(&mut self, dir: &Path) -> Result<(), AgentError> {
-        let expect: Vec<(String, Vec<usize>)> = self
-            .net_tensors()
-            .into_iter()
-            .map(|(n, s, _)| (n, s))
-            .collect();
-        let values = bsp_nn::checkpoint::load_f32(&dir.join("model.safetensors"), &expect, true)
-            .map_err(bsp_nn::NnError::from)?;
-        let mut it = values.into_iter();
-        for net in self.nets_mut() {
-            for (_, shape, off) in net.tensors() {
-                let len: usize = shape.iter().product();
-                net.params[off..off + len]
-                    .copy_from_slice(&it.next().expect("one value per tensor"));
-            }
-        }
+        crate::flat::load(&dir.join("model.safetensors"), self.nets_mut())?;
         Ok(())
     }
 
