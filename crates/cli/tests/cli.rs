@@ -637,6 +637,12 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     first.extend(["--sitting-seeds", "1"]);
     let o = bsp(&first);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Seed 1 is neither run nor said to be kept.
+    assert!(
+        !String::from_utf8_lossy(&o.stdout).contains("seed 1:"),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
     assert!(
         !runs
             .join("finetune-walker")

@@ -589,7 +589,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     for seed in 0..most {
         for (i, (task, variant)) in cells.iter().enumerate() {
             if !to_run(i, seed) {
-                if seed < seeds_of(args, task, variant) {
+                if srcs[i].get(seed as usize) == Some(&Some(Source::Carried)) {
                     println!("{task} {variant} seed {seed}: in the committed results, kept");
                 }
                 continue;
