@@ -479,7 +479,8 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
         "1",
         "--no-baseline",
         "--variants",
-        "ppo-pretrained,ppo-random,sac-pretrained,ppo-pretrained-fresh-norm,ppo-random-pretrained-norm",
+        "ppo-pretrained,ppo-random,sac-pretrained,ppo-pretrained-fresh-norm,ppo-random-pretrained-norm,\
+         sac-pretrained-fresh-norm",
     ];
     let runs = tmp.join("runs");
     let results = tmp.join("results");
@@ -598,6 +599,7 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
         "sac-pretrained",
         "ppo-pretrained-fresh-norm",
         "ppo-random-pretrained-norm",
+        "sac-pretrained-fresh-norm",
     ] {
         assert!(
             out.contains(&format!(

@@ -9,7 +9,8 @@
 //! - `ppo-pretrained-fresh-norm`, `ppo-random-pretrained-norm` (walker-stand): the other two cells of the 2x2
 //!   {pretrained, random} backbone x {pretraining's, fresh} normaliser;
 //! - `sac-mlp-norm` (walker-stand): `sac-mlp` with the DPT arms' observation normalisation, which separates what
-//!   the frozen-DPT SAC arms gain from their normaliser from what they gain from the DPT's features.
+//!   the frozen-DPT SAC arms gain from their normaliser from what they gain from the DPT's features, and
+//!   `sac-pretrained-fresh-norm`: the pretrained backbone with a fresh normaliser (not the pretraining run's).
 //!
 //! Seed S of a pretrained arm loads the pretraining run of seed S, pretrain-explorers' `walker-ppo-seedS`. Seeds:
 //! 5 per variant on walker-stand and 3 on walker-walk and walker-run (sb3-sac: 3), or `--seeds N` for all. Runs go
@@ -34,7 +35,7 @@ const STEPS: usize = 100_000;
 const PRETRAIN_STEPS: usize = 160_000;
 const TASKS: [&str; 3] = ["walker-stand", "walker-walk", "walker-run"];
 /// Variants in plotting order.
-pub const VARIANTS: [&str; 10] = [
+pub const VARIANTS: [&str; 11] = [
     "ppo-random",
     "ppo-pretrained",
     "ppo-mlp",
@@ -45,9 +46,10 @@ pub const VARIANTS: [&str; 10] = [
     "ppo-pretrained-fresh-norm",
     "ppo-random-pretrained-norm",
     "sac-mlp-norm",
+    "sac-pretrained-fresh-norm",
 ];
 /// The comparisons of the probability-of-improvement table: (X, Y) reads P(X > Y).
-const COMPARE: [(&str, &str); 8] = [
+const COMPARE: [(&str, &str); 10] = [
     ("ppo-pretrained", "ppo-random"),
     ("sac-pretrained", "sac-random"),
     ("sac-pretrained", "sac-mlp"),
@@ -56,6 +58,8 @@ const COMPARE: [(&str, &str); 8] = [
     ("ppo-pretrained", "ppo-pretrained-fresh-norm"),
     ("sac-random", "sac-mlp-norm"),
     ("sac-mlp-norm", "sac-mlp"),
+    ("sac-pretrained-fresh-norm", "sac-random"),
+    ("sac-pretrained", "sac-pretrained-fresh-norm"),
 ];
 
 /// Return thresholds per task for the steps-to-threshold table (fixed in issue 6, before any of these runs).
@@ -373,20 +377,24 @@ fn run_spec(
                 args: args_with_sets(cmd(&["train", "--algo", "sac", "--task", task]), &sets),
             }
         }
-        "sac-random" | "sac-pretrained" => {
+        "sac-random" | "sac-pretrained" | "sac-pretrained-fresh-norm" => {
             let init = if variant == "sac-random" {
                 "random".to_string()
             } else {
                 pretrained()?
             };
+            let mut sets = sac_sets.clone();
+            if variant == "sac-pretrained-fresh-norm" {
+                sets.push("finetune.normalizer=\"fresh\"".into());
+            }
             RunSpec {
                 want: Want::Sac(bsp_pipeline::finetune::sac_config(
-                    task, &init, None, &sac_sets,
+                    task, &init, None, &sets,
                 )?),
                 program: None,
                 args: args_with_sets(
                     cmd(&["finetune", "--algo", "sac", "--task", task, "--init", &init]),
-                    &sac_sets,
+                    &sets,
                 ),
             }
         }
@@ -653,6 +661,7 @@ fn portable_want(
         "ppo-pretrained-fresh-norm" => ("ppo-random", None, Some("fresh".to_string())),
         "ppo-random-pretrained-norm" => ("ppo-random", Some("random".to_string()), None),
         "sac-pretrained" => ("sac-random", None, None),
+        "sac-pretrained-fresh-norm" => ("sac-random", None, Some("fresh".to_string())),
         v => bail!("{v}: no random-init sibling"),
     };
     Ok(
@@ -967,7 +976,11 @@ fn aggregate(
             ("sac_normaliser", &|v: &str| {
                 matches!(
                     v,
-                    "sac-mlp" | "sac-mlp-norm" | "sac-random" | "sac-pretrained"
+                    "sac-mlp"
+                        | "sac-mlp-norm"
+                        | "sac-random"
+                        | "sac-pretrained"
+                        | "sac-pretrained-fresh-norm"
                 )
             }),
         ] {
@@ -1088,7 +1101,9 @@ fn aggregate(
          - `ppo-pretrained-fresh-norm`, `ppo-random-pretrained-norm` (walker-stand): the other cells of the 2x2 \
          {{pretrained, random}} backbone x {{pretraining's, fresh}} observation normaliser.\n\
          - `sac-mlp-norm` (walker-stand): `sac-mlp` with the DPT arms' observation normalisation \
-         (`sac.obs_norm = true`): what the frozen-DPT arms owe to the normaliser alone.\n\n\
+         (`sac.obs_norm = true`): what the frozen-DPT arms owe to the normaliser alone; \
+         `sac-pretrained-fresh-norm` (walker-stand): `sac-pretrained` with a fresh normaliser instead of the \
+         pretraining run's (`finetune.normalizer = \"fresh\"`).\n\n\
          Seeds: 5 per variant on walker-stand, 3 on walker-walk and walker-run and for sb3-sac (unless `--seeds`), \
          fixed before the runs. Resolved configurations: `config-<task>-<variant>.toml` (`.json` for the peer), \
          `config-pretrain.toml`.\n\n{status}\n\nCommand: `{command}`\n\nIQM over seeds with 95% bootstrap \
