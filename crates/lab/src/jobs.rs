@@ -1,6 +1,6 @@
 //! Child `bsp` processes for experiments: at most `parallel` at a time, each writing its own log, with one
 //! progress bar over all of them.
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
@@ -101,13 +101,23 @@ pub fn run_jobs(
             let log = std::fs::OpenOptions::new()
                 .create(true)
                 .append(true)
-                .open(&job.log)?;
-            let child = Command::new(job.program.as_ref().unwrap_or(&exe))
+                .open(&job.log)
+                .with_context(|| format!("cannot open {}", job.log.display()))?;
+            let program = job.program.as_ref().unwrap_or(&exe);
+            let child = Command::new(program)
                 .args(&job.args)
                 .stdout(log.try_clone()?)
                 .stderr(log)
                 .stdin(Stdio::null())
-                .spawn()?;
+                .spawn()
+                .with_context(|| {
+                    format!(
+                        "{}: cannot start {} (a binary rebuilt or moved while the experiment ran is gone from \
+                         there: run the same command again, finished runs are kept)",
+                        job.label,
+                        program.display()
+                    )
+                })?;
             if bar.is_hidden() {
                 println!("{}: started (log {})", job.label, job.log.display());
             }
@@ -161,4 +171,35 @@ pub fn run_jobs(
     }
     bar.finish_and_clear();
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A program that is not there (a binary rebuilt under a running experiment) is an error naming the job and
+    /// the program, not a bare "No such file or directory".
+    #[test]
+    fn a_missing_program_is_named() {
+        let tmp = std::env::temp_dir().join(format!("bsp-jobs-{}", std::process::id()));
+        std::fs::create_dir_all(&tmp).unwrap();
+        let job = Job {
+            label: "walker-stand ppo-random seed 1".into(),
+            dir: tmp.join("run"),
+            log: tmp.join("run.log"),
+            program: Some(tmp.join("gone/bsp")),
+            args: vec![],
+            total: 1,
+        };
+        let err = format!(
+            "{:#}",
+            run_jobs("test", "steps", vec![job], 1, |_| 0).unwrap_err()
+        );
+        assert!(
+            err.contains("walker-stand ppo-random seed 1: cannot start")
+                && err.contains("gone/bsp"),
+            "{err}"
+        );
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
 }
