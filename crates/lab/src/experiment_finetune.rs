@@ -100,10 +100,19 @@ fn uses_pretraining(variant: &str) -> bool {
     variant.contains("pretrained")
 }
 
-/// The pretraining run seed `seed` of a pretrained arm loads.
-fn pretrain_dir(args: &ExperimentArgs, seed: u64) -> Result<PathBuf> {
+/// The pretraining run seed `seed` of a pretrained arm loads: its directory and configuration.
+fn pretrain_run(
+    args: &ExperimentArgs,
+    seed: u64,
+) -> Result<(PathBuf, bsp_pipeline::pretrain::PretrainConfig)> {
     let steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
-    Ok(cell_run(&args.runs, WALKER_PPO, seed, steps, &args.pretrain_sets)?.0)
+    let (dir, want, _, _) = cell_run(&args.runs, WALKER_PPO, seed, steps, &args.pretrain_sets)?;
+    Ok((dir, want))
+}
+
+/// The directory of [`pretrain_run`].
+fn pretrain_dir(args: &ExperimentArgs, seed: u64) -> Result<PathBuf> {
+    Ok(pretrain_run(args, seed)?.0)
 }
 
 /// Whether the pretraining run of `seed` is in this sitting's run directories.
@@ -300,10 +309,10 @@ fn run_spec(
     };
     let pretrained = || -> Result<String> { Ok(pretrain_dir(args, seed)?.display().to_string()) };
     // SAC from scratch: the task's SAC preset with the experiment's overrides.
-    let sac_mlp = || -> Result<SacRunConfig> {
+    let sac_mlp = |sets: &[String]| -> Result<SacRunConfig> {
         let preset = bsp_agents::sac::preset(task).context("task has no SAC preset")?;
         let mut all = vec![format!("env.task={task:?}")];
-        all.extend(sac_sets.iter().cloned());
+        all.extend(sets.iter().cloned());
         Ok(SacRunConfig::parse(preset, &all)?)
     };
     Ok(match variant {
@@ -359,7 +368,7 @@ fn run_spec(
             }
         }
         "sac-mlp" => RunSpec {
-            want: Want::Sac(sac_mlp()?),
+            want: Want::Sac(sac_mlp(&sac_sets)?),
             program: None,
             args: args_with_sets(cmd(&["train", "--algo", "sac", "--task", task]), &sac_sets),
         },
@@ -368,11 +377,8 @@ fn run_spec(
             // states): what the frozen-DPT arms gain from the normaliser alone.
             let mut sets = sac_sets.clone();
             sets.push("sac.obs_norm=true".into());
-            let preset = bsp_agents::sac::preset(task).context("task has no SAC preset")?;
-            let mut all = vec![format!("env.task={task:?}")];
-            all.extend(sets.iter().cloned());
             RunSpec {
-                want: Want::Sac(SacRunConfig::parse(preset, &all)?),
+                want: Want::Sac(sac_mlp(&sets)?),
                 program: None,
                 args: args_with_sets(cmd(&["train", "--algo", "sac", "--task", task]), &sets),
             }
@@ -401,7 +407,7 @@ fn run_spec(
         "sb3-sac" => {
             // SB3 at its defaults; only the budget, the seed and the evaluation schedule are the experiment's (those
             // of the SAC preset after --sac-set).
-            let c = sac_mlp()?;
+            let c = sac_mlp(&sac_sets)?;
             let eval = (c.eval.every, c.eval.episodes);
             // The venv is needed to run it (checked in `job_for`), not to compare a recorded configuration.
             let python = crate::bench_ppo::sb3_python(None);
@@ -706,8 +712,7 @@ fn sources(
                 .map(|g| g.portable());
         recorded == Some(want)
             && (!uses_pretraining(variant) || {
-                let steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
-                let pre = cell_run(&args.runs, WALKER_PPO, 0, steps, &args.pretrain_sets)?.1;
+                let pre = pretrain_run(args, 0)?.1;
                 std::fs::read_to_string(old.join("config-pretrain.toml"))
                     .ok()
                     .and_then(|t| bsp_pipeline::pretrain::PretrainConfig::parse(&t, &[]).ok())
@@ -934,8 +939,7 @@ fn aggregate(
     if present.iter().any(|(_, v, _)| uses_pretraining(v)) {
         // The pretraining configuration of seed 0 (the run directory's `config.toml` is this same text); the
         // seeds differ only in `seed`.
-        let steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
-        let want = cell_run(&args.runs, WALKER_PPO, 0, steps, &args.pretrain_sets)?.1;
+        let want = pretrain_run(args, 0)?.1;
         std::fs::write(out.join("config-pretrain.toml"), want.to_toml())?;
     }
     std::fs::write(out.join("eval_curves.csv"), long)?;
