@@ -216,6 +216,7 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         .init
         .as_deref()
         .expect("clap requires --init without --resume");
+    bsp_pipeline::finetune::check_init(init)?;
     let (task, config, sets) = (&args.task, args.config.as_deref(), &args.sets);
     let (cfg, algo) = match args.algo {
         Algo::Ppo => (

@@ -76,6 +76,37 @@ fn unknown_task_is_a_clear_error() {
 }
 
 #[test]
+fn finetune_refuses_an_init_that_is_not_a_pretraining_run() {
+    // Checked by the command before it trains (the configuration itself does not read the disk), for both algorithms.
+    let dir = std::env::temp_dir().join(format!("bsp-cli-bad-init-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for algo in ["ppo", "sac"] {
+        let out = bsp(&[
+            "finetune",
+            "--algo",
+            algo,
+            "--task",
+            "walker-stand",
+            "--init",
+            dir.to_str().unwrap(),
+            "--out",
+            dir.join("out").to_str().unwrap(),
+        ]);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains("not a pretraining run directory") && err.contains("bsp pretrain"),
+            "{algo}: {err}"
+        );
+        assert!(
+            !dir.join("out").exists(),
+            "{algo}: a run directory was made"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn rollout_prints_a_return_per_task() {
     let out = bsp(&["rollout", "--task", "walker-stand,humanoid-walk"]);
     assert!(

@@ -647,9 +647,8 @@ enum Source {
 }
 
 /// A cell's configuration with this machine's paths and the seed taken out ([`Want::portable`]), the form an earlier
-/// sitting's `config-<task>-<variant>` is compared in. It needs no pretraining run: for a pretrained arm whose
-/// pretraining run is not (yet) in this sitting's run directories it is the random-init sibling's configuration
-/// with the pretrained arm's `[finetune]` (the configurations differ only there).
+/// sitting's `config-<task>-<variant>` is compared in. Building it reads no pretraining run (the fine-tuning
+/// configuration of a pretrained arm only names its run directory), so a session that has none can compare.
 fn portable_want(
     args: &ExperimentArgs,
     runs: &Path,
@@ -657,37 +656,9 @@ fn portable_want(
     variant: &str,
     steps: usize,
 ) -> Result<Want> {
-    if !uses_pretraining(variant) || pretraining_done(args, 0)? {
-        return Ok(run_spec(args, runs, task, variant, 0, steps)?
-            .want
-            .portable());
-    }
-    let (sibling, init, normalizer) = match variant {
-        "ppo-pretrained" => ("ppo-random", None, None),
-        "ppo-pretrained-fresh-norm" => ("ppo-random", None, Some("fresh".to_string())),
-        "ppo-random-pretrained-norm" => ("ppo-random", Some("random".to_string()), None),
-        "sac-pretrained" => ("sac-random", None, None),
-        "sac-pretrained-fresh-norm" => ("sac-random", None, Some("fresh".to_string())),
-        v => bail!("{v}: no random-init sibling"),
-    };
-    Ok(
-        match run_spec(args, runs, task, sibling, 0, steps)?
-            .want
-            .portable()
-        {
-            Want::Ppo(mut c) => {
-                c.finetune.init = init;
-                c.finetune.normalizer = normalizer;
-                Want::Ppo(c)
-            }
-            Want::Sac(mut c) => {
-                c.finetune.init = init;
-                c.finetune.normalizer = normalizer;
-                Want::Sac(c)
-            }
-            Want::Peer(_) => bail!("{variant}: not a bsp run"),
-        },
-    )
+    Ok(run_spec(args, runs, task, variant, 0, steps)?
+        .want
+        .portable())
 }
 
 /// Each seed's source, None for a seed not finished (or of another configuration).

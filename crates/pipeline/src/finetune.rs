@@ -61,6 +61,19 @@ pub fn sac_config(
     Ok(SacRunConfig::parse(&text, &all)?)
 }
 
+/// Refuses an `--init` that is neither `random` nor a pretraining run directory. [`config`] and [`sac_config`] do
+/// not look at the disk (a configuration can be built for a run whose pretraining has yet to run); `bsp finetune`
+/// calls this before it trains.
+pub fn check_init(init: &str) -> Result<(), PipelineError> {
+    if init != "random" && !Path::new(init).join("dpt").join("model.json").exists() {
+        return Err(PipelineError::RunDir(format!(
+            "--init {init}: not a pretraining run directory (no dpt/model.json); run `bsp pretrain` first or pass \
+             random"
+        )));
+    }
+    Ok(())
+}
+
 /// The base text and the overrides of a fine-tuning configuration.
 fn config_parts(
     task: &str,
@@ -75,12 +88,6 @@ fn config_parts(
              --config FILE"
         )
     })?;
-    if init != "random" && !Path::new(init).join("dpt").join("model.json").exists() {
-        return Err(PipelineError::RunDir(format!(
-            "--init {init}: not a pretraining run directory (no dpt/model.json); run `bsp pretrain` first or pass \
-             random"
-        )));
-    }
     refuse_flag_keys(sets, &[("env.task", "--task"), ("finetune.init", "--init")])?;
     let mut all = vec![
         format!("env.task={task:?}"),
