@@ -349,9 +349,7 @@ impl RunConfig {
             ("eval.episodes", self.eval.episodes),
             ("actor.history", self.actor.history),
         ];
-        if let Some((k, _)) = counts.iter().find(|(_, v)| *v == 0) {
-            return Err(AgentError::Config(format!("{k} must be at least 1")));
-        }
+        require_counts(&counts)?;
         if p.minibatch_size > p.n_envs * p.n_steps {
             return Err(AgentError::Config(format!(
                 "ppo.minibatch_size ({}) exceeds the rollout (n_envs x n_steps = {})",
@@ -359,33 +357,20 @@ impl RunConfig {
                 p.n_envs * p.n_steps
             )));
         }
-        let unit = [("ppo.gamma", p.gamma), ("ppo.gae_lambda", p.gae_lambda)];
-        if let Some((k, v)) = unit.iter().find(|(_, v)| !(0.0..=1.0).contains(v)) {
-            return Err(AgentError::Config(format!(
-                "{k} must be in [0, 1], got {v}"
-            )));
-        }
-        let positive = [
+        require_unit(&[("ppo.gamma", p.gamma), ("ppo.gae_lambda", p.gae_lambda)])?;
+        require_positive(&[
             ("ppo.lr", p.lr),
             ("ppo.clip_range", p.clip_range),
             ("ppo.max_grad_norm", p.max_grad_norm),
             ("ppo.adam_eps", p.adam_eps),
             ("ppo.obs_clip", p.obs_clip),
             ("ppo.reward_clip", p.reward_clip),
-        ];
-        if let Some((k, v)) = positive.iter().find(|(_, v)| !(*v > 0.0 && v.is_finite())) {
-            return Err(AgentError::Config(format!(
-                "{k} must be a positive number, got {v}"
-            )));
-        }
-        let nonneg = [
+        ])?;
+        require_nonnegative(&[
             ("ppo.vf_coef", p.vf_coef),
             ("ppo.ent_coef", p.ent_coef),
             ("ppo.smooth_coef", p.smooth_coef),
-        ];
-        if let Some((k, v)) = nonneg.iter().find(|(_, v)| !(*v >= 0.0 && v.is_finite())) {
-            return Err(AgentError::Config(format!("{k} must be >= 0, got {v}")));
-        }
+        ])?;
         for (k, v) in [
             ("ppo.clip_range_vf", p.clip_range_vf),
             ("ppo.target_kl", p.target_kl),
@@ -537,9 +522,73 @@ pub fn preset(task: &str) -> Option<&'static str> {
     }
 }
 
+/// The first of `counts` that is 0, as a configuration error ("`k` must be at least 1"): the check every
+/// algorithm's `validate` makes of its counts.
+pub(crate) fn require_counts(counts: &[(&str, usize)]) -> Result<(), AgentError> {
+    match counts.iter().find(|(_, v)| *v == 0) {
+        Some((k, _)) => Err(AgentError::Config(format!("{k} must be at least 1"))),
+        None => Ok(()),
+    }
+}
+
+/// The first of `values` outside [0, 1].
+pub(crate) fn require_unit(values: &[(&str, f64)]) -> Result<(), AgentError> {
+    match values.iter().find(|(_, v)| !(0.0..=1.0).contains(v)) {
+        Some((k, v)) => Err(AgentError::Config(format!(
+            "{k} must be in [0, 1], got {v}"
+        ))),
+        None => Ok(()),
+    }
+}
+
+/// The first of `values` that is not a finite positive number.
+pub(crate) fn require_positive(values: &[(&str, f64)]) -> Result<(), AgentError> {
+    match values.iter().find(|(_, v)| !(*v > 0.0 && v.is_finite())) {
+        Some((k, v)) => Err(AgentError::Config(format!(
+            "{k} must be a positive number, got {v}"
+        ))),
+        None => Ok(()),
+    }
+}
+
+/// The first of `values` that is not a finite number >= 0.
+pub(crate) fn require_nonnegative(values: &[(&str, f64)]) -> Result<(), AgentError> {
+    match values.iter().find(|(_, v)| !(*v >= 0.0 && v.is_finite())) {
+        Some((k, v)) => Err(AgentError::Config(format!("{k} must be >= 0, got {v}"))),
+        None => Ok(()),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn range_checks_name_the_first_bad_key_with_its_value() {
+        assert!(require_counts(&[("a", 1), ("b", 2)]).is_ok());
+        let e = require_counts(&[("a", 1), ("b", 0), ("c", 0)]).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            AgentError::Config("b must be at least 1".into()).to_string()
+        );
+        assert!(require_unit(&[("g", 0.0), ("h", 1.0)]).is_ok());
+        let e = require_unit(&[("g", 0.5), ("h", 1.5)]).unwrap_err();
+        assert!(
+            e.to_string().contains("h must be in [0, 1], got 1.5"),
+            "{e}"
+        );
+        assert!(require_unit(&[("g", f64::NAN)]).is_err());
+        let e = require_positive(&[("lr", 0.0)]).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("lr must be a positive number, got 0"),
+            "{e}"
+        );
+        assert!(require_positive(&[("lr", f64::INFINITY)]).is_err());
+        assert!(require_nonnegative(&[("c", 0.0)]).is_ok());
+        let e = require_nonnegative(&[("c", -1.0)]).unwrap_err();
+        assert!(e.to_string().contains("c must be >= 0, got -1"), "{e}");
+    }
 
     #[test]
     fn sets_override_and_unknown_keys_are_refused() {

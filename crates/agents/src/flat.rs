@@ -12,29 +12,24 @@ pub(crate) trait FlatNet {
     fn tensors(&self) -> Vec<(String, Vec<usize>, usize)>;
 }
 
-impl FlatNet for crate::qnet::Net {
-    fn params(&self) -> &[f32] {
-        &self.params
-    }
-    fn params_mut(&mut self) -> &mut [f32] {
-        &mut self.params
-    }
-    fn tensors(&self) -> Vec<(String, Vec<usize>, usize)> {
-        crate::qnet::Net::tensors(self)
-    }
+/// `FlatNet` for a network type with a `params: Vec<f32>` field and an inherent `tensors()`.
+macro_rules! flat_net {
+    ($($t:ty),*) => {$(
+        impl FlatNet for $t {
+            fn params(&self) -> &[f32] {
+                &self.params
+            }
+            fn params_mut(&mut self) -> &mut [f32] {
+                &mut self.params
+            }
+            fn tensors(&self) -> Vec<(String, Vec<usize>, usize)> {
+                <$t>::tensors(self)
+            }
+        }
+    )*};
 }
 
-impl FlatNet for crate::tdmpc2::net::TdNet {
-    fn params(&self) -> &[f32] {
-        &self.params
-    }
-    fn params_mut(&mut self) -> &mut [f32] {
-        &mut self.params
-    }
-    fn tensors(&self) -> Vec<(String, Vec<usize>, usize)> {
-        crate::tdmpc2::net::TdNet::tensors(self)
-    }
-}
+flat_net!(crate::qnet::Net, crate::tdmpc2::net::TdNet);
 
 /// Every tensor of `nets` as `<net>.<tensor>`, in order: what a checkpoint holds.
 pub(crate) fn named_tensors<'a>(

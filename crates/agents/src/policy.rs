@@ -66,6 +66,20 @@ pub fn gaussian_entropy_host(log_std: &[f64]) -> f64 {
     log_std.iter().sum::<f64>() + 0.5 * (1.0 + LOG_2PI) * log_std.len() as f64
 }
 
+/// Squashed actions in [-1, 1] (rows of `low.len()` components, any number of rows) mapped affinely onto the
+/// environment's bounds and clamped to them, as SB3 and the TD-MPC2 authors' wrappers rescale: SAC's and TD-MPC2's
+/// actions on their way to the environment.
+pub fn to_bounds(a: &[f32], low: &[f64], high: &[f64]) -> Vec<f64> {
+    a.iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            let j = i % low.len();
+            let (lo, hi) = (low[j], high[j]);
+            (lo + (v as f64 + 1.0) * 0.5 * (hi - lo)).clamp(lo, hi)
+        })
+        .collect()
+}
+
 /// Share of action components with `|a| >= 0.99` (spec 5.2's divergence signal: a policy pinned at the bounds).
 pub fn saturation_fraction(actions: &[f64]) -> f64 {
     if actions.is_empty() {

@@ -60,6 +60,89 @@ pub struct EvalResult {
     pub mean: f64,
 }
 
+/// One episode in each of a vector of evaluation envs, stepped by the caller (PPO's, SAC's and TD-MPC2's
+/// `evaluate`): `start` resets the envs, `step` applies the actions of every env (a finished env's are stepped but
+/// not counted) and `finish` gives the mean over the envs. The envs are passed to each call, not held, so that the
+/// caller's policy can borrow the rest of the agent between steps.
+pub(crate) struct EvalEpisodes {
+    obs: Vec<f64>,
+    returns: Vec<f64>,
+    open: Vec<bool>,
+}
+
+impl EvalEpisodes {
+    pub(crate) fn start(envs: &mut VecEnv) -> Result<Self, AgentError> {
+        let k = envs.len();
+        let (obs, _) = envs.reset()?;
+        Ok(Self {
+            obs,
+            returns: vec![0.0; k],
+            open: vec![true; k],
+        })
+    }
+
+    /// Whether an episode is still running.
+    pub(crate) fn running(&self) -> bool {
+        self.open.iter().any(|&o| o)
+    }
+
+    /// Every env's current observation (`[k, obs_dim]`).
+    pub(crate) fn obs(&self) -> &[f64] {
+        &self.obs
+    }
+
+    /// Whether env `e`'s episode is still running.
+    pub(crate) fn open(&self, e: usize) -> bool {
+        self.open[e]
+    }
+
+    /// Steps every env with `actions` (`[k, act_dim]`, environment units).
+    pub(crate) fn step(&mut self, envs: &mut VecEnv, actions: &[f64]) -> Result<(), AgentError> {
+        let step = envs.step(actions)?;
+        for e in 0..self.open.len() {
+            if self.open[e] {
+                self.returns[e] += step.reward[e];
+                if step.terminated[e] || step.truncated[e] {
+                    self.open[e] = false;
+                }
+            }
+        }
+        self.obs = step.obs;
+        Ok(())
+    }
+
+    /// The evaluation at training step `step`.
+    pub(crate) fn finish(self, step: usize) -> EvalResult {
+        let k = self.returns.len();
+        EvalResult {
+            step,
+            mean: self.returns.iter().sum::<f64>() / k as f64,
+            returns: self.returns,
+        }
+    }
+}
+
+/// Pushes each running episode's normalised state and applied action (`[k, obs_dim]`, `[k, act_dim]`) onto the
+/// actor's history windows during an evaluation.
+pub(crate) fn push_running(
+    history: &mut History,
+    ev: &EvalEpisodes,
+    norm: &[f32],
+    actions: &[f64],
+    ds: usize,
+    da: usize,
+) {
+    for e in 0..norm.len() / ds {
+        if ev.open(e) {
+            let a: Vec<f32> = actions[e * da..(e + 1) * da]
+                .iter()
+                .map(|&v| v as f32)
+                .collect();
+            history.push(e, &norm[e * ds..(e + 1) * ds], &a);
+        }
+    }
+}
+
 /// Rows `rows` of the row-major `[_, width]` array `v`, in that order.
 fn gather_rows(v: &[f32], rows: &[usize], width: usize) -> Vec<f32> {
     rows.iter()
@@ -1084,15 +1167,13 @@ impl Ppo {
         let (ds, da) = (self.obs_dim, self.act_dim);
         let mut infer = Acting::new(&self.model, self.cfg.ppo.engine, self.host_dpt()?);
         let dev = Device::flex();
-        let (mut obs, _) = self.eval_envs.reset()?;
+        let mut ev = EvalEpisodes::start(&mut self.eval_envs)?;
         let mut history = self
             .history
             .as_ref()
             .map(|h| History::new(k, h.horizon, ds, da));
-        let mut returns = vec![0.0; k];
-        let mut open = vec![true; k];
-        while open.iter().any(|&o| o) {
-            let norm = self.normalise(&obs);
+        while ev.running() {
+            let norm = self.normalise(ev.obs());
             let window = self.windows(&norm, history.as_ref());
             let mean = infer.means(&norm, window.as_ref(), || {
                 ActorInput::Window(window.as_ref().expect("DPT windows").input(&dev))
@@ -1102,29 +1183,11 @@ impl Ppo {
                 .enumerate()
                 .map(|(i, &m)| (m as f64).clamp(self.low[i % da], self.high[i % da]))
                 .collect();
-            let step = self.eval_envs.step(&act)?;
-            for e in 0..k {
-                if open[e] {
-                    returns[e] += step.reward[e];
-                    if let Some(h) = &mut history {
-                        let a: Vec<f32> = act[e * da..(e + 1) * da]
-                            .iter()
-                            .map(|&v| v as f32)
-                            .collect();
-                        h.push(e, &norm[e * ds..(e + 1) * ds], &a);
-                    }
-                    if step.terminated[e] || step.truncated[e] {
-                        open[e] = false;
-                    }
-                }
+            if let Some(h) = &mut history {
+                push_running(h, &ev, &norm, &act, ds, da);
             }
-            obs = step.obs;
+            ev.step(&mut self.eval_envs, &act)?;
         }
-        let mean = returns.iter().sum::<f64>() / k as f64;
-        Ok(EvalResult {
-            step: self.steps,
-            returns,
-            mean,
-        })
+        Ok(ev.finish(self.steps))
     }
 }

@@ -16,12 +16,15 @@
 //! it is collected and stored in the replay buffer beside the observation, concatenated with the normalised
 //! observation (a skip from the state) as the actor MLP's input. The backbone is the pretrained one handed in
 //! (stage 2) or a random one from the run's seed; it is never trained here.
-use crate::config::{ActorConfig, ActorKind, EvalConfig, FinetuneConfig, MlpConfig};
+use crate::config::{
+    ActorConfig, ActorKind, EvalConfig, FinetuneConfig, MlpConfig, require_counts,
+    require_positive, require_unit,
+};
 use crate::error::AgentError;
 use crate::flat::FlatNet;
 use crate::history::{History, WindowBatchHost};
 use crate::nets::{Activation, DptActor};
-use crate::ppo::{EvalResult, Pretrained};
+use crate::ppo::{EvalEpisodes, EvalResult, Pretrained, push_running};
 use crate::qnet::{Acts, Net};
 use bsp_core::{ObsNormalizer, RandomState, derive_seed};
 use bsp_env::VecEnv;
@@ -208,30 +211,16 @@ impl SacRunConfig {
             ("eval.episodes", self.eval.episodes),
             ("actor.history", self.actor.history),
         ];
-        if let Some((k, _)) = counts.iter().find(|(_, v)| *v == 0) {
-            return Err(AgentError::Config(format!("{k} must be at least 1")));
-        }
-        for (k, v) in [("sac.gamma", s.gamma), ("sac.tau", s.tau)] {
-            if !(0.0..=1.0).contains(&v) {
-                return Err(AgentError::Config(format!(
-                    "{k} must be in [0, 1], got {v}"
-                )));
-            }
-        }
-        for (k, v) in [
+        require_counts(&counts)?;
+        require_unit(&[("sac.gamma", s.gamma), ("sac.tau", s.tau)])?;
+        require_positive(&[
             ("sac.actor_lr", s.actor_lr),
             ("sac.critic_lr", s.critic_lr),
             ("sac.alpha_lr", s.alpha_lr),
             ("sac.init_alpha", s.init_alpha),
             ("sac.adam_eps", s.adam_eps),
             ("sac.obs_clip", s.obs_clip),
-        ] {
-            if !(v > 0.0 && v.is_finite()) {
-                return Err(AgentError::Config(format!(
-                    "{k} must be a positive number, got {v}"
-                )));
-            }
-        }
+        ])?;
         if !(s.log_std_min.is_finite()
             && s.log_std_max.is_finite()
             && s.log_std_min < s.log_std_max)
@@ -804,14 +793,7 @@ impl Sac {
     }
 
     fn env_action(&self, a: &[f32]) -> Vec<f64> {
-        a.iter()
-            .enumerate()
-            .map(|(i, &v)| {
-                let j = i % self.act_dim;
-                let (lo, hi) = (self.low[j], self.high[j]);
-                (lo + (v as f64 + 1.0) * 0.5 * (hi - lo)).clamp(lo, hi)
-            })
-            .collect()
+        crate::policy::to_bounds(a, &self.low, &self.high)
     }
 
     fn normals(&mut self, n: usize) -> Vec<f32> {
@@ -1194,43 +1176,24 @@ impl Sac {
     pub fn evaluate(&mut self) -> Result<EvalResult, AgentError> {
         let k = self.eval_envs.len();
         let (ds, da, f) = (self.obs_dim, self.act_dim, self.feat_dim);
-        let (mut obs, _) = self.eval_envs.reset()?;
+        let mut ev = EvalEpisodes::start(&mut self.eval_envs)?;
         let mut history = self
             .history
             .as_ref()
             .map(|h| History::new(k, h.horizon, ds, da));
-        let mut returns = vec![0.0; k];
-        let mut open = vec![true; k];
         let lim = (self.cfg.sac.log_std_min, self.cfg.sac.log_std_max);
-        while open.iter().any(|&o| o) {
-            let norm = self.normalise(&obs);
+        while ev.running() {
+            let norm = self.normalise(ev.obs());
             let feat = self.features_of(&norm, history.as_ref());
             let out = self.actor.output(&concat_rows(&feat, f, &norm, ds));
             let a = squash(&out, None, da, lim).actions;
             let act = self.env_action(&a);
-            let step = self.eval_envs.step(&act)?;
-            for e in 0..k {
-                if open[e] {
-                    returns[e] += step.reward[e];
-                    if let Some(h) = &mut history {
-                        let a: Vec<f32> = act[e * da..(e + 1) * da]
-                            .iter()
-                            .map(|&v| v as f32)
-                            .collect();
-                        h.push(e, &norm[e * ds..(e + 1) * ds], &a);
-                    }
-                    if step.terminated[e] || step.truncated[e] {
-                        open[e] = false;
-                    }
-                }
+            if let Some(h) = &mut history {
+                push_running(h, &ev, &norm, &act, ds, da);
             }
-            obs = step.obs;
+            ev.step(&mut self.eval_envs, &act)?;
         }
-        Ok(EvalResult {
-            step: self.steps,
-            mean: returns.iter().sum::<f64>() / k as f64,
-            returns,
-        })
+        Ok(ev.finish(self.steps))
     }
 
     /// The networks by name (`actor`, `q0`, `q1`, `q0_target`, `q1_target`; their tensors are `<net>.<tensor>`).

@@ -19,10 +19,10 @@ pub mod math;
 pub mod mppi;
 pub mod net;
 
-use crate::config::EvalConfig;
+use crate::config::{EvalConfig, require_counts, require_nonnegative, require_positive};
 use crate::error::AgentError;
 use crate::flat::FlatNet;
-use crate::ppo::EvalResult;
+use crate::ppo::{EvalEpisodes, EvalResult};
 use crate::sac::concat_rows;
 use bsp_core::{RandomState, derive_seed};
 use bsp_env::VecEnv;
@@ -276,9 +276,7 @@ impl TdRunConfig {
             ("tdmpc2.log_every", t.log_every),
             ("eval.episodes", self.eval.episodes),
         ];
-        if let Some((k, _)) = counts.iter().find(|(_, v)| *v == 0) {
-            return Err(AgentError::Config(format!("{k} must be at least 1")));
-        }
+        require_counts(&counts)?;
         if t.num_pi_trajs >= t.num_samples || t.num_elites > t.num_samples {
             return Err(AgentError::Config(format!(
                 "tdmpc2: num_pi_trajs ({}) must be below num_samples ({}) and num_elites ({}) at most it",
@@ -322,32 +320,20 @@ impl TdRunConfig {
                 "tdmpc2.discount must be in [0, 1), got {g}"
             )));
         }
-        for (k, v) in [
+        require_positive(&[
             ("tdmpc2.lr", t.lr),
             ("tdmpc2.enc_lr_scale", t.enc_lr_scale),
             ("tdmpc2.grad_clip_norm", t.grad_clip_norm),
             ("tdmpc2.min_std", t.min_std),
             ("tdmpc2.max_std", t.max_std),
             ("tdmpc2.temperature", t.temperature),
-        ] {
-            if !(v > 0.0 && v.is_finite()) {
-                return Err(AgentError::Config(format!(
-                    "{k} must be a positive number, got {v}"
-                )));
-            }
-        }
-        for (k, v) in [
+        ])?;
+        require_nonnegative(&[
             ("tdmpc2.consistency_coef", t.consistency_coef),
             ("tdmpc2.reward_coef", t.reward_coef),
             ("tdmpc2.value_coef", t.value_coef),
             ("tdmpc2.entropy_coef", t.entropy_coef),
-        ] {
-            if !(v >= 0.0 && v.is_finite()) {
-                return Err(AgentError::Config(format!(
-                    "{k} must be a non-negative number, got {v}"
-                )));
-            }
-        }
+        ])?;
         if t.min_std > t.max_std
             || !(t.log_std_min.is_finite()
                 && t.log_std_max.is_finite()
@@ -641,14 +627,7 @@ impl TdMpc2 {
     }
 
     fn env_action(&self, a: &[f32]) -> Vec<f64> {
-        a.iter()
-            .enumerate()
-            .map(|(i, &v)| {
-                let j = i % self.act_dim;
-                let (lo, hi) = (self.low[j], self.high[j]);
-                (lo + (v as f64 + 1.0) * 0.5 * (hi - lo)).clamp(lo, hi)
-            })
-            .collect()
+        crate::policy::to_bounds(a, &self.low, &self.high)
     }
 
     /// The policy prior on latents `z` (`[rows, L]`), sampled with noise from `rng` (None: noise 0).
@@ -1224,36 +1203,27 @@ impl TdMpc2 {
         let k = self.eval_envs.len();
         let da = self.act_dim;
         let ds = self.obs_dim;
-        let (mut obs, _) = self.eval_envs.reset()?;
-        let mut returns = vec![0.0; k];
-        let mut open = vec![true; k];
+        let mut ev = EvalEpisodes::start(&mut self.eval_envs)?;
         let mut means: Vec<Option<Vec<f32>>> = vec![None; k];
         let mut rng = std::mem::replace(&mut self.rng.eval, RandomState::new(0));
-        while open.iter().any(|&o| o) {
+        while ev.running() {
             let mut actions = vec![0.0f32; k * da];
             for e in 0..k {
-                if open[e] {
-                    let a = self.act(&obs[e * ds..(e + 1) * ds], &mut means[e], &mut rng, true);
+                if ev.open(e) {
+                    let a = self.act(
+                        &ev.obs()[e * ds..(e + 1) * ds],
+                        &mut means[e],
+                        &mut rng,
+                        true,
+                    );
                     actions[e * da..(e + 1) * da].copy_from_slice(&a);
                 }
             }
-            let step = self.eval_envs.step(&self.env_action(&actions))?;
-            for e in 0..k {
-                if open[e] {
-                    returns[e] += step.reward[e];
-                    if step.terminated[e] || step.truncated[e] {
-                        open[e] = false;
-                    }
-                }
-            }
-            obs = step.obs;
+            let act = self.env_action(&actions);
+            ev.step(&mut self.eval_envs, &act)?;
         }
         self.rng.eval = rng;
-        Ok(EvalResult {
-            step: self.steps,
-            mean: returns.iter().sum::<f64>() / k as f64,
-            returns,
-        })
+        Ok(ev.finish(self.steps))
     }
 
     /// The networks by name (`encoder`, `dynamics`, `reward`, `pi`, `q{i}`, `q{i}_target`; their tensors are
