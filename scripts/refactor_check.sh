@@ -101,12 +101,24 @@ run_all() {
             --set tdmpc2.plan=false --log >/dev/null
     fi
     "$bin" env record --task walker --steps 1500 --out "$out/record" --seed 3 >/dev/null
-    local res
+    local res name
     for res in results/*/; do
         # Experiment results only (results/memory is a benchmark's figures, without a summary.json).
         [ -f "$res/summary.json" ] || continue
         cp -r "$res" "$out/report-$(basename "$res")"
-        "$bin" report "$out/report-$(basename "$res")" >/dev/null
+    done
+    for res in results/*/; do
+        [ -f "$res/summary.json" ] || continue
+        # A committed report that joined other experiments (`bsp report DIR --with OTHER`) names them on its
+        # "Joined from other experiments:" line: regenerated the same way.
+        local with=()
+        if [ -f "$res/report.md" ]; then
+            for name in $(sed -n 's/^Joined from other experiments: //p' "$res/report.md" |
+                grep -o '`[A-Za-z0-9_-]*` (' | tr -d '`( '); do
+                with+=(--with "$out/report-$name")
+            done
+        fi
+        "$bin" report "$out/report-$(basename "$res")" "${with[@]}" >/dev/null
     done
     # The returns of `bsp rollout`, without its speed column.
     "$bin" rollout --task walker-stand,humanoid-run --seed 3 | awk '{print $1, $2, $3}' >"$out/rollout.txt"
