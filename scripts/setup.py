@@ -53,6 +53,7 @@ EXTRACT = [
     ("mujoco==3.17.0", "mujoco/libmujoco.so.3.17.0", "lib/libmujoco.so.3.17.0"),
     ("dm_control==1.0.50", "dm_control/suite/walker.xml", "models/suite/walker.xml"),
     ("dm_control==1.0.50", "dm_control/suite/humanoid.xml", "models/suite/humanoid.xml"),
+    ("dm_control==1.0.50", "dm_control/suite/cheetah.xml", "models/suite/cheetah.xml"),
     ("dm_control==1.0.50", "dm_control/suite/common/materials.xml", "models/suite/common/materials.xml"),
     ("dm_control==1.0.50", "dm_control/suite/common/skybox.xml", "models/suite/common/skybox.xml"),
     ("dm_control==1.0.50", "dm_control/suite/common/visual.xml", "models/suite/common/visual.xml"),

@@ -9,8 +9,9 @@ Run inside the reference venv that `python3 scripts/setup.py --venv` creates (`.
   serve --task T ...      the benchmark workload block by block: prints `ready`, then answers each `run K` line
                           with the seconds the next K steps of `env.step` took (`bsp bench env --vs-dm-control`)
 
-Trace format (JSON lines): first `{"task", "qpos", "qvel", "obs"}` (the state right after `reset()` and its
-observation flattened in dm_control's order), then one `{"action", "reward", "obs"}` per step.
+Trace format (JSON lines): first `{"task", "seed", "qpos", "qvel", "obs"}` (the environment's seed, the state right
+after `reset()` and its observation flattened in dm_control's order), then one `{"action", "reward", "obs"}` per
+step.
 """
 import argparse
 import hashlib
@@ -25,7 +26,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 import numpy as np  # noqa: E402
 from dm_control import suite  # noqa: E402
 
-TASKS = ["walker-stand", "walker-walk", "walker-run", "humanoid-stand", "humanoid-walk", "humanoid-run"]
+TASKS = ["walker-stand", "walker-walk", "walker-run", "humanoid-stand", "humanoid-walk", "humanoid-run", "cheetah-run"]
 # Action ranges of the traces: inside the control range, and beyond it (MuJoCo clamps the force, while the
 # humanoid's small_control reward reads the raw control).
 ACTION_SCALES = {"in": 1.0, "out": 2.0}
@@ -57,7 +58,8 @@ def write_trace(task, scale_name, seed, path):
     qpos, qvel = state(env)
     nu = env.action_spec().shape[0]
     actions = actions_for(nu, 1000, seed + 1000, ACTION_SCALES[scale_name])
-    lines = [json.dumps({"task": task, "qpos": qpos, "qvel": qvel, "obs": flat(ts.observation).tolist()})]
+    lines = [json.dumps({"task": task, "seed": seed, "qpos": qpos, "qvel": qvel,
+                         "obs": flat(ts.observation).tolist()})]
     for a in actions:
         ts = env.step(a)
         lines.append(json.dumps({"action": a.tolist(), "reward": float(ts.reward), "obs": flat(ts.observation).tolist()}))

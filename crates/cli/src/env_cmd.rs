@@ -130,7 +130,7 @@ pub fn run(cmd: EnvCommand) -> Result<()> {
             } else {
                 println!(
                     "{}: {} steps; max |obs diff| {:.3e} (step {}), max |reward diff| {:.3e} (step {}), \
-                     reset obs diff {:.3e}, episode end {}",
+                     reset obs diff {:.3e}, reset state diff {:.3e}, episode end {}",
                     r.task,
                     r.steps,
                     r.max_obs_diff,
@@ -138,6 +138,7 @@ pub fn run(cmd: EnvCommand) -> Result<()> {
                     r.max_reward_diff,
                     r.max_reward_diff_step,
                     r.reset_obs_diff,
+                    r.reset_state_diff,
                     if r.episode_end_matches {
                         "matches"
                     } else {

@@ -177,8 +177,9 @@ impl ControlEnv {
         let expected_obs = match body {
             Body::Walker => 2 * (nbody - 1) + 1 + nv,
             Body::Humanoid => (nq - 7) + 1 + 12 + 3 + 3 + nv,
+            Body::Cheetah => (nq - 1) + nv,
         };
-        if obs_dim != expected_obs || (body == Body::Humanoid && nu != 21) {
+        if obs_dim != expected_obs || nu != body.act_dim() {
             return Err(EnvError::ModelMismatch {
                 path: body.xml().into(),
                 kind: "layout",

@@ -5,11 +5,11 @@ use std::path::PathBuf;
 pub enum EnvError {
     #[error("unknown task `{name}`: known tasks are {known}")]
     UnknownTask { name: String, known: String },
-    #[error("unknown body `{name}`: known bodies are walker, humanoid")]
-    UnknownBody { name: String },
+    #[error("unknown body `{name}`: known bodies are {known}")]
+    UnknownBody { name: String, known: String },
     #[error(
         "model file {path} not found: run `python3 scripts/setup.py` (the README's commands do it) \
-         or point BSP_MODEL_DIR at a directory holding suite/walker.xml, suite/humanoid.xml and suite/common/"
+         or point BSP_MODEL_DIR at a directory holding suite/walker.xml, suite/humanoid.xml, suite/cheetah.xml and suite/common/"
     )]
     MissingModel { path: PathBuf },
     #[error("MuJoCo could not load model {path}: {reason}")]

@@ -1,4 +1,4 @@
-//! bsp's environment layer: the DeepMind Control Suite walker and humanoid tasks on the MuJoCo C library,
+//! bsp's environment layer: the DeepMind Control Suite walker, humanoid and cheetah tasks on the MuJoCo C library,
 //! step-for-step identical to dm_control 1.0.50, with the wrappers the method uses (spec 4.1, 4.3) and a vector
 //! environment. Knows nothing of networks or agents.
 pub mod control;

@@ -21,7 +21,7 @@ const WARNING_NAMES: [&str; N_WARNING] = [
     "mjWARN_BADCTRL",
 ];
 
-/// The directory holding `suite/walker.xml`, `suite/humanoid.xml` and `suite/common/`: `$BSP_MODEL_DIR` if set,
+/// The directory holding `suite/{walker,humanoid,cheetah}.xml` and `suite/common/`: `$BSP_MODEL_DIR` if set,
 /// else the repository's `.cache/mujoco/models` that `scripts/setup.py` fills.
 pub fn model_dir() -> PathBuf {
     std::env::var_os("BSP_MODEL_DIR")
@@ -160,7 +160,12 @@ impl Physics {
     /// `mj_step` x (n - 1), `mj_step1`, so positions, velocities and sensors are current for the new state.
     pub fn step(&mut self, ctrl: &[f64]) -> Result<(), EnvError> {
         self.data.ctrl_mut().copy_from_slice(ctrl);
-        let n = self.n_sub_steps;
+        self.advance(self.n_sub_steps)
+    }
+
+    /// `n` physics steps with the current controls in dm_control's legacy order (`Physics.step(nstep=n)`:
+    /// `mj_step2`, `mj_step` x (n - 1), `mj_step1`), failing on a MuJoCo warning: a task's settling steps at reset.
+    pub fn advance(&mut self, n: usize) -> Result<(), EnvError> {
         self.checked(|d| {
             d.step2();
             for _ in 1..n {
@@ -168,6 +173,12 @@ impl Physics {
             }
             d.step1();
         })
+    }
+
+    /// Sets the simulation clock (`data.time`).
+    pub fn set_time(&mut self, t: f64) {
+        // SAFETY: a plain f64 field of mjData; nothing else holds a reference into it here.
+        unsafe { self.data.ffi_mut().time = t };
     }
 
     /// Overwrites qpos and qvel (other state stays as the last reset left it); call [`Physics::forward`] next.

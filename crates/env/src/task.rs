@@ -1,7 +1,7 @@
 //! The task interface and the registry of tasks by name (dm_control's `control.Task` and `suite.load`).
 use crate::error::EnvError;
 use crate::physics::Physics;
-use crate::tasks::{humanoid::Humanoid, walker::Walker};
+use crate::tasks::{cheetah::Cheetah, humanoid::Humanoid, walker::Walker};
 use bsp_core::rng::RandomState;
 use mujoco_rs::prelude::MjModel;
 use std::fmt;
@@ -13,15 +13,22 @@ use std::str::FromStr;
 pub enum Body {
     Walker,
     Humanoid,
+    Cheetah,
 }
 
 impl Body {
-    pub const ALL: [Body; 2] = [Body::Walker, Body::Humanoid];
+    pub const ALL: [Body; 3] = [Body::Walker, Body::Humanoid, Body::Cheetah];
+
+    /// The bodies' names, comma-separated (for error messages).
+    pub fn names() -> String {
+        Body::ALL.map(|b| b.name()).join(", ")
+    }
 
     pub fn name(self) -> &'static str {
         match self {
             Body::Walker => "walker",
             Body::Humanoid => "humanoid",
+            Body::Cheetah => "cheetah",
         }
     }
 
@@ -30,6 +37,7 @@ impl Body {
         match self {
             Body::Walker => "suite/walker.xml",
             Body::Humanoid => "suite/humanoid.xml",
+            Body::Cheetah => "suite/cheetah.xml",
         }
     }
 
@@ -42,6 +50,7 @@ impl Body {
                 TaskId::HumanoidWalk,
                 TaskId::HumanoidRun,
             ],
+            Body::Cheetah => &[TaskId::CheetahRun],
         }
     }
 
@@ -50,10 +59,10 @@ impl Body {
         match self {
             Body::Walker => Walker::OBS_PARTS,
             Body::Humanoid => Humanoid::OBS_PARTS,
+            Body::Cheetah => Cheetah::OBS_PARTS,
         }
     }
 
-    /// Physics steps per control step: dm_control's control timestep 0.025 s over the model's timestep.
     /// Values of the body's flat observation (the sum of [`Body::obs_parts`]).
     pub fn obs_dim(self) -> usize {
         self.obs_parts().iter().map(|p| p.1).sum()
@@ -64,13 +73,17 @@ impl Body {
         match self {
             Body::Walker => 6,
             Body::Humanoid => 21,
+            Body::Cheetah => 6,
         }
     }
 
+    /// Physics steps per control step: dm_control's control timestep (0.025 s for walker and humanoid; the
+    /// cheetah's environment sets none, so one physics step of 0.01 s) over the model's timestep.
     pub fn n_sub_steps(self) -> usize {
         match self {
             Body::Walker => 10,
             Body::Humanoid => 5,
+            Body::Cheetah => 1,
         }
     }
 }
@@ -89,11 +102,12 @@ impl FromStr for Body {
             .find(|b| b.name() == s)
             .ok_or_else(|| EnvError::UnknownBody {
                 name: s.to_string(),
+                known: Body::names(),
             })
     }
 }
 
-/// The six tasks, registered by their names `walker-stand` ... `humanoid-run`.
+/// The seven tasks, registered by their names `walker-stand` ... `humanoid-run`, `cheetah-run`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum TaskId {
@@ -103,16 +117,18 @@ pub enum TaskId {
     HumanoidStand,
     HumanoidWalk,
     HumanoidRun,
+    CheetahRun,
 }
 
 impl TaskId {
-    pub const ALL: [TaskId; 6] = [
+    pub const ALL: [TaskId; 7] = [
         TaskId::WalkerStand,
         TaskId::WalkerWalk,
         TaskId::WalkerRun,
         TaskId::HumanoidStand,
         TaskId::HumanoidWalk,
         TaskId::HumanoidRun,
+        TaskId::CheetahRun,
     ];
 
     pub fn name(self) -> &'static str {
@@ -123,13 +139,15 @@ impl TaskId {
             TaskId::HumanoidStand => "humanoid-stand",
             TaskId::HumanoidWalk => "humanoid-walk",
             TaskId::HumanoidRun => "humanoid-run",
+            TaskId::CheetahRun => "cheetah-run",
         }
     }
 
     pub fn body(self) -> Body {
         match self {
             TaskId::WalkerStand | TaskId::WalkerWalk | TaskId::WalkerRun => Body::Walker,
-            _ => Body::Humanoid,
+            TaskId::HumanoidStand | TaskId::HumanoidWalk | TaskId::HumanoidRun => Body::Humanoid,
+            TaskId::CheetahRun => Body::Cheetah,
         }
     }
 
@@ -147,7 +165,7 @@ impl TaskId {
             TaskId::WalkerStand | TaskId::HumanoidStand => 0.0,
             TaskId::WalkerWalk | TaskId::HumanoidWalk => 1.0,
             TaskId::WalkerRun => 8.0,
-            TaskId::HumanoidRun => 10.0,
+            TaskId::HumanoidRun | TaskId::CheetahRun => 10.0,
         }
     }
 
@@ -156,6 +174,7 @@ impl TaskId {
         Ok(match self.body() {
             Body::Walker => Box::new(Walker::new(self, model)?),
             Body::Humanoid => Box::new(Humanoid::new(self, model)?),
+            Body::Cheetah => Box::new(Cheetah::new(self, model)?),
         })
     }
 }
@@ -200,6 +219,6 @@ pub trait Task: Send {
     /// The task reward of the current state (and current controls).
     fn reward(&self, physics: &Physics) -> f64;
 
-    /// Whether the episode ends here for a reason other than the time limit (never, for the six suite tasks).
+    /// Whether the episode ends here for a reason other than the time limit (never, for the suite's tasks).
     fn terminated(&self, physics: &Physics) -> bool;
 }

@@ -1,8 +1,14 @@
 //! Replaying dm_control traces: the parity check between this port and the Python suite.
 //!
 //! A trace is JSON lines. The first line is the dm_control state right after `reset()`:
-//! `{"task": "walker-stand", "qpos": [...], "qvel": [...], "obs": [...]}` (obs flattened in dm_control's order);
-//! then one line per step: `{"action": [...], "reward": r, "obs": [...]}`.
+//! `{"task": "walker-stand", "seed": 0, "qpos": [...], "qvel": [...], "obs": [...]}` (obs flattened in dm_control's
+//! order; `seed`, optional, the environment's `task_kwargs={"random": seed}`); then one line per step:
+//! `{"action": [...], "reward": r, "obs": [...]}`.
+//!
+//! With a seed the replay resets by it (and checks that it reaches the trace's qpos and qvel), so the whole MuJoCo
+//! state after reset is dm_control's, including what qpos and qvel do not hold: the solver's warm start that the
+//! cheetah's 200 settling steps leave. Without one the state is injected (`mj_resetData`, qpos, qvel,
+//! `mj_forward`), exact for walker and humanoid, whose reset takes no physics step.
 use crate::control::{ControlEnv, Env};
 use crate::error::EnvError;
 use crate::task::TaskId;
@@ -12,6 +18,7 @@ use std::path::Path;
 #[derive(serde::Deserialize)]
 struct Header {
     task: String,
+    seed: Option<u32>,
     qpos: Vec<f64>,
     qvel: Vec<f64>,
     obs: Vec<f64>,
@@ -29,8 +36,10 @@ struct StepLine {
 pub struct ReplayReport {
     pub task: String,
     pub steps: usize,
-    /// max |obs difference| of the injected initial state.
+    /// max |obs difference| of the initial state (injected, or reached by the seeded reset).
     pub reset_obs_diff: f64,
+    /// max |qpos, qvel difference| the seeded reset left from the trace's (0 when the state was injected).
+    pub reset_state_diff: f64,
     /// max |obs difference| over all steps, and the first step where it occurred (1-based).
     pub max_obs_diff: f64,
     pub max_obs_diff_step: usize,
@@ -44,6 +53,7 @@ pub struct ReplayReport {
 impl ReplayReport {
     pub fn max_diff(&self) -> f64 {
         self.reset_obs_diff
+            .max(self.reset_state_diff)
             .max(self.max_obs_diff)
             .max(self.max_reward_diff)
     }
@@ -74,8 +84,30 @@ pub fn replay(path: &Path) -> Result<ReplayReport, EnvError> {
     let header: Header = serde_json::from_str(&first)
         .map_err(|e| file_err(format!("line 1 is not a trace header: {e}")))?;
     let task: TaskId = header.task.parse()?;
-    let mut env = ControlEnv::new(task, 0)?;
-    let reset = env.reset_to_state(&header.qpos, &header.qvel)?;
+    let (mut env, reset, reset_state_diff) = match header.seed {
+        Some(seed) => {
+            let mut env = ControlEnv::new(task, seed)?;
+            let reset = env.reset(Some(seed))?;
+            let d = env.physics().data();
+            if d.qpos().len() != header.qpos.len() || d.qvel().len() != header.qvel.len() {
+                return Err(file_err(format!(
+                    "trace qpos/qvel have {}/{} values, {task} has {}/{}",
+                    header.qpos.len(),
+                    header.qvel.len(),
+                    d.qpos().len(),
+                    d.qvel().len()
+                )));
+            }
+            let diff =
+                max_abs_diff(d.qpos(), &header.qpos).max(max_abs_diff(d.qvel(), &header.qvel));
+            (env, reset, diff)
+        }
+        None => {
+            let mut env = ControlEnv::new(task, 0)?;
+            let reset = env.reset_to_state(&header.qpos, &header.qvel)?;
+            (env, reset, 0.0)
+        }
+    };
     if reset.obs.len() != header.obs.len() {
         return Err(file_err(format!(
             "trace obs has {} values, {task} has {}",
@@ -87,6 +119,7 @@ pub fn replay(path: &Path) -> Result<ReplayReport, EnvError> {
         task: task.name().into(),
         steps: 0,
         reset_obs_diff: max_abs_diff(&reset.obs, &header.obs),
+        reset_state_diff,
         max_obs_diff: 0.0,
         max_obs_diff_step: 0,
         max_reward_diff: 0.0,

@@ -19,12 +19,12 @@ fn unknown_task_names_the_known_ones() {
         "{e}"
     );
     let cfg = EnvConfig {
-        task: "cheetah".into(),
+        task: "hopper".into(),
         ..Default::default()
     };
     let e = cfg.validate().unwrap_err().to_string();
     assert!(
-        e.contains("cheetah") && e.contains("walker, humanoid"),
+        e.contains("hopper") && e.contains("walker, humanoid, cheetah"),
         "{e}"
     );
 }

@@ -1,4 +1,4 @@
-//! Parity with Python dm_control 1.0.50 on the same libmujoco 3.17.0: full-episode traces of all six tasks
+//! Parity with Python dm_control 1.0.50 on the same libmujoco 3.17.0: full-episode traces of every task
 //! (actions inside and outside [-1, 1]) and seeded resets, from `scripts/reference/dmc_reference.py`.
 //! `scripts/test.sh` (the README's test command) generates the reference data before running the tests.
 use bsp_env::trace::replay;
@@ -38,6 +38,8 @@ fn every_task_replays_dm_control_traces_within_1e9() {
                 path.display()
             );
             assert!(r.max_diff() <= 1e-9, "{}: {r:?}", path.display());
+            // The traces carry their seed: the seeded reset reaches dm_control's state exactly.
+            assert_eq!(r.reset_state_diff, 0.0, "{}: {r:?}", path.display());
             seen.push(format!(
                 "{task}-{range}: obs {:.1e} reward {:.1e}",
                 r.max_obs_diff, r.max_reward_diff
@@ -85,4 +87,40 @@ fn seeded_resets_match_dm_control_bit_for_bit() {
         assert_eq!(e.physics().data().qvel(), &line.qvel[..], "qvel of {what}");
         assert_eq!(reset.obs, line.obs, "obs of {what}");
     }
+}
+
+#[test]
+fn a_trace_without_its_seed_replays_from_the_injected_state() {
+    // A user's trace may hold only qpos and qvel: the state is injected. Exact where the reset takes no physics
+    // step (walker, humanoid); the cheetah's settling steps leave a solver warm start that qpos and qvel do not
+    // hold, so there it is close, not exact.
+    let dir = reference_dir().join("traces");
+    let tmp = std::env::temp_dir().join(format!("bsp-parity-noseed-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    for task in TaskId::ALL {
+        let text = std::fs::read_to_string(dir.join(format!("{task}-in.jsonl"))).unwrap();
+        let (first, rest) = text.split_once('\n').unwrap();
+        let mut header: serde_json::Value = serde_json::from_str(first).unwrap();
+        assert!(
+            header.as_object_mut().unwrap().remove("seed").is_some(),
+            "{task}: the reference trace has a seed"
+        );
+        let path = tmp.join(format!("{task}.jsonl"));
+        std::fs::write(&path, format!("{header}\n{rest}")).unwrap();
+        let r = replay(&path).unwrap();
+        assert_eq!(r.steps, 1000, "{task}");
+        assert_eq!(
+            r.reset_state_diff, 0.0,
+            "{task}: nothing to compare when injected"
+        );
+        if task.body() == bsp_env::Body::Cheetah {
+            assert!(r.max_diff() <= 1e-9, "{task}: {r:?}");
+        } else {
+            assert!(
+                r.max_obs_diff <= 1e-12 && r.reset_obs_diff == 0.0,
+                "{task}: {r:?}"
+            );
+        }
+    }
+    std::fs::remove_dir_all(&tmp).unwrap();
 }

@@ -686,7 +686,9 @@ fn bench_env(args: EnvBenchArgs) -> Result<()> {
     };
     let mut results = Vec::new();
     for body in bodies {
-        let task = body.tasks()[1];
+        // A moving task (walk) where the body has one; the cheetah has run only.
+        let tasks = body.tasks();
+        let task = tasks[1.min(tasks.len() - 1)];
         let model = load_model(body, &model_dir())?;
         let steps = if body == Body::Humanoid {
             args.steps / 2

@@ -1,4 +1,5 @@
-//! The suite's tasks, one file per body, ported from `dm_control/suite/{walker,humanoid}.py`.
+//! The suite's tasks, one file per body, ported from `dm_control/suite/{walker,humanoid,cheetah}.py`.
+pub mod cheetah;
 pub mod humanoid;
 pub mod walker;
 

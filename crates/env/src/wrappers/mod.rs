@@ -49,7 +49,7 @@ impl EnvConfig {
         let task: TaskId = self.task.parse().map_err(|e| match e {
             EnvError::UnknownTask { name, known } => EnvError::UnknownTask {
                 name,
-                known: format!("{known} (or a body to cycle: walker, humanoid)"),
+                known: format!("{known} (or a body to cycle: {})", Body::names()),
             },
             other => other,
         })?;

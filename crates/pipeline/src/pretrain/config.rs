@@ -379,7 +379,8 @@ impl PretrainConfig {
     pub fn body(&self) -> Result<Body, PipelineError> {
         self.env.task.parse::<Body>().map_err(|_| {
             PipelineError::Config(format!(
-                "env.task must be a body (walker, humanoid) whose tasks pretraining cycles, got {:?}",
+                "env.task must be a body ({}) whose tasks pretraining cycles, got {:?}",
+                Body::names(),
                 self.env.task
             ))
         })
