@@ -5,6 +5,7 @@
 mod dpt_cmd;
 mod env_cmd;
 mod pretrain_cmd;
+mod probe_cmd;
 mod rollout;
 mod train_cmd;
 
@@ -33,6 +34,8 @@ enum Command {
     /// Train and inspect the Dynamics Predictor Transformer.
     #[command(subcommand)]
     Dpt(dpt_cmd::DptCommand),
+    /// A random-policy probe of a task and the defaults derived from it (spec 7.3's auto-config).
+    Probe(probe_cmd::ProbeArgs),
     /// Stage 1: reward-free curiosity pretraining of the DPT on a body.
     Pretrain(pretrain_cmd::PretrainArgs),
     /// Stage 2: fine-tune the DPT (pretrained or random init) as the actor backbone with PPO on a task.
@@ -70,6 +73,7 @@ fn main() {
     install_stop_handlers();
     let result = match cli.command {
         Command::Rollout(args) => rollout::run(args),
+        Command::Probe(args) => probe_cmd::run(args),
         Command::Env(cmd) => env_cmd::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Dpt(cmd) => dpt_cmd::run(cmd),

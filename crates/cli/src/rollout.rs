@@ -11,7 +11,7 @@ pub struct RolloutArgs {
     /// Root seed (each task's env and action stream derive from it).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Only these tasks (default: all six).
+    /// Only these tasks (default: all of them).
     #[arg(long, value_delimiter = ',')]
     task: Vec<TaskId>,
 }

@@ -107,6 +107,56 @@ fn finetune_refuses_an_init_that_is_not_a_pretraining_run() {
 }
 
 #[test]
+fn probe_derives_a_preset_on_every_task() {
+    let dir = std::env::temp_dir().join(format!("bsp-cli-probe-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let list = bsp(&["env", "list"]);
+    let listed = String::from_utf8_lossy(&list.stdout).to_string();
+    for task in [
+        "walker-stand",
+        "walker-walk",
+        "walker-run",
+        "humanoid-stand",
+        "humanoid-walk",
+        "humanoid-run",
+        "cheetah-run",
+    ] {
+        assert!(
+            listed.contains(task),
+            "{task} not in `bsp env list`: {listed}"
+        );
+        let out = dir.join(format!("{task}.toml"));
+        let o = bsp(&[
+            "probe",
+            "--task",
+            task,
+            "--episodes",
+            "1",
+            "--json",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(
+            o.status.success(),
+            "{task}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(v["probe"]["steps"], 1000, "{task}");
+        assert!(
+            v["derived"]["pretrain"].as_array().unwrap().len() >= 5,
+            "{task}"
+        );
+        let preset: toml::Value = toml::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        assert!(
+            preset["train-ppo"]["ppo.ent_coef"].as_float().unwrap() > 0.0,
+            "{task}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn rollout_prints_a_return_per_task() {
     let out = bsp(&["rollout", "--task", "walker-stand,humanoid-walk"]);
     assert!(

@@ -4,6 +4,7 @@
 pub mod error;
 pub mod finetune;
 pub mod pretrain;
+pub mod probe;
 
 pub use error::PipelineError;
 
