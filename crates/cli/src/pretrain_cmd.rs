@@ -27,11 +27,14 @@ pub struct PretrainArgs {
     /// Overrides, e.g. --set rounds=5 --set seed=3 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
+    /// A preset `bsp probe --out` wrote: its [pretrain] settings, applied before --set.
+    #[arg(long, value_name = "FILE")]
+    pub auto_config: Option<PathBuf>,
     /// Run directory; default runs/pretrain-<body>-<algo>-seed<seed>.
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Continue the run in this directory from its last checkpoint (its own config; other options ignored).
-    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["body", "algo", "config", "sets", "out"])]
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["body", "algo", "config", "sets", "auto_config", "out"])]
     pub resume: Option<PathBuf>,
     /// Print one line per round instead of a progress bar (the default when stderr is not a terminal).
     #[arg(long)]
@@ -52,11 +55,16 @@ pub fn run(args: PretrainArgs) -> Result<()> {
     let (cfg, out, resume) = match &args.resume {
         Some(dir) => (None, dir.clone(), true),
         None => {
+            let mut sets = match &args.auto_config {
+                Some(f) => bsp_pipeline::probe::preset_sets(f, "pretrain")?,
+                None => Vec::new(),
+            };
+            sets.extend(args.sets.iter().cloned());
             let cfg = resolve(
                 args.body.as_deref().unwrap_or("walker"),
                 args.algo.unwrap_or(Algo::Ppo).into(),
                 args.config.as_deref(),
-                &args.sets,
+                &sets,
             )?;
             let out = args.out.clone().unwrap_or_else(|| {
                 PathBuf::from(format!(

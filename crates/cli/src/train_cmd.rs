@@ -62,6 +62,9 @@ pub struct TrainArgs {
     /// Overrides, e.g. --set ppo.lr=1e-4 --set seed=3 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
+    /// A preset `bsp probe --out` wrote: its [train-ppo] or [train-sac] settings, applied before --set.
+    #[arg(long, value_name = "FILE")]
+    pub auto_config: Option<PathBuf>,
     /// Run directory; default runs/<algo>-<task>-seed<seed>.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -138,6 +141,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             &[
                 ("--config", args.config.is_some()),
                 ("--set", !args.sets.is_empty()),
+                ("--auto-config", args.auto_config.is_some()),
                 ("--out", args.out.is_some()),
             ],
         )?;
@@ -150,6 +154,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     bsp_pipeline::finetune::refuse_flag_keys(&args.sets, &[("env.task", "--task")])?;
     let mut sets = vec![format!("env.task={:?}", args.task)];
+    sets.extend(auto_config_sets(args.auto_config.as_deref(), args.algo)?);
     sets.extend(args.sets.iter().cloned());
     let (preset, label) = match args.algo {
         Algo::Ppo => (bsp_agents::config::preset(&args.task), "ppo"),
@@ -173,6 +178,22 @@ pub fn run(args: TrainArgs) -> Result<()> {
     train_into(cfg, &out, &opts, args.run.log(), label)
 }
 
+/// The `--auto-config FILE` settings for `algo` (none without the flag): the preset's `[train-ppo]` or
+/// `[train-sac]` table.
+fn auto_config_sets(file: Option<&std::path::Path>, algo: Algo) -> Result<Vec<String>> {
+    let Some(file) = file else {
+        return Ok(Vec::new());
+    };
+    let table = match algo {
+        Algo::Ppo => "train-ppo",
+        Algo::Sac => "train-sac",
+        Algo::Tdmpc2 => anyhow::bail!(
+            "--auto-config: the probe derives no TD-MPC2 settings (its rules cover PPO, SAC and pretraining)"
+        ),
+    };
+    Ok(bsp_pipeline::probe::preset_sets(file, table)?)
+}
+
 #[derive(Args)]
 pub struct FinetuneArgs {
     /// The fine-tuning algorithm: PPO (preset configs/finetune/<task>.toml) or SAC (configs/finetune/sac/<task>.toml).
@@ -190,6 +211,9 @@ pub struct FinetuneArgs {
     /// Overrides, e.g. --set finetune.freeze_backbone_updates=5 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
+    /// A preset `bsp probe --out` wrote: its [train-ppo] or [train-sac] settings, applied before --set.
+    #[arg(long, value_name = "FILE")]
+    pub auto_config: Option<PathBuf>,
     /// Run directory; default runs/finetune-<task>-<pretrained|random>-seed<seed> (with SAC:
     /// runs/finetune-sac-...).
     #[arg(long)]
@@ -207,6 +231,7 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
                 ("--init", args.init.is_some()),
                 ("--config", args.config.is_some()),
                 ("--set", !args.sets.is_empty()),
+                ("--auto-config", args.auto_config.is_some()),
                 ("--out", args.out.is_some()),
             ],
         )?;
@@ -217,7 +242,9 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         .as_deref()
         .expect("clap requires --init without --resume");
     bsp_pipeline::finetune::check_init(init)?;
-    let (task, config, sets) = (&args.task, args.config.as_deref(), &args.sets);
+    let mut all = auto_config_sets(args.auto_config.as_deref(), args.algo)?;
+    all.extend(args.sets.iter().cloned());
+    let (task, config, sets) = (&args.task, args.config.as_deref(), &all);
     let (cfg, algo) = match args.algo {
         Algo::Ppo => (
             Cfg::Ppo(bsp_pipeline::finetune::config(task, init, config, sets)?),

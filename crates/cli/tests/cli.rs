@@ -153,6 +153,48 @@ fn probe_derives_a_preset_on_every_task() {
             "{task}"
         );
     }
+    // --auto-config applies the command's table, and a --set beside it wins. Humanoid's probe derives an
+    // entropy weight (0.0014) unlike the walker preset's (0.005).
+    let run = dir.join("run");
+    let o = bsp(&[
+        "train",
+        "--task",
+        "walker-stand",
+        "--auto-config",
+        dir.join("humanoid-stand.toml").to_str().unwrap(),
+        "--set",
+        "ppo.log_std_init=-1.0",
+        "--set",
+        "total_steps=256",
+        "--set",
+        "ppo.n_envs=2",
+        "--set",
+        "ppo.n_steps=128",
+        "--set",
+        "ppo.minibatch_size=64",
+        "--set",
+        "ppo.epochs=1",
+        "--set",
+        "eval.every=0",
+        "--set",
+        "eval.episodes=1",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let cfg: toml::Value =
+        toml::from_str(&std::fs::read_to_string(run.join("config.toml")).unwrap()).unwrap();
+    assert_eq!(cfg["ppo"]["ent_coef"].as_float().unwrap(), 0.0014);
+    assert_eq!(cfg["ppo"]["log_std_init"].as_float().unwrap(), -1.0);
+    let o = bsp(&[
+        "train",
+        "--algo",
+        "tdmpc2",
+        "--auto-config",
+        dir.join("humanoid-stand.toml").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no TD-MPC2 settings"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

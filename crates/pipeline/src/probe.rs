@@ -373,6 +373,24 @@ pub fn preset_toml(p: &Probe, command: &str) -> String {
     s
 }
 
+/// The `--set`s of table `table` of the preset file `path` that `bsp probe --out` wrote (`--auto-config FILE`),
+/// in the file's order; the caller puts its own `--set`s after them, so they win.
+pub fn preset_sets(path: &std::path::Path, table: &str) -> Result<Vec<String>, PipelineError> {
+    let bad = |why: String| {
+        PipelineError::Config(format!(
+            "--auto-config {}: {why}; write one with `bsp probe --task T --out FILE`",
+            path.display()
+        ))
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| bad(format!("cannot read it ({e})")))?;
+    let doc: toml::Table = toml::from_str(&text).map_err(|e| bad(format!("not TOML ({e})")))?;
+    let Some(t) = doc.get(table).and_then(|v| v.as_table()) else {
+        return Err(bad(format!("no [{table}] table")));
+    };
+    // toml's Table keeps its keys sorted; the order does not matter, the keys are distinct.
+    Ok(t.iter().map(|(k, v)| format!("{k}={v}")).collect())
+}
+
 #[cfg(test)]
 mod tests {
     use super::rules::*;
@@ -500,6 +518,40 @@ mod tests {
                 crate::pretrain::resolve("walker", algo, None, &sets_of(&p, "pretrain")).unwrap();
             assert_eq!(c.env.dead_end.obs_norm_delta, 2e-5);
         }
+    }
+
+    #[test]
+    fn a_written_preset_reads_back_as_the_same_sets() {
+        let p = synthetic(21, 2.0, 14.0);
+        let dir = std::env::temp_dir().join(format!("bsp-probe-preset-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("p.toml");
+        std::fs::write(&f, preset_toml(&p, "test")).unwrap();
+        for table in ["train-ppo", "train-sac", "pretrain"] {
+            let mut got = preset_sets(&f, table).unwrap();
+            let mut want = sets_of(&p, table);
+            got.sort();
+            want.sort();
+            // The same keys and values (TOML may print a value differently: compare them parsed).
+            assert_eq!(got.len(), want.len(), "{table}");
+            for (g, w) in got.iter().zip(&want) {
+                let (gk, gv) = g.split_once('=').unwrap();
+                let (wk, wv) = w.split_once('=').unwrap();
+                assert_eq!(gk, wk);
+                let parse = |v: &str| toml::from_str::<toml::Table>(&format!("x = {v}")).unwrap();
+                assert_eq!(parse(gv), parse(wv), "{table} {gk}");
+            }
+        }
+        let e = preset_sets(&f, "train-td").unwrap_err().to_string();
+        assert!(
+            e.contains("no [train-td] table") && e.contains("bsp probe"),
+            "{e}"
+        );
+        let e = preset_sets(&dir.join("missing.toml"), "pretrain")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cannot read"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
