@@ -146,6 +146,7 @@ impl Default for PpoConfig {
             log_std_bounds: Some(LogStdBounds {
                 min: -5.0,
                 max: 2.0,
+                clip: crate::policy::Clip::Soft,
             }),
             threads: 2,
             engine: Engine::Tensor,

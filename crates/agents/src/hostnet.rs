@@ -9,6 +9,7 @@
 //! [`bsp_nn::optim::HostAdam::step_host`] and writes them back ([`HostActorCritic::write_back`]).
 use crate::loss::{LossCoefs, Minibatch};
 use crate::nets::{ActorCritic, ActorNet, Mlp};
+use crate::policy::Clip;
 use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::tensor::{Tensor, TensorData};
 use std::collections::HashMap;
@@ -255,6 +256,7 @@ impl HostActorCritic {
             .log_std
             .iter()
             .map(|&x| match c.bounds {
+                Some(b) if b.clip == Clip::Hard => x.clamp(b.min as f32, b.max as f32),
                 Some(b) => (x.tanh() + 1.0) * (0.5 * (b.max - b.min)) as f32 + b.min as f32,
                 None => x,
             })
@@ -290,6 +292,18 @@ impl HostActorCritic {
         let entropy: f32 = ls.iter().map(|l| l + 0.5 * (1.0 + LOG_2PI)).sum();
         part.dls.iter_mut().for_each(|d| *d -= c.ent_coef);
         let dlog_std: Vec<f32> = match c.bounds {
+            Some(b) if b.clip == Clip::Hard => self
+                .log_std
+                .iter()
+                .zip(&part.dls)
+                .map(|(&x, &d)| {
+                    if x >= b.min as f32 && x <= b.max as f32 {
+                        d
+                    } else {
+                        0.0
+                    }
+                })
+                .collect(),
             Some(b) => self
                 .log_std
                 .iter()
@@ -513,6 +527,7 @@ mod tests {
                 Some(LogStdBounds {
                     min: -5.0,
                     max: 2.0,
+                    clip: Clip::Soft,
                 }),
                 1,
             ),
@@ -522,10 +537,22 @@ mod tests {
                 Some(LogStdBounds {
                     min: -5.0,
                     max: 2.0,
+                    clip: Clip::Soft,
                 }),
                 2,
             ),
             (false, Some(0.1f64), None, 2),
+            // The hard clamp with the raw log-std -0.4 inside, 0.3 above and -1.2 below [-1, 0].
+            (
+                true,
+                None,
+                Some(LogStdBounds {
+                    min: -1.0,
+                    max: 0.0,
+                    clip: Clip::Hard,
+                }),
+                1,
+            ),
         ] {
             let act = if relu {
                 Activation::Relu
@@ -552,7 +579,7 @@ mod tests {
             let ls: Vec<f32> = hm
                 .log_std
                 .iter()
-                .map(|&x| bounds.map_or(x, |b| b.soft_clip(x as f64) as f32))
+                .map(|&x| bounds.map_or(x, |b| b.apply(x as f64) as f32))
                 .collect();
             let old_logp: Vec<f32> = (0..m)
                 .map(|i| {

@@ -50,11 +50,11 @@ impl LossCoefs {
 /// smoothness, approx KL, clip fraction.
 pub type LossStats = [f32; 6];
 
-/// The log-std in use: the raw parameter soft-clipped into `bounds` (spec 4.5), or as it is.
+/// The log-std in use: the raw parameter clipped into `bounds` (soft, spec 4.5; or the hard clamp), or as it is.
 pub fn log_std(model: &ActorCritic, bounds: Option<LogStdBounds>) -> Tensor<1> {
     let raw = model.log_std.val();
     match bounds {
-        Some(b) => b.soft_clip_tensor(raw),
+        Some(b) => b.apply_tensor(raw),
         None => raw,
     }
 }

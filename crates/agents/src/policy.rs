@@ -5,12 +5,33 @@ use burn::tensor::{Tensor, TensorData};
 
 const LOG_2PI: f64 = 1.837_877_066_409_345_5;
 
-/// Bounds of the soft-clipped log-std.
+/// How the log-std is kept inside its bounds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Clip {
+    /// The tanh soft clip of spec 4.5: differentiable everywhere, the gradient shrinking near the bounds.
+    #[default]
+    Soft,
+    /// A hard clamp (the ablation of spec 6.3): the log-std is the raw parameter clamped into the bounds, and its
+    /// gradient is zero outside them.
+    Hard,
+}
+
+impl Clip {
+    fn is_soft(&self) -> bool {
+        *self == Clip::Soft
+    }
+}
+
+/// Bounds of the clipped log-std.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LogStdBounds {
     pub min: f64,
     pub max: f64,
+    /// `soft` (default; left out of a written configuration) or `hard`.
+    #[serde(default, skip_serializing_if = "Clip::is_soft")]
+    pub clip: Clip,
 }
 
 impl LogStdBounds {
@@ -29,8 +50,25 @@ impl LogStdBounds {
         self.min + 0.5 * (self.max - self.min) * (x.tanh() + 1.0)
     }
 
-    /// The raw parameter whose soft clip is `target` (which must lie strictly inside the bounds).
+    /// The clip in use on a scalar: [`LogStdBounds::soft_clip`], or the clamp.
+    pub fn apply(&self, x: f64) -> f64 {
+        match self.clip {
+            Clip::Soft => self.soft_clip(x),
+            Clip::Hard => x.clamp(self.min, self.max),
+        }
+    }
+
+    /// The raw parameter whose clip is `target`: inside the bounds (strictly, for the soft clip).
     pub fn inverse(&self, target: f64) -> Result<f64, AgentError> {
+        if self.clip == Clip::Hard {
+            if !(target >= self.min && target <= self.max) {
+                return Err(AgentError::Config(format!(
+                    "initial log-std {target} must lie inside the clamp bounds [{}, {}]",
+                    self.min, self.max
+                )));
+            }
+            return Ok(target);
+        }
         if !(target > self.min && target < self.max) {
             return Err(AgentError::Config(format!(
                 "initial log-std {target} must lie strictly inside the soft-clip bounds [{}, {}]",
@@ -43,6 +81,24 @@ impl LogStdBounds {
     /// The soft clip on a tensor; differentiable everywhere.
     pub fn soft_clip_tensor<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
         (x.tanh() + 1.0) * (0.5 * (self.max - self.min)) + self.min
+    }
+
+    /// The clip in use on a tensor: the soft clip, or a clamp whose gradient is zero outside the bounds.
+    pub fn apply_tensor<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        match self.clip {
+            Clip::Soft => self.soft_clip_tensor(x),
+            Clip::Hard => {
+                // The mask, not burn's clamp: its gradient at and beyond the bounds is not documented.
+                let inside = x
+                    .clone()
+                    .greater_equal_elem(self.min)
+                    .bool_and(x.clone().lower_equal_elem(self.max))
+                    .float();
+                let clamped = x.clone().clamp(self.min, self.max).detach();
+                // Value: the clamp exactly (x - x.detach() is 0); gradient: 1 inside, 0 outside.
+                clamped + (x.clone() - x.detach()) * inside
+            }
+        }
     }
 }
 
@@ -130,6 +186,59 @@ pub fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn the_hard_clamp_passes_no_gradient_outside_its_bounds() {
+        let device = burn::tensor::Device::flex().autodiff();
+        let raw = [-1.2f32, -0.4, 0.3];
+        for clip in [Clip::Hard, Clip::Soft] {
+            let b = LogStdBounds {
+                min: -1.0,
+                max: 0.0,
+                clip,
+            };
+            let x =
+                Tensor::<1>::from_data(TensorData::new(raw.to_vec(), [3]), &device).require_grad();
+            let y = b.apply_tensor(x.clone());
+            let value = host(y.clone());
+            let grads = y.sum().backward();
+            let g = host(x.grad(&grads).expect("grad"));
+            for i in 0..3 {
+                let want = b.apply(raw[i] as f64);
+                assert!(
+                    (value[i] as f64 - want).abs() < 1e-6,
+                    "{clip:?} value {i}: {} vs {want}",
+                    value[i]
+                );
+            }
+            match clip {
+                Clip::Hard => {
+                    assert_eq!(value, vec![-1.0, -0.4, 0.0]);
+                    assert_eq!(g, vec![0.0, 1.0, 0.0]);
+                }
+                Clip::Soft => assert!(g.iter().all(|&v| v > 0.0), "{g:?}"),
+            }
+        }
+        // The initial log-std of a hard clamp is the raw parameter itself, inside the bounds.
+        let hard = LogStdBounds {
+            min: -1.0,
+            max: 0.0,
+            clip: Clip::Hard,
+        };
+        assert_eq!(hard.inverse(-0.5).unwrap(), -0.5);
+        assert!(hard.inverse(0.5).is_err());
+        // Written configurations keep the soft clip implicit and name the hard one.
+        let soft = LogStdBounds {
+            min: -5.0,
+            max: 2.0,
+            clip: Clip::Soft,
+        };
+        assert_eq!(toml::to_string(&soft).unwrap(), "min = -5.0\nmax = 2.0\n");
+        assert!(toml::to_string(&hard).unwrap().contains("clip = \"hard\""));
+        let parsed: LogStdBounds = toml::from_str("min = -5.0\nmax = 2.0\n").unwrap();
+        assert_eq!(parsed, soft);
+    }
+
     use super::*;
     use burn::tensor::Device;
 
@@ -138,6 +247,7 @@ mod tests {
         let b = LogStdBounds {
             min: -5.0,
             max: 2.0,
+            clip: Clip::Soft,
         };
         for x in [-1e9, -40.0, -3.0, -0.1, 0.0, 0.7, 5.0, 40.0, 1e9] {
             let y = b.soft_clip(x);
