@@ -223,6 +223,16 @@ fn dead_end_fires_exactly_after_k_dead_steps() {
     )
     .unwrap();
     assert_eq!(run_to_end(&mut env), (10 + k, Some(EndReason::DeadEnd)));
+    // Switched off (the ablation of spec 6.3), the same frozen episode runs to its time limit.
+    let mut env = DeadEndTruncation::new(
+        Scripted::new(norms.clone(), vec![0.0; 210]),
+        DeadEndConfig {
+            enabled: false,
+            ..dead_end(k, Some(0.5))
+        },
+    )
+    .unwrap();
+    assert_eq!(run_to_end(&mut env), (210, Some(EndReason::TimeLimit)));
     // A frozen state that still earns reward is not a dead end with a reward threshold...
     let mut env = DeadEndTruncation::new(
         Scripted::new(norms.clone(), vec![0.1; 210]),

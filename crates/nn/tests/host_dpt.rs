@@ -378,3 +378,45 @@ fn the_query_is_trained_on_windows_masked_as_at_use() {
         );
     }
 }
+
+#[test]
+fn simnorm_off_leaves_the_raw_projection_and_changes_nothing_else() {
+    // The ablation switch (spec 6.3) takes out exactly the final SimNorm: the same weights with it off give the
+    // backbone's raw output, and SimNorm of that is the output with it on. Host engine likewise.
+    let device = Device::flex();
+    let cfg = config(true);
+    let on = cfg.init(7, &device).unwrap();
+    let mut off = on.clone();
+    off.backbone.simnorm_group = 0;
+    let b = batch(5);
+    let input = b.input(None, true, &device);
+    let raw = off.backbone.forward(&input);
+    let with = on.backbone.forward(&input);
+    assert_eq!(
+        floats(bsp_nn::simnorm::simnorm(raw.clone(), cfg.simnorm_group)),
+        floats(with.clone()),
+        "SimNorm of the raw projection is the output with it on"
+    );
+    let raw_v = floats(raw);
+    let with_v = floats(with);
+    // On: every group of 4 is a distribution. Off: it is not.
+    assert!(
+        with_v
+            .chunks(4)
+            .all(|g| (g.iter().sum::<f32>() - 1.0).abs() < 1e-5)
+    );
+    assert!(raw_v.iter().any(|&v| !(0.0..=1.0).contains(&v)));
+    // The host engine with simnorm = false computes the raw projection too (its next-state prediction equals
+    // burn's with the switch off).
+    let mut cfg_off = cfg.clone();
+    cfg_off.simnorm = false;
+    let host = HostDpt::from_burn(&off, &cfg_off, true).unwrap();
+    let mut ws = Workspace::new(1);
+    let want = floats(next_state_prediction(&off, &input));
+    close(
+        &host.next_state_prediction(&mut ws, &Windows::of(&b, None)),
+        &want,
+        1e-5,
+        "host next-state prediction, SimNorm off",
+    );
+}
