@@ -108,6 +108,11 @@ impl<E: Env> Env for DeadEndTruncation<E> {
             self.ended = true;
             return Ok(t);
         }
+        if !self.cfg.enabled {
+            // Switched off: a pass-through (the env builder leaves the wrapper out instead; this keeps a wrapper
+            // built directly from a disabled configuration from applying the rule anyway).
+            return Ok(t);
+        }
         let norm = Self::norm(&t.obs);
         let mut dead = (norm - self.last_norm).abs() < self.cfg.obs_norm_delta;
         self.last_norm = norm;
