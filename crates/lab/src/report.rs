@@ -101,6 +101,48 @@ fn escape(s: &str) -> String {
         .replace('>', "&gt;")
 }
 
+/// HTML of a line of Markdown whose only markup is `code`: escaped, each backtick pair a `<code>` element.
+fn inline_code(s: &str) -> String {
+    let mut out = String::new();
+    for (i, part) in escape(s).split('`').enumerate() {
+        if i % 2 == 1 {
+            out.push_str(&format!("<code>{part}</code>"));
+        } else {
+            out.push_str(part);
+        }
+    }
+    out
+}
+
+/// A task's place in the registry (walker stand, walk, run, humanoid ..., cheetah), the order a reader expects;
+/// names that are no task come after them.
+fn task_rank(name: &str) -> usize {
+    bsp_env::TaskId::ALL
+        .iter()
+        .position(|t| t.name() == name)
+        .unwrap_or(usize::MAX)
+}
+
+/// The order of a results directory's plots: by what they show (the stem without its task), then by task in
+/// registry order, so `learning_curve_walker-stand` comes before `learning_curve_walker-walk` and `-run`.
+fn png_order(p: &Path) -> (String, usize, String) {
+    let stem = p
+        .file_stem()
+        .unwrap_or_default()
+        .to_string_lossy()
+        .to_string();
+    // The longest task name the stem ends with (`walker-run` in `report_walker-run`).
+    let task = bsp_env::TaskId::ALL
+        .iter()
+        .map(|t| t.name())
+        .filter(|t| stem.ends_with(t))
+        .max_by_key(|t| t.len());
+    match task {
+        Some(t) => (stem[..stem.len() - t.len()].to_string(), task_rank(t), stem),
+        None => (stem.clone(), usize::MAX, stem),
+    }
+}
+
 /// Draws `report_<task>.png/svg` for every task with anchors; returns their stems' file names.
 fn anchor_plots(dir: &Path, entries: &[Entry]) -> Result<Vec<String>> {
     let published: serde_json::Value = serde_json::from_str(
@@ -108,7 +150,7 @@ fn anchor_plots(dir: &Path, entries: &[Entry]) -> Result<Vec<String>> {
             .context("anchors/published.json")?,
     )?;
     let mut tasks: Vec<&str> = entries.iter().map(|e| e.task.as_str()).collect();
-    tasks.sort();
+    tasks.sort_by_key(|t| (task_rank(t), t.to_string()));
     tasks.dedup();
     let mut out = Vec::new();
     for task in tasks {
@@ -204,7 +246,7 @@ pub fn run(args: ReportArgs) -> Result<()> {
         .map(|e| e.path())
         .filter(|p| p.extension().is_some_and(|x| x == "png"))
         .collect();
-    pngs.sort();
+    pngs.sort_by_key(|p| png_order(p));
     if out != *dir {
         for e in std::fs::read_dir(dir)?.flatten() {
             if e.path().extension().is_some_and(|x| x == "png") {
@@ -312,8 +354,16 @@ pub fn run(args: ReportArgs) -> Result<()> {
         html.push_str("</tr>");
     }
     html.push_str(&format!(
-        "</table><p>IQM over seeds with 95% bootstrap intervals.</p><h2>Plots</h2><p>{}</p>",
-        escape(anchors_text)
+        "</table>{}<p>IQM over seeds with 95% bootstrap intervals.</p><h2>Plots</h2><p>{}</p>",
+        if joined.is_empty() {
+            String::new()
+        } else {
+            format!(
+                "<p>Joined from other experiments: {}.</p>",
+                inline_code(&joined.join("; "))
+            )
+        },
+        inline_code(anchors_text)
     ));
     for p in &pngs {
         let bytes = std::fs::read(p)?;
@@ -353,6 +403,76 @@ pub fn run(args: ReportArgs) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn plots_come_in_stand_walk_run_order_and_captions_have_no_raw_backticks() {
+        use std::path::PathBuf;
+        let mut p: Vec<PathBuf> = [
+            "report_walker-run.png",
+            "learning_curve_walker-walk.png",
+            "report_walker-stand.png",
+            "learning_curve_walker-run.png",
+            "learning_curve_walker-stand.png",
+            "normaliser_walker-stand.png",
+            "learning_curve_cheetah-run.png",
+        ]
+        .iter()
+        .map(PathBuf::from)
+        .collect();
+        p.sort_by_key(|x| super::png_order(x));
+        let names: Vec<String> = p.iter().map(|x| x.display().to_string()).collect();
+        assert_eq!(
+            names,
+            [
+                "learning_curve_walker-stand.png",
+                "learning_curve_walker-walk.png",
+                "learning_curve_walker-run.png",
+                "learning_curve_cheetah-run.png",
+                "normaliser_walker-stand.png",
+                "report_walker-stand.png",
+                "report_walker-run.png",
+            ]
+        );
+        assert_eq!(
+            super::inline_code("from `anchors/`, a < b"),
+            "from <code>anchors/</code>, a &lt; b"
+        );
+    }
+
+    #[test]
+    fn every_variant_has_one_colour_of_its_own() {
+        // The finetune-walker arms, TD-MPC2 and the published curves: each its own colour, the same in every plot.
+        let labels = [
+            "ppo-pretrained",
+            "ppo-pretrained-fresh-norm",
+            "ppo-random",
+            "ppo-random-pretrained-norm",
+            "ppo-mlp",
+            "sac-pretrained",
+            "sac-pretrained-fresh-norm",
+            "sac-random",
+            "sac-mlp",
+            "sac-mlp-norm",
+            "sb3-sac",
+            "tdmpc2",
+            "TD-MPC2 (published)",
+            "SAC (published)",
+            "URLB ICM, 100k fine-tuning",
+            "URLB CIC, 100k fine-tuning",
+        ];
+        let colours: Vec<(u8, u8, u8)> = labels
+            .iter()
+            .map(|l| {
+                let c = crate::results::color_of(l).unwrap_or_else(|| panic!("{l} has no colour"));
+                (c.0, c.1, c.2)
+            })
+            .collect();
+        let mut distinct = colours.clone();
+        distinct.sort();
+        distinct.dedup();
+        assert_eq!(distinct.len(), labels.len(), "{colours:?}");
+        assert!(crate::results::color_of("seed 3").is_none());
+    }
+
     /// The TD-MPC2 authors' SAC on walker-stand: rows `100000,209.7,3`, `100000,424.5,2`, `100000,390.1,1` (341.4
     /// on average, the "341 at 100k"). Their steps are environment steps: the mean lands at 100k, not 200k.
     #[test]

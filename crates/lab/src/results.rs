@@ -218,7 +218,7 @@ impl Curve {
     }
 }
 
-/// matplotlib's tab10: enough for the report's plots (three variants and four anchors) without reusing a colour.
+/// matplotlib's tab10, by position, for the curves [`color_of`] has no colour for.
 const COLORS: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
@@ -231,6 +231,33 @@ const COLORS: [RGBColor; 10] = [
     RGBColor(188, 189, 34),
     RGBColor(23, 190, 207),
 ];
+
+/// The fixed colour of a variant or published curve, so that one name has one colour in every plot of every
+/// experiment and report (tab20: a dark shade for an arm, the light one for its normaliser variant); None for a
+/// label not in the table (a seed, a benchmark's series), which takes the plot's palette by position.
+pub fn color_of(label: &str) -> Option<RGBColor> {
+    Some(match label {
+        "ppo-pretrained" | "ppo" => RGBColor(31, 119, 180),
+        "ppo-pretrained-fresh-norm" => RGBColor(174, 199, 232),
+        "ppo-random" | "random-gaussian" => RGBColor(255, 127, 14),
+        "ppo-random-pretrained-norm" | "random-uniform" => RGBColor(255, 187, 120),
+        "ppo-mlp" => RGBColor(44, 160, 44),
+        "sac-pretrained" | "ddpg" => RGBColor(214, 39, 40),
+        "sac-pretrained-fresh-norm" => RGBColor(255, 152, 150),
+        "sac-random" => RGBColor(148, 103, 189),
+        "sac-mlp" => RGBColor(140, 86, 75),
+        "sac-mlp-norm" => RGBColor(196, 156, 148),
+        "sb3-sac" => RGBColor(227, 119, 194),
+        "tdmpc2" | "TD-MPC2 (bsp)" => RGBColor(23, 190, 207),
+        "TD-MPC2 (published)" | "TD-MPC2 (authors, mean and range over seeds)" => {
+            RGBColor(127, 127, 127)
+        }
+        "SAC (published)" => RGBColor(188, 189, 34),
+        "URLB ICM, 100k fine-tuning" => RGBColor(199, 199, 199),
+        "URLB CIC, 100k fine-tuning" => RGBColor(219, 219, 141),
+        _ => return None,
+    })
+}
 
 fn draw<DB: DrawingBackend>(
     root: DrawingArea<DB, plotters::coord::Shift>,
@@ -281,7 +308,7 @@ where
         })
         .draw()?;
     for (i, c) in curves.iter().enumerate() {
-        let color = COLORS[i % COLORS.len()];
+        let color = color_of(&c.label).unwrap_or(COLORS[i % COLORS.len()]);
         if c.points.len() > 1 {
             let mut band: Vec<(f64, f64)> = c.points.iter().map(|p| (p.0, p.3)).collect();
             band.extend(c.points.iter().rev().map(|p| (p.0, p.2)));
