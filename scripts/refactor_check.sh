@@ -154,6 +154,9 @@ def content(p, side):
     return data
 files = sorted({p.relative_to(base) for p in base.rglob("*") if p.is_file()}
                | {p.relative_to(new) for p in new.rglob("*") if p.is_file()})
+# TensorBoard's event files are written from metrics.jsonl and eval.csv (compared above and below), clock fields
+# included, so they differ from run to run wherever the metrics' wall-clock fields do.
+files = sorted(f for f in files if not (f.parts[-2:-1] == ("tb",) and f.name.startswith("events.out.tfevents")))
 bad = []
 for rel in files:
     a, b = base / rel, new / rel

@@ -708,6 +708,7 @@ fn run<A: Agent>(
                 last: last.clone(),
             };
             save_step(&ppo, out, &progress, opts.keep)?;
+            export_tensorboard(out)?;
             on_event(Event::Checkpoint { step: ppo.steps() });
             last_checkpoint = std::time::Instant::now();
             if stop {
@@ -726,5 +727,13 @@ fn run<A: Agent>(
             .as_bytes(),
     )
     .map_err(|e| io(&fpath, e))?;
+    export_tensorboard(out)?;
     Ok(last)
+}
+
+/// `tb/events.out.tfevents.bsp` from the run's metrics and evaluations ([`bsp_core::tfevents`]).
+fn export_tensorboard(out: &Path) -> Result<(), AgentError> {
+    bsp_core::tfevents::export_run(out)
+        .map(|_| ())
+        .map_err(|e| io(&out.join(bsp_core::tfevents::EVENTS_FILE), e))
 }

@@ -472,9 +472,20 @@ fn train_writes_a_run_directory_and_refuses_unknown_keys() {
         "final_eval.json",
         "checkpoints/final/model.safetensors",
         "checkpoints/final/normalizer.json",
+        "tb/events.out.tfevents.bsp",
     ] {
         assert!(out.join(f).exists(), "{f} missing");
     }
+    // TensorBoard's file is written from the logs: the same bytes again from the same logs.
+    let tb = std::fs::read(out.join("tb/events.out.tfevents.bsp")).unwrap();
+    assert!(
+        tb.windows(b"brain.Event:2".len())
+            .any(|w| w == b"brain.Event:2")
+    );
+    assert!(
+        tb.windows(b"eval/mean_return".len())
+            .any(|w| w == b"eval/mean_return")
+    );
     let metrics = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
     let first: serde_json::Value = serde_json::from_str(metrics.lines().next().unwrap()).unwrap();
     for key in [

@@ -7,6 +7,7 @@ pub mod memory;
 pub mod normalize;
 pub mod rng;
 pub mod rundir;
+pub mod tfevents;
 
 pub use error::CoreError;
 pub use fs::write_atomic;

@@ -113,6 +113,12 @@ pub fn train(
     trainer
         .normalizer
         .save(&checkpoint.join("normalizer.json"))?;
+    bsp_core::tfevents::export_run(out).map_err(|e| {
+        file(
+            &out.join(bsp_core::tfevents::EVENTS_FILE),
+            format!("cannot write: {e}"),
+        )
+    })?;
     Ok(Finished {
         last,
         metrics: mpath,

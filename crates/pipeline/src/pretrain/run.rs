@@ -103,6 +103,9 @@ pub fn run(
             let dpt = out.join("dpt");
             bsp_nn::checkpoint::save(p.dpt(), &p.dpt_config, &dpt)?;
             p.normalizer().save(&dpt.join("normalizer.json"))?;
+            // TensorBoard's view of metrics.jsonl, as of this checkpoint.
+            bsp_core::tfevents::export_run(out)
+                .map_err(|e| io(&out.join(bsp_core::tfevents::EVENTS_FILE), e))?;
         }
         on_event(Event::Round(&m));
         if stop && p.round < p.cfg.rounds {
