@@ -143,6 +143,76 @@ fn png_order(p: &Path) -> (String, usize, String) {
     }
 }
 
+/// The published results at 100k environment steps beside this report's best variant there, one row per task that
+/// has anchors: `[task, ours (variant, IQM [CI], seeds), TD-MPC2, SAC, URLB ICM, URLB CIC]` (a published number
+/// is the authors' mean over seeds at step 100000; `-` where there is none).
+fn published_at_100k(entries: &[Entry]) -> Result<Vec<[String; 6]>> {
+    let published: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(anchors_dir().join("published.json"))
+            .context("anchors/published.json")?,
+    )?;
+    let mut tasks: Vec<&str> = entries.iter().map(|e| e.task.as_str()).collect();
+    tasks.sort_by_key(|t| (task_rank(t), t.to_string()));
+    tasks.dedup();
+    let mut rows = Vec::new();
+    for task in tasks {
+        let anchor = |name: &str| -> Result<String> {
+            let path = anchors_dir()
+                .join("tdmpc2-results")
+                .join(name)
+                .join(format!("{task}.csv"));
+            if !path.exists() {
+                return Ok("-".into());
+            }
+            Ok(anchor_curve(&path)?
+                .iter()
+                .find(|p| p.0 == 100_000.0)
+                .map_or("-".into(), |p| format!("{:.1}", p.1)))
+        };
+        let (tdmpc2, sac) = (anchor("tdmpc2")?, anchor("sac")?);
+        if tdmpc2 == "-" && sac == "-" {
+            continue;
+        }
+        // Each variant's first evaluation at or past 100k (PPO's rollouts end at 100,352); the best IQM.
+        let mut variants: Vec<&str> = entries
+            .iter()
+            .filter(|e| e.task == task)
+            .map(|e| e.variant.as_str())
+            .collect();
+        variants.sort();
+        variants.dedup();
+        let best = variants
+            .iter()
+            .filter_map(|v| {
+                entries
+                    .iter()
+                    .filter(|e| e.task == task && e.variant == *v && e.step >= 100_000)
+                    .min_by_key(|e| e.step)
+            })
+            .max_by(|a, b| a.iqm.total_cmp(&b.iqm));
+        let ours = best.map_or("-".into(), |e| {
+            format!(
+                "{} {:.1} [{:.1}, {:.1}] ({} seeds)",
+                e.variant, e.iqm, e.ci95[0], e.ci95[1], e.seeds
+            )
+        });
+        let urlb = |k: &str| {
+            published["urlb"][task][k]
+                .as_f64()
+                .map_or("-".into(), |v| format!("{v:.0}"))
+        };
+        rows.push([
+            task.to_string(),
+            ours,
+            tdmpc2,
+            sac,
+            urlb("icm"),
+            urlb("cic"),
+        ]);
+    }
+    Ok(rows)
+}
+
 /// Draws `report_<task>.png/svg` for every task with anchors; returns their stems' file names.
 fn anchor_plots(dir: &Path, entries: &[Entry]) -> Result<Vec<String>> {
     let published: serde_json::Value = serde_json::from_str(
@@ -318,7 +388,32 @@ pub fn run(args: ReportArgs) -> Result<()> {
             joined.join("; ")
         ));
     }
-    md.push_str(&format!("\nIQM over seeds with 95% bootstrap intervals (from `summary.json`).\n\n## Plots\n\n{anchors_text}\n\n"));
+    md.push_str("\nIQM over seeds with 95% bootstrap intervals (from `summary.json`).\n");
+    let beside = published_at_100k(&summary.entries)?;
+    let beside_header = [
+        "task",
+        "best here at 100k",
+        "TD-MPC2 (published)",
+        "SAC (TD-MPC2 authors)",
+        "URLB ICM",
+        "URLB CIC",
+    ];
+    if !beside.is_empty() {
+        md.push_str(&format!(
+            "\n## Beside the published results at 100k environment steps\n\n| {} |\n|{}|\n",
+            beside_header.join(" | "),
+            beside_header
+                .iter()
+                .map(|_| "---")
+                .collect::<Vec<_>>()
+                .join("|")
+        ));
+        for r in &beside {
+            md.push_str(&format!("| {} |\n", r.join(" | ")));
+        }
+        md.push_str("\nPublished: the authors' mean over seeds at step 100,000 (their CSVs count environment steps); URLB's after 2M reward-free steps and 100k of DDPG fine-tuning.\n");
+    }
+    md.push_str(&format!("\n## Plots\n\n{anchors_text}\n\n"));
     for p in &pngs {
         let name = p.file_name().unwrap_or_default().to_string_lossy();
         md.push_str(&format!("![{name}]({name})\n\n"));
@@ -354,7 +449,7 @@ pub fn run(args: ReportArgs) -> Result<()> {
         html.push_str("</tr>");
     }
     html.push_str(&format!(
-        "</table>{}<p>IQM over seeds with 95% bootstrap intervals.</p><h2>Plots</h2><p>{}</p>",
+        "</table>{}<p>IQM over seeds with 95% bootstrap intervals.</p>{}<h2>Plots</h2><p>{}</p>",
         if joined.is_empty() {
             String::new()
         } else {
@@ -362,6 +457,26 @@ pub fn run(args: ReportArgs) -> Result<()> {
                 "<p>Joined from other experiments: {}.</p>",
                 inline_code(&joined.join("; "))
             )
+        },
+        if beside.is_empty() {
+            String::new()
+        } else {
+            let mut t = String::from(
+                "<h2>Beside the published results at 100k environment steps</h2><table><tr>",
+            );
+            for h in beside_header {
+                t.push_str(&format!("<th>{}</th>", escape(h)));
+            }
+            t.push_str("</tr>");
+            for r in &beside {
+                t.push_str("<tr>");
+                for c in r {
+                    t.push_str(&format!("<td>{}</td>", escape(c)));
+                }
+                t.push_str("</tr>");
+            }
+            t.push_str("</table><p>Published: the authors' mean over seeds at step 100,000 (their CSVs count environment steps); URLB's after 2M reward-free steps and 100k of DDPG fine-tuning.</p>");
+            t
         },
         inline_code(anchors_text)
     ));
@@ -511,7 +626,11 @@ mod tests {
             &a,
             "finetune-walker",
             "bsp experiment finetune-walker",
-            &[e("sac-mlp", 0, 10.0), e("sac-mlp", 50_000, 500.0)],
+            &[
+                e("sac-mlp", 0, 10.0),
+                e("sac-mlp", 50_000, 500.0),
+                e("sac-mlp", 100_000, 900.0),
+            ],
         )
         .unwrap();
         write_summary(
@@ -534,6 +653,14 @@ mod tests {
         );
         assert!(md.contains("Joined from other experiments: `tdmpc2-walker`"));
         assert!(a.join("report_walker-stand.png").exists());
+        // Beside the published numbers at 100k: the best variant there (sac-mlp: IQM of 900, 901, 902) and the
+        // TD-MPC2 authors' means at step 100,000 (TD-MPC2 981.2, their SAC 341.4 on walker-stand).
+        assert!(
+            md.contains("| walker-stand | sac-mlp 901.0 [900.0, 902.0] (3 seeds) | 981.2 | 341.4 | 868 | 968 |"),
+            "{md}"
+        );
+        let html = std::fs::read_to_string(a.join("report.html")).unwrap();
+        assert!(html.contains("<h2>Beside the published results at 100k environment steps</h2>"));
         let _ = std::fs::remove_dir_all(&root);
     }
 
