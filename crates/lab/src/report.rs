@@ -114,6 +114,26 @@ fn inline_code(s: &str) -> String {
     out
 }
 
+/// The tasks of `entries`, in registry order.
+fn tasks_in_order(entries: &[Entry]) -> Vec<&str> {
+    let mut tasks: Vec<&str> = entries.iter().map(|e| e.task.as_str()).collect();
+    tasks.sort_by_key(|t| (task_rank(t), t.to_string()));
+    tasks.dedup();
+    tasks
+}
+
+/// The variants of `entries` on `task`, sorted by name.
+fn variants_of<'a>(entries: &'a [Entry], task: &str) -> Vec<&'a str> {
+    let mut variants: Vec<&str> = entries
+        .iter()
+        .filter(|e| e.task == task)
+        .map(|e| e.variant.as_str())
+        .collect();
+    variants.sort();
+    variants.dedup();
+    variants
+}
+
 /// A task's place in the registry (walker stand, walk, run, humanoid ..., cheetah), the order a reader expects;
 /// names that are no task come after them.
 fn task_rank(name: &str) -> usize {
@@ -151,9 +171,7 @@ fn published_at_100k(entries: &[Entry]) -> Result<Vec<[String; 6]>> {
         &std::fs::read_to_string(anchors_dir().join("published.json"))
             .context("anchors/published.json")?,
     )?;
-    let mut tasks: Vec<&str> = entries.iter().map(|e| e.task.as_str()).collect();
-    tasks.sort_by_key(|t| (task_rank(t), t.to_string()));
-    tasks.dedup();
+    let tasks = tasks_in_order(entries);
     let mut rows = Vec::new();
     for task in tasks {
         let anchor = |name: &str| -> Result<String> {
@@ -174,13 +192,7 @@ fn published_at_100k(entries: &[Entry]) -> Result<Vec<[String; 6]>> {
             continue;
         }
         // Each variant's first evaluation at or past 100k (PPO's rollouts end at 100,352); the best IQM.
-        let mut variants: Vec<&str> = entries
-            .iter()
-            .filter(|e| e.task == task)
-            .map(|e| e.variant.as_str())
-            .collect();
-        variants.sort();
-        variants.dedup();
+        let variants = variants_of(entries, task);
         let best = variants
             .iter()
             .filter_map(|v| {
@@ -219,9 +231,7 @@ fn anchor_plots(dir: &Path, entries: &[Entry]) -> Result<Vec<String>> {
         &std::fs::read_to_string(anchors_dir().join("published.json"))
             .context("anchors/published.json")?,
     )?;
-    let mut tasks: Vec<&str> = entries.iter().map(|e| e.task.as_str()).collect();
-    tasks.sort_by_key(|t| (task_rank(t), t.to_string()));
-    tasks.dedup();
+    let tasks = tasks_in_order(entries);
     let mut out = Vec::new();
     for task in tasks {
         let tdmpc = anchors_dir()
@@ -230,13 +240,7 @@ fn anchor_plots(dir: &Path, entries: &[Entry]) -> Result<Vec<String>> {
         if !tdmpc.exists() {
             continue;
         }
-        let mut variants: Vec<&str> = entries
-            .iter()
-            .filter(|e| e.task == task)
-            .map(|e| e.variant.as_str())
-            .collect();
-        variants.sort();
-        variants.dedup();
+        let variants = variants_of(entries, task);
         let mut curves: Vec<Curve> = variants
             .iter()
             .map(|v| {
