@@ -163,22 +163,31 @@ fn png_order(p: &Path) -> (String, usize, String) {
     }
 }
 
+/// `anchors/published.json`: the published numbers that are not curves (URLB's).
+fn published() -> Result<serde_json::Value> {
+    Ok(serde_json::from_str(
+        &std::fs::read_to_string(anchors_dir().join("published.json"))
+            .context("anchors/published.json")?,
+    )?)
+}
+
+/// The TD-MPC2 authors' per-seed CSV of agent `name` (`tdmpc2`, `sac`) on `task`.
+fn anchor_csv(name: &str, task: &str) -> PathBuf {
+    anchors_dir()
+        .join("tdmpc2-results")
+        .join(name)
+        .join(format!("{task}.csv"))
+}
+
 /// The published results at 100k environment steps beside this report's best variant there, one row per task that
 /// has anchors: `[task, ours (variant, IQM [CI], seeds), TD-MPC2, SAC, URLB ICM, URLB CIC]` (a published number
 /// is the authors' mean over seeds at step 100000; `-` where there is none).
-fn published_at_100k(entries: &[Entry]) -> Result<Vec<[String; 6]>> {
-    let published: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(anchors_dir().join("published.json"))
-            .context("anchors/published.json")?,
-    )?;
+fn published_at_100k(entries: &[Entry], published: &serde_json::Value) -> Result<Vec<[String; 6]>> {
     let tasks = tasks_in_order(entries);
     let mut rows = Vec::new();
     for task in tasks {
         let anchor = |name: &str| -> Result<String> {
-            let path = anchors_dir()
-                .join("tdmpc2-results")
-                .join(name)
-                .join(format!("{task}.csv"));
+            let path = anchor_csv(name, task);
             if !path.exists() {
                 return Ok("-".into());
             }
@@ -226,18 +235,15 @@ fn published_at_100k(entries: &[Entry]) -> Result<Vec<[String; 6]>> {
 }
 
 /// Draws `report_<task>.png/svg` for every task with anchors; returns their stems' file names.
-fn anchor_plots(dir: &Path, entries: &[Entry]) -> Result<Vec<String>> {
-    let published: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(anchors_dir().join("published.json"))
-            .context("anchors/published.json")?,
-    )?;
+fn anchor_plots(
+    dir: &Path,
+    entries: &[Entry],
+    published: &serde_json::Value,
+) -> Result<Vec<String>> {
     let tasks = tasks_in_order(entries);
     let mut out = Vec::new();
     for task in tasks {
-        let tdmpc = anchors_dir()
-            .join("tdmpc2-results/tdmpc2")
-            .join(format!("{task}.csv"));
-        if !tdmpc.exists() {
+        if !anchor_csv("tdmpc2", task).exists() {
             continue;
         }
         let variants = variants_of(entries, task);
@@ -260,12 +266,7 @@ fn anchor_plots(dir: &Path, entries: &[Entry]) -> Result<Vec<String>> {
             ("tdmpc2", "TD-MPC2 (published)"),
             ("sac", "SAC (published)"),
         ] {
-            let c = anchor_curve(
-                &anchors_dir()
-                    .join("tdmpc2-results")
-                    .join(name)
-                    .join(format!("{task}.csv")),
-            )?;
+            let c = anchor_curve(&anchor_csv(name, task))?;
             // Up to the first published point at or past the experiment's last step.
             let cut = c
                 .iter()
@@ -314,7 +315,8 @@ pub fn run(args: ReportArgs) -> Result<()> {
         );
     }
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    let anchor_stems = anchor_plots(&out, &summary.entries)?;
+    let published = published()?;
+    let anchor_stems = anchor_plots(&out, &summary.entries, &published)?;
     let mut pngs: Vec<PathBuf> = std::fs::read_dir(&out)?
         .flatten()
         .map(|e| e.path())
@@ -393,7 +395,7 @@ pub fn run(args: ReportArgs) -> Result<()> {
         ));
     }
     md.push_str("\nIQM over seeds with 95% bootstrap intervals (from `summary.json`).\n");
-    let beside = published_at_100k(&summary.entries)?;
+    let beside = published_at_100k(&summary.entries, &published)?;
     let beside_header = [
         "task",
         "best here at 100k",
