@@ -55,11 +55,11 @@ pub fn run(args: PretrainArgs) -> Result<()> {
     let (cfg, out, resume) = match &args.resume {
         Some(dir) => (None, dir.clone(), true),
         None => {
-            let mut sets = match &args.auto_config {
-                Some(f) => bsp_pipeline::probe::preset_sets(f, "pretrain")?,
-                None => Vec::new(),
-            };
-            sets.extend(args.sets.iter().cloned());
+            let sets = bsp_pipeline::probe::with_auto_config(
+                args.auto_config.as_deref(),
+                "pretrain",
+                &args.sets,
+            )?;
             let cfg = resolve(
                 args.body.as_deref().unwrap_or("walker"),
                 args.algo.unwrap_or(Algo::Ppo).into(),

@@ -154,8 +154,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     bsp_pipeline::finetune::refuse_flag_keys(&args.sets, &[("env.task", "--task")])?;
     let mut sets = vec![format!("env.task={:?}", args.task)];
-    sets.extend(auto_config_sets(args.auto_config.as_deref(), args.algo)?);
-    sets.extend(args.sets.iter().cloned());
+    sets.extend(auto_config_sets(
+        args.auto_config.as_deref(),
+        args.algo,
+        &args.sets,
+    )?);
     let (preset, label) = match args.algo {
         Algo::Ppo => (bsp_agents::config::preset(&args.task), "ppo"),
         Algo::Sac => (bsp_agents::sac::preset(&args.task), "sac"),
@@ -178,12 +181,16 @@ pub fn run(args: TrainArgs) -> Result<()> {
     train_into(cfg, &out, &opts, args.run.log(), label)
 }
 
-/// The `--auto-config FILE` settings for `algo` (none without the flag): the preset's `[train-ppo]` or
-/// `[train-sac]` table.
-fn auto_config_sets(file: Option<&std::path::Path>, algo: Algo) -> Result<Vec<String>> {
-    let Some(file) = file else {
-        return Ok(Vec::new());
-    };
+/// `sets` with `--auto-config FILE`'s settings for `algo` in front (the preset's `[train-ppo]` or `[train-sac]`
+/// table; nothing without the flag).
+fn auto_config_sets(
+    file: Option<&std::path::Path>,
+    algo: Algo,
+    sets: &[String],
+) -> Result<Vec<String>> {
+    if file.is_none() {
+        return Ok(sets.to_vec());
+    }
     let table = match algo {
         Algo::Ppo => "train-ppo",
         Algo::Sac => "train-sac",
@@ -191,7 +198,7 @@ fn auto_config_sets(file: Option<&std::path::Path>, algo: Algo) -> Result<Vec<St
             "--auto-config: the probe derives no TD-MPC2 settings (its rules cover PPO, SAC and pretraining)"
         ),
     };
-    Ok(bsp_pipeline::probe::preset_sets(file, table)?)
+    Ok(bsp_pipeline::probe::with_auto_config(file, table, sets)?)
 }
 
 #[derive(Args)]
@@ -242,8 +249,7 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         .as_deref()
         .expect("clap requires --init without --resume");
     bsp_pipeline::finetune::check_init(init)?;
-    let mut all = auto_config_sets(args.auto_config.as_deref(), args.algo)?;
-    all.extend(args.sets.iter().cloned());
+    let all = auto_config_sets(args.auto_config.as_deref(), args.algo, &args.sets)?;
     let (task, config, sets) = (&args.task, args.config.as_deref(), &all);
     let (cfg, algo) = match args.algo {
         Algo::Ppo => (

@@ -391,6 +391,21 @@ pub fn preset_sets(path: &std::path::Path, table: &str) -> Result<Vec<String>, P
     Ok(t.iter().map(|(k, v)| format!("{k}={v}")).collect())
 }
 
+/// A command's `--set`s with `--auto-config FILE` in front: the preset's table `table` (none without a file), then
+/// `sets`, so the command's own `--set`s win.
+pub fn with_auto_config(
+    file: Option<&std::path::Path>,
+    table: &str,
+    sets: &[String],
+) -> Result<Vec<String>, PipelineError> {
+    let mut all = match file {
+        Some(f) => preset_sets(f, table)?,
+        None => Vec::new(),
+    };
+    all.extend(sets.iter().cloned());
+    Ok(all)
+}
+
 #[cfg(test)]
 mod tests {
     use super::rules::*;
