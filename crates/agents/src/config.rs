@@ -300,7 +300,7 @@ impl RunConfig {
     pub fn memory_needs(&self) -> Result<Vec<bsp_core::memory::Need>, AgentError> {
         use bsp_core::memory::Need;
         let (body, _) = self.env.tasks()?;
-        let ds = body.obs_dim() as f64;
+        let ds = self.env.obs_dim()? as f64;
         let da = body.act_dim() as f64;
         let p = &self.ppo;
         let rows = (p.n_envs * p.n_steps) as f64;

@@ -292,6 +292,19 @@ pub fn check_pretrained(
         next_state_residual: p.config.next_state_residual,
         ..want.clone()
     };
+    if p.config.act_dim == da && p.config.obs_dim.abs_diff(ds) == 1 {
+        let (was, now) = if p.config.obs_dim > ds {
+            ("true", "false")
+        } else {
+            ("false", "true")
+        };
+        return Err(AgentError::Config(format!(
+            "{}: this DPT reads {} observation values and {task} gives {ds}: it was pretrained with \
+             env.reward_in_obs = {was} (the full-observation ablation's reward feature) and this run has {now}; \
+             fine-tune with the same setting (--set env.reward_in_obs={was})",
+            p.source, p.config.obs_dim
+        )));
+    }
     if (p.config.obs_dim, p.config.act_dim) != (ds, da) {
         let body_of = |o: usize, a: usize| {
             bsp_env::Body::ALL

@@ -71,7 +71,8 @@ impl RunStats for SacStats {
             .episodic_return
             .map_or("-".into(), |r| format!("{r:.1}"));
         format!(
-            "iteration {} step {} return {ret} sps {:.0} critic {:.4} actor {:.3} alpha {:.4} q {:.2} entropy {:.3}",
+            "iteration {} step {} return {ret} sps {:.0} critic {:.4} actor {:.3} alpha {:.4} q {:.2} entropy {:.3} \
+             saturation {:.3}",
             self.update,
             self.step,
             self.sps,
@@ -79,7 +80,8 @@ impl RunStats for SacStats {
             self.actor_loss,
             self.alpha,
             self.q_mean,
-            self.entropy
+            self.entropy,
+            self.action_saturation
         )
     }
 }

@@ -24,6 +24,7 @@ use crate::error::AgentError;
 use crate::flat::FlatNet;
 use crate::history::{History, WindowBatchHost};
 use crate::nets::{Activation, DptActor};
+use crate::policy::{Clip, LogStdBounds};
 use crate::ppo::{EvalEpisodes, EvalResult, Pretrained, push_running};
 use crate::qnet::{Acts, Net};
 use bsp_core::{ObsNormalizer, RandomState, derive_seed};
@@ -34,11 +35,18 @@ use bsp_nn::host::dpt::{HostDpt, Windows, Workspace};
 use std::path::Path;
 use std::time::Instant;
 
-/// `algo = "sac"`: the key that makes a configuration file a SAC run's (`bsp train --resume` reads it).
+/// `algo = "sac"` or `"ddpg"`: the key that makes a configuration file an off-policy run's (`bsp train --resume`
+/// reads it), and which of the two it is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SacAlgo {
     Sac,
+    /// DDPG as Stable-Baselines3 has it (its TD3 with one critic, no target-policy noise and no policy delay): a
+    /// deterministic `tanh` actor with a target copy, Gaussian exploration noise of std `sac.action_noise` on the
+    /// action in [-1, 1] (clipped back into it), one critic trained on `mean((Q - y)^2)` with
+    /// `y = r + gamma (1 - terminal) Q'(s', mu'(s'))`, then the actor on `-mean Q(s, mu(s))`, then both targets by
+    /// `tau`. The spec's fine-tuning algorithm of 5.2.
+    Ddpg,
 }
 
 /// A SAC run (`bsp train --algo sac`, `bsp finetune --algo sac`).
@@ -99,9 +107,17 @@ pub struct SacConfig {
     /// The DPT actor needs it (its backbone reads normalised states).
     pub obs_norm: bool,
     pub obs_clip: f64,
-    /// The actor's log-std is clamped to [log_std_min, log_std_max] (SB3: -20, 2).
+    /// The actor's log-std is kept in [log_std_min, log_std_max] (SB3: -20, 2) by `log_std_clip`.
     pub log_std_min: f64,
     pub log_std_max: f64,
+    /// `hard` (SB3's clamp, the default; no gradient outside the bounds) or `soft` (CleanRL's SAC and spec 4.5:
+    /// `min + (max - min) (tanh(raw) + 1) / 2`, a gradient everywhere).
+    #[serde(skip_serializing_if = "is_hard")]
+    pub log_std_clip: Clip,
+    /// DDPG only: the std of the Gaussian exploration noise on the action in [-1, 1] (None: 0.1, the
+    /// `NormalActionNoise(sigma=0.1)` of SB3's DDPG examples).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub action_noise: Option<f64>,
     pub adam_eps: f64,
     /// Transitions per logged iteration (one line of metrics.jsonl; checkpoints fall between iterations).
     pub log_every: usize,
@@ -130,12 +146,21 @@ impl Default for SacConfig {
             obs_clip: 10.0,
             log_std_min: -20.0,
             log_std_max: 2.0,
+            log_std_clip: Clip::Hard,
+            action_noise: None,
             adam_eps: 1e-8,
             log_every: 1000,
             threads: 2,
         }
     }
 }
+
+fn is_hard(c: &Clip) -> bool {
+    *c == Clip::Hard
+}
+
+/// DDPG's exploration noise when `sac.action_noise` is not set.
+pub const DDPG_NOISE: f64 = 0.1;
 
 /// The SAC preset of a task (`configs/sac/<task>.toml`).
 pub fn preset(task: &str) -> Option<&'static str> {
@@ -147,11 +172,22 @@ pub fn preset(task: &str) -> Option<&'static str> {
     }
 }
 
-/// Whether TOML text is a SAC configuration (its `algo` key says "sac").
+/// The DDPG preset of a task (`configs/ddpg/<task>.toml`; `bsp train --algo ddpg`).
+pub fn ddpg_preset(task: &str) -> Option<&'static str> {
+    match task {
+        "walker-stand" => Some(include_str!("../../../configs/ddpg/walker-stand.toml")),
+        _ => None,
+    }
+}
+
+/// Whether TOML text is an off-policy configuration of this module (its `algo` key says "sac" or "ddpg").
 pub fn is_sac(text: &str) -> bool {
     toml::from_str::<toml::Table>(text)
         .ok()
-        .and_then(|t| t.get("algo").and_then(|v| v.as_str().map(|s| s == "sac")))
+        .and_then(|t| {
+            t.get("algo")
+                .and_then(|v| v.as_str().map(|s| s == "sac" || s == "ddpg"))
+        })
         .unwrap_or(false)
 }
 
@@ -166,6 +202,11 @@ impl SacRunConfig {
 
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("config serialises")
+    }
+
+    /// Whether this is a DDPG run (`algo = "ddpg"`).
+    pub fn is_ddpg(&self) -> bool {
+        self.algo == SacAlgo::Ddpg
     }
 
     /// Decisions (vector steps x envs) the run makes.
@@ -186,7 +227,7 @@ impl SacRunConfig {
     pub fn memory_needs(&self) -> Result<Vec<bsp_core::memory::Need>, AgentError> {
         use bsp_core::memory::Need;
         let (body, _) = self.env.tasks()?;
-        let (ds, da) = (body.obs_dim() as f64, body.act_dim() as f64);
+        let (ds, da) = (self.env.obs_dim()? as f64, body.act_dim() as f64);
         let rows = self.sac.buffer_size.min(self.transitions()) as f64;
         let f = self.feat_dim() as f64;
         Ok(vec![Need {
@@ -229,6 +270,23 @@ impl SacRunConfig {
                 "sac.log_std_min ({}) must be below sac.log_std_max ({})",
                 s.log_std_min, s.log_std_max
             )));
+        }
+        match (self.algo, s.action_noise) {
+            (SacAlgo::Sac, Some(_)) => {
+                return Err(AgentError::Config(
+                    "sac.action_noise is DDPG's exploration noise (algo = \"ddpg\"); SAC samples its own".into(),
+                ));
+            }
+            (SacAlgo::Ddpg, Some(n)) => {
+                crate::config::require_nonnegative(&[("sac.action_noise", n)])?
+            }
+            _ => {}
+        }
+        if self.is_ddpg() && s.log_std_clip != Clip::Hard {
+            return Err(AgentError::Config(
+                "sac.log_std_clip: DDPG's actor is deterministic and has no log-std (leave it out)"
+                    .into(),
+            ));
         }
         if let Some(t) = s.target_entropy
             && !t.is_finite()
@@ -416,6 +474,11 @@ pub struct SacStats {
     /// -mean log-prob of the sampled actions.
     pub entropy: f64,
     pub log_std_mean: f64,
+    /// Share of the policy's deterministic action components (`tanh` of the mean) on the batches' states with
+    /// `|a| >= 0.99`: spec 5.2's divergence signal.
+    pub action_saturation: f64,
+    /// L2 norm of the actor loss's gradient in the actor's parameters.
+    pub actor_grad_norm: f64,
     pub collect_seconds: f64,
     pub update_seconds: f64,
 }
@@ -430,6 +493,8 @@ pub struct StepInfo {
     pub q_mean: f64,
     pub entropy: f64,
     pub log_std_mean: f64,
+    pub action_saturation: f64,
+    pub actor_grad_norm: f64,
 }
 
 /// A sampled batch, ready for [`Sac::update_on`]: the actor's inputs (`[B, feat + obs]`), the critics' state part
@@ -500,6 +565,8 @@ impl Features {
 pub struct Sac {
     pub cfg: SacRunConfig,
     pub actor: Net,
+    /// DDPG's target actor (None for SAC).
+    pub actor_target: Option<Net>,
     pub q: [Net; 2],
     pub q_target: [Net; 2],
     opt_actor: BlockAdam,
@@ -535,33 +602,48 @@ const LOG_2PI: f64 = 1.837_877_066_409_345_5;
 const SQUASH_EPS: f32 = 1e-6;
 
 /// The squashed sample of actor outputs `out` (`[B, 2A]`: means, then raw log-stds) with noise `eps`: actions
-/// `tanh(mu + std eps)`, their log-probs, and what the backward needs (`std`, whether each log-std was clamped).
+/// `tanh(mu + std eps)`, their log-probs, and what the backward needs (`std`, whether each log-std was clamped, the
+/// derivative of the clipped log-std in the raw output).
 pub struct Squashed {
     pub actions: Vec<f32>,
     pub log_prob: Vec<f32>,
     pub std: Vec<f32>,
     pub clamped: Vec<bool>,
+    /// `d log_std / d raw`: 1 for the hard clamp (0 where `clamped`), the soft clip's `(max - min) (1 - tanh^2) / 2`.
+    pub dls: Vec<f32>,
     pub log_std_mean: f64,
 }
 
-/// [`Squashed`] for `out` `[B, 2A]` and noise `eps` `[B, A]` (None: the mean action, log-probs 0).
-pub fn squash(out: &[f32], eps: Option<&[f32]>, da: usize, log_std: (f64, f64)) -> Squashed {
+/// [`Squashed`] for `out` `[B, 2A]` and noise `eps` `[B, A]` (None: the mean action, log-probs 0), the log-std
+/// kept in `bounds` by its clip.
+pub fn squash(out: &[f32], eps: Option<&[f32]>, da: usize, bounds: LogStdBounds) -> Squashed {
     let b = out.len() / (2 * da);
     let mut s = Squashed {
         actions: vec![0.0; b * da],
         log_prob: vec![0.0; b],
         std: vec![0.0; b * da],
         clamped: vec![false; b * da],
+        dls: vec![1.0; b * da],
         log_std_mean: 0.0,
     };
+    let (lo, hi) = (bounds.min, bounds.max);
     let mut ls_sum = 0.0;
     for r in 0..b {
         let mut lp = 0.0f64;
         for j in 0..da {
             let mu = out[r * 2 * da + j];
             let raw = out[r * 2 * da + da + j] as f64;
-            let ls = raw.clamp(log_std.0, log_std.1);
-            s.clamped[r * da + j] = raw < log_std.0 || raw > log_std.1;
+            let ls = match bounds.clip {
+                Clip::Hard => {
+                    s.clamped[r * da + j] = raw < lo || raw > hi;
+                    raw.clamp(lo, hi)
+                }
+                Clip::Soft => {
+                    let t = raw.tanh();
+                    s.dls[r * da + j] = (0.5 * (hi - lo) * (1.0 - t * t)) as f32;
+                    bounds.soft_clip(raw)
+                }
+            };
             ls_sum += ls;
             let std = ls.exp() as f32;
             s.std[r * da + j] = std;
@@ -580,6 +662,20 @@ pub fn squash(out: &[f32], eps: Option<&[f32]>, da: usize, log_std: (f64, f64)) 
     }
     s.log_std_mean = ls_sum / (b * da).max(1) as f64;
     s
+}
+
+/// L2 norm of `g`.
+fn l2_norm(g: &[f32]) -> f64 {
+    g.iter()
+        .map(|&v| (v as f64) * (v as f64))
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// [`crate::policy::saturation_fraction`] of f32 actions.
+fn saturation(a: &[f32]) -> f64 {
+    let a: Vec<f64> = a.iter().map(|&v| v as f64).collect();
+    crate::policy::saturation_fraction(&a)
 }
 
 /// Runs `a` and `b` on two threads when `parallel`, else one after the other.
@@ -691,15 +787,20 @@ impl Sac {
             }
         };
         let mut init = RandomState::new(derive_seed(cfg.seed, "sac-init", 0));
-        let actor = Net::new(f + ds, &cfg.actor.mlp.hidden, 2 * da, false, &mut init);
+        let out = if cfg.is_ddpg() { da } else { 2 * da };
+        let actor = Net::new(f + ds, &cfg.actor.mlp.hidden, out, false, &mut init);
         let q = [0, 1].map(|_| {
-            Net::new(
-                ds + da,
-                &cfg.critic.hidden,
-                1,
-                s.critic_layer_norm,
-                &mut init,
-            )
+            if s.critic_blocks > 0 {
+                Net::residual(ds + da, cfg.critic.hidden[0], s.critic_blocks, 1, &mut init)
+            } else {
+                Net::new(
+                    ds + da,
+                    &cfg.critic.hidden,
+                    1,
+                    s.critic_layer_norm,
+                    &mut init,
+                )
+            }
         });
         let opt_actor = BlockAdam::new(actor.params.len(), s.adam_eps, 0.0);
         let opt_q = [0, 1].map(|i| BlockAdam::new(q[i].params.len(), s.adam_eps, 0.0));
@@ -710,6 +811,7 @@ impl Sac {
         Ok(Self {
             q_target: q.clone(),
             q,
+            actor_target: cfg.is_ddpg().then(|| actor.clone()),
             actor,
             opt_actor,
             opt_q,
@@ -828,9 +930,17 @@ impl Sac {
         } else {
             let x = concat_rows(&feat, f, &norm, ds);
             let out = self.actor.output(&x);
-            let eps = self.normals(n * da);
-            let lim = (self.cfg.sac.log_std_min, self.cfg.sac.log_std_max);
-            squash(&out, Some(&eps), da, lim).actions
+            if self.cfg.is_ddpg() {
+                let sd = self.cfg.sac.action_noise.unwrap_or(DDPG_NOISE) as f32;
+                let eps = self.normals(n * da);
+                out.iter()
+                    .zip(&eps)
+                    .map(|(o, e)| (o.tanh() + sd * e).clamp(-1.0, 1.0))
+                    .collect()
+            } else {
+                let eps = self.normals(n * da);
+                squash(&out, Some(&eps), da, self.bounds()).actions
+            }
         };
         let applied = self.env_action(&actions);
         let step = self.envs.step(&applied)?;
@@ -914,6 +1024,26 @@ impl Sac {
         }
     }
 
+    /// The log-std bounds and clip of the actor (`sac.log_std_min`, `_max`, `_clip`).
+    pub fn bounds(&self) -> LogStdBounds {
+        let s = &self.cfg.sac;
+        LogStdBounds {
+            min: s.log_std_min,
+            max: s.log_std_max,
+            clip: s.log_std_clip,
+        }
+    }
+
+    /// The deterministic action of actor outputs `out`: `tanh` of the mean (SAC's first half of each row; DDPG's
+    /// whole row).
+    pub fn mean_action(&self, out: &[f32]) -> Vec<f32> {
+        if self.cfg.is_ddpg() {
+            out.iter().map(|v| v.tanh()).collect()
+        } else {
+            squash(out, None, self.act_dim, self.bounds()).actions
+        }
+    }
+
     /// The current temperature.
     pub fn alpha(&self) -> f64 {
         (self.log_alpha as f64).exp()
@@ -952,7 +1082,7 @@ impl Sac {
         let (ds, da) = (self.obs_dim, self.act_dim);
         let bsz = b.rewards.len();
         let s = self.cfg.sac.clone();
-        let lim = (s.log_std_min, s.log_std_max);
+        let lim = self.bounds();
         let par = s.threads > 1;
         let actor = &self.actor;
         let ((acts_pi, pi), nxt) = both(
@@ -1010,6 +1140,12 @@ impl Sac {
         let ((l1, m1, a1), (l2, m2, a2)) =
             both(par, || step_critic(q1, o1), || step_critic(q2, o2));
         let (actor_loss, ga) = self.actor_grad(b, &acts_pi, &pi, eps, alpha, [&a1, &a2]);
+        let actor_grad_norm = l2_norm(&ga);
+        let mean_action: Vec<f32> = acts_pi
+            .out
+            .chunks_exact(2 * da)
+            .flat_map(|row| row[..da].iter().map(|v| v.tanh()))
+            .collect();
         self.opt_actor
             .step(&mut self.actor.params, &ga, s.actor_lr, None);
         for i in 0..2 {
@@ -1024,6 +1160,8 @@ impl Sac {
             q_mean: 0.5 * (m1 + m2),
             entropy: -mean_lp,
             log_std_mean: pi.log_std_mean,
+            action_saturation: saturation(&mean_action),
+            actor_grad_norm,
         };
         if !(info.critic_loss.is_finite() && info.actor_loss.is_finite() && info.alpha.is_finite())
         {
@@ -1094,7 +1232,7 @@ impl Sac {
                 dout[r * 2 * da + da + j] = if pi.clamped[i] {
                     0.0
                 } else {
-                    du * pi.std[i] * eps[i] - k
+                    (du * pi.std[i] * eps[i] - k) * pi.dls[i]
                 };
             }
         }
@@ -1104,11 +1242,113 @@ impl Sac {
         (loss, g)
     }
 
+    /// One DDPG gradient step on `b` (`algo = "ddpg"`; see [`SacAlgo::Ddpg`]): the critic on the target
+    /// `r + gamma (1 - terminal) Q'(s', tanh(mu'(s')))`, then the actor on `-mean Q(s, tanh(mu(s)))` through the
+    /// updated critic, then the target critic and actor by `tau`.
+    pub fn update_ddpg(&mut self, b: &Batch) -> Result<StepInfo, AgentError> {
+        let (ds, da) = (self.obs_dim, self.act_dim);
+        let bsz = b.rewards.len();
+        let s = self.cfg.sac.clone();
+        let target = self
+            .actor_target
+            .as_ref()
+            .expect("a DDPG agent has a target actor");
+        let next_a: Vec<f32> = target
+            .output(&b.next_actor_in)
+            .iter()
+            .map(|v| v.tanh())
+            .collect();
+        let qn = self.q_target[0].output(&concat_rows(&b.next_obs, ds, &next_a, da));
+        let g = s.gamma as f32;
+        let y: Vec<f32> = (0..bsz)
+            .map(|i| b.rewards[i] + (1.0 - b.terminal[i]) * g * qn[i])
+            .collect();
+        // The critic: mean((Q - y)^2) (SB3's F.mse_loss).
+        let xq = concat_rows(&b.obs, ds, &b.actions, da);
+        let mut a = Acts::default();
+        self.q[0].forward(&xq, &mut a);
+        let dq: Vec<f32> = a
+            .out
+            .iter()
+            .zip(&y)
+            .map(|(&q, &t)| 2.0 * (q - t) / bsz as f32)
+            .collect();
+        let critic_loss = a
+            .out
+            .iter()
+            .zip(&y)
+            .map(|(&q, &t)| ((q - t) as f64).powi(2))
+            .sum::<f64>()
+            / bsz as f64;
+        let q_mean = a.out.iter().map(|&v| v as f64).sum::<f64>() / bsz as f64;
+        let mut gq = vec![0.0f32; self.q[0].params.len()];
+        self.q[0].backward(&xq, &a, &dq, Some(&mut gq), false);
+        self.opt_q[0].step(&mut self.q[0].params, &gq, s.critic_lr, None);
+        // The actor through the updated critic.
+        let (actor_loss, ga, mu) = self.ddpg_actor_grad(b);
+        let actor_grad_norm = l2_norm(&ga);
+        self.opt_actor
+            .step(&mut self.actor.params, &ga, s.actor_lr, None);
+        self.q_target[0].polyak_from(&self.q[0], s.tau);
+        if let Some(t) = &mut self.actor_target {
+            t.polyak_from(&self.actor, s.tau);
+        }
+        self.gradient_steps += 1;
+        let info = StepInfo {
+            critic_loss,
+            actor_loss,
+            q_mean,
+            action_saturation: saturation(&mu),
+            actor_grad_norm,
+            ..StepInfo::default()
+        };
+        if !(critic_loss.is_finite() && actor_loss.is_finite()) {
+            return Err(AgentError::NonFinite(format!(
+                "loss: DDPG gradient step {} gave critic loss {critic_loss}, actor loss {actor_loss}",
+                self.gradient_steps
+            )));
+        }
+        Ok(info)
+    }
+
+    /// DDPG's actor loss `-mean Q_0(s, tanh(mu(s)))` on `b`, its gradient in the actor's parameters, and the
+    /// actions `tanh(mu(s))`.
+    pub fn ddpg_actor_grad(&self, b: &Batch) -> (f64, Vec<f32>, Vec<f32>) {
+        let (ds, da) = (self.obs_dim, self.act_dim);
+        let bsz = b.rewards.len();
+        let mut acts = Acts::default();
+        self.actor.forward(&b.actor_in, &mut acts);
+        let mu: Vec<f32> = acts.out.iter().map(|v| v.tanh()).collect();
+        let xpi = concat_rows(&b.obs, ds, &mu, da);
+        let mut aq = Acts::default();
+        self.q[0].forward(&xpi, &mut aq);
+        let loss = -aq.out.iter().map(|&v| v as f64).sum::<f64>() / bsz as f64;
+        let dy = vec![-1.0 / bsz as f32; bsz];
+        let gx = self.q[0]
+            .backward(&xpi, &aq, &dy, None, true)
+            .expect("input gradient");
+        let w = ds + da;
+        let mut dout = vec![0.0f32; bsz * da];
+        for r in 0..bsz {
+            for j in 0..da {
+                let m = mu[r * da + j];
+                dout[r * da + j] = gx[r * w + ds + j] * (1.0 - m * m);
+            }
+        }
+        let mut g = vec![0.0f32; self.actor.params.len()];
+        self.actor
+            .backward(&b.actor_in, &acts, &dout, Some(&mut g), false);
+        (loss, g, mu)
+    }
+
     /// One gradient step on a batch sampled from the replay buffer.
     pub fn update(&mut self) -> Result<StepInfo, AgentError> {
         let bsz = self.cfg.sac.batch_size;
         let idx = self.replay.sample(bsz, &mut self.sample);
         let b = self.batch(&idx);
+        if self.cfg.is_ddpg() {
+            return self.update_ddpg(&b);
+        }
         let da = self.act_dim;
         let eps = self.normals(bsz * da);
         let eps_next = self.normals(bsz * da);
@@ -1167,6 +1407,8 @@ impl Sac {
             q_mean: mean(|i| i.q_mean),
             entropy: mean(|i| i.entropy),
             log_std_mean: mean(|i| i.log_std_mean),
+            action_saturation: mean(|i| i.action_saturation),
+            actor_grad_norm: mean(|i| i.actor_grad_norm),
             collect_seconds: elapsed - update_seconds,
             update_seconds,
         })
@@ -1181,12 +1423,11 @@ impl Sac {
             .history
             .as_ref()
             .map(|h| History::new(k, h.horizon, ds, da));
-        let lim = (self.cfg.sac.log_std_min, self.cfg.sac.log_std_max);
         while ev.running() {
             let norm = self.normalise(ev.obs());
             let feat = self.features_of(&norm, history.as_ref());
             let out = self.actor.output(&concat_rows(&feat, f, &norm, ds));
-            let a = squash(&out, None, da, lim).actions;
+            let a = self.mean_action(&out);
             let act = self.env_action(&a);
             if let Some(h) = &mut history {
                 push_running(h, &ev, &norm, &act, ds, da);
@@ -1196,15 +1437,24 @@ impl Sac {
         Ok(ev.finish(self.steps))
     }
 
-    /// The networks by name (`actor`, `q0`, `q1`, `q0_target`, `q1_target`; their tensors are `<net>.<tensor>`).
+    /// The networks by name (SAC: `actor`, `q0`, `q1`, `q0_target`, `q1_target`; DDPG: `actor`, `actor_target`,
+    /// `q0`, `q0_target`; their tensors are `<net>.<tensor>`).
     fn nets(&self) -> Vec<(String, &dyn FlatNet)> {
-        vec![
-            ("actor".into(), &self.actor as &dyn FlatNet),
-            ("q0".into(), &self.q[0]),
-            ("q1".into(), &self.q[1]),
-            ("q0_target".into(), &self.q_target[0]),
-            ("q1_target".into(), &self.q_target[1]),
-        ]
+        match &self.actor_target {
+            None => vec![
+                ("actor".into(), &self.actor as &dyn FlatNet),
+                ("q0".into(), &self.q[0]),
+                ("q1".into(), &self.q[1]),
+                ("q0_target".into(), &self.q_target[0]),
+                ("q1_target".into(), &self.q_target[1]),
+            ],
+            Some(t) => vec![
+                ("actor".into(), &self.actor as &dyn FlatNet),
+                ("actor_target".into(), t),
+                ("q0".into(), &self.q[0]),
+                ("q0_target".into(), &self.q_target[0]),
+            ],
+        }
     }
 
     /// [`Sac::nets`], mutable, in the same order.
@@ -1212,8 +1462,20 @@ impl Sac {
         let names: Vec<String> = self.nets().into_iter().map(|(n, _)| n).collect();
         let [q0, q1] = &mut self.q;
         let [t0, t1] = &mut self.q_target;
-        let nets: [&mut dyn FlatNet; 5] = [&mut self.actor, q0, q1, t0, t1];
+        let nets: Vec<&mut dyn FlatNet> = match &mut self.actor_target {
+            None => vec![&mut self.actor, q0, q1, t0, t1],
+            Some(at) => vec![&mut self.actor, at, q0, t0],
+        };
         names.into_iter().zip(nets).collect()
+    }
+
+    /// The optimisers with moments by name (DDPG trains one critic).
+    fn optimisers(&self) -> Vec<(&'static str, &BlockAdam)> {
+        let mut v = vec![("actor", &self.opt_actor), ("q0", &self.opt_q[0])];
+        if !self.cfg.is_ddpg() {
+            v.push(("q1", &self.opt_q[1]));
+        }
+        v
     }
 
     fn net_tensors(&self) -> Vec<(String, Vec<usize>, &[f32])> {
@@ -1241,11 +1503,7 @@ impl Sac {
     pub fn save_state(&self, dir: &Path) -> Result<(), AgentError> {
         self.save_weights(dir)?;
         let mut moments: Vec<(String, Vec<usize>, &[f32])> = Vec::new();
-        for (name, opt) in [
-            ("actor", &self.opt_actor),
-            ("q0", &self.opt_q[0]),
-            ("q1", &self.opt_q[1]),
-        ] {
+        for (name, opt) in self.optimisers() {
             moments.push((format!("{name}.m"), vec![opt.m.len()], &opt.m));
             moments.push((format!("{name}.v"), vec![opt.v.len()], &opt.v));
         }
@@ -1297,24 +1555,24 @@ impl Sac {
                 format!("corrupt checkpoint file ({e}); resume from the other kept checkpoint"),
             )
         })?;
-        let sizes = [
-            self.opt_actor.m.len(),
-            self.opt_q[0].m.len(),
-            self.opt_q[1].m.len(),
-        ];
-        let expect: Vec<(String, Vec<usize>)> = ["actor", "q0", "q1"]
-            .iter()
-            .zip(sizes)
-            .flat_map(|(n, s)| [(format!("{n}.m"), vec![s]), (format!("{n}.v"), vec![s])])
+        let expect: Vec<(String, Vec<usize>)> = self
+            .optimisers()
+            .into_iter()
+            .flat_map(|(n, o)| {
+                let s = o.m.len();
+                [(format!("{n}.m"), vec![s]), (format!("{n}.v"), vec![s])]
+            })
             .collect();
         let m = bsp_nn::checkpoint::load_f32(&dir.join("optim.safetensors"), &expect, true)
             .map_err(bsp_nn::NnError::from)?;
         let mut it = m.into_iter();
+        let ddpg = self.cfg.is_ddpg();
         let [oq0, oq1] = &mut self.opt_q;
-        for (opt, steps) in [&mut self.opt_actor, oq0, oq1]
-            .into_iter()
-            .zip(st.adam_steps)
-        {
+        let mut opts = vec![&mut self.opt_actor, oq0];
+        if !ddpg {
+            opts.push(oq1);
+        }
+        for (opt, steps) in opts.into_iter().zip(st.adam_steps) {
             opt.m = it.next().expect("m");
             opt.v = it.next().expect("v");
             opt.steps = steps;

@@ -1,8 +1,16 @@
 //! SAC (`bsp_agents::sac`): the twin-Q target, the temperature, the tanh log-prob and the actor's gradient checked
 //! against their definitions, seeded replay sampling, a small problem learnt quickly, same seed same run.
+use bsp_agents::policy::{Clip, LogStdBounds};
 use bsp_agents::qnet::Acts;
 use bsp_agents::sac::{Batch, Sac, SacRunConfig, squash};
 use bsp_core::RandomState;
+
+/// SB3's clamp of the log-std.
+const HARD: LogStdBounds = LogStdBounds {
+    min: -20.0,
+    max: 2.0,
+    clip: Clip::Hard,
+};
 
 fn config(extra: &[&str]) -> SacRunConfig {
     let mut sets: Vec<String> = [
@@ -135,7 +143,7 @@ fn the_tanh_log_prob_correction_matches_a_numerical_jacobian() {
         .map(|_| rng.uniform(-1.5, 1.5) as f32)
         .collect();
     let eps = normals(4 * da, &mut rng);
-    let s = squash(&out, Some(&eps), da, (-20.0, 2.0));
+    let s = squash(&out, Some(&eps), da, HARD);
     for r in 0..4 {
         let mut lp = 0.0f64;
         for j in 0..da {
@@ -157,66 +165,203 @@ fn the_tanh_log_prob_correction_matches_a_numerical_jacobian() {
     }
     // Clamped log-stds: the std is exp of the bound, and the row is flagged.
     let wide = vec![0.0f32, 5.0, 0.0, -30.0];
-    let s = squash(&wide, Some(&[0.5, 0.5]), 1, (-20.0, 2.0));
+    let s = squash(&wide, Some(&[0.5, 0.5]), 1, HARD);
     assert!((s.std[0] - 2f32.exp()).abs() < 1e-5 && s.clamped[0]);
     assert!((s.std[1] - (-20f32).exp()).abs() < 1e-12 && s.clamped[1]);
 }
 
 /// The actor's hand-written gradient (through the tanh, the log-prob and the minimum of the twin critics) against
-/// central differences of the actor loss in the actor's parameters, at fixed noise.
+/// central differences of the actor loss in the actor's parameters, at fixed noise: with SB3's hard clamp and with
+/// the soft clip (`sac.log_std_clip = "soft"`, CleanRL's bounds [-5, 2]).
 #[test]
 fn the_actor_gradient_matches_finite_differences() {
+    for clip in [
+        vec!["actor.mlp.hidden=[8, 8]", "critic.hidden=[8, 8]"],
+        vec![
+            "actor.mlp.hidden=[8, 8]",
+            "critic.hidden=[8, 8]",
+            "sac.log_std_clip=\"soft\"",
+            "sac.log_std_min=-5",
+        ],
+    ] {
+        let sac = Sac::new(config(&clip), None).unwrap();
+        let (ds, da) = (sac.obs_dim(), sac.act_dim());
+        let mut rng = RandomState::new(4);
+        let b = random_batch(6, ds, da, &mut rng, 0.0);
+        let eps = normals(6 * da, &mut rng);
+        let g = actor_loss_grad(&sac, &sac.actor, &b, &eps).1;
+        let h = 1e-2f32;
+        let mut checked = 0;
+        for i in (0..sac.actor.params.len()).step_by(7) {
+            let (mut p, mut m) = (sac.actor.clone(), sac.actor.clone());
+            p.params[i] += h;
+            m.params[i] -= h;
+            let num = (actor_loss_grad(&sac, &p, &b, &eps).0
+                - actor_loss_grad(&sac, &m, &b, &eps).0)
+                / (2.0 * h as f64);
+            assert!(
+                (num - g[i] as f64).abs() < 5e-3 * (1.0 + num.abs()),
+                "{clip:?} parameter {i}: numeric {num}, analytic {}",
+                g[i]
+            );
+            checked += 1;
+        }
+        assert!(checked > 50);
+    }
+}
+
+/// SAC's actor loss and gradient on `b` at noise `eps` with `actor` in place of `sac`'s (temperature 0.7).
+fn actor_loss_grad(
+    sac: &Sac,
+    actor: &bsp_agents::qnet::Net,
+    b: &Batch,
+    eps: &[f32],
+) -> (f64, Vec<f32>) {
+    let (ds, da) = (sac.obs_dim(), sac.act_dim());
+    let mut probe = Sac::new(sac.cfg.clone(), None).unwrap();
+    probe.actor = actor.clone();
+    probe.q = sac.q.clone();
+    let mut acts = Acts::default();
+    probe.actor.forward(&b.actor_in, &mut acts);
+    let pi = squash(&acts.out, Some(eps), da, probe.bounds());
+    let n = b.rewards.len();
+    let x: Vec<f32> = (0..n)
+        .flat_map(|i| {
+            b.obs[i * ds..(i + 1) * ds]
+                .iter()
+                .chain(&pi.actions[i * da..(i + 1) * da])
+                .copied()
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let (mut q1, mut q2) = (Acts::default(), Acts::default());
+    probe.q[0].forward(&x, &mut q1);
+    probe.q[1].forward(&x, &mut q2);
+    probe.actor_grad(b, &acts, &pi, eps, 0.7, [&q1, &q2])
+}
+
+/// The log-std's output bias pushed above the bound: under the hard clamp its gradient is exactly zero (spec 5.2's
+/// "gradient at the bounds is essentially zero"), under the soft clip it is not.
+#[test]
+fn the_hard_clamp_passes_no_log_std_gradient_outside_its_bounds() {
+    for (sets, zero) in [
+        (vec!["sac.log_std_min=-5"], true),
+        (
+            vec!["sac.log_std_min=-5", "sac.log_std_clip=\"soft\""],
+            false,
+        ),
+    ] {
+        let mut sac = Sac::new(config(&sets), None).unwrap();
+        let (ds, da) = (sac.obs_dim(), sac.act_dim());
+        let (_, _, bias) = sac.actor.tensors().last().unwrap().clone();
+        for j in 0..da {
+            sac.actor.params[bias + da + j] = 3.0;
+        }
+        let mut rng = RandomState::new(5);
+        let b = random_batch(8, ds, da, &mut rng, 0.0);
+        let eps = normals(8 * da, &mut rng);
+        let g = actor_loss_grad(&sac, &sac.actor, &b, &eps).1;
+        let ls = &g[bias + da..bias + 2 * da];
+        let mu = &g[bias..bias + da];
+        assert!(
+            mu.iter().any(|&v| v != 0.0),
+            "the means still learn: {mu:?}"
+        );
+        if zero {
+            assert!(ls.iter().all(|&v| v == 0.0), "hard clamp: {ls:?}");
+        } else {
+            assert!(ls.iter().all(|&v| v != 0.0), "soft clip: {ls:?}");
+        }
+    }
+}
+
+fn ddpg_config(extra: &[&str]) -> SacRunConfig {
+    let mut sets = vec!["algo=\"ddpg\""];
+    sets.extend_from_slice(extra);
+    config(&sets)
+}
+
+/// DDPG's actor gradient (`-mean Q(s, tanh(mu(s)))` through the critic's input gradient and the tanh) against
+/// central differences.
+#[test]
+fn the_ddpg_actor_gradient_matches_finite_differences() {
     let sac = Sac::new(
-        config(&["actor.mlp.hidden=[8, 8]", "critic.hidden=[8, 8]"]),
+        ddpg_config(&["actor.mlp.hidden=[8, 8]", "critic.hidden=[8, 8]"]),
         None,
     )
     .unwrap();
     let (ds, da) = (sac.obs_dim(), sac.act_dim());
-    let mut rng = RandomState::new(4);
+    assert_eq!(
+        sac.actor.d_out(),
+        da,
+        "a deterministic head: one output per action"
+    );
+    let mut rng = RandomState::new(6);
     let b = random_batch(6, ds, da, &mut rng, 0.0);
-    let eps = normals(6 * da, &mut rng);
-    let alpha = 0.7f32;
-    let loss_grad = |actor: &bsp_agents::qnet::Net| {
-        let mut probe = Sac::new(
-            config(&["actor.mlp.hidden=[8, 8]", "critic.hidden=[8, 8]"]),
-            None,
-        )
-        .unwrap();
+    let loss = |actor: &bsp_agents::qnet::Net| {
+        let mut probe = Sac::new(sac.cfg.clone(), None).unwrap();
         probe.actor = actor.clone();
         probe.q = sac.q.clone();
-        let mut acts = Acts::default();
-        probe.actor.forward(&b.actor_in, &mut acts);
-        let pi = squash(&acts.out, Some(&eps), da, (-20.0, 2.0));
-        let x: Vec<f32> = (0..6)
-            .flat_map(|i| {
-                b.obs[i * ds..(i + 1) * ds]
-                    .iter()
-                    .chain(&pi.actions[i * da..(i + 1) * da])
-                    .copied()
-                    .collect::<Vec<_>>()
-            })
-            .collect();
-        let (mut q1, mut q2) = (Acts::default(), Acts::default());
-        probe.q[0].forward(&x, &mut q1);
-        probe.q[1].forward(&x, &mut q2);
-        probe.actor_grad(&b, &acts, &pi, &eps, alpha, [&q1, &q2])
+        probe.ddpg_actor_grad(&b)
     };
-    let (_, g) = loss_grad(&sac.actor);
+    let (_, g, mu) = loss(&sac.actor);
+    assert!(mu.iter().all(|m| m.abs() < 1.0));
     let h = 1e-2f32;
-    let mut checked = 0;
-    for i in (0..sac.actor.params.len()).step_by(7) {
+    for i in (0..sac.actor.params.len()).step_by(5) {
         let (mut p, mut m) = (sac.actor.clone(), sac.actor.clone());
         p.params[i] += h;
         m.params[i] -= h;
-        let num = (loss_grad(&p).0 - loss_grad(&m).0) / (2.0 * h as f64);
+        let num = (loss(&p).0 - loss(&m).0) / (2.0 * h as f64);
         assert!(
             (num - g[i] as f64).abs() < 5e-3 * (1.0 + num.abs()),
             "parameter {i}: numeric {num}, analytic {}",
             g[i]
         );
-        checked += 1;
     }
-    assert!(checked > 50);
+}
+
+/// One DDPG step moves the target actor by tau; on a one-step problem (every row terminal, reward
+/// `-sum (a - 0.3)^2`) the deterministic action reaches 0.3. The actor's rate is 10x below the critic's: at equal
+/// rates the actor runs to the bounds on the half-fitted critic within 100 steps and stays there (the tanh's
+/// gradient vanishes), spec 5.2's failure in miniature.
+#[test]
+fn a_ddpg_step_moves_the_targets_by_tau_and_learns_a_small_problem() {
+    let mut sac = Sac::new(
+        ddpg_config(&[
+            "actor.mlp.hidden=[64, 64]",
+            "critic.hidden=[64, 64]",
+            "sac.actor_lr=1e-4",
+            "sac.critic_lr=1e-3",
+        ]),
+        None,
+    )
+    .unwrap();
+    let (ds, da) = (sac.obs_dim(), sac.act_dim());
+    let mut rng = RandomState::new(9);
+    let target0 = sac.actor_target.clone().unwrap();
+    assert_eq!(target0, sac.actor);
+    let b = random_batch(64, ds, da, &mut rng, 1.0);
+    sac.update_ddpg(&b).unwrap();
+    let t = sac.actor_target.as_ref().unwrap();
+    for i in (0..t.params.len()).step_by(97) {
+        let want = 0.995 * target0.params[i] + 0.005 * sac.actor.params[i];
+        assert!((t.params[i] - want).abs() < 1e-6, "parameter {i}");
+    }
+    for _ in 0..1000 {
+        let mut b = random_batch(64, ds, da, &mut rng, 1.0);
+        for i in 0..64 {
+            b.rewards[i] = -b.actions[i * da..(i + 1) * da]
+                .iter()
+                .map(|a| (a - 0.3) * (a - 0.3))
+                .sum::<f32>();
+        }
+        sac.update_ddpg(&b).unwrap();
+    }
+    let obs: Vec<f32> = (0..8 * ds).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+    let a = sac.mean_action(&sac.actor.output(&obs));
+    let worst = a.iter().map(|x| (x - 0.3).abs()).fold(0.0f32, f32::max);
+    let mean = a.iter().map(|x| (x - 0.3).abs()).sum::<f32>() / a.len() as f32;
+    assert!(mean < 0.1 && worst < 0.25, "deterministic actions {a:?}");
 }
 
 #[test]
@@ -266,7 +411,7 @@ fn sac_learns_a_small_problem_quickly() {
         sac.update_on(&b, &eps, &eps2).unwrap();
     }
     let obs: Vec<f32> = (0..8 * ds).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
-    let a = squash(&sac.actor.output(&obs), None, da, (-20.0, 2.0)).actions;
+    let a = squash(&sac.actor.output(&obs), None, da, HARD).actions;
     let worst = a.iter().map(|x| (x - 0.3).abs()).fold(0.0f32, f32::max);
     assert!(worst < 0.15, "deterministic actions {a:?}");
 }
@@ -321,6 +466,13 @@ fn bad_sac_settings_are_refused_by_name() {
     .unwrap();
     let sac = Sac::new(ok, None).unwrap();
     assert_eq!(sac.q[0].d_out(), 1);
+    // The residual critic itself (it was once validated and then built as the plain MLP).
+    let names: Vec<String> = sac.q[0].tensors().into_iter().map(|t| t.0).collect();
+    assert!(
+        names.contains(&"block1.ln.weight".to_string())
+            && names.contains(&"final_ln.bias".to_string()),
+        "{names:?}"
+    );
     for (set, key) in [
         ("sac.batch_size=0", "sac.batch_size"),
         ("sac.tau=1.5", "sac.tau"),
@@ -330,11 +482,27 @@ fn bad_sac_settings_are_refused_by_name() {
         ("sac.learning_rate=1", "learning_rate"),
         ("actor.kind=\"dpt\"", "sac.obs_norm"),
         ("finetune.backbone_lr=1e-4", "finetune.backbone_lr"),
+        ("sac.action_noise=0.2", "sac.action_noise"),
+        ("sac.log_std_clip=\"tanh\"", "log_std_clip"),
     ] {
         let e = SacRunConfig::parse(base, &[set.to_string()])
             .unwrap_err()
             .to_string();
         assert!(e.contains(key), "{set}: {e}");
+    }
+    for (sets, key) in [
+        (
+            vec!["algo=\"ddpg\"", "sac.action_noise=-1"],
+            "sac.action_noise",
+        ),
+        (
+            vec!["algo=\"ddpg\"", "sac.log_std_clip=\"soft\""],
+            "sac.log_std_clip",
+        ),
+    ] {
+        let sets: Vec<String> = sets.into_iter().map(String::from).collect();
+        let e = SacRunConfig::parse(base, &sets).unwrap_err().to_string();
+        assert!(e.contains(key), "{sets:?}: {e}");
     }
     let sets = [
         "total_steps=100000000000".to_string(),

@@ -13,6 +13,8 @@ use std::path::PathBuf;
 pub enum Algo {
     Ppo,
     Sac,
+    /// DDPG (spec 5.2's fine-tuning algorithm; Stable-Baselines3's DDPG), in the SAC module's off-policy loop.
+    Ddpg,
     /// TD-MPC2 from scratch (`bsp train` only).
     Tdmpc2,
 }
@@ -145,8 +147,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 ("--out", args.out.is_some()),
             ],
         )?;
-        let label = match cfg {
+        let label = match &cfg {
             Cfg::Ppo(_) => "ppo",
+            Cfg::Sac(c) if c.is_ddpg() => "ddpg",
             Cfg::Sac(_) => "sac",
             Cfg::Tdmpc2(_) => "tdmpc2",
         };
@@ -162,23 +165,43 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let (preset, label) = match args.algo {
         Algo::Ppo => (bsp_agents::config::preset(&args.task), "ppo"),
         Algo::Sac => (bsp_agents::sac::preset(&args.task), "sac"),
+        Algo::Ddpg => (bsp_agents::sac::ddpg_preset(&args.task), "ddpg"),
         Algo::Tdmpc2 => (bsp_agents::tdmpc2::preset(&args.task), "tdmpc2"),
+    };
+    let presets = match args.algo {
+        Algo::Ddpg => "walker-stand",
+        _ => "walker-stand, walker-walk, walker-run",
     };
     let text = bsp_pipeline::config_text(args.config.as_deref(), preset, || {
         format!(
-            "no {label} preset for task {:?} (presets: walker-stand, walker-walk, walker-run); pass --config FILE",
+            "no {label} preset for task {:?} (presets: {presets}); pass --config FILE",
             args.task
         )
     })?;
     let cfg = match args.algo {
         Algo::Ppo => Cfg::Ppo(RunConfig::parse(&text, &sets)?),
-        Algo::Sac => Cfg::Sac(SacRunConfig::parse(&text, &sets)?),
+        Algo::Sac | Algo::Ddpg => Cfg::Sac(SacRunConfig::parse(&text, &sets)?),
         Algo::Tdmpc2 => Cfg::Tdmpc2(TdRunConfig::parse(&text, &sets)?),
     };
+    matching_algo(&cfg, args.algo)?;
     let out = args.out.unwrap_or_else(|| {
         PathBuf::from(format!("runs/{label}-{}-seed{}", cfg.task(), cfg.seed()))
     });
     train_into(cfg, &out, &opts, args.run.log(), label)
+}
+
+/// Refuses an off-policy configuration whose `algo` is not the `--algo` given (a `--config` file of the other one).
+fn matching_algo(cfg: &Cfg, algo: Algo) -> Result<()> {
+    if let Cfg::Sac(c) = cfg
+        && c.is_ddpg() != matches!(algo, Algo::Ddpg)
+    {
+        anyhow::bail!(
+            "--algo {} but the configuration says algo = {:?}: give the matching --algo",
+            if c.is_ddpg() { "sac" } else { "ddpg" },
+            if c.is_ddpg() { "ddpg" } else { "sac" }
+        );
+    }
+    Ok(())
 }
 
 /// `sets` with `--auto-config FILE`'s settings for `algo` in front (the preset's `[train-ppo]` or `[train-sac]`
@@ -194,6 +217,9 @@ fn auto_config_sets(
     let table = match algo {
         Algo::Ppo => "train-ppo",
         Algo::Sac => "train-sac",
+        Algo::Ddpg => anyhow::bail!(
+            "--auto-config: the probe derives no DDPG settings (its rules cover PPO, SAC and pretraining)"
+        ),
         Algo::Tdmpc2 => anyhow::bail!(
             "--auto-config: the probe derives no TD-MPC2 settings (its rules cover PPO, SAC and pretraining)"
         ),
@@ -203,7 +229,8 @@ fn auto_config_sets(
 
 #[derive(Args)]
 pub struct FinetuneArgs {
-    /// The fine-tuning algorithm: PPO (preset configs/finetune/<task>.toml) or SAC (configs/finetune/sac/<task>.toml).
+    /// The fine-tuning algorithm: PPO (preset configs/finetune/<task>.toml), SAC (configs/finetune/sac/<task>.toml)
+    /// or DDPG (configs/finetune/ddpg/<task>.toml).
     #[arg(long, value_enum, default_value = "ppo")]
     pub algo: Algo,
     /// Task; its preset is the base configuration unless --config is given.
@@ -262,10 +289,17 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
             )?),
             "sac-",
         ),
+        Algo::Ddpg => (
+            Cfg::Sac(bsp_pipeline::finetune::ddpg_config(
+                task, init, config, sets,
+            )?),
+            "ddpg-",
+        ),
         Algo::Tdmpc2 => anyhow::bail!(
-            "--algo tdmpc2 trains from scratch: use `bsp train --algo tdmpc2` (fine-tuning takes ppo or sac)"
+            "--algo tdmpc2 trains from scratch: use `bsp train --algo tdmpc2` (fine-tuning takes ppo, sac or ddpg)"
         ),
     };
+    matching_algo(&cfg, args.algo)?;
     let arm = if init == "random" {
         "random"
     } else {

@@ -80,7 +80,7 @@ fn finetune_refuses_an_init_that_is_not_a_pretraining_run() {
     // Checked by the command before it trains (the configuration itself does not read the disk), for both algorithms.
     let dir = std::env::temp_dir().join(format!("bsp-cli-bad-init-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    for algo in ["ppo", "sac"] {
+    for algo in ["ppo", "sac", "ddpg"] {
         let out = bsp(&[
             "finetune",
             "--algo",
@@ -103,6 +103,111 @@ fn finetune_refuses_an_init_that_is_not_a_pretraining_run() {
             "{algo}: a run directory was made"
         );
     }
+    // A configuration file of the other off-policy algorithm is refused by name, before any run directory.
+    let sac_file = PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../configs/finetune/sac/walker-stand.toml"
+    ));
+    let out = bsp(&[
+        "finetune",
+        "--algo",
+        "ddpg",
+        "--init",
+        "random",
+        "--config",
+        sac_file.to_str().unwrap(),
+        "--out",
+        dir.join("out").to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("algo = \"sac\"") && err.contains("--algo"),
+        "{err}"
+    );
+    assert!(!dir.join("out").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The full-observation ablation end to end: a pretraining run whose states carry the reward (and whose explorer
+/// is paid it) fine-tunes only with the same state layout, and says so when it is not given.
+#[test]
+fn a_full_observation_backbone_fine_tunes_with_its_reward_feature() {
+    let dir = std::env::temp_dir().join(format!("bsp-cli-full-obs-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let pre = dir.join("pre");
+    let mut args = vec![
+        "pretrain",
+        "--body",
+        "walker",
+        "--log",
+        "--out",
+        pre.to_str().unwrap(),
+    ];
+    let sets = [
+        "collect.n_envs=2",
+        "collect.n_steps=200",
+        "ppo.minibatch_size=200",
+        "ppo.epochs=2",
+        "dpt_train.updates_per_round=4",
+        "dpt_train.batch=8",
+        "probe.episodes=1",
+        "probe.windows=16",
+        "probe.coverage_states=50",
+        "rounds=1",
+        "env.reward_in_obs=true",
+        "intrinsic.task_reward_weight=1",
+    ];
+    for s in &sets {
+        args.extend(["--set", s]);
+    }
+    let out = bsp(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let finetune = |extra: &[&str], name: &str| {
+        let out_dir = dir.join(name);
+        let mut a = vec![
+            "finetune",
+            "--algo",
+            "sac",
+            "--task",
+            "walker-stand",
+            "--init",
+            pre.to_str().unwrap(),
+            "--log",
+            "--out",
+            out_dir.to_str().unwrap(),
+        ];
+        for s in [
+            "total_steps=300",
+            "sac.learning_starts=100",
+            "sac.batch_size=32",
+            "eval.episodes=1",
+        ] {
+            a.extend(["--set", s]);
+        }
+        for s in extra {
+            a.extend(["--set", s]);
+        }
+        (bsp(&a), out_dir)
+    };
+    let (bad, bad_dir) = finetune(&[], "without");
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        !bad.status.success() && err.contains("--set env.reward_in_obs=true"),
+        "{err}"
+    );
+    assert!(!bad_dir.join("eval.csv").exists());
+    let (good, good_dir) = finetune(&["env.reward_in_obs=true"], "with");
+    assert!(
+        good.status.success(),
+        "{}",
+        String::from_utf8_lossy(&good.stderr)
+    );
+    assert!(good_dir.join("final_eval.json").exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -336,8 +336,8 @@ const SAC_SMALL: [&str; 9] = [
 ];
 
 /// SAC's state (networks, Adam moments, temperature, the replay buffer with its DPT features, every stream, both
-/// vector envs) survives kills: `bsp train --algo sac` and `bsp finetune --algo sac` (the frozen DPT actor) end as
-/// one uninterrupted run.
+/// vector envs) survives kills: `bsp train --algo sac`, `bsp finetune --algo sac` (the frozen DPT actor) and
+/// `bsp finetune --algo ddpg` (its target actor, one critic) end as one uninterrupted run.
 #[test]
 fn sac_train_and_finetune_resume_bit_identically_after_kills() {
     let root = tmp("sac");
@@ -372,6 +372,18 @@ fn sac_train_and_finetune_resume_bit_identically_after_kills() {
                 pre.to_str().unwrap(),
             ],
         ),
+        (
+            "finetune-ddpg",
+            vec![
+                "finetune",
+                "--algo",
+                "ddpg",
+                "--task",
+                "walker-stand",
+                "--init",
+                pre.to_str().unwrap(),
+            ],
+        ),
     ] {
         let (a, b) = (
             root.join(format!("{name}-a")),
@@ -389,7 +401,7 @@ fn sac_train_and_finetune_resume_bit_identically_after_kills() {
             with_sets(v, &SAC_SMALL)
         };
         reference_and_killed(
-            name,
+            head[0],
             &fresh,
             &a,
             &b,

@@ -420,6 +420,7 @@ fn a_restored_snapshot_continues_bit_for_bit_through_resets() {
             task: task.into(),
             action_repeat: 2,
             dead_end: dead_end(20, None),
+            reward_in_obs: false,
         };
         let (body, _) = cfg.tasks().unwrap();
         let model = bsp_env::load_model(body, &bsp_env::model_dir()).unwrap();

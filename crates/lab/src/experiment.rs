@@ -22,6 +22,9 @@ pub enum Experiment {
     /// TD-MPC2 from scratch on walker-stand and walker-walk (authors' settings, 1M model), 3 seeds x 100k steps,
     /// against the authors' published results.
     Tdmpc2Walker,
+    /// Spec 5.2's DDPG fine-tuning failure: DDPG vs more noise vs SAC (hard clamp, soft clip) on the pretrained DPT,
+    /// humanoid-stand and walker-stand, saturation over time; 3 seeds x 50k steps.
+    DdpgDivergence,
 }
 
 #[derive(Args)]
@@ -91,7 +94,10 @@ struct Spec {
 
 fn spec(e: Experiment) -> Spec {
     match e {
-        Experiment::PretrainExplorers | Experiment::FinetuneWalker | Experiment::Tdmpc2Walker => {
+        Experiment::PretrainExplorers
+        | Experiment::FinetuneWalker
+        | Experiment::Tdmpc2Walker
+        | Experiment::DdpgDivergence => {
             unreachable!("not a PPO experiment")
         }
         Experiment::PpoWalkerStand => Spec {
@@ -163,6 +169,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         Experiment::PretrainExplorers => return crate::experiment_pretrain::run(&args),
         Experiment::FinetuneWalker => return crate::experiment_finetune::run(&args),
         Experiment::Tdmpc2Walker => return crate::experiment_tdmpc2::run(&args),
+        Experiment::DdpgDivergence => return crate::experiment_ddpg::run(&args),
         Experiment::PpoWalkerStand => {}
     }
     anyhow::ensure!(

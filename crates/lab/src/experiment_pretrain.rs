@@ -39,7 +39,7 @@ const CELLS: [Cell; 8] = [
         "ddpg-sb3",
         &["ddpg.updates_per_round=8000", "ddpg.batch_size=256"],
     ),
-    ("humanoid", Algo::Ppo, "ppo", &[]),
+    HUMANOID_PPO,
     (
         "humanoid",
         Algo::Random,
@@ -78,6 +78,9 @@ pub(crate) fn cell_run(
 
 /// The walker PPO-curiosity cell (finetune-walker's pretraining).
 pub(crate) const WALKER_PPO: Cell = ("walker", Algo::Ppo, "ppo", &[]);
+
+/// The humanoid PPO-curiosity cell (ddpg-divergence's humanoid backbones).
+pub(crate) const HUMANOID_PPO: Cell = ("humanoid", Algo::Ppo, "ppo", &[]);
 
 /// The cells `--cells` selects, in its order (all without it); an unknown name is an error listing the known ones.
 fn selected(args: &ExperimentArgs) -> Result<Vec<Cell>> {

@@ -34,6 +34,23 @@ pub fn sac_preset(task: &str) -> Option<&'static str> {
         "walker-run" => Some(include_str!(
             "../../../configs/finetune/sac/walker-run.toml"
         )),
+        "humanoid-stand" => Some(include_str!(
+            "../../../configs/finetune/sac/humanoid-stand.toml"
+        )),
+        _ => None,
+    }
+}
+
+/// The DDPG fine-tuning preset of a task (`configs/finetune/ddpg/<task>.toml`): spec 5.2's DDPG with the frozen DPT
+/// actor of the SAC preset.
+pub fn ddpg_preset(task: &str) -> Option<&'static str> {
+    match task {
+        "walker-stand" => Some(include_str!(
+            "../../../configs/finetune/ddpg/walker-stand.toml"
+        )),
+        "humanoid-stand" => Some(include_str!(
+            "../../../configs/finetune/ddpg/humanoid-stand.toml"
+        )),
         _ => None,
     }
 }
@@ -46,7 +63,7 @@ pub fn config(
     config: Option<&Path>,
     sets: &[String],
 ) -> Result<RunConfig, PipelineError> {
-    let (text, all) = config_parts(task, init, config, preset(task), sets)?;
+    let (text, all) = config_parts(task, init, config, preset(task), WALKER, sets)?;
     Ok(RunConfig::parse(&text, &all)?)
 }
 
@@ -57,9 +74,37 @@ pub fn sac_config(
     config: Option<&Path>,
     sets: &[String],
 ) -> Result<SacRunConfig, PipelineError> {
-    let (text, all) = config_parts(task, init, config, sac_preset(task), sets)?;
+    let (text, all) = config_parts(
+        task,
+        init,
+        config,
+        sac_preset(task),
+        "walker-stand, walker-walk, walker-run, humanoid-stand",
+        sets,
+    )?;
     Ok(SacRunConfig::parse(&text, &all)?)
 }
+
+/// [`config`] for `bsp finetune --algo ddpg` (the preset `configs/finetune/ddpg/<task>.toml`).
+pub fn ddpg_config(
+    task: &str,
+    init: &str,
+    config: Option<&Path>,
+    sets: &[String],
+) -> Result<SacRunConfig, PipelineError> {
+    let (text, all) = config_parts(
+        task,
+        init,
+        config,
+        ddpg_preset(task),
+        "walker-stand, humanoid-stand",
+        sets,
+    )?;
+    Ok(SacRunConfig::parse(&text, &all)?)
+}
+
+/// The tasks with a PPO fine-tuning preset.
+const WALKER: &str = "walker-stand, walker-walk, walker-run";
 
 /// Refuses an `--init` that is neither `random` nor a pretraining run directory. [`config`] and [`sac_config`] do
 /// not look at the disk (a configuration can be built for a run whose pretraining has yet to run); `bsp finetune`
@@ -80,12 +125,12 @@ fn config_parts(
     init: &str,
     config: Option<&Path>,
     preset: Option<&'static str>,
+    presets: &str,
     sets: &[String],
 ) -> Result<(String, Vec<String>), PipelineError> {
     let text = crate::config_text(config, preset, || {
         format!(
-            "no fine-tuning preset for task {task:?} (presets: walker-stand, walker-walk, walker-run); pass \
-             --config FILE"
+            "no fine-tuning preset for task {task:?} with this algorithm (presets: {presets}); pass --config FILE"
         )
     })?;
     refuse_flag_keys(sets, &[("env.task", "--task"), ("finetune.init", "--init")])?;

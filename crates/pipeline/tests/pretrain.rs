@@ -149,6 +149,48 @@ fn task_reward_replaced_by_noise_leaves_the_run_bit_identical() {
     }
 }
 
+/// The full-observation ablation (spec 6.4a): with `env.reward_in_obs` the DPT's states carry the reward of the
+/// step that led to them; `intrinsic.task_reward_weight` then reaches the explorer and nothing else: the first
+/// round collects the same data and scores it the same (the policy has not moved yet), and only PPO's update sees
+/// the task reward.
+#[test]
+fn the_full_observation_ablation_shows_the_reward_to_the_dpt_and_the_explorer() {
+    let run = |w: &str| {
+        let mut p = Pretrainer::new(tiny(
+            "ppo",
+            &[
+                "env.reward_in_obs=true",
+                &format!("intrinsic.task_reward_weight={w}"),
+            ],
+        ))
+        .unwrap();
+        assert_eq!(
+            p.dpt_config.obs_dim, 25,
+            "walker's 24 values and the reward"
+        );
+        let m = p.round().unwrap();
+        // The buffer still stores no task reward; the states carry it (walker's rewards lie in [0, 1]).
+        let mut carried = 0;
+        for e in p.buffer().episodes() {
+            let ds = e.obs_dim;
+            assert!(e.rewards.iter().all(|&r| r == 0.0));
+            assert_eq!(e.obs[ds - 1], 0.0, "0 at the reset");
+            let last: Vec<f32> = e.obs.chunks(ds).skip(1).map(|s| s[ds - 1]).collect();
+            assert!(last.iter().all(|r| (0.0..=1.0).contains(r)), "{last:?}");
+            carried += last.iter().filter(|&&r| r > 0.0).count();
+        }
+        assert!(carried > 50, "{carried} states with a reward");
+        m
+    };
+    let (a, b) = (run("0"), run("1"));
+    assert_eq!(a.intrinsic_mean, b.intrinsic_mean);
+    assert_eq!(a.mlm_loss_train, b.mlm_loss_train);
+    assert_ne!(
+        a.agent["value_loss"], b.agent["value_loss"],
+        "the explorer's returns include the task reward"
+    );
+}
+
 #[test]
 fn same_seed_same_run_and_another_seed_another() {
     let tmp = tempdir("seeds");
@@ -343,6 +385,16 @@ fn configuration_errors_name_the_key() {
     assert!(err(&["env.task=\"walker-stand\""]).contains("body"));
     assert!(err(&["dpt_train.learning_rate=1"]).contains("learning_rate"));
     assert!(err(&["rounds=0"]).contains("rounds"));
+    assert!(err(&["intrinsic.task_reward_weight=1"]).contains("env.reward_in_obs"));
+    assert!(
+        err(&[
+            "algo=\"ddpg\"",
+            "env.reward_in_obs=true",
+            "intrinsic.task_reward_weight=1"
+        ])
+        .contains("PPO explorer")
+    );
+    assert!(err(&["intrinsic.task_reward_weight=-1"]).contains("task_reward_weight"));
     for body in ["walker", "humanoid"] {
         PretrainConfig::parse(bsp_pipeline::pretrain::preset(body).unwrap(), &[]).unwrap();
     }

@@ -3,11 +3,13 @@ pub mod action_repeat;
 pub mod cycle;
 pub mod dead_end;
 pub mod normalize;
+pub mod reward_obs;
 
 pub use action_repeat::ActionRepeat;
 pub use cycle::TaskCycling;
 pub use dead_end::{DeadEndConfig, DeadEndTruncation};
 pub use normalize::{NormalizeObservation, ObsNormalizer, Welford};
+pub use reward_obs::RewardInObs;
 
 use crate::control::{ControlEnv, Env};
 use crate::error::EnvError;
@@ -25,6 +27,11 @@ pub struct EnvConfig {
     pub action_repeat: usize,
     /// Dead-end truncation (spec 4.3).
     pub dead_end: DeadEndConfig,
+    /// The reward of the step that led to each observation as one more observation component (0 at a reset): the
+    /// full-observation ablation of spec 6.4a ([`RewardInObs`]). Off (and left out of a written configuration)
+    /// by default.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub reward_in_obs: bool,
 }
 
 impl Default for EnvConfig {
@@ -36,6 +43,7 @@ impl Default for EnvConfig {
                 enabled: false,
                 ..Default::default()
             },
+            reward_in_obs: false,
         }
     }
 }
@@ -56,6 +64,11 @@ impl EnvConfig {
         Ok((task.body(), vec![task]))
     }
 
+    /// Observation components of this configuration's environment: the body's, plus one with `reward_in_obs`.
+    pub fn obs_dim(&self) -> Result<usize, EnvError> {
+        Ok(self.tasks()?.0.obs_dim() + self.reward_in_obs as usize)
+    }
+
     pub fn validate(&self) -> Result<(), EnvError> {
         self.tasks()?;
         if self.action_repeat == 0 {
@@ -70,7 +83,8 @@ impl EnvConfig {
     }
 
     /// Builds the environment on a loaded model of the body: control env, task cycling if a body was named,
-    /// dead-end truncation if enabled, then action repeat.
+    /// dead-end truncation if enabled, action repeat, then the reward as a state feature if asked (outermost, so
+    /// that the dead-end rule reads the body's state alone and the feature is the repeated step's summed reward).
     pub fn build(&self, model: Arc<MjModel>, seed: u32) -> Result<Box<dyn Env>, EnvError> {
         self.validate()?;
         let (body, tasks) = self.tasks()?;
@@ -85,8 +99,13 @@ impl EnvConfig {
         } else {
             env
         };
-        Ok(if self.action_repeat > 1 {
+        let env: Box<dyn Env> = if self.action_repeat > 1 {
             Box::new(ActionRepeat::new(env, self.action_repeat)?)
+        } else {
+            env
+        };
+        Ok(if self.reward_in_obs {
+            Box::new(RewardInObs::new(env))
         } else {
             env
         })

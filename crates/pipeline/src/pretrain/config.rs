@@ -207,6 +207,15 @@ pub struct IntrinsicConfig {
     /// Which model scores each round's new transitions.
     #[serde(default = "after_update")]
     pub score: Score,
+    /// The full-observation ablation (spec 6.4a): the PPO explorer's reward is the intrinsic reward (as scaled)
+    /// plus this weight times the step's task reward. 0, the method (reward-free), by default and left out of a
+    /// written configuration; above 0 it needs `env.reward_in_obs = true`, so that the DPT sees the reward too.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub task_reward_weight: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 fn after_update() -> Score {
@@ -221,6 +230,7 @@ impl Default for IntrinsicConfig {
             normalize: RewardNorm::None,
             gamma: 0.99,
             score: Score::AfterUpdate,
+            task_reward_weight: 0.0,
         }
     }
 }
@@ -315,6 +325,7 @@ mod defaults {
                 cumulative_reward: None,
                 ..Default::default()
             },
+            reward_in_obs: false,
         }
     }
     pub fn ppo() -> PpoConfig {
@@ -409,7 +420,7 @@ impl PretrainConfig {
     pub fn memory_needs(&self) -> Result<Vec<bsp_core::memory::Need>, PipelineError> {
         use bsp_core::memory::Need;
         let body = self.body()?;
-        let ds = body.obs_dim() as f64;
+        let ds = self.env.obs_dim()? as f64;
         let da = body.act_dim() as f64;
         let (heads, layers) = (self.dpt.heads as f64, self.dpt.layers as f64);
         let train_tokens = 2.0 * self.dpt_train.windows.h_max as f64;
@@ -452,6 +463,19 @@ impl PretrainConfig {
             return Err(PipelineError::Config("env.dead_end.cumulative_reward reads the task reward, which pretraining must never see: \
                         remove it (the rule then looks at observation changes only)"
                 .into()));
+        }
+        let w = self.intrinsic.task_reward_weight;
+        if !(w.is_finite() && w >= 0.0) {
+            return Err(PipelineError::Config(format!(
+                "intrinsic.task_reward_weight must be a number >= 0, got {w}"
+            )));
+        }
+        if w > 0.0 && !(self.algo == Algo::Ppo && self.env.reward_in_obs) {
+            return Err(PipelineError::Config(
+                "intrinsic.task_reward_weight > 0 is the full-observation ablation: it needs the PPO explorer \
+                 (algo ppo) and env.reward_in_obs = true (the DPT sees the reward it is optimised for)"
+                    .into(),
+            ));
         }
         if self.ppo.reward_norm {
             return Err(PipelineError::Config("ppo.reward_norm scales the task reward; pretraining replaces it: use intrinsic.normalize \

@@ -5,7 +5,9 @@
 //! whole in the trajectory buffer; (c) train the DPT by masked reconstruction on variable-length windows; (d)
 //! compute the intrinsic reward `||DPT(tau_{t-h+1:t})_{s_{t+1}} - s_{t+1}||^2` with the current DPT; (e) update the
 //! agent on those rewards. The task reward the envs return is dropped where it is received: it is never stored,
-//! never given to the agent or to the DPT, and never read by the dead-end rule (validated).
+//! never given to the agent or to the DPT, and never read by the dead-end rule (validated). The one exception is
+//! the full-observation ablation of spec 6.4a, which must be asked for by name: `env.reward_in_obs = true` puts the
+//! reward into the state the DPT reads, and `intrinsic.task_reward_weight > 0` adds it to the PPO explorer's.
 //!
 //! Every round builds fresh envs from the seed stream `("pretrain-envs", round)` and restarts the agent's noise
 //! streams from the round index; episodes still running when a round's collection ends are cut there (stored with
@@ -237,12 +239,18 @@ impl Pretrainer {
             Explorer::Ppo(ppo) => {
                 ppo.set_envs(envs, r as u64)?;
                 let total_rows = self.cfg.collect.n_envs * self.cfg.collect.n_steps;
+                let w = self.cfg.intrinsic.task_reward_weight as f32;
                 let stats = ppo.iterate_with(|segments, normalizer| {
                     let a = learner.absorb(&segments, normalizer, r)?;
                     let mut rewards = vec![0.0f32; total_rows];
                     for (s, rs) in segments.iter().zip(&a.rewards) {
-                        for (&row, &x) in s.rows.iter().zip(rs) {
-                            rewards[row] = learner.scale(x);
+                        for (k, (&row, &x)) in s.rows.iter().zip(rs).enumerate() {
+                            rewards[row] = if w > 0.0 {
+                                // The full-observation ablation: the task reward the segment kept, weighted.
+                                learner.scale(x) + w * s.episode.rewards[k]
+                            } else {
+                                learner.scale(x)
+                            };
                         }
                     }
                     absorbed = a;
