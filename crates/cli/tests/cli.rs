@@ -1015,3 +1015,119 @@ fn tdmpc2_experiment_writes_the_results_contract() {
     );
     let _ = std::fs::remove_dir_all(&tmp);
 }
+
+/// ddpg-divergence and ablations-walker at a tiny scale (one 400-step pretraining round, 300 fine-tuning steps):
+/// both write the results contract, the DDPG runs log saturation, and ablations-walker's BSP arm is
+/// finetune-walker's `sac-pretrained` run (shared) and its full-observation arm fine-tunes with the reward feature.
+#[test]
+fn ddpg_and_ablation_experiments_write_the_results_contract() {
+    let tmp = std::env::temp_dir().join(format!("bsp-issue19-exp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
+    let pre = [
+        "collect.n_envs=2",
+        "collect.n_steps=200",
+        "ppo.minibatch_size=200",
+        "ppo.epochs=2",
+        "dpt_train.updates_per_round=4",
+        "dpt_train.batch=8",
+        "probe.episodes=1",
+        "probe.windows=16",
+        "probe.coverage_states=50",
+    ];
+    let small = [
+        "sac.learning_starts=100",
+        "sac.batch_size=32",
+        "sac.log_every=100",
+        "eval.episodes=1",
+        "eval.every=300",
+    ];
+    let go = |name: &str, extra: &[&str], set_flag: &str| {
+        let mut a: Vec<String> = [
+            "experiment",
+            name,
+            "--tasks",
+            "walker-stand",
+            "--seeds",
+            "1",
+            "--steps",
+            "300",
+            "--pretrain-steps",
+            "400",
+            "--runs",
+            runs.to_str().unwrap(),
+            "--results",
+            results.to_str().unwrap(),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        a.extend(extra.iter().map(|s| s.to_string()));
+        for s in pre {
+            a.extend(["--pretrain-set".into(), s.into()]);
+        }
+        for s in small {
+            a.extend([set_flag.into(), s.into()]);
+        }
+        let refs: Vec<&str> = a.iter().map(String::as_str).collect();
+        let o = bsp(&refs);
+        assert!(
+            o.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let dir = results.join(name);
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
+                .unwrap();
+        assert_eq!(summary["experiment"], name);
+        (dir, summary)
+    };
+    let (dir, summary) = go("ddpg-divergence", &["--variants", "ddpg,sac-soft"], "--set");
+    let variants: Vec<&str> = summary["entries"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["variant"].as_str().unwrap())
+        .collect();
+    assert!(
+        variants.contains(&"ddpg") && variants.contains(&"sac-soft"),
+        "{variants:?}"
+    );
+    let metrics = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    assert!(metrics.starts_with("task,variant,seed,step,action_saturation"));
+    assert!(
+        metrics
+            .lines()
+            .any(|l| l.starts_with("walker-stand,ddpg,0,"))
+    );
+    for f in [
+        "saturation_walker-stand.png",
+        "saturation_walker-stand.svg",
+        "README.md",
+    ] {
+        assert!(dir.join(f).exists(), "{f} missing");
+    }
+    let (dir, summary) = go(
+        "ablations-walker",
+        &["--variants", "bsp,full-obs"],
+        "--sac-set",
+    );
+    assert_eq!(
+        summary["entries"].as_array().unwrap().len(),
+        4,
+        "2 variants x evals at 0 and 300"
+    );
+    assert!(
+        runs.join("finetune-walker/walker-stand-sac-pretrained-seed0/final_eval.json")
+            .exists()
+    );
+    let cfg = std::fs::read_to_string(
+        runs.join("ablations-walker/walker-stand-full-obs-seed0/config.toml"),
+    )
+    .unwrap();
+    assert!(cfg.contains("reward_in_obs = true"), "{cfg}");
+    let pre_csv = std::fs::read_to_string(dir.join("pretrain.csv")).unwrap();
+    assert_eq!(pre_csv.lines().count(), 3, "{pre_csv}");
+    std::fs::remove_dir_all(&tmp).unwrap();
+}

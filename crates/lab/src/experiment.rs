@@ -25,6 +25,9 @@ pub enum Experiment {
     /// Spec 5.2's DDPG fine-tuning failure: DDPG vs more noise vs SAC (hard clamp, soft clip) on the pretrained DPT,
     /// humanoid-stand and walker-stand, saturation over time; 3 seeds x 50k steps.
     DdpgDivergence,
+    /// Spec 6.3/6.4a: BSP vs the full-observation DPT vs each stabilising trick off, pretrained on walker and
+    /// fine-tuned with SAC on walker-stand and walker-walk; 5 seeds x 100k steps.
+    AblationsWalker,
 }
 
 #[derive(Args)]
@@ -97,7 +100,8 @@ fn spec(e: Experiment) -> Spec {
         Experiment::PretrainExplorers
         | Experiment::FinetuneWalker
         | Experiment::Tdmpc2Walker
-        | Experiment::DdpgDivergence => {
+        | Experiment::DdpgDivergence
+        | Experiment::AblationsWalker => {
             unreachable!("not a PPO experiment")
         }
         Experiment::PpoWalkerStand => Spec {
@@ -170,6 +174,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         Experiment::FinetuneWalker => return crate::experiment_finetune::run(&args),
         Experiment::Tdmpc2Walker => return crate::experiment_tdmpc2::run(&args),
         Experiment::DdpgDivergence => return crate::experiment_ddpg::run(&args),
+        Experiment::AblationsWalker => return crate::experiment_ablations::run(&args),
         Experiment::PpoWalkerStand => {}
     }
     anyhow::ensure!(

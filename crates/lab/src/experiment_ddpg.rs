@@ -288,6 +288,12 @@ fn collect(
     steps: usize,
 ) -> Result<()> {
     let mut command = format!("bsp experiment {NAME} --seeds {seeds} --steps {steps}");
+    if let Some(p) = args.pretrain_steps {
+        command.push_str(&format!(" --pretrain-steps {p}"));
+    }
+    for x in &args.pretrain_sets {
+        command.push_str(&format!(" --pretrain-set {x}"));
+    }
     if !args.tasks.is_empty() {
         command.push_str(&format!(" --tasks {}", args.tasks.join(",")));
     }

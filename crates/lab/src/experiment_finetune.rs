@@ -727,7 +727,7 @@ type SeedCurves = Vec<Vec<(usize, f64)>>;
 
 /// rliable's probability of improvement P(X > Y) over seeds (ties count one half), with a 95% percentile bootstrap
 /// interval (each side's seeds resampled with replacement, 2000 times, from a fixed stream).
-fn probability_of_improvement(x: &[f64], y: &[f64], seed: u32) -> (f64, [f64; 2]) {
+pub(crate) fn probability_of_improvement(x: &[f64], y: &[f64], seed: u32) -> (f64, [f64; 2]) {
     let p = |x: &[f64], y: &[f64]| {
         let mut s = 0.0;
         for a in x {

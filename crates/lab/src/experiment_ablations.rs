@@ -1,0 +1,641 @@
+//! `bsp experiment ablations-walker` (spec 6.3, 6.4a; issue 19): what the body-first framing and each stabilising
+//! trick are worth. BSP against the full-observation DPT and one ablation at a time, everything else fixed, each
+//! pretrained on walker by pretrain-explorers' PPO curiosity cell (160k steps, its own run per seed and variant)
+//! and fine-tuned with the headline's best algorithm, SAC with the frozen DPT actor (`bsp finetune --algo sac`,
+//! configs/finetune/sac/<task>.toml), on walker-stand and walker-walk, 5 seeds x 100k environment steps:
+//! - `bsp`: the method (its pretraining runs are pretrain-explorers' `walker-ppo`, its fine-tuning runs
+//!   finetune-walker's `sac-pretrained`: shared, and carried from results/finetune-walker when committed there);
+//! - `full-obs`: the task reward as a state feature and in the explorer's reward (`env.reward_in_obs = true`,
+//!   `intrinsic.task_reward_weight = 1`; fine-tuned with the feature);
+//! - `simnorm-off`: `dpt.simnorm = false` (and the actor's DPT built the same);
+//! - `smooth-off`: the explorer's smoothness penalty off (`ppo.smooth_coef = 0`);
+//! - `hard-clip`: the explorer's log-std hard-clamped into the same bounds [-5, 2];
+//! - `dead-end-off`: no dead-end truncation in pretraining.
+//!
+//! Fine-tuning's SAC has no smoothness term, no dead-end rule and SB3's hard clamp in every arm, so the last three
+//! change pretraining only (ddpg-divergence compares SAC's head under both clips). A seed whose committed result
+//! CSV is complete is not run again (run directories need not outlive a sitting); `--collect-only` writes the
+//! results from what is there, marked partial.
+use crate::experiment::{ExperimentArgs, csv_rows, last_step, read_evals};
+use crate::experiment_finetune::probability_of_improvement;
+use crate::experiment_pretrain::{Cell, cell_run, pretrain_job, rounds_done};
+use crate::jobs::{Job, run_args_of, run_jobs};
+use crate::results::{Curve, Entry, plot, stage, write_summary};
+use anyhow::{Context, Result};
+use bsp_agents::sac::SacRunConfig;
+use bsp_pipeline::pretrain::Algo;
+use std::path::{Path, PathBuf};
+
+const NAME: &str = "ablations-walker";
+const TASKS: [&str; 2] = ["walker-stand", "walker-walk"];
+const STEPS: usize = 100_000;
+const SEEDS: u64 = 5;
+const PRETRAIN_STEPS: usize = 160_000;
+
+/// A variant: its name, its pretraining cell, and its overrides of the SAC fine-tuning preset.
+struct Variant {
+    name: &'static str,
+    cell: Cell,
+    finetune: &'static [&'static str],
+}
+
+const VARIANTS: [Variant; 6] = [
+    Variant {
+        name: "bsp",
+        cell: crate::experiment_pretrain::WALKER_PPO,
+        finetune: &[],
+    },
+    Variant {
+        name: "full-obs",
+        cell: (
+            "walker",
+            Algo::Ppo,
+            "ppo-full-obs",
+            &["env.reward_in_obs=true", "intrinsic.task_reward_weight=1"],
+        ),
+        finetune: &["env.reward_in_obs=true"],
+    },
+    Variant {
+        name: "simnorm-off",
+        cell: (
+            "walker",
+            Algo::Ppo,
+            "ppo-simnorm-off",
+            &["dpt.simnorm=false"],
+        ),
+        finetune: &["actor.dpt.simnorm=false"],
+    },
+    Variant {
+        name: "smooth-off",
+        cell: (
+            "walker",
+            Algo::Ppo,
+            "ppo-smooth-off",
+            &["ppo.smooth_coef=0"],
+        ),
+        finetune: &[],
+    },
+    Variant {
+        name: "hard-clip",
+        cell: (
+            "walker",
+            Algo::Ppo,
+            "ppo-hard-clip",
+            &["ppo.log_std_bounds={ min = -5.0, max = 2.0, clip = \"hard\" }"],
+        ),
+        finetune: &[],
+    },
+    Variant {
+        name: "dead-end-off",
+        cell: (
+            "walker",
+            Algo::Ppo,
+            "ppo-dead-end-off",
+            &["env.dead_end.enabled=false"],
+        ),
+        finetune: &[],
+    },
+];
+
+/// The fine-tuning run directory of a seed: BSP's is finetune-walker's `sac-pretrained` run.
+fn run_dir(runs_root: &Path, task: &str, v: &Variant, seed: u64) -> PathBuf {
+    if v.name == "bsp" {
+        runs_root
+            .join("finetune-walker")
+            .join(format!("{task}-sac-pretrained-seed{seed}"))
+    } else {
+        runs_root
+            .join(NAME)
+            .join(format!("{task}-{}-seed{seed}", v.name))
+    }
+}
+
+/// The committed result CSV of a seed (BSP's: finetune-walker's).
+fn committed_csv(args: &ExperimentArgs, task: &str, v: &Variant, seed: u64) -> PathBuf {
+    if v.name == "bsp" {
+        args.results
+            .join("finetune-walker")
+            .join(format!("{task}-sac-pretrained-seed{seed}.csv"))
+    } else {
+        args.results
+            .join(NAME)
+            .join(format!("{task}-{}-seed{seed}.csv", v.name))
+    }
+}
+
+/// (step, mean, episode returns) of a committed result CSV.
+fn read_result_csv(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
+    csv_rows(path, |l| {
+        let f: Vec<&str> = l.split(',').collect();
+        anyhow::ensure!(f.len() == 3, "{}: malformed line {l:?}", path.display());
+        let eps = f[2]
+            .split_whitespace()
+            .map(|x| x.parse::<f64>())
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok((f[0].parse()?, f[1].parse()?, eps))
+    })
+}
+
+/// Whether a committed CSV holds the whole run (an evaluation at `steps`).
+fn complete(path: &Path, steps: usize) -> bool {
+    read_result_csv(path).is_ok_and(|r| r.iter().any(|x| x.0 >= steps))
+}
+
+fn selected(args: &ExperimentArgs) -> Result<(Vec<&'static str>, Vec<&'static Variant>)> {
+    for t in &args.tasks {
+        anyhow::ensure!(
+            TASKS.contains(&t.as_str()),
+            "--tasks: {t} is not one of {}",
+            TASKS.join(", ")
+        );
+    }
+    let names: Vec<&str> = VARIANTS.iter().map(|v| v.name).collect();
+    for v in &args.variants {
+        anyhow::ensure!(
+            names.contains(&v.as_str()),
+            "--variants: {v} is not one of {}",
+            names.join(", ")
+        );
+    }
+    Ok((
+        TASKS
+            .iter()
+            .copied()
+            .filter(|t| args.tasks.is_empty() || args.tasks.iter().any(|x| x == t))
+            .collect(),
+        VARIANTS
+            .iter()
+            .filter(|v| args.variants.is_empty() || args.variants.iter().any(|x| x == v.name))
+            .collect(),
+    ))
+}
+
+/// The configuration of one fine-tuning run and the `bsp finetune` arguments that start it.
+fn run_spec(
+    args: &ExperimentArgs,
+    dir: &Path,
+    task: &str,
+    v: &Variant,
+    seed: u64,
+    steps: usize,
+    init: &str,
+) -> Result<(SacRunConfig, Vec<String>)> {
+    let mut sets = vec![
+        format!("seed={seed}"),
+        format!("total_steps={steps}"),
+        "sac.threads=1".into(),
+    ];
+    sets.extend(v.finetune.iter().map(|s| s.to_string()));
+    sets.extend(args.sac_sets.iter().cloned());
+    let want = bsp_pipeline::finetune::sac_config(task, init, None, &sets)?;
+    let mut a: Vec<String> = [
+        "finetune", "--algo", "sac", "--task", task, "--init", init, "--log", "--out",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    a.push(dir.display().to_string());
+    for s in sets {
+        a.extend(["--set".into(), s]);
+    }
+    Ok((want, a))
+}
+
+pub fn run(args: &ExperimentArgs) -> Result<()> {
+    anyhow::ensure!(
+        !args.no_baseline && args.sets.is_empty() && args.cells.is_empty(),
+        "{NAME} takes --tasks, --variants, --seeds, --sitting-seeds, --steps, --sac-set, --pretrain-steps, \
+         --pretrain-set, --jobs and --collect-only"
+    );
+    let seeds = args.seeds.unwrap_or(SEEDS);
+    anyhow::ensure!(
+        seeds >= 1 && args.jobs >= 1 && args.sitting_seeds != Some(0),
+        "need --seeds >= 1, --sitting-seeds >= 1 and --jobs >= 1"
+    );
+    let steps = args.steps.unwrap_or(STEPS);
+    let pretrain_steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
+    let (tasks, variants) = selected(args)?;
+    std::fs::create_dir_all(args.runs.join(NAME))?;
+    let runs_root = std::path::absolute(&args.runs)?;
+    if !args.collect_only {
+        let sitting = seeds.min(args.sitting_seeds.unwrap_or(seeds));
+        let todo = |task: &str, v: &Variant, seed: u64| {
+            !complete(&committed_csv(args, task, v, seed), steps)
+                && !run_dir(&runs_root, task, v, seed)
+                    .join("final_eval.json")
+                    .exists()
+        };
+        let mut phase1 = Vec::new();
+        let mut phase2 = Vec::new();
+        for seed in 0..sitting {
+            for v in &variants {
+                if !tasks.iter().any(|t| todo(t, v, seed)) {
+                    continue;
+                }
+                let (pdir, want, sets, rounds) = cell_run(
+                    &args.runs,
+                    v.cell,
+                    seed,
+                    pretrain_steps,
+                    &args.pretrain_sets,
+                )?;
+                phase1.extend(pretrain_job(
+                    &pdir,
+                    &want,
+                    "ppo",
+                    &sets,
+                    format!("pretrain {} seed {seed}", v.name),
+                    rounds,
+                )?);
+                let init = pdir.display().to_string();
+                for task in &tasks {
+                    if !todo(task, v, seed) {
+                        continue;
+                    }
+                    let dir = run_dir(&runs_root, task, v, seed);
+                    let label = format!("{task} {} seed {seed}", v.name);
+                    let (want, fresh) = run_spec(args, &dir, task, v, seed, steps, &init)?;
+                    let Some(a) =
+                        run_args_of(&dir, &want, |t| SacRunConfig::parse(t, &[]), &label, fresh)?
+                    else {
+                        continue;
+                    };
+                    phase2.push(Job {
+                        program: None,
+                        label,
+                        log: dir.with_extension("log"),
+                        dir,
+                        args: a,
+                        total: steps as u64,
+                    });
+                }
+            }
+        }
+        run_jobs(
+            &format!("{NAME} pretraining"),
+            "rounds",
+            phase1,
+            args.jobs,
+            rounds_done,
+        )?;
+        run_jobs(
+            &format!("{NAME} fine-tuning"),
+            "steps",
+            phase2,
+            args.jobs,
+            |d| last_step(d) as u64,
+        )?;
+    }
+    collect(
+        args,
+        &runs_root,
+        &tasks,
+        &variants,
+        seeds,
+        steps,
+        pretrain_steps,
+    )
+}
+
+/// The pretraining yardsticks of spec 6.3's table, from a run's last round.
+const PRETRAIN_METRICS: [(&str, &str); 6] = [
+    ("mlm_loss_heldout", "held-out MLM loss"),
+    (
+        "next_state_vs_copy_last",
+        "held-out 1-step error / copy-last",
+    ),
+    ("k_step_vs_copy_last", "held-out k-step error / copy-last"),
+    ("intrinsic_mean", "intrinsic reward"),
+    ("coverage_knn_entropy", "coverage (k-NN entropy)"),
+    ("action_saturation", "explorer saturation"),
+];
+
+/// The last round of a pretraining run's metrics.jsonl as the [`PRETRAIN_METRICS`] values.
+fn pretrain_values(dir: &Path) -> Result<Vec<f64>> {
+    let p = dir.join("metrics.jsonl");
+    let text =
+        std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
+    let last = text
+        .lines()
+        .rfind(|l| !l.trim().is_empty())
+        .with_context(|| format!("{}: no round logged", p.display()))?;
+    let v: serde_json::Value = serde_json::from_str(last)?;
+    let f = |k: &str| -> Result<f64> {
+        v[k].as_f64()
+            .with_context(|| format!("{}: no {k}", p.display()))
+    };
+    Ok(vec![
+        f("mlm_loss_heldout")?,
+        f("next_state_error_heldout")? / f("copy_last_error_heldout")?,
+        f("next_state_k_heldout")? / f("copy_last_k_heldout")?,
+        f("intrinsic_mean")?,
+        f("coverage_knn_entropy")?,
+        f("action_saturation")?,
+    ])
+}
+
+fn fmt_entry(e: Option<&Entry>) -> String {
+    e.map_or("-".into(), |e| {
+        format!(
+            "{:.1} [{:.1}, {:.1}] ({})",
+            e.iqm, e.ci95[0], e.ci95[1], e.seeds
+        )
+    })
+}
+
+fn collect(
+    args: &ExperimentArgs,
+    runs_root: &Path,
+    tasks: &[&str],
+    variants: &[&Variant],
+    seeds: u64,
+    steps: usize,
+    pretrain_steps: usize,
+) -> Result<()> {
+    let mut command = format!("bsp experiment {NAME} --seeds {seeds} --steps {steps}");
+    if let Some(p) = args.pretrain_steps {
+        command.push_str(&format!(" --pretrain-steps {p}"));
+    }
+    if !args.tasks.is_empty() {
+        command.push_str(&format!(" --tasks {}", args.tasks.join(",")));
+    }
+    if !args.variants.is_empty() {
+        command.push_str(&format!(" --variants {}", args.variants.join(",")));
+    }
+    for x in &args.sac_sets {
+        command.push_str(&format!(" --sac-set {x}"));
+    }
+    for x in &args.pretrain_sets {
+        command.push_str(&format!(" --pretrain-set {x}"));
+    }
+    command.push_str(&format!(" --results {}", args.results.display()));
+    let staged = stage(&args.results.join(NAME), NAME, &command, args.force)?;
+    let out = staged.dir.clone();
+    let mut entries: Vec<Entry> = Vec::new();
+    let mut partial = Vec::new();
+    // Pretraining: the last round of each variant's runs (carried from the committed pretrain CSV when the run
+    // directory is gone).
+    let mut pre_table = format!(
+        "| variant | seeds | {} |\n|---|---:|{}\n",
+        PRETRAIN_METRICS.map(|m| m.1).join(" | "),
+        "---|".repeat(PRETRAIN_METRICS.len())
+    );
+    let mut pre_csv = format!("variant,seed,{}\n", PRETRAIN_METRICS.map(|m| m.0).join(","));
+    for v in variants {
+        let mut per: Vec<Vec<f64>> = Vec::new();
+        for seed in 0..seeds {
+            let (dir, ..) = cell_run(
+                &args.runs,
+                v.cell,
+                seed,
+                pretrain_steps,
+                &args.pretrain_sets,
+            )?;
+            let got = if dir.join("buffer.json").exists() {
+                pretrain_values(&dir).ok()
+            } else {
+                None
+            };
+            let got = got.or_else(|| {
+                let p = args.results.join(NAME).join("pretrain.csv");
+                csv_rows(&p, |l| {
+                    let f: Vec<&str> = l.split(',').collect();
+                    Ok((
+                        f[0].to_string(),
+                        f[1].parse::<u64>()?,
+                        f[2..]
+                            .iter()
+                            .map(|x| x.parse::<f64>())
+                            .collect::<Result<Vec<_>, _>>()?,
+                    ))
+                })
+                .ok()?
+                .into_iter()
+                .find(|r| r.0 == v.name && r.1 == seed)
+                .map(|r| r.2)
+            });
+            if let Some(vals) = got {
+                let s: Vec<String> = vals.iter().map(|x| format!("{x:.5}")).collect();
+                pre_csv.push_str(&format!("{},{seed},{}\n", v.name, s.join(",")));
+                per.push(vals);
+            }
+        }
+        let cells: Vec<String> = (0..PRETRAIN_METRICS.len())
+            .map(|k| {
+                let xs: Vec<f64> = per.iter().map(|p| p[k]).collect();
+                if xs.is_empty() {
+                    "-".into()
+                } else {
+                    let e = Entry::new("walker", v.name, pretrain_steps, xs);
+                    format!("{:.3} [{:.3}, {:.3}]", e.iqm, e.ci95[0], e.ci95[1])
+                }
+            })
+            .collect();
+        pre_table.push_str(&format!(
+            "| {} | {} | {} |\n",
+            v.name,
+            per.len(),
+            cells.join(" | ")
+        ));
+    }
+    std::fs::write(out.join("pretrain.csv"), pre_csv)?;
+    // Fine-tuning.
+    let mut ft_table = String::new();
+    let mut eval_at = String::new();
+    for task in tasks {
+        let mut curves = Vec::new();
+        let mut by_variant: Vec<(&str, Vec<Entry>)> = Vec::new();
+        for v in variants {
+            let mut evals = Vec::new();
+            for seed in 0..seeds {
+                let dir = run_dir(runs_root, task, v, seed);
+                let ev = if dir.join("final_eval.json").exists() {
+                    if eval_at.is_empty() {
+                        let c = crate::experiment::recorded_config(&dir, |t| {
+                            SacRunConfig::parse(t, &[])
+                        })?;
+                        eval_at = format!(
+                            ", evaluated every {} steps on {} episodes",
+                            c.eval.every, c.eval.episodes
+                        );
+                    }
+                    read_evals(&dir.join("eval.csv"))?
+                } else if complete(&committed_csv(args, task, v, seed), steps) {
+                    read_result_csv(&committed_csv(args, task, v, seed))?
+                } else {
+                    partial.push(format!("{task} {} seed {seed}", v.name));
+                    continue;
+                };
+                let mut csv = String::from("step,eval_return,episode_returns\n");
+                for (s, m, eps) in &ev {
+                    let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
+                    csv.push_str(&format!("{s},{m:.3},{}\n", e.join(" ")));
+                }
+                std::fs::write(out.join(format!("{task}-{}-seed{seed}.csv", v.name)), csv)?;
+                evals.push(ev);
+            }
+            let mut es = Vec::new();
+            if let Some(first) = evals.first() {
+                for (s, _, _) in first {
+                    let per: Option<Vec<f64>> = evals
+                        .iter()
+                        .map(|e| e.iter().find(|x| x.0 == *s).map(|x| x.1))
+                        .collect();
+                    if let Some(p) = per {
+                        es.push(Entry::new(task, v.name, *s, p));
+                    }
+                }
+            }
+            if !es.is_empty() {
+                curves.push(Curve::from_entries(
+                    v.name,
+                    &es.iter().collect::<Vec<_>>(),
+                    true,
+                ));
+            }
+            by_variant.push((v.name, es));
+        }
+        if curves.is_empty() {
+            continue;
+        }
+        plot(
+            &out.join(format!("learning_curve_{task}")),
+            &format!("{task}: SAC fine-tuning by pretraining variant (IQM, 95% CI)"),
+            "eval return",
+            &curves,
+        )?;
+        let at = |es: &[Entry], s: usize| es.iter().find(|e| e.step >= s).cloned();
+        let bsp = by_variant
+            .iter()
+            .find(|(n, _)| *n == "bsp")
+            .map(|x| x.1.clone())
+            .unwrap_or_default();
+        ft_table.push_str(&format!(
+            "\n### {task}\n\n| variant | 30k | 50k | {end} | P(variant > bsp) at 30k / 50k / {end} |\n\
+             |---|---|---|---|---|\n",
+            end = format!("{}k", steps / 1000)
+        ));
+        for (name, es) in &by_variant {
+            let poi: Vec<String> = [30_000, 50_000, steps]
+                .iter()
+                .map(|&s| match (at(es, s), at(&bsp, s)) {
+                    (Some(a), Some(b)) if *name != "bsp" => {
+                        let (p, ci) =
+                            probability_of_improvement(&a.per_seed, &b.per_seed, s as u32);
+                        format!("{p:.2} [{:.2}, {:.2}]", ci[0], ci[1])
+                    }
+                    _ => "-".into(),
+                })
+                .collect();
+            ft_table.push_str(&format!(
+                "| {name} | {} | {} | {} | {} |\n",
+                fmt_entry(at(es, 30_000).as_ref()),
+                fmt_entry(at(es, 50_000).as_ref()),
+                fmt_entry(at(es, steps).as_ref()),
+                poi.join(" / ")
+            ));
+        }
+        for (_, es) in by_variant {
+            entries.extend(es);
+        }
+    }
+    write_summary(&out, NAME, &command, &entries)?;
+    let status = if partial.is_empty() {
+        "Complete.".to_string()
+    } else {
+        format!(
+            "**Partial**: `{}` without `--collect-only` runs the rest (finished seeds are kept; unfinished runs \
+             resume from their checkpoints while their run directories are there); not finished: {}.",
+            command.replace(" --collect-only", ""),
+            partial.join("; ")
+        )
+    };
+    let keep = std::fs::read_to_string(args.results.join(NAME).join("README.md"))
+        .ok()
+        .and_then(|t| t.split_once("\n## Reading\n").map(|(_, r)| r.to_string()))
+        .unwrap_or_else(|| "\n(Not written yet: the runs are not finished.)\n".into());
+    let variant_list: Vec<String> = VARIANTS
+        .iter()
+        .map(|v| {
+            let pre = if v.cell.3.is_empty() {
+                "the preset".to_string()
+            } else {
+                v.cell
+                    .3
+                    .iter()
+                    .map(|s| format!("`{s}`"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            let ft = if v.finetune.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    "; fine-tuned with {}",
+                    v.finetune
+                        .iter()
+                        .map(|s| format!("`{s}`"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            };
+            format!("- `{}`: pretrained with {pre}{ft}\n", v.name)
+        })
+        .collect();
+    let readme = format!(
+        "# {NAME}\n\nSpec 6.3 and 6.4a: BSP against the full-observation DPT and each stabilising trick turned off \
+         alone, each pretrained on walker (PPO curiosity, {pretrain_steps} steps, one run per seed and variant) and \
+         fine-tuned with SAC and the frozen DPT actor (`bsp finetune --algo sac`) on {tasks}; {seeds} seeds x \
+         {steps} environment steps{eval_at}.\n\nCommand: `{command}`\n\nVariants:\n\n\
+         {variants}\nBSP's runs are finetune-walker's `sac-pretrained` (the same configuration). Fine-tuning's SAC \
+         has no smoothness term, no dead-end rule and SB3's hard log-std clamp in every arm, so `smooth-off`, \
+         `hard-clip` and `dead-end-off` change pretraining only.\n\n{status}\n\n## Pretraining (last round, IQM \
+         [95% CI] over seeds)\n\n{pre_table}\n## Fine-tuning (eval return IQM [95% CI] (seeds); probability of \
+         improvement over BSP as rliable reports it)\n{ft_table}\nFiles: `<task>-<variant>-seedS.csv` \
+         (evaluations), `pretrain.csv` (each pretraining run's last round), `summary.json` (eval return), \
+         `learning_curve_<task>.png`/`.svg`.\n\n## Reading\n{keep}",
+        tasks = tasks.join(" and "),
+        variants = variant_list.concat(),
+    );
+    let out = staged.commit(readme)?;
+    println!(
+        "{NAME}: results in {} ({})",
+        out.display(),
+        if partial.is_empty() {
+            "complete"
+        } else {
+            "partial"
+        }
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every variant's pretraining and fine-tuning configurations parse, BSP's are the method's own (the shared
+    /// runs), and each other variant changes its pretraining configuration from BSP's.
+    #[test]
+    fn every_variant_resolves_and_bsp_is_the_shared_configuration() {
+        let root = Path::new("/tmp/bsp-ablations-test");
+        let bsp = cell_run(root, VARIANTS[0].cell, 0, 16_000, &[]).unwrap();
+        assert!(bsp.0.ends_with("pretrain-explorers/walker-ppo-seed0"));
+        for v in &VARIANTS {
+            let (dir, want, ..) = cell_run(root, v.cell, 0, 16_000, &[]).unwrap();
+            if v.name != "bsp" {
+                assert_ne!(want, bsp.1, "{}", v.name);
+                assert_ne!(dir, bsp.0);
+            }
+            let mut sets: Vec<String> = v.finetune.iter().map(|s| s.to_string()).collect();
+            sets.push("seed=0".into());
+            for task in TASKS {
+                bsp_pipeline::finetune::sac_config(task, "random", None, &sets).unwrap();
+            }
+        }
+        assert!(
+            run_dir(root, "walker-stand", &VARIANTS[0], 3)
+                .ends_with("finetune-walker/walker-stand-sac-pretrained-seed3")
+        );
+    }
+}
