@@ -1046,8 +1046,6 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
         let mut a: Vec<String> = [
             "experiment",
             name,
-            "--tasks",
-            "walker-stand",
             "--seeds",
             "1",
             "--steps",
@@ -1063,11 +1061,18 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
         .map(|s| s.to_string())
         .collect();
         a.extend(extra.iter().map(|s| s.to_string()));
+        if name != "cheetah-autoconfig" {
+            a.extend(["--tasks".into(), "walker-stand".into()]);
+        }
         for s in pre {
             a.extend(["--pretrain-set".into(), s.into()]);
         }
-        for s in small {
-            a.extend([set_flag.into(), s.into()]);
+        // (cheetah-autoconfig: the probe's learning_starts must not be overridden)
+        for s in small
+            .iter()
+            .filter(|s| name != "cheetah-autoconfig" || !s.starts_with("sac.learning_starts"))
+        {
+            a.extend([set_flag.to_string(), s.to_string()]);
         }
         let refs: Vec<&str> = a.iter().map(String::as_str).collect();
         let o = bsp(&refs);
@@ -1129,5 +1134,17 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
     assert!(cfg.contains("reward_in_obs = true"), "{cfg}");
     let pre_csv = std::fs::read_to_string(dir.join("pretrain.csv")).unwrap();
     assert_eq!(pre_csv.lines().count(), 3, "{pre_csv}");
+    // cheetah-autoconfig: the probe's preset reaches the auto-config arm's runs and only them.
+    let (dir, summary) = go("cheetah-autoconfig", &[], "--sac-set");
+    assert_eq!(summary["entries"].as_array().unwrap().len(), 4);
+    assert!(dir.join("cheetah-run-probe.toml").exists());
+    let cfg = |v: &str| {
+        std::fs::read_to_string(runs.join(format!(
+            "cheetah-autoconfig/cheetah-run-{v}-seed0/config.toml"
+        )))
+        .unwrap()
+    };
+    assert!(cfg("auto-config").contains("learning_starts = 300"));
+    assert!(cfg("walker-presets").contains("learning_starts = 100"));
     std::fs::remove_dir_all(&tmp).unwrap();
 }

@@ -28,6 +28,9 @@ pub enum Experiment {
     /// Spec 6.3/6.4a: BSP vs the full-observation DPT vs each stabilising trick off, pretrained on walker and
     /// fine-tuned with SAC on walker-stand and walker-walk; 5 seeds x 100k steps.
     AblationsWalker,
+    /// Spec 7.3 on a third body: cheetah pretraining + SAC fine-tuning on cheetah-run with walker's presets vs the
+    /// probe's auto-config; 3 seeds.
+    CheetahAutoconfig,
 }
 
 #[derive(Args)]
@@ -101,7 +104,8 @@ fn spec(e: Experiment) -> Spec {
         | Experiment::FinetuneWalker
         | Experiment::Tdmpc2Walker
         | Experiment::DdpgDivergence
-        | Experiment::AblationsWalker => {
+        | Experiment::AblationsWalker
+        | Experiment::CheetahAutoconfig => {
             unreachable!("not a PPO experiment")
         }
         Experiment::PpoWalkerStand => Spec {
@@ -175,6 +179,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         Experiment::Tdmpc2Walker => return crate::experiment_tdmpc2::run(&args),
         Experiment::DdpgDivergence => return crate::experiment_ddpg::run(&args),
         Experiment::AblationsWalker => return crate::experiment_ablations::run(&args),
+        Experiment::CheetahAutoconfig => return crate::experiment_cheetah::run(&args),
         Experiment::PpoWalkerStand => {}
     }
     anyhow::ensure!(

@@ -334,6 +334,15 @@ fn pretrain_values(dir: &Path) -> Result<Vec<f64>> {
     ])
 }
 
+/// `100k` for 100000 steps; the number itself when it is not a whole thousand.
+pub(crate) fn steps_label(steps: usize) -> String {
+    if steps % 1000 == 0 {
+        format!("{}k", steps / 1000)
+    } else {
+        steps.to_string()
+    }
+}
+
 fn fmt_entry(e: Option<&Entry>) -> String {
     e.map_or("-".into(), |e| {
         format!(
@@ -513,7 +522,7 @@ fn collect(
         ft_table.push_str(&format!(
             "\n### {task}\n\n| variant | 30k | 50k | {end} | P(variant > bsp) at 30k / 50k / {end} |\n\
              |---|---|---|---|---|\n",
-            end = format!("{}k", steps / 1000)
+            end = steps_label(steps)
         ));
         for (name, es) in &by_variant {
             let poi: Vec<String> = [30_000, 50_000, steps]

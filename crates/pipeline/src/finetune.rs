@@ -37,6 +37,9 @@ pub fn sac_preset(task: &str) -> Option<&'static str> {
         "humanoid-stand" => Some(include_str!(
             "../../../configs/finetune/sac/humanoid-stand.toml"
         )),
+        "cheetah-run" => Some(include_str!(
+            "../../../configs/finetune/sac/cheetah-run.toml"
+        )),
         _ => None,
     }
 }
@@ -79,7 +82,7 @@ pub fn sac_config(
         init,
         config,
         sac_preset(task),
-        "walker-stand, walker-walk, walker-run, humanoid-stand",
+        "walker-stand, walker-walk, walker-run, humanoid-stand, cheetah-run",
         sets,
     )?;
     Ok(SacRunConfig::parse(&text, &all)?)

@@ -587,7 +587,9 @@ pub fn resolve(
     sets: &[String],
 ) -> Result<PretrainConfig, PipelineError> {
     let text = crate::config_text(config, preset(body), || {
-        format!("no preset for body {body:?} (presets: walker, humanoid); pass --config FILE")
+        format!(
+            "no preset for body {body:?} (presets: walker, humanoid, cheetah); pass --config FILE"
+        )
     })?;
     let mut all = vec![
         format!("env.task={body:?}"),
@@ -602,6 +604,7 @@ pub fn preset(body: &str) -> Option<&'static str> {
     match body {
         "walker" => Some(include_str!("../../../../configs/pretrain/walker.toml")),
         "humanoid" => Some(include_str!("../../../../configs/pretrain/humanoid.toml")),
+        "cheetah" => Some(include_str!("../../../../configs/pretrain/cheetah.toml")),
         _ => None,
     }
 }

@@ -1,0 +1,409 @@
+//! `bsp experiment cheetah-autoconfig` (spec 7.3; issue 19 item 5): the auto-config on a body it was not anchored
+//! on. On cheetah (one task, run), the whole method, pretraining (PPO curiosity, 160k steps) then SAC fine-tuning
+//! with the frozen DPT actor (100k steps on cheetah-run), in two variants, 3 seeds each (fixed before the runs):
+//! - `walker-presets`: walker's presets carried over unchanged but for the body and task
+//!   (configs/pretrain/cheetah.toml, configs/finetune/sac/cheetah-run.toml);
+//! - `auto-config`: the same with the `[pretrain]` and `[train-sac]` tables of `bsp probe --task cheetah-run`
+//!   (5 episodes, seed 0; the probe file is written beside the runs and copied into the results) applied on top,
+//!   as `--auto-config` applies them.
+//!
+//! Reported: whether each run was stable (no non-finite stop, `diverged.json`; no saturation collapse: the
+//! explorer's last-round action saturation below 0.9), the pretraining yardsticks, the fine-tuning curves, IQM with
+//! 95% intervals and the probability that auto-config beats the walker presets.
+use crate::experiment::{ExperimentArgs, csv_rows, last_step, read_evals};
+use crate::experiment_finetune::probability_of_improvement;
+use crate::experiment_pretrain::{Cell, cell_run, pretrain_job, rounds_done};
+use crate::jobs::{Job, run_args_of, run_jobs};
+use crate::results::{Curve, Entry, plot, stage, write_summary};
+use anyhow::{Context, Result};
+use bsp_agents::sac::SacRunConfig;
+use bsp_pipeline::pretrain::Algo;
+use std::path::{Path, PathBuf};
+
+const NAME: &str = "cheetah-autoconfig";
+const TASK: &str = "cheetah-run";
+const STEPS: usize = 100_000;
+const SEEDS: u64 = 3;
+const PRETRAIN_STEPS: usize = 160_000;
+/// A pretraining run whose explorer ends with saturation at or above this has collapsed.
+const COLLAPSE: f64 = 0.9;
+const VARIANTS: [(&str, Cell); 2] = [
+    ("walker-presets", ("cheetah", Algo::Ppo, "ppo", &[])),
+    (
+        "auto-config",
+        ("cheetah", Algo::Ppo, "ppo-auto-config", &[]),
+    ),
+];
+
+/// The probe's preset, written once (the probe is deterministic; an existing file is kept).
+fn probe_file(runs: &Path) -> Result<PathBuf> {
+    let p = runs.join(NAME).join(format!("{TASK}-probe.toml"));
+    if !p.exists() {
+        std::fs::create_dir_all(p.parent().expect("a parent"))?;
+        let probe = bsp_pipeline::probe::measure(TASK.parse()?, 5, 0)?;
+        let text = bsp_pipeline::probe::preset_toml(
+            &probe,
+            &format!("bsp probe --task {TASK} --episodes 5 --seed 0"),
+        );
+        bsp_core::write_atomic(&p, text.as_bytes())
+            .with_context(|| format!("cannot write {}", p.display()))?;
+    }
+    Ok(p)
+}
+
+/// The variant's settings for one command's table (none for the walker presets).
+fn auto_sets(variant: &str, probe: &Path, table: &str, sets: &[String]) -> Result<Vec<String>> {
+    Ok(if variant == "auto-config" {
+        bsp_pipeline::probe::with_auto_config(Some(probe), table, sets)?
+    } else {
+        sets.to_vec()
+    })
+}
+
+fn run_dir(runs: &Path, variant: &str, seed: u64) -> PathBuf {
+    runs.join(NAME).join(format!("{TASK}-{variant}-seed{seed}"))
+}
+
+fn committed_csv(args: &ExperimentArgs, variant: &str, seed: u64) -> PathBuf {
+    args.results
+        .join(NAME)
+        .join(format!("{TASK}-{variant}-seed{seed}.csv"))
+}
+
+fn read_result_csv(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
+    csv_rows(path, |l| {
+        let f: Vec<&str> = l.split(',').collect();
+        anyhow::ensure!(f.len() == 3, "{}: malformed line {l:?}", path.display());
+        let eps = f[2]
+            .split_whitespace()
+            .map(|x| x.parse::<f64>())
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok((f[0].parse()?, f[1].parse()?, eps))
+    })
+}
+
+fn complete(path: &Path, steps: usize) -> bool {
+    read_result_csv(path).is_ok_and(|r| r.iter().any(|x| x.0 >= steps))
+}
+
+/// The pretraining run of a variant and seed: (dir, config, sets, rounds).
+fn pretraining(
+    args: &ExperimentArgs,
+    variant: &str,
+    cell: Cell,
+    seed: u64,
+    steps: usize,
+    probe: &Path,
+) -> Result<(
+    PathBuf,
+    bsp_pipeline::pretrain::PretrainConfig,
+    Vec<String>,
+    usize,
+)> {
+    let user = auto_sets(variant, probe, "pretrain", &args.pretrain_sets)?;
+    cell_run(&args.runs, cell, seed, steps, &user)
+}
+
+pub fn run(args: &ExperimentArgs) -> Result<()> {
+    anyhow::ensure!(
+        !args.no_baseline && args.sets.is_empty() && args.cells.is_empty() && args.tasks.is_empty(),
+        "{NAME} takes --variants, --seeds, --sitting-seeds, --steps, --sac-set, --pretrain-steps, --pretrain-set, \
+         --jobs and --collect-only"
+    );
+    let seeds = args.seeds.unwrap_or(SEEDS);
+    anyhow::ensure!(
+        seeds >= 1 && args.jobs >= 1 && args.sitting_seeds != Some(0),
+        "need --seeds >= 1, --sitting-seeds >= 1 and --jobs >= 1"
+    );
+    for v in &args.variants {
+        anyhow::ensure!(
+            VARIANTS.iter().any(|x| x.0 == v),
+            "--variants: {v} is not one of walker-presets, auto-config"
+        );
+    }
+    let variants: Vec<(&str, Cell)> = VARIANTS
+        .iter()
+        .copied()
+        .filter(|v| args.variants.is_empty() || args.variants.iter().any(|x| x == v.0))
+        .collect();
+    let steps = args.steps.unwrap_or(STEPS);
+    let pretrain_steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
+    let runs = std::path::absolute(&args.runs)?;
+    let probe = probe_file(&runs)?;
+    if !args.collect_only {
+        let (mut phase1, mut phase2) = (Vec::new(), Vec::new());
+        for seed in 0..seeds.min(args.sitting_seeds.unwrap_or(seeds)) {
+            for &(variant, cell) in &variants {
+                let dir = run_dir(&runs, variant, seed);
+                if complete(&committed_csv(args, variant, seed), steps)
+                    || dir.join("final_eval.json").exists()
+                {
+                    continue;
+                }
+                let (pdir, want, sets, rounds) =
+                    pretraining(args, variant, cell, seed, pretrain_steps, &probe)?;
+                phase1.extend(pretrain_job(
+                    &pdir,
+                    &want,
+                    "ppo",
+                    &sets,
+                    format!("pretrain {variant} seed {seed}"),
+                    rounds,
+                )?);
+                let init = pdir.display().to_string();
+                let mut sets = vec![
+                    format!("seed={seed}"),
+                    format!("total_steps={steps}"),
+                    "sac.threads=1".into(),
+                ];
+                sets.extend(args.sac_sets.iter().cloned());
+                let sets = auto_sets(variant, &probe, "train-sac", &sets)?;
+                let want = bsp_pipeline::finetune::sac_config(TASK, &init, None, &sets)?;
+                let mut a: Vec<String> = [
+                    "finetune", "--algo", "sac", "--task", TASK, "--init", &init, "--log", "--out",
+                ]
+                .iter()
+                .map(|s| s.to_string())
+                .collect();
+                a.push(dir.display().to_string());
+                for s in sets {
+                    a.extend(["--set".into(), s]);
+                }
+                let label = format!("{TASK} {variant} seed {seed}");
+                if let Some(a) =
+                    run_args_of(&dir, &want, |t| SacRunConfig::parse(t, &[]), &label, a)?
+                {
+                    phase2.push(Job {
+                        program: None,
+                        label,
+                        log: dir.with_extension("log"),
+                        dir,
+                        args: a,
+                        total: steps as u64,
+                    });
+                }
+            }
+        }
+        run_jobs(
+            &format!("{NAME} pretraining"),
+            "rounds",
+            phase1,
+            args.jobs,
+            rounds_done,
+        )?;
+        run_jobs(
+            &format!("{NAME} fine-tuning"),
+            "steps",
+            phase2,
+            args.jobs,
+            |d| last_step(d) as u64,
+        )?;
+    }
+    collect(args, &runs, &variants, seeds, steps, pretrain_steps, &probe)
+}
+
+/// A pretraining run's last round: (held-out 1-step error / copy-last, explorer saturation), and whether it stopped
+/// on a non-finite value.
+fn pretrain_summary(dir: &Path) -> Option<(f64, f64, bool)> {
+    let text = std::fs::read_to_string(dir.join("metrics.jsonl")).ok()?;
+    let v: serde_json::Value =
+        serde_json::from_str(text.lines().rfind(|l| !l.trim().is_empty())?).ok()?;
+    Some((
+        v["next_state_error_heldout"].as_f64()? / v["copy_last_error_heldout"].as_f64()?,
+        v["action_saturation"].as_f64()?,
+        dir.join("diverged.json").exists(),
+    ))
+}
+
+fn collect(
+    args: &ExperimentArgs,
+    runs: &Path,
+    variants: &[(&str, Cell)],
+    seeds: u64,
+    steps: usize,
+    pretrain_steps: usize,
+    probe: &Path,
+) -> Result<()> {
+    let mut command = format!("bsp experiment {NAME} --seeds {seeds} --steps {steps}");
+    if let Some(p) = args.pretrain_steps {
+        command.push_str(&format!(" --pretrain-steps {p}"));
+    }
+    for x in &args.pretrain_sets {
+        command.push_str(&format!(" --pretrain-set {x}"));
+    }
+    for x in &args.sac_sets {
+        command.push_str(&format!(" --sac-set {x}"));
+    }
+    command.push_str(&format!(" --results {}", args.results.display()));
+    let staged = stage(&args.results.join(NAME), NAME, &command, args.force)?;
+    let out = staged.dir.clone();
+    std::fs::copy(probe, out.join(format!("{TASK}-probe.toml")))?;
+    let old_pre = args.results.join(NAME).join("pretrain.csv");
+    let mut pre_csv =
+        String::from("variant,seed,next_state_vs_copy_last,action_saturation,diverged\n");
+    let mut stability = String::from(
+        "| variant | seed | pretraining: 1-step error / copy-last | explorer saturation | stopped non-finite | \
+         fine-tuning: stopped non-finite | stable |\n|---|---:|---:|---:|---|---|---|\n",
+    );
+    let mut curves = Vec::new();
+    let mut by_variant = Vec::new();
+    let mut partial = Vec::new();
+    for &(variant, cell) in variants {
+        let mut evals = Vec::new();
+        for seed in 0..seeds {
+            let (pdir, ..) = pretraining(args, variant, cell, seed, pretrain_steps, probe)?;
+            let pre = pretrain_summary(&pdir).or_else(|| {
+                csv_rows(&old_pre, |l| {
+                    let f: Vec<&str> = l.split(',').collect();
+                    Ok((
+                        f[0].to_string(),
+                        f[1].parse::<u64>()?,
+                        (f[2].parse::<f64>()?, f[3].parse::<f64>()?, f[4] == "true"),
+                    ))
+                })
+                .ok()?
+                .into_iter()
+                .find(|r| r.0 == variant && r.1 == seed)
+                .map(|r| r.2)
+            });
+            let dir = run_dir(runs, variant, seed);
+            let ft_nan = dir.join("diverged.json").exists();
+            let ev = if dir.join("final_eval.json").exists() {
+                Some(read_evals(&dir.join("eval.csv"))?)
+            } else if complete(&committed_csv(args, variant, seed), steps) {
+                Some(read_result_csv(&committed_csv(args, variant, seed))?)
+            } else {
+                None
+            };
+            if let Some((err, sat, nan)) = pre {
+                pre_csv.push_str(&format!("{variant},{seed},{err:.5},{sat:.5},{nan}\n"));
+                stability.push_str(&format!(
+                    "| {variant} | {seed} | {err:.3} | {sat:.3} | {} | {} | {} |\n",
+                    if nan { "yes" } else { "no" },
+                    if ft_nan { "yes" } else { "no" },
+                    if !nan && !ft_nan && sat < COLLAPSE && ev.is_some() {
+                        "yes"
+                    } else if ev.is_none() && !ft_nan {
+                        "(not finished)"
+                    } else {
+                        "no"
+                    }
+                ));
+            }
+            let Some(ev) = ev else {
+                partial.push(format!("{variant} seed {seed}"));
+                continue;
+            };
+            let mut csv = String::from("step,eval_return,episode_returns\n");
+            for (s, m, eps) in &ev {
+                let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
+                csv.push_str(&format!("{s},{m:.3},{}\n", e.join(" ")));
+            }
+            std::fs::write(out.join(format!("{TASK}-{variant}-seed{seed}.csv")), csv)?;
+            evals.push(ev);
+        }
+        let mut es = Vec::new();
+        if let Some(first) = evals.first() {
+            for (s, _, _) in first {
+                let per: Option<Vec<f64>> = evals
+                    .iter()
+                    .map(|e| e.iter().find(|x| x.0 == *s).map(|x| x.1))
+                    .collect();
+                if let Some(p) = per {
+                    es.push(Entry::new(TASK, variant, *s, p));
+                }
+            }
+        }
+        if !es.is_empty() {
+            curves.push(Curve::from_entries(
+                variant,
+                &es.iter().collect::<Vec<_>>(),
+                true,
+            ));
+        }
+        by_variant.push((variant, es));
+    }
+    std::fs::write(out.join("pretrain.csv"), pre_csv)?;
+    if !curves.is_empty() {
+        plot(
+            &out.join(format!("learning_curve_{TASK}")),
+            &format!("{TASK}: walker presets vs auto-config (IQM, 95% CI)"),
+            "eval return",
+            &curves,
+        )?;
+    }
+    let at = |es: &[Entry], s: usize| es.iter().find(|e| e.step >= s).cloned();
+    let end = crate::experiment_ablations::steps_label(steps);
+    let mut table = format!("| variant | 30k | 50k | {end} |\n|---|---|---|---|\n");
+    let fmt = |e: Option<Entry>| {
+        e.map_or("-".into(), |e| {
+            format!(
+                "{:.1} [{:.1}, {:.1}] ({})",
+                e.iqm, e.ci95[0], e.ci95[1], e.seeds
+            )
+        })
+    };
+    for (v, es) in &by_variant {
+        table.push_str(&format!(
+            "| {v} | {} | {} | {} |\n",
+            fmt(at(es, 30_000)),
+            fmt(at(es, 50_000)),
+            fmt(at(es, steps))
+        ));
+    }
+    let mut poi = String::new();
+    if let [(_, w), (_, a)] = &by_variant[..] {
+        let ps: Vec<String> = [30_000, 50_000, steps]
+            .iter()
+            .filter_map(|&s| {
+                let (x, y) = (at(a, s)?, at(w, s)?);
+                let (p, ci) = probability_of_improvement(&x.per_seed, &y.per_seed, s as u32);
+                Some(format!(
+                    "{}k: {p:.2} [{:.2}, {:.2}]",
+                    s / 1000,
+                    ci[0],
+                    ci[1]
+                ))
+            })
+            .collect();
+        poi = format!("\nP(auto-config > walker-presets): {}.\n", ps.join("; "));
+    }
+    let entries: Vec<Entry> = by_variant.into_iter().flat_map(|x| x.1).collect();
+    write_summary(&out, NAME, &command, &entries)?;
+    let status = if partial.is_empty() {
+        "Complete.".to_string()
+    } else {
+        format!(
+            "**Partial**: `{}` without `--collect-only` runs the rest; not finished: {}.",
+            command.replace(" --collect-only", ""),
+            partial.join("; ")
+        )
+    };
+    let derived = std::fs::read_to_string(probe)?;
+    let keep = std::fs::read_to_string(args.results.join(NAME).join("README.md"))
+        .ok()
+        .and_then(|t| t.split_once("\n## Reading\n").map(|(_, r)| r.to_string()))
+        .unwrap_or_else(|| "\n(Not written yet: the runs are not finished.)\n".into());
+    let readme = format!(
+        "# {NAME}\n\nSpec 7.3's auto-config on a body it was not anchored on: the whole method on cheetah \
+         (PPO-curiosity pretraining, {pretrain_steps} steps; SAC fine-tuning with the frozen DPT actor on {TASK}, \
+         {steps} steps), {seeds} seeds per variant: `walker-presets` (configs/pretrain/cheetah.toml and \
+         configs/finetune/sac/cheetah-run.toml, walker's carried over unchanged but for the body) and `auto-config` \
+         (the same with the probe's `[pretrain]` and `[train-sac]` tables on top).\n\nCommand: `{command}`\n\n\
+         {status}\n\nStable: no non-finite stop in either stage and the explorer's last-round saturation below \
+         {COLLAPSE}.\n\n{stability}\n## Fine-tuning (eval return IQM [95% CI] (seeds))\n\n{table}{poi}\n\
+         ## The probe's preset\n\n```toml\n{derived}```\n\nFiles: `{TASK}-<variant>-seedS.csv`, `pretrain.csv`, \
+         `summary.json`, `learning_curve_{TASK}.png`/`.svg`, `{TASK}-probe.toml`.\n\n## Reading\n{keep}",
+    );
+    let out = staged.commit(readme)?;
+    println!(
+        "{NAME}: results in {} ({})",
+        out.display(),
+        if partial.is_empty() {
+            "complete"
+        } else {
+            "partial"
+        }
+    );
+    Ok(())
+}
