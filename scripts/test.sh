@@ -7,6 +7,12 @@ python3 scripts/setup.py --venv
 .cache/venv/bin/python scripts/reference/dmc_reference.py all --out .cache/reference
 python3 -m unittest discover -s scripts/tests
 cargo fmt --all -- --check
+# Debian's chromium: the report's test opens the HTML page in it, headless (crates/lab/src/report.rs).
+if ! command -v chromium >/dev/null; then
+    echo "test.sh: installing Debian's chromium (the report test renders its HTML in a headless browser)"
+    sudo=""; [ "$(id -u)" = 0 ] || sudo=sudo
+    $sudo apt-get update -qq && $sudo env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+fi
 # Release profile: the same build as the main job (built once), and full 1000-step episodes run fast.
 log=$(mktemp)
 cargo test --release --locked --workspace 2>&1 | tee "$log"

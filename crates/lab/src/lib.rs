@@ -2,6 +2,7 @@
 //! subprocesses, resumable, aggregated under the results contract), the statistics and plots of `results/`
 //! (IQM with bootstrap intervals), the HTML + Markdown report with the published anchors, and the speed benchmarks
 //! against the Python peers. Above the pipeline; below only the command line.
+pub mod aggregate;
 pub mod bench;
 pub mod bench_memory;
 pub mod bench_ppo;

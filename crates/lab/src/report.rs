@@ -95,6 +95,36 @@ fn base64(bytes: &[u8]) -> String {
     s
 }
 
+/// The HTML of Markdown text (CommonMark with GFM tables), the README's headings moved three levels down so they
+/// sit under the report's own.
+fn markdown_html(md: &str) -> String {
+    use pulldown_cmark::{Event, HeadingLevel, Options, Parser, Tag, TagEnd};
+    let down = |l: HeadingLevel| match l {
+        HeadingLevel::H1 => HeadingLevel::H3,
+        HeadingLevel::H2 => HeadingLevel::H4,
+        HeadingLevel::H3 => HeadingLevel::H5,
+        _ => HeadingLevel::H6,
+    };
+    let events = Parser::new_ext(md, Options::ENABLE_TABLES).map(|e| match e {
+        Event::Start(Tag::Heading {
+            level,
+            id,
+            classes,
+            attrs,
+        }) => Event::Start(Tag::Heading {
+            level: down(level),
+            id,
+            classes,
+            attrs,
+        }),
+        Event::End(TagEnd::Heading(l)) => Event::End(TagEnd::Heading(down(l))),
+        other => other,
+    });
+    let mut out = String::new();
+    pulldown_cmark::html::push_html(&mut out, events);
+    out
+}
+
 fn escape(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
@@ -298,6 +328,186 @@ fn anchor_plots(
     Ok(out)
 }
 
+/// The milestones of the across-task aggregates.
+const MILESTONES: [usize; 3] = [30_000, 50_000, 100_000];
+
+/// The across-task section of a report: IQM rows, probability-of-improvement rows (each `pretrained` variant over
+/// its `random` twin), and the performance profile plot's stem when one was drawn.
+struct Across {
+    iqm: Vec<[String; 5]>,
+    poi: Vec<[String; 5]>,
+    profile: Option<String>,
+}
+
+/// rliable-style aggregates over the tasks of `entries` (None with fewer than two tasks): each variant present on
+/// at least two tasks at a milestone, normalised score return / 1000, stratified bootstrap intervals; the
+/// performance profile at the last milestone any two variants share drawn into `out`.
+fn across_tasks(entries: &[Entry], out: &Path) -> Result<Option<Across>> {
+    use crate::aggregate::{iqm_across, poi_across, profile, runs_at};
+    if tasks_in_order(entries).len() < 2 {
+        return Ok(None);
+    }
+    let mut variants: Vec<&str> = entries.iter().map(|e| e.variant.as_str()).collect();
+    variants.sort();
+    variants.dedup();
+    let cell = |v: (f64, [f64; 2]), n: usize| {
+        format!("{:.3} [{:.3}, {:.3}] ({n} tasks)", v.0, v.1[0], v.1[1])
+    };
+    let mut iqm_rows = Vec::new();
+    let mut poi_rows = Vec::new();
+    for v in &variants {
+        let cells: Vec<String> = MILESTONES
+            .iter()
+            .map(|&s| {
+                let r = runs_at(entries, v, s);
+                if r.len() < 2 {
+                    "-".into()
+                } else {
+                    cell(iqm_across(&r, s as u32), r.len())
+                }
+            })
+            .collect();
+        if cells.iter().any(|c| c != "-") {
+            let tasks: Vec<String> = MILESTONES
+                .iter()
+                .map(|&s| runs_at(entries, v, s))
+                .max_by_key(|r| r.len())
+                .map(|r| {
+                    let mut t: Vec<String> = r.keys().cloned().collect();
+                    t.sort_by_key(|x| task_rank(x));
+                    t
+                })
+                .unwrap_or_default();
+            iqm_rows.push([
+                v.to_string(),
+                tasks.join(", "),
+                cells[0].clone(),
+                cells[1].clone(),
+                cells[2].clone(),
+            ]);
+        }
+        let twin = v.replacen("pretrained", "random", 1);
+        if v.contains("pretrained") && variants.contains(&twin.as_str()) {
+            let cells: Vec<String> = MILESTONES
+                .iter()
+                .map(|&s| {
+                    let (x, y) = (runs_at(entries, v, s), runs_at(entries, &twin, s));
+                    let n = x.keys().filter(|t| y.contains_key(*t)).count();
+                    if n < 2 {
+                        "-".into()
+                    } else {
+                        cell(poi_across(&x, &y, s as u32), n)
+                    }
+                })
+                .collect();
+            if cells.iter().any(|c| c != "-") {
+                poi_rows.push([
+                    format!("P({v} > {twin})"),
+                    String::new(),
+                    cells[0].clone(),
+                    cells[1].clone(),
+                    cells[2].clone(),
+                ]);
+            }
+        }
+    }
+    let mut profile_stem = None;
+    for &s in MILESTONES.iter().rev() {
+        let curves: Vec<Curve> = variants
+            .iter()
+            .filter_map(|v| {
+                let r = runs_at(entries, v, s);
+                (r.len() >= 2).then(|| {
+                    let taus: Vec<f64> = (0..=50).map(|i| i as f64 / 50.0).collect();
+                    Curve {
+                        label: v.to_string(),
+                        points: profile(&r, &taus, s as u32),
+                        seeds: Vec::new(),
+                    }
+                })
+            })
+            .collect();
+        if curves.len() >= 2 {
+            let stem = format!("profile_{}k", s / 1000);
+            crate::results::plot_on(
+                &out.join(&stem),
+                &format!(
+                    "performance profile at {}k steps, all tasks pooled (95% stratified bootstrap)",
+                    s / 1000
+                ),
+                crate::results::XAxis {
+                    desc: "normalised score tau (return / 1000)",
+                    thousands: false,
+                },
+                "share of runs above tau",
+                &curves,
+            )?;
+            profile_stem = Some(stem);
+            break;
+        }
+    }
+    Ok(Some(Across {
+        iqm: iqm_rows,
+        poi: poi_rows,
+        profile: profile_stem,
+    }))
+}
+
+/// The Markdown and HTML of the across-task section.
+fn across_text(a: &Across) -> (String, String) {
+    let header = ["variant", "tasks", "at 30k", "at 50k", "at 100k"];
+    let note = "Normalised score = return / 1000 (DeepMind Control's maximum); IQM over every run of every task \
+        pooled, the probability of improvement averaged over the tasks both variants have (rliable's), 95% \
+        stratified bootstrap intervals (seeds resampled within each task, 2000 times); each task's evaluation at \
+        the step or the first after it within 10k. Only variants on at least two tasks at a step.";
+    let mut md = format!(
+        "
+## Across tasks (rliable-style aggregates)
+
+{note}
+
+| {} |
+|{}|
+",
+        header.join(" | "),
+        header.iter().map(|_| "---").collect::<Vec<_>>().join("|")
+    );
+    let mut html = format!(
+        "<h2>Across tasks (rliable-style aggregates)</h2><p>{}</p><table><tr>",
+        escape(note)
+    );
+    for h in header {
+        html.push_str(&format!("<th>{h}</th>"));
+    }
+    html.push_str("</tr>");
+    for r in a.iqm.iter().chain(&a.poi) {
+        md.push_str(&format!(
+            "| {} |
+",
+            r.join(" | ")
+        ));
+        html.push_str("<tr>");
+        for c in r {
+            html.push_str(&format!("<td>{}</td>", escape(c)));
+        }
+        html.push_str("</tr>");
+    }
+    html.push_str("</table>");
+    if let Some(p) = &a.profile {
+        let s = format!(
+            "The performance profile (`{p}.png`, among the plots): the share of runs whose normalised score \
+             exceeds each threshold."
+        );
+        md.push_str(&format!(
+            "
+{s}
+"
+        ));
+        html.push_str(&format!("<p>{}</p>", inline_code(&s)));
+    }
+    (md, html)
+}
+
 pub fn run(args: ReportArgs) -> Result<()> {
     let dir = &args.dir;
     let mut summary = read_summary(dir)?;
@@ -317,6 +527,8 @@ pub fn run(args: ReportArgs) -> Result<()> {
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let published = published()?;
     let anchor_stems = anchor_plots(&out, &summary.entries, &published)?;
+    let across = across_tasks(&summary.entries, &out)?;
+    let (across_md, across_html) = across.as_ref().map(across_text).unwrap_or_default();
     let mut pngs: Vec<PathBuf> = std::fs::read_dir(&out)?
         .flatten()
         .map(|e| e.path())
@@ -395,6 +607,7 @@ pub fn run(args: ReportArgs) -> Result<()> {
         ));
     }
     md.push_str("\nIQM over seeds with 95% bootstrap intervals (from `summary.json`).\n");
+    md.push_str(&across_md);
     let beside = published_at_100k(&summary.entries, &published)?;
     let beside_header = [
         "task",
@@ -455,7 +668,7 @@ pub fn run(args: ReportArgs) -> Result<()> {
         html.push_str("</tr>");
     }
     html.push_str(&format!(
-        "</table>{}<p>IQM over seeds with 95% bootstrap intervals.</p>{}<h2>Plots</h2><p>{}</p>",
+        "</table>{}<p>IQM over seeds with 95% bootstrap intervals.</p>{across_html}{}<h2>Plots</h2><p>{}</p>",
         if joined.is_empty() {
             String::new()
         } else {
@@ -495,12 +708,12 @@ pub fn run(args: ReportArgs) -> Result<()> {
         ));
     }
     html.push_str(&format!(
-        "<h2>The experiment's own reading</h2><pre>{}</pre><h2>Resolved configurations</h2>",
-        escape(&readme)
+        "<h2>The experiment's own reading</h2><div class=\"readme\">{}</div><h2>Resolved configurations</h2>",
+        markdown_html(&readme)
     ));
     for c in &configs {
         html.push_str(&format!(
-            "<h3>{}</h3><pre>{}</pre>",
+            "<h3>{}</h3><pre class=\"toml\">{}</pre>",
             escape(&c.file_name().unwrap_or_default().to_string_lossy()),
             escape(&std::fs::read_to_string(c)?)
         ));
@@ -668,6 +881,142 @@ mod tests {
         let html = std::fs::read_to_string(a.join("report.html")).unwrap();
         assert!(html.contains("<h2>Beside the published results at 100k environment steps</h2>"));
         let _ = std::fs::remove_dir_all(&root);
+    }
+
+    /// The HTML page as a person opens it: Debian's `chromium`, headless, loads report.html (a copy with a script
+    /// that counts the images that decoded into the title); every plot of the directory is on the page and
+    /// decoded, and the text it shows, the configurations' TOML aside, holds no raw Markdown (the README is rendered,
+    /// captions have no backticks). The across-task aggregates and their performance profile are there.
+    #[test]
+    fn the_html_report_renders_in_headless_chromium_with_every_plot_and_no_raw_markdown() {
+        use crate::results::{Curve, Entry, plot, write_summary};
+        let ok = std::process::Command::new("chromium")
+            .arg("--version")
+            .output()
+            .is_ok_and(|o| o.status.success());
+        assert!(
+            ok,
+            "Debian's chromium is needed for this test: `apt-get install chromium` (bash scripts/test.sh installs it)"
+        );
+        let dir = std::env::temp_dir().join(format!("bsp-report-chromium-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut entries = Vec::new();
+        for (k, task) in ["walker-stand", "walker-walk"].iter().enumerate() {
+            for (j, v) in ["ppo-pretrained", "ppo-random"].iter().enumerate() {
+                for s in [0, 50_000, 100_000] {
+                    let x = 100.0 + s as f64 / 200.0 + 30.0 * j as f64 + 10.0 * k as f64;
+                    entries.push(Entry::new(task, v, s, vec![x, x + 20.0, x + 40.0]));
+                }
+            }
+            let refs: Vec<&Entry> = entries.iter().filter(|e| e.task == *task).collect();
+            plot(
+                &dir.join(format!("learning_curve_{task}")),
+                task,
+                "eval return",
+                &[Curve::from_entries("ppo-pretrained", &refs, false)],
+            )
+            .unwrap();
+        }
+        write_summary(
+            &dir,
+            "finetune-walker",
+            "bsp experiment finetune-walker",
+            &entries,
+        )
+        .unwrap();
+        std::fs::write(
+            dir.join("README.md"),
+            "# finetune-walker\n\nCommand: `bsp experiment finetune-walker`\n\n## Reading\n\n- **bold** and \
+             `code` and [a link](https://example.org)\n\n| a | b |\n|---|---|\n| 1 | 2 |\n",
+        )
+        .unwrap();
+        std::fs::write(
+            dir.join("config-walker-stand.toml"),
+            "[sac]\nbatch_size = 256\n",
+        )
+        .unwrap();
+        super::run(super::ReportArgs {
+            dir: dir.clone(),
+            out: None,
+            with: vec![],
+        })
+        .unwrap();
+        let pngs = std::fs::read_dir(&dir)
+            .unwrap()
+            .flatten()
+            .filter(|e| e.path().extension().is_some_and(|x| x == "png"))
+            .count();
+        assert!(dir.join("profile_100k.png").exists());
+        let html = std::fs::read_to_string(dir.join("report.html")).unwrap();
+        let probe = html.replace(
+            "</body>",
+            "<script>window.addEventListener('load',()=>{const im=[...document.images];document.title=\
+             im.filter(i=>i.complete&&i.naturalWidth>0).length+'/'+im.length;});</script></body>",
+        );
+        let page = dir.join("check.html");
+        std::fs::write(&page, probe).unwrap();
+        let out = std::process::Command::new("chromium")
+            .args([
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--virtual-time-budget=10000",
+                "--dump-dom",
+            ])
+            .arg(format!("file://{}", page.display()))
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let dom = String::from_utf8_lossy(&out.stdout).to_string();
+        let title = dom
+            .split_once("<title>")
+            .and_then(|(_, t)| t.split_once("</title>"))
+            .map(|(t, _)| t.to_string())
+            .unwrap();
+        assert_eq!(
+            title,
+            format!("{pngs}/{pngs}"),
+            "images decoded / on the page"
+        );
+        // The visible text: scripts and the TOML blocks out, then the tags, entities decoded.
+        let cut = |s: &str, open: &str, close: &str| {
+            let (mut kept, mut rest) = (String::new(), s);
+            while let Some(i) = rest.find(open) {
+                kept.push_str(&rest[..i]);
+                rest = rest[i..].split_once(close).map_or("", |x| x.1);
+            }
+            kept + rest
+        };
+        let text = cut(&cut(&dom, "<script", "</script>"), "<pre class=\"toml\"", "</pre>");
+        let mut visible = String::new();
+        let mut in_tag = false;
+        for c in text.chars() {
+            match c {
+                '<' => in_tag = true,
+                '>' => in_tag = false,
+                c if !in_tag => visible.push(c),
+                _ => {}
+            }
+        }
+        let visible = visible
+            .replace("&gt;", ">")
+            .replace("&lt;", "<")
+            .replace("&amp;", "&");
+        for raw in ["**", "`", "](", "|---", "\n#"] {
+            assert!(
+                !visible.contains(raw),
+                "raw Markdown {raw:?} on the page: {visible}"
+            );
+        }
+        assert!(visible.contains("Across tasks (rliable-style aggregates)"));
+        assert!(visible.contains("P(ppo-pretrained > ppo-random)"));
+        assert!(dom.contains("<strong>bold</strong>") && dom.contains("<code>code</code>"));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

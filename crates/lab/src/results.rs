@@ -310,6 +310,9 @@ where
         .x_label_formatter(&|x| {
             if x_axis.thousands {
                 format!("{:.0}k", x / 1000.0)
+            } else if xmax < 5.0 {
+                // A unit interval (a score threshold): tenths.
+                format!("{x:.1}")
             } else {
                 format!("{x:.0}")
             }
