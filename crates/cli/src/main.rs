@@ -9,7 +9,7 @@ mod probe_cmd;
 mod rollout;
 mod train_cmd;
 
-use bsp_lab::{bench, experiment, report};
+use bsp_lab::{bench, experiment, report, sweep};
 
 use clap::{Parser, Subcommand};
 
@@ -44,6 +44,8 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// Run a committed experiment (seeds in parallel, resumable) and write results/NAME/.
     Experiment(experiment::ExperimentArgs),
+    /// Seeds x variants x tasks from a spec: runs here with a concurrency limit, or a Slurm job array (--slurm).
+    Sweep(sweep::SweepArgs),
     /// An HTML + Markdown report of a results directory, with the published anchors on the same axes.
     Report(report::ReportArgs),
     /// Speed benchmarks.
@@ -81,6 +83,7 @@ fn main() {
         Command::Train(args) => train_cmd::run(args),
         Command::Finetune(args) => train_cmd::finetune(args),
         Command::Report(args) => report::run(args),
+        Command::Sweep(args) => sweep::run(args),
         Command::Experiment(args) => experiment::run(args),
     };
     if let Err(e) = result {

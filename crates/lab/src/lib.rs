@@ -19,6 +19,7 @@ pub mod jobs;
 pub mod report;
 pub mod results;
 pub mod rollout;
+pub mod sweep;
 
 use std::path::PathBuf;
 

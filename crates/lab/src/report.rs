@@ -992,7 +992,11 @@ mod tests {
             }
             kept + rest
         };
-        let text = cut(&cut(&dom, "<script", "</script>"), "<pre class=\"toml\"", "</pre>");
+        let text = cut(
+            &cut(&dom, "<script", "</script>"),
+            "<pre class=\"toml\"",
+            "</pre>",
+        );
         let mut visible = String::new();
         let mut in_tag = false;
         for c in text.chars() {
