@@ -13,6 +13,15 @@ if ! command -v chromium >/dev/null; then
     sudo=""; [ "$(id -u)" = 0 ] || sudo=sudo
     $sudo apt-get update -qq && $sudo env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
 fi
+# The Python package (python/, PyO3 + maturin): Gymnasium's env checker, dm_control parity on the reference traces
+# and the vector env, in a venv of its own; then SB3's PPO on it in the SB3 venv (torch: ~5 GB the first time).
+[ -x .cache/py-venv/bin/python ] || python3 -m venv .cache/py-venv
+.cache/py-venv/bin/pip install --quiet "gymnasium==1.4.0" "numpy==2.4.6"
+.cache/py-venv/bin/pip install --quiet ./python
+.cache/py-venv/bin/python -m unittest scripts/python/test_bsp_gym.py
+bash scripts/sb3/setup_venv.sh
+.cache/sb3-venv/bin/pip install --quiet ./python
+.cache/sb3-venv/bin/python scripts/python/sb3_smoke.py
 # Release profile: the same build as the main job (built once), and full 1000-step episodes run fast.
 log=$(mktemp)
 cargo test --release --locked --workspace 2>&1 | tee "$log"
