@@ -339,11 +339,18 @@ struct Across {
     profile: Option<String>,
 }
 
-/// rliable-style aggregates over the tasks of `entries` (None with fewer than two tasks): each variant present on
+/// rliable-style aggregates over the suite tasks of `entries` (None with fewer than two): each variant present on
 /// at least two tasks at a milestone, normalised score return / 1000, stratified bootstrap intervals; the
 /// performance profile at the last milestone any two variants share drawn into `out`.
 fn across_tasks(entries: &[Entry], out: &Path) -> Result<Option<Across>> {
     use crate::aggregate::{iqm_across, poi_across, profile, runs_at};
+    // Episode returns of suite tasks only (pretrain-explorers' entries are per body and not returns).
+    let entries: Vec<Entry> = entries
+        .iter()
+        .filter(|e| e.task.parse::<bsp_env::TaskId>().is_ok())
+        .cloned()
+        .collect();
+    let entries = &entries[..];
     if tasks_in_order(entries).len() < 2 {
         return Ok(None);
     }
@@ -1021,6 +1028,32 @@ mod tests {
         assert!(visible.contains("P(ppo-pretrained > ppo-random)"));
         assert!(dom.contains("<strong>bold</strong>") && dom.contains("<code>code</code>"));
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// The aggregates read episode returns of suite tasks: a summary per body (pretrain-explorers') gets none.
+    #[test]
+    fn across_task_aggregates_skip_summaries_that_are_not_task_returns() {
+        use crate::results::Entry;
+        let e = |t: &str, v: &str| Entry::new(t, v, 100_000, vec![0.3, 0.4]);
+        let dir = std::env::temp_dir();
+        let bodies = [
+            e("walker", "ppo"),
+            e("humanoid", "ppo"),
+            e("walker", "ddpg"),
+            e("humanoid", "ddpg"),
+        ];
+        assert!(super::across_tasks(&bodies, &dir).unwrap().is_none());
+        let tasks = [
+            e("walker-stand", "sac-pretrained"),
+            e("walker-walk", "sac-pretrained"),
+        ];
+        let a = super::across_tasks(&tasks, &dir).unwrap().unwrap();
+        assert_eq!(a.iqm.len(), 1);
+        assert!(
+            a.iqm[0][4].starts_with("0.000 ["),
+            "returns are divided by 1000: {}",
+            a.iqm[0][4]
+        );
     }
 
     #[test]
