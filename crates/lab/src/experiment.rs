@@ -163,6 +163,65 @@ pub(crate) fn recorded_config<T, E: std::fmt::Display>(
     })
 }
 
+/// One seed's evaluations: (step, mean return, the episodes' returns).
+pub(crate) type Evals = Vec<(usize, f64, Vec<f64>)>;
+
+/// A per-seed results CSV, as the experiments write them: `step,eval_return,episode_returns` (returns
+/// space-separated).
+pub(crate) fn read_result_csv(path: &Path) -> Result<Evals> {
+    csv_rows(path, |l| {
+        let f: Vec<&str> = l.split(',').collect();
+        anyhow::ensure!(f.len() == 3, "{}: malformed line {l:?}", path.display());
+        let eps = f[2]
+            .split_whitespace()
+            .map(|x| x.parse::<f64>())
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok((f[0].parse()?, f[1].parse()?, eps))
+    })
+}
+
+/// Writes one seed's evaluations as a per-seed results CSV ([`read_result_csv`] reads it back).
+pub(crate) fn write_result_csv(path: &Path, evals: &Evals) -> Result<()> {
+    let mut csv = String::from("step,eval_return,episode_returns\n");
+    for (s, m, eps) in evals {
+        let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
+        csv.push_str(&format!("{s},{m:.3},{}\n", e.join(" ")));
+    }
+    std::fs::write(path, csv).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Whether a committed per-seed CSV holds a whole run (an evaluation at or after `steps`).
+pub(crate) fn complete(path: &Path, steps: usize) -> bool {
+    read_result_csv(path).is_ok_and(|r| r.iter().any(|x| x.0 >= steps))
+}
+
+/// The IQM entries of one task and variant from its seeds' evaluations, at the first seed's steps that every seed
+/// has.
+pub(crate) fn seed_entries(task: &str, variant: &str, seeds: &[Evals]) -> Vec<Entry> {
+    let Some(first) = seeds.first() else {
+        return Vec::new();
+    };
+    first
+        .iter()
+        .filter_map(|(s, _, _)| {
+            let per: Option<Vec<f64>> = seeds
+                .iter()
+                .map(|e| e.iter().find(|x| x.0 == *s).map(|x| x.1))
+                .collect();
+            per.map(|p| Entry::new(task, variant, *s, p))
+        })
+        .collect()
+}
+
+/// The hand-written `## Reading` of a results README, kept when the experiment writes its results again (a
+/// placeholder when there is none yet).
+pub(crate) fn kept_reading(readme: &Path) -> String {
+    std::fs::read_to_string(readme)
+        .ok()
+        .and_then(|t| t.split_once("\n## Reading\n").map(|(_, r)| r.to_string()))
+        .unwrap_or_else(|| "\n(Not written yet: the runs are not finished.)\n".into())
+}
+
 pub(crate) fn last_step(run: &Path) -> usize {
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .ok()

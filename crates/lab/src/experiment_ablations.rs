@@ -16,7 +16,10 @@
 //! change pretraining only (ddpg-divergence compares SAC's head under both clips). A seed whose committed result
 //! CSV is complete is not run again (run directories need not outlive a sitting); `--collect-only` writes the
 //! results from what is there, marked partial.
-use crate::experiment::{ExperimentArgs, csv_rows, last_step, read_evals};
+use crate::experiment::{
+    ExperimentArgs, complete, csv_rows, kept_reading, last_step, read_evals, read_result_csv,
+    seed_entries, write_result_csv,
+};
 use crate::experiment_finetune::probability_of_improvement;
 use crate::experiment_pretrain::{Cell, cell_run, pretrain_job, rounds_done};
 use crate::jobs::{Job, run_args_of, run_jobs};
@@ -121,24 +124,6 @@ fn committed_csv(args: &ExperimentArgs, task: &str, v: &Variant, seed: u64) -> P
             .join(NAME)
             .join(format!("{task}-{}-seed{seed}.csv", v.name))
     }
-}
-
-/// (step, mean, episode returns) of a committed result CSV.
-fn read_result_csv(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
-    csv_rows(path, |l| {
-        let f: Vec<&str> = l.split(',').collect();
-        anyhow::ensure!(f.len() == 3, "{}: malformed line {l:?}", path.display());
-        let eps = f[2]
-            .split_whitespace()
-            .map(|x| x.parse::<f64>())
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok((f[0].parse()?, f[1].parse()?, eps))
-    })
-}
-
-/// Whether a committed CSV holds the whole run (an evaluation at `steps`).
-fn complete(path: &Path, steps: usize) -> bool {
-    read_result_csv(path).is_ok_and(|r| r.iter().any(|x| x.0 >= steps))
 }
 
 fn selected(args: &ExperimentArgs) -> Result<(Vec<&'static str>, Vec<&'static Variant>)> {
@@ -475,26 +460,10 @@ fn collect(
                     partial.push(format!("{task} {} seed {seed}", v.name));
                     continue;
                 };
-                let mut csv = String::from("step,eval_return,episode_returns\n");
-                for (s, m, eps) in &ev {
-                    let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
-                    csv.push_str(&format!("{s},{m:.3},{}\n", e.join(" ")));
-                }
-                std::fs::write(out.join(format!("{task}-{}-seed{seed}.csv", v.name)), csv)?;
+                write_result_csv(&out.join(format!("{task}-{}-seed{seed}.csv", v.name)), &ev)?;
                 evals.push(ev);
             }
-            let mut es = Vec::new();
-            if let Some(first) = evals.first() {
-                for (s, _, _) in first {
-                    let per: Option<Vec<f64>> = evals
-                        .iter()
-                        .map(|e| e.iter().find(|x| x.0 == *s).map(|x| x.1))
-                        .collect();
-                    if let Some(p) = per {
-                        es.push(Entry::new(task, v.name, *s, p));
-                    }
-                }
-            }
+            let es = seed_entries(task, v.name, &evals);
             if !es.is_empty() {
                 curves.push(Curve::from_entries(
                     v.name,
@@ -559,10 +528,7 @@ fn collect(
             partial.join("; ")
         )
     };
-    let keep = std::fs::read_to_string(args.results.join(NAME).join("README.md"))
-        .ok()
-        .and_then(|t| t.split_once("\n## Reading\n").map(|(_, r)| r.to_string()))
-        .unwrap_or_else(|| "\n(Not written yet: the runs are not finished.)\n".into());
+    let keep = kept_reading(&args.results.join(NAME).join("README.md"));
     let variant_list: Vec<String> = VARIANTS
         .iter()
         .map(|v| {

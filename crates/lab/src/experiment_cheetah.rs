@@ -10,7 +10,10 @@
 //! Reported: whether each run was stable (no non-finite stop, `diverged.json`; no saturation collapse: the
 //! explorer's last-round action saturation below 0.9), the pretraining yardsticks, the fine-tuning curves, IQM with
 //! 95% intervals and the probability that auto-config beats the walker presets.
-use crate::experiment::{ExperimentArgs, csv_rows, last_step, read_evals};
+use crate::experiment::{
+    ExperimentArgs, complete, csv_rows, kept_reading, last_step, read_evals, read_result_csv,
+    seed_entries, write_result_csv,
+};
 use crate::experiment_finetune::probability_of_improvement;
 use crate::experiment_pretrain::{Cell, cell_run, pretrain_job, rounds_done};
 use crate::jobs::{Job, run_args_of, run_jobs};
@@ -68,22 +71,6 @@ fn committed_csv(args: &ExperimentArgs, variant: &str, seed: u64) -> PathBuf {
     args.results
         .join(NAME)
         .join(format!("{TASK}-{variant}-seed{seed}.csv"))
-}
-
-fn read_result_csv(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
-    csv_rows(path, |l| {
-        let f: Vec<&str> = l.split(',').collect();
-        anyhow::ensure!(f.len() == 3, "{}: malformed line {l:?}", path.display());
-        let eps = f[2]
-            .split_whitespace()
-            .map(|x| x.parse::<f64>())
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok((f[0].parse()?, f[1].parse()?, eps))
-    })
-}
-
-fn complete(path: &Path, steps: usize) -> bool {
-    read_result_csv(path).is_ok_and(|r| r.iter().any(|x| x.0 >= steps))
 }
 
 /// The pretraining run of a variant and seed: (dir, config, sets, rounds).
@@ -294,26 +281,10 @@ fn collect(
                 partial.push(format!("{variant} seed {seed}"));
                 continue;
             };
-            let mut csv = String::from("step,eval_return,episode_returns\n");
-            for (s, m, eps) in &ev {
-                let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
-                csv.push_str(&format!("{s},{m:.3},{}\n", e.join(" ")));
-            }
-            std::fs::write(out.join(format!("{TASK}-{variant}-seed{seed}.csv")), csv)?;
+            write_result_csv(&out.join(format!("{TASK}-{variant}-seed{seed}.csv")), &ev)?;
             evals.push(ev);
         }
-        let mut es = Vec::new();
-        if let Some(first) = evals.first() {
-            for (s, _, _) in first {
-                let per: Option<Vec<f64>> = evals
-                    .iter()
-                    .map(|e| e.iter().find(|x| x.0 == *s).map(|x| x.1))
-                    .collect();
-                if let Some(p) = per {
-                    es.push(Entry::new(TASK, variant, *s, p));
-                }
-            }
-        }
+        let es = seed_entries(TASK, variant, &evals);
         if !es.is_empty() {
             curves.push(Curve::from_entries(
                 variant,
@@ -380,10 +351,7 @@ fn collect(
         )
     };
     let derived = std::fs::read_to_string(probe)?;
-    let keep = std::fs::read_to_string(args.results.join(NAME).join("README.md"))
-        .ok()
-        .and_then(|t| t.split_once("\n## Reading\n").map(|(_, r)| r.to_string()))
-        .unwrap_or_else(|| "\n(Not written yet: the runs are not finished.)\n".into());
+    let keep = kept_reading(&args.results.join(NAME).join("README.md"));
     let readme = format!(
         "# {NAME}\n\nSpec 7.3's auto-config on a body it was not anchored on: the whole method on cheetah \
          (PPO-curiosity pretraining, {pretrain_steps} steps; SAC fine-tuning with the frozen DPT actor on {TASK}, \

@@ -13,7 +13,10 @@
 //! sampled batches' states (`action_saturation`), the mean Q on the batch (`q_mean`, the Q scale) and the actor's
 //! gradient norm. A seed **diverged** at the first logged step from which its saturation stays >= 0.9 to the end of
 //! the run (the definition fixed before the runs).
-use crate::experiment::{ExperimentArgs, last_step, read_evals, recorded_config};
+use crate::experiment::{
+    ExperimentArgs, kept_reading, last_step, read_evals, recorded_config, seed_entries,
+    write_result_csv,
+};
 use crate::experiment_pretrain::{
     Cell, HUMANOID_PPO, WALKER_PPO, cell_run, pretrain_job, rounds_done,
 };
@@ -333,12 +336,7 @@ fn collect(
                 }
                 let log = read_logged(&dir)?;
                 let ev = read_evals(&dir.join("eval.csv"))?;
-                let mut csv = String::from("step,eval_return,episode_returns\n");
-                for (s, m, eps) in &ev {
-                    let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
-                    csv.push_str(&format!("{s},{m:.3},{}\n", e.join(" ")));
-                }
-                std::fs::write(out.join(format!("{task}-{variant}-seed{seed}.csv")), csv)?;
+                write_result_csv(&out.join(format!("{task}-{variant}-seed{seed}.csv")), &ev)?;
                 for l in &log {
                     long.push_str(&format!(
                         "{task},{variant},{seed},{},{:.4},{:.4},{:.5}\n",
@@ -363,16 +361,7 @@ fn collect(
             if logs.is_empty() {
                 continue;
             }
-            let mut es = Vec::new();
-            for (s, _, _) in &evals[0] {
-                let per: Option<Vec<f64>> = evals
-                    .iter()
-                    .map(|e| e.iter().find(|x| x.0 == *s).map(|x| x.1))
-                    .collect();
-                if let Some(p) = per {
-                    es.push(Entry::new(task, variant, *s, p));
-                }
-            }
+            let es = seed_entries(task, variant, &evals);
             let sat = metric_entries(task, variant, &logs, |l| l.saturation);
             let q = metric_entries(task, variant, &logs, |l| l.q_mean);
             let g = metric_entries(task, variant, &logs, |l| l.grad_norm);
@@ -442,10 +431,7 @@ fn collect(
             partial.join("; ")
         )
     };
-    let keep = std::fs::read_to_string(args.results.join(NAME).join("README.md"))
-        .ok()
-        .and_then(|t| t.split_once("\n## Reading\n").map(|(_, r)| r.to_string()))
-        .unwrap_or_else(|| "\n(Not written yet: the runs are not finished.)\n".into());
+    let keep = kept_reading(&args.results.join(NAME).join("README.md"));
     let readme = format!(
         "# {NAME}\n\nSpec 5.2's fine-tuning failure: DDPG on the pretrained DPT actor (the frozen backbone of \
          pretrain-explorers' `<body>-ppo` run of the seed, {PRETRAIN_STEPS} reward-free steps) against a larger \

@@ -19,7 +19,7 @@
 //! `--sitting-seeds N` (seeds below N) choose what this sitting runs; every other cell whose runs finished earlier
 //! (or whose results an earlier sitting left) is carried into the results, and the cells still missing are listed
 //! in the README as not run yet.
-use crate::experiment::{ExperimentArgs, csv_rows, last_step, read_evals};
+use crate::experiment::{ExperimentArgs, last_step, read_evals, read_result_csv};
 use crate::experiment_pretrain::{WALKER_PPO, cell_run, pretrain_job, rounds_done};
 use crate::jobs::{Job, run_args_of, run_jobs};
 use crate::results::{Curve, Entry, plot, stage, write_summary};
@@ -623,19 +623,6 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         |d| last_step(d) as u64,
     )?;
     aggregate(args, &runs, &cells, steps, pretrain_steps)
-}
-
-/// A results CSV written by [`aggregate`]: `step,eval_return,episode_returns` (returns space-separated).
-fn read_result_csv(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
-    csv_rows(path, |l| {
-        let f: Vec<&str> = l.split(',').collect();
-        anyhow::ensure!(f.len() == 3, "{}: malformed line {l:?}", path.display());
-        let eps = f[2]
-            .split_whitespace()
-            .map(|x| x.parse::<f64>())
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok((f[0].parse()?, f[1].parse()?, eps))
-    })
 }
 
 /// Where one seed's evaluations come from: its finished run directory (this sitting's or an earlier one's), or the
