@@ -222,6 +222,74 @@ pub(crate) fn kept_reading(readme: &Path) -> String {
         .unwrap_or_else(|| "\n(Not written yet: the runs are not finished.)\n".into())
 }
 
+/// `DIR.log` beside a run directory (not `Path::with_extension`: a name such as `ddpg-noise-0.3-seed0` has a dot).
+pub(crate) fn log_beside(dir: &Path) -> PathBuf {
+    let mut name = dir.file_name().unwrap_or_default().to_os_string();
+    name.push(".log");
+    dir.with_file_name(name)
+}
+
+/// The job that (continues to) make the off-policy (SAC or DDPG) run in `dir` of configuration `want`, `fresh` the
+/// arguments that start it; None when it is finished.
+pub(crate) fn sac_job(
+    dir: &Path,
+    want: &bsp_agents::sac::SacRunConfig,
+    label: String,
+    fresh: Vec<String>,
+    steps: usize,
+) -> Result<Option<Job>> {
+    let parse = |t: &str| bsp_agents::sac::SacRunConfig::parse(t, &[]);
+    Ok(
+        crate::jobs::run_args_of(dir, want, parse, &label, fresh)?.map(|args| Job {
+            program: None,
+            label,
+            log: log_beside(dir),
+            dir: dir.to_path_buf(),
+            args,
+            total: steps as u64,
+        }),
+    )
+}
+
+/// Runs an experiment's pretraining jobs, then its fine-tuning jobs, `parallel` at a time.
+pub(crate) fn run_phases(
+    name: &str,
+    pretraining: Vec<Job>,
+    finetuning: Vec<Job>,
+    parallel: usize,
+) -> Result<()> {
+    run_jobs(
+        &format!("{name} pretraining"),
+        "rounds",
+        pretraining,
+        parallel,
+        crate::experiment_pretrain::rounds_done,
+    )?;
+    run_jobs(
+        &format!("{name} fine-tuning"),
+        "steps",
+        finetuning,
+        parallel,
+        |d| last_step(d) as u64,
+    )
+}
+
+/// Puts staged results in place with their README and says where they are.
+pub(crate) fn commit_results(
+    staged: crate::results::Staged,
+    readme: String,
+    name: &str,
+    complete: bool,
+) -> Result<()> {
+    let out = staged.commit(readme)?;
+    println!(
+        "{name}: results in {} ({})",
+        out.display(),
+        if complete { "complete" } else { "partial" }
+    );
+    Ok(())
+}
+
 pub(crate) fn last_step(run: &Path) -> usize {
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .ok()

@@ -17,12 +17,11 @@
 //! CSV is complete is not run again (run directories need not outlive a sitting); `--collect-only` writes the
 //! results from what is there, marked partial.
 use crate::experiment::{
-    ExperimentArgs, complete, csv_rows, kept_reading, last_step, read_evals, read_result_csv,
-    seed_entries, write_result_csv,
+    ExperimentArgs, commit_results, complete, csv_rows, kept_reading, read_evals, read_result_csv,
+    run_phases, sac_job, seed_entries, write_result_csv,
 };
 use crate::experiment_finetune::probability_of_improvement;
-use crate::experiment_pretrain::{Cell, cell_run, pretrain_job, rounds_done};
-use crate::jobs::{Job, run_args_of, run_jobs};
+use crate::experiment_pretrain::{Cell, cell_run, pretrain_job};
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result};
 use bsp_agents::sac::SacRunConfig;
@@ -240,36 +239,11 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
                     let dir = run_dir(&runs_root, task, v, seed);
                     let label = format!("{task} {} seed {seed}", v.name);
                     let (want, fresh) = run_spec(args, &dir, task, v, seed, steps, &init)?;
-                    let Some(a) =
-                        run_args_of(&dir, &want, |t| SacRunConfig::parse(t, &[]), &label, fresh)?
-                    else {
-                        continue;
-                    };
-                    phase2.push(Job {
-                        program: None,
-                        label,
-                        log: dir.with_extension("log"),
-                        dir,
-                        args: a,
-                        total: steps as u64,
-                    });
+                    phase2.extend(sac_job(&dir, &want, label, fresh, steps)?);
                 }
             }
         }
-        run_jobs(
-            &format!("{NAME} pretraining"),
-            "rounds",
-            phase1,
-            args.jobs,
-            rounds_done,
-        )?;
-        run_jobs(
-            &format!("{NAME} fine-tuning"),
-            "steps",
-            phase2,
-            args.jobs,
-            |d| last_step(d) as u64,
-        )?;
+        run_phases(NAME, phase1, phase2, args.jobs)?;
     }
     collect(
         args,
@@ -572,17 +546,7 @@ fn collect(
         tasks = tasks.join(" and "),
         variants = variant_list.concat(),
     );
-    let out = staged.commit(readme)?;
-    println!(
-        "{NAME}: results in {} ({})",
-        out.display(),
-        if partial.is_empty() {
-            "complete"
-        } else {
-            "partial"
-        }
-    );
-    Ok(())
+    commit_results(staged, readme, NAME, partial.is_empty())
 }
 
 #[cfg(test)]

@@ -11,15 +11,13 @@
 //! explorer's last-round action saturation below 0.9), the pretraining yardsticks, the fine-tuning curves, IQM with
 //! 95% intervals and the probability that auto-config beats the walker presets.
 use crate::experiment::{
-    ExperimentArgs, complete, csv_rows, kept_reading, last_step, read_evals, read_result_csv,
-    seed_entries, write_result_csv,
+    ExperimentArgs, commit_results, complete, csv_rows, kept_reading, read_evals, read_result_csv,
+    run_phases, sac_job, seed_entries, write_result_csv,
 };
 use crate::experiment_finetune::probability_of_improvement;
-use crate::experiment_pretrain::{Cell, cell_run, pretrain_job, rounds_done};
-use crate::jobs::{Job, run_args_of, run_jobs};
+use crate::experiment_pretrain::{Cell, cell_run, pretrain_job};
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result};
-use bsp_agents::sac::SacRunConfig;
 use bsp_pipeline::pretrain::Algo;
 use std::path::{Path, PathBuf};
 
@@ -157,34 +155,10 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
                     a.extend(["--set".into(), s]);
                 }
                 let label = format!("{TASK} {variant} seed {seed}");
-                if let Some(a) =
-                    run_args_of(&dir, &want, |t| SacRunConfig::parse(t, &[]), &label, a)?
-                {
-                    phase2.push(Job {
-                        program: None,
-                        label,
-                        log: dir.with_extension("log"),
-                        dir,
-                        args: a,
-                        total: steps as u64,
-                    });
-                }
+                phase2.extend(sac_job(&dir, &want, label, a, steps)?);
             }
         }
-        run_jobs(
-            &format!("{NAME} pretraining"),
-            "rounds",
-            phase1,
-            args.jobs,
-            rounds_done,
-        )?;
-        run_jobs(
-            &format!("{NAME} fine-tuning"),
-            "steps",
-            phase2,
-            args.jobs,
-            |d| last_step(d) as u64,
-        )?;
+        run_phases(NAME, phase1, phase2, args.jobs)?;
     }
     collect(args, &runs, &variants, seeds, steps, pretrain_steps, &probe)
 }
@@ -363,15 +337,5 @@ fn collect(
          ## The probe's preset\n\n```toml\n{derived}```\n\nFiles: `{TASK}-<variant>-seedS.csv`, `pretrain.csv`, \
          `summary.json`, `learning_curve_{TASK}.png`/`.svg`, `{TASK}-probe.toml`.\n\n## Reading\n{keep}",
     );
-    let out = staged.commit(readme)?;
-    println!(
-        "{NAME}: results in {} ({})",
-        out.display(),
-        if partial.is_empty() {
-            "complete"
-        } else {
-            "partial"
-        }
-    );
-    Ok(())
+    commit_results(staged, readme, NAME, partial.is_empty())
 }

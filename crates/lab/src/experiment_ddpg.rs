@@ -14,13 +14,13 @@
 //! gradient norm. A seed **diverged** at the first logged step from which its saturation stays >= 0.9 to the end of
 //! the run (the definition fixed before the runs).
 use crate::experiment::{
-    ExperimentArgs, kept_reading, last_step, read_evals, recorded_config, seed_entries,
-    write_result_csv,
+    ExperimentArgs, commit_results, kept_reading, last_step, read_evals, recorded_config, sac_job,
+    seed_entries, write_result_csv,
 };
 use crate::experiment_pretrain::{
     Cell, HUMANOID_PPO, WALKER_PPO, cell_run, pretrain_job, rounds_done,
 };
-use crate::jobs::{Job, run_args_of, run_jobs};
+use crate::jobs::{Job, run_jobs};
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result, bail};
 use bsp_agents::sac::SacRunConfig;
@@ -183,19 +183,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
                     let dir = run_dir(&runs, task, variant, seed);
                     let label = format!("{task} {variant} seed {seed}");
                     let (want, fresh) = run_spec(args, &dir, task, variant, seed, steps, &init)?;
-                    let Some(a) =
-                        run_args_of(&dir, &want, |t| SacRunConfig::parse(t, &[]), &label, fresh)?
-                    else {
-                        continue;
-                    };
-                    phase2.push(Job {
-                        program: None,
-                        label,
-                        log: runs.join(format!("{task}-{variant}-seed{seed}.log")),
-                        dir,
-                        args: a,
-                        total: steps as u64,
-                    });
+                    phase2.extend(sac_job(&dir, &want, label, fresh, steps)?);
                 }
             }
         }
@@ -449,17 +437,7 @@ fn collect(
          `config-<task>-<variant>.toml`.\n\n## Reading\n{keep}",
         tasks = tasks.join(" and "),
     );
-    let out = staged.commit(readme)?;
-    println!(
-        "{NAME}: results in {} ({})",
-        out.display(),
-        if partial.is_empty() {
-            "complete"
-        } else {
-            "partial"
-        }
-    );
-    Ok(())
+    commit_results(staged, readme, NAME, partial.is_empty())
 }
 
 #[cfg(test)]
@@ -476,6 +454,12 @@ mod tests {
                 grad_norm: 0.0,
             })
             .collect()
+    }
+
+    #[test]
+    fn a_runs_log_sits_beside_it_whatever_dots_its_name_has() {
+        let log = crate::experiment::log_beside(Path::new("/r/walker-stand-ddpg-noise-0.3-seed1"));
+        assert_eq!(log, Path::new("/r/walker-stand-ddpg-noise-0.3-seed1.log"));
     }
 
     #[test]

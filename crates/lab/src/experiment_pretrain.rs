@@ -152,7 +152,7 @@ pub(crate) fn pretrain_job(
             a.extend(["--set".into(), s.clone()]);
         }
     }
-    let log = dir.with_extension("log");
+    let log = crate::experiment::log_beside(dir);
     Ok(Some(Job {
         program: None,
         label,

@@ -360,7 +360,7 @@ pub fn run(args: SweepArgs) -> Result<()> {
             jobs.push(Job {
                 label: r.label(),
                 dir: r.dir.clone(),
-                log: r.dir.with_extension("log"),
+                log: crate::experiment::log_beside(&r.dir),
                 program: None,
                 args: a,
                 total: spec.steps as u64,
