@@ -84,7 +84,7 @@ pub fn iqm_across(runs: &Runs, seed: u32) -> (f64, [f64; 2]) {
 }
 
 /// P(X > Y) of one task's runs (ties count one half).
-fn poi_task(x: &[f64], y: &[f64]) -> f64 {
+pub(crate) fn poi_task(x: &[f64], y: &[f64]) -> f64 {
     let mut s = 0.0;
     for a in x {
         for b in y {

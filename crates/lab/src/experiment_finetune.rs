@@ -715,21 +715,7 @@ type SeedCurves = Vec<Vec<(usize, f64)>>;
 /// rliable's probability of improvement P(X > Y) over seeds (ties count one half), with a 95% percentile bootstrap
 /// interval (each side's seeds resampled with replacement, 2000 times, from a fixed stream).
 pub(crate) fn probability_of_improvement(x: &[f64], y: &[f64], seed: u32) -> (f64, [f64; 2]) {
-    let p = |x: &[f64], y: &[f64]| {
-        let mut s = 0.0;
-        for a in x {
-            for b in y {
-                s += if a > b {
-                    1.0
-                } else if a == b {
-                    0.5
-                } else {
-                    0.0
-                };
-            }
-        }
-        s / (x.len() * y.len()) as f64
-    };
+    let p = crate::aggregate::poi_task;
     let mut rng = RandomState::new(seed);
     let mut stats: Vec<f64> = (0..2000)
         .map(|_| {
