@@ -1016,9 +1016,11 @@ fn tdmpc2_experiment_writes_the_results_contract() {
     let _ = std::fs::remove_dir_all(&tmp);
 }
 
-/// ddpg-divergence and ablations-walker at a tiny scale (one 400-step pretraining round, 300 fine-tuning steps):
-/// both write the results contract, the DDPG runs log saturation, and ablations-walker's BSP arm is
-/// finetune-walker's `sac-pretrained` run (shared) and its full-observation arm fine-tunes with the reward feature.
+/// ddpg-divergence, ablations-walker and cheetah-autoconfig at a tiny scale (one 400-step pretraining round, 300
+/// fine-tuning steps): all write the results contract, the DDPG runs log saturation, ablations-walker's BSP arm is
+/// finetune-walker's `sac-pretrained` run (shared) and its full-observation arm fine-tunes with the reward feature;
+/// a second sitting without the run directories carries the committed seeds, and not one whose recorded
+/// configuration differs.
 #[test]
 fn ddpg_and_ablation_experiments_write_the_results_contract() {
     let tmp = std::env::temp_dir().join(format!("bsp-issue19-exp-{}", std::process::id()));
@@ -1086,9 +1088,10 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
             serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
                 .unwrap();
         assert_eq!(summary["experiment"], name);
-        (dir, summary)
+        (dir, summary, String::from_utf8_lossy(&o.stdout).to_string())
     };
-    let (dir, summary) = go("ddpg-divergence", &["--variants", "ddpg,sac-soft"], "--set");
+    let ddpg_args: [&str; 2] = ["--variants", "ddpg,sac-soft"];
+    let (dir, summary, _) = go("ddpg-divergence", &ddpg_args, "--set");
     let variants: Vec<&str> = summary["entries"]
         .as_array()
         .unwrap()
@@ -1113,11 +1116,8 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
     ] {
         assert!(dir.join(f).exists(), "{f} missing");
     }
-    let (dir, summary) = go(
-        "ablations-walker",
-        &["--variants", "bsp,full-obs"],
-        "--sac-set",
-    );
+    let abl_args: [&str; 2] = ["--variants", "bsp,full-obs"];
+    let (dir, summary, _) = go("ablations-walker", &abl_args, "--sac-set");
     assert_eq!(
         summary["entries"].as_array().unwrap().len(),
         4,
@@ -1135,7 +1135,7 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
     let pre_csv = std::fs::read_to_string(dir.join("pretrain.csv")).unwrap();
     assert_eq!(pre_csv.lines().count(), 3, "{pre_csv}");
     // cheetah-autoconfig: the probe's preset reaches the auto-config arm's runs and only them.
-    let (dir, summary) = go("cheetah-autoconfig", &[], "--sac-set");
+    let (dir, summary, _) = go("cheetah-autoconfig", &[], "--sac-set");
     assert_eq!(summary["entries"].as_array().unwrap().len(), 4);
     assert!(dir.join("cheetah-run-probe.toml").exists());
     let cfg = |v: &str| {
@@ -1146,6 +1146,86 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
     };
     assert!(cfg("auto-config").contains("learning_starts = 300"));
     assert!(cfg("walker-presets").contains("learning_starts = 100"));
+    // Across sittings: with the run directories gone, a second sitting carries every committed seed (its recorded
+    // configurations are this invocation's), trains nothing and writes the same per-seed files.
+    let files = |name: &str| -> Vec<(String, String)> {
+        let mut v: Vec<(String, String)> = std::fs::read_dir(results.join(name))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| {
+                p.extension().is_some_and(|x| x == "csv" || x == "toml")
+                    && !p.ends_with("cheetah-run-probe.toml")
+            })
+            .map(|p| {
+                (
+                    p.file_name().unwrap().to_string_lossy().to_string(),
+                    std::fs::read_to_string(&p).unwrap(),
+                )
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    let names = ["ddpg-divergence", "ablations-walker", "cheetah-autoconfig"];
+    let before: Vec<_> = names.iter().map(|n| files(n)).collect();
+    assert!(
+        before[0]
+            .iter()
+            .any(|f| f.0 == "config-pretrain-walker.toml")
+            && before[1]
+                .iter()
+                .any(|f| f.0 == "config-walker-stand-bsp.toml")
+            && before[2]
+                .iter()
+                .any(|f| f.0 == "config-pretrain-auto-config.toml"),
+        "recorded configurations missing"
+    );
+    std::fs::rename(&runs, tmp.join("runs-gone")).unwrap();
+    let (_, _, out) = go("ddpg-divergence", &ddpg_args, "--set");
+    assert!(
+        out.contains("walker-stand sac-soft seed 0: in the committed results, kept"),
+        "{out}"
+    );
+    let (_, _, out) = go("ablations-walker", &abl_args, "--sac-set");
+    assert!(
+        out.contains("walker-stand bsp seed 0: in the committed results, kept"),
+        "{out}"
+    );
+    go("cheetah-autoconfig", &[], "--sac-set");
+    fn walk(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, out);
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    let mut trained = Vec::new();
+    walk(&runs, &mut trained);
+    trained.retain(|p| p.ends_with("config.toml"));
+    assert!(
+        trained.is_empty(),
+        "a carried seed was trained again: {trained:?}"
+    );
+    for (n, b) in names.iter().zip(&before) {
+        assert_eq!(&files(n), b, "{n}: the carried results differ");
+    }
+    // A recorded configuration that is not this invocation's is not carried: the seed is listed as not finished.
+    let rec = results.join("ddpg-divergence/config-walker-stand-ddpg.toml");
+    let text = std::fs::read_to_string(&rec).unwrap();
+    assert!(text.contains("tau = 0.005"), "{text}");
+    std::fs::write(&rec, text.replace("tau = 0.005", "tau = 0.01")).unwrap();
+    let mut again: Vec<&str> = vec!["--collect-only"];
+    again.extend(ddpg_args);
+    let (_, _, _) = go("ddpg-divergence", &again, "--set");
+    let readme = std::fs::read_to_string(results.join("ddpg-divergence/README.md")).unwrap();
+    assert!(
+        readme.contains("walker-stand ddpg seed 0")
+            && !readme.contains("walker-stand sac-soft seed 0"),
+        "{readme}"
+    );
     std::fs::remove_dir_all(&tmp).unwrap();
 }
 

@@ -195,6 +195,66 @@ pub(crate) fn complete(path: &Path, steps: usize) -> bool {
     read_result_csv(path).is_ok_and(|r| r.iter().any(|x| x.0 >= steps))
 }
 
+/// `[finetune]` without the paths of this machine's pretraining runs (`init` and `normalizer` name run
+/// directories unless they are `random` / `fresh`).
+pub(crate) fn portable_finetune(f: &mut bsp_agents::config::FinetuneConfig) {
+    f.init = f.init.take().filter(|i| i == "random");
+    f.normalizer = f.normalizer.take().filter(|n| n == "fresh");
+}
+
+/// An off-policy run's configuration as a results directory records it (`config-<task>-<variant>.toml`): seed 0
+/// and no run-directory paths ([`portable_finetune`]), so that a later sitting on another machine can compare it.
+pub(crate) fn portable_sac(c: &bsp_agents::sac::SacRunConfig) -> bsp_agents::sac::SacRunConfig {
+    let mut c = c.clone();
+    c.seed = 0;
+    portable_finetune(&mut c.finetune);
+    c
+}
+
+/// A pretraining run's configuration as a results directory records it (`config-pretrain*.toml`): seed 0.
+pub(crate) fn portable_pretrain(
+    c: &bsp_pipeline::pretrain::PretrainConfig,
+) -> bsp_pipeline::pretrain::PretrainConfig {
+    let mut c = c.clone();
+    c.seed = 0;
+    c
+}
+
+/// Whether the configuration a results directory recorded at `path` is `want` (both portable). A missing or
+/// unreadable file, or one this version does not parse, is not: its cell's committed seeds are then run again
+/// rather than mixed with runs of another configuration.
+pub(crate) fn recorded_is<T: PartialEq>(
+    path: &Path,
+    want: &T,
+    parse: impl Fn(&str) -> Option<T>,
+) -> bool {
+    std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| parse(&t))
+        .is_some_and(|got| got == *want)
+}
+
+/// [`recorded_is`] for an off-policy run's recorded configuration.
+pub(crate) fn recorded_sac_is(path: &Path, want: &bsp_agents::sac::SacRunConfig) -> bool {
+    recorded_is(path, &portable_sac(want), |t| {
+        bsp_agents::sac::SacRunConfig::parse(t, &[])
+            .ok()
+            .map(|c| portable_sac(&c))
+    })
+}
+
+/// [`recorded_is`] for a pretraining run's recorded configuration.
+pub(crate) fn recorded_pretrain_is(
+    path: &Path,
+    want: &bsp_pipeline::pretrain::PretrainConfig,
+) -> bool {
+    recorded_is(path, &portable_pretrain(want), |t| {
+        bsp_pipeline::pretrain::PretrainConfig::parse(t, &[])
+            .ok()
+            .map(|c| portable_pretrain(&c))
+    })
+}
+
 /// The IQM entries of one task and variant from its seeds' evaluations, at the first seed's steps that every seed
 /// has.
 pub(crate) fn seed_entries(task: &str, variant: &str, seeds: &[Evals]) -> Vec<Entry> {

@@ -13,19 +13,22 @@
 //! - `dead-end-off`: no dead-end truncation in pretraining.
 //!
 //! Fine-tuning's SAC has no smoothness term, no dead-end rule and SB3's hard clamp in every arm, so the last three
-//! change pretraining only (ddpg-divergence compares SAC's head under both clips). A seed whose committed result
-//! CSV is complete is not run again (run directories need not outlive a sitting); `--collect-only` writes the
-//! results from what is there, marked partial.
+//! change pretraining only (ddpg-divergence compares SAC's head under both clips). Run across sittings (run
+//! directories need not outlive a session; `--tasks` and `--sitting-seeds` choose a sitting's runs, the results
+//! cover both tasks): a seed whose committed result CSV is whole and whose recorded configurations
+//! (`config-<task>-<variant>.toml`, `config-pretrain-<variant>.toml`; BSP's also finetune-walker's) are this
+//! invocation's is carried, not run again; `--collect-only` writes the results from what is there, marked partial.
 use crate::experiment::{
-    ExperimentArgs, commit_results, complete, csv_rows, kept_reading, read_evals, read_result_csv,
-    run_phases, sac_job, seed_entries, write_result_csv,
+    ExperimentArgs, commit_results, complete, csv_rows, kept_reading, portable_pretrain,
+    read_evals, read_result_csv, recorded_pretrain_is, recorded_sac_is, run_phases, sac_job,
+    seed_entries, write_result_csv,
 };
 use crate::experiment_finetune::probability_of_improvement;
 use crate::experiment_pretrain::{Cell, cell_run, pretrain_job};
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result};
 use bsp_agents::sac::SacRunConfig;
-use bsp_pipeline::pretrain::Algo;
+use bsp_pipeline::pretrain::{Algo, PretrainConfig};
 use std::path::{Path, PathBuf};
 
 const NAME: &str = "ablations-walker";
@@ -112,17 +115,46 @@ fn run_dir(runs_root: &Path, task: &str, v: &Variant, seed: u64) -> PathBuf {
     }
 }
 
-/// The committed result CSV of a seed (BSP's: finetune-walker's).
-fn committed_csv(args: &ExperimentArgs, task: &str, v: &Variant, seed: u64) -> PathBuf {
+/// Where an earlier sitting may have committed seed `seed` of a cell: (per-seed CSV, recorded fine-tuning
+/// configuration, recorded pretraining configuration) in this experiment's results and, for BSP, in
+/// finetune-walker's too (its `sac-pretrained` runs are BSP's).
+fn committed(args: &ExperimentArgs, task: &str, v: &Variant, seed: u64) -> Vec<[PathBuf; 3]> {
+    let old = args.results.join(NAME);
+    let mut out = vec![[
+        old.join(format!("{task}-{}-seed{seed}.csv", v.name)),
+        old.join(format!("config-{task}-{}.toml", v.name)),
+        old.join(format!("config-pretrain-{}.toml", v.name)),
+    ]];
     if v.name == "bsp" {
-        args.results
-            .join("finetune-walker")
-            .join(format!("{task}-sac-pretrained-seed{seed}.csv"))
-    } else {
-        args.results
-            .join(NAME)
-            .join(format!("{task}-{}-seed{seed}.csv", v.name))
+        let fw = args.results.join("finetune-walker");
+        out.push([
+            fw.join(format!("{task}-sac-pretrained-seed{seed}.csv")),
+            fw.join(format!("config-{task}-sac-pretrained.toml")),
+            fw.join("config-pretrain.toml"),
+        ]);
     }
+    out
+}
+
+/// Seed `seed` of a cell as an earlier sitting committed it, whole and with this invocation's configurations
+/// (fine-tuning `want`, pretraining `pre`; seed and run paths aside): its CSV and recorded fine-tuning
+/// configuration. Run directories need not outlive a session, so these CSVs are what the experiment accumulates
+/// across sittings.
+fn carried(
+    args: &ExperimentArgs,
+    task: &str,
+    v: &Variant,
+    seed: u64,
+    steps: usize,
+    want: &SacRunConfig,
+    pre: &PretrainConfig,
+) -> Option<(PathBuf, PathBuf)> {
+    committed(args, task, v, seed)
+        .into_iter()
+        .find(|[csv, ft, pt]| {
+            complete(csv, steps) && recorded_sac_is(ft, want) && recorded_pretrain_is(pt, pre)
+        })
+        .map(|[csv, ft, _]| (csv, ft))
 }
 
 fn selected(args: &ExperimentArgs) -> Result<(Vec<&'static str>, Vec<&'static Variant>)> {
@@ -203,57 +235,49 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let runs_root = std::path::absolute(&args.runs)?;
     if !args.collect_only {
         let sitting = seeds.min(args.sitting_seeds.unwrap_or(seeds));
-        let todo = |task: &str, v: &Variant, seed: u64| {
-            !complete(&committed_csv(args, task, v, seed), steps)
-                && !run_dir(&runs_root, task, v, seed)
-                    .join("final_eval.json")
-                    .exists()
-        };
         let mut phase1 = Vec::new();
         let mut phase2 = Vec::new();
         for seed in 0..sitting {
             for v in &variants {
-                if !tasks.iter().any(|t| todo(t, v, seed)) {
-                    continue;
-                }
-                let (pdir, want, sets, rounds) = cell_run(
+                let (pdir, pwant, sets, rounds) = cell_run(
                     &args.runs,
                     v.cell,
                     seed,
                     pretrain_steps,
                     &args.pretrain_sets,
                 )?;
-                phase1.extend(pretrain_job(
-                    &pdir,
-                    &want,
-                    "ppo",
-                    &sets,
-                    format!("pretrain {} seed {seed}", v.name),
-                    rounds,
-                )?);
                 let init = pdir.display().to_string();
+                let mut needed = false;
                 for task in &tasks {
-                    if !todo(task, v, seed) {
-                        continue;
-                    }
                     let dir = run_dir(&runs_root, task, v, seed);
                     let label = format!("{task} {} seed {seed}", v.name);
                     let (want, fresh) = run_spec(args, &dir, task, v, seed, steps, &init)?;
+                    if dir.join("final_eval.json").exists() {
+                        println!("{label}: done earlier, kept");
+                        continue;
+                    }
+                    if carried(args, task, v, seed, steps, &want, &pwant).is_some() {
+                        println!("{label}: in the committed results, kept");
+                        continue;
+                    }
+                    needed = true;
                     phase2.extend(sac_job(&dir, &want, label, fresh, steps)?);
+                }
+                if needed {
+                    phase1.extend(pretrain_job(
+                        &pdir,
+                        &pwant,
+                        "ppo",
+                        &sets,
+                        format!("pretrain {} seed {seed}", v.name),
+                        rounds,
+                    )?);
                 }
             }
         }
         run_phases(NAME, phase1, phase2, args.jobs)?;
     }
-    collect(
-        args,
-        &runs_root,
-        &tasks,
-        &variants,
-        seeds,
-        steps,
-        pretrain_steps,
-    )
+    collect(args, &runs_root, &variants, seeds, steps, pretrain_steps)
 }
 
 /// The pretraining yardsticks of spec 6.3's table, from a run's last round.
@@ -311,15 +335,18 @@ fn fmt_entry(e: Option<&Entry>) -> String {
     })
 }
 
+/// The results of both tasks (a sitting's `--tasks` chooses what it runs; the other's committed seeds are carried),
+/// for the chosen variants.
 fn collect(
     args: &ExperimentArgs,
     runs_root: &Path,
-    tasks: &[&str],
     variants: &[&Variant],
     seeds: u64,
     steps: usize,
     pretrain_steps: usize,
 ) -> Result<()> {
+    let tasks = TASKS;
+    let old = args.results.join(NAME);
     let mut command = format!("bsp experiment {NAME} --seeds {seeds} --steps {steps}");
     if let Some(p) = args.pretrain_steps {
         command.push_str(&format!(" --pretrain-steps {p}"));
@@ -352,7 +379,7 @@ fn collect(
     for v in variants {
         let mut per: Vec<Vec<f64>> = Vec::new();
         for seed in 0..seeds {
-            let (dir, ..) = cell_run(
+            let (dir, want, ..) = cell_run(
                 &args.runs,
                 v.cell,
                 seed,
@@ -364,8 +391,12 @@ fn collect(
             } else {
                 None
             };
+            let recorded = old.join(format!("config-pretrain-{}.toml", v.name));
             let got = got.or_else(|| {
-                let p = args.results.join(NAME).join("pretrain.csv");
+                if !recorded_pretrain_is(&recorded, &want) {
+                    return None;
+                }
+                let p = old.join("pretrain.csv");
                 csv_rows(&p, |l| {
                     let f: Vec<&str> = l.split(',').collect();
                     Ok((
@@ -383,6 +414,10 @@ fn collect(
                 .map(|r| r.2)
             });
             if let Some(vals) = got {
+                std::fs::write(
+                    out.join(format!("config-pretrain-{}.toml", v.name)),
+                    portable_pretrain(&want).to_toml(),
+                )?;
                 let s: Vec<String> = vals.iter().map(|x| format!("{x:.5}")).collect();
                 pre_csv.push_str(&format!("{},{seed},{}\n", v.name, s.join(",")));
                 per.push(vals);
@@ -415,25 +450,43 @@ fn collect(
         let mut by_variant: Vec<(&str, Vec<Entry>)> = Vec::new();
         for v in variants {
             let mut evals = Vec::new();
+            let config = out.join(format!("config-{task}-{}.toml", v.name));
             for seed in 0..seeds {
                 let dir = run_dir(runs_root, task, v, seed);
+                let (pdir, pwant, ..) = cell_run(
+                    &args.runs,
+                    v.cell,
+                    seed,
+                    pretrain_steps,
+                    &args.pretrain_sets,
+                )?;
+                let (want, _) = run_spec(
+                    args,
+                    &dir,
+                    task,
+                    v,
+                    seed,
+                    steps,
+                    &pdir.display().to_string(),
+                )?;
                 let ev = if dir.join("final_eval.json").exists() {
-                    if eval_at.is_empty() {
-                        let c = crate::experiment::recorded_config(&dir, |t| {
-                            SacRunConfig::parse(t, &[])
-                        })?;
-                        eval_at = format!(
-                            ", evaluated every {} steps on {} episodes",
-                            c.eval.every, c.eval.episodes
-                        );
+                    if !config.exists() {
+                        std::fs::copy(dir.join("config.toml"), &config)?;
                     }
                     read_evals(&dir.join("eval.csv"))?
-                } else if complete(&committed_csv(args, task, v, seed), steps) {
-                    read_result_csv(&committed_csv(args, task, v, seed))?
+                } else if let Some((csv, ft)) = carried(args, task, v, seed, steps, &want, &pwant) {
+                    if !config.exists() {
+                        std::fs::copy(ft, &config)?;
+                    }
+                    read_result_csv(&csv)?
                 } else {
                     partial.push(format!("{task} {} seed {seed}", v.name));
                     continue;
                 };
+                eval_at = format!(
+                    ", evaluated every {} steps on {} episodes",
+                    want.eval.every, want.eval.episodes
+                );
                 write_result_csv(&out.join(format!("{task}-{}-seed{seed}.csv", v.name)), &ev)?;
                 evals.push(ev);
             }
@@ -496,8 +549,9 @@ fn collect(
         "Complete.".to_string()
     } else {
         format!(
-            "**Partial**: `{}` without `--collect-only` runs the rest (finished seeds are kept; unfinished runs \
-             resume from their checkpoints while their run directories are there); not finished: {}.",
+            "**Partial**: `{}` without `--collect-only` runs the rest (`--tasks` and `--sitting-seeds` choose a \
+             sitting's; finished and committed seeds of this configuration are kept; unfinished runs resume from \
+             their checkpoints while their run directories are there); not finished: {}.",
             command.replace(" --collect-only", ""),
             partial.join("; ")
         )
@@ -542,7 +596,9 @@ fn collect(
          [95% CI] over seeds)\n\n{pre_table}\n## Fine-tuning (eval return IQM [95% CI] (seeds); probability of \
          improvement over BSP as rliable reports it)\n{ft_table}\nFiles: `<task>-<variant>-seedS.csv` \
          (evaluations), `pretrain.csv` (each pretraining run's last round), `summary.json` (eval return), \
-         `learning_curve_<task>.png`/`.svg`.\n\n## Reading\n{keep}",
+         `learning_curve_<task>.png`/`.svg`, `config-<task>-<variant>.toml` and `config-pretrain-<variant>.toml` \
+         (the recorded configurations: a later sitting carries a committed seed only when they are its own, seed \
+         and run paths aside).\n\n## Reading\n{keep}",
         tasks = tasks.join(" and "),
         variants = variant_list.concat(),
     );

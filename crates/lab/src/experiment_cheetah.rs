@@ -9,15 +9,19 @@
 //!
 //! Reported: whether each run was stable (no non-finite stop, `diverged.json`; no saturation collapse: the
 //! explorer's last-round action saturation below 0.9), the pretraining yardsticks, the fine-tuning curves, IQM with
-//! 95% intervals and the probability that auto-config beats the walker presets.
+//! 95% intervals and the probability that auto-config beats the walker presets. A seed an earlier sitting committed
+//! whole, with recorded configurations (`config-cheetah-run-<variant>.toml`, `config-pretrain-<variant>.toml`) that
+//! are this invocation's, is carried rather than run again.
 use crate::experiment::{
-    ExperimentArgs, commit_results, complete, csv_rows, kept_reading, read_evals, read_result_csv,
-    run_phases, sac_job, seed_entries, write_result_csv,
+    ExperimentArgs, commit_results, complete, csv_rows, kept_reading, portable_pretrain,
+    read_evals, read_result_csv, recorded_pretrain_is, recorded_sac_is, run_phases, sac_job,
+    seed_entries, write_result_csv,
 };
 use crate::experiment_finetune::probability_of_improvement;
 use crate::experiment_pretrain::{Cell, cell_run, pretrain_job};
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result};
+use bsp_agents::sac::SacRunConfig;
 use bsp_pipeline::pretrain::Algo;
 use std::path::{Path, PathBuf};
 
@@ -89,6 +93,64 @@ fn pretraining(
     cell_run(&args.runs, cell, seed, steps, &user)
 }
 
+/// The fine-tuning run of a variant and seed on the backbone in `pdir`: its configuration and the `bsp finetune`
+/// arguments that start it in `dir`.
+fn finetune_spec(
+    args: &ExperimentArgs,
+    variant: &str,
+    seed: u64,
+    steps: usize,
+    probe: &Path,
+    pdir: &Path,
+    dir: &Path,
+) -> Result<(SacRunConfig, Vec<String>)> {
+    let init = pdir.display().to_string();
+    let mut sets = vec![
+        format!("seed={seed}"),
+        format!("total_steps={steps}"),
+        "sac.threads=1".into(),
+    ];
+    sets.extend(args.sac_sets.iter().cloned());
+    let sets = auto_sets(variant, probe, "train-sac", &sets)?;
+    let want = bsp_pipeline::finetune::sac_config(TASK, &init, None, &sets)?;
+    let mut a: Vec<String> = [
+        "finetune", "--algo", "sac", "--task", TASK, "--init", &init, "--log", "--out",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    a.push(dir.display().to_string());
+    for s in sets {
+        a.extend(["--set".into(), s]);
+    }
+    Ok((want, a))
+}
+
+/// The recorded configurations of a variant in the committed results: fine-tuning, pretraining.
+fn committed_configs(args: &ExperimentArgs, variant: &str) -> (PathBuf, PathBuf) {
+    let old = args.results.join(NAME);
+    (
+        old.join(format!("config-{TASK}-{variant}.toml")),
+        old.join(format!("config-pretrain-{variant}.toml")),
+    )
+}
+
+/// Whether an earlier sitting committed seed `seed` of a variant whole and with this invocation's configurations
+/// (fine-tuning `want`, pretraining `pre`; seed and run paths aside).
+fn carried(
+    args: &ExperimentArgs,
+    variant: &str,
+    seed: u64,
+    steps: usize,
+    want: &SacRunConfig,
+    pre: &bsp_pipeline::pretrain::PretrainConfig,
+) -> bool {
+    let (ft, pt) = committed_configs(args, variant);
+    complete(&committed_csv(args, variant, seed), steps)
+        && recorded_sac_is(&ft, want)
+        && recorded_pretrain_is(&pt, pre)
+}
+
 pub fn run(args: &ExperimentArgs) -> Result<()> {
     anyhow::ensure!(
         !args.no_baseline && args.sets.is_empty() && args.cells.is_empty() && args.tasks.is_empty(),
@@ -120,40 +182,22 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         for seed in 0..seeds.min(args.sitting_seeds.unwrap_or(seeds)) {
             for &(variant, cell) in &variants {
                 let dir = run_dir(&runs, variant, seed);
-                if complete(&committed_csv(args, variant, seed), steps)
-                    || dir.join("final_eval.json").exists()
+                let (pdir, pwant, sets, rounds) =
+                    pretraining(args, variant, cell, seed, pretrain_steps, &probe)?;
+                let (want, a) = finetune_spec(args, variant, seed, steps, &probe, &pdir, &dir)?;
+                if dir.join("final_eval.json").exists()
+                    || carried(args, variant, seed, steps, &want, &pwant)
                 {
                     continue;
                 }
-                let (pdir, want, sets, rounds) =
-                    pretraining(args, variant, cell, seed, pretrain_steps, &probe)?;
                 phase1.extend(pretrain_job(
                     &pdir,
-                    &want,
+                    &pwant,
                     "ppo",
                     &sets,
                     format!("pretrain {variant} seed {seed}"),
                     rounds,
                 )?);
-                let init = pdir.display().to_string();
-                let mut sets = vec![
-                    format!("seed={seed}"),
-                    format!("total_steps={steps}"),
-                    "sac.threads=1".into(),
-                ];
-                sets.extend(args.sac_sets.iter().cloned());
-                let sets = auto_sets(variant, &probe, "train-sac", &sets)?;
-                let want = bsp_pipeline::finetune::sac_config(TASK, &init, None, &sets)?;
-                let mut a: Vec<String> = [
-                    "finetune", "--algo", "sac", "--task", TASK, "--init", &init, "--log", "--out",
-                ]
-                .iter()
-                .map(|s| s.to_string())
-                .collect();
-                a.push(dir.display().to_string());
-                for s in sets {
-                    a.extend(["--set".into(), s]);
-                }
                 let label = format!("{TASK} {variant} seed {seed}");
                 phase2.extend(sac_job(&dir, &want, label, a, steps)?);
             }
@@ -212,8 +256,14 @@ fn collect(
     for &(variant, cell) in variants {
         let mut evals = Vec::new();
         for seed in 0..seeds {
-            let (pdir, ..) = pretraining(args, variant, cell, seed, pretrain_steps, probe)?;
+            let (pdir, pwant, ..) = pretraining(args, variant, cell, seed, pretrain_steps, probe)?;
+            let dir = run_dir(runs, variant, seed);
+            let (want, _) = finetune_spec(args, variant, seed, steps, probe, &pdir, &dir)?;
+            let (ft_config, pt_config) = committed_configs(args, variant);
             let pre = pretrain_summary(&pdir).or_else(|| {
+                if !recorded_pretrain_is(&pt_config, &pwant) {
+                    return None;
+                }
                 csv_rows(&old_pre, |l| {
                     let f: Vec<&str> = l.split(',').collect();
                     Ok((
@@ -227,16 +277,26 @@ fn collect(
                 .find(|r| r.0 == variant && r.1 == seed)
                 .map(|r| r.2)
             });
-            let dir = run_dir(runs, variant, seed);
             let ft_nan = dir.join("diverged.json").exists();
+            let config = out.join(format!("config-{TASK}-{variant}.toml"));
             let ev = if dir.join("final_eval.json").exists() {
+                if !config.exists() {
+                    std::fs::copy(dir.join("config.toml"), &config)?;
+                }
                 Some(read_evals(&dir.join("eval.csv"))?)
-            } else if complete(&committed_csv(args, variant, seed), steps) {
+            } else if carried(args, variant, seed, steps, &want, &pwant) {
+                if !config.exists() {
+                    std::fs::copy(&ft_config, &config)?;
+                }
                 Some(read_result_csv(&committed_csv(args, variant, seed))?)
             } else {
                 None
             };
             if let Some((err, sat, nan)) = pre {
+                std::fs::write(
+                    out.join(format!("config-pretrain-{variant}.toml")),
+                    portable_pretrain(&pwant).to_toml(),
+                )?;
                 pre_csv.push_str(&format!("{variant},{seed},{err:.5},{sat:.5},{nan}\n"));
                 stability.push_str(&format!(
                     "| {variant} | {seed} | {err:.3} | {sat:.3} | {} | {} | {} |\n",
@@ -335,7 +395,9 @@ fn collect(
          {status}\n\nStable: no non-finite stop in either stage and the explorer's last-round saturation below \
          {COLLAPSE}.\n\n{stability}\n## Fine-tuning (eval return IQM [95% CI] (seeds))\n\n{table}{poi}\n\
          ## The probe's preset\n\n```toml\n{derived}```\n\nFiles: `{TASK}-<variant>-seedS.csv`, `pretrain.csv`, \
-         `summary.json`, `learning_curve_{TASK}.png`/`.svg`, `{TASK}-probe.toml`.\n\n## Reading\n{keep}",
+         `summary.json`, `learning_curve_{TASK}.png`/`.svg`, `{TASK}-probe.toml`, `config-{TASK}-<variant>.toml` \
+         and `config-pretrain-<variant>.toml` (the recorded configurations: a later sitting carries a committed \
+         seed only when they are its own, seed and run paths aside).\n\n## Reading\n{keep}",
     );
     commit_results(staged, readme, NAME, partial.is_empty())
 }

@@ -13,14 +13,18 @@
 //! sampled batches' states (`action_saturation`), the mean Q on the batch (`q_mean`, the Q scale) and the actor's
 //! gradient norm. A seed **diverged** at the first logged step from which its saturation stays >= 0.9 to the end of
 //! the run (the definition fixed before the runs).
+//!
+//! Run across sittings (run directories need not outlive a session): `--tasks` chooses what a sitting runs, the
+//! results always cover both tasks, and a seed whose committed CSV is whole, whose iterations are in the committed
+//! `metrics.csv` and whose recorded configurations (`config-<task>-<variant>.toml`, `config-pretrain-<body>.toml`)
+//! are this invocation's is carried, not run again.
 use crate::experiment::{
-    ExperimentArgs, commit_results, kept_reading, last_step, read_evals, recorded_config, sac_job,
+    Evals, ExperimentArgs, commit_results, complete, csv_rows, kept_reading, portable_pretrain,
+    read_evals, read_result_csv, recorded_pretrain_is, recorded_sac_is, run_phases, sac_job,
     seed_entries, write_result_csv,
 };
-use crate::experiment_pretrain::{
-    Cell, HUMANOID_PPO, WALKER_PPO, cell_run, pretrain_job, rounds_done,
-};
-use crate::jobs::{Job, run_jobs};
+use crate::experiment_pretrain::{Cell, HUMANOID_PPO, WALKER_PPO, cell_run, pretrain_job};
+use crate::jobs::Job;
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result, bail};
 use bsp_agents::sac::SacRunConfig;
@@ -137,65 +141,127 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let runs = args.runs.join(NAME);
     std::fs::create_dir_all(&runs)?;
     let runs = runs.canonicalize()?;
+    let old = args.results.join(NAME);
+    let logs = committed_logs(&old);
     if !args.collect_only {
-        // Phase 1: the backbones (pretrain-explorers' runs, shared with it and with finetune-walker).
-        let mut phase1 = Vec::new();
+        // Seed-major (a sitting cut short leaves whole comparisons); a seed an earlier sitting committed with this
+        // configuration is not run again, and a backbone no run of this sitting needs is not trained.
+        let (mut phase1, mut phase2) = (Vec::new(), Vec::new());
         for seed in 0..seeds {
             for task in &tasks {
                 let cell = body_cell(task)?;
-                let (dir, want, sets, rounds) =
+                let (pdir, pwant, psets, rounds) =
                     cell_run(&args.runs, cell, seed, pretrain_steps, &args.pretrain_sets)?;
-                if phase1.iter().any(|j: &Job| j.dir == dir) {
-                    continue;
-                }
-                phase1.extend(pretrain_job(
-                    &dir,
-                    &want,
-                    cell.2,
-                    &sets,
-                    format!("pretrain {} seed {seed}", cell.0),
-                    rounds,
-                )?);
-            }
-        }
-        run_jobs(
-            &format!("{NAME} pretraining"),
-            "rounds",
-            phase1,
-            args.jobs,
-            rounds_done,
-        )?;
-        // Phase 2: seed-major, so that a sitting cut short leaves whole comparisons.
-        let mut phase2 = Vec::new();
-        for seed in 0..seeds {
-            for task in &tasks {
-                let init = cell_run(
-                    &args.runs,
-                    body_cell(task)?,
-                    seed,
-                    pretrain_steps,
-                    &args.pretrain_sets,
-                )?
-                .0
-                .display()
-                .to_string();
+                let init = pdir.display().to_string();
+                let mut needed = false;
                 for variant in &variants {
                     let dir = run_dir(&runs, task, variant, seed);
                     let label = format!("{task} {variant} seed {seed}");
                     let (want, fresh) = run_spec(args, &dir, task, variant, seed, steps, &init)?;
+                    if dir.join("final_eval.json").exists() {
+                        println!("{label}: done earlier, kept");
+                        continue;
+                    }
+                    let c = Committed {
+                        old: &old,
+                        logs: &logs,
+                        pre: &pwant,
+                    };
+                    if c.seed(task, variant, seed, steps, &want)?.is_some() {
+                        println!("{label}: in the committed results, kept");
+                        continue;
+                    }
+                    needed = true;
                     phase2.extend(sac_job(&dir, &want, label, fresh, steps)?);
+                }
+                if needed && !phase1.iter().any(|j: &Job| j.dir == pdir) {
+                    phase1.extend(pretrain_job(
+                        &pdir,
+                        &pwant,
+                        cell.2,
+                        &psets,
+                        format!("pretrain {} seed {seed}", cell.0),
+                        rounds,
+                    )?);
                 }
             }
         }
-        run_jobs(
-            &format!("{NAME} fine-tuning"),
-            "steps",
-            phase2,
-            args.jobs,
-            |d| last_step(d) as u64,
-        )?;
+        run_phases(NAME, phase1, phase2, args.jobs)?;
     }
-    collect(args, &runs, &tasks, &variants, seeds, steps)
+    collect(args, &runs, &old, &logs, &variants, seeds, steps)
+}
+
+/// `config-pretrain-<body>.toml`: the recorded configuration of a task's backbones.
+fn pretrain_config_name(task: &str) -> String {
+    format!(
+        "config-pretrain-{}.toml",
+        task.split('-').next().unwrap_or(task)
+    )
+}
+
+/// Every logged iteration an earlier sitting committed in `metrics.csv`, by (task, variant, seed); none when there
+/// is no readable file.
+type CommittedLogs = Vec<((String, String, u64), Logged)>;
+
+fn committed_logs(old: &Path) -> CommittedLogs {
+    csv_rows(&old.join("metrics.csv"), |l| {
+        let f: Vec<&str> = l.split(',').collect();
+        anyhow::ensure!(f.len() == 7, "malformed metrics.csv line {l:?}");
+        Ok((
+            (f[0].to_string(), f[1].to_string(), f[2].parse()?),
+            Logged {
+                step: f[3].parse()?,
+                saturation: f[4].parse()?,
+                q_mean: f[5].parse()?,
+                grad_norm: f[6].parse()?,
+            },
+        ))
+    })
+    .unwrap_or_default()
+}
+
+/// What an earlier sitting committed (run directories need not outlive a session): per-seed evaluation CSVs,
+/// `metrics.csv` and the recorded configurations, against which a seed counts only when it is this invocation's.
+struct Committed<'a> {
+    old: &'a Path,
+    logs: &'a CommittedLogs,
+    /// The backbones' pretraining configuration of this invocation (for the task's body).
+    pre: &'a bsp_pipeline::pretrain::PretrainConfig,
+}
+
+impl Committed<'_> {
+    /// Seed `seed` of a cell as committed: its evaluations and logged iterations, when its run was whole (an
+    /// evaluation at `steps`), its iterations were logged, and the cell's recorded fine-tuning and pretraining
+    /// configurations are `want` and this invocation's.
+    fn seed(
+        &self,
+        task: &str,
+        variant: &str,
+        seed: u64,
+        steps: usize,
+        want: &SacRunConfig,
+    ) -> Result<Option<(Evals, Vec<Logged>)>> {
+        let csv = self.old.join(format!("{task}-{variant}-seed{seed}.csv"));
+        if !complete(&csv, steps)
+            || !recorded_sac_is(
+                &self.old.join(format!("config-{task}-{variant}.toml")),
+                want,
+            )
+            || !recorded_pretrain_is(&self.old.join(pretrain_config_name(task)), self.pre)
+        {
+            return Ok(None);
+        }
+        let log: Vec<Logged> = self
+            .logs
+            .iter()
+            .filter(|(k, _)| k.0 == task && k.1 == variant && k.2 == seed)
+            .map(|(_, l)| *l)
+            .collect();
+        if log.is_empty() {
+            return Ok(None);
+        }
+        Ok(Some((read_result_csv(&csv)?, log)))
+    }
 }
 
 /// One logged iteration of a run's metrics.jsonl.
@@ -270,14 +336,19 @@ fn refs(e: &[Entry]) -> Vec<&Entry> {
     e.iter().collect()
 }
 
+/// The results of every task (a sitting's `--tasks` chooses what it runs; the other task's committed seeds are
+/// carried), for the chosen variants.
 fn collect(
     args: &ExperimentArgs,
     runs: &Path,
-    tasks: &[&str],
+    old: &Path,
+    logs: &CommittedLogs,
     variants: &[&str],
     seeds: u64,
     steps: usize,
 ) -> Result<()> {
+    let tasks = TASKS;
+    let pretrain_steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
     let mut command = format!("bsp experiment {NAME} --seeds {seeds} --steps {steps}");
     if let Some(p) = args.pretrain_steps {
         command.push_str(&format!(" --pretrain-steps {p}"));
@@ -312,18 +383,62 @@ fn collect(
         let mut q_curves = Vec::new();
         let mut g_curves = Vec::new();
         let mut ret_curves = Vec::new();
+        let mut pre_written = false;
         for variant in variants {
-            let mut logs = Vec::new();
+            let mut logs_here = Vec::new();
             let mut evals = Vec::new();
             let mut div = Vec::new();
+            let mut config_written = false;
             for seed in 0..seeds {
                 let dir = run_dir(runs, task, variant, seed);
-                if !dir.join("final_eval.json").exists() {
+                let (pdir, pwant, ..) = cell_run(
+                    &args.runs,
+                    body_cell(task)?,
+                    seed,
+                    pretrain_steps,
+                    &args.pretrain_sets,
+                )?;
+                let (want, _) = run_spec(
+                    args,
+                    &dir,
+                    task,
+                    variant,
+                    seed,
+                    steps,
+                    &pdir.display().to_string(),
+                )?;
+                let c = Committed {
+                    old,
+                    logs,
+                    pre: &pwant,
+                };
+                let config = out.join(format!("config-{task}-{variant}.toml"));
+                let (ev, log) = if dir.join("final_eval.json").exists() {
+                    if !config_written {
+                        std::fs::copy(dir.join("config.toml"), &config)?;
+                    }
+                    (read_evals(&dir.join("eval.csv"))?, read_logged(&dir)?)
+                } else if let Some(got) = c.seed(task, variant, seed, steps, &want)? {
+                    if !config_written {
+                        std::fs::copy(old.join(format!("config-{task}-{variant}.toml")), &config)?;
+                    }
+                    got
+                } else {
                     partial.push(format!("{task} {variant} seed {seed}"));
                     continue;
+                };
+                config_written = true;
+                if !pre_written {
+                    std::fs::write(
+                        out.join(pretrain_config_name(task)),
+                        portable_pretrain(&pwant).to_toml(),
+                    )?;
+                    pre_written = true;
                 }
-                let log = read_logged(&dir)?;
-                let ev = read_evals(&dir.join("eval.csv"))?;
+                eval_at = format!(
+                    "evaluated every {} steps on {} episodes",
+                    want.eval.every, want.eval.episodes
+                );
                 write_result_csv(&out.join(format!("{task}-{variant}-seed{seed}.csv")), &ev)?;
                 for l in &log {
                     long.push_str(&format!(
@@ -331,28 +446,18 @@ fn collect(
                         l.step, l.saturation, l.q_mean, l.grad_norm
                     ));
                 }
-                if seed == 0 {
-                    std::fs::copy(
-                        dir.join("config.toml"),
-                        out.join(format!("config-{task}-{variant}.toml")),
-                    )?;
-                    let c = recorded_config(&dir, |t| SacRunConfig::parse(t, &[]))?;
-                    eval_at = format!(
-                        "evaluated every {} steps on {} episodes",
-                        c.eval.every, c.eval.episodes
-                    );
-                }
                 div.push(diverged_at(&log));
-                logs.push(log);
+                logs_here.push(log);
                 evals.push(ev);
             }
-            if logs.is_empty() {
+            if logs_here.is_empty() {
                 continue;
             }
+            let logs = &logs_here;
             let es = seed_entries(task, variant, &evals);
-            let sat = metric_entries(task, variant, &logs, |l| l.saturation);
-            let q = metric_entries(task, variant, &logs, |l| l.q_mean);
-            let g = metric_entries(task, variant, &logs, |l| l.grad_norm);
+            let sat = metric_entries(task, variant, logs, |l| l.saturation);
+            let q = metric_entries(task, variant, logs, |l| l.q_mean);
+            let g = metric_entries(task, variant, logs, |l| l.grad_norm);
             let last = |e: &[Entry]| {
                 e.last().map_or("-".to_string(), |x| {
                     format!("{:.3} [{:.3}, {:.3}]", x.iqm, x.ci95[0], x.ci95[1])
@@ -413,8 +518,9 @@ fn collect(
         "Complete.".to_string()
     } else {
         format!(
-            "**Partial**: `{}` without `--collect-only` runs the rest (unfinished runs resume from their \
-             checkpoints while their run directories are there); not finished: {}.",
+            "**Partial**: `{}` without `--collect-only` runs the rest (`--tasks` chooses a sitting's; \
+             committed seeds of this configuration are kept, unfinished runs resume from their checkpoints while \
+             their run directories are there); not finished: {}.",
             command.replace(" --collect-only", ""),
             partial.join("; ")
         )
@@ -434,7 +540,9 @@ fn collect(
          (evaluations), `metrics.csv` (every logged iteration: saturation, Q scale, actor gradient norm), \
          `summary.json` (eval return), plots `saturation_<task>` (Figure 5's failure mode), `q_mean_<task>`, \
          `actor_grad_norm_<task>`, `learning_curve_<task>` (IQM with its 95% band, thin lines: seeds), \
-         `config-<task>-<variant>.toml`.\n\n## Reading\n{keep}",
+         `config-<task>-<variant>.toml` (fine-tuning), `config-pretrain-<body>.toml` (the backbones, seed 0). A \
+         later sitting carries a committed seed when both recorded configurations are its own (seed and run \
+         paths aside).\n\n## Reading\n{keep}",
         tasks = tasks.join(" and "),
     );
     commit_results(staged, readme, NAME, partial.is_empty())

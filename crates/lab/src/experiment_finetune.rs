@@ -144,12 +144,6 @@ enum Want {
     Peer(serde_json::Value),
 }
 
-/// `[finetune]` without the paths of this machine's pretraining runs.
-fn portable_finetune(f: &mut bsp_agents::config::FinetuneConfig) {
-    f.init = f.init.take().filter(|i| i == "random");
-    f.normalizer = f.normalizer.take().filter(|n| n == "fresh");
-}
-
 impl Want {
     /// The configuration with the run-directory paths of this machine (`finetune.init`, `finetune.normalizer`),
     /// the seed and the peer's library versions taken out, for comparing a carried cell's recorded configuration.
@@ -158,15 +152,10 @@ impl Want {
             Want::Ppo(c) => {
                 let mut c = c.clone();
                 c.seed = 0;
-                portable_finetune(&mut c.finetune);
+                crate::experiment::portable_finetune(&mut c.finetune);
                 Want::Ppo(c)
             }
-            Want::Sac(c) => {
-                let mut c = c.clone();
-                c.seed = 0;
-                portable_finetune(&mut c.finetune);
-                Want::Sac(c)
-            }
+            Want::Sac(c) => Want::Sac(crate::experiment::portable_sac(c)),
             Want::Peer(v) => {
                 // The versions too: the venv's pins (scripts/sb3/setup_venv.sh) fix them, and a session without
                 // the venv cannot read them.
