@@ -34,8 +34,15 @@ fn env_reset_prints_dm_control_state_as_json() {
         .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
         .find(|v| v["task"] == "humanoid-run" && v["seed"] == 42 && v["episode"] == 1)
         .unwrap();
+    // Within 1e-15: the reference's humanoid quaternion and extremities go through numpy's OpenBLAS, whose kernel
+    // the reference machine's CPU picks (1 ulp apart on an AVX2 machine; crates/env/tests/parity.rs, HUMANOID_ULPS).
     for key in ["qpos", "qvel", "obs"] {
-        assert_eq!(got[key], want[key], "{key}");
+        let (g, w) = (got[key].as_array().unwrap(), want[key].as_array().unwrap());
+        assert_eq!(g.len(), w.len(), "{key} length");
+        for (i, (a, b)) in g.iter().zip(w).enumerate() {
+            let (a, b) = (a.as_f64().unwrap(), b.as_f64().unwrap());
+            assert!((a - b).abs() <= 1e-15, "{key}[{i}]: {a} vs {b}");
+        }
     }
 }
 

@@ -59,8 +59,25 @@ struct ResetLine {
     obs: Vec<f64>,
 }
 
+/// How far a humanoid reset may be from dm_control's. dm_control normalises the humanoid's free-joint quaternion
+/// (`np.linalg.norm`) and computes its extremities (frame products) through numpy's OpenBLAS, whose kernel is picked
+/// by the CPU the reference is made on. bsp follows the kernel an AVX-512 machine picks (left-to-right fused
+/// multiply-adds): measured on an AMD EPYC (AVX2), its default kernel puts the reference 1 ulp away in a few
+/// components (qpos 1.1e-16, obs 5.6e-17) and `OPENBLAS_CORETYPE=SkylakeX` makes it bit for bit again. Walker and
+/// cheetah resets touch no BLAS routine: exact on every machine.
+const HUMANOID_ULPS: f64 = 1e-15;
+
+/// The largest absolute difference of two equally long vectors.
+fn max_diff(a: &[f64], b: &[f64], what: &str) -> f64 {
+    assert_eq!(a.len(), b.len(), "{what}: lengths");
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
 #[test]
-fn seeded_resets_match_dm_control_bit_for_bit() {
+fn seeded_resets_match_dm_control() {
     let text = std::fs::read_to_string(reference_dir().join("resets.jsonl")).unwrap();
     let lines: Vec<ResetLine> = text
         .lines()
@@ -83,9 +100,19 @@ fn seeded_resets_match_dm_control_bit_for_bit() {
         };
         let e = env.as_ref().unwrap();
         let what = format!("{} seed {} episode {}", line.task, line.seed, line.episode);
-        assert_eq!(e.physics().data().qpos(), &line.qpos[..], "qpos of {what}");
-        assert_eq!(e.physics().data().qvel(), &line.qvel[..], "qvel of {what}");
-        assert_eq!(reset.obs, line.obs, "obs of {what}");
+        let tol = if task.body() == bsp_env::Body::Humanoid {
+            HUMANOID_ULPS
+        } else {
+            0.0
+        };
+        for (name, got, want) in [
+            ("qpos", e.physics().data().qpos(), &line.qpos[..]),
+            ("qvel", e.physics().data().qvel(), &line.qvel[..]),
+            ("obs", &reset.obs[..], &line.obs[..]),
+        ] {
+            let d = max_diff(got, want, &format!("{name} of {what}"));
+            assert!(d <= tol, "{name} of {what}: off by {d:e} (allowed {tol:e})");
+        }
     }
 }
 
@@ -117,7 +144,7 @@ fn a_trace_without_its_seed_replays_from_the_injected_state() {
             assert!(r.max_diff() <= 1e-9, "{task}: {r:?}");
         } else {
             assert!(
-                r.max_obs_diff <= 1e-12 && r.reset_obs_diff == 0.0,
+                r.max_obs_diff <= 1e-12 && r.reset_obs_diff <= HUMANOID_ULPS,
                 "{task}: {r:?}"
             );
         }
