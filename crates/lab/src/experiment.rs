@@ -311,6 +311,28 @@ pub(crate) fn sac_job(
     )
 }
 
+/// The `bsp finetune` arguments of an off-policy (`algo` = sac or ddpg) run of `task` in `dir` on the backbone
+/// `init`, with `sets` as `--set`s.
+pub(crate) fn finetune_args(
+    algo: &str,
+    task: &str,
+    init: &str,
+    dir: &Path,
+    sets: Vec<String>,
+) -> Vec<String> {
+    let mut a: Vec<String> = [
+        "finetune", "--algo", algo, "--task", task, "--init", init, "--log", "--out",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    a.push(dir.display().to_string());
+    for s in sets {
+        a.extend(["--set".into(), s]);
+    }
+    a
+}
+
 /// Runs an experiment's pretraining jobs, then its fine-tuning jobs, `parallel` at a time.
 pub(crate) fn run_phases(
     name: &str,

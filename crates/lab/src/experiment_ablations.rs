@@ -204,17 +204,10 @@ fn run_spec(
     sets.extend(v.finetune.iter().map(|s| s.to_string()));
     sets.extend(args.sac_sets.iter().cloned());
     let want = bsp_pipeline::finetune::sac_config(task, init, None, &sets)?;
-    let mut a: Vec<String> = [
-        "finetune", "--algo", "sac", "--task", task, "--init", init, "--log", "--out",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    a.push(dir.display().to_string());
-    for s in sets {
-        a.extend(["--set".into(), s]);
-    }
-    Ok((want, a))
+    Ok((
+        want,
+        crate::experiment::finetune_args("sac", task, init, dir, sets),
+    ))
 }
 
 pub fn run(args: &ExperimentArgs) -> Result<()> {

@@ -113,17 +113,10 @@ fn finetune_spec(
     sets.extend(args.sac_sets.iter().cloned());
     let sets = auto_sets(variant, probe, "train-sac", &sets)?;
     let want = bsp_pipeline::finetune::sac_config(TASK, &init, None, &sets)?;
-    let mut a: Vec<String> = [
-        "finetune", "--algo", "sac", "--task", TASK, "--init", &init, "--log", "--out",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    a.push(dir.display().to_string());
-    for s in sets {
-        a.extend(["--set".into(), s]);
-    }
-    Ok((want, a))
+    Ok((
+        want,
+        crate::experiment::finetune_args("sac", TASK, &init, dir, sets),
+    ))
 }
 
 /// The recorded configurations of a variant in the committed results: fine-tuning, pretraining.

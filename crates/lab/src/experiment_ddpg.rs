@@ -92,17 +92,10 @@ fn run_spec(
         "ddpg" => bsp_pipeline::finetune::ddpg_config(task, init, None, &sets)?,
         _ => bsp_pipeline::finetune::sac_config(task, init, None, &sets)?,
     };
-    let mut a: Vec<String> = [
-        "finetune", "--algo", algo, "--task", task, "--init", init, "--log", "--out",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    a.push(dir.display().to_string());
-    for s in sets {
-        a.extend(["--set".into(), s]);
-    }
-    Ok((want, a))
+    Ok((
+        want,
+        crate::experiment::finetune_args(algo, task, init, dir, sets),
+    ))
 }
 
 fn selected<'a>(given: &'a [String], all: &[&'a str], what: &str) -> Result<Vec<&'a str>> {
