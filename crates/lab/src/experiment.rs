@@ -255,6 +255,18 @@ pub(crate) fn recorded_pretrain_is(
     })
 }
 
+/// Whether an earlier sitting committed a seed that counts as this invocation's: its per-seed CSV holds the whole
+/// run (an evaluation at `steps`) and its cell's recorded fine-tuning (`ft`) and pretraining (`pt`)
+/// configurations are `want` and `pre` ([`recorded_sac_is`], [`recorded_pretrain_is`]).
+pub(crate) fn committed_seed_is(
+    [csv, ft, pt]: [&Path; 3],
+    steps: usize,
+    want: &bsp_agents::sac::SacRunConfig,
+    pre: &bsp_pipeline::pretrain::PretrainConfig,
+) -> bool {
+    complete(csv, steps) && recorded_sac_is(ft, want) && recorded_pretrain_is(pt, pre)
+}
+
 /// The IQM entries of one task and variant from its seeds' evaluations, at the first seed's steps that every seed
 /// has.
 pub(crate) fn seed_entries(task: &str, variant: &str, seeds: &[Evals]) -> Vec<Entry> {
@@ -309,6 +321,21 @@ pub(crate) fn sac_job(
             total: steps as u64,
         }),
     )
+}
+
+/// One seed of an experiment's cell on one task: the pretraining run its backbone comes from
+/// ([`crate::experiment_pretrain::cell_run`]'s directory, configuration, settings and rounds) and its fine-tuning
+/// run (directory, configuration, the `bsp finetune` arguments that start it).
+pub(crate) struct SeedRuns {
+    pub pre: (
+        PathBuf,
+        bsp_pipeline::pretrain::PretrainConfig,
+        Vec<String>,
+        usize,
+    ),
+    pub dir: PathBuf,
+    pub want: bsp_agents::sac::SacRunConfig,
+    pub fresh: Vec<String>,
 }
 
 /// The `bsp finetune` arguments of an off-policy (`algo` = sac or ddpg) run of `task` in `dir` on the backbone

@@ -19,8 +19,8 @@
 //! (`config-<task>-<variant>.toml`, `config-pretrain-<variant>.toml`; BSP's also finetune-walker's) are this
 //! invocation's is carried, not run again; `--collect-only` writes the results from what is there, marked partial.
 use crate::experiment::{
-    ExperimentArgs, commit_results, complete, csv_rows, kept_reading, portable_pretrain,
-    read_evals, read_result_csv, recorded_pretrain_is, recorded_sac_is, run_phases, sac_job,
+    ExperimentArgs, SeedRuns, commit_results, committed_seed_is, csv_rows, kept_reading,
+    portable_pretrain, read_evals, read_result_csv, recorded_pretrain_is, run_phases, sac_job,
     seed_entries, write_result_csv,
 };
 use crate::experiment_finetune::probability_of_improvement;
@@ -151,9 +151,7 @@ fn carried(
 ) -> Option<(PathBuf, PathBuf)> {
     committed(args, task, v, seed)
         .into_iter()
-        .find(|[csv, ft, pt]| {
-            complete(csv, steps) && recorded_sac_is(ft, want) && recorded_pretrain_is(pt, pre)
-        })
+        .find(|[csv, ft, pt]| committed_seed_is([csv, ft, pt], steps, want, pre))
         .map(|[csv, ft, _]| (csv, ft))
 }
 
@@ -210,6 +208,41 @@ fn run_spec(
     ))
 }
 
+/// [`SeedRuns`] of one seed of a cell on one task.
+fn seed_runs(
+    args: &ExperimentArgs,
+    runs_root: &Path,
+    task: &str,
+    v: &Variant,
+    seed: u64,
+    steps: usize,
+    pretrain_steps: usize,
+) -> Result<SeedRuns> {
+    let pre = cell_run(
+        &args.runs,
+        v.cell,
+        seed,
+        pretrain_steps,
+        &args.pretrain_sets,
+    )?;
+    let dir = run_dir(runs_root, task, v, seed);
+    let (want, fresh) = run_spec(
+        args,
+        &dir,
+        task,
+        v,
+        seed,
+        steps,
+        &pre.0.display().to_string(),
+    )?;
+    Ok(SeedRuns {
+        pre,
+        dir,
+        want,
+        fresh,
+    })
+}
+
 pub fn run(args: &ExperimentArgs) -> Result<()> {
     anyhow::ensure!(
         !args.no_baseline && args.sets.is_empty() && args.cells.is_empty(),
@@ -232,31 +265,23 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         let mut phase2 = Vec::new();
         for seed in 0..sitting {
             for v in &variants {
-                let (pdir, pwant, sets, rounds) = cell_run(
-                    &args.runs,
-                    v.cell,
-                    seed,
-                    pretrain_steps,
-                    &args.pretrain_sets,
-                )?;
-                let init = pdir.display().to_string();
-                let mut needed = false;
+                // The pretraining run, when some task's run of this seed still has to be made.
+                let mut pretraining = None;
                 for task in &tasks {
-                    let dir = run_dir(&runs_root, task, v, seed);
+                    let r = seed_runs(args, &runs_root, task, v, seed, steps, pretrain_steps)?;
                     let label = format!("{task} {} seed {seed}", v.name);
-                    let (want, fresh) = run_spec(args, &dir, task, v, seed, steps, &init)?;
-                    if dir.join("final_eval.json").exists() {
+                    if r.dir.join("final_eval.json").exists() {
                         println!("{label}: done earlier, kept");
                         continue;
                     }
-                    if carried(args, task, v, seed, steps, &want, &pwant).is_some() {
+                    if carried(args, task, v, seed, steps, &r.want, &r.pre.1).is_some() {
                         println!("{label}: in the committed results, kept");
                         continue;
                     }
-                    needed = true;
-                    phase2.extend(sac_job(&dir, &want, label, fresh, steps)?);
+                    phase2.extend(sac_job(&r.dir, &r.want, label, r.fresh, steps)?);
+                    pretraining = Some(r.pre);
                 }
-                if needed {
+                if let Some((pdir, pwant, sets, rounds)) = pretraining {
                     phase1.extend(pretrain_job(
                         &pdir,
                         &pwant,
@@ -407,10 +432,12 @@ fn collect(
                 .map(|r| r.2)
             });
             if let Some(vals) = got {
-                std::fs::write(
-                    out.join(format!("config-pretrain-{}.toml", v.name)),
-                    portable_pretrain(&want).to_toml(),
-                )?;
+                if per.is_empty() {
+                    std::fs::write(
+                        out.join(format!("config-pretrain-{}.toml", v.name)),
+                        portable_pretrain(&want).to_toml(),
+                    )?;
+                }
                 let s: Vec<String> = vals.iter().map(|x| format!("{x:.5}")).collect();
                 pre_csv.push_str(&format!("{},{seed},{}\n", v.name, s.join(",")));
                 per.push(vals);
@@ -445,23 +472,12 @@ fn collect(
             let mut evals = Vec::new();
             let config = out.join(format!("config-{task}-{}.toml", v.name));
             for seed in 0..seeds {
-                let dir = run_dir(runs_root, task, v, seed);
-                let (pdir, pwant, ..) = cell_run(
-                    &args.runs,
-                    v.cell,
-                    seed,
-                    pretrain_steps,
-                    &args.pretrain_sets,
-                )?;
-                let (want, _) = run_spec(
-                    args,
-                    &dir,
-                    task,
-                    v,
-                    seed,
-                    steps,
-                    &pdir.display().to_string(),
-                )?;
+                let SeedRuns {
+                    pre: (_, pwant, ..),
+                    dir,
+                    want,
+                    ..
+                } = seed_runs(args, runs_root, task, v, seed, steps, pretrain_steps)?;
                 let ev = if dir.join("final_eval.json").exists() {
                     if !config.exists() {
                         std::fs::copy(dir.join("config.toml"), &config)?;

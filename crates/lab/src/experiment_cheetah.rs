@@ -13,9 +13,9 @@
 //! whole, with recorded configurations (`config-cheetah-run-<variant>.toml`, `config-pretrain-<variant>.toml`) that
 //! are this invocation's, is carried rather than run again.
 use crate::experiment::{
-    ExperimentArgs, commit_results, complete, csv_rows, kept_reading, portable_pretrain,
-    read_evals, read_result_csv, recorded_pretrain_is, recorded_sac_is, run_phases, sac_job,
-    seed_entries, write_result_csv,
+    ExperimentArgs, commit_results, committed_seed_is, csv_rows, kept_reading, portable_pretrain,
+    read_evals, read_result_csv, recorded_pretrain_is, run_phases, sac_job, seed_entries,
+    write_result_csv,
 };
 use crate::experiment_finetune::probability_of_improvement;
 use crate::experiment_pretrain::{Cell, cell_run, pretrain_job};
@@ -139,9 +139,12 @@ fn carried(
     pre: &bsp_pipeline::pretrain::PretrainConfig,
 ) -> bool {
     let (ft, pt) = committed_configs(args, variant);
-    complete(&committed_csv(args, variant, seed), steps)
-        && recorded_sac_is(&ft, want)
-        && recorded_pretrain_is(&pt, pre)
+    committed_seed_is(
+        [&committed_csv(args, variant, seed), &ft, &pt],
+        steps,
+        want,
+        pre,
+    )
 }
 
 pub fn run(args: &ExperimentArgs) -> Result<()> {

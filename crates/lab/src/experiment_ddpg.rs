@@ -19,9 +19,9 @@
 //! `metrics.csv` and whose recorded configurations (`config-<task>-<variant>.toml`, `config-pretrain-<body>.toml`)
 //! are this invocation's is carried, not run again.
 use crate::experiment::{
-    Evals, ExperimentArgs, commit_results, complete, csv_rows, kept_reading, portable_pretrain,
-    read_evals, read_result_csv, recorded_pretrain_is, recorded_sac_is, run_phases, sac_job,
-    seed_entries, write_result_csv,
+    Evals, ExperimentArgs, SeedRuns, commit_results, committed_seed_is, csv_rows, kept_reading,
+    portable_pretrain, read_evals, read_result_csv, run_phases, sac_job, seed_entries,
+    write_result_csv,
 };
 use crate::experiment_pretrain::{Cell, HUMANOID_PPO, WALKER_PPO, cell_run, pretrain_job};
 use crate::jobs::Job;
@@ -98,6 +98,41 @@ fn run_spec(
     ))
 }
 
+/// [`SeedRuns`] of one seed of a cell on one task.
+fn seed_runs(
+    args: &ExperimentArgs,
+    runs: &Path,
+    task: &str,
+    variant: &str,
+    seed: u64,
+    steps: usize,
+    pretrain_steps: usize,
+) -> Result<SeedRuns> {
+    let pre = cell_run(
+        &args.runs,
+        body_cell(task)?,
+        seed,
+        pretrain_steps,
+        &args.pretrain_sets,
+    )?;
+    let dir = run_dir(runs, task, variant, seed);
+    let (want, fresh) = run_spec(
+        args,
+        &dir,
+        task,
+        variant,
+        seed,
+        steps,
+        &pre.0.display().to_string(),
+    )?;
+    Ok(SeedRuns {
+        pre,
+        dir,
+        want,
+        fresh,
+    })
+}
+
 fn selected<'a>(given: &'a [String], all: &[&'a str], what: &str) -> Result<Vec<&'a str>> {
     for g in given {
         anyhow::ensure!(
@@ -143,31 +178,30 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         for seed in 0..seeds {
             for task in &tasks {
                 let cell = body_cell(task)?;
-                let (pdir, pwant, psets, rounds) =
-                    cell_run(&args.runs, cell, seed, pretrain_steps, &args.pretrain_sets)?;
-                let init = pdir.display().to_string();
-                let mut needed = false;
+                // The backbone, when some variant's run of this seed still has to be made.
+                let mut pretraining = None;
                 for variant in &variants {
-                    let dir = run_dir(&runs, task, variant, seed);
+                    let r = seed_runs(args, &runs, task, variant, seed, steps, pretrain_steps)?;
                     let label = format!("{task} {variant} seed {seed}");
-                    let (want, fresh) = run_spec(args, &dir, task, variant, seed, steps, &init)?;
-                    if dir.join("final_eval.json").exists() {
+                    if r.dir.join("final_eval.json").exists() {
                         println!("{label}: done earlier, kept");
                         continue;
                     }
                     let c = Committed {
                         old: &old,
                         logs: &logs,
-                        pre: &pwant,
+                        pre: &r.pre.1,
                     };
-                    if c.seed(task, variant, seed, steps, &want)?.is_some() {
+                    if c.seed(task, variant, seed, steps, &r.want)?.is_some() {
                         println!("{label}: in the committed results, kept");
                         continue;
                     }
-                    needed = true;
-                    phase2.extend(sac_job(&dir, &want, label, fresh, steps)?);
+                    phase2.extend(sac_job(&r.dir, &r.want, label, r.fresh, steps)?);
+                    pretraining = Some(r.pre);
                 }
-                if needed && !phase1.iter().any(|j: &Job| j.dir == pdir) {
+                if let Some((pdir, pwant, psets, rounds)) = pretraining
+                    && !phase1.iter().any(|j: &Job| j.dir == pdir)
+                {
                     phase1.extend(pretrain_job(
                         &pdir,
                         &pwant,
@@ -235,13 +269,9 @@ impl Committed<'_> {
         want: &SacRunConfig,
     ) -> Result<Option<(Evals, Vec<Logged>)>> {
         let csv = self.old.join(format!("{task}-{variant}-seed{seed}.csv"));
-        if !complete(&csv, steps)
-            || !recorded_sac_is(
-                &self.old.join(format!("config-{task}-{variant}.toml")),
-                want,
-            )
-            || !recorded_pretrain_is(&self.old.join(pretrain_config_name(task)), self.pre)
-        {
+        let ft = self.old.join(format!("config-{task}-{variant}.toml"));
+        let pt = self.old.join(pretrain_config_name(task));
+        if !committed_seed_is([&csv, &ft, &pt], steps, want, self.pre) {
             return Ok(None);
         }
         let log: Vec<Logged> = self
@@ -383,23 +413,12 @@ fn collect(
             let mut div = Vec::new();
             let mut config_written = false;
             for seed in 0..seeds {
-                let dir = run_dir(runs, task, variant, seed);
-                let (pdir, pwant, ..) = cell_run(
-                    &args.runs,
-                    body_cell(task)?,
-                    seed,
-                    pretrain_steps,
-                    &args.pretrain_sets,
-                )?;
-                let (want, _) = run_spec(
-                    args,
-                    &dir,
-                    task,
-                    variant,
-                    seed,
-                    steps,
-                    &pdir.display().to_string(),
-                )?;
+                let SeedRuns {
+                    pre: (_, pwant, ..),
+                    dir,
+                    want,
+                    ..
+                } = seed_runs(args, runs, task, variant, seed, steps, pretrain_steps)?;
                 let c = Committed {
                     old,
                     logs,
