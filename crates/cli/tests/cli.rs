@@ -1187,6 +1187,17 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
                 .any(|f| f.0 == "config-pretrain-auto-config.toml"),
         "recorded configurations missing"
     );
+    // A reading written into a README is carried by the next sitting, once.
+    let readme = results.join("ddpg-divergence/README.md");
+    let text = std::fs::read_to_string(&readme).unwrap();
+    std::fs::write(
+        &readme,
+        text.replace(
+            "(Not written yet: the runs are not finished.)",
+            "Read by hand.",
+        ),
+    )
+    .unwrap();
     std::fs::rename(&runs, tmp.join("runs-gone")).unwrap();
     let (_, _, out) = go("ddpg-divergence", &ddpg_args, "--set");
     assert!(
@@ -1218,7 +1229,12 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
     );
     for (n, b) in names.iter().zip(&before) {
         assert_eq!(&files(n), b, "{n}: the carried results differ");
+        let text = std::fs::read_to_string(results.join(n).join("README.md")).unwrap();
+        assert_eq!(text.matches("## Reading").count(), 1, "{n}: {text}");
     }
+    let text = std::fs::read_to_string(&readme).unwrap();
+    assert_eq!(text.matches("Read by hand.").count(), 1, "{text}");
+    assert!(!text.contains("Not written yet"), "{text}");
     // A recorded configuration that is not this invocation's is not carried: the seed is listed as not finished.
     let rec = results.join("ddpg-divergence/config-walker-stand-ddpg.toml");
     let text = std::fs::read_to_string(&rec).unwrap();

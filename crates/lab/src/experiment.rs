@@ -285,13 +285,14 @@ pub(crate) fn seed_entries(task: &str, variant: &str, seeds: &[Evals]) -> Vec<En
         .collect()
 }
 
-/// The hand-written `## Reading` of a results README, kept when the experiment writes its results again (a
-/// placeholder when there is none yet).
-pub(crate) fn kept_reading(readme: &Path) -> String {
-    std::fs::read_to_string(readme)
-        .ok()
-        .and_then(|t| t.split_once("\n## Reading\n").map(|(_, r)| r.to_string()))
-        .unwrap_or_else(|| "\n(Not written yet: the runs are not finished.)\n".into())
+/// The README's `## Reading` placeholder for results no one has read yet; empty when `staged` carries the section
+/// written into the old README ([`crate::results::Staged::commit`] appends it after the text).
+pub(crate) fn reading_placeholder(staged: &crate::results::Staged) -> &'static str {
+    if staged.has_reading() {
+        ""
+    } else {
+        "\n## Reading\n\n(Not written yet: the runs are not finished.)\n"
+    }
 }
 
 /// `DIR.log` beside a run directory (not `Path::with_extension`: a name such as `ddpg-noise-0.3-seed0` has a dot).
@@ -336,6 +337,35 @@ pub(crate) struct SeedRuns {
     pub dir: PathBuf,
     pub want: bsp_agents::sac::SacRunConfig,
     pub fresh: Vec<String>,
+}
+
+impl SeedRuns {
+    /// Seed `seed`'s pretraining run of `cell` (under `args.runs`, `pretrain_steps` long, `args.pretrain_sets`
+    /// applied) and its fine-tuning run in `dir`, whose configuration and arguments `spec` makes from `dir` and the
+    /// backbone's directory.
+    pub fn new(
+        args: &ExperimentArgs,
+        cell: crate::experiment_pretrain::Cell,
+        seed: u64,
+        pretrain_steps: usize,
+        dir: PathBuf,
+        spec: impl FnOnce(&Path, &str) -> Result<(bsp_agents::sac::SacRunConfig, Vec<String>)>,
+    ) -> Result<Self> {
+        let pre = crate::experiment_pretrain::cell_run(
+            &args.runs,
+            cell,
+            seed,
+            pretrain_steps,
+            &args.pretrain_sets,
+        )?;
+        let (want, fresh) = spec(&dir, &pre.0.display().to_string())?;
+        Ok(Self {
+            pre,
+            dir,
+            want,
+            fresh,
+        })
+    }
 }
 
 /// The `bsp finetune` arguments of an off-policy (`algo` = sac or ddpg) run of `task` in `dir` on the backbone

@@ -19,8 +19,8 @@
 //! (`config-<task>-<variant>.toml`, `config-pretrain-<variant>.toml`; BSP's also finetune-walker's) are this
 //! invocation's is carried, not run again; `--collect-only` writes the results from what is there, marked partial.
 use crate::experiment::{
-    ExperimentArgs, SeedRuns, commit_results, committed_seed_is, csv_rows, kept_reading,
-    portable_pretrain, read_evals, read_result_csv, recorded_pretrain_is, run_phases, sac_job,
+    ExperimentArgs, SeedRuns, commit_results, committed_seed_is, csv_rows, portable_pretrain,
+    read_evals, read_result_csv, reading_placeholder, recorded_pretrain_is, run_phases, sac_job,
     seed_entries, write_result_csv,
 };
 use crate::experiment_finetune::probability_of_improvement;
@@ -218,29 +218,14 @@ fn seed_runs(
     steps: usize,
     pretrain_steps: usize,
 ) -> Result<SeedRuns> {
-    let pre = cell_run(
-        &args.runs,
+    SeedRuns::new(
+        args,
         v.cell,
         seed,
         pretrain_steps,
-        &args.pretrain_sets,
-    )?;
-    let dir = run_dir(runs_root, task, v, seed);
-    let (want, fresh) = run_spec(
-        args,
-        &dir,
-        task,
-        v,
-        seed,
-        steps,
-        &pre.0.display().to_string(),
-    )?;
-    Ok(SeedRuns {
-        pre,
-        dir,
-        want,
-        fresh,
-    })
+        run_dir(runs_root, task, v, seed),
+        |dir, init| run_spec(args, dir, task, v, seed, steps, init),
+    )
 }
 
 pub fn run(args: &ExperimentArgs) -> Result<()> {
@@ -565,7 +550,7 @@ fn collect(
             partial.join("; ")
         )
     };
-    let keep = kept_reading(&args.results.join(NAME).join("README.md"));
+    let keep = reading_placeholder(&staged);
     let variant_list: Vec<String> = VARIANTS
         .iter()
         .map(|v| {
@@ -607,7 +592,7 @@ fn collect(
          (evaluations), `pretrain.csv` (each pretraining run's last round), `summary.json` (eval return), \
          `learning_curve_<task>.png`/`.svg`, `config-<task>-<variant>.toml` and `config-pretrain-<variant>.toml` \
          (the recorded configurations: a later sitting carries a committed seed only when they are its own, seed \
-         and run paths aside).\n\n## Reading\n{keep}",
+         and run paths aside).\n{keep}",
         tasks = tasks.join(" and "),
         variants = variant_list.concat(),
     );

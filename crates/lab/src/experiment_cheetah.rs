@@ -13,8 +13,8 @@
 //! whole, with recorded configurations (`config-cheetah-run-<variant>.toml`, `config-pretrain-<variant>.toml`) that
 //! are this invocation's, is carried rather than run again.
 use crate::experiment::{
-    ExperimentArgs, commit_results, committed_seed_is, csv_rows, kept_reading, portable_pretrain,
-    read_evals, read_result_csv, recorded_pretrain_is, run_phases, sac_job, seed_entries,
+    ExperimentArgs, commit_results, committed_seed_is, csv_rows, portable_pretrain, read_evals,
+    read_result_csv, reading_placeholder, recorded_pretrain_is, run_phases, sac_job, seed_entries,
     write_result_csv,
 };
 use crate::experiment_finetune::probability_of_improvement;
@@ -381,7 +381,7 @@ fn collect(
         )
     };
     let derived = std::fs::read_to_string(probe)?;
-    let keep = kept_reading(&args.results.join(NAME).join("README.md"));
+    let keep = reading_placeholder(&staged);
     let readme = format!(
         "# {NAME}\n\nSpec 7.3's auto-config on a body it was not anchored on: the whole method on cheetah \
          (PPO-curiosity pretraining, {pretrain_steps} steps; SAC fine-tuning with the frozen DPT actor on {TASK}, \
@@ -393,7 +393,7 @@ fn collect(
          ## The probe's preset\n\n```toml\n{derived}```\n\nFiles: `{TASK}-<variant>-seedS.csv`, `pretrain.csv`, \
          `summary.json`, `learning_curve_{TASK}.png`/`.svg`, `{TASK}-probe.toml`, `config-{TASK}-<variant>.toml` \
          and `config-pretrain-<variant>.toml` (the recorded configurations: a later sitting carries a committed \
-         seed only when they are its own, seed and run paths aside).\n\n## Reading\n{keep}",
+         seed only when they are its own, seed and run paths aside).\n{keep}",
     );
     commit_results(staged, readme, NAME, partial.is_empty())
 }

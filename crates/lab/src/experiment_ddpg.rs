@@ -19,11 +19,11 @@
 //! `metrics.csv` and whose recorded configurations (`config-<task>-<variant>.toml`, `config-pretrain-<body>.toml`)
 //! are this invocation's is carried, not run again.
 use crate::experiment::{
-    Evals, ExperimentArgs, SeedRuns, commit_results, committed_seed_is, csv_rows, kept_reading,
-    portable_pretrain, read_evals, read_result_csv, run_phases, sac_job, seed_entries,
-    write_result_csv,
+    Evals, ExperimentArgs, SeedRuns, commit_results, committed_seed_is, csv_rows,
+    portable_pretrain, read_evals, read_result_csv, reading_placeholder, run_phases, sac_job,
+    seed_entries, write_result_csv,
 };
-use crate::experiment_pretrain::{Cell, HUMANOID_PPO, WALKER_PPO, cell_run, pretrain_job};
+use crate::experiment_pretrain::{Cell, HUMANOID_PPO, WALKER_PPO, pretrain_job};
 use crate::jobs::Job;
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result, bail};
@@ -108,29 +108,14 @@ fn seed_runs(
     steps: usize,
     pretrain_steps: usize,
 ) -> Result<SeedRuns> {
-    let pre = cell_run(
-        &args.runs,
+    SeedRuns::new(
+        args,
         body_cell(task)?,
         seed,
         pretrain_steps,
-        &args.pretrain_sets,
-    )?;
-    let dir = run_dir(runs, task, variant, seed);
-    let (want, fresh) = run_spec(
-        args,
-        &dir,
-        task,
-        variant,
-        seed,
-        steps,
-        &pre.0.display().to_string(),
-    )?;
-    Ok(SeedRuns {
-        pre,
-        dir,
-        want,
-        fresh,
-    })
+        run_dir(runs, task, variant, seed),
+        |dir, init| run_spec(args, dir, task, variant, seed, steps, init),
+    )
 }
 
 fn selected<'a>(given: &'a [String], all: &[&'a str], what: &str) -> Result<Vec<&'a str>> {
@@ -537,7 +522,7 @@ fn collect(
             partial.join("; ")
         )
     };
-    let keep = kept_reading(&args.results.join(NAME).join("README.md"));
+    let keep = reading_placeholder(&staged);
     let readme = format!(
         "# {NAME}\n\nSpec 5.2's fine-tuning failure: DDPG on the pretrained DPT actor (the frozen backbone of \
          pretrain-explorers' `<body>-ppo` run of the seed, {PRETRAIN_STEPS} reward-free steps) against a larger \
@@ -554,7 +539,7 @@ fn collect(
          `actor_grad_norm_<task>`, `learning_curve_<task>` (IQM with its 95% band, thin lines: seeds), \
          `config-<task>-<variant>.toml` (fine-tuning), `config-pretrain-<body>.toml` (the backbones, seed 0). A \
          later sitting carries a committed seed when both recorded configurations are its own (seed and run \
-         paths aside).\n\n## Reading\n{keep}",
+         paths aside).\n{keep}",
         tasks = tasks.join(" and "),
     );
     commit_results(staged, readme, NAME, partial.is_empty())

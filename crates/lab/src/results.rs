@@ -158,6 +158,11 @@ pub fn stage(target: &Path, experiment: &str, command: &str, force: bool) -> Res
 }
 
 impl Staged {
+    /// Whether the target's README had a `## Reading` section that this commit carries over.
+    pub fn has_reading(&self) -> bool {
+        !self.reading.is_empty()
+    }
+
     /// Writes `README.md` from `text` (with the carried `## Reading` section) and puts the staged directory in the
     /// target's place; the old one goes only after the new one is complete.
     pub fn commit(self, readme: String) -> Result<PathBuf> {
