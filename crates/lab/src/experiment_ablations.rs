@@ -4,7 +4,8 @@
 //! and fine-tuned with the headline's best algorithm, SAC with the frozen DPT actor (`bsp finetune --algo sac`,
 //! configs/finetune/sac/<task>.toml), on walker-stand and walker-walk, 5 seeds x 100k environment steps:
 //! - `bsp`: the method (its pretraining runs are pretrain-explorers' `walker-ppo`, its fine-tuning runs
-//!   finetune-walker's `sac-pretrained`: shared, and carried from results/finetune-walker when committed there);
+//!   finetune-walker's `sac-pretrained`: shared, and carried from results/finetune-walker and, for the pretraining
+//!   metrics, results/pretrain-explorers when committed there);
 //! - `full-obs`: the task reward as a state feature and in the explorer's reward (`env.reward_in_obs = true`,
 //!   `intrinsic.task_reward_weight = 1`; fine-tuned with the feature);
 //! - `simnorm-off`: `dpt.simnorm = false` (and the actor's DPT built the same);
@@ -320,6 +321,34 @@ fn pretrain_values(dir: &Path) -> Result<Vec<f64>> {
     ])
 }
 
+/// The last round of seed `seed` of pretrain-explorers' `walker-ppo` cell as committed under `dir` (its
+/// `walker-ppo-seedS.csv`, read by column name), as the [`PRETRAIN_METRICS`] values, when the cell's recorded
+/// configuration is `want` (seed aside) and the CSV's last round is the run's last (`want.rounds`).
+fn explorers_values(dir: &Path, seed: u64, want: &PretrainConfig) -> Option<Vec<f64>> {
+    if !recorded_pretrain_is(&dir.join("config-walker-ppo.toml"), want) {
+        return None;
+    }
+    let text = std::fs::read_to_string(dir.join(format!("walker-ppo-seed{seed}.csv"))).ok()?;
+    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+    let head: Vec<&str> = lines.next()?.split(',').collect();
+    let last: Vec<&str> = lines.last()?.split(',').collect();
+    let f = |k: &str| -> Option<f64> {
+        let i = head.iter().position(|h| *h == k)?;
+        last.get(i)?.parse().ok()
+    };
+    if f("round")? as usize != want.rounds {
+        return None;
+    }
+    Some(vec![
+        f("mlm_loss_heldout")?,
+        f("next_state_error_heldout")? / f("copy_last_error_heldout")?,
+        f("next_state_k_heldout")? / f("copy_last_k_heldout")?,
+        f("intrinsic_mean")?,
+        f("coverage_knn_entropy")?,
+        f("action_saturation")?,
+    ])
+}
+
 /// `100k` for 100000 steps; the number itself when it is not a whole thousand.
 pub(crate) fn steps_label(steps: usize) -> String {
     if steps % 1000 == 0 {
@@ -415,6 +444,13 @@ fn collect(
                 .into_iter()
                 .find(|r| r.0 == v.name && r.1 == seed)
                 .map(|r| r.2)
+            });
+            // BSP's pretraining runs are pretrain-explorers' walker-ppo: its committed per-seed CSVs carry them.
+            let got = got.or_else(|| {
+                if v.name != "bsp" {
+                    return None;
+                }
+                explorers_values(&args.results.join("pretrain-explorers"), seed, &want)
             });
             if let Some(vals) = got {
                 if per.is_empty() {
@@ -626,5 +662,43 @@ mod tests {
             run_dir(root, "walker-stand", &VARIANTS[0], 3)
                 .ends_with("finetune-walker/walker-stand-sac-pretrained-seed3")
         );
+    }
+
+    /// BSP's pretraining metrics come from pretrain-explorers' committed walker-ppo CSV (by column name, last
+    /// round) only when its recorded configuration is this one and the last round is the run's last.
+    #[test]
+    fn bsp_pretraining_metrics_are_carried_from_pretrain_explorers() {
+        let dir =
+            std::env::temp_dir().join(format!("bsp-ablations-explorers-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let root = Path::new("/tmp/bsp-ablations-test");
+        let (_, want, ..) = cell_run(root, VARIANTS[0].cell, 1, 16_000, &[]).unwrap();
+        let rounds = want.rounds;
+        let head = "body,variant,seed,round,step,mlm_loss_heldout,next_state_error_heldout,copy_last_error_heldout,\
+                    next_state_k_heldout,copy_last_k_heldout,intrinsic_mean,action_saturation,coverage_knn_entropy";
+        let row =
+            |round: usize, mlm: f64| format!("walker,ppo,1,{round},0,{mlm},2,8,5,20,3,0.25,40\n");
+        let csv = dir.join("walker-ppo-seed1.csv");
+        std::fs::write(&csv, format!("{head}\n{}{}", row(1, 9.0), row(rounds, 0.5))).unwrap();
+        // No recorded configuration: nothing carried.
+        assert_eq!(explorers_values(&dir, 1, &want), None);
+        std::fs::write(
+            dir.join("config-walker-ppo.toml"),
+            portable_pretrain(&want).to_toml(),
+        )
+        .unwrap();
+        assert_eq!(
+            explorers_values(&dir, 1, &want),
+            Some(vec![0.5, 0.25, 0.25, 3.0, 40.0, 0.25])
+        );
+        assert_eq!(explorers_values(&dir, 2, &want), None, "no CSV of seed 2");
+        // A run cut short (its last round is not the configuration's last) is not carried.
+        std::fs::write(&csv, format!("{head}\n{}", row(rounds - 1, 0.5))).unwrap();
+        assert_eq!(explorers_values(&dir, 1, &want), None);
+        // Another configuration (the simnorm-off cell's) is not carried either.
+        std::fs::write(&csv, format!("{head}\n{}", row(rounds, 0.5))).unwrap();
+        let (_, other, ..) = cell_run(root, VARIANTS[2].cell, 1, 16_000, &[]).unwrap();
+        assert_eq!(explorers_values(&dir, 1, &other), None);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
