@@ -297,6 +297,18 @@ const PRETRAIN_METRICS: [(&str, &str); 6] = [
     ("action_saturation", "explorer saturation"),
 ];
 
+/// The [`PRETRAIN_METRICS`] values from a round's logged values (`f` looks one up by its metrics.jsonl name).
+fn yardsticks(f: impl Fn(&str) -> Result<f64>) -> Result<Vec<f64>> {
+    Ok(vec![
+        f("mlm_loss_heldout")?,
+        f("next_state_error_heldout")? / f("copy_last_error_heldout")?,
+        f("next_state_k_heldout")? / f("copy_last_k_heldout")?,
+        f("intrinsic_mean")?,
+        f("coverage_knn_entropy")?,
+        f("action_saturation")?,
+    ])
+}
+
 /// The last round of a pretraining run's metrics.jsonl as the [`PRETRAIN_METRICS`] values.
 fn pretrain_values(dir: &Path) -> Result<Vec<f64>> {
     let p = dir.join("metrics.jsonl");
@@ -311,14 +323,7 @@ fn pretrain_values(dir: &Path) -> Result<Vec<f64>> {
         v[k].as_f64()
             .with_context(|| format!("{}: no {k}", p.display()))
     };
-    Ok(vec![
-        f("mlm_loss_heldout")?,
-        f("next_state_error_heldout")? / f("copy_last_error_heldout")?,
-        f("next_state_k_heldout")? / f("copy_last_k_heldout")?,
-        f("intrinsic_mean")?,
-        f("coverage_knn_entropy")?,
-        f("action_saturation")?,
-    ])
+    yardsticks(f)
 }
 
 /// The last round of seed `seed` of pretrain-explorers' `walker-ppo` cell as committed under `dir` (its
@@ -339,14 +344,7 @@ fn explorers_values(dir: &Path, seed: u64, want: &PretrainConfig) -> Option<Vec<
     if f("round")? as usize != want.rounds {
         return None;
     }
-    Some(vec![
-        f("mlm_loss_heldout")?,
-        f("next_state_error_heldout")? / f("copy_last_error_heldout")?,
-        f("next_state_k_heldout")? / f("copy_last_k_heldout")?,
-        f("intrinsic_mean")?,
-        f("coverage_knn_entropy")?,
-        f("action_saturation")?,
-    ])
+    yardsticks(|k| f(k).with_context(|| format!("no {k}"))).ok()
 }
 
 /// `100k` for 100000 steps; the number itself when it is not a whole thousand.
