@@ -326,14 +326,17 @@ fn pretrain_values(dir: &Path) -> Result<Vec<f64>> {
     yardsticks(f)
 }
 
-/// The last round of seed `seed` of pretrain-explorers' `walker-ppo` cell as committed under `dir` (its
-/// `walker-ppo-seedS.csv`, read by column name), as the [`PRETRAIN_METRICS`] values, when the cell's recorded
-/// configuration is `want` (seed aside) and the CSV's last round is the run's last (`want.rounds`).
-fn explorers_values(dir: &Path, seed: u64, want: &PretrainConfig) -> Option<Vec<f64>> {
-    if !recorded_pretrain_is(&dir.join("config-walker-ppo.toml"), want) {
+/// The last round of seed `seed` of `cell` as pretrain-explorers committed it under `dir` (its
+/// `<body>-<variant>-seedS.csv`, read by column name), as the [`PRETRAIN_METRICS`] values, when the cell's
+/// recorded `config-<body>-<variant>.toml` is `want` (seed aside) and the CSV's last round is the run's last
+/// (`want.rounds`). A cell pretrain-explorers does not run (every ablation's own) has no such files.
+fn explorers_values(dir: &Path, cell: Cell, seed: u64, want: &PretrainConfig) -> Option<Vec<f64>> {
+    let (body, _, variant, _) = cell;
+    if !recorded_pretrain_is(&dir.join(format!("config-{body}-{variant}.toml")), want) {
         return None;
     }
-    let text = std::fs::read_to_string(dir.join(format!("walker-ppo-seed{seed}.csv"))).ok()?;
+    let text =
+        std::fs::read_to_string(dir.join(format!("{body}-{variant}-seed{seed}.csv"))).ok()?;
     let mut lines = text.lines().filter(|l| !l.trim().is_empty());
     let head: Vec<&str> = lines.next()?.split(',').collect();
     let last: Vec<&str> = lines.last()?.split(',').collect();
@@ -443,12 +446,14 @@ fn collect(
                 .find(|r| r.0 == v.name && r.1 == seed)
                 .map(|r| r.2)
             });
-            // BSP's pretraining runs are pretrain-explorers' walker-ppo: its committed per-seed CSVs carry them.
+            // A cell pretrain-explorers ran (BSP's walker-ppo) is carried from its committed per-seed CSVs.
             let got = got.or_else(|| {
-                if v.name != "bsp" {
-                    return None;
-                }
-                explorers_values(&args.results.join("pretrain-explorers"), seed, &want)
+                explorers_values(
+                    &args.results.join("pretrain-explorers"),
+                    v.cell,
+                    seed,
+                    &want,
+                )
             });
             if let Some(vals) = got {
                 if per.is_empty() {
@@ -679,24 +684,30 @@ mod tests {
         let csv = dir.join("walker-ppo-seed1.csv");
         std::fs::write(&csv, format!("{head}\n{}{}", row(1, 9.0), row(rounds, 0.5))).unwrap();
         // No recorded configuration: nothing carried.
-        assert_eq!(explorers_values(&dir, 1, &want), None);
+        assert_eq!(explorers_values(&dir, VARIANTS[0].cell, 1, &want), None);
         std::fs::write(
             dir.join("config-walker-ppo.toml"),
             portable_pretrain(&want).to_toml(),
         )
         .unwrap();
         assert_eq!(
-            explorers_values(&dir, 1, &want),
+            explorers_values(&dir, VARIANTS[0].cell, 1, &want),
             Some(vec![0.5, 0.25, 0.25, 3.0, 40.0, 0.25])
         );
-        assert_eq!(explorers_values(&dir, 2, &want), None, "no CSV of seed 2");
+        assert_eq!(
+            explorers_values(&dir, VARIANTS[0].cell, 2, &want),
+            None,
+            "no CSV of seed 2"
+        );
         // A run cut short (its last round is not the configuration's last) is not carried.
         std::fs::write(&csv, format!("{head}\n{}", row(rounds - 1, 0.5))).unwrap();
-        assert_eq!(explorers_values(&dir, 1, &want), None);
+        assert_eq!(explorers_values(&dir, VARIANTS[0].cell, 1, &want), None);
         // Another configuration (the simnorm-off cell's) is not carried either.
         std::fs::write(&csv, format!("{head}\n{}", row(rounds, 0.5))).unwrap();
         let (_, other, ..) = cell_run(root, VARIANTS[2].cell, 1, 16_000, &[]).unwrap();
-        assert_eq!(explorers_values(&dir, 1, &other), None);
+        assert_eq!(explorers_values(&dir, VARIANTS[0].cell, 1, &other), None);
+        // And a cell pretrain-explorers does not run finds no files, even with this configuration.
+        assert_eq!(explorers_values(&dir, VARIANTS[2].cell, 1, &want), None);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
