@@ -54,10 +54,10 @@ impl Cfg {
 pub struct TrainArgs {
     #[arg(long, value_enum, default_value = "ppo")]
     pub algo: Algo,
-    /// Task; its preset (configs/ppo/<task>.toml, configs/sac/<task>.toml, configs/tdmpc2/<task>.toml) is the base
-    /// configuration unless --config is given.
-    #[arg(long, default_value = "walker-stand")]
-    pub task: String,
+    /// Task (default walker-stand, or with --config the file's own `env.task`); its preset (configs/ppo/<task>.toml,
+    /// configs/sac/<task>.toml, configs/tdmpc2/<task>.toml) is the base configuration unless --config is given.
+    #[arg(long)]
+    pub task: Option<String>,
     /// A TOML configuration file (replaces the preset).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -141,6 +141,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         let cfg = resumed_config(
             dir,
             &[
+                ("--task", args.task.is_some()),
                 ("--config", args.config.is_some()),
                 ("--set", !args.sets.is_empty()),
                 ("--auto-config", args.auto_config.is_some()),
@@ -156,27 +157,25 @@ pub fn run(args: TrainArgs) -> Result<()> {
         return train_into(cfg, dir, &opts, args.run.log(), label);
     }
     bsp_pipeline::finetune::refuse_flag_keys(&args.sets, &[("env.task", "--task")])?;
-    let mut sets = vec![format!("env.task={:?}", args.task)];
+    let task = task_or_config(args.task.as_deref(), args.config.as_deref())?;
+    let mut sets = vec![format!("env.task={task:?}")];
     sets.extend(auto_config_sets(
         args.auto_config.as_deref(),
         args.algo,
         &args.sets,
     )?);
     let (preset, label) = match args.algo {
-        Algo::Ppo => (bsp_agents::config::preset(&args.task), "ppo"),
-        Algo::Sac => (bsp_agents::sac::preset(&args.task), "sac"),
-        Algo::Ddpg => (bsp_agents::sac::ddpg_preset(&args.task), "ddpg"),
-        Algo::Tdmpc2 => (bsp_agents::tdmpc2::preset(&args.task), "tdmpc2"),
+        Algo::Ppo => (bsp_agents::config::preset(&task), "ppo"),
+        Algo::Sac => (bsp_agents::sac::preset(&task), "sac"),
+        Algo::Ddpg => (bsp_agents::sac::ddpg_preset(&task), "ddpg"),
+        Algo::Tdmpc2 => (bsp_agents::tdmpc2::preset(&task), "tdmpc2"),
     };
     let presets = match args.algo {
         Algo::Ddpg => "walker-stand",
         _ => "walker-stand, walker-walk, walker-run",
     };
     let text = bsp_pipeline::config_text(args.config.as_deref(), preset, || {
-        format!(
-            "no {label} preset for task {:?} (presets: {presets}); pass --config FILE",
-            args.task
-        )
+        format!("no {label} preset for task {task:?} (presets: {presets}); pass --config FILE")
     })?;
     let cfg = match args.algo {
         Algo::Ppo => Cfg::Ppo(RunConfig::parse(&text, &sets)?),
@@ -188,6 +187,28 @@ pub fn run(args: TrainArgs) -> Result<()> {
         PathBuf::from(format!("runs/{label}-{}-seed{}", cfg.task(), cfg.seed()))
     });
     train_into(cfg, &out, &opts, args.run.log(), label)
+}
+
+/// The task of `bsp train` / `bsp finetune`: `--task` when given; else, with `--config FILE`, the file's own
+/// `env.task` (a run of the configuration it names, not of the default task); else walker-stand.
+fn task_or_config(task: Option<&str>, config: Option<&std::path::Path>) -> Result<String> {
+    if let Some(t) = task {
+        return Ok(t.to_string());
+    }
+    let Some(path) = config else {
+        return Ok("walker-stand".into());
+    };
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read the configuration file {}", path.display()))?;
+    let table: toml::Table = text
+        .parse()
+        .with_context(|| format!("{} is not valid TOML", path.display()))?;
+    Ok(table
+        .get("env")
+        .and_then(|e| e.get("task"))
+        .and_then(|t| t.as_str())
+        .unwrap_or("walker-stand")
+        .to_string())
 }
 
 /// Refuses an off-policy configuration whose `algo` is not the `--algo` given (a `--config` file of the other one).
@@ -233,9 +254,10 @@ pub struct FinetuneArgs {
     /// or DDPG (configs/finetune/ddpg/<task>.toml).
     #[arg(long, value_enum, default_value = "ppo")]
     pub algo: Algo,
-    /// Task; its preset is the base configuration unless --config is given.
-    #[arg(long, default_value = "walker-stand")]
-    pub task: String,
+    /// Task (default walker-stand, or with --config the file's own `env.task`); its preset is the base
+    /// configuration unless --config is given.
+    #[arg(long)]
+    pub task: Option<String>,
     /// A pretraining run directory (its dpt/ is loaded), or `random` for a fresh backbone.
     #[arg(long, required_unless_present = "resume")]
     pub init: Option<String>,
@@ -262,6 +284,7 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         let cfg = resumed_config(
             dir,
             &[
+                ("--task", args.task.is_some()),
                 ("--init", args.init.is_some()),
                 ("--config", args.config.is_some()),
                 ("--set", !args.sets.is_empty()),
@@ -277,7 +300,8 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         .expect("clap requires --init without --resume");
     bsp_pipeline::finetune::check_init(init)?;
     let all = auto_config_sets(args.auto_config.as_deref(), args.algo, &args.sets)?;
-    let (task, config, sets) = (&args.task, args.config.as_deref(), &all);
+    let task = task_or_config(args.task.as_deref(), args.config.as_deref())?;
+    let (task, config, sets) = (&task, args.config.as_deref(), &all);
     let (cfg, algo) = match args.algo {
         Algo::Ppo => (
             Cfg::Ppo(bsp_pipeline::finetune::config(task, init, config, sets)?),

@@ -632,6 +632,99 @@ fn train_writes_a_run_directory_and_refuses_unknown_keys() {
     let _ = std::fs::remove_dir_all(&out);
 }
 
+/// `--config FILE` without `--task` runs the file's own task (before, the flag's default walker-stand replaced it
+/// silently: a walker-walk configuration trained walker-stand); beside `--resume`, `--task` is refused by name.
+#[test]
+fn a_configuration_file_runs_its_own_task() {
+    let root = std::env::temp_dir().join(format!("bsp-cli-config-task-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let preset = |rel: &str| {
+        PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs"))
+            .join(rel)
+            .display()
+            .to_string()
+    };
+    let train = root.join("train");
+    let finetune = root.join("finetune");
+    let (ppo, sac) = (
+        preset("ppo/walker-walk.toml"),
+        preset("finetune/sac/walker-walk.toml"),
+    );
+    let runs: [(PathBuf, Vec<&str>); 2] = [
+        (
+            train.clone(),
+            vec![
+                "train",
+                "--algo",
+                "ppo",
+                "--config",
+                &ppo,
+                "--set",
+                "total_steps=256",
+                "--set",
+                "ppo.n_envs=2",
+                "--set",
+                "ppo.n_steps=128",
+                "--set",
+                "ppo.minibatch_size=128",
+            ],
+        ),
+        (
+            finetune.clone(),
+            vec![
+                "finetune",
+                "--algo",
+                "sac",
+                "--init",
+                "random",
+                "--config",
+                &sac,
+                "--set",
+                "total_steps=64",
+                "--set",
+                "sac.learning_starts=32",
+                "--set",
+                "sac.batch_size=16",
+            ],
+        ),
+    ];
+    for (dir, args) in &runs {
+        let mut a = args.clone();
+        let d = dir.to_str().unwrap();
+        a.extend([
+            "--set",
+            "eval.episodes=1",
+            "--set",
+            "eval.every=0",
+            "--out",
+            d,
+        ]);
+        let out = bsp(&a);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let cfg: toml::Table = std::fs::read_to_string(dir.join("config.toml"))
+            .unwrap()
+            .parse()
+            .unwrap();
+        assert_eq!(
+            cfg["env"]["task"].as_str(),
+            Some("walker-walk"),
+            "{}",
+            args[0]
+        );
+        let again = bsp(&[args[0], "--resume", d, "--task", "walker-stand"]);
+        let err = String::from_utf8_lossy(&again.stderr);
+        assert!(
+            !again.status.success() && err.contains("--task cannot be given beside it"),
+            "{err}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}
+
 #[test]
 fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     let tmp = std::env::temp_dir().join(format!("bsp-pipeline-{}", std::process::id()));
