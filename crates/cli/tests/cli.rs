@@ -925,6 +925,41 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
         stand_csv
     );
     assert!(res.join("learning_curve_walker-walk.png").exists());
+    // Each pretrained cell's seed records the backbone it was fine-tuned from (one pretraining run: one digest),
+    // and a carried seed whose recorded backbone this sitting's pretraining run does not reproduce is refused by
+    // name, with the file to delete.
+    let backbones = std::fs::read_to_string(res.join("backbones.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = backbones
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    assert!(
+        rows.iter()
+            .any(|r| r[..3] == ["walker-stand", "sac-pretrained", "0"])
+            && rows
+                .iter()
+                .any(|r| r[..3] == ["walker-walk", "ppo-pretrained", "0"])
+            && rows.iter().all(|r| r[3].len() == 64 && r[3] == rows[0][3])
+            && !rows.iter().any(|r| r[1] == "ppo-random"),
+        "{backbones}"
+    );
+    let tampered = backbones.replace(
+        &format!("walker-stand,sac-pretrained,0,{}", rows[0][3]),
+        &format!("walker-stand,sac-pretrained,0,{}", "0".repeat(64)),
+    );
+    assert_ne!(tampered, backbones);
+    std::fs::write(res.join("backbones.csv"), &tampered).unwrap();
+    let o = bsp(&walk);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && err.contains("walker-stand-sac-pretrained-seed0.csv")
+            && !err.contains("walker-stand-ppo-pretrained-seed0.csv")
+            && err.contains("do not reproduce"),
+        "{err}"
+    );
+    std::fs::write(res.join("backbones.csv"), &backbones).unwrap();
     // A later session on a fresh machine (no run directory outlives a session, pretraining's included): the
     // seeds in the committed results are not run again, the pretrained arms' included, and nothing changes.
     let pre_cfg = std::fs::read_to_string(res.join("config-pretrain.toml")).unwrap();

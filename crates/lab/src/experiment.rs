@@ -255,6 +255,90 @@ pub(crate) fn recorded_pretrain_is(
     })
 }
 
+/// A digest (SHA-256, hex) of what a fine-tuning run loads from the pretraining run `run`: its DPT's configuration
+/// (`dpt/model.json`), every tensor of `dpt/model.safetensors` (name, dtype, shape and bytes, in name order) and
+/// the normaliser (`dpt/normalizer.json`). The safetensors header itself is not hashed: burn writes its
+/// `__metadata__` entries in hash-map order, so two identical backbones can differ in those bytes.
+pub(crate) fn backbone_digest(run: &Path) -> Result<String> {
+    use sha2::{Digest, Sha256};
+    let dir = run.join("dpt");
+    let read = |name: &str| {
+        std::fs::read(dir.join(name))
+            .with_context(|| format!("cannot read {}", dir.join(name).display()))
+    };
+    let mut h = Sha256::new();
+    let part = |h: &mut Sha256, bytes: &[u8]| {
+        h.update((bytes.len() as u64).to_le_bytes());
+        h.update(bytes);
+    };
+    part(&mut h, &read("model.json")?);
+    let st = read("model.safetensors")?;
+    let bad = || {
+        anyhow::anyhow!(
+            "{}: not a safetensors file",
+            dir.join("model.safetensors").display()
+        )
+    };
+    let n = u64::from_le_bytes(st.get(..8).ok_or_else(bad)?.try_into()?) as usize;
+    let header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(st.get(8..8 + n).ok_or_else(bad)?).map_err(|_| bad())?;
+    let data = &st[8 + n..];
+    let mut names: Vec<&String> = header.keys().filter(|k| *k != "__metadata__").collect();
+    names.sort();
+    for name in names {
+        let t = &header[name];
+        let off = t["data_offsets"].as_array().ok_or_else(bad)?;
+        let (a, b) = (
+            off.first().and_then(|x| x.as_u64()).ok_or_else(bad)? as usize,
+            off.get(1).and_then(|x| x.as_u64()).ok_or_else(bad)? as usize,
+        );
+        part(&mut h, name.as_bytes());
+        part(&mut h, t["dtype"].to_string().as_bytes());
+        part(&mut h, t["shape"].to_string().as_bytes());
+        part(&mut h, data.get(a..b).ok_or_else(bad)?);
+    }
+    part(&mut h, &read("normalizer.json")?);
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// The backbones the committed pretrained cells were fine-tuned from: `backbones.csv` of a results directory,
+/// `task,variant,seed,digest` rows ([`backbone_digest`] of the pretraining run seed `seed` loaded). Empty when the
+/// file is not there (results from before it was written).
+pub(crate) fn read_backbones(
+    dir: &Path,
+) -> Result<std::collections::BTreeMap<(String, String, u64), String>> {
+    let path = dir.join(BACKBONES);
+    if !path.exists() {
+        return Ok(Default::default());
+    }
+    Ok(csv_rows(&path, |l| {
+        let f: Vec<&str> = l.split(',').collect();
+        anyhow::ensure!(f.len() == 4, "{}: malformed line {l:?}", path.display());
+        Ok((
+            (f[0].to_string(), f[1].to_string(), f[2].parse()?),
+            f[3].to_string(),
+        ))
+    })?
+    .into_iter()
+    .collect())
+}
+
+/// Writes [`read_backbones`]' file.
+pub(crate) fn write_backbones(
+    dir: &Path,
+    rows: &std::collections::BTreeMap<(String, String, u64), String>,
+) -> Result<()> {
+    let mut csv = String::from("task,variant,seed,digest\n");
+    for ((t, v, s), d) in rows {
+        csv.push_str(&format!("{t},{v},{s},{d}\n"));
+    }
+    let path = dir.join(BACKBONES);
+    std::fs::write(&path, csv).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// The file name of [`read_backbones`].
+pub(crate) const BACKBONES: &str = "backbones.csv";
+
 /// Whether an earlier sitting committed a seed that counts as this invocation's: its per-seed CSV holds the whole
 /// run (an evaluation at `steps`) and its cell's recorded fine-tuning (`ft`) and pretraining (`pt`)
 /// configurations are `want` and `pre` ([`recorded_sac_is`], [`recorded_pretrain_is`]).
@@ -646,4 +730,62 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, seeds: u64, steps: us
         out.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A pretraining run's `dpt/` with two tensors written in the header order `order` and metadata `meta`.
+    fn fake_run(root: &Path, order: [&str; 2], meta: &str, data: [u8; 8], norm: &str) -> PathBuf {
+        let dpt = root.join("dpt");
+        std::fs::create_dir_all(&dpt).unwrap();
+        std::fs::write(dpt.join("model.json"), "{\"d_model\":2}").unwrap();
+        std::fs::write(dpt.join("normalizer.json"), norm).unwrap();
+        let entry = |name: &str| {
+            let off = if name == "a" { "[0,4]" } else { "[4,8]" };
+            format!("\"{name}\":{{\"dtype\":\"F32\",\"shape\":[1],\"data_offsets\":{off}}}")
+        };
+        let header = format!(
+            "{{\"__metadata__\":{meta},{},{}}}",
+            entry(order[0]),
+            entry(order[1])
+        );
+        let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
+        bytes.extend(header.as_bytes());
+        bytes.extend(data);
+        std::fs::write(dpt.join("model.safetensors"), bytes).unwrap();
+        root.to_path_buf()
+    }
+
+    #[test]
+    fn a_backbone_digest_ignores_the_header_order_and_sees_every_tensor_byte_and_the_normaliser() {
+        let tmp = std::env::temp_dir().join(format!("bsp-digest-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        let data = [1, 2, 3, 4, 5, 6, 7, 8];
+        let (m1, m2) = (
+            "{\"format\":\"safetensors\",\"producer\":\"burn\"}",
+            "{\"producer\":\"burn\",\"format\":\"safetensors\"}",
+        );
+        let d = |name: &str, order, meta, data, norm| {
+            backbone_digest(&fake_run(&tmp.join(name), order, meta, data, norm)).unwrap()
+        };
+        let base = d("base", ["a", "b"], m1, data, "{\"count\":3}");
+        assert_eq!(base.len(), 64);
+        // burn's metadata in another order, tensors listed in another order: the same backbone.
+        assert_eq!(d("reordered", ["b", "a"], m2, data, "{\"count\":3}"), base);
+        // One byte of the second tensor, or the normaliser: another backbone.
+        let mut other = data;
+        other[7] ^= 1;
+        assert_ne!(d("byte", ["a", "b"], m1, other, "{\"count\":3}"), base);
+        assert_ne!(d("norm", ["a", "b"], m1, data, "{\"count\":4}"), base);
+        // A truncated file is an error that names it, not a digest.
+        let bad = fake_run(&tmp.join("bad"), ["a", "b"], m1, data, "{}");
+        let f = bad.join("dpt/model.safetensors");
+        let bytes = std::fs::read(&f).unwrap();
+        std::fs::write(&f, &bytes[..bytes.len() - 3]).unwrap();
+        let err = backbone_digest(&bad).unwrap_err().to_string();
+        assert!(err.contains("model.safetensors"), "{err}");
+        std::fs::remove_dir_all(&tmp).unwrap();
+    }
 }

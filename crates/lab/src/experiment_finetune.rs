@@ -115,12 +115,53 @@ fn pretrain_dir(args: &ExperimentArgs, seed: u64) -> Result<PathBuf> {
     Ok(pretrain_run(args, seed)?.0)
 }
 
-/// Whether the pretraining run of `seed` is in this sitting's run directories.
+/// Whether the pretraining run of `seed` is finished in this sitting's run directories with this invocation's
+/// configuration (a directory of another configuration, or one cut short, is not the backbone a cell wants).
 fn pretraining_done(args: &ExperimentArgs, seed: u64) -> Result<bool> {
-    Ok(pretrain_dir(args, seed)?
-        .join("dpt")
-        .join("model.json")
-        .exists())
+    let (dir, want) = pretrain_run(args, seed)?;
+    Ok(dir.join("buffer.json").exists()
+        && dir.join("dpt").join("model.json").exists()
+        && crate::experiment::recorded_config(&dir, |t| {
+            bsp_pipeline::pretrain::PretrainConfig::parse(t, &[])
+        })? == want)
+}
+
+/// Refuses to carry a committed seed of a pretrained cell whose recorded backbone (`backbones.csv`) this sitting's
+/// pretraining run of the same seed does not reproduce: the same configuration made another backbone, so that seed's
+/// committed evaluations are not what this code gives, and mixing them with this sitting's runs would compare two
+/// programs. The message names the files to delete so that the next invocation runs those seeds again.
+fn check_backbones(args: &ExperimentArgs, runs: &Path, old: &Path, steps: usize) -> Result<()> {
+    let recorded = crate::experiment::read_backbones(old)?;
+    let mut here: std::collections::BTreeMap<u64, String> = Default::default();
+    let mut stale = Vec::new();
+    for ((task, variant, seed), digest) in &recorded {
+        let carried = sources(args, runs, old, task, variant, steps)?
+            .get(*seed as usize)
+            .is_some_and(|s| *s == Some(Source::Carried));
+        if !carried || !pretraining_done(args, *seed)? {
+            continue;
+        }
+        if !here.contains_key(seed) {
+            let d = crate::experiment::backbone_digest(&pretrain_dir(args, *seed)?)?;
+            here.insert(*seed, d);
+        }
+        if &here[seed] != digest {
+            stale.push(format!("{task}-{variant}-seed{seed}.csv"));
+        }
+    }
+    if !stale.is_empty() {
+        bail!(
+            "the committed runs {} were fine-tuned from backbones that this sitting's pretraining runs of the same \
+             seeds and configuration do not reproduce ({} in {}): delete those CSVs (and their rows of {}) from {} \
+             to run them again with this code, or pass --force to run everything again",
+            stale.join(", "),
+            crate::experiment::BACKBONES,
+            old.display(),
+            crate::experiment::BACKBONES,
+            old.display()
+        );
+    }
+    Ok(())
 }
 
 /// The run directory of one seed of a cell.
@@ -586,6 +627,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         args.jobs,
         rounds_done,
     )?;
+    check_backbones(args, &runs, &old, steps)?;
     // Phase 2: the cells' runs, seed-major (every cell's seed 0 first), so that a sitting cut short leaves whole
     // comparisons rather than one variant's seeds.
     let mut phase2 = Vec::new();
@@ -767,6 +809,9 @@ fn aggregate(
     pretrain_steps: usize,
 ) -> Result<()> {
     let old: PathBuf = args.results.join(NAME);
+    check_backbones(args, runs, &old, steps)?;
+    let recorded_backbones = crate::experiment::read_backbones(&old)?;
+    let mut backbones = std::collections::BTreeMap::new();
     let mut command =
         format!("bsp experiment {NAME} --steps {steps} --pretrain-steps {pretrain_steps}");
     if let Some(s) = args.seeds {
@@ -831,6 +876,19 @@ fn aggregate(
                     Source::Runs => read_evals(&dir.join("eval.csv"))?,
                     Source::Carried => read_result_csv(&old.join(&csv_name))?,
                 };
+                if uses_pretraining(variant) {
+                    let key = (task.to_string(), variant.to_string(), seed as u64);
+                    let digest = match src {
+                        Source::Runs => Some(crate::experiment::backbone_digest(&pretrain_dir(
+                            args,
+                            seed as u64,
+                        )?)?),
+                        Source::Carried => recorded_backbones.get(&key).cloned(),
+                    };
+                    if let Some(d) = digest {
+                        backbones.insert(key, d);
+                    }
+                }
                 let mut csv = String::from("step,eval_return,episode_returns\n");
                 for (step, mean, eps) in &evals {
                     let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
@@ -876,6 +934,9 @@ fn aggregate(
         std::fs::write(out.join("config-pretrain.toml"), want.to_toml())?;
     }
     std::fs::write(out.join("eval_curves.csv"), long)?;
+    if !backbones.is_empty() {
+        crate::experiment::write_backbones(&out, &backbones)?;
+    }
     command.push_str(&format!(" --results {}", args.results.display()));
     write_summary(&out, NAME, &command, &entries)?;
     let (every, episodes) = eval_schedule.unwrap_or((0, 0));
@@ -1043,7 +1104,9 @@ fn aggregate(
          pretraining run's (`finetune.normalizer = \"fresh\"`).\n\n\
          Seeds: 5 per variant on walker-stand, 3 on walker-walk and walker-run and for sb3-sac (unless `--seeds`), \
          fixed before the runs. Resolved configurations: `config-<task>-<variant>.toml` (`.json` for the peer), \
-         `config-pretrain.toml`.\n\n{status}\n\nCommand: `{command}`\n\nIQM over seeds with 95% bootstrap \
+         `config-pretrain.toml`; `backbones.csv`: the SHA-256 of the backbone (DPT tensors, configuration and \
+         normaliser) each pretrained cell's seed was fine-tuned from, recorded since 2026-12-19 (a later sitting \
+         whose pretraining run of that seed gives another digest refuses to carry the seed).\n\n{status}\n\nCommand: `{command}`\n\nIQM over seeds with 95% bootstrap \
          intervals:\n\n{table}\nSteps to reach a return threshold (first evaluation at or above it; thresholds fixed \
          before the runs), per seed, and their median with a 95% bootstrap interval (a seed that never reaches it \
          counts as never):\n\n{thresh}\nProbability of improvement (rliable: P(X > Y) over pairs of seeds, ties \
