@@ -2,7 +2,8 @@
 # The refactor check: a short version of every training command, run by the binary of a git revision and by the
 # binary of the working tree, with their outputs diffed. A refactor passes when every file is byte-identical
 # (metrics lines compared without their wall-clock fields; safetensors headers compared as maps, since burn writes
-# their metadata in a per-process hash order, and their tensor bytes exactly).
+# their metadata in a per-process hash order (bsp sorts the header since 2026-12-19; an older base binary does not),
+# and their tensor bytes exactly).
 #
 #   bash scripts/refactor_check.sh [REV]       # REV defaults to HEAD
 #

@@ -42,7 +42,43 @@ pub fn module_bytes<M: burn::module::Module>(
     model
         .save_into(&mut store)
         .map_err(|e| err(e.to_string()))?;
-    store.get_bytes().map_err(|e| err(e.to_string()))
+    canonical_header(&store.get_bytes().map_err(|e| err(e.to_string()))?).map_err(err)
+}
+
+/// `bytes` (a safetensors file) with its JSON header written in sorted key order, nested objects included, padded
+/// with spaces to a multiple of 8 bytes; the tensor data unchanged. burn's store writes `__metadata__` from a hash
+/// map, whose order changes from process to process, so the same weights gave different file bytes; with this the
+/// same seed and configuration give the same checkpoint bits.
+pub fn canonical_header(bytes: &[u8]) -> Result<Vec<u8>, String> {
+    fn sorted(v: serde_json::Value) -> serde_json::Value {
+        match v {
+            serde_json::Value::Object(m) => {
+                let b: std::collections::BTreeMap<String, serde_json::Value> =
+                    m.into_iter().map(|(k, v)| (k, sorted(v))).collect();
+                serde_json::to_value(b).expect("a JSON object")
+            }
+            other => other,
+        }
+    }
+    let bad = || "not a safetensors file (header)".to_string();
+    let n = u64::from_le_bytes(
+        bytes
+            .get(..8)
+            .ok_or_else(bad)?
+            .try_into()
+            .map_err(|_| bad())?,
+    ) as usize;
+    let header: serde_json::Value =
+        serde_json::from_slice(bytes.get(8..8 + n).ok_or_else(bad)?).map_err(|_| bad())?;
+    let mut text = serde_json::to_vec(&sorted(header)).expect("JSON serialises");
+    while text.len() % 8 != 0 {
+        text.push(b' ');
+    }
+    let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - 8 - n);
+    out.extend((text.len() as u64).to_le_bytes());
+    out.extend(text);
+    out.extend(&bytes[8 + n..]);
+    Ok(out)
 }
 
 /// Writes safetensors `weights` (either engine's) and the config as a checkpoint in `dir`.

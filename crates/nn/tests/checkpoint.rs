@@ -54,6 +54,43 @@ fn round_trip_gives_bit_identical_outputs() {
     );
 }
 
+/// The same weights give the same file bytes (burn's header metadata comes from a hash map; the header is written
+/// in sorted order), and the file loads back.
+#[test]
+fn the_same_weights_give_the_same_checkpoint_bytes() {
+    let device = Device::flex();
+    let cfg = DptConfig {
+        d_model: 32,
+        ..DptConfig::new(5, 2)
+    };
+    let model = cfg.init(11, &device).unwrap();
+    let d = dir("bytes");
+    let files: Vec<Vec<u8>> = (0..4)
+        .map(|i| {
+            let at = d.join(i.to_string());
+            save(&cfg.init(11, &device).unwrap(), &cfg, &at).unwrap();
+            std::fs::read(at.join("model.safetensors")).unwrap()
+        })
+        .collect();
+    assert!(files.iter().all(|f| *f == files[0]));
+    let n = u64::from_le_bytes(files[0][..8].try_into().unwrap()) as usize;
+    assert_eq!(n % 8, 0);
+    let header = std::str::from_utf8(&files[0][8..8 + n]).unwrap();
+    let keys: Vec<&str> = header
+        .match_indices("\":{")
+        .map(|(i, _)| {
+            let start = header[..i].rfind('"').unwrap() + 1;
+            &header[start..i]
+        })
+        .collect();
+    let mut sorted = keys.clone();
+    sorted.sort();
+    assert_eq!(keys, sorted, "{header}");
+    let (loaded, _) = load(&d.join("0"), &device).unwrap();
+    assert_eq!(outputs(&loaded, &device), outputs(&model, &device));
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
 #[test]
 fn wrong_shape_cut_off_file_and_missing_checkpoint_are_clear_errors() {
     let device = Device::flex();
