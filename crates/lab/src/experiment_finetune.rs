@@ -578,6 +578,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     std::fs::create_dir_all(&runs)?;
     let runs = runs.canonicalize()?;
     if args.collect_only {
+        check_backbones(args, &runs, &args.results.join(NAME), steps)?;
         return aggregate(args, &runs, &[], steps, pretrain_steps);
     }
     // Seeds an earlier sitting finished are in the committed results (`--results`): they are not run again.
@@ -809,7 +810,6 @@ fn aggregate(
     pretrain_steps: usize,
 ) -> Result<()> {
     let old: PathBuf = args.results.join(NAME);
-    check_backbones(args, runs, &old, steps)?;
     let recorded_backbones = crate::experiment::read_backbones(&old)?;
     let mut backbones = std::collections::BTreeMap::new();
     let mut command =
