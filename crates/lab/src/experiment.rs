@@ -273,29 +273,17 @@ pub(crate) fn backbone_digest(run: &Path) -> Result<String> {
     };
     part(&mut h, &read("model.json")?);
     let st = read("model.safetensors")?;
-    let bad = || {
-        anyhow::anyhow!(
-            "{}: not a safetensors file",
-            dir.join("model.safetensors").display()
-        )
-    };
-    let n = u64::from_le_bytes(st.get(..8).ok_or_else(bad)?.try_into()?) as usize;
-    let header: serde_json::Map<String, serde_json::Value> =
-        serde_json::from_slice(st.get(8..8 + n).ok_or_else(bad)?).map_err(|_| bad())?;
-    let data = &st[8 + n..];
-    let mut names: Vec<&String> = header.keys().filter(|k| *k != "__metadata__").collect();
-    names.sort();
-    for name in names {
-        let t = &header[name];
-        let off = t["data_offsets"].as_array().ok_or_else(bad)?;
-        let (a, b) = (
-            off.first().and_then(|x| x.as_u64()).ok_or_else(bad)? as usize,
-            off.get(1).and_then(|x| x.as_u64()).ok_or_else(bad)? as usize,
-        );
+    let file = dir.join("model.safetensors");
+    let tensors = safetensors::SafeTensors::deserialize(&st).map_err(|e| {
+        anyhow::anyhow!("{}: not a complete safetensors file ({e})", file.display())
+    })?;
+    let mut named = tensors.tensors();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    for (name, t) in named {
         part(&mut h, name.as_bytes());
-        part(&mut h, t["dtype"].to_string().as_bytes());
-        part(&mut h, t["shape"].to_string().as_bytes());
-        part(&mut h, data.get(a..b).ok_or_else(bad)?);
+        part(&mut h, format!("{:?}", t.dtype()).as_bytes());
+        part(&mut h, format!("{:?}", t.shape()).as_bytes());
+        part(&mut h, t.data());
     }
     part(&mut h, &read("normalizer.json")?);
     Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
