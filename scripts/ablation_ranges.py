@@ -123,7 +123,8 @@ def report(results, excepted=()):
             lines.append(f"  {task} {variant}: " + "; ".join(cells))
     last = max(k[2] for k in summary)
     lines.append(f"runs at {last // 1000}k, sorted")
-    for group, names in ((REFERENCE, [REFERENCE]), ("other arms", [v for v in variants if v != REFERENCE and v not in excepted])):
+    others = [v for v in variants if v != REFERENCE and v not in excepted]
+    for group, names in ((REFERENCE, [REFERENCE]), ("other arms", others)):
         values = sorted(v for t in tasks for n in names for v in summary.get((t, n, last), []))
         lines.append(f"  {group}: {len(values)} runs: " + " ".join(f"{v:.1f}" for v in values))
     probabilities = [p for p in read_probabilities(results / "README.md") if p[1] not in excepted]
