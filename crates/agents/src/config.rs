@@ -48,9 +48,29 @@ pub struct FinetuneConfig {
     /// `dpt/normalizer.json` to start from (the random-init arm with a pretraining's normaliser).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub normalizer: Option<String>,
+    /// SAC only: the replay buffer starts filled with a pretraining run's stage-1 transitions, relabelled by this
+    /// run's task reward (from the reward inputs stage 1 keeps): "pretraining" for the run `init` names, or a
+    /// pretraining run directory (any explorer's, e.g. random actions; the MLP actor too). Unset: empty.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub replay_init: Option<String>,
 }
 
 impl FinetuneConfig {
+    /// The pretraining run whose transitions fill the replay buffer (`replay_init`), None when it starts empty.
+    pub fn replay_run(&self) -> Result<Option<&str>, AgentError> {
+        match self.replay_init.as_deref() {
+            None => Ok(None),
+            Some("pretraining") => self.pretrained().map(Some).ok_or_else(|| {
+                AgentError::Config(
+                    "finetune.replay_init = \"pretraining\" takes the transitions of the run finetune.init names; \
+                     with no pretrained init, name a pretraining run directory instead"
+                        .into(),
+                )
+            }),
+            Some(run) => Ok(Some(run)),
+        }
+    }
+
     /// The pretraining run to load from (None for random or plain training).
     pub fn pretrained(&self) -> Option<&str> {
         self.init.as_deref().filter(|i| *i != "random")
@@ -415,6 +435,12 @@ impl RunConfig {
         if f.normalizer.is_some() && !(self.actor.kind == ActorKind::Dpt && p.obs_norm) {
             return Err(AgentError::Config(
                 "finetune.normalizer needs the DPT actor and ppo.obs_norm = true".into(),
+            ));
+        }
+        if f.replay_init.is_some() {
+            return Err(AgentError::Config(
+                "finetune.replay_init fills an off-policy replay buffer: it is SAC's (algo = \"sac\"); PPO has none"
+                    .into(),
             ));
         }
         if let Some(g) = self.actor.head_gain

@@ -117,6 +117,14 @@ impl WindowBatchHost {
         self.batch += 1;
     }
 
+    /// Real (unpadded) steps of each window.
+    pub fn valid(&self) -> Vec<usize> {
+        self.pad
+            .chunks_exact(self.horizon)
+            .map(|p| p.iter().filter(|&&x| !x).count())
+            .collect()
+    }
+
     /// `[B * 2H]`: each window's newest action token (the one not yet chosen) masked, nothing else.
     pub fn newest_action_mask(&self) -> Vec<bool> {
         let h = self.horizon;

@@ -54,6 +54,7 @@ impl Recorder {
             let seg = &mut self.open[e];
             seg.episode
                 .push(&actions[e * da..(e + 1) * da], step.reward[e], next);
+            seg.episode.push_reward_inputs(&step.reward_inputs[e]);
             seg.rows.push(t * n + e);
             if done {
                 let fresh = Segment {

@@ -527,6 +527,7 @@ pub fn train_sac(
     out: &Path,
     pretrained: Option<Pretrained>,
     normalizer: Option<bsp_core::ObsNormalizer>,
+    prefill: Option<bsp_data::Dataset>,
     opts: &RunOptions,
     on_event: impl FnMut(Event),
 ) -> Result<EvalResult, AgentError> {
@@ -535,6 +536,10 @@ pub fn train_sac(
         let mut sac = Sac::new(cfg, pretrained)?;
         if let Some(n) = normalizer {
             sac.normalizer = start_normalizer(n, sac.obs_dim())?;
+        }
+        // On a resume the checkpoint's replay buffer and normaliser replace what this puts there.
+        if let Some(d) = &prefill {
+            sac.prefill(d)?;
         }
         Ok(sac)
     };

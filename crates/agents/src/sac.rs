@@ -119,6 +119,18 @@ pub struct SacConfig {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub action_noise: Option<f64>,
     pub adam_eps: f64,
+    /// The DPT actor's features: the backbone outputs read, in order (`state`: the current state's token,
+    /// `action`: the masked action token, `query`: the next-state query appended to the window, the newest action
+    /// masked), `d_model` values each. Default (left out of a written configuration): state and action.
+    #[serde(skip_serializing_if = "is_default_features")]
+    pub features: Vec<DptOutput>,
+    /// The critics read the DPT features too (`[features, normalised state, action]`); off: state and action only.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub critic_features: bool,
+    /// The actor reads the normalised state beside the features (the default); false: the features alone (an
+    /// ablation).
+    #[serde(skip_serializing_if = "is_true")]
+    pub actor_obs: bool,
     /// Transitions per logged iteration (one line of metrics.jsonl; checkpoints fall between iterations).
     pub log_every: usize,
     /// Threads for the envs, the twin critics and the DPT features.
@@ -149,6 +161,9 @@ impl Default for SacConfig {
             log_std_clip: Clip::Hard,
             action_noise: None,
             adam_eps: 1e-8,
+            features: default_features(),
+            critic_features: false,
+            actor_obs: true,
             log_every: 1000,
             threads: 2,
         }
@@ -157,6 +172,31 @@ impl Default for SacConfig {
 
 fn is_hard(c: &Clip) -> bool {
     *c == Clip::Hard
+}
+
+fn is_true(b: &bool) -> bool {
+    *b
+}
+
+/// One output of the DPT backbone that the SAC agents can read as a feature (`sac.features`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DptOutput {
+    /// The current state's token.
+    State,
+    /// The masked newest action's token.
+    Action,
+    /// The next-state query token appended to the window (newest action masked): the row the next-state head
+    /// reads.
+    Query,
+}
+
+fn default_features() -> Vec<DptOutput> {
+    vec![DptOutput::State, DptOutput::Action]
+}
+
+fn is_default_features(f: &[DptOutput]) -> bool {
+    f == default_features().as_slice()
 }
 
 /// DDPG's exploration noise when `sac.action_noise` is not set.
@@ -168,6 +208,7 @@ pub fn preset(task: &str) -> Option<&'static str> {
         "walker-stand" => Some(include_str!("../../../configs/sac/walker-stand.toml")),
         "walker-walk" => Some(include_str!("../../../configs/sac/walker-walk.toml")),
         "walker-run" => Some(include_str!("../../../configs/sac/walker-run.toml")),
+        "cheetah-run" => Some(include_str!("../../../configs/sac/cheetah-run.toml")),
         _ => None,
     }
 }
@@ -215,9 +256,13 @@ impl SacRunConfig {
     }
 
     /// The DPT features' width (0 for the MLP actor).
+    pub fn feat_width(&self) -> usize {
+        self.feat_dim()
+    }
+
     fn feat_dim(&self) -> usize {
         match self.actor.kind {
-            ActorKind::Dpt => 2 * self.actor.dpt.d_model,
+            ActorKind::Dpt => self.sac.features.len() * self.actor.dpt.d_model,
             ActorKind::Mlp => 0,
         }
     }
@@ -314,6 +359,24 @@ impl SacRunConfig {
                     .into(),
             ));
         }
+        if s.features.is_empty()
+            || (1..s.features.len()).any(|i| s.features[..i].contains(&s.features[i]))
+        {
+            return Err(AgentError::Config(format!(
+                "sac.features must name each of \"state\", \"action\", \"query\" at most once, and at least one; \
+                 got {:?}",
+                s.features
+            )));
+        }
+        if self.actor.kind != ActorKind::Dpt
+            && (s.critic_features || !s.actor_obs || !is_default_features(&s.features))
+        {
+            return Err(AgentError::Config(
+                "sac.features, sac.critic_features and sac.actor_obs = false are about the DPT features: they need \
+                 the DPT actor (actor.kind = \"dpt\")"
+                    .into(),
+            ));
+        }
         let f = &self.finetune;
         if self.actor.kind == ActorKind::Dpt {
             if !s.obs_norm {
@@ -342,6 +405,23 @@ impl SacRunConfig {
             return Err(AgentError::Config(
                 "finetune.normalizer needs the DPT actor and sac.obs_norm = true".into(),
             ));
+        }
+        f.replay_run()?;
+        if f.replay_init.is_some() {
+            if self.env.task.parse::<bsp_env::TaskId>().is_err() {
+                return Err(AgentError::Config(format!(
+                    "finetune.replay_init relabels the data with one task's reward: env.task must be a task, not \
+                     {:?}",
+                    self.env.task
+                )));
+            }
+            if self.env.action_repeat != 1 || self.env.reward_in_obs {
+                return Err(AgentError::Config(
+                    "finetune.replay_init: stage 1's transitions are single control steps of the body's own \
+                     observation; set env.action_repeat = 1 and leave env.reward_in_obs off"
+                        .into(),
+                ));
+            }
         }
         if f.freeze_normalizer && !s.obs_norm {
             return Err(AgentError::Config(
@@ -498,7 +578,8 @@ pub struct StepInfo {
 }
 
 /// A sampled batch, ready for [`Sac::update_on`]: the actor's inputs (`[B, feat + obs]`), the critics' state part
-/// (`[B, obs]`, normalised), actions, rewards, terminal flags and the same for the next states.
+/// (`[B, obs]`, normalised; `[B, feat + obs]` with `sac.critic_features`), actions, rewards, terminal flags and
+/// the same for the next states.
 #[derive(Clone, Debug, Default)]
 pub struct Batch {
     pub actor_in: Vec<f32>,
@@ -542,14 +623,10 @@ struct Features {
 }
 
 impl Features {
-    /// `[n, 2 d_model]` features of the windows `w`.
-    fn of(&mut self, w: &WindowBatchHost) -> Vec<f32> {
+    /// `[n, k d_model]` features of the windows `w`: the outputs of `outputs`, in order.
+    fn of(&mut self, w: &WindowBatchHost, outputs: &[DptOutput]) -> Vec<f32> {
         let h = w.horizon;
-        let valid: Vec<usize> = w
-            .pad
-            .chunks_exact(h)
-            .map(|p| p.iter().filter(|&&x| !x).count())
-            .collect();
+        let valid = w.valid();
         let mask = w.newest_action_mask();
         let win = Windows {
             len: h,
@@ -558,7 +635,30 @@ impl Features {
             valid: &valid,
             mask: Some(&mask),
         };
-        self.net.features(&mut self.ws, &win)
+        if outputs == [DptOutput::State, DptOutput::Action] {
+            return self.net.features(&mut self.ws, &win);
+        }
+        let d = self.net.cfg.d_model;
+        let pair = outputs
+            .iter()
+            .any(|o| *o != DptOutput::Query)
+            .then(|| self.net.features(&mut self.ws, &win));
+        let query = outputs
+            .contains(&DptOutput::Query)
+            .then(|| self.net.query_features(&mut self.ws, &win));
+        let mut out = Vec::with_capacity(w.batch * outputs.len() * d);
+        for i in 0..w.batch {
+            for o in outputs {
+                out.extend_from_slice(match o {
+                    DptOutput::State => &pair.as_ref().expect("pair")[2 * i * d..(2 * i + 1) * d],
+                    DptOutput::Action => {
+                        &pair.as_ref().expect("pair")[(2 * i + 1) * d..(2 * i + 2) * d]
+                    }
+                    DptOutput::Query => &query.as_ref().expect("query")[i * d..(i + 1) * d],
+                });
+            }
+        }
+        out
     }
 }
 
@@ -788,13 +888,21 @@ impl Sac {
         };
         let mut init = RandomState::new(derive_seed(cfg.seed, "sac-init", 0));
         let out = if cfg.is_ddpg() { da } else { 2 * da };
-        let actor = Net::new(f + ds, &cfg.actor.mlp.hidden, out, false, &mut init);
+        let actor_in = f + if s.actor_obs { ds } else { 0 };
+        let critic_in = ds + da + if s.critic_features { f } else { 0 };
+        let actor = Net::new(actor_in, &cfg.actor.mlp.hidden, out, false, &mut init);
         let q = [0, 1].map(|_| {
             if s.critic_blocks > 0 {
-                Net::residual(ds + da, cfg.critic.hidden[0], s.critic_blocks, 1, &mut init)
+                Net::residual(
+                    critic_in,
+                    cfg.critic.hidden[0],
+                    s.critic_blocks,
+                    1,
+                    &mut init,
+                )
             } else {
                 Net::new(
-                    ds + da,
+                    critic_in,
                     &cfg.critic.hidden,
                     1,
                     s.critic_layer_norm,
@@ -891,7 +999,27 @@ impl Sac {
         for (e, row) in norm.chunks(self.obs_dim).enumerate() {
             h.write(e, row, &mut w);
         }
-        x.of(&w)
+        x.of(&w, &self.cfg.sac.features)
+    }
+
+    /// The actor's input rows from features `feat` and normalised states `norm`: `[feat, norm]`, or the features
+    /// alone with `sac.actor_obs = false`.
+    fn actor_input(&self, feat: &[f32], norm: &[f32]) -> Vec<f32> {
+        if self.cfg.sac.actor_obs {
+            concat_rows(feat, self.feat_dim, norm, self.obs_dim)
+        } else {
+            feat.to_vec()
+        }
+    }
+
+    /// The critics' state part's width: the normalised state, after the features with `sac.critic_features`.
+    pub fn critic_state_dim(&self) -> usize {
+        self.obs_dim
+            + if self.cfg.sac.critic_features {
+                self.feat_dim
+            } else {
+                0
+            }
     }
 
     fn env_action(&self, a: &[f32]) -> Vec<f64> {
@@ -928,7 +1056,7 @@ impl Sac {
                 .map(|_| self.explore.uniform(-1.0, 1.0) as f32)
                 .collect()
         } else {
-            let x = concat_rows(&feat, f, &norm, ds);
+            let x = self.actor_input(&feat, &norm);
             let out = self.actor.output(&x);
             if self.cfg.is_ddpg() {
                 let sd = self.cfg.sac.action_noise.unwrap_or(DDPG_NOISE) as f32;
@@ -1000,6 +1128,105 @@ impl Sac {
         Ok(actions)
     }
 
+    /// Fills the replay buffer with `data`'s transitions (stage 1's, `finetune.replay_init`), every one's reward
+    /// relabelled by this run's task from its reward inputs ([`bsp_data::Episode::relabel`]: the env's own reward
+    /// on that state, to the bit), terminal only where an episode terminated (dead-end and time-limit truncations
+    /// and round cuts are bootstrapped, as in the env's own transitions); the observation normaliser (when it
+    /// updates) first takes every observation of the data, and the DPT features come from each episode's own
+    /// history, as during collection. The capacity grows by the data's transitions (up to `sac.buffer_size`).
+    /// Returns the transitions added. Call it on a new agent, before the first step.
+    pub fn prefill(&mut self, data: &bsp_data::Dataset) -> Result<usize, AgentError> {
+        let task: bsp_env::TaskId = self.cfg.env.task.parse()?;
+        let (ds, da, f) = (self.obs_dim, self.act_dim, self.feat_dim);
+        if self.transitions > 0 || self.replay.len > 0 {
+            return Err(AgentError::Config(
+                "finetune.replay_init: the replay buffer is filled before the first step only"
+                    .into(),
+            ));
+        }
+        if data.meta.obs_dim != ds || data.meta.act_dim != da {
+            return Err(AgentError::Config(format!(
+                "finetune.replay_init: the data's observations and actions are {} and {} wide, this task's {ds} \
+                 and {da}: give a pretraining run of {}'s body",
+                data.meta.obs_dim,
+                data.meta.act_dim,
+                task.body()
+            )));
+        }
+        let n: usize = data.episodes.iter().map(|e| e.steps()).sum();
+        self.replay.cap = self
+            .cfg
+            .sac
+            .buffer_size
+            .min(self.cfg.transitions() + n)
+            .max(self.replay.cap);
+        let mut rewards = Vec::with_capacity(data.episodes.len());
+        for e in &data.episodes {
+            if e.task.body() != task.body() {
+                return Err(AgentError::Config(format!(
+                    "finetune.replay_init: the data hold a {} episode, this run's task is {task}",
+                    e.task
+                )));
+            }
+            rewards.push(e.relabel(task)?);
+        }
+        for e in &data.episodes {
+            for t in 0..=e.steps() {
+                let o: Vec<f64> = e.obs_at(t).iter().map(|&v| v as f64).collect();
+                self.observe(&o);
+            }
+        }
+        let unit = self
+            .low
+            .iter()
+            .zip(&self.high)
+            .all(|(&l, &h)| l == -1.0 && h == 1.0);
+        for (e, r) in data.episodes.iter().zip(&rewards) {
+            let steps = e.steps();
+            let norm = self.normalise_f32(&e.obs);
+            // Features of every state s_0..s_T under the episode's own history (none for the MLP actor).
+            let mut feats = Vec::new();
+            if let Some(x) = self.features.as_mut() {
+                let mut h = History::new(1, x.horizon, ds, da);
+                let mut w = WindowBatchHost::new(x.horizon, ds, da);
+                for t in 0..=steps {
+                    h.write(0, &norm[t * ds..(t + 1) * ds], &mut w);
+                    if t < steps {
+                        h.push(0, &norm[t * ds..(t + 1) * ds], e.action_at(t));
+                    }
+                    if w.batch == 256 || t == steps {
+                        feats.extend(x.of(&w, &self.cfg.sac.features));
+                        w = WindowBatchHost::new(x.horizon, ds, da);
+                    }
+                }
+            }
+            for t in 0..steps {
+                let a: Vec<f32> = if unit {
+                    e.action_at(t).iter().map(|v| v.clamp(-1.0, 1.0)).collect()
+                } else {
+                    e.action_at(t)
+                        .iter()
+                        .zip(self.low.iter().zip(&self.high))
+                        .map(|(&x, (&l, &h))| {
+                            ((2.0 * (x as f64 - l) / (h - l) - 1.0).clamp(-1.0, 1.0)) as f32
+                        })
+                        .collect()
+                };
+                let terminal = t + 1 == steps && e.end == Some(bsp_env::EndReason::Terminated);
+                self.replay.push(
+                    e.obs_at(t),
+                    &a,
+                    r[t] as f32,
+                    terminal,
+                    e.obs_at(t + 1),
+                    &feats[(t * f).min(feats.len())..((t + 1) * f).min(feats.len())],
+                    &feats[((t + 1) * f).min(feats.len())..((t + 2) * f).min(feats.len())],
+                );
+            }
+        }
+        Ok(n)
+    }
+
     /// A batch of `idx` from the replay buffer, observations normalised with the current statistics.
     pub fn batch(&self, idx: &[usize]) -> Batch {
         let (ds, da, f) = (self.obs_dim, self.act_dim, self.feat_dim);
@@ -1013,11 +1240,18 @@ impl Sac {
         let next_obs = self.normalise_f32(&rows(&rb.next_obs, ds));
         let feat = rows(&rb.feat, f);
         let next_feat = rows(&rb.next_feat, f);
+        let critic = |feat: &[f32], obs: Vec<f32>| {
+            if self.cfg.sac.critic_features {
+                concat_rows(feat, f, &obs, ds)
+            } else {
+                obs
+            }
+        };
         Batch {
-            actor_in: concat_rows(&feat, f, &obs, ds),
-            next_actor_in: concat_rows(&next_feat, f, &next_obs, ds),
-            obs,
-            next_obs,
+            actor_in: self.actor_input(&feat, &obs),
+            next_actor_in: self.actor_input(&next_feat, &next_obs),
+            obs: critic(&feat, obs),
+            next_obs: critic(&next_feat, next_obs),
             actions: rows(&rb.actions, da),
             rewards: rows(&rb.rewards, 1),
             terminal: rows(&rb.terminal, 1),
@@ -1058,7 +1292,7 @@ impl Sac {
         next_log_prob: &[f32],
         alpha: f32,
     ) -> Vec<f32> {
-        let (ds, da) = (self.obs_dim, self.act_dim);
+        let (ds, da) = (self.critic_state_dim(), self.act_dim);
         let xn = concat_rows(&b.next_obs, ds, next_actions, da);
         let par = self.cfg.sac.threads > 1;
         let (t0, t1) = (&self.q_target[0], &self.q_target[1]);
@@ -1079,7 +1313,7 @@ impl Sac {
         eps: &[f32],
         eps_next: &[f32],
     ) -> Result<StepInfo, AgentError> {
-        let (ds, da) = (self.obs_dim, self.act_dim);
+        let (ds, da) = (self.critic_state_dim(), self.act_dim);
         let bsz = b.rewards.len();
         let s = self.cfg.sac.clone();
         let lim = self.bounds();
@@ -1188,7 +1422,7 @@ impl Sac {
         alpha: f32,
         q_acts: [&Acts; 2],
     ) -> (f64, Vec<f32>) {
-        let (ds, da) = (self.obs_dim, self.act_dim);
+        let (ds, da) = (self.critic_state_dim(), self.act_dim);
         let bsz = b.rewards.len();
         let [a1, a2] = q_acts;
         let pick1: Vec<bool> = a1.out.iter().zip(&a2.out).map(|(x, y)| x <= y).collect();
@@ -1246,7 +1480,7 @@ impl Sac {
     /// `r + gamma (1 - terminal) Q'(s', tanh(mu'(s')))`, then the actor on `-mean Q(s, tanh(mu(s)))` through the
     /// updated critic, then the target critic and actor by `tau`.
     pub fn update_ddpg(&mut self, b: &Batch) -> Result<StepInfo, AgentError> {
-        let (ds, da) = (self.obs_dim, self.act_dim);
+        let (ds, da) = (self.critic_state_dim(), self.act_dim);
         let bsz = b.rewards.len();
         let s = self.cfg.sac.clone();
         let target = self
@@ -1314,7 +1548,7 @@ impl Sac {
     /// DDPG's actor loss `-mean Q_0(s, tanh(mu(s)))` on `b`, its gradient in the actor's parameters, and the
     /// actions `tanh(mu(s))`.
     pub fn ddpg_actor_grad(&self, b: &Batch) -> (f64, Vec<f32>, Vec<f32>) {
-        let (ds, da) = (self.obs_dim, self.act_dim);
+        let (ds, da) = (self.critic_state_dim(), self.act_dim);
         let bsz = b.rewards.len();
         let mut acts = Acts::default();
         self.actor.forward(&b.actor_in, &mut acts);
@@ -1417,7 +1651,7 @@ impl Sac {
     /// Deterministic evaluation (`tanh` of the mean), one episode per eval env, normaliser frozen.
     pub fn evaluate(&mut self) -> Result<EvalResult, AgentError> {
         let k = self.eval_envs.len();
-        let (ds, da, f) = (self.obs_dim, self.act_dim, self.feat_dim);
+        let (ds, da) = (self.obs_dim, self.act_dim);
         let mut ev = EvalEpisodes::start(&mut self.eval_envs)?;
         let mut history = self
             .history
@@ -1426,7 +1660,7 @@ impl Sac {
         while ev.running() {
             let norm = self.normalise(ev.obs());
             let feat = self.features_of(&norm, history.as_ref());
-            let out = self.actor.output(&concat_rows(&feat, f, &norm, ds));
+            let out = self.actor.output(&self.actor_input(&feat, &norm));
             let a = self.mean_action(&out);
             let act = self.env_action(&a);
             if let Some(h) = &mut history {
@@ -1435,6 +1669,71 @@ impl Sac {
             ev.step(&mut self.eval_envs, &act)?;
         }
         Ok(ev.finish(self.steps))
+    }
+
+    /// `episodes` whole episodes of this agent's MLP policy on its task, as a dataset with every transition's
+    /// reward inputs: the env's stream is `("record-env", 0)` of `seed` and, with `stochastic`, the actions are
+    /// sampled from the squashed Gaussian on the stream `("record-policy", 0)` (else the mean action). Refuses the
+    /// DPT actor (its features need the backbone's history, which this recorder does not keep).
+    pub fn record(
+        &mut self,
+        episodes: usize,
+        seed: u64,
+        stochastic: bool,
+    ) -> Result<bsp_data::Dataset, AgentError> {
+        use bsp_data::record::{DatasetMeta, EpisodeMeta};
+        if self.features.is_some() {
+            return Err(AgentError::Config(
+                "recording a policy needs the MLP actor (actor.kind = \"mlp\"); this run's is the DPT actor".into(),
+            ));
+        }
+        let (body, _) = self.cfg.env.tasks()?;
+        let mut env = self.cfg.env.build(
+            bsp_env::load_model(body, &bsp_env::model_dir())?,
+            derive_seed(seed, "record-env", 0),
+        )?;
+        let mut noise = RandomState::new(derive_seed(seed, "record-policy", 0));
+        let spec = env.spec().clone();
+        let policy = if stochastic { "sac" } else { "sac-mean" };
+        let mut meta = DatasetMeta::new(&self.cfg.env.task, policy, seed, &spec);
+        let mut out = Vec::with_capacity(episodes);
+        for _ in 0..episodes {
+            let r = env.reset(None)?;
+            let mut ep = bsp_data::Episode::new(r.info.task, &r.obs, spec.act_dim);
+            let mut obs = r.obs;
+            loop {
+                let x = self.normalise(&obs);
+                let o = self.actor.output(&x);
+                let a = if stochastic {
+                    let eps: Vec<f32> = (0..self.act_dim).map(|_| noise.normal() as f32).collect();
+                    squash(&o, Some(&eps), self.act_dim, self.bounds()).actions
+                } else {
+                    self.mean_action(&o)
+                };
+                let act = self.env_action(&a);
+                let t = env.step(&act)?;
+                ep.push(&act, t.reward, &t.obs);
+                ep.push_reward_inputs(&t.reward_inputs);
+                if t.done() {
+                    ep.end = t.info.end;
+                    break;
+                }
+                obs = t.obs;
+            }
+            meta.episodes.push(EpisodeMeta {
+                task: ep.task.name().into(),
+                steps: ep.steps(),
+                end: ep.end,
+            });
+            out.push(ep);
+        }
+        meta.reward_inputs = out
+            .first()
+            .map_or(0, bsp_data::Episode::reward_inputs_width);
+        Ok(bsp_data::Dataset {
+            meta,
+            episodes: out,
+        })
     }
 
     /// The networks by name (SAC: `actor`, `q0`, `q1`, `q0_target`, `q1_target`; DDPG: `actor`, `actor_target`,
@@ -1492,7 +1791,8 @@ impl Sac {
             .map_err(|e| AgentError::file(&c, e))
     }
 
-    fn load_weights(&mut self, dir: &Path) -> Result<(), AgentError> {
+    /// Loads what [`Sac::save_weights`] wrote (a run's `checkpoints/final/`): the networks and the normaliser.
+    pub fn load_weights(&mut self, dir: &Path) -> Result<(), AgentError> {
         crate::flat::load(&dir.join("model.safetensors"), self.nets_mut())?;
         self.normalizer = ObsNormalizer::load(&dir.join("normalizer.json"), self.obs_dim)?;
         Ok(())

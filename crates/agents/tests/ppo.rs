@@ -61,6 +61,7 @@ impl Env for Mirror {
         Ok(Transition {
             obs: vec![self.x],
             reward,
+            reward_inputs: Vec::new(),
             terminated: false,
             truncated: end,
             info: self.info(end),

@@ -217,7 +217,7 @@ fn actor_loss_grad(
     b: &Batch,
     eps: &[f32],
 ) -> (f64, Vec<f32>) {
-    let (ds, da) = (sac.obs_dim(), sac.act_dim());
+    let (ds, da) = (sac.critic_state_dim(), sac.act_dim());
     let mut probe = Sac::new(sac.cfg.clone(), None).unwrap();
     probe.actor = actor.clone();
     probe.q = sac.q.clone();
@@ -513,4 +513,205 @@ fn bad_sac_settings_are_refused_by_name() {
         e.contains("the replay buffer") && e.contains("sac.buffer_size"),
         "{e}"
     );
+}
+
+/// A tiny DPT actor on walker-stand (random backbone) with `extra` settings.
+fn dpt_config(extra: &[&str]) -> SacRunConfig {
+    let mut sets = vec![
+        "actor.kind=\"dpt\"",
+        "sac.obs_norm=true",
+        "finetune.init=\"random\"",
+        "actor.history=4",
+        "actor.dpt={ d_model = 16, layers = 1, heads = 2 }",
+        "total_steps=300",
+        "eval.every=300",
+    ];
+    sets.extend_from_slice(extra);
+    config(&sets)
+}
+
+/// Issue 39's settings: the critics read the DPT features (`sac.critic_features`), the features are any of the
+/// state / action / query outputs (`sac.features`), the actor may read them alone (`sac.actor_obs = false`). The
+/// networks' inputs have the widths these imply, the actor's gradient through critics that read features matches
+/// finite differences, and a run is a function of its seed and settings.
+#[test]
+fn dpt_features_can_feed_the_critics_and_be_any_of_the_outputs() {
+    let ds = 24;
+    let da = 6;
+    for (extra, feat, actor_in, critic_in) in [
+        (vec![], 32, 32 + ds, ds + da),
+        (vec!["sac.critic_features=true"], 32, 32 + ds, 32 + ds + da),
+        (
+            vec!["sac.features=[\"query\"]", "sac.critic_features=true"],
+            16,
+            16 + ds,
+            16 + ds + da,
+        ),
+        (
+            vec![
+                "sac.features=[\"state\", \"action\", \"query\"]",
+                "sac.actor_obs=false",
+            ],
+            48,
+            48,
+            ds + da,
+        ),
+    ] {
+        let cfg = dpt_config(&extra);
+        let sac = Sac::new(cfg.clone(), None).unwrap();
+        assert_eq!(sac.actor.d_in(), actor_in, "{extra:?}");
+        assert_eq!(sac.q[0].d_in(), critic_in, "{extra:?}");
+        assert_eq!(sac.critic_state_dim(), critic_in - da, "{extra:?}");
+        assert_eq!(cfg.feat_width(), feat);
+        // The defaults are left out of the written configuration, and what it writes reads back the same.
+        let text = cfg.to_toml();
+        assert_eq!(
+            text.contains("critic_features"),
+            extra.iter().any(|e| e.contains("critic_features"))
+        );
+        assert_eq!(SacRunConfig::parse(&text, &[]).unwrap(), cfg);
+    }
+    // The actor's gradient through critics that read the features: finite differences.
+    let sac = Sac::new(
+        dpt_config(&[
+            "sac.critic_features=true",
+            "actor.mlp.hidden=[8, 8]",
+            "critic.hidden=[8, 8]",
+        ]),
+        None,
+    )
+    .unwrap();
+    let mut rng = RandomState::new(5);
+    let cs = sac.critic_state_dim();
+    let mut b = random_batch(6, cs, da, &mut rng, 0.0);
+    b.actor_in = (0..6 * sac.actor.d_in())
+        .map(|_| rng.uniform(-1.0, 1.0) as f32)
+        .collect();
+    let eps = normals(6 * da, &mut rng);
+    let g = actor_loss_grad(&sac, &sac.actor, &b, &eps).1;
+    // A small step: the 56 inputs make a ReLU kink within 1e-2 of a first-layer weight likely.
+    let h = 1e-3f32;
+    for i in (0..sac.actor.params.len()).step_by(11) {
+        let (mut p, mut m) = (sac.actor.clone(), sac.actor.clone());
+        p.params[i] += h;
+        m.params[i] -= h;
+        let num = (actor_loss_grad(&sac, &p, &b, &eps).0 - actor_loss_grad(&sac, &m, &b, &eps).0)
+            / (2.0 * h as f64);
+        assert!(
+            (num - g[i] as f64).abs() < 5e-3 * (1.0 + num.abs()),
+            "parameter {i}: numeric {num}, analytic {}",
+            g[i]
+        );
+    }
+    // Same seed, same run; the critics' features change it.
+    let run = |extra: &[&str]| {
+        let mut sac = Sac::new(dpt_config(extra), None).unwrap();
+        while sac.steps < sac.cfg.total_steps {
+            sac.iterate().unwrap();
+        }
+        (sac.actor.params.clone(), sac.q[0].params.clone())
+    };
+    let a = run(&[
+        "sac.critic_features=true",
+        "sac.features=[\"state\", \"query\"]",
+    ]);
+    assert_eq!(
+        a,
+        run(&[
+            "sac.critic_features=true",
+            "sac.features=[\"state\", \"query\"]"
+        ])
+    );
+    assert_ne!(a.0, run(&["sac.features=[\"state\", \"query\"]"]).0);
+    // Refused by name: features for the MLP actor, a repeated or empty feature list.
+    for (sets, key) in [
+        (vec!["sac.critic_features=true"], "DPT actor"),
+        (vec!["sac.actor_obs=false"], "DPT actor"),
+    ] {
+        let sets: Vec<String> = sets.into_iter().map(String::from).collect();
+        let e = SacRunConfig::parse(bsp_agents::sac::preset("walker-stand").unwrap(), &sets)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(key), "{sets:?}: {e}");
+    }
+    for f in ["[]", "[\"state\", \"state\"]"] {
+        let e = std::panic::catch_unwind(|| dpt_config(&[&format!("sac.features={f}")]));
+        assert!(e.is_err(), "{f}");
+    }
+}
+
+/// `finetune.replay_init`: the replay starts with the data's transitions, each reward the run's task's own for the
+/// state reached (relabelled), actions and observations as recorded, none terminal for the suite's tasks; the
+/// capacity grows by them; the normaliser takes their observations. Refused: a body instead of a task, another
+/// body's data, a second fill.
+#[test]
+fn the_replay_starts_filled_with_relabelled_transitions() {
+    let data = bsp_data::record::record_random("walker", 1500, 3, |_| {}).unwrap();
+    let n: usize = data.episodes.iter().map(|e| e.steps()).sum();
+    for extra in [
+        vec!["sac.obs_norm=true", "finetune.replay_init=\"/some/run\""],
+        vec![
+            "finetune.replay_init=\"/some/run\"",
+            "sac.critic_features=true",
+            "actor.kind=\"dpt\"",
+            "sac.obs_norm=true",
+            "finetune.init=\"random\"",
+            "actor.history=4",
+            "actor.dpt={ d_model = 16, layers = 1, heads = 2 }",
+        ],
+    ] {
+        let mut cfg = config(&extra);
+        cfg.env.task = "walker-run".into();
+        let mut sac = Sac::new(cfg.clone(), None).unwrap();
+        assert_eq!(sac.prefill(&data).unwrap(), n);
+        assert_eq!(sac.replay.len, n);
+        assert!(sac.replay.cap >= n + 400);
+        assert_eq!(sac.normalizer.stats.count as usize, n + data.episodes.len());
+        let mut i = 0;
+        for e in &data.episodes {
+            let r = e.relabel(bsp_env::TaskId::WalkerRun).unwrap();
+            for t in 0..e.steps() {
+                assert_eq!(sac.replay.rewards[i].to_bits(), (r[t] as f32).to_bits());
+                assert_eq!(&sac.replay.obs[i * 24..(i + 1) * 24], e.obs_at(t));
+                assert_eq!(&sac.replay.next_obs[i * 24..(i + 1) * 24], e.obs_at(t + 1));
+                assert_eq!(&sac.replay.actions[i * 6..(i + 1) * 6], e.action_at(t));
+                assert_eq!(sac.replay.terminal[i], 0.0);
+                i += 1;
+            }
+        }
+        // The run goes on from there, and is a function of its seed.
+        sac.iterate().unwrap();
+        let e = sac.prefill(&data).unwrap_err().to_string();
+        assert!(e.contains("before the first step"), "{e}");
+        let mut again = Sac::new(cfg.clone(), None).unwrap();
+        again.prefill(&data).unwrap();
+        again.iterate().unwrap();
+        assert_eq!(again.actor.params, sac.actor.params);
+    }
+    let e = SacRunConfig::parse(
+        bsp_agents::sac::preset("walker-stand").unwrap(),
+        &[
+            "env.task=\"walker\"".into(),
+            "finetune.replay_init=\"/x\"".into(),
+        ],
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("env.task must be a task"), "{e}");
+    let e = SacRunConfig::parse(
+        bsp_agents::sac::preset("walker-stand").unwrap(),
+        &["finetune.replay_init=\"pretraining\"".into()],
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("finetune.init"), "{e}");
+    let cheetah = bsp_data::record::record_random("cheetah-run", 50, 3, |_| {}).unwrap();
+    let mut cfg = config(&["finetune.replay_init=\"/some/run\""]);
+    cfg.env.task = "walker-run".into();
+    let e = Sac::new(cfg, None)
+        .unwrap()
+        .prefill(&cheetah)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("wide"), "{e}");
 }

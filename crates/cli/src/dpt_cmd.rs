@@ -80,9 +80,82 @@ pub enum DptCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Linear probes (closed-form ridge, held-out episodes) from each DPT output a stage-2 agent could read, and
+    /// from the normalised observation, to the next-state change, every task of the body's reward and (with
+    /// --returns) the episodes' discounted return: held-out R² per feature and target. `bsp experiment
+    /// linear-probes` runs it over backbone seeds and writes results/linear-probes.
+    LinearProbe {
+        /// A pretraining run (`bsp pretrain`; its dpt/ and normaliser).
+        #[arg(long)]
+        backbone: PathBuf,
+        /// Probe a random-init backbone of the same architecture instead (weights from this seed), reading
+        /// through --backbone's normaliser.
+        #[arg(long)]
+        random_seed: Option<u64>,
+        /// Recorded episodes of the backbone's body (`bsp env record`, with reward inputs).
+        #[arg(long)]
+        data: PathBuf,
+        /// Steps of history per window (SAC's DPT actor: actor.history = 16).
+        #[arg(long, default_value_t = 16)]
+        horizon: usize,
+        /// Also probe the discounted return of the episodes' own task (for a trained policy's episodes).
+        #[arg(long)]
+        returns: bool,
+        #[arg(long, default_value_t = 0.99)]
+        gamma: f64,
+        /// Seed of the episode split.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Print the scores as JSON.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub fn run(cmd: DptCommand) -> Result<()> {
+    if let DptCommand::LinearProbe {
+        backbone,
+        random_seed,
+        data,
+        horizon,
+        returns,
+        gamma,
+        seed,
+        threads,
+        json,
+    } = cmd
+    {
+        use bsp_pipeline::linear_probe::{Backbone, probes, table};
+        anyhow::ensure!(horizon >= 1, "--horizon must be at least 1");
+        anyhow::ensure!(
+            gamma > 0.0 && gamma < 1.0,
+            "--gamma must be in (0, 1), got {gamma}"
+        );
+        let mut b = Backbone::pretrained(&backbone)?;
+        if let Some(s) = random_seed {
+            b = Backbone::random_like(&b, s)?;
+        }
+        let d = bsp_data::Dataset::load(&data)?;
+        let tab = table(&b, &d, horizon, threads)?;
+        let scores = probes(&tab, &d, gamma, returns, seed)?;
+        if json {
+            println!("{}", serde_json::to_string_pretty(&scores)?);
+        } else {
+            println!(
+                "{:<20} {:<22} {:>8} {:>8}",
+                "feature", "target", "R2", "lambda"
+            );
+            for s in &scores {
+                println!(
+                    "{:<20} {:<22} {:>8.4} {:>8.0e}",
+                    s.feature, s.target, s.r2, s.lambda
+                );
+            }
+        }
+        return Ok(());
+    }
     if let DptCommand::Eval {
         model,
         data,

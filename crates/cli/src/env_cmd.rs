@@ -35,18 +35,31 @@ pub enum EnvCommand {
 pub enum RecordPolicy {
     /// Actions uniform in the action bounds, independently every step.
     Random,
+    /// A trained SAC run's MLP policy (`--model RUN_DIR`) on its own task, whole episodes (`--episodes`), actions
+    /// sampled from its squashed Gaussian (`--mean`: its deterministic action).
+    Sac,
 }
 
 #[derive(clap::Args)]
 pub struct RecordArgs {
-    /// A task (walker-walk), or a body (walker) to cycle its tasks per episode.
-    #[arg(long)]
-    task: String,
+    /// A task (walker-walk), or a body (walker) to cycle its tasks per episode (random policy; a SAC policy runs
+    /// its run's task).
+    #[arg(long, required_if_eq("policy", "random"))]
+    task: Option<String>,
     #[arg(long, value_enum, default_value = "random")]
     policy: RecordPolicy,
-    /// Control steps to record in all (the last episode is cut short if it does not fit).
+    /// Control steps to record in all (random policy; the last episode is cut short if it does not fit).
+    #[arg(long, required_if_eq("policy", "random"))]
+    steps: Option<usize>,
+    /// The SAC run (`bsp train --algo sac --out DIR`) whose final weights act (`--policy sac`).
+    #[arg(long, required_if_eq("policy", "sac"))]
+    model: Option<PathBuf>,
+    /// Whole episodes to record (`--policy sac`).
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    /// The policy's deterministic (mean) action instead of a sample (`--policy sac`).
     #[arg(long)]
-    steps: usize,
+    mean: bool,
     #[arg(long)]
     out: PathBuf,
     /// Root seed of the env's and the policy's streams.
@@ -61,14 +74,36 @@ fn record(args: RecordArgs) -> Result<()> {
             args.out.display()
         );
     }
-    let bar = indicatif::ProgressBar::new(args.steps as u64).with_style(
-        indicatif::ProgressStyle::with_template("recording {bar:40} {pos}/{len} steps (eta {eta})")
-            .expect("valid template"),
-    );
-    let dataset = bsp_data::record::record_random(&args.task, args.steps, args.seed, |n| {
-        bar.set_position(n as u64)
-    })?;
-    bar.finish_and_clear();
+    let dataset = match args.policy {
+        RecordPolicy::Random => {
+            let (task, steps) = (
+                args.task.as_deref().expect("clap requires --task"),
+                args.steps.expect("clap requires --steps"),
+            );
+            let bar = indicatif::ProgressBar::new(steps as u64).with_style(
+                indicatif::ProgressStyle::with_template(
+                    "recording {bar:40} {pos}/{len} steps (eta {eta})",
+                )
+                .expect("valid template"),
+            );
+            let d = bsp_data::record::record_random(task, steps, args.seed, |n| {
+                bar.set_position(n as u64)
+            })?;
+            bar.finish_and_clear();
+            d
+        }
+        RecordPolicy::Sac => {
+            let run = args.model.as_deref().expect("clap requires --model");
+            if args.task.is_some() || args.steps.is_some() {
+                anyhow::bail!(
+                    "--policy sac records whole episodes of the run's own task: give --episodes, not --task or --steps"
+                );
+            }
+            anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
+            let mut sac = load_sac_run(run)?;
+            sac.record(args.episodes, args.seed, !args.mean)?
+        }
+    };
     let complete: Vec<f64> = dataset
         .episodes
         .iter()
@@ -85,6 +120,27 @@ fn record(args: RecordArgs) -> Result<()> {
         args.out.display()
     );
     Ok(())
+}
+
+/// A finished SAC run (`bsp train --algo sac`): its configuration, built with its final weights and normaliser.
+pub fn load_sac_run(run: &std::path::Path) -> Result<bsp_agents::sac::Sac> {
+    use anyhow::Context;
+    let fin = run.join("checkpoints").join("final");
+    let cfg_path = fin.join("config.toml");
+    let text = std::fs::read_to_string(&cfg_path).with_context(|| {
+        format!(
+            "{}: cannot read; is {} a finished SAC run (bsp train --algo sac)?",
+            cfg_path.display(),
+            run.display()
+        )
+    })?;
+    if !bsp_agents::sac::is_sac(&text) {
+        anyhow::bail!("{}: not a SAC run's configuration", cfg_path.display());
+    }
+    let cfg = bsp_agents::sac::SacRunConfig::parse(&text, &[])?;
+    let mut sac = bsp_agents::sac::Sac::new(cfg, None)?;
+    sac.load_weights(&fin)?;
+    Ok(sac)
 }
 
 pub fn run(cmd: EnvCommand) -> Result<()> {

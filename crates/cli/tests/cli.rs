@@ -1477,3 +1477,195 @@ fn a_sweep_runs_locally_resumes_and_collects_and_writes_its_job_array() {
     assert!(String::from_utf8_lossy(&bad.stderr).contains("the sweep has 4 runs"));
     std::fs::remove_dir_all(&tmp).unwrap();
 }
+
+/// Issue 39's two experiments at a tiny budget: body-reuse's arms (from scratch, critic features, stage 1's data
+/// relabelled, the random-data twin) and the linear probes of the backbones over the trained policy's episodes,
+/// each writing the results contract; and the commands' bad input named.
+#[test]
+fn body_reuse_and_linear_probes_write_the_results_contract() {
+    let tmp = std::env::temp_dir().join(format!("bsp-issue39-exp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
+    let pre = [
+        "collect.n_envs=2",
+        "collect.n_steps=200",
+        "ppo.minibatch_size=200",
+        "ppo.epochs=2",
+        "dpt.d_model=16",
+        "dpt.heads=2",
+        "dpt_train.updates_per_round=4",
+        "dpt_train.batch=8",
+        "probe.episodes=1",
+        "probe.windows=16",
+        "probe.coverage_states=50",
+    ];
+    let small = [
+        "sac.learning_starts=100",
+        "sac.batch_size=32",
+        "sac.log_every=100",
+        "eval.episodes=1",
+        "eval.every=300",
+        "actor.dpt={ d_model = 16, layers = 2, heads = 2 }",
+    ];
+    let go = |name: &str, extra: &[&str]| {
+        let mut a: Vec<String> = [
+            "experiment",
+            name,
+            "--seeds",
+            "1",
+            "--steps",
+            "300",
+            "--pretrain-steps",
+            "400",
+            "--runs",
+            runs.to_str().unwrap(),
+            "--results",
+            results.to_str().unwrap(),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        a.extend(extra.iter().map(|s| s.to_string()));
+        for s in pre {
+            a.extend(["--pretrain-set".into(), s.into()]);
+        }
+        for s in small {
+            // The MLP arms have no DPT to size.
+            if name == "linear-probes" && s.starts_with("actor.dpt") {
+                continue;
+            }
+            a.extend(["--sac-set".into(), s.into()]);
+        }
+        let refs: Vec<&str> = a.iter().map(String::as_str).collect();
+        let o = bsp(&refs);
+        assert!(
+            o.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let dir = results.join(name);
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
+                .unwrap();
+        assert_eq!(summary["experiment"], name);
+        (dir, summary)
+    };
+    let (dir, summary) = go(
+        "body-reuse",
+        &[
+            "--tasks",
+            "walker-run",
+            "--variants",
+            "critic-features,critic-features-random,data,data-random",
+        ],
+    );
+    let variants: Vec<&str> = summary["entries"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["variant"].as_str().unwrap())
+        .collect();
+    for v in [
+        "critic-features",
+        "critic-features-random",
+        "data",
+        "data-random",
+    ] {
+        assert!(variants.contains(&v), "{v}: {variants:?}");
+        assert!(
+            dir.join(format!("walker-run-{v}-seed0.csv")).exists(),
+            "{v}"
+        );
+        let cfg = std::fs::read_to_string(dir.join(format!("config-walker-run-{v}.toml"))).unwrap();
+        assert_eq!(
+            cfg.contains("critic_features = true"),
+            v.starts_with("critic"),
+            "{v}"
+        );
+        assert_eq!(cfg.contains("replay_init"), v.starts_with("data"), "{v}");
+    }
+    for f in [
+        "comparisons.json",
+        "learning_curve_walker-run.png",
+        "learning_curve_walker-run.svg",
+    ] {
+        assert!(dir.join(f).exists(), "{f} missing");
+    }
+    let readme = std::fs::read_to_string(dir.join("README.md")).unwrap();
+    assert!(
+        readme.contains("**Partial**") && readme.contains("cheetah-run"),
+        "{readme}"
+    );
+    // The data arm's run started from the relabelled transitions: its replay holds them beside its own.
+    let log = std::fs::read_to_string(
+        runs.join("body-reuse")
+            .join("walker-run-data-seed0")
+            .join("config.toml"),
+    )
+    .unwrap();
+    assert!(log.contains("replay_init"), "{log}");
+
+    let (dir, summary) = go("linear-probes", &[]);
+    let entries = summary["entries"].as_array().unwrap();
+    // 2 data sets x their targets (next state, 3 rewards, and the return on the policy's) x 2 backbones x 6 features.
+    assert_eq!(entries.len(), (5 + 4) * 2 * 6);
+    assert!(
+        entries
+            .iter()
+            .all(|e| e["per_seed"].as_array().unwrap().len() == 1)
+    );
+    for f in [
+        "sac-pretrained-seed0.csv",
+        "random-random-init-seed0.csv",
+        "r2_sac.png",
+        "r2_random.svg",
+        "README.md",
+    ] {
+        assert!(dir.join(f).exists(), "{f} missing");
+    }
+    let data = runs.join("linear-probes").join("data-sac");
+    let probe = bsp(&[
+        "dpt",
+        "linear-probe",
+        "--backbone",
+        runs.join("pretrain-explorers")
+            .join("walker-ppo-seed0")
+            .to_str()
+            .unwrap(),
+        "--random-seed",
+        "3",
+        "--data",
+        data.to_str().unwrap(),
+        "--returns",
+        "--json",
+    ]);
+    assert!(
+        probe.status.success(),
+        "{}",
+        String::from_utf8_lossy(&probe.stderr)
+    );
+    let scores: serde_json::Value = serde_json::from_slice(&probe.stdout).unwrap();
+    assert_eq!(scores.as_array().unwrap().len(), 6 * 5);
+    // Bad input, named.
+    let o = bsp(&[
+        "env",
+        "record",
+        "--policy",
+        "sac",
+        "--out",
+        tmp.join("x").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--model"));
+    let o = bsp(&[
+        "dpt",
+        "linear-probe",
+        "--backbone",
+        tmp.join("nowhere").to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("nowhere"));
+    std::fs::remove_dir_all(&tmp).unwrap();
+}

@@ -2,7 +2,8 @@
 //! Python with the `safetensors` package) and `meta.json` (what was recorded, and how).
 //!
 //! Tensors: `obs` f32 `[sum(steps + 1), obs_dim]`, `actions` f32 `[sum(steps), act_dim]`, `rewards` f32
-//! `[sum(steps)]`, `episode_steps` i64 `[episodes]`; episode i's rows follow episode i - 1's.
+//! `[sum(steps)]`, `episode_steps` i64 `[episodes]`, and where recorded `reward_inputs` f64 `[sum(steps), k]`;
+//! episode i's rows follow episode i - 1's.
 use crate::episode::Episode;
 use bsp_core::write_atomic;
 use bsp_env::{EndReason, TaskId};
@@ -42,6 +43,14 @@ pub struct DatasetMeta {
     pub obs_parts: Vec<(String, usize)>,
     /// Per episode: its task and why it ended (`null`: the recording stopped mid-episode).
     pub episodes: Vec<EpisodeMeta>,
+    /// Reward inputs per transition ([`Episode::reward_inputs`], tensor `reward_inputs` f64 `[sum(steps), k]`);
+    /// 0 (and left out): none recorded, as in files written before they were.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub reward_inputs: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -97,16 +106,31 @@ impl Dataset {
             .collect();
         let total: usize = self.episodes.iter().map(Episode::steps).sum();
         let e = self.episodes.len();
+        let k = self.meta.reward_inputs;
+        let inputs: Vec<u8> = self
+            .episodes
+            .iter()
+            .flat_map(|e| e.reward_inputs.iter().flat_map(|x| x.to_le_bytes()))
+            .collect();
+        if inputs.len() != total * k * 8 {
+            return Err(err(format!(
+                "meta.json says {k} reward inputs per step, the episodes hold {} values for {total} steps",
+                inputs.len() / 8
+            )));
+        }
         fn view(dtype: Dtype, shape: Vec<usize>, data: &[u8]) -> Result<TensorView<'_>, String> {
             TensorView::new(dtype, shape, data).map_err(|e| e.to_string())
         }
         let view = |dtype, shape, data| view(dtype, shape, data).map_err(err);
-        let tensors = vec![
+        let mut tensors = vec![
             ("actions", view(Dtype::F32, vec![total, a], &actions)?),
             ("episode_steps", view(Dtype::I64, vec![e], &steps)?),
             ("obs", view(Dtype::F32, vec![total + e, d], &obs)?),
             ("rewards", view(Dtype::F32, vec![total], &rewards)?),
         ];
+        if k > 0 {
+            tensors.push(("reward_inputs", view(Dtype::F64, vec![total, k], &inputs)?));
+        }
         let bytes = safetensors::serialize(tensors, None).map_err(|e| err(e.to_string()))?;
         write_file(&dir.join(TENSORS), &bytes)?;
         let meta = serde_json::to_vec_pretty(&self.meta).expect("metadata serialises");
@@ -174,6 +198,15 @@ impl Dataset {
         let obs = floats(get("obs", Dtype::F32, vec![total + e, d])?);
         let actions = floats(get("actions", Dtype::F32, vec![total, a])?);
         let rewards = floats(get("rewards", Dtype::F32, vec![total])?);
+        let k = meta.reward_inputs;
+        let inputs: Vec<f64> = if k > 0 {
+            get("reward_inputs", Dtype::F64, vec![total, k])?
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                .collect()
+        } else {
+            Vec::new()
+        };
         let (mut o, mut t) = (0, 0);
         let mut episodes = Vec::with_capacity(e);
         for m in &meta.episodes {
@@ -189,6 +222,7 @@ impl Dataset {
                 actions: actions[t * a..(t + m.steps) * a].to_vec(),
                 rewards: rewards[t..t + m.steps].to_vec(),
                 end: m.end,
+                reward_inputs: inputs[t * k..(t + m.steps) * k].to_vec(),
             });
             o += m.steps + 1;
             t += m.steps;
@@ -212,6 +246,7 @@ impl DatasetMeta {
                 .map(|&(n, k)| (n.to_string(), k))
                 .collect(),
             episodes: Vec::new(),
+            reward_inputs: 0,
         }
     }
 }
@@ -259,6 +294,7 @@ pub fn record_random(
             }
             let t = env.step(&action)?;
             ep.push(&action, t.reward, &t.obs);
+            ep.push_reward_inputs(&t.reward_inputs);
             done_steps += 1;
             if t.done() {
                 ep.end = t.info.end;
@@ -273,5 +309,6 @@ pub fn record_random(
         });
         episodes.push(ep);
     }
+    meta.reward_inputs = episodes.first().map_or(0, Episode::reward_inputs_width);
     Ok(Dataset { meta, episodes })
 }

@@ -171,3 +171,99 @@ fn dataset_round_trips_and_rejects_damage() {
     let e = Dataset::load(&dir.join("nowhere")).unwrap_err().to_string();
     assert!(e.to_string().contains("bsp env record"), "{e}");
 }
+
+/// Issue 39's relabelling contract: an episode recorded on any task of a body, with the reward inputs the env
+/// returns, relabelled for every task of that body gives that task's own reward function on the same states bit for
+/// bit (each task's `Task::reward` called on the recording env's physics after every step), and for its own task
+/// the env's rewards. Random actions beyond the bounds too (humanoid's control cost reads the raw controls); the
+/// dataset round trip keeps the inputs to the bit.
+#[test]
+fn relabelled_rewards_equal_every_tasks_own_rewards_on_the_same_states() {
+    use bsp_env::{Body, MAX_REWARD_INPUTS};
+    let dir = std::env::temp_dir().join(format!("bsp-data-relabel-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    for body in Body::ALL {
+        let model = bsp_env::load_model(body, &bsp_env::model_dir()).unwrap();
+        let others: Vec<(TaskId, Box<dyn bsp_env::Task>)> = body
+            .tasks()
+            .iter()
+            .map(|&t| (t, t.build(&model).unwrap()))
+            .collect();
+        assert!(body.reward_inputs() <= MAX_REWARD_INPUTS);
+        for &task in body.tasks() {
+            let mut env = ControlEnv::with_model(model.clone(), task, 7).unwrap();
+            let mut rng = RandomState::new(11);
+            let r = env.reset(None).unwrap();
+            let da = env.spec().act_dim;
+            let mut ep = Episode::new(task, &r.obs, da);
+            let mut direct: Vec<Vec<f64>> = vec![Vec::new(); others.len()];
+            for _ in 0..120 {
+                let a: Vec<f64> = (0..da).map(|_| rng.uniform(-1.3, 1.3)).collect();
+                let t = env.step(&a).unwrap();
+                ep.push(&a, t.reward, &t.obs);
+                ep.push_reward_inputs(&t.reward_inputs);
+                assert_eq!(
+                    t.reward.to_bits(),
+                    task.reward_of(&t.reward_inputs).to_bits()
+                );
+                for (k, (_, other)) in others.iter().enumerate() {
+                    direct[k].push(other.reward(env.physics()));
+                }
+            }
+            let own = ep.relabel(task).unwrap();
+            assert!(
+                own.iter()
+                    .zip(&ep.rewards)
+                    .all(|(a, b)| (*a as f32).to_bits() == b.to_bits())
+            );
+            for (k, (other, _)) in others.iter().enumerate() {
+                let got = ep.relabel(*other).unwrap();
+                assert_eq!(got.len(), 120);
+                for (i, (g, d)) in got.iter().zip(&direct[k]).enumerate() {
+                    assert_eq!(
+                        g.to_bits(),
+                        d.to_bits(),
+                        "{task} relabelled as {other}, step {i}"
+                    );
+                }
+                // Not a constant: the relabelled rewards vary along the episode.
+                assert!(got.iter().any(|&x| x != got[0]), "{task} as {other}");
+            }
+            // The round trip through the dataset files keeps the inputs, so the relabelling too.
+            let spec = env.spec().clone();
+            let mut meta = DatasetMeta::new(task.name(), "random", 0, &spec);
+            meta.reward_inputs = ep.reward_inputs_width();
+            meta.episodes.push(bsp_data::record::EpisodeMeta {
+                task: task.name().into(),
+                steps: ep.steps(),
+                end: None,
+            });
+            let out = dir.join(task.name());
+            Dataset {
+                meta,
+                episodes: vec![ep.clone()],
+            }
+            .save(&out)
+            .unwrap();
+            let back = Dataset::load(&out).unwrap();
+            assert_eq!(back.episodes[0], ep);
+        }
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+    // Another body's task, and an episode recorded without inputs, are refused by name.
+    let mut e = episode(0, 3);
+    assert!(
+        e.relabel(TaskId::CheetahRun)
+            .unwrap_err()
+            .to_string()
+            .contains("another body")
+    );
+    assert!(
+        e.relabel(TaskId::WalkerRun)
+            .unwrap_err()
+            .to_string()
+            .contains("without them")
+    );
+    e.push_reward_inputs(&[1.0, 2.0]);
+    assert!(e.validate().is_err());
+}

@@ -41,6 +41,9 @@ pub struct Reset {
 pub struct Transition {
     pub obs: Vec<f64>,
     pub reward: f64,
+    /// The state's [`crate::Task::reward_inputs`] (`reward` is [`TaskId::reward_of`] of them; with action repeat
+    /// one block per repeated step).
+    pub reward_inputs: Vec<f64>,
     /// The episode ended in a terminal state.
     pub terminated: bool,
     /// The episode was cut short (time limit or dead end); the state itself is not terminal.
@@ -308,7 +311,9 @@ impl Env for ControlEnv {
             self.needs_reset = true;
             return Err(e);
         }
-        let reward = self.task.reward(&self.physics);
+        let mut reward_inputs = vec![0.0; self.spec.body.reward_inputs()];
+        self.task.reward_inputs(&self.physics, &mut reward_inputs);
+        let reward = self.task.id().reward_of(&reward_inputs);
         let obs = self.observation();
         self.step_count += 1;
         let terminated = self.task.terminated(&self.physics);
@@ -324,6 +329,7 @@ impl Env for ControlEnv {
         Ok(Transition {
             obs,
             reward,
+            reward_inputs,
             terminated,
             truncated,
             info: Info {

@@ -7,6 +7,9 @@ use mujoco_rs::prelude::MjModel;
 use std::fmt;
 use std::str::FromStr;
 
+/// The most values [`Task::reward_inputs`] writes for any body.
+pub const MAX_REWARD_INPUTS: usize = 5;
+
 /// A robot body: one MuJoCo model shared by all of its tasks.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -74,6 +77,15 @@ impl Body {
             Body::Walker => 6,
             Body::Humanoid => 21,
             Body::Cheetah => 6,
+        }
+    }
+
+    /// Values of [`Task::reward_inputs`] per control step.
+    pub fn reward_inputs(self) -> usize {
+        match self {
+            Body::Walker => Walker::REWARD_INPUTS,
+            Body::Humanoid => Humanoid::REWARD_INPUTS,
+            Body::Cheetah => Cheetah::REWARD_INPUTS,
         }
     }
 
@@ -169,6 +181,27 @@ impl TaskId {
         }
     }
 
+    /// This task's reward of the state whose [`Task::reward_inputs`] (of any task of the body) are `inputs`: what
+    /// the environment returns for the step that reached that state, to the bit. With action repeat, `inputs`
+    /// holds one block per repeated control step and the rewards are summed in order, as the wrapper sums them.
+    pub fn reward_of(self, inputs: &[f64]) -> f64 {
+        let k = self.body().reward_inputs();
+        assert!(
+            !inputs.is_empty() && inputs.len() % k == 0,
+            "{}: {} reward inputs, not a multiple of the body's {k}",
+            self.name(),
+            inputs.len()
+        );
+        let one = |x: &[f64]| match self.body() {
+            Body::Walker => Walker::reward_of(self, x),
+            Body::Humanoid => Humanoid::reward_of(self, x),
+            Body::Cheetah => Cheetah::reward_of(self, x),
+        };
+        let mut blocks = inputs.chunks_exact(k);
+        let first = one(blocks.next().expect("at least one block"));
+        blocks.fold(first, |r, x| r + one(x))
+    }
+
     /// Builds the task's reward and observation code against a loaded model of its body.
     pub fn build(self, model: &MjModel) -> Result<Box<dyn Task>, EnvError> {
         Ok(match self.body() {
@@ -216,8 +249,19 @@ pub trait Task: Send {
     /// Writes the flattened observation, parts in `Body::obs_parts` order, into `out` (its length is the obs size).
     fn observation(&self, physics: &Physics, out: &mut [f64]);
 
+    /// Writes into `out` (length [`Body::reward_inputs`]) the few quantities of the current state (and current
+    /// controls) that the rewards of every task of the body read, some of which the observation lacks (walker's
+    /// centre-of-mass velocity): with them [`TaskId::reward_of`] gives any task's reward without the physics, which
+    /// is how stage 1's reward-free data are relabelled for a task.
+    fn reward_inputs(&self, physics: &Physics, out: &mut [f64]);
+
     /// The task reward of the current state (and current controls).
-    fn reward(&self, physics: &Physics) -> f64;
+    fn reward(&self, physics: &Physics) -> f64 {
+        let mut x = [0.0; MAX_REWARD_INPUTS];
+        let x = &mut x[..self.id().body().reward_inputs()];
+        self.reward_inputs(physics, x);
+        self.id().reward_of(x)
+    }
 
     /// Whether the episode ends here for a reason other than the time limit (never, for the suite's tasks).
     fn terminated(&self, physics: &Physics) -> bool;

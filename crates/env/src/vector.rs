@@ -16,6 +16,8 @@ pub struct VecStep {
     /// The observation to act on next: the first of a new episode where one ended.
     pub obs: Vec<f64>,
     pub reward: Vec<f64>,
+    /// Each env's [`crate::Transition::reward_inputs`] of this step.
+    pub reward_inputs: Vec<Vec<f64>>,
     pub terminated: Vec<bool>,
     pub truncated: Vec<bool>,
     /// The last observation of an episode that ended at this step (to bootstrap truncations from).
@@ -35,6 +37,7 @@ pub struct VecEnv<E: Env = Box<dyn Env>> {
 
 struct OneStep {
     reward: f64,
+    reward_inputs: Vec<f64>,
     terminated: bool,
     truncated: bool,
     final_obs: Option<Vec<f64>>,
@@ -173,6 +176,7 @@ impl<E: Env> VecEnv<E> {
                 };
                 Ok(OneStep {
                     reward: t.reward,
+                    reward_inputs: t.reward_inputs,
                     terminated: t.terminated,
                     truncated: t.truncated,
                     final_obs,
@@ -186,14 +190,24 @@ impl<E: Env> VecEnv<E> {
             .into_iter()
             .collect::<Result<Vec<_>, _>>()
             .inspect_err(|_| self.started = false)?;
+        let reward = steps.iter().map(|s| s.reward).collect();
+        let terminated = steps.iter().map(|s| s.terminated).collect();
+        let truncated = steps.iter().map(|s| s.truncated).collect();
+        let info = steps.iter().map(|s| s.info).collect();
+        let task = steps.iter().map(|s| s.task).collect();
+        let (final_obs, reward_inputs) = steps
+            .into_iter()
+            .map(|s| (s.final_obs, s.reward_inputs))
+            .unzip();
         Ok(VecStep {
             obs,
-            reward: steps.iter().map(|s| s.reward).collect(),
-            terminated: steps.iter().map(|s| s.terminated).collect(),
-            truncated: steps.iter().map(|s| s.truncated).collect(),
-            info: steps.iter().map(|s| s.info).collect(),
-            task: steps.iter().map(|s| s.task).collect(),
-            final_obs: steps.into_iter().map(|s| s.final_obs).collect(),
+            reward,
+            reward_inputs,
+            terminated,
+            truncated,
+            final_obs,
+            info,
+            task,
         })
     }
 }

@@ -180,6 +180,7 @@ impl Env for Scripted {
         Ok(Transition {
             obs: vec![self.obs[self.t]],
             reward: self.rewards[self.t - 1],
+            reward_inputs: Vec::new(),
             terminated: false,
             truncated,
             info: Info {

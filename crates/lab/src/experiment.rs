@@ -31,6 +31,12 @@ pub enum Experiment {
     /// Spec 7.3 on a third body: cheetah pretraining + SAC fine-tuning on cheetah-run with walker's presets vs the
     /// probe's auto-config; 3 seeds.
     CheetahAutoconfig,
+    /// Issue 39: stage 2 reusing stage 1's body model and data (critic features, relabelled stage-1 transitions)
+    /// against SAC from scratch with the observation normaliser, on walker-run, cheetah-run and walker-walk.
+    BodyReuse,
+    /// Issue 39: linear probes of the DPT's outputs (pretrained vs random-init, 3 backbone seeds) to the next
+    /// state, every walker task's reward and a trained SAC policy's return.
+    LinearProbes,
 }
 
 #[derive(Args)]
@@ -105,7 +111,9 @@ fn spec(e: Experiment) -> Spec {
         | Experiment::Tdmpc2Walker
         | Experiment::DdpgDivergence
         | Experiment::AblationsWalker
-        | Experiment::CheetahAutoconfig => {
+        | Experiment::CheetahAutoconfig
+        | Experiment::BodyReuse
+        | Experiment::LinearProbes => {
             unreachable!("not a PPO experiment")
         }
         Experiment::PpoWalkerStand => Spec {
@@ -200,6 +208,14 @@ pub(crate) fn complete(path: &Path, steps: usize) -> bool {
 pub(crate) fn portable_finetune(f: &mut bsp_agents::config::FinetuneConfig) {
     f.init = f.init.take().filter(|i| i == "random");
     f.normalizer = f.normalizer.take().filter(|n| n == "fresh");
+    // A replay filled from a run directory is recorded as filled from "a pretraining run" (the variant says which).
+    f.replay_init = f.replay_init.take().map(|r| {
+        if r == "pretraining" {
+            r
+        } else {
+            "<pretraining run>".into()
+        }
+    });
 }
 
 /// An off-policy run's configuration as a results directory records it (`config-<task>-<variant>.toml`): seed 0
@@ -518,6 +534,8 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         Experiment::DdpgDivergence => return crate::experiment_ddpg::run(&args),
         Experiment::AblationsWalker => return crate::experiment_ablations::run(&args),
         Experiment::CheetahAutoconfig => return crate::experiment_cheetah::run(&args),
+        Experiment::BodyReuse => return crate::experiment_reuse::run(&args),
+        Experiment::LinearProbes => return crate::experiment_probes::run(&args),
         Experiment::PpoWalkerStand => {}
     }
     anyhow::ensure!(

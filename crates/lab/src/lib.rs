@@ -14,6 +14,8 @@ pub mod experiment_cheetah;
 pub mod experiment_ddpg;
 pub mod experiment_finetune;
 pub mod experiment_pretrain;
+pub mod experiment_probes;
+pub mod experiment_reuse;
 pub mod experiment_tdmpc2;
 pub mod jobs;
 pub mod report;

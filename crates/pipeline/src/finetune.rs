@@ -237,7 +237,41 @@ pub fn train_sac(
 ) -> Result<EvalResult, PipelineError> {
     let pretrained = pretrained_of(&cfg.finetune, &Device::flex())?;
     let normalizer = start_normalizer(&cfg.finetune)?;
+    let prefill = cfg
+        .finetune
+        .replay_run()?
+        .map(|run| stage1_transitions(Path::new(run)))
+        .transpose()?;
     Ok(bsp_agents::run::train_sac(
-        cfg, out, pretrained, normalizer, opts, on_event,
+        cfg, out, pretrained, normalizer, prefill, opts, on_event,
     )?)
+}
+
+/// The transitions a pretraining run's explorer collected: the trajectory buffer of its newest checkpoint (the
+/// final round's for a finished run), with the reward inputs that relabel them (`finetune.replay_init`).
+pub fn stage1_transitions(run: &Path) -> Result<bsp_data::Dataset, PipelineError> {
+    let ckpts = run.join("checkpoints");
+    let latest = std::fs::read_to_string(ckpts.join("latest")).map_err(|e| {
+        PipelineError::RunDir(format!(
+            "finetune.replay_init = {:?}: no checkpoints/latest ({e}); name a `bsp pretrain` run directory",
+            run.display()
+        ))
+    })?;
+    if !run.join("buffer.json").exists() {
+        return Err(PipelineError::RunDir(format!(
+            "finetune.replay_init = {:?}: the pretraining run has not finished (no buffer.json); finish it with \
+             `bsp pretrain --resume {}`",
+            run.display(),
+            run.display()
+        )));
+    }
+    let data = bsp_data::Dataset::load(&ckpts.join(latest.trim()).join("buffer"))?;
+    if data.meta.reward_inputs == 0 {
+        return Err(PipelineError::RunDir(format!(
+            "finetune.replay_init = {:?}: its buffer was written without reward inputs (a pretraining run from \
+             before they were kept); run the pretraining again with this version of bsp",
+            run.display()
+        )));
+    }
+    Ok(data)
 }

@@ -3,6 +3,7 @@
 //! the pretrained backbone put into PPO's actor for a task of that body.
 pub mod error;
 pub mod finetune;
+pub mod linear_probe;
 pub mod pretrain;
 pub mod probe;
 

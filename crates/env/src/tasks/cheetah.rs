@@ -34,6 +34,23 @@ impl Cheetah {
     }
 }
 
+impl Cheetah {
+    /// Values of [`Task::reward_inputs`].
+    pub const REWARD_INPUTS: usize = 1;
+
+    /// The run reward from [`Task::reward_inputs`] of the state reached.
+    pub fn reward_of(_task: TaskId, inputs: &[f64]) -> f64 {
+        tolerance(
+            inputs[0],
+            RUN_SPEED,
+            f64::INFINITY,
+            RUN_SPEED,
+            Sigmoid::Linear,
+            0.0,
+        )
+    }
+}
+
 impl Task for Cheetah {
     fn id(&self) -> TaskId {
         self.id
@@ -75,16 +92,9 @@ impl Task for Cheetah {
         out[nq - 1..].copy_from_slice(d.qvel());
     }
 
-    fn reward(&self, physics: &Physics) -> f64 {
-        let speed = physics.data().sensordata()[self.subtreelinvel_adr];
-        tolerance(
-            speed,
-            RUN_SPEED,
-            f64::INFINITY,
-            RUN_SPEED,
-            Sigmoid::Linear,
-            0.0,
-        )
+    /// The torso subtree's horizontal velocity.
+    fn reward_inputs(&self, physics: &Physics, out: &mut [f64]) {
+        out[0] = physics.data().sensordata()[self.subtreelinvel_adr];
     }
 
     fn terminated(&self, _physics: &Physics) -> bool {

@@ -11,7 +11,6 @@ const STAND_HEIGHT: f64 = 1.4;
 
 pub struct Humanoid {
     id: TaskId,
-    move_speed: f64,
     torso: usize,
     head: usize,
     /// left hand, left foot, right hand, right foot: dm_control's `extremities` order.
@@ -39,7 +38,6 @@ impl Humanoid {
         )?;
         Ok(Self {
             id,
-            move_speed: id.move_speed(),
             torso: body("torso")?,
             head: body("head")?,
             limbs: [
@@ -55,6 +53,58 @@ impl Humanoid {
     fn com_velocity(&self, physics: &Physics) -> [f64; 3] {
         let s = &physics.data().sensordata()[self.subtreelinvel_adr..self.subtreelinvel_adr + 3];
         [s[0], s[1], s[2]]
+    }
+}
+
+impl Humanoid {
+    /// Values of [`Task::reward_inputs`].
+    pub const REWARD_INPUTS: usize = 5;
+
+    /// The reward of `task` (stand, walk or run) from [`Task::reward_inputs`] of the state reached.
+    pub fn reward_of(task: TaskId, inputs: &[f64]) -> f64 {
+        let (head_height, upright_zz, small_control, v) =
+            (inputs[0], inputs[1], inputs[2], [inputs[3], inputs[4]]);
+        let standing = tolerance(
+            head_height,
+            STAND_HEIGHT,
+            f64::INFINITY,
+            STAND_HEIGHT / 4.0,
+            Sigmoid::Gaussian,
+            DEFAULT_VALUE_AT_MARGIN,
+        );
+        let upright = tolerance(upright_zz, 0.9, f64::INFINITY, 1.9, Sigmoid::Linear, 0.0);
+        let stand_reward = standing * upright;
+        let move_speed = task.move_speed();
+        if move_speed == 0.0 {
+            let dont_move = (tolerance(
+                v[0],
+                0.0,
+                0.0,
+                2.0,
+                Sigmoid::Gaussian,
+                DEFAULT_VALUE_AT_MARGIN,
+            ) + tolerance(
+                v[1],
+                0.0,
+                0.0,
+                2.0,
+                Sigmoid::Gaussian,
+                DEFAULT_VALUE_AT_MARGIN,
+            )) / 2.0;
+            small_control * stand_reward * dont_move
+        } else {
+            let com_speed = (v[0] * v[0] + v[1] * v[1]).sqrt();
+            let mv = tolerance(
+                com_speed,
+                move_speed,
+                f64::INFINITY,
+                move_speed,
+                Sigmoid::Linear,
+                0.0,
+            );
+            let mv = (5.0 * mv + 1.0) / 6.0;
+            small_control * stand_reward * mv
+        }
     }
 }
 
@@ -101,25 +151,12 @@ impl Task for Humanoid {
         out[40..].copy_from_slice(d.qvel());
     }
 
-    fn reward(&self, physics: &Physics) -> f64 {
+    /// head height, torso upright (`xmat zz`), the small-control factor `(4 + mean tolerance(ctrl)) / 5` of the
+    /// raw controls, the centre of mass's x and y velocity.
+    fn reward_inputs(&self, physics: &Physics, out: &mut [f64]) {
         let d = physics.data();
-        let standing = tolerance(
-            d.xpos()[self.head][2],
-            STAND_HEIGHT,
-            f64::INFINITY,
-            STAND_HEIGHT / 4.0,
-            Sigmoid::Gaussian,
-            DEFAULT_VALUE_AT_MARGIN,
-        );
-        let upright = tolerance(
-            d.xmat()[self.torso][8],
-            0.9,
-            f64::INFINITY,
-            1.9,
-            Sigmoid::Linear,
-            0.0,
-        );
-        let stand_reward = standing * upright;
+        out[0] = d.xpos()[self.head][2];
+        out[1] = d.xmat()[self.torso][8];
         // Raw controls, not clamped to the control range.
         let ctrl = d.ctrl();
         let mut per_actuator = [0.0; 21];
@@ -127,38 +164,10 @@ impl Task for Humanoid {
             *p = tolerance(c, 0.0, 0.0, 1.0, Sigmoid::Quadratic, 0.0);
         }
         let small_control = numpy_sum(&per_actuator[..ctrl.len()]) / ctrl.len() as f64;
-        let small_control = (4.0 + small_control) / 5.0;
+        out[2] = (4.0 + small_control) / 5.0;
         let v = self.com_velocity(physics);
-        if self.move_speed == 0.0 {
-            let dont_move = (tolerance(
-                v[0],
-                0.0,
-                0.0,
-                2.0,
-                Sigmoid::Gaussian,
-                DEFAULT_VALUE_AT_MARGIN,
-            ) + tolerance(
-                v[1],
-                0.0,
-                0.0,
-                2.0,
-                Sigmoid::Gaussian,
-                DEFAULT_VALUE_AT_MARGIN,
-            )) / 2.0;
-            small_control * stand_reward * dont_move
-        } else {
-            let com_speed = (v[0] * v[0] + v[1] * v[1]).sqrt();
-            let mv = tolerance(
-                com_speed,
-                self.move_speed,
-                f64::INFINITY,
-                self.move_speed,
-                Sigmoid::Linear,
-                0.0,
-            );
-            let mv = (5.0 * mv + 1.0) / 6.0;
-            small_control * stand_reward * mv
-        }
+        out[3] = v[0];
+        out[4] = v[1];
     }
 
     fn terminated(&self, _physics: &Physics) -> bool {

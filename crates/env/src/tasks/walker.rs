@@ -11,7 +11,6 @@ const STAND_HEIGHT: f64 = 1.2;
 
 pub struct Walker {
     id: TaskId,
-    move_speed: f64,
     torso: usize,
     subtreelinvel_adr: usize,
 }
@@ -31,7 +30,6 @@ impl Walker {
         )?;
         Ok(Self {
             id,
-            move_speed: id.move_speed(),
             torso,
             subtreelinvel_adr: model.sensor_adr()[sensor] as usize,
         })
@@ -39,6 +37,37 @@ impl Walker {
 
     fn torso_height(&self, physics: &Physics) -> f64 {
         physics.data().xpos()[self.torso][2]
+    }
+
+    /// Values of [`Task::reward_inputs`].
+    pub const REWARD_INPUTS: usize = 3;
+
+    /// The reward of `task` (stand, walk or run) from [`Task::reward_inputs`] of the state reached.
+    pub fn reward_of(task: TaskId, inputs: &[f64]) -> f64 {
+        let (height, upright_zz, horizontal_velocity) = (inputs[0], inputs[1], inputs[2]);
+        let standing = tolerance(
+            height,
+            STAND_HEIGHT,
+            f64::INFINITY,
+            STAND_HEIGHT / 2.0,
+            Sigmoid::Gaussian,
+            DEFAULT_VALUE_AT_MARGIN,
+        );
+        let upright = (1.0 + upright_zz) / 2.0;
+        let stand_reward = (3.0 * standing + upright) / 4.0;
+        let move_speed = task.move_speed();
+        if move_speed == 0.0 {
+            return stand_reward;
+        }
+        let move_reward = tolerance(
+            horizontal_velocity,
+            move_speed,
+            f64::INFINITY,
+            move_speed / 2.0,
+            Sigmoid::Linear,
+            0.5,
+        );
+        stand_reward * (5.0 * move_reward + 1.0) / 6.0
     }
 }
 
@@ -67,31 +96,12 @@ impl Task for Walker {
         out[k + 1..].copy_from_slice(d.qvel());
     }
 
-    fn reward(&self, physics: &Physics) -> f64 {
+    /// torso height, torso upright (`xmat zz`), the torso subtree's horizontal velocity.
+    fn reward_inputs(&self, physics: &Physics, out: &mut [f64]) {
         let d = physics.data();
-        let standing = tolerance(
-            self.torso_height(physics),
-            STAND_HEIGHT,
-            f64::INFINITY,
-            STAND_HEIGHT / 2.0,
-            Sigmoid::Gaussian,
-            DEFAULT_VALUE_AT_MARGIN,
-        );
-        let upright = (1.0 + d.xmat()[self.torso][8]) / 2.0;
-        let stand_reward = (3.0 * standing + upright) / 4.0;
-        if self.move_speed == 0.0 {
-            return stand_reward;
-        }
-        let horizontal_velocity = d.sensordata()[self.subtreelinvel_adr];
-        let move_reward = tolerance(
-            horizontal_velocity,
-            self.move_speed,
-            f64::INFINITY,
-            self.move_speed / 2.0,
-            Sigmoid::Linear,
-            0.5,
-        );
-        stand_reward * (5.0 * move_reward + 1.0) / 6.0
+        out[0] = self.torso_height(physics);
+        out[1] = d.xmat()[self.torso][8];
+        out[2] = d.sensordata()[self.subtreelinvel_adr];
     }
 
     fn terminated(&self, _physics: &Physics) -> bool {

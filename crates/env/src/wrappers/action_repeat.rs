@@ -36,9 +36,12 @@ impl<E: Env> Env for ActionRepeat<E> {
             if t.done() {
                 break;
             }
-            let next = self.env.step(action)?;
+            let mut next = self.env.step(action)?;
+            let mut inputs = std::mem::take(&mut t.reward_inputs);
+            inputs.append(&mut next.reward_inputs);
             t = Transition {
                 reward: t.reward + next.reward,
+                reward_inputs: inputs,
                 ..next
             };
         }

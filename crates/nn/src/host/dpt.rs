@@ -991,10 +991,15 @@ impl HostDpt {
     /// masked action's (`win.mask` must mask each window's newest action), for an actor that reads the DPT as fixed
     /// features (SAC's frozen DPT actor). No activations are kept for a backward pass.
     pub fn features(&self, ws: &mut Workspace, win: &Windows) -> Vec<f32> {
+        self.kept_outputs(ws, win, false, Keep::NewestPair)
+    }
+
+    /// The backbone's output at the rows `keep` selects (the query appended when `query`), forward only.
+    fn kept_outputs(&self, ws: &mut Workspace, win: &Windows, query: bool, keep: Keep) -> Vec<f32> {
         self.ensure(ws, win);
         let pe = &ws.pe;
         let used = Self::each_lane(&mut ws.lanes, win.batch(), |lane, w0, w1| {
-            self.plan(lane, win, w0, w1, false, Keep::NewestPair);
+            self.plan(lane, win, w0, w1, query, keep);
             self.forward(lane, pe);
         });
         ws.lanes[..used]
@@ -1005,6 +1010,14 @@ impl HostDpt {
                     .copied()
             })
             .collect()
+    }
+
+    /// `[B, d_model]`: the backbone's output at the next-state query token appended to each window (the row the
+    /// next-state head reads; [`HostDpt::next_state_prediction`] is that head on it). With `win.mask` masking each
+    /// window's newest action it is the body model's view of the next state before the action is chosen (a state
+    /// feature); without a mask, the newest action given, the row the query is trained on. Forward only.
+    pub fn query_features(&self, ws: &mut Workspace, win: &Windows) -> Vec<f32> {
+        self.kept_outputs(ws, win, true, Keep::Newest)
     }
 
     /// `[B, act_dim]`: the action head over the pooled backbone output ([`crate::ActionHead::forward`]); `win.mask`

@@ -62,6 +62,14 @@ impl Pretrainer {
                 end: e.end,
             })
             .collect();
+        // Every transition's reward inputs are kept (never read in stage 1): they relabel the data for a task in
+        // stage 2 (`finetune.replay_init = "pretraining"`).
+        meta.reward_inputs = self
+            .learner
+            .buffer
+            .episodes()
+            .front()
+            .map_or(0, |e| e.reward_inputs_width());
         Dataset {
             meta,
             episodes: self.learner.buffer.episodes().iter().cloned().collect(),
