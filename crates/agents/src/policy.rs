@@ -136,6 +136,22 @@ pub fn to_bounds(a: &[f32], low: &[f64], high: &[f64]) -> Vec<f64> {
         .collect()
 }
 
+/// The inverse of [`to_bounds`]: environment actions (rows of `low.len()` components) mapped back into [-1, 1]
+/// and clamped there; where the bounds are [-1, 1] the values are kept as they are (only clamped).
+pub fn from_bounds(x: &[f32], low: &[f64], high: &[f64]) -> Vec<f32> {
+    if low.iter().zip(high).all(|(&l, &h)| l == -1.0 && h == 1.0) {
+        return x.iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+    }
+    x.iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            let j = i % low.len();
+            let (lo, hi) = (low[j], high[j]);
+            ((2.0 * (v as f64 - lo) / (hi - lo) - 1.0).clamp(-1.0, 1.0)) as f32
+        })
+        .collect()
+}
+
 /// Share of action components with `|a| >= 0.99` (spec 5.2's divergence signal: a policy pinned at the bounds).
 pub fn saturation_fraction(actions: &[f64]) -> f64 {
     if actions.is_empty() {

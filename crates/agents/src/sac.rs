@@ -1176,11 +1176,6 @@ impl Sac {
                 self.observe(&o);
             }
         }
-        let unit = self
-            .low
-            .iter()
-            .zip(&self.high)
-            .all(|(&l, &h)| l == -1.0 && h == 1.0);
         for (e, r) in data.episodes.iter().zip(&rewards) {
             let steps = e.steps();
             let norm = self.normalise_f32(&e.obs);
@@ -1201,17 +1196,7 @@ impl Sac {
                 }
             }
             for t in 0..steps {
-                let a: Vec<f32> = if unit {
-                    e.action_at(t).iter().map(|v| v.clamp(-1.0, 1.0)).collect()
-                } else {
-                    e.action_at(t)
-                        .iter()
-                        .zip(self.low.iter().zip(&self.high))
-                        .map(|(&x, (&l, &h))| {
-                            ((2.0 * (x as f64 - l) / (h - l) - 1.0).clamp(-1.0, 1.0)) as f32
-                        })
-                        .collect()
-                };
+                let a = crate::policy::from_bounds(e.action_at(t), &self.low, &self.high);
                 let terminal = t + 1 == steps && e.end == Some(bsp_env::EndReason::Terminated);
                 self.replay.push(
                     e.obs_at(t),
@@ -1219,8 +1204,8 @@ impl Sac {
                     r[t] as f32,
                     terminal,
                     e.obs_at(t + 1),
-                    &feats[(t * f).min(feats.len())..((t + 1) * f).min(feats.len())],
-                    &feats[((t + 1) * f).min(feats.len())..((t + 2) * f).min(feats.len())],
+                    &feats[t * f..(t + 1) * f],
+                    &feats[(t + 1) * f..(t + 2) * f],
                 );
             }
         }
@@ -1671,6 +1656,29 @@ impl Sac {
         Ok(ev.finish(self.steps))
     }
 
+    /// A finished run (`bsp train --algo sac`) built from its `checkpoints/final/`: configuration, weights and
+    /// normaliser.
+    pub fn load_run(run: &Path) -> Result<Self, AgentError> {
+        let fin = run.join("checkpoints").join("final");
+        let cfg_path = fin.join("config.toml");
+        let text = std::fs::read_to_string(&cfg_path).map_err(|e| {
+            AgentError::RunDir(format!(
+                "{}: cannot read ({e}); is {} a finished SAC run (bsp train --algo sac)?",
+                cfg_path.display(),
+                run.display()
+            ))
+        })?;
+        if !is_sac(&text) {
+            return Err(AgentError::RunDir(format!(
+                "{}: not a SAC run's configuration",
+                cfg_path.display()
+            )));
+        }
+        let mut sac = Self::new(SacRunConfig::parse(&text, &[])?, None)?;
+        sac.load_weights(&fin)?;
+        Ok(sac)
+    }
+
     /// `episodes` whole episodes of this agent's MLP policy on its task, as a dataset with every transition's
     /// reward inputs: the env's stream is `("record-env", 0)` of `seed` and, with `stochastic`, the actions are
     /// sampled from the squashed Gaussian on the stream `("record-policy", 0)` (else the mean action). Refuses the
@@ -1681,7 +1689,6 @@ impl Sac {
         seed: u64,
         stochastic: bool,
     ) -> Result<bsp_data::Dataset, AgentError> {
-        use bsp_data::record::{DatasetMeta, EpisodeMeta};
         if self.features.is_some() {
             return Err(AgentError::Config(
                 "recording a policy needs the MLP actor (actor.kind = \"mlp\"); this run's is the DPT actor".into(),
@@ -1695,7 +1702,7 @@ impl Sac {
         let mut noise = RandomState::new(derive_seed(seed, "record-policy", 0));
         let spec = env.spec().clone();
         let policy = if stochastic { "sac" } else { "sac-mean" };
-        let mut meta = DatasetMeta::new(&self.cfg.env.task, policy, seed, &spec);
+        let meta = bsp_data::record::DatasetMeta::new(&self.cfg.env.task, policy, seed, &spec);
         let mut out = Vec::with_capacity(episodes);
         for _ in 0..episodes {
             let r = env.reset(None)?;
@@ -1720,20 +1727,9 @@ impl Sac {
                 }
                 obs = t.obs;
             }
-            meta.episodes.push(EpisodeMeta {
-                task: ep.task.name().into(),
-                steps: ep.steps(),
-                end: ep.end,
-            });
             out.push(ep);
         }
-        meta.reward_inputs = out
-            .first()
-            .map_or(0, bsp_data::Episode::reward_inputs_width);
-        Ok(bsp_data::Dataset {
-            meta,
-            episodes: out,
-        })
+        Ok(bsp_data::Dataset::of(meta, out))
     }
 
     /// The networks by name (SAC: `actor`, `q0`, `q1`, `q0_target`, `q1_target`; DDPG: `actor`, `actor_target`,

@@ -100,7 +100,7 @@ fn record(args: RecordArgs) -> Result<()> {
                 );
             }
             anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
-            let mut sac = load_sac_run(run)?;
+            let mut sac = bsp_agents::sac::Sac::load_run(run)?;
             sac.record(args.episodes, args.seed, !args.mean)?
         }
     };
@@ -120,27 +120,6 @@ fn record(args: RecordArgs) -> Result<()> {
         args.out.display()
     );
     Ok(())
-}
-
-/// A finished SAC run (`bsp train --algo sac`): its configuration, built with its final weights and normaliser.
-pub fn load_sac_run(run: &std::path::Path) -> Result<bsp_agents::sac::Sac> {
-    use anyhow::Context;
-    let fin = run.join("checkpoints").join("final");
-    let cfg_path = fin.join("config.toml");
-    let text = std::fs::read_to_string(&cfg_path).with_context(|| {
-        format!(
-            "{}: cannot read; is {} a finished SAC run (bsp train --algo sac)?",
-            cfg_path.display(),
-            run.display()
-        )
-    })?;
-    if !bsp_agents::sac::is_sac(&text) {
-        anyhow::bail!("{}: not a SAC run's configuration", cfg_path.display());
-    }
-    let cfg = bsp_agents::sac::SacRunConfig::parse(&text, &[])?;
-    let mut sac = bsp_agents::sac::Sac::new(cfg, None)?;
-    sac.load_weights(&fin)?;
-    Ok(sac)
 }
 
 pub fn run(cmd: EnvCommand) -> Result<()> {

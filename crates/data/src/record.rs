@@ -79,6 +79,21 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
 }
 
 impl Dataset {
+    /// `episodes` with `meta`'s per-episode entries (task, length, end reason) and reward-input width filled in
+    /// from them (what `meta` said of either is replaced).
+    pub fn of(mut meta: DatasetMeta, episodes: Vec<Episode>) -> Self {
+        meta.episodes = episodes
+            .iter()
+            .map(|e| EpisodeMeta {
+                task: e.task.name().into(),
+                steps: e.steps(),
+                end: e.end,
+            })
+            .collect();
+        meta.reward_inputs = episodes.first().map_or(0, Episode::reward_inputs_width);
+        Self { meta, episodes }
+    }
+
     /// Writes `dir/trajectories.safetensors` and `dir/meta.json` (each atomically), creating `dir`.
     pub fn save(&self, dir: &Path) -> Result<(), DataError> {
         let err = |reason: String| DataError::File {
@@ -278,7 +293,7 @@ pub fn record_random(
     )?;
     let mut policy = RandomState::new(derive_seed(seed, "record-policy", 0));
     let spec = env.spec().clone();
-    let mut meta = DatasetMeta::new(task, "random", seed, &spec);
+    let meta = DatasetMeta::new(task, "random", seed, &spec);
     let mut episodes = Vec::new();
     let mut action = vec![0.0; spec.act_dim];
     let mut done_steps = 0;
@@ -302,13 +317,7 @@ pub fn record_random(
             }
         }
         progress(done_steps);
-        meta.episodes.push(EpisodeMeta {
-            task: ep.task.name().into(),
-            steps: ep.steps(),
-            end: ep.end,
-        });
         episodes.push(ep);
     }
-    meta.reward_inputs = episodes.first().map_or(0, Episode::reward_inputs_width);
-    Ok(Dataset { meta, episodes })
+    Ok(Dataset::of(meta, episodes))
 }

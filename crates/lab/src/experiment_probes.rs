@@ -35,7 +35,7 @@ fn data(runs: &Path, name: &str, policy_run: &Path) -> Result<bsp_data::Dataset>
     if !dir.join(bsp_data::record::META).exists() {
         let d = match name {
             "sac" => {
-                let mut sac = load_sac(policy_run)?;
+                let mut sac = bsp_agents::sac::Sac::load_run(policy_run)?;
                 sac.record(EPISODES, 0, true)?
             }
             _ => bsp_data::record::record_random("walker", EPISODES * 1000, 0, |_| {})?,
@@ -43,17 +43,6 @@ fn data(runs: &Path, name: &str, policy_run: &Path) -> Result<bsp_data::Dataset>
         d.save(&dir)?;
     }
     Ok(bsp_data::Dataset::load(&dir)?)
-}
-
-/// A finished SAC run, built with its final weights.
-fn load_sac(run: &Path) -> Result<bsp_agents::sac::Sac> {
-    let fin = run.join("checkpoints").join("final");
-    let text = std::fs::read_to_string(fin.join("config.toml"))
-        .with_context(|| format!("{}: not a finished SAC run", run.display()))?;
-    let cfg = bsp_agents::sac::SacRunConfig::parse(&text, &[])?;
-    let mut sac = bsp_agents::sac::Sac::new(cfg, None)?;
-    sac.load_weights(&fin)?;
-    Ok(sac)
 }
 
 fn csv_name(data: &str, backbone: &str, seed: u64) -> String {
@@ -212,21 +201,13 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let mut entries = Vec::new();
     let mut tables = String::new();
     for name in DATA {
-        let targets: Vec<String> = {
-            let mut t: Vec<String> = all
-                .iter()
-                .filter(|x| x.0.0 == name)
-                .flat_map(|x| x.1.iter().map(|s| s.target.clone()))
-                .collect();
-            t.dedup();
-            let mut seen = Vec::new();
-            t.retain(|x| {
-                let new = !seen.contains(x);
-                seen.push(x.clone());
-                new
-            });
-            t
-        };
+        // In the order the probes wrote them.
+        let mut targets: Vec<String> = Vec::new();
+        for s in all.iter().filter(|x| x.0.0 == name).flat_map(|x| &x.1) {
+            if !targets.contains(&s.target) {
+                targets.push(s.target.clone());
+            }
+        }
         if targets.is_empty() {
             continue;
         }

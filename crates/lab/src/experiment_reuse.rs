@@ -179,10 +179,16 @@ pub(crate) fn spec_of(
     Ok((s.dir, s.want, s.args))
 }
 
-fn committed(args: &ExperimentArgs, task: &str, variant: &str) -> (PathBuf, PathBuf, PathBuf) {
+/// A seed's committed CSV and its cell's recorded configurations (fine-tuning, pretraining).
+fn committed(
+    args: &ExperimentArgs,
+    task: &str,
+    variant: &str,
+    seed: u64,
+) -> (PathBuf, PathBuf, PathBuf) {
     let old = args.results.join(NAME);
     (
-        old.join(format!("{task}-{variant}-seed")),
+        old.join(format!("{task}-{variant}-seed{seed}.csv")),
         old.join(format!("config-{task}-{variant}.toml")),
         old.join(format!("config-pretrain-{task}-{variant}.toml")),
     )
@@ -197,8 +203,7 @@ fn carried(
     steps: usize,
     s: &Spec,
 ) -> bool {
-    let (csv, ft, pt) = committed(args, task, variant);
-    let csv = PathBuf::from(format!("{}{seed}.csv", csv.display()));
+    let (csv, ft, pt) = committed(args, task, variant, seed);
     complete(&csv, steps)
         && recorded_sac_is(&ft, &s.want)
         && s.pre
@@ -313,8 +318,7 @@ fn collect(
             let mut evals = Vec::new();
             for seed in 0..seeds {
                 let s = spec(args, runs, task, variant, seed, steps)?;
-                let (csv, ft, pt) = committed(args, task, variant);
-                let csv = PathBuf::from(format!("{}{seed}.csv", csv.display()));
+                let (csv, ft, pt) = committed(args, task, variant, seed);
                 let config = out.join(format!("config-{task}-{variant}.toml"));
                 let pconfig = out.join(format!("config-pretrain-{task}-{variant}.toml"));
                 let ev = if s.dir.join("final_eval.json").exists() {

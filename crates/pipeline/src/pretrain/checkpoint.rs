@@ -5,7 +5,7 @@ use bsp_agents::ddpg::Ddpg;
 use bsp_agents::nets::Mlp;
 use bsp_agents::ppo::Ppo;
 use bsp_core::{ObsNormalizer, write_atomic};
-use bsp_data::record::{DatasetMeta, EpisodeMeta};
+use bsp_data::record::DatasetMeta;
 use bsp_data::{Dataset, TrajectoryBuffer};
 use bsp_nn::optim::{load_moments, save_moments};
 use burn::module::Module;
@@ -45,35 +45,18 @@ impl Pretrainer {
             }
             Explorer::Random { .. } => 0,
         };
-        let mut meta = DatasetMeta::new(
+        // Every transition's reward inputs are kept (never read in stage 1): they relabel the data for a task in
+        // stage 2 (`finetune.replay_init = "pretraining"`).
+        let meta = DatasetMeta::new(
             &self.cfg.env.task,
             self.cfg.algo.name(),
             self.cfg.seed,
             &self.spec,
         );
-        meta.episodes = self
-            .learner
-            .buffer
-            .episodes()
-            .iter()
-            .map(|e| EpisodeMeta {
-                task: e.task.name().to_string(),
-                steps: e.steps(),
-                end: e.end,
-            })
-            .collect();
-        // Every transition's reward inputs are kept (never read in stage 1): they relabel the data for a task in
-        // stage 2 (`finetune.replay_init = "pretraining"`).
-        meta.reward_inputs = self
-            .learner
-            .buffer
-            .episodes()
-            .front()
-            .map_or(0, |e| e.reward_inputs_width());
-        Dataset {
+        Dataset::of(
             meta,
-            episodes: self.learner.buffer.episodes().iter().cloned().collect(),
-        }
+            self.learner.buffer.episodes().iter().cloned().collect(),
+        )
         .save(&dir.join("buffer"))?;
         let state = State {
             round: self.round,
