@@ -53,6 +53,55 @@ pub struct FinetuneConfig {
     /// pretraining run directory (any explorer's, e.g. random actions; the MLP actor too). Unset: empty.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub replay_init: Option<String>,
+    /// SAC only: a pretraining run whose DPT is the body model that imagines part of every batch (model reuse,
+    /// [`crate::model`]): "pretraining" for the run `init` names, or a pretraining run directory. Unset: no model.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model: Option<String>,
+    /// The model's weights: "pretrained" (the default, the run's `dpt/`) or "random" (the same architecture and
+    /// normaliser, weights fresh from this run's seed: the random-init twin).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model_init: Option<String>,
+    /// Share of each SAC batch drawn from the imagined transitions (default 0.5).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model_ratio: Option<f64>,
+    /// Steps of each imagined rollout from a real replay state (k; default 1).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model_horizon: Option<usize>,
+    /// Collected transitions between two generations of imagined rollouts (default 250).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model_every: Option<usize>,
+    /// Rollouts started per generation (default 5000).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model_rollouts: Option<usize>,
+    /// Generations the imagined pool keeps (default 4; the oldest is overwritten).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model_keep: Option<usize>,
+    /// Steps of real history in the model's windows (default 16, stage 1's intrinsic-reward window).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model_history: Option<usize>,
+    /// Learning rate of the body model's next-state loss on the run's real transitions (AdamW, stage 1's weight
+    /// decay); unset: the model stays frozen.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model_lr: Option<f64>,
+    /// With `model_lr`: DPT updates (64 windows each) per generation (default 25).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model_updates: Option<usize>,
+}
+
+/// The body model's settings (`finetune.model*`) with their defaults filled in.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelSettings {
+    /// The pretraining run directory of the model.
+    pub run: String,
+    pub random: bool,
+    pub ratio: f64,
+    pub horizon: usize,
+    pub every: usize,
+    pub rollouts: usize,
+    pub keep: usize,
+    pub history: usize,
+    pub lr: Option<f64>,
+    pub updates: usize,
 }
 
 impl FinetuneConfig {
@@ -69,6 +118,89 @@ impl FinetuneConfig {
             }),
             Some(run) => Ok(Some(run)),
         }
+    }
+
+    /// The body model's settings (None without `finetune.model`); refuses a `model_*` key without `model` and
+    /// out-of-range values, each by name.
+    pub fn model_settings(&self) -> Result<Option<ModelSettings>, AgentError> {
+        let given = self.model_init.is_some()
+            || self.model_ratio.is_some()
+            || self.model_horizon.is_some()
+            || self.model_every.is_some()
+            || self.model_rollouts.is_some()
+            || self.model_keep.is_some()
+            || self.model_history.is_some()
+            || self.model_lr.is_some()
+            || self.model_updates.is_some();
+        let Some(model) = self.model.as_deref() else {
+            if given {
+                return Err(AgentError::Config(
+                    "finetune.model_* settings need finetune.model (the pretraining run whose DPT is the body model)"
+                        .into(),
+                ));
+            }
+            return Ok(None);
+        };
+        let run = match model {
+            "pretraining" => self.pretrained().ok_or_else(|| {
+                AgentError::Config(
+                    "finetune.model = \"pretraining\" takes the DPT of the run finetune.init names; with no pretrained \
+                     init, name a pretraining run directory instead"
+                        .into(),
+                )
+            })?,
+            "random" => {
+                return Err(AgentError::Config(
+                    "finetune.model names the pretraining run of the model's architecture and normaliser; for random \
+                     weights add finetune.model_init = \"random\""
+                        .into(),
+                ));
+            }
+            run => run,
+        };
+        let random = match self.model_init.as_deref() {
+            None | Some("pretrained") => false,
+            Some("random") => true,
+            Some(x) => {
+                return Err(AgentError::Config(format!(
+                    "finetune.model_init must be \"pretrained\" or \"random\", got {x:?}"
+                )));
+            }
+        };
+        let ratio = self.model_ratio.unwrap_or(0.5);
+        if !(ratio > 0.0 && ratio < 1.0) {
+            return Err(AgentError::Config(format!(
+                "finetune.model_ratio must be in (0, 1) (the imagined share of each batch), got {ratio}"
+            )));
+        }
+        let set = ModelSettings {
+            run: run.to_string(),
+            random,
+            ratio,
+            horizon: self.model_horizon.unwrap_or(1),
+            every: self.model_every.unwrap_or(250),
+            rollouts: self.model_rollouts.unwrap_or(5000),
+            keep: self.model_keep.unwrap_or(4),
+            history: self.model_history.unwrap_or(16),
+            lr: self.model_lr,
+            updates: self.model_updates.unwrap_or(25),
+        };
+        require_counts(&[
+            ("finetune.model_horizon", set.horizon),
+            ("finetune.model_every", set.every),
+            ("finetune.model_rollouts", set.rollouts),
+            ("finetune.model_keep", set.keep),
+            ("finetune.model_history", set.history),
+            ("finetune.model_updates", set.updates),
+        ])?;
+        if let Some(lr) = set.lr {
+            require_positive(&[("finetune.model_lr", lr)])?;
+        } else if self.model_updates.is_some() {
+            return Err(AgentError::Config(
+                "finetune.model_updates counts the model's training updates: it needs finetune.model_lr".into(),
+            ));
+        }
+        Ok(Some(set))
     }
 
     /// The pretraining run to load from (None for random or plain training).
@@ -440,6 +572,13 @@ impl RunConfig {
         if f.replay_init.is_some() {
             return Err(AgentError::Config(
                 "finetune.replay_init fills an off-policy replay buffer: it is SAC's (algo = \"sac\"); PPO has none"
+                    .into(),
+            ));
+        }
+        if f.model.is_some() || f.model_settings().is_err() {
+            return Err(AgentError::Config(
+                "finetune.model and finetune.model_* imagine transitions for an off-policy replay: they are SAC's \
+                 (algo = \"sac\"); PPO has none"
                     .into(),
             ));
         }

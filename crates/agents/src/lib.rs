@@ -10,6 +10,7 @@ pub mod gae;
 pub mod history;
 pub mod hostnet;
 pub mod loss;
+pub mod model;
 pub mod nets;
 pub mod policy;
 pub mod ppo;

@@ -407,6 +407,13 @@ impl SacRunConfig {
             ));
         }
         f.replay_run()?;
+        if f.model_settings()?.is_some() && (self.is_ddpg() || self.actor.kind != ActorKind::Mlp) {
+            return Err(AgentError::Config(
+                "finetune.model imagines transitions for SAC with the MLP actor and critics (algo = \"sac\", \
+                 actor.kind = \"mlp\"): imagined states have no DPT features"
+                    .into(),
+            ));
+        }
         if f.replay_init.is_some() {
             if self.env.task.parse::<bsp_env::TaskId>().is_err() {
                 return Err(AgentError::Config(format!(
@@ -448,6 +455,10 @@ pub struct Replay {
     pub terminal: Vec<f32>,
     pub feat: Vec<f32>,
     pub next_feat: Vec<f32>,
+    /// With [`Replay::linked`] (the body model's windows need each transition's history): how many slots back
+    /// the same episode's previous transition was written, 0 at an episode's first (f32, exact for these counts).
+    pub gap: Vec<f32>,
+    pub linked: bool,
     dims: (usize, usize, usize),
 }
 
@@ -458,6 +469,23 @@ impl Replay {
             dims: (obs_dim, act_dim, feat_dim),
             ..Default::default()
         }
+    }
+
+    /// A buffer that also keeps each transition's link to its episode's previous one ([`Replay::prev`]).
+    pub fn linked(cap: usize, obs_dim: usize, act_dim: usize, feat_dim: usize) -> Self {
+        Self {
+            linked: true,
+            ..Self::new(cap, obs_dim, act_dim, feat_dim)
+        }
+    }
+
+    /// The slot of the transition before slot `i` in its episode, None at the episode's first or where it has been
+    /// overwritten.
+    pub fn prev(&self, i: usize) -> Option<usize> {
+        let gap = *self.gap.get(i)? as usize;
+        // Slots age in writing order: the newest is pos - 1.
+        let age = (self.pos + self.cap - 1 - i) % self.cap;
+        (gap > 0 && age + gap < self.len).then(|| (i + self.cap - gap) % self.cap)
     }
 
     fn put(v: &mut Vec<f32>, at: usize, width: usize, x: &[f32]) {
@@ -479,9 +507,13 @@ impl Replay {
         next_obs: &[f32],
         feat: &[f32],
         next_feat: &[f32],
+        gap: usize,
     ) {
         let (ds, da, f) = self.dims;
         let i = self.pos;
+        if self.linked {
+            Self::put(&mut self.gap, i, 1, &[gap as f32]);
+        }
         Self::put(&mut self.obs, i, ds, obs);
         Self::put(&mut self.next_obs, i, ds, next_obs);
         Self::put(&mut self.actions, i, da, action);
@@ -513,6 +545,9 @@ impl Replay {
             t.push(("feat".into(), vec![n, f], &self.feat));
             t.push(("next_feat".into(), vec![n, f], &self.next_feat));
         }
+        if self.linked {
+            t.push(("gap".into(), vec![n], &self.gap));
+        }
         t
     }
 
@@ -528,6 +563,9 @@ impl Replay {
         if f > 0 {
             t.push(("feat".into(), vec![n, f]));
             t.push(("next_feat".into(), vec![n, f]));
+        }
+        if self.linked {
+            t.push(("gap".into(), vec![n]));
         }
         t
     }
@@ -561,6 +599,17 @@ pub struct SacStats {
     pub actor_grad_norm: f64,
     pub collect_seconds: f64,
     pub update_seconds: f64,
+    /// With a body model (`finetune.model`): its last generation's one-step error on the newest real transitions
+    /// over copy-last's, the reward model's squared error on them, the DPT's training loss (0 when frozen), and
+    /// the imagined transitions held.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model_error_ratio: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reward_model_mse: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model_dpt_loss: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub imagined: Option<usize>,
 }
 
 /// One gradient step's numbers.
@@ -591,6 +640,19 @@ pub struct Batch {
     pub terminal: Vec<f32>,
 }
 
+impl Batch {
+    /// Appends `other`'s rows.
+    pub fn extend(&mut self, other: Batch) {
+        self.actor_in.extend(other.actor_in);
+        self.next_actor_in.extend(other.next_actor_in);
+        self.obs.extend(other.obs);
+        self.next_obs.extend(other.next_obs);
+        self.actions.extend(other.actions);
+        self.rewards.extend(other.rewards);
+        self.terminal.extend(other.terminal);
+    }
+}
+
 /// Everything of a [`Sac`] between two iterations that the weights, moments, normaliser and replay buffer do not
 /// hold; with them it resumes the run bit for bit.
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -611,6 +673,9 @@ pub struct SacState {
     noise: RandomState,
     sample: RandomState,
     history: Option<Vec<Vec<(Vec<f32>, Vec<f32>)>>>,
+    /// The body model's counters and stream (`finetune.model`; its tensors are in `body_model.safetensors`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    model: Option<crate::model::ModelState>,
     envs: (Vec<bsp_env::EnvSnapshot>, bool),
     eval_envs: (Vec<bsp_env::EnvSnapshot>, bool),
 }
@@ -681,6 +746,8 @@ pub struct Sac {
     obs: Vec<f64>,
     history: Option<History>,
     features: Option<Features>,
+    /// The body model imagining part of every batch (`finetune.model`).
+    pub model: Option<crate::model::BodyModel>,
     explore: RandomState,
     noise: RandomState,
     sample: RandomState,
@@ -916,6 +983,21 @@ impl Sac {
         let history = features
             .as_ref()
             .map(|x| History::new(s.n_envs, x.horizon, ds, da));
+        let model = match cfg.finetune.model_settings()? {
+            None => None,
+            Some(set) => Some(crate::model::BodyModel::load(
+                set,
+                cfg.seed,
+                (ds, da),
+                (&spec.action_low, &spec.action_high),
+                s.threads,
+            )?),
+        };
+        let replay = if model.is_some() {
+            Replay::linked(cap, ds, da, f)
+        } else {
+            Replay::new(cap, ds, da, f)
+        };
         Ok(Self {
             q_target: q.clone(),
             q,
@@ -929,10 +1011,11 @@ impl Sac {
             envs,
             eval_envs,
             normalizer,
-            replay: Replay::new(cap, ds, da, f),
+            replay,
             obs: Vec::new(),
             history,
             features,
+            model,
             explore: RandomState::new(derive_seed(cfg.seed, "sac-explore", 0)),
             noise: RandomState::new(derive_seed(cfg.seed, "sac-noise", 0)),
             sample: RandomState::new(derive_seed(cfg.seed, "sac-replay", 0)),
@@ -1109,6 +1192,7 @@ impl Sac {
                 &next32,
                 &feat[e * f..(e + 1) * f],
                 &next_feat[e * f..(e + 1) * f],
+                if self.ep_len[e] == 0 { 0 } else { n },
             );
             self.ep_return[e] += step.reward[e];
             self.ep_len[e] += r;
@@ -1206,6 +1290,7 @@ impl Sac {
                     e.obs_at(t + 1),
                     &feats[t * f..(t + 1) * f],
                     &feats[(t + 1) * f..(t + 2) * f],
+                    usize::from(t > 0),
                 );
             }
         }
@@ -1214,8 +1299,12 @@ impl Sac {
 
     /// A batch of `idx` from the replay buffer, observations normalised with the current statistics.
     pub fn batch(&self, idx: &[usize]) -> Batch {
+        self.batch_from(&self.replay, idx)
+    }
+
+    /// A batch of `idx` from `rb` (the replay, or the body model's imagined pool).
+    pub fn batch_from(&self, rb: &Replay, idx: &[usize]) -> Batch {
         let (ds, da, f) = (self.obs_dim, self.act_dim, self.feat_dim);
-        let rb = &self.replay;
         let rows = |v: &[f32], w: usize| -> Vec<f32> {
             idx.iter()
                 .flat_map(|&i| v[i * w..(i + 1) * w].iter().copied())
@@ -1560,11 +1649,26 @@ impl Sac {
         (loss, g, mu)
     }
 
+    /// A generation of the body model's imagined rollouts when one is due ([`crate::model::BodyModel::generate`],
+    /// under the current policy); nothing without a model.
+    pub fn imagine(&mut self) -> Result<(), AgentError> {
+        if !self.model.as_ref().is_some_and(|m| m.due(self.transitions)) {
+            return Ok(());
+        }
+        let mut m = self.model.take().expect("model");
+        let (da, lim) = (self.act_dim, self.bounds());
+        let norm = |raw: &[f32]| self.normalise_f32(raw);
+        let policy =
+            |x: &[f32], eps: &[f32]| squash(&self.actor.output(x), Some(eps), da, lim).actions;
+        let done = m.generate(&self.replay, self.transitions, &norm, &policy);
+        self.model = Some(m);
+        done
+    }
+
     /// One gradient step on a batch sampled from the replay buffer.
     pub fn update(&mut self) -> Result<StepInfo, AgentError> {
         let bsz = self.cfg.sac.batch_size;
-        let idx = self.replay.sample(bsz, &mut self.sample);
-        let b = self.batch(&idx);
+        let b = self.sample_batch();
         if self.cfg.is_ddpg() {
             return self.update_ddpg(&b);
         }
@@ -1572,6 +1676,25 @@ impl Sac {
         let eps = self.normals(bsz * da);
         let eps_next = self.normals(bsz * da);
         self.update_on(&b, &eps, &eps_next)
+    }
+
+    /// The batch of the next gradient step: `sac.batch_size` rows from the replay, or with a body model whose pool
+    /// holds any, `round(model_ratio B)` of them from the pool after the rest from the replay.
+    pub fn sample_batch(&mut self) -> Batch {
+        let bsz = self.cfg.sac.batch_size;
+        // With a body model, round(model_ratio B) rows come from its imagined pool (once it holds any).
+        let imagined = match &self.model {
+            Some(m) if m.pool.len > 0 => ((m.set.ratio * bsz as f64).round() as usize).min(bsz),
+            _ => 0,
+        };
+        let idx = self.replay.sample(bsz - imagined, &mut self.sample);
+        let mut b = self.batch(&idx);
+        if let Some(m) = self.model.as_mut().filter(|_| imagined > 0) {
+            let idx = m.pool.sample(imagined, &mut m.rng);
+            let m = self.model.as_ref().expect("model");
+            b.extend(self.batch_from(&m.pool, &idx));
+        }
+        b
     }
 
     /// One logged iteration: `sac.log_every` transitions, each followed by `sac.utd` gradient steps once more than
@@ -1590,6 +1713,7 @@ impl Sac {
             self.collect_step(&mut finished)?;
             if self.transitions > s.learning_starts {
                 let t = Instant::now();
+                self.imagine()?;
                 for _ in 0..per {
                     infos.push(self.update()?);
                 }
@@ -1630,6 +1754,22 @@ impl Sac {
             actor_grad_norm: mean(|i| i.actor_grad_norm),
             collect_seconds: elapsed - update_seconds,
             update_seconds,
+            model_error_ratio: self
+                .model
+                .as_ref()
+                .filter(|m| m.generations > 0)
+                .map(|m| m.stats.error_ratio),
+            reward_model_mse: self
+                .model
+                .as_ref()
+                .filter(|m| m.generations > 0)
+                .map(|m| m.stats.reward_mse),
+            model_dpt_loss: self
+                .model
+                .as_ref()
+                .filter(|m| m.generations > 0)
+                .map(|m| m.stats.dpt_loss),
+            imagined: self.model.as_ref().map(|m| m.pool.len),
         })
     }
 
@@ -1807,6 +1947,10 @@ impl Sac {
             .map_err(bsp_nn::NnError::from)?;
         bsp_nn::checkpoint::save_f32(&dir.join("replay.safetensors"), &self.replay.tensors())
             .map_err(bsp_nn::NnError::from)?;
+        if let Some(m) = &self.model {
+            bsp_nn::checkpoint::save_f32(&dir.join("body_model.safetensors"), &m.tensors())
+                .map_err(bsp_nn::NnError::from)?;
+        }
         let state = SacState {
             steps: self.steps,
             transitions: self.transitions,
@@ -1831,6 +1975,7 @@ impl Sac {
             noise: self.noise.clone(),
             sample: self.sample.clone(),
             history: self.history.as_ref().map(History::pairs),
+            model: self.model.as_ref().map(crate::model::BodyModel::state),
             envs: self.envs.snapshot()?,
             eval_envs: self.eval_envs.snapshot()?,
         };
@@ -1897,6 +2042,9 @@ impl Sac {
             rb.feat = it.next().expect("feat");
             rb.next_feat = it.next().expect("next_feat");
         }
+        if rb.linked {
+            rb.gap = it.next().expect("gap");
+        }
         (rb.pos, rb.len) = st.replay;
         self.opt_alpha.m[0] = st.alpha_adam.0;
         self.opt_alpha.v[0] = st.alpha_adam.1;
@@ -1931,6 +2079,22 @@ impl Sac {
                 return Err(AgentError::file(
                     &p,
                     "the DPT history does not match actor.kind",
+                ));
+            }
+        }
+        match (&mut self.model, st.model) {
+            (Some(m), Some(ms)) => {
+                let file = dir.join("body_model.safetensors");
+                let t = bsp_nn::checkpoint::load_f32(&file, &m.expect(ms.pool.1), true)
+                    .map_err(bsp_nn::NnError::from)?;
+                m.restore(ms, t, &file)?;
+            }
+            (None, None) => {}
+            _ => {
+                return Err(AgentError::file(
+                    &p,
+                    "the checkpoint's body model does not match finetune.model (resume with the run's own \
+                     configuration)",
                 ));
             }
         }

@@ -368,7 +368,16 @@ fn a_ddpg_step_moves_the_targets_by_tau_and_learns_a_small_problem() {
 fn replay_sampling_is_seeded() {
     let mut rb = bsp_agents::sac::Replay::new(100, 2, 1, 0);
     for i in 0..50 {
-        rb.push(&[i as f32, 0.0], &[0.0], 0.0, false, &[0.0, 0.0], &[], &[]);
+        rb.push(
+            &[i as f32, 0.0],
+            &[0.0],
+            0.0,
+            false,
+            &[0.0, 0.0],
+            &[],
+            &[],
+            0,
+        );
     }
     let draw = |seed| rb.sample(64, &mut RandomState::new(seed));
     assert_eq!(draw(5), draw(5));
@@ -376,7 +385,16 @@ fn replay_sampling_is_seeded() {
     assert!(draw(5).iter().all(|&i| i < 50));
     // Full: the oldest rows are overwritten in place.
     for i in 50..130 {
-        rb.push(&[i as f32, 0.0], &[0.0], 0.0, false, &[0.0, 0.0], &[], &[]);
+        rb.push(
+            &[i as f32, 0.0],
+            &[0.0],
+            0.0,
+            false,
+            &[0.0, 0.0],
+            &[],
+            &[],
+            0,
+        );
     }
     assert_eq!((rb.len, rb.pos), (100, 30));
     assert_eq!(rb.obs[0], 100.0);
@@ -714,4 +732,288 @@ fn the_replay_starts_filled_with_relabelled_transitions() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("wide"), "{e}");
+}
+
+/// A stand-in pretraining run: `dir/dpt/` with a small residual DPT of random weights and a normaliser fitted to
+/// random walker-sized observations (what [`bsp_agents::model::BodyModel::load`] reads).
+fn fake_pretraining(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("bsp-model-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let cfg = bsp_nn::DptConfig {
+        d_model: 16,
+        layers: 1,
+        heads: 2,
+        next_state_residual: true,
+        ..bsp_nn::DptConfig::new(24, 6)
+    };
+    let mut net = bsp_nn::host::dpt::HostDpt::new(&cfg).unwrap();
+    let mut rng = RandomState::new(3);
+    net.params
+        .iter_mut()
+        .for_each(|p| *p = rng.uniform(-0.3, 0.3) as f32);
+    net.save(&dir.join("dpt")).unwrap();
+    // Fitted to walker's own states under random actions, as stage 1's normaliser is to its explorer's.
+    let data = bsp_data::record::record_random("walker", 300, 1, |_| {}).unwrap();
+    let mut n = bsp_core::ObsNormalizer::new(24, Some(10.0), 1e-8).unwrap();
+    for e in &data.episodes {
+        for t in 0..=e.steps() {
+            let x: Vec<f64> = e.obs_at(t).iter().map(|&v| v as f64).collect();
+            n.update(&x);
+        }
+    }
+    n.save(&dir.join("dpt").join("normalizer.json")).unwrap();
+    dir
+}
+
+fn model_config(run: &std::path::Path, extra: &[&str]) -> SacRunConfig {
+    let model = format!("finetune.model={:?}", run.display().to_string());
+    let mut sets = vec![
+        "sac.obs_norm=true",
+        model.as_str(),
+        "finetune.model_every=100",
+        "finetune.model_rollouts=50",
+        "finetune.model_keep=2",
+        "finetune.model_history=4",
+    ];
+    sets.extend_from_slice(extra);
+    config(&sets)
+}
+
+/// The replay's links: each transition's previous one in its episode, through interleaved envs and overwriting.
+#[test]
+fn replay_links_lead_back_through_an_episode_until_it_starts_or_is_overwritten() {
+    let mut rb = bsp_agents::sac::Replay::linked(6, 1, 1, 0);
+    // Two envs pushed in turn (gap 2); env 1's episode restarts at its third step.
+    for (t, gap) in [(0, 0), (0, 0), (1, 2), (1, 2), (2, 2), (2, 0), (3, 2)] {
+        rb.push(&[t as f32], &[0.0], 0.0, false, &[0.0], &[], &[], gap);
+    }
+    // Slots after 7 pushes into 6: slot 0 holds push 6 (env 0, t 3), slot 1 push 1 (env 1, t 0), ...
+    assert_eq!(rb.prev(0), Some(4));
+    assert_eq!(rb.prev(4), Some(2));
+    // Push 0 (env 0's start) was overwritten by push 6: the chain ends at push 2.
+    assert_eq!(rb.prev(2), None);
+    assert_eq!(rb.prev(5), None);
+    assert_eq!(rb.prev(3), Some(1));
+    assert_eq!(rb.prev(1), None);
+    let plain = bsp_agents::sac::Replay::new(6, 1, 1, 0);
+    assert!(plain.gap.is_empty());
+}
+
+/// `finetune.model`: every `model_every` transitions a generation of `model_rollouts` imagined transitions lands
+/// in the pool, which keeps `model_keep` generations; each is the DPT's next-state prediction for a real replay
+/// state's history window with the policy's action appended (checked against the DPT run here on windows built
+/// from the replay's own order), scored by the reward model; batches take `model_ratio` of their rows from it; a
+/// run is a function of its seed.
+#[test]
+fn the_body_model_imagines_what_its_dpt_predicts_from_real_histories() {
+    let run = fake_pretraining("imagine");
+    let mut sac = Sac::new(model_config(&run, &["env.task=\"walker-run\""]), None).unwrap();
+    while sac.steps < 400 {
+        sac.iterate().unwrap();
+    }
+    // Generations at transitions 101, 201 and 301; the pool keeps the last two.
+    let m = sac.model.as_mut().unwrap();
+    assert_eq!(m.generations, 3);
+    assert_eq!((m.pool.len, m.pool.pos), (100, 50));
+    assert!(m.stats.error_ratio.is_finite() && m.stats.error_ratio > 0.0);
+    let pool3 = m.pool.next_obs.clone();
+    // One more now, under this normaliser and reward model (the reward model's inputs are SAC-normalised): it
+    // overwrites the oldest generation, slots 50..100.
+    m.last_at = 0;
+    sac.imagine().unwrap();
+    let m = sac.model.as_ref().unwrap();
+    assert_eq!((m.generations, m.pool.len, m.pool.pos), (4, 100, 0));
+    let net = bsp_nn::host::dpt::HostDpt::load(&run.join("dpt")).unwrap();
+    let norm = bsp_core::ObsNormalizer::load(&run.join("dpt").join("normalizer.json"), 24).unwrap();
+    let mnorm = |x: &[f32]| -> Vec<f32> {
+        let mut v: Vec<f64> = x.iter().map(|&a| a as f64).collect();
+        norm.normalize(&mut v);
+        v.into_iter().map(|a| a as f32).collect()
+    };
+    let (ds, da, l) = (24, 6, 4);
+    let mut ws = bsp_nn::host::dpt::Workspace::new(1);
+    // The newest generation (one episode of 400 steps so far, n_envs 1: replay slot t is step t).
+    for k in 50..100 {
+        let obs = &m.pool.obs[k * ds..(k + 1) * ds];
+        let t = (0..sac.replay.len)
+            .find(|&i| &sac.replay.obs[i * ds..(i + 1) * ds] == obs)
+            .expect("an imagined start is a replay state");
+        let v = (t + 1).min(l);
+        let mut states = vec![0.0f32; l * ds];
+        let mut actions = vec![0.0f32; l * da];
+        for j in 0..v {
+            let s = t + 1 - v + j;
+            let row = l - v + j;
+            states[row * ds..(row + 1) * ds]
+                .copy_from_slice(&mnorm(&sac.replay.obs[s * ds..(s + 1) * ds]));
+            let a = if j + 1 < v {
+                &sac.replay.actions[s * da..(s + 1) * da]
+            } else {
+                &m.pool.actions[k * da..(k + 1) * da]
+            };
+            actions[row * da..(row + 1) * da].copy_from_slice(a);
+        }
+        let valid = [v];
+        let win = bsp_nn::host::dpt::Windows {
+            len: l,
+            states: &states,
+            actions: &actions,
+            valid: &valid,
+            mask: None,
+        };
+        let mut z: Vec<f64> = net
+            .next_state_prediction(&mut ws, &win)
+            .iter()
+            .map(|&p| (p as f64).clamp(-10.0, 10.0))
+            .collect();
+        norm.denormalize(&mut z);
+        for (got, want) in m.pool.next_obs[k * ds..(k + 1) * ds].iter().zip(&z) {
+            assert!(
+                (*got as f64 - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                "imagined next state {got} against the DPT's {want}"
+            );
+        }
+        let mut x = sac.batch_from(&m.pool, &[k]).next_obs;
+        x.extend_from_slice(&m.pool.actions[k * da..(k + 1) * da]);
+        let r = m.reward.output(&x)[0];
+        assert!((r - m.pool.rewards[k]).abs() <= 1e-5 * (1.0 + r.abs()));
+        assert_eq!(m.pool.terminal[k], 0.0);
+    }
+    // model_ratio 0.5 of batch 32: 16 rows are imagined (their actions are the pool's, the replay's are not).
+    let b = sac.sample_batch();
+    let from_pool = b
+        .actions
+        .chunks_exact(da)
+        .filter(|a| m_actions(&sac).iter().any(|p| p == a))
+        .count();
+    assert_eq!(from_pool, 16);
+    let mut again = Sac::new(model_config(&run, &["env.task=\"walker-run\""]), None).unwrap();
+    while again.steps < 400 {
+        again.iterate().unwrap();
+    }
+    assert_eq!(again.actor.params, sac.actor.params);
+    assert_eq!(again.model.as_ref().unwrap().pool.next_obs, pool3);
+    let _ = std::fs::remove_dir_all(&run);
+}
+
+fn m_actions(sac: &Sac) -> Vec<Vec<f32>> {
+    sac.model
+        .as_ref()
+        .unwrap()
+        .pool
+        .actions
+        .chunks_exact(6)
+        .map(<[f32]>::to_vec)
+        .collect()
+}
+
+/// `finetune.model_lr`: the body model keeps learning the task's transitions, so its one-step error on the newest
+/// ones (measured before it trains on them) ends below the same model's left frozen; `model_init = "random"`
+/// starts it from other weights than the run's.
+#[test]
+fn the_body_model_keeps_learning_with_a_learning_rate() {
+    let run = fake_pretraining("learn");
+    let go = |extra: &[&str]| {
+        let mut sets = vec![
+            "finetune.model_init=\"random\"",
+            "finetune.model_every=50",
+            "total_steps=600",
+        ];
+        sets.extend_from_slice(extra);
+        let mut sac = Sac::new(model_config(&run, &sets), None).unwrap();
+        let start = sac.model.as_ref().unwrap().net.params.clone();
+        let mut last = None;
+        while sac.steps < 600 {
+            last = sac.iterate().unwrap().model_error_ratio;
+        }
+        let end = sac.model.as_ref().unwrap().net.params.clone();
+        (start, end, last.unwrap())
+    };
+    let (start, end, trained) = go(&["finetune.model_lr=3e-3", "finetune.model_updates=40"]);
+    let (fstart, fend, frozen) = go(&[]);
+    let pre = bsp_nn::host::dpt::HostDpt::load(&run.join("dpt")).unwrap();
+    assert_ne!(start, pre.params);
+    assert_eq!(start, fstart);
+    assert_eq!(fstart, fend);
+    assert_ne!(end, start);
+    assert!(
+        trained < 0.9 * frozen,
+        "one-step error over copy-last: trained {trained}, frozen {frozen}"
+    );
+    let _ = std::fs::remove_dir_all(&run);
+}
+
+/// Bad body-model settings are refused, each naming the key and the fix.
+#[test]
+fn bad_body_model_settings_are_refused_by_name() {
+    let base = bsp_agents::sac::preset("walker-stand").unwrap();
+    let parse = |sets: &[&str]| {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        SacRunConfig::parse(base, &sets).map(|_| ())
+    };
+    for (sets, want) in [
+        (vec!["finetune.model_ratio=0.5"], "need finetune.model"),
+        (
+            vec!["finetune.model=\"/r\"", "finetune.model_ratio=1.0"],
+            "finetune.model_ratio must be in (0, 1)",
+        ),
+        (
+            vec!["finetune.model=\"/r\"", "finetune.model_horizon=0"],
+            "finetune.model_horizon must be at least 1",
+        ),
+        (
+            vec!["finetune.model=\"/r\"", "finetune.model_lr=-1.0"],
+            "finetune.model_lr must be a positive number",
+        ),
+        (
+            vec!["finetune.model=\"/r\"", "finetune.model_updates=3"],
+            "needs finetune.model_lr",
+        ),
+        (
+            vec!["finetune.model=\"/r\"", "finetune.model_init=\"fresh\""],
+            "finetune.model_init must be",
+        ),
+        (
+            vec!["finetune.model=\"random\""],
+            "finetune.model_init = \"random\"",
+        ),
+        (vec!["finetune.model=\"pretraining\""], "finetune.init"),
+    ] {
+        let e = parse(&sets).unwrap_err().to_string();
+        assert!(e.contains(want), "{sets:?}: {e}");
+    }
+    let e = Sac::new(config(&["finetune.model=\"/no/such/run\""]), None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("finetune.model") && e.contains("/no/such/run"),
+        "{e}"
+    );
+    let run = fake_pretraining("refuse");
+    let e = Sac::new(model_config(&run, &["env.task=\"cheetah-run\""]), None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("this task's body"), "{e}");
+    for extra in [
+        vec![
+            "actor.kind=\"dpt\"",
+            "sac.obs_norm=true",
+            "finetune.init=\"random\"",
+        ],
+        vec!["algo=\"ddpg\""],
+    ] {
+        let mut sets = vec!["finetune.model=\"/r\""];
+        sets.extend(extra);
+        let e = parse(&sets).unwrap_err().to_string();
+        assert!(e.contains("MLP actor"), "{e}");
+    }
+    let ppo = bsp_agents::config::RunConfig::parse(
+        bsp_agents::config::preset("walker-stand").unwrap(),
+        &["finetune.model=\"/r\"".into()],
+    );
+    let e = ppo.err().unwrap().to_string();
+    assert!(e.contains("SAC's"), "{e}");
+    let _ = std::fs::remove_dir_all(&run);
 }

@@ -1479,7 +1479,7 @@ fn a_sweep_runs_locally_resumes_and_collects_and_writes_its_job_array() {
 }
 
 /// Issue 39's two experiments at a tiny budget: body-reuse's arms (from scratch, critic features, stage 1's data
-/// relabelled, the random-data twin) and the linear probes of the backbones over the trained policy's episodes,
+/// relabelled, the random-data twin, the body model and its random-init twin) and the linear probes of the backbones over the trained policy's episodes,
 /// each writing the results contract; and the commands' bad input named.
 #[test]
 fn body_reuse_and_linear_probes_write_the_results_contract() {
@@ -1556,7 +1556,7 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
             "--tasks",
             "walker-run",
             "--variants",
-            "critic-features,critic-features-random,data,data-random",
+            "critic-features,critic-features-random,data,data-random,model,model-random",
         ],
     );
     let variants: Vec<&str> = summary["entries"]
@@ -1570,6 +1570,8 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
         "critic-features-random",
         "data",
         "data-random",
+        "model",
+        "model-random",
     ] {
         assert!(variants.contains(&v), "{v}: {variants:?}");
         assert!(
@@ -1583,7 +1585,21 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
             "{v}"
         );
         assert_eq!(cfg.contains("replay_init"), v.starts_with("data"), "{v}");
+        assert_eq!(cfg.contains("model_lr"), v.starts_with("model"), "{v}");
+        assert_eq!(
+            cfg.contains("model_init = \"random\""),
+            v == "model-random",
+            "{v}"
+        );
     }
+    // The model arms log the body model's one-step error on the task's transitions as they run.
+    let metrics = std::fs::read_to_string(
+        runs.join("body-reuse")
+            .join("walker-run-model-seed0")
+            .join("metrics.jsonl"),
+    )
+    .unwrap();
+    assert!(metrics.contains("\"model_error_ratio\""), "{metrics}");
     for f in [
         "comparisons.json",
         "learning_curve_walker-run.png",

@@ -336,7 +336,8 @@ const SAC_SMALL: [&str; 9] = [
 ];
 
 /// SAC's state (networks, Adam moments, temperature, the replay buffer with its DPT features, every stream, both
-/// vector envs) survives kills: `bsp train --algo sac`, `bsp finetune --algo sac` (the frozen DPT actor) and
+/// vector envs; the body model's pool, reward model and training) survives kills: `bsp train --algo sac` (also
+/// with stage 1's data and body model), `bsp finetune --algo sac` (the frozen DPT actor) and
 /// `bsp finetune --algo ddpg` (its target actor, one critic) end as one uninterrupted run.
 #[test]
 fn sac_train_and_finetune_resume_bit_identically_after_kills() {
@@ -355,10 +356,39 @@ fn sac_train_and_finetune_resume_bit_identically_after_kills() {
         &PRETRAIN_SMALL,
     ));
     let mut pairs = Vec::new();
+    let model = format!("finetune.model={:?}", pre.display().to_string());
+    let replay = format!("finetune.replay_init={:?}", pre.display().to_string());
     for (name, head) in [
         (
             "train",
             vec!["train", "--algo", "sac", "--task", "walker-stand"],
+        ),
+        // Stage 1's data in the replay and its DPT as a body model (two-step rollouts, kept training).
+        (
+            "train-model",
+            vec![
+                "train",
+                "--algo",
+                "sac",
+                "--task",
+                "walker-stand",
+                "--set",
+                "sac.obs_norm=true",
+                "--set",
+                &model,
+                "--set",
+                &replay,
+                "--set",
+                "finetune.model_every=150",
+                "--set",
+                "finetune.model_rollouts=64",
+                "--set",
+                "finetune.model_horizon=2",
+                "--set",
+                "finetune.model_lr=1e-3",
+                "--set",
+                "finetune.model_updates=2",
+            ],
         ),
         (
             "finetune",

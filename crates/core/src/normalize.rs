@@ -118,6 +118,15 @@ impl ObsNormalizer {
         }
     }
 
+    /// The inverse of [`ObsNormalizer::normalize`] on values inside the clip: `z sqrt(var + epsilon) + mu`, in
+    /// place (a body model's predictions back to raw observations).
+    pub fn denormalize(&self, z: &mut [f64]) {
+        let n = self.stats.count.max(1) as f64;
+        for ((v, m), s) in z.iter_mut().zip(&self.stats.mean).zip(&self.stats.m2) {
+            *v = *v * (s / n + self.epsilon).sqrt() + m;
+        }
+    }
+
     /// Writes the state as JSON, atomically (a temporary file renamed over the target).
     pub fn save(&self, path: &Path) -> Result<(), CoreError> {
         let text = serde_json::to_string_pretty(self).expect("normaliser state serialises");
@@ -157,6 +166,22 @@ impl ObsNormalizer {
 mod tests {
     use super::*;
     use crate::rng::RandomState;
+
+    #[test]
+    fn denormalize_inverts_normalize_inside_the_clip() {
+        let mut n = ObsNormalizer::new(3, Some(5.0), 1e-8).unwrap();
+        for x in [[1.0, -2.0, 10.0], [3.0, 0.0, 12.0], [2.5, 4.0, 8.0]] {
+            n.update(&x);
+        }
+        let raw = [2.0, 1.0, 9.0];
+        let mut z = raw;
+        n.normalize(&mut z);
+        assert!(z.iter().all(|v| v.abs() < 5.0), "{z:?}");
+        n.denormalize(&mut z);
+        for (a, b) in z.iter().zip(raw) {
+            assert!((a - b).abs() < 1e-12, "{z:?}");
+        }
+    }
 
     fn two_pass(xs: &[Vec<f64>]) -> (Vec<f64>, Vec<f64>) {
         let n = xs.len() as f64;

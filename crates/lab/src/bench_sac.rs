@@ -4,6 +4,12 @@
 //! `scripts/sb3/sac.py bench`). Both sides are timed after a warm-up past `learning_starts`, so every timed step
 //! carries its update; the two alternate round by round and each figure is the median over rounds. Both use the
 //! same thread count (`--threads`: bsp's `sac.threads`, torch's `set_num_threads`).
+//!
+//! `--model RUN` adds issue 39's model-reuse row: SAC with the observation normaliser (`sac-mlp-norm`) against the
+//! same with `RUN`'s DPT as the body model imagining half of every batch (`finetune.model`, the defaults: 5000
+//! one-step rollouts every 250 transitions, the reward model's steps, and the DPT's own training at
+//! `--model-lr`), alternated round by round in the same process; the ratio is the model's env steps/s over
+//! `sac-mlp-norm`'s (issue 39's goal: >= 0.5).
 use crate::bench::median;
 use crate::bench_ppo::sb3_python;
 use crate::repo_root;
@@ -37,6 +43,25 @@ pub struct SacBenchArgs {
     /// Python with stable-baselines3 (default .cache/sb3-venv/bin/python).
     #[arg(long)]
     python: Option<PathBuf>,
+    /// A walker pretraining run (`bsp pretrain --body walker`): also time SAC with its DPT as the body model
+    /// against sac-mlp-norm.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// The body model's learning rate on the task's transitions (`finetune.model_lr`; body-reuse's model arms).
+    #[arg(long, default_value = "3e-4")]
+    model_lr: String,
+}
+
+#[derive(serde::Serialize)]
+struct ModelReport {
+    run: String,
+    model_lr: String,
+    norm_sps: f64,
+    norm_rounds: Vec<f64>,
+    model_sps: f64,
+    model_rounds: Vec<f64>,
+    /// model_sps / norm_sps.
+    ratio: f64,
 }
 
 #[derive(serde::Serialize)]
@@ -50,20 +75,32 @@ struct Report {
     sb3_sps: Option<f64>,
     sb3_rounds: Vec<f64>,
     ratio_vs_sb3: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    model: Option<ModelReport>,
 }
 
-fn config(args: &SacBenchArgs) -> Result<SacRunConfig> {
+fn config(args: &SacBenchArgs, extra: &[String]) -> Result<SacRunConfig> {
     let preset = bsp_agents::sac::preset("walker-stand").expect("walker-stand SAC preset");
-    let cfg = SacRunConfig::parse(
-        preset,
-        &[
-            format!("total_steps={}", 1_000_000),
-            format!("sac.threads={}", args.threads),
-            "sac.log_every=1".into(),
-            "eval.episodes=1".into(),
-        ],
-    )?;
-    Ok(cfg)
+    let mut sets = vec![
+        format!("total_steps={}", 1_000_000),
+        format!("sac.threads={}", args.threads),
+        "sac.log_every=1".into(),
+        "eval.episodes=1".into(),
+    ];
+    sets.extend(extra.iter().cloned());
+    Ok(SacRunConfig::parse(preset, &sets)?)
+}
+
+/// sac-mlp-norm's configuration and the same with `run`'s body model.
+fn model_configs(
+    args: &SacBenchArgs,
+    run: &std::path::Path,
+) -> Result<(SacRunConfig, SacRunConfig)> {
+    let norm = vec!["sac.obs_norm=true".to_string()];
+    let mut model = norm.clone();
+    model.push(format!("finetune.model={:?}", run.display().to_string()));
+    model.push(format!("finetune.model_lr={}", args.model_lr));
+    Ok((config(args, &norm)?, config(args, &model)?))
 }
 
 fn bsp_sps(cfg: &SacRunConfig, args: &SacBenchArgs) -> Result<f64> {
@@ -107,10 +144,28 @@ pub fn bench_sac(args: SacBenchArgs) -> Result<()> {
             python.display()
         );
     }
-    let cfg = config(&args)?;
+    let cfg = config(&args, &[])?;
+    let models = args
+        .model
+        .as_ref()
+        .map(|run| model_configs(&args, run))
+        .transpose()?;
     let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+    let (mut norm, mut model) = (Vec::new(), Vec::new());
     for round in 0..args.rounds {
         ours.push(bsp_sps(&cfg, &args)?);
+        if let Some((n, m)) = &models {
+            norm.push(bsp_sps(n, &args)?);
+            model.push(bsp_sps(m, &args)?);
+            if !args.json {
+                eprintln!(
+                    "round {}: sac-mlp-norm {:.1} steps/s, with the body model {:.1} steps/s",
+                    round + 1,
+                    norm[round],
+                    model[round]
+                );
+            }
+        }
         if args.vs_sb3 {
             theirs.push(sb3_sps(&python, &cfg, &args)?);
         }
@@ -137,6 +192,18 @@ pub fn bench_sac(args: SacBenchArgs) -> Result<()> {
         sb3_sps: s,
         sb3_rounds: theirs,
         ratio_vs_sb3: s.map(|s| b / s),
+        model: args.model.as_ref().map(|run| {
+            let (n, m) = (median(norm.clone()), median(model.clone()));
+            ModelReport {
+                run: run.display().to_string(),
+                model_lr: args.model_lr.clone(),
+                norm_sps: n,
+                norm_rounds: norm.clone(),
+                model_sps: m,
+                model_rounds: model.clone(),
+                ratio: m / n,
+            }
+        }),
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -150,6 +217,13 @@ pub fn bench_sac(args: SacBenchArgs) -> Result<()> {
                 None => String::new(),
             }
         );
+        if let Some(m) = &report.model {
+            println!(
+                "SAC walker-stand with the observation normaliser, {} threads: {:.1} env steps/s; with the body \
+                 model imagining half of each batch (finetune.model_lr = {}): {:.1} env steps/s, ratio {:.2}x",
+                args.threads, m.norm_sps, m.model_lr, m.model_sps, m.ratio
+            );
+        }
     }
     Ok(())
 }

@@ -209,13 +209,16 @@ pub(crate) fn portable_finetune(f: &mut bsp_agents::config::FinetuneConfig) {
     f.init = f.init.take().filter(|i| i == "random");
     f.normalizer = f.normalizer.take().filter(|n| n == "fresh");
     // A replay filled from a run directory is recorded as filled from "a pretraining run" (the variant says which).
-    f.replay_init = f.replay_init.take().map(|r| {
+    let portable = |r: String| {
         if r == "pretraining" {
             r
         } else {
-            "<pretraining run>".into()
+            "<pretraining run>".to_string()
         }
-    });
+    };
+    f.replay_init = f.replay_init.take().map(portable);
+    // The body model likewise (`finetune.model_init` says whether its weights are the run's).
+    f.model = f.model.take().map(portable);
 }
 
 /// An off-policy run's configuration as a results directory records it (`config-<task>-<variant>.toml`): seed 0

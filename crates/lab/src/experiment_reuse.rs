@@ -6,7 +6,10 @@
 //!   features [`FEATURES`] feed the critics too (`sac.critic_features = true`), not only the actor;
 //! - `data` / `data-random`: `sac-mlp-norm` whose replay starts with stage 1's 160k transitions relabelled by the
 //!   task's reward (`finetune.replay_init`): the curiosity explorer's, or as many of stage 1's random control's
-//!   (`random.actions = "gaussian"`), so that curiosity's data is compared with data.
+//!   (`random.actions = "gaussian"`), so that curiosity's data is compared with data;
+//! - `model` / `model-random`: `sac-mlp-norm` with the pretraining run's DPT as a body model imagining half of
+//!   every batch (`finetune.model`, one-step rollouts, [`MODEL_LR`] on the task's transitions), pretrained /
+//!   random-init weights (same architecture and normaliser).
 //!
 //! Seed S of a pretrained arm reads the pretraining run of seed S (the body's preset, 160k reward-free steps shared
 //! by every task of the body: pretrain-explorers' `walker-ppo` runs, cheetah-autoconfig's `cheetah-ppo`). Every
@@ -35,23 +38,32 @@ const AT: [usize; 5] = [10_000, 20_000, 30_000, 50_000, 100_000];
 /// The DPT outputs the feature arms read (`sac.features`): the current state's token and the masked action's,
 /// the outputs SAC's DPT actor read before issue 39.
 const FEATURES: &str = "[\"state\", \"action\"]";
-pub(crate) const VARIANTS: [&str; 5] = [
+pub(crate) const VARIANTS: [&str; 7] = [
     "sac-mlp-norm",
     "critic-features",
     "critic-features-random",
     "data",
     "data-random",
+    "model",
+    "model-random",
 ];
+/// The model arms' learning rate for the body model on the task's transitions (`finetune.model_lr`, 25 updates of
+/// 64 windows per generation of 5000 one-step rollouts every 250 transitions, the defaults): kept training so
+/// that the random-init twin can learn the body too, at 0.3x stage 1's rate (1e-3), which is 8x as many updates
+/// per transition.
+const MODEL_LR: &str = "3e-4";
 /// What issue 39's experiment asks for that is not built yet (said in the README).
-const UNBUILT: &str = "the model-reuse arms (`model`, `model-random`: imagined transitions from the DPT's next-state \
-    predictions) and `bsp-full`, the combination to be declared after the screening";
+const UNBUILT: &str = "`bsp-full`, the combination to be declared after the screening";
 /// (x, y) pairs whose probability of improvement the results report.
-const PAIRS: [(&str, &str); 5] = [
+const PAIRS: [(&str, &str); 8] = [
     ("critic-features", "sac-mlp-norm"),
     ("critic-features", "critic-features-random"),
     ("critic-features-random", "sac-mlp-norm"),
     ("data", "sac-mlp-norm"),
     ("data", "data-random"),
+    ("model", "sac-mlp-norm"),
+    ("model", "model-random"),
+    ("model-random", "sac-mlp-norm"),
 ];
 
 /// The body's PPO-curiosity pretraining (the backbone and the `data` arm's transitions).
@@ -107,7 +119,9 @@ fn spec(
     ];
     let cell = match variant {
         "sac-mlp-norm" => None,
-        "critic-features" | "critic-features-random" | "data" => Some(curiosity(task)),
+        "critic-features" | "critic-features-random" | "data" | "model" | "model-random" => {
+            Some(curiosity(task))
+        }
         "data-random" => Some(random_control(task)),
         v => bail!("unknown variant {v}; the variants: {}", VARIANTS.join(", ")),
     };
@@ -143,6 +157,17 @@ fn spec(
                 "finetune.replay_init={:?}",
                 pdir.as_deref().expect("a pretraining run")
             ));
+            from_scratch(sets)?
+        }
+        "model" | "model-random" => {
+            sets.push(format!(
+                "finetune.model={:?}",
+                pdir.as_deref().expect("a pretraining run")
+            ));
+            sets.push(format!("finetune.model_lr={MODEL_LR}"));
+            if variant == "model-random" {
+                sets.push("finetune.model_init=\"random\"".into());
+            }
             from_scratch(sets)?
         }
         _ => {
@@ -455,7 +480,11 @@ fn collect(
          the critics (`sac.critic_features = true`), pretrained / random-init backbone; `data` / `data-random`: \
          `sac-mlp-norm` whose replay starts with the pretraining run's {pretrain_steps} transitions relabelled by \
          the task's reward (`finetune.replay_init`), from the curiosity explorer / from stage 1's random control \
-         (Gaussian actions).\n\nCommand: `{command}`\n\n{status}\n\n## Eval return, IQM [95% CI] (seeds)\n{tables}\n\
+         (Gaussian actions); `model` / `model-random`: `sac-mlp-norm` with the pretraining run's DPT as a body \
+         model imagining half of every batch (`finetune.model`: every 250 transitions, 5000 one-step rollouts \
+         from real replay states under the current policy, rewards from a reward model learnt on the real \
+         transitions; the DPT keeps training on them at `finetune.model_lr = {MODEL_LR}`), pretrained / \
+         random-init weights.\n\nCommand: `{command}`\n\n{status}\n\n## Eval return, IQM [95% CI] (seeds)\n{tables}\n\
          ## Probability of improvement (rliable's, 95% bootstrap interval; also in `comparisons.json`)\n\n{poi_md}\n\
          Files: `<task>-<variant>-seedS.csv` (step, mean return, the 10 episodes' returns), `summary.json`, \
          `comparisons.json`, `learning_curve_<task>.png`/`.svg`, `config-<task>-<variant>.toml` and \

@@ -420,3 +420,43 @@ fn simnorm_off_leaves_the_raw_projection_and_changes_nothing_else() {
         "host next-state prediction, SimNorm off",
     );
 }
+
+/// `next_state_grads` (a body model kept training on a task's transitions) is the next-state half of
+/// `training_grads`: the same loss and, bit for bit, the gradient `training_grads` gives with the reconstruction
+/// weighted 0, on one and two threads, residual or not.
+#[test]
+fn next_state_grads_are_training_grads_without_the_reconstruction() {
+    let device = Device::flex();
+    for residual in [false, true] {
+        let cfg = config_with(true, residual);
+        let m = cfg.init(9, &device).unwrap();
+        let host = HostDpt::from_burn(&m, &cfg, true).unwrap();
+        let b = batch(4);
+        let mask = mask_of(&b, 5);
+        for threads in [1, 2] {
+            let mut ws = Workspace::new(threads);
+            let w = LossWeights {
+                state: 0.0,
+                action: 0.0,
+                next_state: 0.7,
+                query_masked: false,
+            };
+            let parts =
+                host.training_grads(&mut ws, &Windows::of(&b, Some(&mask)), &b.next_states, w);
+            let want = ws.grad.clone();
+            let loss =
+                host.next_state_grads(&mut ws, &Windows::of(&b, Some(&mask)), &b.next_states, 0.7);
+            assert_eq!(
+                loss.to_bits(),
+                parts.next_state.to_bits(),
+                "residual {residual}"
+            );
+            assert!(want.iter().any(|g| *g != 0.0));
+            let same = want
+                .iter()
+                .zip(&ws.grad)
+                .all(|(a, b)| a.to_bits() == b.to_bits() || (*a == 0.0 && *b == 0.0));
+            assert!(same, "residual {residual}, {threads} threads");
+        }
+    }
+}

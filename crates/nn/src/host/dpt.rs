@@ -932,6 +932,43 @@ impl HostDpt {
         total
     }
 
+    /// The next-state query's mean squared error (summed over dimensions, averaged over windows) of one batch on
+    /// the unmasked windows (`win.mask` ignored), and its gradient times `weight` in `ws.grad`: the second pass of
+    /// [`HostDpt::training_grads`] alone, for a body model kept training on a task's transitions (SAC's
+    /// `finetune.model_lr`). `next: [B, obs_dim]`.
+    pub fn next_state_grads(
+        &self,
+        ws: &mut Workspace,
+        win: &Windows,
+        next: &[f32],
+        weight: f64,
+    ) -> f64 {
+        self.ensure(ws, win);
+        let b_total = win.batch();
+        let pe = &ws.pe;
+        let ds = self.cfg.obs_dim;
+        let coef = weight / b_total as f64;
+        let target = self.query_targets(win, next);
+        let query = Windows { mask: None, ..*win };
+        let used = Self::each_lane(&mut ws.lanes, b_total, |lane, w0, w1| {
+            zeros(&mut lane.grad, self.layout.size);
+            let mut next_state = 0.0;
+            for c0 in (w0..w1).step_by(MICRO) {
+                let c1 = (c0 + MICRO).min(w1);
+                self.plan(lane, &query, c0, c1, true, Keep::Newest);
+                self.forward(lane, pe);
+                next_state += self.query_head(lane, &target[c0 * ds..c1 * ds], Some(coef));
+                self.backward(lane);
+            }
+            lane.loss = LossParts {
+                recon: 0.0,
+                next_state: next_state / b_total as f64,
+            };
+        });
+        self.reduce_grads(ws, used);
+        ws.lanes[..used].iter().map(|l| l.loss.next_state).sum()
+    }
+
     /// The masked-reconstruction loss of a batch ([`crate::masked_reconstruction_loss`]), forward only.
     pub fn recon_loss(
         &self,
