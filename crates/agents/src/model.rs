@@ -100,6 +100,19 @@ struct ModelWindows {
     valid: Vec<usize>,
 }
 
+impl ModelWindows {
+    /// The host engine's view: every token unmasked (the newest action given).
+    fn view(&self) -> Windows<'_> {
+        Windows {
+            len: self.len,
+            states: &self.states,
+            actions: &self.actions,
+            valid: &self.valid,
+            mask: None,
+        }
+    }
+}
+
 impl BodyModel {
     /// The model of `set.run`'s `dpt/` (its weights, or with `set.random` the same architecture's drawn from
     /// `seed`), its normaliser, a fresh reward model and an empty pool. Refuses a run of another body by name.
@@ -229,14 +242,7 @@ impl BodyModel {
 
     /// `[B, obs_dim]` model-normalised next-state predictions (kept inside the normaliser's clip).
     fn predict(&mut self, w: &ModelWindows) -> Vec<f32> {
-        let win = Windows {
-            len: w.len,
-            states: &w.states,
-            actions: &w.actions,
-            valid: &w.valid,
-            mask: None,
-        };
-        let mut p = self.net.next_state_prediction(&mut self.ws, &win);
+        let mut p = self.net.next_state_prediction(&mut self.ws, &w.view());
         if let Some(c) = self.normalizer.clip {
             let c = c as f32;
             p.iter_mut().for_each(|v| *v = v.clamp(-c, c));
@@ -332,17 +338,10 @@ impl BodyModel {
                 let mut w = self.replay_windows(rb, &idx);
                 self.set_newest(&mut w, &rows(&rb.actions, da, &idx));
                 let next = self.model_norm(&rows(&rb.next_obs, ds, &idx));
-                let win = Windows {
-                    len: w.len,
-                    states: &w.states,
-                    actions: &w.actions,
-                    valid: &w.valid,
-                    mask: None,
-                };
                 // Stage 1's weighting: the mean over dimensions.
-                let loss = self
-                    .net
-                    .next_state_grads(&mut self.ws, &win, &next, 1.0 / ds as f64);
+                let loss =
+                    self.net
+                        .next_state_grads(&mut self.ws, &w.view(), &next, 1.0 / ds as f64);
                 if !loss.is_finite() || !self.ws.grad.iter().all(|g| g.is_finite()) {
                     return Err(AgentError::NonFinite(format!(
                         "loss: the body model's next-state loss is {loss} at its update {} (finetune.model_lr = \
