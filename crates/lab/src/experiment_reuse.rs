@@ -53,7 +53,8 @@ pub(crate) const VARIANTS: [&str; 7] = [
 /// per transition.
 const MODEL_LR: &str = "3e-4";
 /// What issue 39's experiment asks for that is not built yet (said in the README).
-const UNBUILT: &str = "`bsp-full`, the combination to be declared after the screening";
+const UNBUILT: &str = "`bsp-full` under its own name (declared in the Reading after the screening as the `data` \
+    arm, twin `data-random`: its 5-seed stage is `--seeds 5 --variants sac-mlp-norm,data,data-random`)";
 /// (x, y) pairs whose probability of improvement the results report.
 const PAIRS: [(&str, &str); 8] = [
     ("critic-features", "sac-mlp-norm"),
