@@ -367,7 +367,7 @@ fn a_ddpg_step_moves_the_targets_by_tau_and_learns_a_small_problem() {
 #[test]
 fn replay_sampling_is_seeded() {
     let mut rb = bsp_agents::sac::Replay::new(100, 2, 1, 0);
-    for i in 0..50 {
+    let push = |rb: &mut bsp_agents::sac::Replay, i: i32| {
         rb.push(
             &[i as f32, 0.0],
             &[0.0],
@@ -377,7 +377,10 @@ fn replay_sampling_is_seeded() {
             &[],
             &[],
             0,
-        );
+        )
+    };
+    for i in 0..50 {
+        push(&mut rb, i);
     }
     let draw = |seed| rb.sample(64, &mut RandomState::new(seed));
     assert_eq!(draw(5), draw(5));
@@ -385,16 +388,7 @@ fn replay_sampling_is_seeded() {
     assert!(draw(5).iter().all(|&i| i < 50));
     // Full: the oldest rows are overwritten in place.
     for i in 50..130 {
-        rb.push(
-            &[i as f32, 0.0],
-            &[0.0],
-            0.0,
-            false,
-            &[0.0, 0.0],
-            &[],
-            &[],
-            0,
-        );
+        push(&mut rb, i);
     }
     assert_eq!((rb.len, rb.pos), (100, 30));
     assert_eq!(rb.obs[0], 100.0);
