@@ -1730,6 +1730,12 @@ impl Sac {
         };
         let elapsed = start.elapsed().as_secs_f64();
         let k = finished.len();
+        // The body model's last generation's measures, once it has run one.
+        let measured = self
+            .model
+            .as_ref()
+            .filter(|m| m.generations > 0)
+            .map(|m| m.stats);
         Ok(SacStats {
             update: self.iterations,
             step: self.steps,
@@ -1754,21 +1760,9 @@ impl Sac {
             actor_grad_norm: mean(|i| i.actor_grad_norm),
             collect_seconds: elapsed - update_seconds,
             update_seconds,
-            model_error_ratio: self
-                .model
-                .as_ref()
-                .filter(|m| m.generations > 0)
-                .map(|m| m.stats.error_ratio),
-            reward_model_mse: self
-                .model
-                .as_ref()
-                .filter(|m| m.generations > 0)
-                .map(|m| m.stats.reward_mse),
-            model_dpt_loss: self
-                .model
-                .as_ref()
-                .filter(|m| m.generations > 0)
-                .map(|m| m.stats.dpt_loss),
+            model_error_ratio: measured.map(|m| m.error_ratio),
+            reward_model_mse: measured.map(|m| m.reward_mse),
+            model_dpt_loss: measured.map(|m| m.dpt_loss),
             imagined: self.model.as_ref().map(|m| m.pool.len),
         })
     }

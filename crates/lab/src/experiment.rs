@@ -198,6 +198,23 @@ pub(crate) fn write_result_csv(path: &Path, evals: &Evals) -> Result<()> {
     std::fs::write(path, csv).with_context(|| format!("cannot write {}", path.display()))
 }
 
+/// The end of an experiment's recorded command: `--pretrain-steps`, each `--pretrain-set` and `--sac-set`, and
+/// `--results`, in that order.
+pub(crate) fn command_tail(args: &ExperimentArgs) -> String {
+    let mut command = String::new();
+    if let Some(p) = args.pretrain_steps {
+        command.push_str(&format!(" --pretrain-steps {p}"));
+    }
+    for x in &args.pretrain_sets {
+        command.push_str(&format!(" --pretrain-set {x}"));
+    }
+    for x in &args.sac_sets {
+        command.push_str(&format!(" --sac-set {x}"));
+    }
+    command.push_str(&format!(" --results {}", args.results.display()));
+    command
+}
+
 /// Whether a committed per-seed CSV holds a whole run (an evaluation at or after `steps`).
 pub(crate) fn complete(path: &Path, steps: usize) -> bool {
     read_result_csv(path).is_ok_and(|r| r.iter().any(|x| x.0 >= steps))

@@ -13,9 +13,9 @@
 //! whole, with recorded configurations (`config-cheetah-run-<variant>.toml`, `config-pretrain-<variant>.toml`) that
 //! are this invocation's, is carried rather than run again.
 use crate::experiment::{
-    ExperimentArgs, commit_results, committed_seed_is, csv_rows, portable_pretrain, read_evals,
-    read_result_csv, reading_placeholder, recorded_pretrain_is, run_phases, sac_job, seed_entries,
-    write_result_csv,
+    ExperimentArgs, command_tail, commit_results, committed_seed_is, csv_rows, portable_pretrain,
+    read_evals, read_result_csv, reading_placeholder, recorded_pretrain_is, run_phases, sac_job,
+    seed_entries, write_result_csv,
 };
 use crate::experiment_finetune::probability_of_improvement;
 use crate::experiment_pretrain::{Cell, cell_run, pretrain_job};
@@ -226,16 +226,7 @@ fn collect(
     probe: &Path,
 ) -> Result<()> {
     let mut command = format!("bsp experiment {NAME} --seeds {seeds} --steps {steps}");
-    if let Some(p) = args.pretrain_steps {
-        command.push_str(&format!(" --pretrain-steps {p}"));
-    }
-    for x in &args.pretrain_sets {
-        command.push_str(&format!(" --pretrain-set {x}"));
-    }
-    for x in &args.sac_sets {
-        command.push_str(&format!(" --sac-set {x}"));
-    }
-    command.push_str(&format!(" --results {}", args.results.display()));
+    command.push_str(&command_tail(args));
     let staged = stage(&args.results.join(NAME), NAME, &command, args.force)?;
     let out = staged.dir.clone();
     std::fs::copy(probe, out.join(format!("{TASK}-probe.toml")))?;

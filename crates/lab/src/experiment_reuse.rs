@@ -16,9 +16,9 @@
 //! run evaluates every 10k steps on 10 deterministic episodes; the tables read 10k, 20k, 30k, 50k and 100k. A seed
 //! an earlier sitting committed whole with this invocation's recorded configurations is carried, not run again.
 use crate::experiment::{
-    ExperimentArgs, commit_results, complete, finetune_args, portable_pretrain, portable_sac,
-    read_evals, read_result_csv, reading_placeholder, recorded_pretrain_is, recorded_sac_is,
-    run_phases, sac_job, seed_entries, write_result_csv,
+    ExperimentArgs, command_tail, commit_results, complete, finetune_args, portable_pretrain,
+    portable_sac, read_evals, read_result_csv, reading_placeholder, recorded_pretrain_is,
+    recorded_sac_is, run_phases, sac_job, seed_entries, write_result_csv,
 };
 use crate::experiment_finetune::probability_of_improvement;
 use crate::experiment_pretrain::{Cell, cell_run, pretrain_job};
@@ -318,16 +318,7 @@ fn collect(
     if !args.variants.is_empty() {
         command.push_str(&format!(" --variants {}", variants.join(",")));
     }
-    if let Some(p) = args.pretrain_steps {
-        command.push_str(&format!(" --pretrain-steps {p}"));
-    }
-    for x in &args.pretrain_sets {
-        command.push_str(&format!(" --pretrain-set {x}"));
-    }
-    for x in &args.sac_sets {
-        command.push_str(&format!(" --sac-set {x}"));
-    }
-    command.push_str(&format!(" --results {}", args.results.display()));
+    command.push_str(&command_tail(args));
     let staged = stage(&args.results.join(NAME), NAME, &command, args.force)?;
     let out = staged.dir.clone();
     let mut entries: Vec<Entry> = Vec::new();
