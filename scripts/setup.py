@@ -1,13 +1,16 @@
 #!/usr/bin/env python3
 """One-time, idempotent set-up of what bsp needs from outside the repository.
 
-Fetches the pinned wheels `mujoco==3.17.0` and `dm_control==1.0.50` from PyPI (hash-checked), extracts
-`libmujoco.so.3.17.0` and the Control Suite model files (walker, humanoid and `suite/common/`, keeping their relative
-layout so the XML includes resolve) into the git-ignored `.cache/mujoco/`, verifies every extracted file against the
+Fetches the pinned wheels `mujoco==3.17.0`, `dm_control==1.0.50` and `playground==0.2.0` from PyPI (hash-checked),
+extracts `libmujoco.so.3.17.0`, the Control Suite model files (walker, humanoid, cheetah and `suite/common/`, keeping
+their relative layout so the XML includes resolve) and MuJoCo Playground's re-port of them (`playground/`) into the
+git-ignored `.cache/mujoco/`, verifies every extracted file against the
 sha256 recorded in `scripts/assets.sha256`, and makes the `libmujoco.so` symlink that mujoco-rs's build script wants.
 
 `--venv` also creates `.cache/venv`, the Python reference (dm_control + mujoco at the same pins, and safetensors)
-that the parity tests and `bsp bench env --vs-dm-control` run. A second run finds everything in place and does nothing.
+that the parity tests and `bsp bench env --vs-dm-control` run; `--playground-venv` creates `.cache/playground-venv`,
+Playground's own package on CPU (JAX) at pinned versions, that the Playground parity tests compare against. A second
+run finds everything in place and does nothing.
 
 Only the standard library is used, so this runs on a bare CPython 3.
 """
@@ -28,6 +31,7 @@ WHEELS = CACHE / "wheels"
 LIB_DIR = CACHE / "mujoco" / "lib"
 MODEL_DIR = CACHE / "mujoco" / "models"
 VENV = CACHE / "venv"
+PLAYGROUND_VENV = CACHE / "playground-venv"
 MANIFEST = ROOT / "scripts" / "assets.sha256"
 LIB_NAME = "libmujoco.so.3.17.0"
 
@@ -46,6 +50,12 @@ WHEEL_PINS = {
         "5434e1e51ff69016867426da7df6064b18d140e4d0a628f879bbcf0e7d0a586d",
         [],
     ),
+    # MuJoCo Playground's DM Control re-port: only its model files are extracted (the wheel is pure Python).
+    "playground==0.2.0": (
+        "playground-0.2.0-py3-none-any.whl",
+        "c0f2df426186bd681d8f536cead80d43460ea6431db09ced32251910d4eef850",
+        [],
+    ),
 }
 
 # What is extracted from which wheel: (wheel requirement, path inside the wheel, destination relative to .cache/mujoco).
@@ -57,11 +67,20 @@ EXTRACT = [
     ("dm_control==1.0.50", "dm_control/suite/common/materials.xml", "models/suite/common/materials.xml"),
     ("dm_control==1.0.50", "dm_control/suite/common/skybox.xml", "models/suite/common/skybox.xml"),
     ("dm_control==1.0.50", "dm_control/suite/common/visual.xml", "models/suite/common/visual.xml"),
+] + [
+    ("playground==0.2.0", f"mujoco_playground/_src/dm_control_suite/xmls/{f}", f"models/playground/{f}")
+    for f in ["walker.xml", "humanoid.xml", "cheetah.xml", "common/materials.xml", "common/skybox.xml",
+              "common/visual.xml"]
 ]
 
 # The Python reference environment. numpy is left to dm_control's own requirement; safetensors (the same format
 # version as the Rust crate) reads bsp's trajectory files in the tests.
 VENV_REQUIREMENTS = ["dm_control==1.0.50", "mujoco==3.17.0", "safetensors==0.8.0"]
+# Playground's reference: its package with MJX at the C library's version (mujoco-mjx follows mujoco's numbering), and
+# JAX pinned because the reference numbers are JAX's arithmetic; the rest of its stack at the versions measured.
+PLAYGROUND_REQUIREMENTS = ["playground==0.2.0", "mujoco==3.17.0", "mujoco-mjx==3.17.0", "jax==0.10.2",
+                           "jaxlib==0.10.2", "brax==0.14.2", "flax==0.12.8", "warp-lang==1.20.1",
+                           "numpy==2.4.6"]
 
 
 class SetupError(Exception):
@@ -160,34 +179,35 @@ def extract_assets(pins):
     link.symlink_to(LIB_NAME)
 
 
-def venv_ok():
-    stamp = VENV / "bsp-requirements.txt"
-    return (VENV / "bin" / "python").exists() and stamp.is_file() and \
-        stamp.read_text() == "\n".join(VENV_REQUIREMENTS) + "\n"
+def venv_ok(venv, requirements):
+    stamp = venv / "bsp-requirements.txt"
+    return (venv / "bin" / "python").exists() and stamp.is_file() and \
+        stamp.read_text() == "\n".join(requirements) + "\n"
 
 
-def make_venv():
-    if venv_ok():
+def make_venv(venv, requirements, what):
+    if venv_ok(venv, requirements):
         return False
-    if VENV.exists():
-        shutil.rmtree(VENV)
-    print(f"set-up: creating the Python reference venv {VENV} "
-          f"({', '.join(VENV_REQUIREMENTS)})", flush=True)
-    subprocess.run([sys.executable, "-m", "venv", str(VENV)], check=True)
-    proc = subprocess.run([str(VENV / "bin" / "python"), "-m", "pip", "install", "--quiet",
-                           "--disable-pip-version-check", *VENV_REQUIREMENTS], capture_output=True, text=True)
+    if venv.exists():
+        shutil.rmtree(venv)
+    print(f"set-up: creating {what} {venv} ({', '.join(requirements)})", flush=True)
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    proc = subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet",
+                           "--disable-pip-version-check", *requirements], capture_output=True, text=True)
     if proc.returncode != 0:
         tail = "\n".join((proc.stdout + proc.stderr).strip().splitlines()[-8:])
-        shutil.rmtree(VENV, ignore_errors=True)
-        raise SetupError(f"pip could not install {VENV_REQUIREMENTS} into {VENV}:\n{tail}\n"
+        shutil.rmtree(venv, ignore_errors=True)
+        raise SetupError(f"pip could not install {requirements} into {venv}:\n{tail}\n"
                          "fix: check that PyPI is reachable, then rerun")
-    (VENV / "bsp-requirements.txt").write_text("\n".join(VENV_REQUIREMENTS) + "\n")
+    (venv / "bsp-requirements.txt").write_text("\n".join(requirements) + "\n")
     return True
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--venv", action="store_true", help="also create the Python reference venv (.cache/venv)")
+    ap.add_argument("--playground-venv", action="store_true",
+                    help="also create Playground's reference venv (.cache/playground-venv)")
     args = ap.parse_args()
     try:
         pins = read_manifest()
@@ -198,7 +218,9 @@ def main():
                 raise SetupError("extracted files still fail verification after extraction")
             did = True
         if args.venv:
-            did = make_venv() or did
+            did = make_venv(VENV, VENV_REQUIREMENTS, "the Python reference venv") or did
+        if args.playground_venv:
+            did = make_venv(PLAYGROUND_VENV, PLAYGROUND_REQUIREMENTS, "Playground's reference venv") or did
         print("set-up: done" if did else "set-up: up to date, nothing to do", flush=True)
     except SetupError as e:
         print(f"set-up failed: {e}", file=sys.stderr)

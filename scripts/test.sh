@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # The README's second command: the whole test suite. Sets up what it needs by itself: the pinned MuJoCo library and
-# model files, the Python dm_control reference venv, and the reference traces the parity tests replay.
+# model files, the Python dm_control reference venv, and the reference traces the parity tests replay; the same for
+# MuJoCo Playground (its package on CPU JAX, and the reference data crates/env/tests/playground.rs compares with).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-python3 scripts/setup.py --venv
+python3 scripts/setup.py --venv --playground-venv
 .cache/venv/bin/python scripts/reference/dmc_reference.py all --out .cache/reference
+.cache/playground-venv/bin/python scripts/reference/playground_reference.py all --out .cache/playground-reference
 python3 -m unittest discover -s scripts/tests
 cargo fmt --all -- --check
 # Debian's chromium: the report's test opens the HTML page in it, headless (crates/lab/src/report.rs).

@@ -19,7 +19,9 @@ TRACES = os.path.join(ROOT, ".cache", "reference", "traces")
 
 class GymnasiumApi(unittest.TestCase):
     def test_every_task_is_registered_and_passes_the_env_checker(self):
-        self.assertEqual(len(bsp_gym.TASKS), 7)
+        # dm_control's seven and Playground's seven (`bsp/playground-walker-run-v0`, ...).
+        self.assertEqual(len(bsp_gym.TASKS), 14)
+        self.assertIn("playground-walker-run", bsp_gym.TASKS)
         for task in bsp_gym.TASKS:
             with self.subTest(task=task):
                 env = gym.make(f"bsp/{task}-v0")

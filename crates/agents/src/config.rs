@@ -680,7 +680,7 @@ pub fn refuse_required_unsets(
 
 /// The preset configuration of a task, if there is one (`configs/ppo/<task>.toml`).
 pub fn preset(task: &str) -> Option<&'static str> {
-    match task {
+    match bsp_env::preset_name(task) {
         "walker-stand" => Some(include_str!("../../../configs/ppo/walker-stand.toml")),
         "walker-walk" => Some(include_str!("../../../configs/ppo/walker-walk.toml")),
         "walker-run" => Some(include_str!("../../../configs/ppo/walker-run.toml")),

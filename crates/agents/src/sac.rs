@@ -204,7 +204,7 @@ pub const DDPG_NOISE: f64 = 0.1;
 
 /// The SAC preset of a task (`configs/sac/<task>.toml`).
 pub fn preset(task: &str) -> Option<&'static str> {
-    match task {
+    match bsp_env::preset_name(task) {
         "walker-stand" => Some(include_str!("../../../configs/sac/walker-stand.toml")),
         "walker-walk" => Some(include_str!("../../../configs/sac/walker-walk.toml")),
         "walker-run" => Some(include_str!("../../../configs/sac/walker-run.toml")),
@@ -215,7 +215,7 @@ pub fn preset(task: &str) -> Option<&'static str> {
 
 /// The DDPG preset of a task (`configs/ddpg/<task>.toml`; `bsp train --algo ddpg`).
 pub fn ddpg_preset(task: &str) -> Option<&'static str> {
-    match task {
+    match bsp_env::preset_name(task) {
         "walker-stand" => Some(include_str!("../../../configs/ddpg/walker-stand.toml")),
         _ => None,
     }

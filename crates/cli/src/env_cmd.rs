@@ -127,7 +127,7 @@ pub fn run(cmd: EnvCommand) -> Result<()> {
         EnvCommand::Record(args) => record(args)?,
         EnvCommand::List => {
             println!(
-                "{:<16} {:>4} {:>4}  observation parts",
+                "{:<25} {:>4} {:>4}  observation parts",
                 "task", "obs", "act"
             );
             for task in TaskId::ALL {
@@ -139,7 +139,7 @@ pub fn run(cmd: EnvCommand) -> Result<()> {
                     .map(|(n, k)| format!("{n}({k})"))
                     .collect();
                 println!(
-                    "{:<16} {:>4} {:>4}  {}",
+                    "{:<25} {:>4} {:>4}  {}",
                     task.name(),
                     s.obs_dim,
                     s.act_dim,

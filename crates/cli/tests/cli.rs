@@ -232,6 +232,7 @@ fn probe_derives_a_preset_on_every_task() {
         "humanoid-walk",
         "humanoid-run",
         "cheetah-run",
+        "playground-walker-run",
     ] {
         assert!(
             listed.contains(task),

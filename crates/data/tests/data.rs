@@ -180,6 +180,9 @@ fn dataset_round_trips_and_rejects_damage() {
 #[test]
 fn relabelled_rewards_equal_every_tasks_own_rewards_on_the_same_states() {
     use bsp_env::{Body, MAX_REWARD_INPUTS};
+    // Long enough for random actions to move Playground's cheetah forward (from this seed its first 120 steps
+    // earn the same reward throughout).
+    const STEPS: usize = 300;
     let dir = std::env::temp_dir().join(format!("bsp-data-relabel-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     for body in Body::ALL {
@@ -197,7 +200,7 @@ fn relabelled_rewards_equal_every_tasks_own_rewards_on_the_same_states() {
             let da = env.spec().act_dim;
             let mut ep = Episode::new(task, &r.obs, da);
             let mut direct: Vec<Vec<f64>> = vec![Vec::new(); others.len()];
-            for _ in 0..120 {
+            for _ in 0..STEPS {
                 let a: Vec<f64> = (0..da).map(|_| rng.uniform(-1.3, 1.3)).collect();
                 let t = env.step(&a).unwrap();
                 ep.push(&a, t.reward, &t.obs);
@@ -218,7 +221,7 @@ fn relabelled_rewards_equal_every_tasks_own_rewards_on_the_same_states() {
             );
             for (k, (other, _)) in others.iter().enumerate() {
                 let got = ep.relabel(*other).unwrap();
-                assert_eq!(got.len(), 120);
+                assert_eq!(got.len(), STEPS);
                 for (i, (g, d)) in got.iter().zip(&direct[k]).enumerate() {
                     assert_eq!(
                         g.to_bits(),

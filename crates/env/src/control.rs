@@ -177,10 +177,10 @@ impl ControlEnv {
             m.nv as usize,
         );
         let obs_dim = body.obs_dim();
-        let expected_obs = match body {
+        let expected_obs = match body.robot() {
             Body::Walker => 2 * (nbody - 1) + 1 + nv,
             Body::Humanoid => (nq - 7) + 1 + 12 + 3 + 3 + nv,
-            Body::Cheetah => (nq - 1) + nv,
+            _ => (nq - 1) + nv,
         };
         if obs_dim != expected_obs || nu != body.act_dim() {
             return Err(EnvError::ModelMismatch {
@@ -213,7 +213,7 @@ impl ControlEnv {
         };
         Ok(Self {
             task: task.build(&model)?,
-            physics: Physics::new(model, body.n_sub_steps()),
+            physics: Physics::new(model, body.n_sub_steps(), body.suite()),
             random: RandomState::new(seed),
             spec,
             step_count: 0,

@@ -19,5 +19,5 @@ pub use error::EnvError;
 /// The MuJoCo model type, re-exported so callers that share models need not depend on mujoco-rs.
 pub use mujoco_rs::prelude::MjModel;
 pub use physics::{Physics, load_model, model_dir};
-pub use task::{Body, MAX_REWARD_INPUTS, Task, TaskId};
+pub use task::{Body, MAX_REWARD_INPUTS, Suite, Task, TaskId, preset_name};
 pub use vector::{VecEnv, VecStep};

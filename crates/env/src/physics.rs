@@ -4,7 +4,7 @@
 //! owns its `MjData`. Warnings that MuJoCo raises during a step (which make it silently reset the data) become
 //! [`EnvError::Physics`], as dm_control's `check_invalid_state` turns them into `PhysicsError`.
 use crate::error::EnvError;
-use crate::task::Body;
+use crate::task::{Body, Suite};
 use mujoco_rs::mujoco_c::{mjtState, mjtWarning};
 use mujoco_rs::prelude::{MjData, MjLogMessage, MjModel, MjtLogLevel, MjtObjBase, set_log_handler};
 use std::path::{Path, PathBuf};
@@ -55,10 +55,14 @@ pub fn load_model(body: Body, dir: &Path) -> Result<Arc<MjModel>, EnvError> {
     if !path.is_file() {
         return Err(EnvError::MissingModel { path });
     }
-    let model = MjModel::from_xml(&path).map_err(|e| EnvError::ModelLoad {
+    let mut model = MjModel::from_xml(&path).map_err(|e| EnvError::ModelLoad {
         path: path.clone(),
         reason: e.to_string(),
     })?;
+    if let Some(dt) = body.timestep() {
+        // SAFETY: a plain f64 option of a model no data or thread uses yet.
+        unsafe { model.ffi_mut().opt.timestep = dt };
+    }
     Ok(Arc::new(model))
 }
 
@@ -87,14 +91,17 @@ pub(crate) fn element_id(
 pub struct Physics {
     data: MjData<Arc<MjModel>>,
     n_sub_steps: usize,
+    /// Whose stepping order a control step follows (see [`Physics::step`]).
+    order: Suite,
 }
 
 impl Physics {
-    pub fn new(model: Arc<MjModel>, n_sub_steps: usize) -> Self {
+    pub fn new(model: Arc<MjModel>, n_sub_steps: usize, order: Suite) -> Self {
         assert!(n_sub_steps >= 1, "n_sub_steps must be at least 1");
         Self {
             data: MjData::new(model),
             n_sub_steps,
+            order,
         }
     }
 
@@ -156,22 +163,34 @@ impl Physics {
         self.checked(|d| d.forward())
     }
 
-    /// Sets the controls to `ctrl` and advances one control step in dm_control's order: `mj_step2`,
+    /// Sets the controls to `ctrl` and advances one control step. dm_control's order: `mj_step2`,
     /// `mj_step` x (n - 1), `mj_step1`, so positions, velocities and sensors are current for the new state.
+    /// Playground's (`mjx_env.step`: `mjx.step` x n, each a forward pass then the integration): `mj_step` x n, so
+    /// velocities are the new state's while positions (`xpos`, `xmat`) and sensors are those the last substep's
+    /// forward pass computed, one substep old, which is what Playground's observations and rewards read.
     pub fn step(&mut self, ctrl: &[f64]) -> Result<(), EnvError> {
         self.data.ctrl_mut().copy_from_slice(ctrl);
         self.advance(self.n_sub_steps)
     }
 
-    /// `n` physics steps with the current controls in dm_control's legacy order (`Physics.step(nstep=n)`:
-    /// `mj_step2`, `mj_step` x (n - 1), `mj_step1`), failing on a MuJoCo warning: a task's settling steps at reset.
+    /// `n` physics steps with the current controls in this physics' order (dm_control's legacy
+    /// `Physics.step(nstep=n)`: `mj_step2`, `mj_step` x (n - 1), `mj_step1`; Playground's: `mj_step` x n), failing
+    /// on a MuJoCo warning: a control step, or a task's settling steps at reset.
     pub fn advance(&mut self, n: usize) -> Result<(), EnvError> {
-        self.checked(|d| {
-            d.step2();
-            for _ in 1..n {
-                d.step();
+        let order = self.order;
+        self.checked(|d| match order {
+            Suite::DmControl => {
+                d.step2();
+                for _ in 1..n {
+                    d.step();
+                }
+                d.step1();
             }
-            d.step1();
+            Suite::Playground => {
+                for _ in 0..n {
+                    d.step();
+                }
+            }
         })
     }
 
@@ -212,7 +231,8 @@ impl Physics {
 
     /// Puts back a [`Physics::state`] and recomputes what the last step's `mj_step1` left in the data (positions,
     /// velocities, sensors: functions of the state alone), so the next [`Physics::step`] gives the same bits as it
-    /// would have on the original.
+    /// would have on the original. (In Playground's order the next step starts with a whole `mj_step`, which
+    /// recomputes all of that from the state itself.)
     pub fn restore(&mut self, state: &[f64]) -> Result<(), EnvError> {
         let want = self
             .model()

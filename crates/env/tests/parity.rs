@@ -22,7 +22,7 @@ fn reference_dir() -> PathBuf {
 fn every_task_replays_dm_control_traces_within_1e9() {
     let dir = reference_dir().join("traces");
     let mut seen = Vec::new();
-    for task in TaskId::ALL {
+    for task in TaskId::DM_CONTROL {
         for range in ["in", "out"] {
             let path = dir.join(format!("{task}-{range}.jsonl"));
             let r = replay(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
@@ -124,7 +124,7 @@ fn a_trace_without_its_seed_replays_from_the_injected_state() {
     let dir = reference_dir().join("traces");
     let tmp = std::env::temp_dir().join(format!("bsp-parity-noseed-{}", std::process::id()));
     std::fs::create_dir_all(&tmp).unwrap();
-    for task in TaskId::ALL {
+    for task in TaskId::DM_CONTROL {
         let text = std::fs::read_to_string(dir.join(format!("{task}-in.jsonl"))).unwrap();
         let (first, rest) = text.split_once('\n').unwrap();
         let mut header: serde_json::Value = serde_json::from_str(first).unwrap();

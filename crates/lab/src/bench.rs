@@ -680,17 +680,28 @@ fn bench_env(args: EnvBenchArgs) -> Result<()> {
         );
     }
     let bodies = if args.body.is_empty() {
-        Body::ALL.to_vec()
+        Body::DM_CONTROL.to_vec()
     } else {
         args.body.clone()
     };
+    if let Some(b) = bodies
+        .iter()
+        .find(|b| b.suite() != bsp_env::Suite::DmControl)
+        && args.vs_dm_control
+    {
+        bail!(
+            "--vs-dm-control times dm_control's own tasks; {b} is MuJoCo Playground's body, which dm_control \
+             does not have: leave out --vs-dm-control, or bench one of {}",
+            Body::DM_CONTROL.map(|b| b.name()).join(", ")
+        );
+    }
     let mut results = Vec::new();
     for body in bodies {
         // A moving task (walk) where the body has one; the cheetah has run only.
         let tasks = body.tasks();
         let task = tasks[1.min(tasks.len() - 1)];
         let model = load_model(body, &model_dir())?;
-        let steps = if body == Body::Humanoid {
+        let steps = if body.robot() == Body::Humanoid {
             args.steps / 2
         } else {
             args.steps

@@ -14,7 +14,7 @@ use std::path::Path;
 
 /// The preset of a task (`configs/finetune/<task>.toml`).
 pub fn preset(task: &str) -> Option<&'static str> {
-    match task {
+    match bsp_env::preset_name(task) {
         "walker-stand" => Some(include_str!("../../../configs/finetune/walker-stand.toml")),
         "walker-walk" => Some(include_str!("../../../configs/finetune/walker-walk.toml")),
         "walker-run" => Some(include_str!("../../../configs/finetune/walker-run.toml")),
@@ -24,7 +24,7 @@ pub fn preset(task: &str) -> Option<&'static str> {
 
 /// The SAC fine-tuning preset of a task (`configs/finetune/sac/<task>.toml`): SAC with the frozen DPT actor.
 pub fn sac_preset(task: &str) -> Option<&'static str> {
-    match task {
+    match bsp_env::preset_name(task) {
         "walker-stand" => Some(include_str!(
             "../../../configs/finetune/sac/walker-stand.toml"
         )),
@@ -47,7 +47,7 @@ pub fn sac_preset(task: &str) -> Option<&'static str> {
 /// The DDPG fine-tuning preset of a task (`configs/finetune/ddpg/<task>.toml`): spec 5.2's DDPG with the frozen DPT
 /// actor of the SAC preset.
 pub fn ddpg_preset(task: &str) -> Option<&'static str> {
-    match task {
+    match bsp_env::preset_name(task) {
         "walker-stand" => Some(include_str!(
             "../../../configs/finetune/ddpg/walker-stand.toml"
         )),

@@ -180,7 +180,7 @@ pub fn model_dims(size: usize) -> Option<Dims> {
 
 /// The TD-MPC2 preset of a task (`configs/tdmpc2/<task>.toml`).
 pub fn preset(task: &str) -> Option<&'static str> {
-    match task {
+    match bsp_env::preset_name(task) {
         "walker-stand" => Some(include_str!("../../../../configs/tdmpc2/walker-stand.toml")),
         "walker-walk" => Some(include_str!("../../../../configs/tdmpc2/walker-walk.toml")),
         "walker-run" => Some(include_str!("../../../../configs/tdmpc2/walker-run.toml")),

@@ -3,7 +3,7 @@ use super::randomize_limited_and_rotational_joints;
 use crate::error::EnvError;
 use crate::physics::{Physics, element_id};
 use crate::rewards::{DEFAULT_VALUE_AT_MARGIN, Sigmoid, numpy_sum, tolerance};
-use crate::task::{Task, TaskId};
+use crate::task::{Suite, Task, TaskId};
 use bsp_core::rng::RandomState;
 use mujoco_rs::prelude::{MjModel, MjtObjBase};
 
@@ -113,12 +113,16 @@ impl Task for Humanoid {
         self.id
     }
 
-    /// Resamples until the initial configuration has no contacts, as dm_control does.
+    /// Resamples until the initial configuration has no contacts, as dm_control does. Playground's humanoid starts
+    /// every episode in the model's default pose (`qpos0`, standing), drawing nothing.
     fn initialize_episode(
         &mut self,
         physics: &mut Physics,
         random: &mut RandomState,
     ) -> Result<(), EnvError> {
+        if self.id.body().suite() == Suite::Playground {
+            return Ok(());
+        }
         loop {
             randomize_limited_and_rotational_joints(physics, random)?;
             physics.forward()?;

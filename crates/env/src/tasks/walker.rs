@@ -3,7 +3,7 @@ use super::randomize_limited_and_rotational_joints;
 use crate::error::EnvError;
 use crate::physics::{Physics, element_id};
 use crate::rewards::{DEFAULT_VALUE_AT_MARGIN, Sigmoid, tolerance};
-use crate::task::{Task, TaskId};
+use crate::task::{Suite, Task, TaskId};
 use bsp_core::rng::RandomState;
 use mujoco_rs::prelude::{MjModel, MjtObjBase};
 
@@ -13,10 +13,13 @@ pub struct Walker {
     id: TaskId,
     torso: usize,
     subtreelinvel_adr: usize,
+    /// Playground's walker observes the torso's upright component (`xmat[torso, 2, 2]`) as its `height`.
+    upright_as_height: bool,
 }
 
 impl Walker {
-    /// orientations: `xmat[1:, (xx, xz)]` of the 7 bodies; height: torso z; velocity: qvel.
+    /// orientations: `xmat[1:, (xx, xz)]` of the 7 bodies; height: torso z (Playground: the torso's `xmat zz`);
+    /// velocity: qvel.
     pub const OBS_PARTS: &'static [(&'static str, usize)] =
         &[("orientations", 14), ("height", 1), ("velocity", 9)];
 
@@ -32,6 +35,7 @@ impl Walker {
             id,
             torso,
             subtreelinvel_adr: model.sensor_adr()[sensor] as usize,
+            upright_as_height: id.body().suite() == Suite::Playground,
         })
     }
 
@@ -76,6 +80,8 @@ impl Task for Walker {
         self.id
     }
 
+    /// dm_control's randomisation. Playground's draws the same (root pitch uniform in [-pi, pi], the six leg joints
+    /// uniform in their ranges, root position 0) from JAX's RNG; here from the environment's stream.
     fn initialize_episode(
         &mut self,
         physics: &mut Physics,
@@ -92,7 +98,11 @@ impl Task for Walker {
             out[2 * i + 1] = m[2];
         }
         let k = 2 * (xmat.len() - 1);
-        out[k] = self.torso_height(physics);
+        out[k] = if self.upright_as_height {
+            xmat[self.torso][8]
+        } else {
+            self.torso_height(physics)
+        };
         out[k + 1..].copy_from_slice(d.qvel());
     }
 

@@ -601,7 +601,7 @@ pub fn resolve(
 
 /// The preset of a body (`configs/pretrain/<body>.toml`).
 pub fn preset(body: &str) -> Option<&'static str> {
-    match body {
+    match bsp_env::preset_name(body) {
         "walker" => Some(include_str!("../../../../configs/pretrain/walker.toml")),
         "humanoid" => Some(include_str!("../../../../configs/pretrain/humanoid.toml")),
         "cheetah" => Some(include_str!("../../../../configs/pretrain/cheetah.toml")),
