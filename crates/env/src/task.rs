@@ -298,20 +298,6 @@ impl TaskId {
         }
     }
 
-    /// The task's name in the other suite's registry: `walker-run` <-> `playground-walker-run`.
-    pub fn in_suite(self, suite: Suite) -> TaskId {
-        let twin = self.twin();
-        match suite {
-            Suite::DmControl => twin,
-            Suite::Playground => {
-                TaskId::PLAYGROUND[TaskId::DM_CONTROL
-                    .iter()
-                    .position(|&t| t == twin)
-                    .expect("a twin")]
-            }
-        }
-    }
-
     /// dm_control's task name within the domain (`stand`, `walk`, `run`).
     pub fn dm_task(self) -> &'static str {
         self.twin()
