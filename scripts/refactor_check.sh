@@ -145,6 +145,14 @@ def content(p, side):
         header = json.loads(data[8:8 + n])
         return json.dumps(header, sort_keys=True).encode() + data[8 + n:]
     data = data.replace(str(side).encode(), b"<RUN>")
+    if p.name == "checksums.json":
+        # A checkpoint's manifest: the CRC-32 of a burn safetensors file follows its header's hash order (above),
+        # so those are compared by size only; every other file's CRC-32 exactly.
+        m = json.loads(data)
+        for f in m["files"]:
+            if f["path"].endswith(".safetensors"):
+                f.pop("crc32")
+        return json.dumps(m, sort_keys=True).encode()
     if p.name == "metrics.jsonl":
         lines = [json.loads(l) for l in data.decode().splitlines() if l.strip()]
         def strip(v):
@@ -159,9 +167,13 @@ files = sorted({p.relative_to(base) for p in base.rglob("*") if p.is_file()}
 # included, so they differ from run to run wherever the metrics' wall-clock fields do.
 files = sorted(f for f in files if not (f.parts[-2:-1] == ("tb",) and f.name.startswith("events.out.tfevents")))
 bad = []
+manifests = 0
 for rel in files:
     a, b = base / rel, new / rel
-    if not a.exists() or not b.exists():
+    if rel.name == "checksums.json" and b.exists() and not a.exists():
+        # Issue 41 item 7: a revision before it writes no checkpoint manifests; new files, declared.
+        manifests += 1
+    elif not a.exists() or not b.exists():
         bad.append(f"{rel}: only in {'new' if b.exists() else 'base'}")
     elif content(a, base) != content(b, new):
         bad.append(f"{rel}: differs")
@@ -173,6 +185,8 @@ for res in sorted(p for p in root.iterdir() if p.is_dir() and (p / "summary.json
         if regenerated.read_bytes() != f.read_bytes():
             bad.append(f"results/{res.name}/{f.relative_to(res)}: changed by bsp report")
 print(f"refactor check: {len(files)} files compared, {len(bad)} differ")
+if manifests:
+    print(f"  (declared: {manifests} checkpoint checksums.json files only in the working tree, issue 41's manifests)")
 for line in bad:
     print("  " + line)
 sys.exit(1 if bad else 0)

@@ -577,7 +577,7 @@ fn run<A: Agent>(
             out.display()
         )));
     }
-    let latest = latest_checkpoint(out)?;
+    let mut latest = latest_checkpoint(out)?;
     let mut note = None;
     if opts.resume {
         match &recorded {
@@ -600,6 +600,12 @@ fn run<A: Agent>(
                 "no checkpoint yet (the run ended before its first one): starting it again in place".to_string(),
             );
         }
+        // A damaged newest checkpoint (its checksums fail) gives way to the older kept one, with a warning.
+        let (intact, warnings) = bsp_core::rundir::newest_intact(&out.join("checkpoints"), STEP)?;
+        if !warnings.is_empty() {
+            note = Some(format!("warning: {}", warnings.join("; ")));
+        }
+        latest = intact;
     } else if bsp_core::rundir::holds_files(out)? {
         if let Some(l) = &latest {
             return Err(AgentError::RunDir(format!(

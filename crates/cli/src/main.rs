@@ -26,7 +26,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Random-policy rollouts of every task, printing returns and speed (the current main job).
+    /// Random-policy rollouts of every task, printing returns and speed (a smoke check of the environments).
     Rollout(rollout::RolloutArgs),
     /// Inspect and check the environments.
     #[command(subcommand)]
@@ -38,9 +38,10 @@ enum Command {
     Probe(probe_cmd::ProbeArgs),
     /// Stage 1: reward-free curiosity pretraining of the DPT on a body.
     Pretrain(pretrain_cmd::PretrainArgs),
-    /// Stage 2: fine-tune the DPT (pretrained or random init) as the actor backbone with PPO on a task.
+    /// Stage 2 on a task with PPO, SAC or DDPG, reusing a pretraining run (or a random-init DPT): backbone,
+    /// features, body model, data.
     Finetune(train_cmd::FinetuneArgs),
-    /// Train an agent on a task (PPO; MLP or DPT actor).
+    /// Train an agent on a task from scratch: PPO, SAC, DDPG or TD-MPC2.
     Train(train_cmd::TrainArgs),
     /// Run a committed experiment (seeds in parallel, resumable) and write results/NAME/.
     Experiment(experiment::ExperimentArgs),

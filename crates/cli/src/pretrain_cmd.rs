@@ -112,8 +112,11 @@ pub fn run(args: PretrainArgs) -> Result<()> {
     bar.set_prefix(label);
     let start = std::time::Instant::now();
     let dpt = bsp_pipeline::pretrain::run(cfg, &out, resume, |e| match e {
-        Event::Start { round } => {
+        Event::Start { round, note } => {
             bar.set_position(round as u64);
+            if let Some(n) = note {
+                eprintln!("{}: {n}", out.display());
+            }
             if log && round > 0 {
                 println!("resuming after round {round}");
             }

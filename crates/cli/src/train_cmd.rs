@@ -164,18 +164,17 @@ pub fn run(args: TrainArgs) -> Result<()> {
         args.algo,
         &args.sets,
     )?);
-    let (preset, label) = match args.algo {
-        Algo::Ppo => (bsp_agents::config::preset(&task), "ppo"),
-        Algo::Sac => (bsp_agents::sac::preset(&task), "sac"),
-        Algo::Ddpg => (bsp_agents::sac::ddpg_preset(&task), "ddpg"),
-        Algo::Tdmpc2 => (bsp_agents::tdmpc2::preset(&task), "tdmpc2"),
+    let (preset_of, label): (fn(&str) -> Option<&'static str>, _) = match args.algo {
+        Algo::Ppo => (bsp_agents::config::preset, "ppo"),
+        Algo::Sac => (bsp_agents::sac::preset, "sac"),
+        Algo::Ddpg => (bsp_agents::sac::ddpg_preset, "ddpg"),
+        Algo::Tdmpc2 => (bsp_agents::tdmpc2::preset, "tdmpc2"),
     };
-    let presets = match args.algo {
-        Algo::Ddpg => "walker-stand",
-        _ => "walker-stand, walker-walk, walker-run",
-    };
-    let text = bsp_pipeline::config_text(args.config.as_deref(), preset, || {
-        format!("no {label} preset for task {task:?} (presets: {presets}); pass --config FILE")
+    let text = bsp_pipeline::config_text(args.config.as_deref(), preset_of(&task), || {
+        format!(
+            "no {label} preset for task {task:?} (presets: {}); pass --config FILE",
+            bsp_pipeline::tasks_with(preset_of)
+        )
     })?;
     let cfg = match args.algo {
         Algo::Ppo => Cfg::Ppo(RunConfig::parse(&text, &sets)?),
@@ -193,6 +192,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
 /// `env.task` (a run of the configuration it names, not of the default task); else walker-stand.
 fn task_or_config(task: Option<&str>, config: Option<&std::path::Path>) -> Result<String> {
     if let Some(t) = task {
+        // An unknown task is named as such, with the list of tasks (not as a missing preset).
+        t.parse::<bsp_env::TaskId>()?;
         return Ok(t.to_string());
     }
     let Some(path) = config else {

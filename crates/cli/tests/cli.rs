@@ -73,13 +73,69 @@ fn env_replay_passes_a_dm_control_trace_and_fails_a_tampered_one() {
 
 #[test]
 fn unknown_task_is_a_clear_error() {
-    let out = bsp(&["env", "reset", "--task", "walker-fly"]);
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let out_dir = std::env::temp_dir().join(format!("bsp-cli-unknown-task-{}", std::process::id()));
+    let out = out_dir.to_str().unwrap();
+    // Issue 41 item 4: every command that takes --task names an unknown one as such, not as a missing preset.
+    for args in [
+        vec!["env", "reset", "--task", "walker-fly"],
+        vec!["train", "--task", "walker-fly", "--out", out],
+        vec![
+            "train",
+            "--algo",
+            "sac",
+            "--task",
+            "walker-fly",
+            "--out",
+            out,
+        ],
+        vec![
+            "finetune",
+            "--task",
+            "walker-fly",
+            "--init",
+            "random",
+            "--out",
+            out,
+        ],
+        vec![
+            "finetune",
+            "--algo",
+            "sac",
+            "--task",
+            "walker-fly",
+            "--init",
+            "random",
+            "--out",
+            out,
+        ],
+    ] {
+        let o = bsp(&args);
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains("unknown task `walker-fly`")
+                && err.contains("humanoid-stand")
+                && !err.contains("preset"),
+            "{args:?}: {err}"
+        );
+    }
+    // A known task without a preset lists the tasks that have one.
+    let o = bsp(&[
+        "train",
+        "--algo",
+        "ddpg",
+        "--task",
+        "walker-run",
+        "--out",
+        out,
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
     assert!(
-        err.contains("unknown task `walker-fly`") && err.contains("humanoid-stand"),
+        err.contains("no ddpg preset for task \"walker-run\" (presets: walker-stand")
+            && err.contains("--config FILE"),
         "{err}"
     );
+    assert!(!out_dir.exists());
 }
 
 #[test]
@@ -355,6 +411,52 @@ fn bench_env_reports_every_figure_as_json() {
         "env_steps_per_sec",
         "vec_n_threads_steps_per_sec",
         "ratio_vs_dm_control",
+    ] {
+        assert!(r[key].as_f64().unwrap() > 0.0, "{key}: {r}");
+    }
+}
+
+/// Issue 40 item 3: `bench env --vs-playground` times bsp's Playground task, its dm_control twin and Playground's
+/// own env (the venv `bash scripts/test.sh` makes) side by side; a dm_control body is refused by name.
+#[test]
+fn bench_env_vs_playground_times_all_three_and_refuses_a_dm_control_body() {
+    let o = bsp(&["bench", "env", "--vs-playground", "--body", "walker"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("walker is dm_control's") && err.contains("playground-walker"),
+        "{err}"
+    );
+    let out = bsp(&[
+        "bench",
+        "env",
+        "--vs-playground",
+        "--json",
+        "--steps",
+        "1000",
+        "--rounds",
+        "1",
+        "--envs",
+        "2",
+        "--body",
+        "playground-cheetah",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let r = &v["results"][0];
+    assert_eq!(r["task"], "playground-cheetah-run");
+    assert_eq!(r["twin"], "cheetah-run");
+    for key in [
+        "bsp_env_steps_per_sec",
+        "twin_env_steps_per_sec",
+        "playground_batch1_steps_per_sec",
+        "bsp_vec_steps_per_sec",
+        "playground_batch_steps_per_sec",
+        "ratio_batch",
     ] {
         assert!(r[key].as_f64().unwrap() > 0.0, "{key}: {r}");
     }

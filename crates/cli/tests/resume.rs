@@ -538,3 +538,164 @@ fn pretrain_resumes_bit_identically_after_kills() {
     );
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// The kept checkpoints `prefix*` of run `dir`, oldest first.
+fn kept(dir: &Path, prefix: &str) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir.join("checkpoints"))
+        .map(|it| {
+            it.flatten()
+                .map(|e| e.path())
+                .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with(prefix))
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+/// Starts `args` and stops it with SIGTERM once it keeps two checkpoints `prefix*` (it checkpoints and exits 130).
+fn stop_after_two(args: &[String], dir: &Path, prefix: &str) {
+    let mut child = spawn(args);
+    while kept(dir, prefix).len() < 2 {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "{args:?} ended before its second checkpoint"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let pid = child.id().to_string();
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    assert_eq!(child.wait().unwrap().code(), Some(130));
+    assert_eq!(kept(dir, prefix).len(), 2);
+}
+
+/// Overwrites 64 bytes in the middle of `path` with 0xFF (a NaN in any float tensor there).
+fn flip_block(path: &Path) {
+    let mut bytes = std::fs::read(path).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid..mid + 64].fill(0xFF);
+    std::fs::write(path, bytes).unwrap();
+}
+
+/// The largest file under `dir` (the weights or the buffer: what a flipped block most likely hits).
+fn largest_file(dir: &Path) -> PathBuf {
+    let mut best = (0, PathBuf::new());
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                let n = e.metadata().unwrap().len();
+                if n > best.0 && !p.ends_with("checksums.json") {
+                    best = (n, p);
+                }
+            }
+        }
+    }
+    best.1
+}
+
+/// Issue 41 item 7: a flipped block in the newest checkpoint is told apart from a diverged run by its checksums;
+/// `--resume` warns, naming the damaged file, resumes from the older kept checkpoint and ends bit-identical to the
+/// uninterrupted run (`bsp train` and `bsp pretrain`); with every kept checkpoint damaged it refuses, naming them.
+#[test]
+fn a_damaged_checkpoint_is_named_and_resume_falls_back_to_the_older_one() {
+    let root = tmp("damaged");
+    let fresh = |d: &Path| {
+        with_sets(
+            strings(&[
+                "train",
+                "--task",
+                "walker-stand",
+                "--log",
+                "--checkpoint-every",
+                "0",
+                "--out",
+                d.to_str().unwrap(),
+            ]),
+            &PPO_SMALL,
+        )
+    };
+    let resume = |d: &Path, kind: &str| {
+        Command::new(exe())
+            .args([kind, "--resume", d.to_str().unwrap(), "--log"])
+            .output()
+            .unwrap()
+    };
+    let (a, b, c) = (root.join("a"), root.join("b"), root.join("c"));
+    finish(&fresh(&a));
+    stop_after_two(&fresh(&b), &b, "step-");
+    let newest = kept(&b, "step-").pop().unwrap();
+    let weights = newest.join("model.safetensors");
+    flip_block(&weights);
+    let o = resume(&b, "train");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains("is damaged")
+            && err.contains(&weights.display().to_string())
+            && err.contains("older kept checkpoint")
+            && !err.contains("diverged"),
+        "{err}"
+    );
+    same_run(&a, &b);
+    // Both kept checkpoints damaged: refused as damage, each named.
+    stop_after_two(&fresh(&c), &c, "step-");
+    let both = kept(&c, "step-");
+    for k in &both {
+        flip_block(&k.join("model.safetensors"));
+    }
+    let o = resume(&c, "train");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("every kept checkpoint is damaged")
+            && both.iter().all(|k| err.contains(&k.display().to_string()))
+            && !err.contains("diverged"),
+        "{err}"
+    );
+    // bsp pretrain: its round checkpoints, the file `latest` names damaged.
+    let (pa, pb) = (root.join("pa"), root.join("pb"));
+    let fresh_pre = |d: &Path| {
+        with_sets(
+            strings(&[
+                "pretrain",
+                "--body",
+                "walker",
+                "--log",
+                "--out",
+                d.to_str().unwrap(),
+            ]),
+            &PRETRAIN_SMALL,
+        )
+    };
+    finish(&fresh_pre(&pa));
+    stop_after_two(&fresh_pre(&pb), &pb, "round-");
+    let newest = kept(&pb, "round-").pop().unwrap();
+    let hit = largest_file(&newest);
+    flip_block(&hit);
+    let o = resume(&pb, "pretrain");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains("is damaged") && err.contains(&hit.display().to_string()),
+        "{err}"
+    );
+    assert_eq!(
+        metrics(&pa.join("metrics.jsonl")),
+        metrics(&pb.join("metrics.jsonl"))
+    );
+    same_tensors(
+        &pa.join("dpt/model.safetensors"),
+        &pb.join("dpt/model.safetensors"),
+    );
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -216,6 +216,7 @@ pub fn write_checkpoint<E: From<CoreError>>(
     };
     remove(&tmp)?;
     write(&tmp)?;
+    write_checksums(&tmp)?;
     remove(&dest)?;
     std::fs::rename(&tmp, &dest).map_err(|e| file_err(&dest, e))?;
     let all = checkpoints(ckpts, prefix)?;
@@ -223,6 +224,191 @@ pub fn write_checkpoint<E: From<CoreError>>(
         remove(old)?;
     }
     Ok(())
+}
+
+/// The checksum manifest of every checkpoint [`write_checkpoint`] writes: each file's size and CRC-32, computed
+/// from the bytes on disk once the checkpoint is complete, so that damage afterwards (a flipped block, a cut file)
+/// is told apart from a diverged run's weights and a resume can fall back to an older kept checkpoint.
+pub const CHECKSUMS: &str = "checksums.json";
+
+#[derive(serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Checksums {
+    format: u32,
+    files: Vec<FileSum>,
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FileSum {
+    /// Relative to the checkpoint directory, `/`-separated.
+    path: String,
+    bytes: u64,
+    crc32: String,
+}
+
+/// CRC-32 (IEEE 802.3, the zlib/PNG polynomial), table-driven.
+pub fn crc32(bytes: &[u8]) -> u32 {
+    static TABLE: OnceLock<[u32; 256]> = OnceLock::new();
+    let table = TABLE.get_or_init(|| {
+        let mut t = [0u32; 256];
+        for (i, e) in t.iter_mut().enumerate() {
+            let mut c = i as u32;
+            for _ in 0..8 {
+                c = if c & 1 == 1 {
+                    0xEDB8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
+            }
+            *e = c;
+        }
+        t
+    });
+    !bytes.iter().fold(!0u32, |c, &b| {
+        table[((c ^ b as u32) & 0xFF) as usize] ^ (c >> 8)
+    })
+}
+
+/// Every file under `dir` (recursively, the manifest aside) as (relative `/`-separated name, path), sorted.
+fn files_under(dir: &Path) -> Result<Vec<(String, PathBuf)>, CoreError> {
+    let mut out = Vec::new();
+    let mut stack = vec![(String::new(), dir.to_path_buf())];
+    while let Some((rel, d)) = stack.pop() {
+        for e in std::fs::read_dir(&d).map_err(|e| file_err(&d, e))? {
+            let e = e.map_err(|e| file_err(&d, e))?;
+            let name = e.file_name().to_string_lossy().into_owned();
+            let r = if rel.is_empty() {
+                name
+            } else {
+                format!("{rel}/{name}")
+            };
+            let path = e.path();
+            if path.is_dir() {
+                stack.push((r, path));
+            } else if r != CHECKSUMS {
+                out.push((r, path));
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// Writes `dir`'s checksum manifest ([`CHECKSUMS`]) over the files it holds now.
+pub fn write_checksums(dir: &Path) -> Result<(), CoreError> {
+    let mut files = Vec::new();
+    for (rel, path) in files_under(dir)? {
+        let bytes = std::fs::read(&path).map_err(|e| file_err(&path, e))?;
+        files.push(FileSum {
+            path: rel,
+            bytes: bytes.len() as u64,
+            crc32: format!("{:08x}", crc32(&bytes)),
+        });
+    }
+    let m = dir.join(CHECKSUMS);
+    let text = serde_json::to_string_pretty(&Checksums { format: 1, files }).expect("serialises");
+    write_atomic(&m, format!("{text}\n").as_bytes()).map_err(|e| file_err(&m, e))
+}
+
+/// What [`verify_checksums`] found.
+#[derive(Debug, PartialEq)]
+pub enum Integrity {
+    /// Every listed file is there with its size and CRC-32.
+    Intact,
+    /// No manifest: a checkpoint written before checksums existed, taken as it is.
+    Unlisted,
+    /// The first damaged file and how.
+    Damaged { file: PathBuf, reason: String },
+}
+
+/// Checks checkpoint `dir` against its manifest.
+pub fn verify_checksums(dir: &Path) -> Integrity {
+    let m = dir.join(CHECKSUMS);
+    let text = match std::fs::read_to_string(&m) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Integrity::Unlisted,
+        Err(e) => {
+            return Integrity::Damaged {
+                file: m,
+                reason: format!("cannot read the checksum manifest: {e}"),
+            };
+        }
+    };
+    let sums: Checksums = match serde_json::from_str(&text) {
+        Ok(s) => s,
+        Err(e) => {
+            return Integrity::Damaged {
+                file: m,
+                reason: format!("the checksum manifest is corrupt ({e})"),
+            };
+        }
+    };
+    for f in &sums.files {
+        let path = f.path.split('/').fold(dir.to_path_buf(), |p, c| p.join(c));
+        let damaged = |reason: String| Integrity::Damaged {
+            file: path.clone(),
+            reason,
+        };
+        let bytes = match std::fs::read(&path) {
+            Ok(b) => b,
+            Err(e) => return damaged(format!("cannot read it ({e})")),
+        };
+        if bytes.len() as u64 != f.bytes {
+            return damaged(format!(
+                "holds {} bytes where the checkpoint wrote {} (cut off or overwritten)",
+                bytes.len(),
+                f.bytes
+            ));
+        }
+        let crc = format!("{:08x}", crc32(&bytes));
+        if crc != f.crc32 {
+            return damaged(format!(
+                "its CRC-32 is {crc} where the checkpoint wrote {} (the file was damaged on disk after it was \
+                 written)",
+                f.crc32
+            ));
+        }
+    }
+    Integrity::Intact
+}
+
+/// The newest checkpoint `prefix*` in `ckpts` whose files match their checksums, and a warning naming each newer
+/// one passed over as damaged. `Ok((None, _))` when there is none at all; an error when every kept one is damaged.
+pub fn newest_intact(
+    ckpts: &Path,
+    prefix: &str,
+) -> Result<(Option<PathBuf>, Vec<String>), CoreError> {
+    let mut warnings = Vec::new();
+    let all = checkpoints(ckpts, prefix)?;
+    for c in all.iter().rev() {
+        match verify_checksums(c) {
+            Integrity::Intact | Integrity::Unlisted => {
+                if !warnings.is_empty() {
+                    warnings.push(format!(
+                        "resuming from the older kept checkpoint {} instead",
+                        c.display()
+                    ));
+                }
+                return Ok((Some(c.clone()), warnings));
+            }
+            Integrity::Damaged { file, reason } => warnings.push(format!(
+                "checkpoint {} is damaged: {}: {reason}",
+                c.display(),
+                file.display()
+            )),
+        }
+    }
+    if all.is_empty() {
+        return Ok((None, warnings));
+    }
+    Err(file_err(
+        ckpts,
+        format!(
+            "every kept checkpoint is damaged, so the run cannot resume ({}); start it again in a new --out",
+            warnings.join("; ")
+        ),
+    ))
 }
 
 fn stop_flag() -> &'static Arc<AtomicBool> {
@@ -283,6 +469,62 @@ mod tests {
         assert!(d.join(MARKER).exists() && !d.join("metrics.jsonl").exists());
         drop(lock);
         claim(&d, "train").unwrap();
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn crc32_is_the_ieee_checksum() {
+        // The standard check value of CRC-32/IEEE.
+        assert_eq!(crc32(b"123456789"), 0xCBF4_3926);
+        assert_eq!(crc32(b""), 0);
+    }
+
+    /// Issue 41 item 7: damage is told from a good checkpoint, named, and the older kept one is chosen.
+    #[test]
+    fn a_damaged_checkpoint_is_named_and_the_older_one_chosen() {
+        let d = tmp("sums");
+        let write = |name: &str, body: &[u8]| {
+            write_checkpoint::<CoreError>(&d, name, "step-", 2, |t| {
+                std::fs::create_dir_all(t.join("buffer")).unwrap();
+                std::fs::write(t.join("model.safetensors"), body).unwrap();
+                std::fs::write(t.join("buffer/episodes.bin"), b"episodes").unwrap();
+                Ok(())
+            })
+            .unwrap()
+        };
+        write("step-0001", &[7u8; 4096]);
+        write("step-0002", &[9u8; 4096]);
+        let (old, new) = (d.join("step-0001"), d.join("step-0002"));
+        assert_eq!(verify_checksums(&new), Integrity::Intact);
+        assert_eq!(
+            newest_intact(&d, "step-").unwrap(),
+            (Some(new.clone()), vec![])
+        );
+        // A flipped block in the newest weights.
+        let mut bytes = std::fs::read(new.join("model.safetensors")).unwrap();
+        bytes[1024..1088].fill(0xFF);
+        std::fs::write(new.join("model.safetensors"), &bytes).unwrap();
+        match verify_checksums(&new) {
+            Integrity::Damaged { file, reason } => {
+                assert_eq!(file, new.join("model.safetensors"));
+                assert!(reason.contains("CRC-32"), "{reason}");
+            }
+            other => panic!("{other:?}"),
+        }
+        let (chosen, warnings) = newest_intact(&d, "step-").unwrap();
+        assert_eq!(chosen, Some(old.clone()));
+        assert!(warnings[0].contains("model.safetensors") && warnings[0].contains("damaged"));
+        assert!(warnings[1].contains("older kept checkpoint"));
+        // A cut file in a subdirectory of the older one: no intact checkpoint is left.
+        std::fs::write(old.join("buffer/episodes.bin"), b"epi").unwrap();
+        let err = newest_intact(&d, "step-").unwrap_err().to_string();
+        assert!(
+            err.contains("every kept checkpoint is damaged") && err.contains("episodes.bin"),
+            "{err}"
+        );
+        // A checkpoint written before checksums existed is taken as it is.
+        std::fs::remove_file(old.join(CHECKSUMS)).unwrap();
+        assert_eq!(verify_checksums(&old), Integrity::Unlisted);
         std::fs::remove_dir_all(&d).unwrap();
     }
 }

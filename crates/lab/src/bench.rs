@@ -421,9 +421,16 @@ pub struct EnvBenchArgs {
     /// Python of the dm_control reference venv.
     #[arg(long)]
     python: Option<PathBuf>,
-    /// Only these bodies (default: walker and humanoid).
+    /// Only these bodies (default: dm_control's walker, humanoid and cheetah; with --vs-playground, Playground's).
     #[arg(long, value_delimiter = ',')]
     body: Vec<Body>,
+    /// MuJoCo Playground's own env (MJX on JAX, CPU, jit-compiled and vmapped, float32) against bsp's Playground
+    /// tasks and their dm_control twins, one env and a batch of --envs, interleaved (issue 40).
+    #[arg(long, conflicts_with = "vs_dm_control")]
+    vs_playground: bool,
+    /// Python of Playground's venv (`python3 scripts/setup.py --playground-venv`).
+    #[arg(long)]
+    playground_python: Option<PathBuf>,
 }
 
 #[derive(serde::Serialize)]
@@ -447,6 +454,18 @@ struct BodyResult {
     ratio_vs_dm_control: Option<f64>,
 }
 
+/// What `bsp bench env --vs-playground` runs (crate::bench_playground).
+pub(crate) struct PlaygroundBench {
+    pub steps: usize,
+    pub rounds: usize,
+    pub envs: usize,
+    pub threads: usize,
+    pub seed: u32,
+    pub bodies: Vec<Body>,
+    pub python: Option<PathBuf>,
+    pub json: bool,
+}
+
 pub(crate) fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     let n = v.len();
@@ -457,7 +476,7 @@ pub(crate) fn median(mut v: Vec<f64>) -> f64 {
     }
 }
 
-fn workload_actions(nu: usize, steps: usize, seed: u32) -> Vec<f64> {
+pub(crate) fn workload_actions(nu: usize, steps: usize, seed: u32) -> Vec<f64> {
     let mut r = RandomState::new(seed);
     (0..steps * nu).map(|_| r.uniform(-1.0, 1.0)).collect()
 }
@@ -472,11 +491,11 @@ struct Workload {
 
 /// One measured party of an interleaved run: runs block `k` of the workload and returns the seconds it took by its
 /// own clock (`Some`), or `None` to be timed by the caller.
-type Stepper<'a> = Box<dyn FnMut(usize) -> Result<Option<f64>> + 'a>;
+pub(crate) type Stepper<'a> = Box<dyn FnMut(usize) -> Result<Option<f64>> + 'a>;
 
 /// Runs every stepper over the same blocks, one block each in turn (rotating who goes first), so that a machine
 /// whose speed drifts over seconds slows all of them alike. Returns the seconds each one took.
-fn interleaved(blocks: usize, steppers: &mut [Stepper<'_>]) -> Result<Vec<f64>> {
+pub(crate) fn interleaved(blocks: usize, steppers: &mut [Stepper<'_>]) -> Result<Vec<f64>> {
     let n = steppers.len();
     let mut total = vec![0.0; n];
     for k in 0..blocks {
@@ -492,9 +511,9 @@ fn interleaved(blocks: usize, steppers: &mut [Stepper<'_>]) -> Result<Vec<f64>> 
 /// Control steps per interleaved block of the single-env measurements. Long enough that switching between the
 /// Rust process and Python's (which evicts caches and moves threads) is a small part of each block; 100 steps cost
 /// the Rust side about a quarter of its speed here.
-const BLOCK: usize = 500;
+pub(crate) const BLOCK: usize = 500;
 /// Vector-env steps per interleaved block.
-const VEC_BLOCK: usize = 25;
+pub(crate) const VEC_BLOCK: usize = 25;
 
 /// Python dm_control stepping the same workload block by block on request (`dmc_reference.py serve`), timing each
 /// block itself so the pipe's latency is not counted.
@@ -669,6 +688,18 @@ fn bench_env(args: EnvBenchArgs) -> Result<()> {
     let threads = args
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    if args.vs_playground {
+        return crate::bench_playground::bench_vs_playground(&PlaygroundBench {
+            steps: args.steps,
+            rounds: args.rounds,
+            envs: args.envs,
+            threads,
+            seed: args.seed,
+            bodies: args.body.clone(),
+            python: args.playground_python.clone(),
+            json: args.json,
+        });
+    }
     let python = args
         .python
         .clone()

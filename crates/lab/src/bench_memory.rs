@@ -60,6 +60,7 @@ fn draw(stem: &std::path::Path, samples: &[(f64, f64)]) -> Result<()> {
             label,
             points: samples.iter().map(|&(t, r)| (t, r, r, r)).collect(),
             seeds: Vec::new(),
+            markers: false,
         }],
     )
 }

@@ -141,13 +141,20 @@ pub(crate) fn read_evals(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
     csv_rows(path, |l| {
         let f: Vec<&str> = l.split(',').collect();
         let step = f[0].parse().context("eval.csv step")?;
-        let mean = f[1].parse().context("eval.csv mean")?;
+        let mean = committed_precision(f[1].parse().context("eval.csv mean")?);
         let eps = f[2..]
             .iter()
-            .map(|x| x.parse::<f64>())
+            .map(|x| x.parse::<f64>().map(committed_precision))
             .collect::<Result<Vec<_>, _>>()?;
         Ok((step, mean, eps))
     })
+}
+
+/// `x` as a committed per-seed CSV holds it ([`write_result_csv`]'s 3 decimals, read back): a seed read from its
+/// run directory and the same seed carried from its committed CSV then give the same numbers, so that two arms
+/// with equal runs compare as ties (a probability of improvement of exactly 0.5) however each was read.
+pub(crate) fn committed_precision(x: f64) -> f64 {
+    format!("{x:.3}").parse().expect("a formatted float parses")
 }
 
 /// The configuration recorded in `dir/config.toml`, read by `parse`. An unreadable or unparsable file is an error
@@ -761,6 +768,31 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, seeds: u64, steps: us
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Issue 41 item 6: a seed read from its run's eval.csv equals the same seed carried from its committed CSV, so
+    /// two equal arms, one fresh and one carried, compare as ties (0.48 before: 855.409561 against 855.41).
+    #[test]
+    fn a_fresh_seed_reads_as_its_committed_csv_and_equal_arms_tie() {
+        let tmp = std::env::temp_dir().join(format!("bsp-precision-{}", std::process::id()));
+        std::fs::create_dir_all(&tmp).unwrap();
+        let eval = tmp.join("eval.csv");
+        std::fs::write(
+            &eval,
+            "step,mean,ep0,ep1\n0,855.409561,855.000001,855.819121\n10000,292.4805,292.4805,292.4805\n",
+        )
+        .unwrap();
+        let fresh = read_evals(&eval).unwrap();
+        let csv = tmp.join("seed.csv");
+        write_result_csv(&csv, &fresh).unwrap();
+        assert_eq!(read_result_csv(&csv).unwrap(), fresh);
+        assert_eq!(fresh[0].1, 855.41);
+        let x: Vec<f64> = [851.249, 915.635, 292.481, 689.176, fresh[0].1].to_vec();
+        let carried: Vec<f64> = [851.249, 915.635, 292.481, 689.176, 855.41].to_vec();
+        let (p, ci) = crate::experiment_finetune::probability_of_improvement(&x, &carried, 7);
+        assert_eq!(p, 0.5);
+        assert!(ci[0] <= 0.5 && ci[1] >= 0.5);
+        std::fs::remove_dir_all(&tmp).unwrap();
+    }
 
     /// A pretraining run's `dpt/` with two tensors written in the header order `order` and metadata `meta`.
     fn fake_run(root: &Path, order: [&str; 2], meta: &str, data: [u8; 8], norm: &str) -> PathBuf {

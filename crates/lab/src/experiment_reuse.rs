@@ -33,6 +33,19 @@ const TASKS: [&str; 3] = ["walker-run", "cheetah-run", "walker-walk"];
 const STEPS: usize = 100_000;
 /// The screening's seeds per arm (issue 39: 2, then 5 of the final arms).
 const SEEDS: u64 = 2;
+/// The final stage (issue 39, declared after the screening): `bsp-full` (the `data` arm), its random-init twin
+/// and the baseline get [`FINAL_SEEDS`] seeds; the other arms keep the screening's [`SEEDS`].
+const FINAL: [&str; 3] = ["sac-mlp-norm", "data", "data-random"];
+const FINAL_SEEDS: u64 = 5;
+
+/// Seeds planned for `variant`: `--seeds` for every arm when given, else the declared plan.
+fn planned(args: &ExperimentArgs, variant: &str) -> u64 {
+    args.seeds.unwrap_or(if FINAL.contains(&variant) {
+        FINAL_SEEDS
+    } else {
+        SEEDS
+    })
+}
 const PRETRAIN_STEPS: usize = 160_000;
 const AT: [usize; 5] = [10_000, 20_000, 30_000, 50_000, 100_000];
 /// The DPT outputs the feature arms read (`sac.features`): the current state's token and the masked action's,
@@ -54,7 +67,7 @@ pub(crate) const VARIANTS: [&str; 7] = [
 const MODEL_LR: &str = "3e-4";
 /// What issue 39's experiment asks for that is not built yet (said in the README).
 const UNBUILT: &str = "`bsp-full` under its own name (declared in the Reading after the screening as the `data` \
-    arm, twin `data-random`: its 5-seed stage is `--seeds 5 --variants sac-mlp-norm,data,data-random`)";
+    arm, twin `data-random`)";
 /// (x, y) pairs whose probability of improvement the results report.
 const PAIRS: [(&str, &str); 8] = [
     ("critic-features", "sac-mlp-norm"),
@@ -258,7 +271,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         "{NAME} takes --tasks, --variants, --seeds, --sitting-seeds, --steps, --sac-set, --pretrain-set, --jobs and \
          --collect-only"
     );
-    let seeds = args.seeds.unwrap_or(SEEDS);
+    let seeds = args.seeds.unwrap_or(FINAL_SEEDS.max(SEEDS));
     anyhow::ensure!(
         seeds >= 1 && args.jobs >= 1 && args.sitting_seeds != Some(0),
         "need --seeds >= 1, --sitting-seeds >= 1 and --jobs >= 1"
@@ -275,6 +288,9 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         for seed in 0..seeds.min(args.sitting_seeds.unwrap_or(seeds)) {
             for &task in &tasks {
                 for &variant in &variants {
+                    if seed >= planned(args, variant) {
+                        continue;
+                    }
                     let s = spec(args, &runs, task, variant, seed, steps)?;
                     if s.dir.join("final_eval.json").exists()
                         || carried(args, task, variant, seed, steps, &s)
@@ -300,7 +316,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         }
         run_phases(NAME, phase1, phase2, args.jobs)?;
     }
-    collect(args, &runs, &tasks, &variants, seeds, steps)
+    collect(args, &runs, &tasks, &variants, steps)
 }
 
 fn collect(
@@ -308,10 +324,13 @@ fn collect(
     runs: &Path,
     tasks: &[&str],
     variants: &[&str],
-    seeds: u64,
     steps: usize,
 ) -> Result<()> {
-    let mut command = format!("bsp experiment {NAME} --seeds {seeds} --steps {steps}");
+    let mut command = format!("bsp experiment {NAME}");
+    if let Some(n) = args.seeds {
+        command.push_str(&format!(" --seeds {n}"));
+    }
+    command.push_str(&format!(" --steps {steps}"));
     if !args.tasks.is_empty() {
         command.push_str(&format!(" --tasks {}", tasks.join(",")));
     }
@@ -322,7 +341,7 @@ fn collect(
     let staged = stage(&args.results.join(NAME), NAME, &command, args.force)?;
     let out = staged.dir.clone();
     let mut entries: Vec<Entry> = Vec::new();
-    let mut missing = Vec::new();
+    let mut missing: Vec<(&str, &str, Vec<u64>)> = Vec::new();
     let mut tables = String::new();
     let mut poi_rows = Vec::new();
     let mut poi_md = String::from(
@@ -333,7 +352,7 @@ fn collect(
         let mut by_variant: Vec<(&str, Vec<Entry>)> = Vec::new();
         for &variant in variants {
             let mut evals = Vec::new();
-            for seed in 0..seeds {
+            for seed in 0..planned(args, variant) {
                 let s = spec(args, runs, task, variant, seed, steps)?;
                 let (csv, ft, pt) = committed(args, task, variant, seed);
                 let config = out.join(format!("config-{task}-{variant}.toml"));
@@ -352,7 +371,10 @@ fn collect(
                     None
                 };
                 let Some(ev) = ev else {
-                    missing.push(format!("{task} {variant} seed {seed}"));
+                    match missing.last_mut() {
+                        Some((t, v, list)) if *t == task && *v == variant => list.push(seed),
+                        _ => missing.push((task, variant, vec![seed])),
+                    }
                     continue;
                 };
                 std::fs::write(&config, portable_sac(&s.want).to_toml())?;
@@ -449,7 +471,18 @@ fn collect(
             s.push_str(&format!(
                 ": `{}` without `--collect-only` runs the rest; not run yet: {}",
                 command.replace(" --collect-only", ""),
-                missing.join("; ")
+                missing
+                    .iter()
+                    .map(|(t, v, list)| format!(
+                        "{t} {v} seed{} {}",
+                        if list.len() > 1 { "s" } else { "" },
+                        list.iter()
+                            .map(|x| x.to_string())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ))
+                    .collect::<Vec<_>>()
+                    .join("; ")
             ));
         }
         if !left_out.is_empty() {
@@ -461,12 +494,19 @@ fn collect(
         format!("{s}. Not built yet: {UNBUILT}.")
     };
     let keep = reading_placeholder(&staged);
+    let plan = match args.seeds {
+        Some(n) => format!("{n} (`--seeds`)"),
+        None => format!(
+            "{FINAL_SEEDS} for {} (the final stage: `data` is `bsp-full`), {SEEDS} for the other arms (the screening)",
+            FINAL.map(|v| format!("`{v}`")).join(", ")
+        ),
+    };
     let pretrain_steps = args.pretrain_steps.unwrap_or(PRETRAIN_STEPS);
     let readme = format!(
         "# {NAME}\n\nIssue 39: stage 2 that reuses what stage 1 learnt, against SAC from scratch with the \
          observation normaliser (`sac-mlp-norm`). Stage 1: the body's preset, {pretrain_steps} reward-free steps \
          per seed, shared by every task of the body; stage 2: {steps} environment steps per run, evaluated every \
-         10k steps on 10 deterministic episodes. Seeds per arm: {seeds} (the screening; the final arms get 5).\n\n\
+         10k steps on 10 deterministic episodes. Seeds per arm: {plan}.\n\n\
          Arms: `sac-mlp-norm` (SB3's SAC defaults, Welford-normalised observations); `critic-features` / \
          `critic-features-random`: the frozen DPT's features (`sac.features = {FEATURES}`) read by the actor and \
          the critics (`sac.critic_features = true`), pretrained / random-init backbone; `data` / `data-random`: \

@@ -253,6 +253,8 @@ fn collect(
                 label: "TD-MPC2 (authors, mean and range over seeds)".into(),
                 points: vec![(0.0, m0, m0, m0), (STEPS as f64, m, lo, hi)],
                 seeds: Vec::new(),
+                // A line, as committed in results/tdmpc2-walker (re-collecting it would drop its cost table).
+                markers: false,
             });
         }
         plot(

@@ -5,6 +5,7 @@
 pub mod aggregate;
 pub mod bench;
 pub mod bench_memory;
+pub mod bench_playground;
 pub mod bench_ppo;
 pub mod bench_sac;
 pub mod bench_tdmpc2;

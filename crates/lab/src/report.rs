@@ -69,11 +69,13 @@ fn anchor_curve(path: &Path) -> Result<Vec<(f64, f64)>> {
         .collect())
 }
 
-fn flat(label: &str, points: Vec<(f64, f64)>) -> Curve {
+/// A published anchor: markers at the steps it was measured.
+fn measured(label: &str, points: Vec<(f64, f64)>) -> Curve {
     Curve {
         label: label.into(),
         points: points.into_iter().map(|(x, y)| (x, y, y, y)).collect(),
         seeds: Vec::new(),
+        markers: true,
     }
 }
 
@@ -292,30 +294,7 @@ fn anchor_plots(
             .filter(|e| e.task == task)
             .map(|e| e.step as f64)
             .fold(0.0, f64::max);
-        for (name, label) in [
-            ("tdmpc2", "TD-MPC2 (published)"),
-            ("sac", "SAC (published)"),
-        ] {
-            let c = anchor_curve(&anchor_csv(name, task))?;
-            // Up to the first published point at or past the experiment's last step.
-            let cut = c
-                .iter()
-                .position(|p| p.0 >= xmax)
-                .map_or(c.len(), |i| i + 1);
-            curves.push(flat(label, c[..cut].to_vec()));
-        }
-        let right = curves
-            .iter()
-            .flat_map(|c| c.points.iter().map(|p| p.0))
-            .fold(xmax, f64::max);
-        for (key, label) in [
-            ("icm", "URLB ICM, 100k fine-tuning"),
-            ("cic", "URLB CIC, 100k fine-tuning"),
-        ] {
-            if let Some(v) = published["urlb"][task][key].as_f64() {
-                curves.push(flat(label, vec![(0.0, v), (right, v)]));
-            }
-        }
+        curves.extend(published_markers(task, xmax, published)?);
         let stem = format!("report_{task}");
         plot(
             &dir.join(&stem),
@@ -326,6 +305,32 @@ fn anchor_plots(
         out.push(stem);
     }
     Ok(out)
+}
+
+/// The published anchors of `task` inside an experiment's steps (up to `xmax`), as markers at the steps they were
+/// measured: the TD-MPC2 authors' TD-MPC2 and SAC curves, URLB's ICM and CIC after 100k fine-tuning steps.
+fn published_markers(task: &str, xmax: f64, published: &serde_json::Value) -> Result<Vec<Curve>> {
+    let mut curves = Vec::new();
+    for (name, label) in [
+        ("tdmpc2", "TD-MPC2 (published)"),
+        ("sac", "SAC (published)"),
+    ] {
+        let c = anchor_curve(&anchor_csv(name, task))?;
+        // The published points inside the experiment's steps.
+        let inside: Vec<(f64, f64)> = c.into_iter().filter(|p| p.0 <= xmax).collect();
+        curves.push(measured(label, inside));
+    }
+    for (key, label) in [
+        ("icm", "URLB ICM, 100k fine-tuning"),
+        ("cic", "URLB CIC, 100k fine-tuning"),
+    ] {
+        if let Some(v) = published["urlb"][task][key].as_f64()
+            && xmax >= 100_000.0
+        {
+            curves.push(measured(label, vec![(100_000.0, v)]));
+        }
+    }
+    Ok(curves)
 }
 
 /// The milestones of the across-task aggregates.
@@ -430,6 +435,7 @@ fn across_tasks(entries: &[Entry], out: &Path) -> Result<Option<Across>> {
                         label: v.to_string(),
                         points: profile(&r, &taus, s as u32),
                         seeds: Vec::new(),
+                        markers: false,
                     }
                 })
             })
@@ -592,10 +598,11 @@ pub fn run(args: ReportArgs) -> Result<()> {
         .collect();
     configs.sort();
     let readme = std::fs::read_to_string(dir.join("README.md")).unwrap_or_default();
-    let anchors_text = "Published anchors (from `anchors/`, not produced here): TD-MPC2 and SAC curves are the TD-MPC2 \
-        authors' per-seed results averaged over seeds; their steps count environment control steps (action \
-        repeat multiplied in by the authors), the unit of the curves here. URLB's ICM and CIC numbers are returns after 2M reward-free pretraining steps \
-        and 100k DDPG fine-tuning steps, drawn as horizontal lines.";
+    let anchors_text = "Published anchors (from `anchors/`, not produced here), drawn as markers at the steps they \
+        were measured, with no line between them: TD-MPC2's and SAC's are the TD-MPC2 authors' per-seed results \
+        averaged over seeds; their steps count environment control steps (action repeat multiplied in by the \
+        authors), the unit of the curves here. URLB's ICM and CIC numbers are returns after 2M reward-free \
+        pretraining steps and 100k DDPG fine-tuning steps, drawn at 100k.";
     // Markdown.
     let mut md = format!(
         "# Report: {}\n\nCommand: `{}`\n\n## Results\n\n| {} |\n|{}|\n",
@@ -834,6 +841,51 @@ mod tests {
         .unwrap();
         let y = tdmpc2.iter().find(|p| p.0 == 100_000.0).unwrap().1;
         assert!((y - 981.2).abs() < 0.1, "TD-MPC2 walker-stand at 100k: {y}");
+    }
+
+    /// Issue 41 item 6: published anchors are markers at the steps they were measured, none past the experiment's
+    /// last step; URLB's 100k numbers only where the experiment reaches 100k.
+    #[test]
+    fn published_anchors_are_markers_at_their_measured_steps() {
+        let published = super::published().unwrap();
+        let at = |xmax: f64| super::published_markers("walker-stand", xmax, &published).unwrap();
+        let c = at(100_352.0);
+        assert!(c.iter().all(|c| c.markers));
+        let steps = |c: &crate::results::Curve| c.points.iter().map(|p| p.0).collect::<Vec<_>>();
+        assert_eq!(
+            steps(&c[0]),
+            vec![0.0, 100_000.0],
+            "TD-MPC2: {}",
+            c[0].label
+        );
+        assert_eq!(steps(&c[1]), vec![0.0, 100_000.0], "SAC: {}", c[1].label);
+        assert_eq!(c.len(), 4, "URLB's two numbers at 100k");
+        assert_eq!(steps(&c[2]), vec![100_000.0]);
+        // A 50k experiment: only the step-0 points were measured inside it; nothing is drawn at 50k.
+        let c = at(50_000.0);
+        assert_eq!(c.len(), 2);
+        assert_eq!(steps(&c[0]), vec![0.0]);
+        // The legend goes to the corner with the fewest points: here the empty lower right.
+        let pts = |v: Vec<(f64, f64)>| crate::results::Curve {
+            label: "x".into(),
+            points: v.into_iter().map(|(x, y)| (x, y, y, y)).collect(),
+            seeds: Vec::new(),
+            markers: true,
+        };
+        let corner = |c: &[crate::results::Curve]| {
+            format!(
+                "{:?}",
+                crate::results::legend_corner(c, (0.0, 100.0), (0.0, 100.0))
+            )
+        };
+        assert_eq!(
+            corner(&[pts(vec![(1.0, 99.0), (99.0, 99.0)])]),
+            "LowerRight"
+        );
+        assert_eq!(
+            corner(&[pts(vec![(99.0, 1.0), (1.0, 99.0), (99.0, 99.0)])]),
+            "LowerLeft"
+        );
     }
 
     /// `--with` adds another experiment's entries to the table and to the anchor plots of their task.

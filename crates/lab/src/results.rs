@@ -198,6 +198,9 @@ pub struct Curve {
     /// (step, iqm, lo, hi)
     pub points: Vec<(f64, f64, f64, f64)>,
     pub seeds: Vec<Vec<(f64, f64)>>,
+    /// Drawn as markers at its points (with their range as an error bar), no line: numbers measured only at those
+    /// steps, as published anchors are (a line between them would suggest values nobody measured).
+    pub markers: bool,
 }
 
 impl Curve {
@@ -219,6 +222,7 @@ impl Curve {
             } else {
                 Vec::new()
             },
+            markers: false,
         }
     }
 }
@@ -325,6 +329,25 @@ where
         .draw()?;
     for (i, c) in curves.iter().enumerate() {
         let color = color_of(&c.label).unwrap_or(COLORS[i % COLORS.len()]);
+        if c.markers {
+            for p in &c.points {
+                if p.3 > p.2 {
+                    chart.draw_series(std::iter::once(PathElement::new(
+                        vec![(p.0, p.2), (p.0, p.3)],
+                        color.stroke_width(1),
+                    )))?;
+                }
+            }
+            chart
+                .draw_series(
+                    c.points
+                        .iter()
+                        .map(|p| Circle::new((p.0, p.1), 5, color.filled())),
+                )?
+                .label(c.label.clone())
+                .legend(move |(x, y)| Circle::new((x + 10, y), 5, color.filled()));
+            continue;
+        }
         if c.points.len() > 1 {
             let mut band: Vec<(f64, f64)> = c.points.iter().map(|p| (p.0, p.3)).collect();
             band.extend(c.points.iter().rev().map(|p| (p.0, p.2)));
@@ -346,14 +369,56 @@ where
                 PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
             });
     }
+    // With published markers, which sit anywhere on the plot, the legend goes to the corner that hides the fewest
+    // drawn points (lower right, as every other plot has it, on a tie).
+    let legend_at = if curves.iter().any(|c| c.markers) {
+        legend_corner(curves, (0.0, xmax * 1.02), (ymin, ymax))
+    } else {
+        SeriesLabelPosition::LowerRight
+    };
     chart
         .configure_series_labels()
-        .position(SeriesLabelPosition::LowerRight)
+        .position(legend_at)
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
         .draw()?;
     root.present()?;
     Ok(())
+}
+
+/// The corner of the plotting area where the legend box of `curves` covers the fewest of their points (IQM,
+/// interval ends, seeds), lower right first on a tie. The box's size is estimated from the labels (plotters'
+/// legend: about 7 px per character plus the swatch, 20 px per row, on a plotting area about 800 x 440 px).
+pub(crate) fn legend_corner(curves: &[Curve], x: (f64, f64), y: (f64, f64)) -> SeriesLabelPosition {
+    let chars = curves.iter().map(|c| c.label.len()).max().unwrap_or(0) as f64;
+    let w = ((chars * 7.0 + 45.0) / 800.0).min(1.0) * (x.1 - x.0);
+    let h = ((curves.len() as f64 * 20.0 + 12.0) / 440.0).min(1.0) * (y.1 - y.0);
+    let points: Vec<(f64, f64)> = curves
+        .iter()
+        .flat_map(|c| {
+            c.points
+                .iter()
+                .flat_map(|p| [(p.0, p.1), (p.0, p.2), (p.0, p.3)])
+                .chain(c.seeds.iter().flatten().copied())
+        })
+        .collect();
+    let corners = [
+        (SeriesLabelPosition::LowerRight, x.1 - w, x.1, y.0, y.0 + h),
+        (SeriesLabelPosition::UpperLeft, x.0, x.0 + w, y.1 - h, y.1),
+        (SeriesLabelPosition::UpperRight, x.1 - w, x.1, y.1 - h, y.1),
+        (SeriesLabelPosition::LowerLeft, x.0, x.0 + w, y.0, y.0 + h),
+    ];
+    let covered = |&(_, x0, x1, y0, y1): &(SeriesLabelPosition, f64, f64, f64, f64)| {
+        points
+            .iter()
+            .filter(|p| p.0 >= x0 && p.0 <= x1 && p.1 >= y0 && p.1 <= y1)
+            .count()
+    };
+    let best = corners
+        .iter()
+        .min_by_key(|c| covered(c))
+        .expect("four corners");
+    best.0.clone()
 }
 
 /// The x axis of a plot: its label, and whether its ticks read in thousands (environment steps).

@@ -66,7 +66,7 @@ pub fn config(
     config: Option<&Path>,
     sets: &[String],
 ) -> Result<RunConfig, PipelineError> {
-    let (text, all) = config_parts(task, init, config, preset(task), WALKER, sets)?;
+    let (text, all) = config_parts(task, init, config, preset, sets)?;
     Ok(RunConfig::parse(&text, &all)?)
 }
 
@@ -77,14 +77,7 @@ pub fn sac_config(
     config: Option<&Path>,
     sets: &[String],
 ) -> Result<SacRunConfig, PipelineError> {
-    let (text, all) = config_parts(
-        task,
-        init,
-        config,
-        sac_preset(task),
-        "walker-stand, walker-walk, walker-run, humanoid-stand, cheetah-run",
-        sets,
-    )?;
+    let (text, all) = config_parts(task, init, config, sac_preset, sets)?;
     Ok(SacRunConfig::parse(&text, &all)?)
 }
 
@@ -95,19 +88,9 @@ pub fn ddpg_config(
     config: Option<&Path>,
     sets: &[String],
 ) -> Result<SacRunConfig, PipelineError> {
-    let (text, all) = config_parts(
-        task,
-        init,
-        config,
-        ddpg_preset(task),
-        "walker-stand, humanoid-stand",
-        sets,
-    )?;
+    let (text, all) = config_parts(task, init, config, ddpg_preset, sets)?;
     Ok(SacRunConfig::parse(&text, &all)?)
 }
-
-/// The tasks with a PPO fine-tuning preset.
-const WALKER: &str = "walker-stand, walker-walk, walker-run";
 
 /// Refuses an `--init` that is neither `random` nor a pretraining run directory. [`config`] and [`sac_config`] do
 /// not look at the disk (a configuration can be built for a run whose pretraining has yet to run); `bsp finetune`
@@ -127,13 +110,17 @@ fn config_parts(
     task: &str,
     init: &str,
     config: Option<&Path>,
-    preset: Option<&'static str>,
-    presets: &str,
+    preset: fn(&str) -> Option<&'static str>,
     sets: &[String],
 ) -> Result<(String, Vec<String>), PipelineError> {
-    let text = crate::config_text(config, preset, || {
+    if config.is_none() {
+        // An unknown task is named as such, with the list of tasks.
+        task.parse::<bsp_env::TaskId>()?;
+    }
+    let text = crate::config_text(config, preset(task), || {
         format!(
-            "no fine-tuning preset for task {task:?} with this algorithm (presets: {presets}); pass --config FILE"
+            "no fine-tuning preset for task {task:?} with this algorithm (presets: {}); pass --config FILE",
+            crate::tasks_with(preset)
         )
     })?;
     refuse_flag_keys(sets, &[("env.task", "--task"), ("finetune.init", "--init")])?;

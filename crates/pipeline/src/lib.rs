@@ -11,6 +11,16 @@ pub use error::PipelineError;
 
 use std::path::Path;
 
+/// The tasks `preset` has a preset for, in the registry's order, comma-separated (for the no-preset error).
+pub fn tasks_with(preset: impl Fn(&str) -> Option<&'static str>) -> String {
+    bsp_env::TaskId::ALL
+        .iter()
+        .map(|t| t.name())
+        .filter(|t| preset(t).is_some())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// The base text of a run's configuration: the file `config` if given, else `preset`; `no_preset` is the error
 /// message when there is neither.
 pub fn config_text(

@@ -332,7 +332,7 @@ fn a_killed_run_resumes_from_its_checkpoint_bit_identically() {
         );
         let mut started = None;
         run(None, &cut, true, |e| {
-            if let Event::Start { round } = e {
+            if let Event::Start { round, .. } = e {
                 started = Some(round);
             }
         })

@@ -7,9 +7,10 @@ use std::path::{Path, PathBuf};
 
 /// What the caller is told as the run goes.
 pub enum Event<'a> {
-    /// The run (re)starts at this round of `cfg.rounds`.
+    /// The run (re)starts at this round of `cfg.rounds`; `note` warns of a damaged checkpoint passed over.
     Start {
         round: usize,
+        note: Option<String>,
     },
     Round(&'a RoundMetrics),
 }
@@ -34,6 +35,7 @@ pub fn run(
         .ok()
         .map(|l| ckpts.join(l.trim()))
         .filter(|d| d.is_dir());
+    let mut note = None;
     let (cfg, start) = if resume {
         let text = std::fs::read_to_string(&cfg_path).map_err(|e| {
             io(
@@ -42,7 +44,24 @@ pub fn run(
             )
         })?;
         let cfg = PretrainConfig::parse(&text, &[])?;
-        (cfg, latest)
+        // The checkpoint `latest` names, unless its checksums fail: then the newest kept one that passes.
+        let start = match latest {
+            Some(d)
+                if !matches!(
+                    bsp_core::rundir::verify_checksums(&d),
+                    bsp_core::rundir::Integrity::Damaged { .. }
+                ) =>
+            {
+                Some(d)
+            }
+            Some(_) => {
+                let (intact, warnings) = bsp_core::rundir::newest_intact(&ckpts, "round-")?;
+                note = Some(format!("warning: {}", warnings.join("; ")));
+                intact
+            }
+            None => None,
+        };
+        (cfg, start)
     } else {
         let cfg = cfg.ok_or(PipelineError::Config("no configuration given".into()))?;
         let recorded = std::fs::read_to_string(&cfg_path).ok();
@@ -83,7 +102,10 @@ pub fn run(
         .append(true)
         .open(&metrics_path)
         .map_err(|e| io(&metrics_path, e))?;
-    on_event(Event::Start { round: p.round });
+    on_event(Event::Start {
+        round: p.round,
+        note,
+    });
     while p.round < p.cfg.rounds {
         let m = p.round()?;
         writeln!(
