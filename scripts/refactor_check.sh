@@ -91,6 +91,19 @@ run_all() {
             --log >/dev/null
         "$bin" finetune --algo sac --task walker-stand --init "$out/pretrain-ppo" --out "$out/finetune-sac" \
             "${sac[@]}" --set actor.history=4 --log >/dev/null
+        # Stage 2's reuse (issue 39: stage 1's data relabelled, the body model imagining, the DPT's features in
+        # the critics) and DDPG, where the revision has them.
+        if git -C "$root" grep -q replay_init "$rev" -- crates/agents/src; then
+            "$bin" train --algo sac --task walker-run --out "$out/train-sac-reuse" "${sac[@]}" --set sac.obs_norm=true \
+                --set "finetune.replay_init=\"$out/pretrain-ppo\"" --set "finetune.model=\"$out/pretrain-ppo\"" \
+                --set finetune.model_lr=3e-4 --log >/dev/null
+            "$bin" finetune --algo sac --task walker-walk --init "$out/pretrain-ppo" --out "$out/finetune-sac-critic" \
+                "${sac[@]}" --set actor.history=4 --set sac.critic_features=true \
+                --set 'sac.features=["state", "query"]' --log >/dev/null
+        fi
+        if git -C "$root" cat-file -e "$rev:configs/ddpg/walker-stand.toml" 2>/dev/null; then
+            "$bin" train --algo ddpg --task walker-stand --out "$out/train-ddpg" "${sac[@]}" --log >/dev/null
+        fi
     fi
     if git -C "$root" cat-file -e "$rev:configs/tdmpc2/walker-stand.toml" 2>/dev/null; then
         local td=(--set total_steps=800 --set tdmpc2.seed_steps=200 --set tdmpc2.enc_dim=32 --set tdmpc2.mlp_dim=32

@@ -1,7 +1,7 @@
 //! The configuration of a PPO run (`bsp train`): TOML with every section optional, unknown keys refused, and
 //! `--set section.key=value` overrides applied before validation.
+use crate::burn_nets::Activation;
 use crate::error::AgentError;
-use crate::nets::Activation;
 use crate::policy::LogStdBounds;
 use bsp_env::wrappers::EnvConfig;
 use bsp_nn::{DptConfig, Pooling};
@@ -257,7 +257,7 @@ pub struct PpoConfig {
     /// Worker threads stepping the envs (and, with the host engine, computing each minibatch's two halves).
     pub threads: usize,
     /// How minibatch updates are computed: "tensor" (burn's autodiff; any actor) or "host" (the MLP actor-critic's
-    /// forward and backward by hand on gemm kernels, with batched acting: `bsp_agents::hostnet`). Same loss, other
+    /// forward and backward by hand on gemm kernels, with batched acting: `bsp_agents::ppo_host`). Same loss, other
     /// summation order: runs differ in the last bits, then diverge as RL runs do.
     pub engine: Engine,
 }
@@ -678,16 +678,6 @@ pub fn refuse_required_unsets(
     Ok(())
 }
 
-/// The preset configuration of a task, if there is one (`configs/ppo/<task>.toml`).
-pub fn preset(task: &str) -> Option<&'static str> {
-    match bsp_env::preset_name(task) {
-        "walker-stand" => Some(include_str!("../../../configs/ppo/walker-stand.toml")),
-        "walker-walk" => Some(include_str!("../../../configs/ppo/walker-walk.toml")),
-        "walker-run" => Some(include_str!("../../../configs/ppo/walker-run.toml")),
-        _ => None,
-    }
-}
-
 /// The first of `counts` that is 0, as a configuration error ("`k` must be at least 1"): the check every
 /// algorithm's `validate` makes of its counts.
 pub(crate) fn require_counts(counts: &[(&str, usize)]) -> Result<(), AgentError> {
@@ -791,7 +781,7 @@ mod tests {
             RunConfig::parse("total_steps = 100\n", &["env.task=walker-fly".into()]).unwrap_err();
         assert!(e.to_string().contains("walker-fly"), "{e}");
         for task in ["walker-stand", "walker-walk", "walker-run"] {
-            RunConfig::parse(preset(task).unwrap(), &[]).unwrap();
+            RunConfig::parse(crate::presets::preset("ppo", task).unwrap(), &[]).unwrap();
         }
     }
 }

@@ -1,12 +1,12 @@
 //! DDPG as in Stable-Baselines3 (deterministic tanh actor, Q(s, a) critic, target networks with Polyak averaging,
 //! Gaussian exploration noise), as the off-policy exploration agent of pretraining (spec 3.2, 5.1): it learns from
 //! transitions sampled from the trajectory buffer, their rewards supplied by the caller at sampling time.
+use crate::burn_nets::{HostMlp, Mlp};
 use crate::config::MlpConfig;
 use crate::error::AgentError;
-use crate::nets::{HostMlp, Mlp};
 use crate::policy::{host, randn, smoothness_penalty, tensor1, tensor2};
 use bsp_core::{RandomState, derive_seed};
-use bsp_nn::optim::{AdamMoments, HostAdam};
+use bsp_nn::optim::{AdamMoments, BurnAdam};
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -116,8 +116,8 @@ pub struct Ddpg {
     pub critic: Mlp,
     pub target_actor: Mlp,
     pub target_critic: Mlp,
-    actor_optim: HostAdam,
-    critic_optim: HostAdam,
+    actor_optim: BurnAdam,
+    critic_optim: BurnAdam,
     pub updates: usize,
     obs_dim: usize,
     act_dim: usize,
@@ -204,8 +204,8 @@ impl Ddpg {
             )
         });
         Ok(Self {
-            actor_optim: HostAdam::new(cfg.adam_eps),
-            critic_optim: HostAdam::new(cfg.adam_eps),
+            actor_optim: BurnAdam::new(cfg.adam_eps),
+            critic_optim: BurnAdam::new(cfg.adam_eps),
             target_actor: actor.clone(),
             target_critic: critic.clone(),
             actor,

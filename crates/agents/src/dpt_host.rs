@@ -4,9 +4,9 @@
 //! [`HostDpt::actor_backward`] carries that gradient through the DPT. The DPT's gradients are registered on the burn
 //! module's parameter ids, so the optimiser step (global clip, the backbone's learning-rate scale, a frozen
 //! backbone's dropped gradients) is the tensor engine's own.
+use crate::burn_nets::DptActor;
 use crate::error::AgentError;
 use crate::history::WindowBatchHost;
-use crate::nets::DptActor;
 use bsp_nn::host::dpt::{HostDpt, Windows, Workspace};
 use bsp_nn::host::kernels::add_assign;
 use bsp_nn::{DptConfig, Pooling};

@@ -2,8 +2,8 @@
 //! entropy bonus (spec 4.2), the smoothness penalty on consecutive action means (spec 4.2) and the tanh soft-clipped
 //! log-std (spec 4.5). [`Minibatch`] is what one minibatch brings from the rollout, for either engine;
 //! [`tensor_loss`] is the tensor engine's loss as a burn graph (its gradients by autodiff), used by training and by
-//! the test that checks the host engine's hand-derived gradients (`crate::hostnet`) against it.
-use crate::nets::{ActorCritic, ActorInput};
+//! the test that checks the host engine's hand-derived gradients (`crate::ppo_host`) against it.
+use crate::burn_nets::{ActorCritic, ActorInput};
 use crate::policy::{
     LogStdBounds, gaussian_entropy, gaussian_log_prob, host, smoothness_penalty, tensor1, tensor2,
 };

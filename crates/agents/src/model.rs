@@ -23,7 +23,7 @@
 //! humanoid episodes end at the time limit only).
 use crate::config::ModelSettings;
 use crate::error::AgentError;
-use crate::qnet::{Acts, Net};
+use crate::host_mlp::{Acts, Net};
 use crate::sac::Replay;
 use bsp_core::{ObsNormalizer, RandomState, derive_seed};
 use bsp_nn::host::adam::BlockAdam;

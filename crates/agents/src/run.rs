@@ -8,8 +8,11 @@
 //! stream, the reward scaler, the DPT histories and both vector envs' MuJoCo states) and the loggers' byte offsets;
 //! [`train`] with `resume` truncates the logs to those offsets and continues bit for bit as the uninterrupted run.
 use crate::RunConfig;
+use crate::checkpoint::{read_json, write_json};
 use crate::error::AgentError;
-use crate::ppo::{EvalResult, Ppo, PpoState, Pretrained, UpdateStats};
+use crate::eval::EvalResult;
+use crate::ppo::{Ppo, PpoState, UpdateStats};
+use crate::pretrained::Pretrained;
 use crate::sac::{Sac, SacRunConfig, SacStats};
 use crate::tdmpc2::{TdMpc2, TdRunConfig, TdStats};
 use bsp_core::write_atomic;
@@ -184,85 +187,53 @@ impl Agent for Ppo {
     }
 }
 
-impl Agent for Sac {
-    type Stats = SacStats;
-    fn steps(&self) -> usize {
-        self.steps
-    }
-    fn updates(&self) -> usize {
-        self.gradient_steps
-    }
-    fn total_steps(&self) -> usize {
-        self.cfg.total_steps
-    }
-    fn eval_every(&self) -> usize {
-        self.cfg.eval.every
-    }
-    fn eval_episodes(&self) -> usize {
-        self.cfg.eval.episodes
-    }
-    fn iterate(&mut self) -> Result<SacStats, AgentError> {
-        Sac::iterate(self)
-    }
-    fn check_finite(&self, _: &SacStats) -> Result<(), AgentError> {
-        Sac::check_finite(self)
-    }
-    fn evaluate(&mut self) -> Result<EvalResult, AgentError> {
-        Sac::evaluate(self)
-    }
-    fn save_final(&self, dir: &Path) -> Result<(), AgentError> {
-        self.save_weights(dir)
-    }
-    fn save_state(&self, dir: &Path) -> Result<(), AgentError> {
-        Sac::save_state(self, dir)
-    }
-    fn load_state(&mut self, dir: &Path) -> Result<(), AgentError> {
-        Sac::load_state(self, dir)
-    }
-    fn divergence_hint(&self) -> &'static str {
-        "Lower sac.critic_lr / sac.actor_lr"
-    }
+/// [`Agent`] for an off-policy agent: its own methods of the same names, its gradient steps as the updates.
+macro_rules! off_policy_agent {
+    ($agent:ty, $stats:ty, $hint:literal) => {
+        impl Agent for $agent {
+            type Stats = $stats;
+            fn steps(&self) -> usize {
+                self.steps
+            }
+            fn updates(&self) -> usize {
+                self.gradient_steps
+            }
+            fn total_steps(&self) -> usize {
+                self.cfg.total_steps
+            }
+            fn eval_every(&self) -> usize {
+                self.cfg.eval.every
+            }
+            fn eval_episodes(&self) -> usize {
+                self.cfg.eval.episodes
+            }
+            fn iterate(&mut self) -> Result<$stats, AgentError> {
+                <$agent>::iterate(self)
+            }
+            fn check_finite(&self, _: &$stats) -> Result<(), AgentError> {
+                <$agent>::check_finite(self)
+            }
+            fn evaluate(&mut self) -> Result<EvalResult, AgentError> {
+                <$agent>::evaluate(self)
+            }
+            fn save_final(&self, dir: &Path) -> Result<(), AgentError> {
+                self.save_weights(dir)
+            }
+            fn save_state(&self, dir: &Path) -> Result<(), AgentError> {
+                <$agent>::save_state(self, dir)
+            }
+            fn load_state(&mut self, dir: &Path) -> Result<(), AgentError> {
+                <$agent>::load_state(self, dir)
+            }
+            fn divergence_hint(&self) -> &'static str {
+                $hint
+            }
+        }
+    };
 }
 
-impl Agent for TdMpc2 {
-    type Stats = TdStats;
-    fn steps(&self) -> usize {
-        self.steps
-    }
-    fn updates(&self) -> usize {
-        self.gradient_steps
-    }
-    fn total_steps(&self) -> usize {
-        self.cfg.total_steps
-    }
-    fn eval_every(&self) -> usize {
-        self.cfg.eval.every
-    }
-    fn eval_episodes(&self) -> usize {
-        self.cfg.eval.episodes
-    }
-    fn iterate(&mut self) -> Result<TdStats, AgentError> {
-        TdMpc2::iterate(self)
-    }
-    fn check_finite(&self, _: &TdStats) -> Result<(), AgentError> {
-        TdMpc2::check_finite(self)
-    }
-    fn evaluate(&mut self) -> Result<EvalResult, AgentError> {
-        TdMpc2::evaluate(self)
-    }
-    fn save_final(&self, dir: &Path) -> Result<(), AgentError> {
-        self.save_weights(dir)
-    }
-    fn save_state(&self, dir: &Path) -> Result<(), AgentError> {
-        TdMpc2::save_state(self, dir)
-    }
-    fn load_state(&mut self, dir: &Path) -> Result<(), AgentError> {
-        TdMpc2::load_state(self, dir)
-    }
-    fn divergence_hint(&self) -> &'static str {
-        "Lower tdmpc2.lr"
-    }
-}
+off_policy_agent!(Sac, SacStats, "Lower sac.critic_lr / sac.actor_lr");
+off_policy_agent!(TdMpc2, TdStats, "Lower tdmpc2.lr");
 
 /// What the caller is told as the run goes.
 pub enum Event<'a> {
@@ -337,20 +308,6 @@ struct Progress {
 
 const STATE: &str = "ppo_state.json";
 const PROGRESS: &str = "progress.json";
-
-fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<(), AgentError> {
-    write_atomic(path, &serde_json::to_vec(v).expect("serialises")).map_err(|e| io(path, e))
-}
-
-fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, AgentError> {
-    let text = std::fs::read_to_string(path).map_err(|e| io(path, format!("cannot read: {e}")))?;
-    serde_json::from_str(&text).map_err(|e| {
-        io(
-            path,
-            format!("corrupt checkpoint file ({e}); resume from the other kept checkpoint by removing this one"),
-        )
-    })
-}
 
 /// Writes the full state into `out/checkpoints/step-<steps>` (built beside it, renamed into place) and keeps the
 /// newest `keep`.

@@ -255,8 +255,8 @@ fn dpt_actor_trains_through_the_same_loop_with_both_regularisers() {
 
 #[test]
 fn host_adam_clips_the_global_norm_and_takes_torch_steps() {
-    use bsp_agents::nets::{Activation, Mlp};
-    use bsp_nn::optim::HostAdam;
+    use bsp_agents::burn_nets::{Activation, Mlp};
+    use bsp_nn::optim::BurnAdam;
     use burn::optim::GradientsParams;
     use burn::tensor::{Tensor, TensorData};
     let device = Device::flex().autodiff();
@@ -313,7 +313,7 @@ fn host_adam_clips_the_global_norm_and_takes_torch_steps() {
         }
     }
     let before = flat(&m);
-    let (m2, norm) = HostAdam::new(1e-8).step(1e-3, m.clone(), grads_of(&m), Some(0.5));
+    let (m2, norm) = BurnAdam::new(1e-8).step(1e-3, m.clone(), grads_of(&m), Some(0.5));
     assert!(
         (norm - manual.sqrt()).abs() < 1e-3 * norm,
         "{norm} vs {}",

@@ -27,7 +27,11 @@ fn config(extra: &[&str]) -> TdRunConfig {
     .map(|s| s.to_string())
     .collect();
     sets.extend(extra.iter().map(|s| s.to_string()));
-    TdRunConfig::parse(bsp_agents::tdmpc2::preset("walker-stand").unwrap(), &sets).unwrap()
+    TdRunConfig::parse(
+        bsp_agents::presets::preset("tdmpc2", "walker-stand").unwrap(),
+        &sets,
+    )
+    .unwrap()
 }
 
 /// An agent with two random episodes in its replay (seed steps not reached, so no updates yet).
@@ -227,7 +231,7 @@ fn the_policy_prior_mode_acts_without_planning() {
 
 #[test]
 fn bad_tdmpc2_settings_are_refused_by_name() {
-    let base = bsp_agents::tdmpc2::preset("walker-stand").unwrap();
+    let base = bsp_agents::presets::preset("tdmpc2", "walker-stand").unwrap();
     for (set, key) in [
         ("tdmpc2.model_size=3", "tdmpc2.model_size"),
         ("tdmpc2.num_pi_trajs=600", "num_pi_trajs"),

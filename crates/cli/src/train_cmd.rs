@@ -164,12 +164,13 @@ pub fn run(args: TrainArgs) -> Result<()> {
         args.algo,
         &args.sets,
     )?);
-    let (preset_of, label): (fn(&str) -> Option<&'static str>, _) = match args.algo {
-        Algo::Ppo => (bsp_agents::config::preset, "ppo"),
-        Algo::Sac => (bsp_agents::sac::preset, "sac"),
-        Algo::Ddpg => (bsp_agents::sac::ddpg_preset, "ddpg"),
-        Algo::Tdmpc2 => (bsp_agents::tdmpc2::preset, "tdmpc2"),
+    let label = match args.algo {
+        Algo::Ppo => "ppo",
+        Algo::Sac => "sac",
+        Algo::Ddpg => "ddpg",
+        Algo::Tdmpc2 => "tdmpc2",
     };
+    let preset_of = |t: &str| bsp_agents::presets::preset(label, t);
     let text = bsp_pipeline::config_text(args.config.as_deref(), preset_of(&task), || {
         format!(
             "no {label} preset for task {task:?} (presets: {}); pass --config FILE",

@@ -4,12 +4,9 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-fn bsp(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_bsp"))
-        .args(args)
-        .output()
-        .expect("run bsp")
-}
+#[allow(dead_code)]
+mod common;
+use common::bsp;
 
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).to_string()

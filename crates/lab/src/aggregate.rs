@@ -133,6 +133,23 @@ pub fn profile(runs: &Runs, taus: &[f64], seed: u32) -> Vec<(f64, f64, f64, f64)
         .collect()
 }
 
+/// rliable's probability of improvement P(X > Y) over seeds (ties count one half), with a 95% percentile bootstrap
+/// interval (each side's seeds resampled with replacement, 2000 times, from a fixed stream).
+pub fn probability_of_improvement(x: &[f64], y: &[f64], seed: u32) -> (f64, [f64; 2]) {
+    let p = poi_task;
+    let mut rng = RandomState::new(seed);
+    let mut stats: Vec<f64> = (0..2000)
+        .map(|_| {
+            let xs: Vec<f64> = (0..x.len()).map(|_| x[rng.below(x.len())]).collect();
+            let ys: Vec<f64> = (0..y.len()).map(|_| y[rng.below(y.len())]).collect();
+            p(&xs, &ys)
+        })
+        .collect();
+    stats.sort_by(f64::total_cmp);
+    let at = |q: f64| stats[((q * (stats.len() - 1) as f64).round()) as usize];
+    (p(x, y), [at(0.025), at(0.975)])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

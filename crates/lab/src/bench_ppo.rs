@@ -49,7 +49,7 @@ struct Row {
 }
 
 fn config(name: &str, steps: usize, dpt: bool, engine: &str) -> Result<RunConfig> {
-    let preset = bsp_agents::config::preset("walker-stand").expect("walker-stand preset");
+    let preset = bsp_agents::presets::preset("ppo", "walker-stand").expect("walker-stand preset");
     // No target-KL stop: both sides do the full epochs x minibatches of work every iteration.
     let mut sets = vec![
         format!("total_steps={steps}"),
@@ -94,8 +94,8 @@ fn sb3_sps(python: &PathBuf, cfg: &RunConfig) -> Result<f64> {
     let p = &cfg.ppo;
     let hidden: Vec<String> = cfg.actor.mlp.hidden.iter().map(|h| h.to_string()).collect();
     let act = match cfg.actor.mlp.activation {
-        bsp_agents::nets::Activation::Relu => "relu",
-        bsp_agents::nets::Activation::Tanh => "tanh",
+        bsp_agents::burn_nets::Activation::Relu => "relu",
+        bsp_agents::burn_nets::Activation::Tanh => "tanh",
     };
     let mut cmd = Command::new(python);
     cmd.arg(repo_root().join("scripts/sb3/ppo_bench.py")).args([

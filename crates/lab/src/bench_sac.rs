@@ -80,7 +80,8 @@ struct Report {
 }
 
 fn config(args: &SacBenchArgs, extra: &[String]) -> Result<SacRunConfig> {
-    let preset = bsp_agents::sac::preset("walker-stand").expect("walker-stand SAC preset");
+    let preset =
+        bsp_agents::presets::preset("sac", "walker-stand").expect("walker-stand SAC preset");
     let mut sets = vec![
         format!("total_steps={}", 1_000_000),
         format!("sac.threads={}", args.threads),

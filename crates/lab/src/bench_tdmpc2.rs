@@ -49,7 +49,8 @@ struct Row {
 }
 
 pub fn bench_tdmpc2(args: TdBenchArgs) -> Result<()> {
-    let preset = bsp_agents::tdmpc2::preset("walker-stand").expect("walker-stand TD-MPC2 preset");
+    let preset =
+        bsp_agents::presets::preset("tdmpc2", "walker-stand").expect("walker-stand TD-MPC2 preset");
     let mut rows = Vec::new();
     for &size in &args.sizes {
         let mut sets = vec![

@@ -586,7 +586,8 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     let steps = args.steps.unwrap_or(s.steps);
     let runs = args.runs.join(s.name);
     std::fs::create_dir_all(&runs)?;
-    let preset = bsp_agents::config::preset(s.task).context("experiment task has no preset")?;
+    let preset =
+        bsp_agents::presets::preset("ppo", s.task).context("experiment task has no preset")?;
     let mut jobs = Vec::new();
     for seed in 0..seeds {
         let dir = runs.join(format!("seed{seed}"));
@@ -788,7 +789,7 @@ mod tests {
         assert_eq!(fresh[0].1, 855.41);
         let x: Vec<f64> = [851.249, 915.635, 292.481, 689.176, fresh[0].1].to_vec();
         let carried: Vec<f64> = [851.249, 915.635, 292.481, 689.176, 855.41].to_vec();
-        let (p, ci) = crate::experiment_finetune::probability_of_improvement(&x, &carried, 7);
+        let (p, ci) = crate::aggregate::probability_of_improvement(&x, &carried, 7);
         assert_eq!(p, 0.5);
         assert!(ci[0] <= 0.5 && ci[1] >= 0.5);
         std::fs::remove_dir_all(&tmp).unwrap();

@@ -19,12 +19,12 @@
 //! cover both tasks): a seed whose committed result CSV is whole and whose recorded configurations
 //! (`config-<task>-<variant>.toml`, `config-pretrain-<variant>.toml`; BSP's also finetune-walker's) are this
 //! invocation's is carried, not run again; `--collect-only` writes the results from what is there, marked partial.
+use crate::aggregate::probability_of_improvement;
 use crate::experiment::{
     ExperimentArgs, SeedRuns, commit_results, committed_seed_is, csv_rows, portable_pretrain,
     read_evals, read_result_csv, reading_placeholder, recorded_pretrain_is, run_phases, sac_job,
     seed_entries, write_result_csv,
 };
-use crate::experiment_finetune::probability_of_improvement;
 use crate::experiment_pretrain::{Cell, cell_run, pretrain_job};
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result};

@@ -12,12 +12,12 @@
 //! 95% intervals and the probability that auto-config beats the walker presets. A seed an earlier sitting committed
 //! whole, with recorded configurations (`config-cheetah-run-<variant>.toml`, `config-pretrain-<variant>.toml`) that
 //! are this invocation's, is carried rather than run again.
+use crate::aggregate::probability_of_improvement;
 use crate::experiment::{
     ExperimentArgs, command_tail, commit_results, committed_seed_is, csv_rows, portable_pretrain,
     read_evals, read_result_csv, reading_placeholder, recorded_pretrain_is, run_phases, sac_job,
     seed_entries, write_result_csv,
 };
-use crate::experiment_finetune::probability_of_improvement;
 use crate::experiment_pretrain::{Cell, cell_run, pretrain_job};
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result};

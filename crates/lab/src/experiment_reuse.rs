@@ -15,12 +15,12 @@
 //! by every task of the body: pretrain-explorers' `walker-ppo` runs, cheetah-autoconfig's `cheetah-ppo`). Every
 //! run evaluates every 10k steps on 10 deterministic episodes; the tables read 10k, 20k, 30k, 50k and 100k. A seed
 //! an earlier sitting committed whole with this invocation's recorded configurations is carried, not run again.
+use crate::aggregate::probability_of_improvement;
 use crate::experiment::{
     ExperimentArgs, command_tail, commit_results, complete, finetune_args, portable_pretrain,
     portable_sac, read_evals, read_result_csv, reading_placeholder, recorded_pretrain_is,
     recorded_sac_is, run_phases, sac_job, seed_entries, write_result_csv,
 };
-use crate::experiment_finetune::probability_of_improvement;
 use crate::experiment_pretrain::{Cell, cell_run, pretrain_job};
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result, bail};
@@ -150,7 +150,7 @@ fn spec(
     let from_scratch = |mut sets: Vec<String>| -> Result<(SacRunConfig, Vec<String>)> {
         sets.push("sac.obs_norm=true".into());
         sets.extend(args.sac_sets.iter().cloned());
-        let preset = bsp_agents::sac::preset(task).context("task has no SAC preset")?;
+        let preset = bsp_agents::presets::preset("sac", task).context("task has no SAC preset")?;
         let mut all = vec![format!("env.task={task:?}")];
         all.extend(sets.iter().cloned());
         let want = SacRunConfig::parse(preset, &all)?;

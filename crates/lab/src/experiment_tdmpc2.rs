@@ -32,7 +32,7 @@ fn seed_config(
     steps: usize,
     dir: &Path,
 ) -> Result<(TdRunConfig, Vec<String>)> {
-    let preset = bsp_agents::tdmpc2::preset(task).with_context(|| {
+    let preset = bsp_agents::presets::preset("tdmpc2", task).with_context(|| {
         format!("no TD-MPC2 preset for {task} (walker-stand, walker-walk, walker-run)")
     })?;
     let mut sets = vec![format!("seed={seed}"), format!("total_steps={steps}")];

@@ -261,15 +261,15 @@ fn resolve(v: &Variant, task: &str, sets: &[String]) -> Result<Want> {
     let missing = |kind: &str| format!("no {kind} preset for {task} with algo {}", v.algo);
     Ok(match (v.command.as_str(), v.algo.as_str()) {
         ("train", "ppo") => Want::Ppo(Box::new(RunConfig::parse(
-            bsp_agents::config::preset(task).with_context(|| missing("train"))?,
+            bsp_agents::presets::preset("ppo", task).with_context(|| missing("train"))?,
             &with_task(),
         )?)),
         ("train", "sac") => Want::Sac(Box::new(SacRunConfig::parse(
-            bsp_agents::sac::preset(task).with_context(|| missing("train"))?,
+            bsp_agents::presets::preset("sac", task).with_context(|| missing("train"))?,
             &with_task(),
         )?)),
         ("train", "ddpg") => Want::Sac(Box::new(SacRunConfig::parse(
-            bsp_agents::sac::ddpg_preset(task).with_context(|| missing("train"))?,
+            bsp_agents::presets::preset("ddpg", task).with_context(|| missing("train"))?,
             &with_task(),
         )?)),
         ("finetune", algo) => {

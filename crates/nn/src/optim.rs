@@ -16,7 +16,7 @@ pub struct AdamMoments {
     pub steps: u64,
 }
 
-pub struct HostAdam {
+pub struct BurnAdam {
     pub beta1: f64,
     pub beta2: f64,
     pub eps: f64,
@@ -65,7 +65,7 @@ fn take<const D: usize>(grads: &mut GradientsParams, id: ParamId) -> Option<Vec<
 }
 
 struct Apply<'a> {
-    opt: &'a mut HostAdam,
+    opt: &'a mut BurnAdam,
     grads: HashMap<ParamId, Vec<f32>>,
     lr: f64,
     scale: f64,
@@ -90,7 +90,7 @@ impl ModuleMapper for Apply<'_> {
     }
 }
 
-impl HostAdam {
+impl BurnAdam {
     /// One Adam step of parameter `id` (weights `w`, gradient `g` before the clip's `scale`).
     fn update(&mut self, id: ParamId, w: &mut [f32], g: &[f32], lr: f64, scale: f64) {
         let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
@@ -125,7 +125,7 @@ impl HostAdam {
         }
     }
 
-    /// [`HostAdam::step`] on host copies of the parameters (the host engine): `grads[i]` belongs to `params[i]`,
+    /// [`BurnAdam::step`] on host copies of the parameters (the host engine): `grads[i]` belongs to `params[i]`,
     /// the clip norm is summed in that order. Returns the norm before clipping.
     pub fn step_host(
         &mut self,
@@ -162,7 +162,7 @@ pub(crate) fn clip<'a>(
     (norm, scale)
 }
 
-impl HostAdam {
+impl BurnAdam {
     pub fn new(eps: f64) -> Self {
         Self {
             beta1: 0.9,
@@ -197,7 +197,7 @@ impl HostAdam {
             .collect()
     }
 
-    /// Restores moments written by [`HostAdam::export`] onto `model`'s parameters (same architecture).
+    /// Restores moments written by [`BurnAdam::export`] onto `model`'s parameters (same architecture).
     pub fn import<M: Module>(
         &mut self,
         model: &M,
@@ -239,7 +239,7 @@ impl HostAdam {
                 1 => take::<1>(&mut grads, id),
                 2 => take::<2>(&mut grads, id),
                 3 => take::<3>(&mut grads, id),
-                r => panic!("HostAdam: parameters of rank {r} are not supported"),
+                r => panic!("BurnAdam: parameters of rank {r} are not supported"),
             };
             if let Some(g) = g {
                 ordered.push((id, g));
@@ -256,7 +256,7 @@ impl HostAdam {
     }
 }
 
-/// Writes optimiser moments (from [`HostAdam::export`]) to `path` as safetensors, atomically: `m.{i}` and `v.{i}`
+/// Writes optimiser moments (from [`BurnAdam::export`]) to `path` as safetensors, atomically: `m.{i}` and `v.{i}`
 /// f32 for parameter i, `steps` i64 `[n]` (0: not yet stepped).
 pub fn save_moments(
     path: &std::path::Path,

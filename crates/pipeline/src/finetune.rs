@@ -1,62 +1,17 @@
 //! Stage 2 (spec 3.3): a DPT backbone put into PPO's actor and fine-tuned on a task of the body it was pretrained
 //! on. This is the only place that reads a pretraining run's `dpt/` directory: it loads the backbone and the
-//! observation normaliser it was trained with and hands them to the agent ([`bsp_agents::ppo::Pretrained`]);
+//! observation normaliser it was trained with and hands them to the agent ([`bsp_agents::pretrained::Pretrained`]);
 //! the action head and the critic start fresh. `finetune.init = "random"` is the control arm: the same actor with
 //! a backbone from the run's own seed stream.
 use crate::error::PipelineError;
 use bsp_agents::RunConfig;
-use bsp_agents::ppo::{EvalResult, Pretrained};
+use bsp_agents::eval::EvalResult;
+use bsp_agents::pretrained::Pretrained;
 use bsp_agents::run::{Event, RunOptions};
 use bsp_agents::sac::SacRunConfig;
 use bsp_core::ObsNormalizer;
 use burn::tensor::Device;
 use std::path::Path;
-
-/// The preset of a task (`configs/finetune/<task>.toml`).
-pub fn preset(task: &str) -> Option<&'static str> {
-    match bsp_env::preset_name(task) {
-        "walker-stand" => Some(include_str!("../../../configs/finetune/walker-stand.toml")),
-        "walker-walk" => Some(include_str!("../../../configs/finetune/walker-walk.toml")),
-        "walker-run" => Some(include_str!("../../../configs/finetune/walker-run.toml")),
-        _ => None,
-    }
-}
-
-/// The SAC fine-tuning preset of a task (`configs/finetune/sac/<task>.toml`): SAC with the frozen DPT actor.
-pub fn sac_preset(task: &str) -> Option<&'static str> {
-    match bsp_env::preset_name(task) {
-        "walker-stand" => Some(include_str!(
-            "../../../configs/finetune/sac/walker-stand.toml"
-        )),
-        "walker-walk" => Some(include_str!(
-            "../../../configs/finetune/sac/walker-walk.toml"
-        )),
-        "walker-run" => Some(include_str!(
-            "../../../configs/finetune/sac/walker-run.toml"
-        )),
-        "humanoid-stand" => Some(include_str!(
-            "../../../configs/finetune/sac/humanoid-stand.toml"
-        )),
-        "cheetah-run" => Some(include_str!(
-            "../../../configs/finetune/sac/cheetah-run.toml"
-        )),
-        _ => None,
-    }
-}
-
-/// The DDPG fine-tuning preset of a task (`configs/finetune/ddpg/<task>.toml`): spec 5.2's DDPG with the frozen DPT
-/// actor of the SAC preset.
-pub fn ddpg_preset(task: &str) -> Option<&'static str> {
-    match bsp_env::preset_name(task) {
-        "walker-stand" => Some(include_str!(
-            "../../../configs/finetune/ddpg/walker-stand.toml"
-        )),
-        "humanoid-stand" => Some(include_str!(
-            "../../../configs/finetune/ddpg/humanoid-stand.toml"
-        )),
-        _ => None,
-    }
-}
 
 /// The configuration `bsp finetune` runs: `config`'s text (or the task's preset) with the task, the init (a
 /// pretraining run directory or `random`) and `sets` applied.
@@ -66,7 +21,7 @@ pub fn config(
     config: Option<&Path>,
     sets: &[String],
 ) -> Result<RunConfig, PipelineError> {
-    let (text, all) = config_parts(task, init, config, preset, sets)?;
+    let (text, all) = config_parts(task, init, config, "finetune", sets)?;
     Ok(RunConfig::parse(&text, &all)?)
 }
 
@@ -77,7 +32,7 @@ pub fn sac_config(
     config: Option<&Path>,
     sets: &[String],
 ) -> Result<SacRunConfig, PipelineError> {
-    let (text, all) = config_parts(task, init, config, sac_preset, sets)?;
+    let (text, all) = config_parts(task, init, config, "finetune/sac", sets)?;
     Ok(SacRunConfig::parse(&text, &all)?)
 }
 
@@ -88,7 +43,7 @@ pub fn ddpg_config(
     config: Option<&Path>,
     sets: &[String],
 ) -> Result<SacRunConfig, PipelineError> {
-    let (text, all) = config_parts(task, init, config, ddpg_preset, sets)?;
+    let (text, all) = config_parts(task, init, config, "finetune/ddpg", sets)?;
     Ok(SacRunConfig::parse(&text, &all)?)
 }
 
@@ -110,17 +65,17 @@ fn config_parts(
     task: &str,
     init: &str,
     config: Option<&Path>,
-    preset: fn(&str) -> Option<&'static str>,
+    kind: &str,
     sets: &[String],
 ) -> Result<(String, Vec<String>), PipelineError> {
     if config.is_none() {
         // An unknown task is named as such, with the list of tasks.
         task.parse::<bsp_env::TaskId>()?;
     }
-    let text = crate::config_text(config, preset(task), || {
+    let text = crate::config_text(config, bsp_agents::presets::preset(kind, task), || {
         format!(
             "no fine-tuning preset for task {task:?} with this algorithm (presets: {}); pass --config FILE",
-            crate::tasks_with(preset)
+            crate::tasks_with(|t| bsp_agents::presets::preset(kind, t))
         )
     })?;
     refuse_flag_keys(sets, &[("env.task", "--task"), ("finetune.init", "--init")])?;

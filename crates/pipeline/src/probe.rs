@@ -516,14 +516,14 @@ mod tests {
     fn every_derived_key_is_one_its_command_accepts() {
         let p = synthetic(21, 1.0, 14.0);
         let ppo = bsp_agents::config::RunConfig::parse(
-            bsp_agents::config::preset("walker-stand").unwrap(),
+            bsp_agents::presets::preset("ppo", "walker-stand").unwrap(),
             &sets_of(&p, "train-ppo"),
         )
         .unwrap();
         assert_eq!(ppo.ppo.ent_coef, 0.0014);
         assert_eq!(ppo.ppo.log_std_init, -0.5);
         let sac = bsp_agents::sac::SacRunConfig::parse(
-            bsp_agents::sac::preset("walker-stand").unwrap(),
+            bsp_agents::presets::preset("sac", "walker-stand").unwrap(),
             &sets_of(&p, "train-sac"),
         )
         .unwrap();

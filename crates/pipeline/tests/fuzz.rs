@@ -102,7 +102,7 @@ proptest! {
 
     #[test]
     fn run_configs_are_accepted_or_refused(
-        text in mutate(bsp_agents::config::preset("walker-stand").unwrap().as_bytes().to_vec()),
+        text in mutate(bsp_agents::presets::preset("ppo", "walker-stand").unwrap().as_bytes().to_vec()),
         sets in sets(),
     ) {
         let text = String::from_utf8_lossy(&text).to_string();

@@ -34,7 +34,11 @@ fn tiny() -> PretrainConfig {
     .iter()
     .map(|s| s.to_string())
     .collect();
-    PretrainConfig::parse(bsp_pipeline::pretrain::preset("walker").unwrap(), &sets).unwrap()
+    PretrainConfig::parse(
+        bsp_agents::presets::preset("pretrain", "walker").unwrap(),
+        &sets,
+    )
+    .unwrap()
 }
 
 #[test]

@@ -1,6 +1,6 @@
 //! Stage 1: the task reward never matters, DDPG's targets and noise are seeded, a killed run resumes bit-identically.
+use bsp_agents::burn_nets::{Activation, Mlp};
 use bsp_agents::ddpg::polyak;
-use bsp_agents::nets::{Activation, Mlp};
 use bsp_core::{RandomState, derive_seed};
 use bsp_env::control::{Env, EnvSpec, Reset, Transition};
 use bsp_env::{EnvError, VecEnv, load_model, model_dir};
@@ -40,7 +40,11 @@ fn tiny(algo: &str, extra: &[&str]) -> PretrainConfig {
     .map(|s| s.to_string())
     .collect();
     sets.extend(extra.iter().map(|s| s.to_string()));
-    PretrainConfig::parse(bsp_pipeline::pretrain::preset("walker").unwrap(), &sets).unwrap()
+    PretrainConfig::parse(
+        bsp_agents::presets::preset("pretrain", "walker").unwrap(),
+        &sets,
+    )
+    .unwrap()
 }
 
 /// The env with its task reward replaced by noise from its own stream.
@@ -370,7 +374,7 @@ fn a_killed_run_resumes_from_its_checkpoint_bit_identically() {
 
 #[test]
 fn configuration_errors_name_the_key() {
-    let text = bsp_pipeline::pretrain::preset("walker").unwrap();
+    let text = bsp_agents::presets::preset("pretrain", "walker").unwrap();
     let err = |sets: &[&str]| {
         PretrainConfig::parse(
             text,
@@ -396,7 +400,7 @@ fn configuration_errors_name_the_key() {
     );
     assert!(err(&["intrinsic.task_reward_weight=-1"]).contains("task_reward_weight"));
     for body in ["walker", "humanoid"] {
-        PretrainConfig::parse(bsp_pipeline::pretrain::preset(body).unwrap(), &[]).unwrap();
+        PretrainConfig::parse(bsp_agents::presets::preset("pretrain", body).unwrap(), &[]).unwrap();
     }
 }
 
@@ -438,14 +442,14 @@ fn finetune_cfg(init: &str, extra: &[&str]) -> bsp_agents::RunConfig {
     .collect();
     sets.extend(extra.iter().map(|s| s.to_string()));
     bsp_agents::RunConfig::parse(
-        bsp_pipeline::finetune::preset("walker-stand").unwrap(),
+        bsp_agents::presets::preset("finetune", "walker-stand").unwrap(),
         &sets,
     )
     .unwrap()
 }
 
 fn actor_tensors(
-    m: &bsp_agents::nets::ActorCritic,
+    m: &bsp_agents::burn_nets::ActorCritic,
     dir: &Path,
     name: &str,
 ) -> std::collections::BTreeMap<String, Vec<u8>> {
@@ -542,7 +546,7 @@ fn a_frozen_backbone_gets_no_step_while_the_head_does() {
         assert!(seen_backbone > 0 && seen_head > 0);
     }
     let e = bsp_agents::RunConfig::parse(
-        bsp_agents::config::preset("walker-stand").unwrap(),
+        bsp_agents::presets::preset("ppo", "walker-stand").unwrap(),
         &["finetune.init=\"random\"".into()],
     )
     .unwrap_err();

@@ -1,5 +1,5 @@
 //! Adam(W) over a host engine's parameter block, with the global gradient-norm clip of
-//! [`crate::optim::HostAdam`] (the same operations in the same order on each value; one step count for the block,
+//! [`crate::optim::BurnAdam`] (the same operations in the same order on each value; one step count for the block,
 //! since every tensor is stepped together). The moments export per tensor, in the layout's order, in
 //! [`crate::optim::AdamMoments`] form, so the checkpoints of stage 1 store either engine's optimiser the same way.
 use super::kernels::simd_fn;
@@ -92,7 +92,7 @@ impl BlockAdam {
             .collect()
     }
 
-    /// Restores moments written by [`BlockAdam::export`] (or [`crate::optim::HostAdam::export`] of the same model).
+    /// Restores moments written by [`BlockAdam::export`] (or [`crate::optim::BurnAdam::export`] of the same model).
     pub fn import(
         &mut self,
         ranges: &[(usize, usize)],
@@ -125,10 +125,10 @@ impl BlockAdam {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::optim::HostAdam;
+    use crate::optim::BurnAdam;
     use burn::module::ParamId;
 
-    /// Three AdamW steps with a clip: bit-identical to `HostAdam::step_host` on the same values, and the moments
+    /// Three AdamW steps with a clip: bit-identical to `BurnAdam::step_host` on the same values, and the moments
     /// survive an export and import.
     #[test]
     fn block_adam_is_host_adam_on_one_block() {
@@ -138,7 +138,7 @@ mod tests {
         let (mut a, mut b) = (draw(37), Vec::new());
         b.clone_from(&a);
         let mut block = BlockAdam::new(37, 1e-8, 1e-2);
-        let mut host = HostAdam::new(1e-8).with_weight_decay(1e-2);
+        let mut host = BurnAdam::new(1e-8).with_weight_decay(1e-2);
         let id = ParamId::new();
         for _ in 0..3 {
             let g = draw(37);

@@ -1,5 +1,5 @@
 //! The matrix kernel and the element functions of the hand-written host engines (the PPO MLP of
-//! `bsp_agents::hostnet` today, the DPT's next): `gemm`'s strided products and branch-free `tanh` and `exp`.
+//! `bsp_agents::ppo_host` today, the DPT's next): `gemm`'s strided products and branch-free `tanh` and `exp`.
 /// `c[m, n] (+)= a[m, k] b[k, n]`, `c` row-major; `a` and `b` addressed by (row stride, column stride), so
 /// transposed operands cost nothing. Single-threaded (deterministic).
 #[allow(clippy::too_many_arguments)]

@@ -1,6 +1,6 @@
 //! Host engines: forward and backward passes written out by hand on `gemm`, in the layout of llm.c's
 //! `train_gpt2.c` (pairs of plain functions, `layernorm_forward` beside `layernorm_backward`, shapes `(B,T,C)` in the
-//! comments, buffers the caller allocates once). The kernels here serve the PPO MLP engine (`bsp_agents::hostnet`)
+//! comments, buffers the caller allocates once). The kernels here serve the PPO MLP engine (`bsp_agents::ppo_host`)
 //! and the DPT host engine (`dpt`, issue 14), whose layers (`linear`, `layernorm`, `softmax`, `attention`) are each
 //! checked against burn's autodiff; `adam` is AdamW over a parameter block.
 pub mod act;

@@ -1,8 +1,8 @@
 //! The state at a round boundary on disk (`checkpoints/round-NNNNN/`), and its restoration.
 use super::{Explorer, Pretrainer, io};
 use crate::error::PipelineError;
+use bsp_agents::burn_nets::Mlp;
 use bsp_agents::ddpg::Ddpg;
-use bsp_agents::nets::Mlp;
 use bsp_agents::ppo::Ppo;
 use bsp_core::{ObsNormalizer, write_atomic};
 use bsp_data::record::DatasetMeta;

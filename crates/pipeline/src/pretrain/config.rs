@@ -1,10 +1,10 @@
 //! The configuration of a pretraining run (`bsp pretrain`), its presets and their resolution.
 use crate::error::PipelineError;
+use bsp_agents::burn_nets::Activation;
 use bsp_agents::config::{
     ActorConfig, ActorKind, DptArch, EvalConfig, MlpConfig, PpoConfig, RunConfig, parse_with_sets,
 };
 use bsp_agents::ddpg::DdpgConfig;
-use bsp_agents::nets::Activation;
 use bsp_data::WindowLengths;
 use bsp_env::Body;
 use bsp_env::wrappers::EnvConfig;
@@ -586,25 +586,19 @@ pub fn resolve(
     config: Option<&Path>,
     sets: &[String],
 ) -> Result<PretrainConfig, PipelineError> {
-    let text = crate::config_text(config, preset(body), || {
-        format!(
-            "no preset for body {body:?} (presets: walker, humanoid, cheetah); pass --config FILE"
-        )
-    })?;
+    let text = crate::config_text(
+        config,
+        bsp_agents::presets::preset("pretrain", body),
+        || {
+            format!(
+                "no preset for body {body:?} (presets: walker, humanoid, cheetah); pass --config FILE"
+            )
+        },
+    )?;
     let mut all = vec![
         format!("env.task={body:?}"),
         format!("algo={:?}", algo.name()),
     ];
     all.extend(sets.iter().cloned());
     PretrainConfig::parse(&text, &all)
-}
-
-/// The preset of a body (`configs/pretrain/<body>.toml`).
-pub fn preset(body: &str) -> Option<&'static str> {
-    match bsp_env::preset_name(body) {
-        "walker" => Some(include_str!("../../../../configs/pretrain/walker.toml")),
-        "humanoid" => Some(include_str!("../../../../configs/pretrain/humanoid.toml")),
-        "cheetah" => Some(include_str!("../../../../configs/pretrain/cheetah.toml")),
-        _ => None,
-    }
 }

@@ -7,7 +7,7 @@ use bsp_core::{ObsNormalizer, RandomState, Welford, derive_seed};
 use bsp_data::{TrajectoryBuffer, Window};
 use bsp_env::EndReason;
 use bsp_nn::intrinsic::{rewards_for_windows, window_for};
-use bsp_nn::optim::HostAdam;
+use bsp_nn::optim::BurnAdam;
 use bsp_nn::train::{UpdateSpec, dpt_update};
 use bsp_nn::{Dpt, HostLearner};
 use burn::module::Module;
@@ -18,7 +18,7 @@ use std::time::Instant;
 pub(super) struct Learner {
     pub(super) cfg: PretrainConfig,
     pub(super) dpt: Dpt,
-    pub(super) optim: HostAdam,
+    pub(super) optim: BurnAdam,
     pub(super) buffer: TrajectoryBuffer,
     pub(super) intrinsic_stats: Welford,
     pub(super) probe: Probe,

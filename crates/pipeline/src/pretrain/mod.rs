@@ -23,7 +23,7 @@ mod run;
 pub use checkpoint::{load_module, save_module};
 pub use config::{
     Algo, CollectConfig, DptTrainConfig, IntrinsicConfig, PretrainConfig, ProbeConfig,
-    RandomActions, RandomConfig, RewardNorm, Score, preset, resolve,
+    RandomActions, RandomConfig, RewardNorm, Score, resolve,
 };
 pub use coverage::knn_entropy;
 pub use learner::{observe_rewards, scaled_reward};
@@ -38,7 +38,7 @@ use bsp_core::{ObsNormalizer, RandomState, Welford, derive_seed};
 use bsp_data::TrajectoryBuffer;
 use bsp_env::{EndReason, EnvSpec, VecEnv};
 use bsp_nn::host::dpt::{HostDpt, Workspace};
-use bsp_nn::optim::HostAdam;
+use bsp_nn::optim::BurnAdam;
 use bsp_nn::{Dpt, DptConfig};
 use burn::module::Module;
 use burn::tensor::Device;
@@ -192,7 +192,7 @@ impl Pretrainer {
         let host = Learner::host_for(&cfg, &dpt, &dpt_config)?;
         let learner = Learner {
             host,
-            optim: HostAdam::new(cfg.dpt_train.adam_eps)
+            optim: BurnAdam::new(cfg.dpt_train.adam_eps)
                 .with_weight_decay(cfg.dpt_train.weight_decay),
             buffer: TrajectoryBuffer::new(cfg.buffer_capacity),
             intrinsic_stats: Welford::new(1),

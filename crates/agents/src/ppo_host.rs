@@ -6,9 +6,9 @@
 //!
 //! The parameters live in the burn [`ActorCritic`] between iterations (checkpoints, evaluation, the optimiser's
 //! parameter ids are the module's): an iteration copies them out ([`HostActorCritic::of`]), steps them with
-//! [`bsp_nn::optim::HostAdam::step_host`] and writes them back ([`HostActorCritic::write_back`]).
+//! [`bsp_nn::optim::BurnAdam::step_host`] and writes them back ([`HostActorCritic::write_back`]).
+use crate::burn_nets::{ActorCritic, ActorNet, Mlp};
 use crate::loss::{LossCoefs, Minibatch};
-use crate::nets::{ActorCritic, ActorNet, Mlp};
 use crate::policy::Clip;
 use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::tensor::{Tensor, TensorData};
@@ -480,7 +480,7 @@ impl Part {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nets::{Activation, ActorInput};
+    use crate::burn_nets::{Activation, ActorInput};
     use crate::policy::{LogStdBounds, host, tensor2};
     use burn::optim::GradientsParams;
     use burn::tensor::Device;

@@ -2,21 +2,26 @@
 //! minibatch, optional value clipping, global gradient-norm clip, optional target-KL stop, linear LR option) with
 //! the method's additions: the tanh soft-clipped log-std (spec 4.5), the entropy and smoothness terms of spec 4.2,
 //! Welford observation normalisation (spec 4.1) and a DPT actor over per-env history.
+//!
+//! Layout: `update` (the actor's input, one iteration: collection, then epochs x minibatches of updates);
+//! construction, state, collection and evaluation here.
+mod update;
+
+use crate::burn_nets::{ActorCritic, ActorInput, ActorNet, DptActor, HostMlp, Mlp};
 use crate::config::{ActorKind, Engine, RunConfig, Schedule};
 use crate::dpt_host::HostDptActor;
 use crate::error::AgentError;
+use crate::eval::{EvalEpisodes, EvalResult, push_running};
 use crate::gae::{GaeInput, explained_variance, gae};
 use crate::history::{History, WindowBatchHost};
-use crate::hostnet::{HostActorCritic, HostNet};
 use crate::loss::{LossCoefs, Minibatch, tensor_loss};
-use crate::nets::{ActorCritic, ActorInput, ActorNet, DptActor, HostMlp, Mlp};
 use crate::policy::{host, randn, saturation_fraction, tensor1, tensor2};
+use crate::ppo_host::{HostActorCritic, HostNet};
+use crate::pretrained::{Pretrained, check_pretrained};
 use crate::rollout::{Recorder, Segment};
 use bsp_core::{ObsNormalizer, RandomState, Welford, derive_seed};
-use bsp_env::wrappers::EnvConfig;
 use bsp_env::{TaskId, VecEnv};
-use bsp_nn::optim::HostAdam;
-use bsp_nn::{Backbone, DptConfig};
+use bsp_nn::optim::BurnAdam;
 use burn::module::{Module, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
@@ -50,97 +55,6 @@ pub struct UpdateStats {
     /// Wall seconds of this iteration spent collecting the rollout and updating.
     pub collect_seconds: f64,
     pub update_seconds: f64,
-}
-
-/// One evaluation: deterministic policy, one episode per eval env.
-#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
-pub struct EvalResult {
-    pub step: usize,
-    pub returns: Vec<f64>,
-    pub mean: f64,
-}
-
-/// One episode in each of a vector of evaluation envs, stepped by the caller (PPO's, SAC's and TD-MPC2's
-/// `evaluate`): `start` resets the envs, `step` applies the actions of every env (a finished env's are stepped but
-/// not counted) and `finish` gives the mean over the envs. The envs are passed to each call, not held, so that the
-/// caller's policy can borrow the rest of the agent between steps.
-pub(crate) struct EvalEpisodes {
-    obs: Vec<f64>,
-    returns: Vec<f64>,
-    open: Vec<bool>,
-}
-
-impl EvalEpisodes {
-    pub(crate) fn start(envs: &mut VecEnv) -> Result<Self, AgentError> {
-        let k = envs.len();
-        let (obs, _) = envs.reset()?;
-        Ok(Self {
-            obs,
-            returns: vec![0.0; k],
-            open: vec![true; k],
-        })
-    }
-
-    /// Whether an episode is still running.
-    pub(crate) fn running(&self) -> bool {
-        self.open.iter().any(|&o| o)
-    }
-
-    /// Every env's current observation (`[k, obs_dim]`).
-    pub(crate) fn obs(&self) -> &[f64] {
-        &self.obs
-    }
-
-    /// Whether env `e`'s episode is still running.
-    pub(crate) fn open(&self, e: usize) -> bool {
-        self.open[e]
-    }
-
-    /// Steps every env with `actions` (`[k, act_dim]`, environment units).
-    pub(crate) fn step(&mut self, envs: &mut VecEnv, actions: &[f64]) -> Result<(), AgentError> {
-        let step = envs.step(actions)?;
-        for e in 0..self.open.len() {
-            if self.open[e] {
-                self.returns[e] += step.reward[e];
-                if step.terminated[e] || step.truncated[e] {
-                    self.open[e] = false;
-                }
-            }
-        }
-        self.obs = step.obs;
-        Ok(())
-    }
-
-    /// The evaluation at training step `step`.
-    pub(crate) fn finish(self, step: usize) -> EvalResult {
-        let k = self.returns.len();
-        EvalResult {
-            step,
-            mean: self.returns.iter().sum::<f64>() / k as f64,
-            returns: self.returns,
-        }
-    }
-}
-
-/// Pushes each running episode's normalised state and applied action (`[k, obs_dim]`, `[k, act_dim]`) onto the
-/// actor's history windows during an evaluation.
-pub(crate) fn push_running(
-    history: &mut History,
-    ev: &EvalEpisodes,
-    norm: &[f32],
-    actions: &[f64],
-    ds: usize,
-    da: usize,
-) {
-    for e in 0..norm.len() / ds {
-        if ev.open(e) {
-            let a: Vec<f32> = actions[e * da..(e + 1) * da]
-                .iter()
-                .map(|&v| v as f32)
-                .collect();
-            history.push(e, &norm[e * ds..(e + 1) * ds], &a);
-        }
-    }
 }
 
 /// Rows `rows` of the row-major `[_, width]` array `v`, in that order.
@@ -266,87 +180,6 @@ impl ReturnScaler {
     }
 }
 
-/// A pretrained DPT backbone and the observation normaliser it was trained with, handed in by stage 2
-/// (`bsp_pipeline::finetune` reads them from a pretraining run; PPO never reads a pretraining directory).
-pub struct Pretrained {
-    pub backbone: Backbone,
-    /// The architecture it was trained with (checked against `actor.dpt` and the task's dimensions).
-    pub config: DptConfig,
-    pub normalizer: ObsNormalizer,
-    /// Where it came from, for error messages.
-    pub source: String,
-}
-
-/// Refuses a pretrained backbone that does not fit the actor: another body's (named, with the command that
-/// pretrains this one) or another architecture (each differing key named). `want` is the actor's DPT
-/// configuration for the task's dimensions.
-pub fn check_pretrained(
-    p: &Pretrained,
-    want: &DptConfig,
-    task: &str,
-    body: bsp_env::Body,
-) -> Result<(), AgentError> {
-    let (ds, da) = (want.obs_dim, want.act_dim);
-    // The next-state query's parameterisation is not the actor's business (it reads the backbone only).
-    let want = DptConfig {
-        next_state_residual: p.config.next_state_residual,
-        ..want.clone()
-    };
-    if p.config.act_dim == da && p.config.obs_dim.abs_diff(ds) == 1 {
-        let (was, now) = if p.config.obs_dim > ds {
-            ("true", "false")
-        } else {
-            ("false", "true")
-        };
-        return Err(AgentError::Config(format!(
-            "{}: this DPT reads {} observation values and {task} gives {ds}: it was pretrained with \
-             env.reward_in_obs = {was} (the full-observation ablation's reward feature) and this run has {now}; \
-             fine-tune with the same setting (--set env.reward_in_obs={was})",
-            p.source, p.config.obs_dim
-        )));
-    }
-    if (p.config.obs_dim, p.config.act_dim) != (ds, da) {
-        let body_of = |o: usize, a: usize| {
-            bsp_env::Body::ALL
-                .iter()
-                .find(|b| b.obs_dim() == o && b.act_dim() == a)
-                .map_or("another body".to_string(), |b| format!("the {b} body"))
-        };
-        return Err(AgentError::Config(format!(
-            "{}: this DPT was pretrained on {} ({} observation, {} action values), but {} is a task of \
-             {} ({ds}, {da}): a backbone only transfers within its body; pretrain on this task's body \
-             (`bsp pretrain --body {}`)",
-            p.source,
-            body_of(p.config.obs_dim, p.config.act_dim),
-            p.config.obs_dim,
-            p.config.act_dim,
-            task,
-            body_of(ds, da),
-            body
-        )));
-    }
-    if p.config != want {
-        let (a, b) = (
-            serde_json::to_value(&p.config).expect("serialises"),
-            serde_json::to_value(&want).expect("serialises"),
-        );
-        let diff: Vec<String> = a
-            .as_object()
-            .expect("a struct")
-            .iter()
-            .filter(|(k, v)| b.get(k.as_str()) != Some(v))
-            .map(|(k, v)| format!("{k}: pretrained {v}, actor.dpt {}", b[k.as_str()]))
-            .collect();
-        return Err(AgentError::Config(format!(
-            "{}: the pretrained DPT's architecture differs from actor.dpt ({}); set actor.dpt to the \
-             pretraining run's [dpt] section",
-            p.source,
-            diff.join("; ")
-        )));
-    }
-    Ok(())
-}
-
 /// Everything of a [`Ppo`] between two iterations that its weights, optimiser moments and normaliser do not hold:
 /// counters, the current observations and episode tallies, every random stream, the reward scaler, the DPT actor's
 /// histories and both vector envs' full state. With those three files it resumes the run bit for bit.
@@ -370,7 +203,7 @@ pub struct PpoState {
 pub struct Ppo {
     pub cfg: RunConfig,
     pub model: ActorCritic,
-    optim: HostAdam,
+    optim: BurnAdam,
     device: Device,
     envs: VecEnv,
     eval_envs: VecEnv,
@@ -405,25 +238,9 @@ impl Ppo {
     ) -> Result<Self, AgentError> {
         cfg.validate()?;
         let p = &cfg.ppo;
-        let envs = VecEnv::from_config(
-            &cfg.env,
-            p.n_envs,
-            derive_seed(cfg.seed, "train-envs", 0) as u64,
-            p.threads,
-        )?;
-        let eval_cfg = EnvConfig {
-            dead_end: bsp_env::wrappers::DeadEndConfig {
-                enabled: false,
-                ..cfg.env.dead_end.clone()
-            },
-            ..cfg.env.clone()
-        };
-        let eval_envs = VecEnv::from_config(
-            &eval_cfg,
-            cfg.eval.episodes,
-            derive_seed(cfg.seed, "eval-envs", 0) as u64,
-            p.threads,
-        )?;
+        let envs = crate::eval::train_envs(&cfg.env, p.n_envs, cfg.seed, p.threads)?;
+        let eval_envs =
+            crate::eval::eval_envs(&cfg.env, cfg.eval.episodes, cfg.seed, p.threads, true)?;
         Self::with_envs(cfg, envs, eval_envs, device, pretrained)
     }
 
@@ -449,7 +266,7 @@ impl Ppo {
         let spec = envs.spec().clone();
         let (ds, da) = (spec.obs_dim, spec.act_dim);
         let mut model = Self::init_model(&cfg, ds, da, &device)?;
-        let mut optim = HostAdam::new(p.adam_eps);
+        let mut optim = BurnAdam::new(p.adam_eps);
         let mut normalizer = ObsNormalizer::new(ds, Some(p.obs_clip), 1e-8)?;
         match (pretrained, cfg.finetune.pretrained()) {
             (Some(p), Some(_)) => {
@@ -563,7 +380,7 @@ impl Ppo {
         self.device.clone()
     }
 
-    pub fn optimizer(&self) -> &HostAdam {
+    pub fn optimizer(&self) -> &BurnAdam {
         &self.optim
     }
 
@@ -887,290 +704,6 @@ impl Ppo {
                 self.cfg.ppo.lr * (1.0 - progress).max(0.0)
             }
         }
-    }
-
-    /// The actor's input for rollout rows `rows`, whose normalised observations are `obs` (gathered by the
-    /// caller): the observations themselves for the MLP actor, the history windows for the DPT actor.
-    /// With the DPT host engine (`dpt`), the means it computes for those windows (kept in workspace `slot`) as a
-    /// leaf tensor, returned beside the input so the update can read its gradient.
-    fn actor_input(
-        &self,
-        r: &Rollout,
-        rows: &[usize],
-        obs: &[f32],
-        device: &Device,
-        dpt: Option<(&mut HostDptActor, usize)>,
-    ) -> (ActorInput, Option<Tensor<2>>) {
-        match &r.windows {
-            None => (
-                ActorInput::Obs(tensor2(obs.to_vec(), rows.len(), self.obs_dim, device)),
-                None,
-            ),
-            Some(w) => {
-                let mut b = WindowBatchHost::new(w.horizon, w.obs_dim, w.act_dim);
-                for &i in rows {
-                    b.push_from(w, i);
-                }
-                match dpt {
-                    Some((d, slot)) => {
-                        let means = d.means(&b, slot);
-                        let leaf = tensor2(means, rows.len(), self.act_dim, device).require_grad();
-                        (ActorInput::Means(leaf.clone()), Some(leaf))
-                    }
-                    None => (ActorInput::Window(b.input(device)), None),
-                }
-            }
-        }
-    }
-
-    /// The DPT actor's host engine copy when `actor.engine = "host"`.
-    fn host_dpt(&self) -> Result<Option<HostDptActor>, AgentError> {
-        match (&self.model.actor, self.cfg.actor.engine) {
-            (ActorNet::Dpt(a), bsp_nn::Engine::Host) => Ok(Some(HostDptActor::of(
-                a,
-                &self.cfg.actor.dpt.config(self.obs_dim, self.act_dim),
-                self.cfg.ppo.threads,
-            )?)),
-            _ => Ok(None),
-        }
-    }
-
-    /// One PPO iteration: collect a rollout, then epochs x minibatches of updates.
-    pub fn iterate(&mut self) -> Result<UpdateStats, AgentError> {
-        self.iterate_with(|_, _| Ok::<_, AgentError>(None))
-    }
-
-    /// One iteration whose rewards `relabel` may replace: it receives the rollout's [`Segment`]s (empty unless
-    /// `record` is on) and the observation normaliser (updated with the rollout), and returns either `None` (keep the env rewards) or one reward per rollout row
-    /// (`row = t * n_envs + env`). Time spent in `relabel` counts as neither collection nor update.
-    pub fn iterate_with<E: From<AgentError>>(
-        &mut self,
-        relabel: impl FnOnce(Vec<Segment>, &ObsNormalizer) -> Result<Option<Vec<f32>>, E>,
-    ) -> Result<UpdateStats, E> {
-        let start = Instant::now();
-        let mut finished = Vec::new();
-        let mut segments = Vec::new();
-        let lr = self.learning_rate();
-        let mut r = self.collect(&mut finished, &mut segments)?;
-        let collect_seconds = start.elapsed().as_secs_f64();
-        let t_relabel = Instant::now();
-        if let Some(rewards) = relabel(segments, &self.normalizer)? {
-            if rewards.len() != r.rewards.len() {
-                return Err(AgentError::Config(format!(
-                    "relabelled {} rewards for a rollout of {}",
-                    rewards.len(),
-                    r.rewards.len()
-                ))
-                .into());
-            }
-            r.rewards = rewards;
-        }
-        let relabel_seconds = t_relabel.elapsed().as_secs_f64();
-        let start = start + std::time::Duration::from_secs_f64(relabel_seconds);
-        let p = self.cfg.ppo.clone();
-        let (n, da) = (p.n_envs, self.act_dim);
-        let (adv, ret) = gae(&GaeInput {
-            rewards: &r.rewards,
-            values: &r.values,
-            next_values: &r.next_values,
-            terminated: &r.terminated,
-            done: &r.done,
-            n_envs: n,
-            gamma: p.gamma as f32,
-            lambda: p.gae_lambda as f32,
-        });
-        let total = r.rewards.len();
-        let next_of: Vec<Option<usize>> = {
-            let mut v = vec![None; total];
-            for (i, j) in crate::policy::consecutive_pairs(&r.done, n) {
-                v[i] = Some(j);
-            }
-            v
-        };
-        let dev = self.device.clone();
-        let mut sums = [0.0f64; 6];
-        let (mut count, mut grad_norm) = (0usize, 0.0);
-        // The host engine trains a host copy of the networks, written back after the epochs.
-        let mut host_ac = match p.engine {
-            Engine::Host => Some(HostActorCritic::of(&self.model).ok_or(AgentError::Config(
-                "ppo.engine = \"host\" needs the MLP actor".into(),
-            ))?),
-            Engine::Tensor => None,
-        };
-        let mut dpt_host = self.host_dpt()?;
-        let coefs = LossCoefs::of(&p);
-        let updates = self.updates;
-        // Non-finite statistics are an error; Ok(true): the target-KL stop.
-        let check = |stats: &[f32]| -> Result<bool, AgentError> {
-            if !stats.iter().all(|v| v.is_finite()) {
-                return Err(AgentError::NonFinite(format!(
-                    "PPO update {} produced a non-finite loss ({stats:?}): lower ppo.lr or raise ppo.max_grad_norm's strictness",
-                    updates + 1
-                )));
-            }
-            Ok(matches!(p.target_kl, Some(target) if stats[4] as f64 > 1.5 * target))
-        };
-        let ds = self.obs_dim;
-        'epochs: for _ in 0..p.epochs {
-            let mut perm: Vec<usize> = (0..total).collect();
-            for i in (1..total).rev() {
-                perm.swap(i, self.shuffle.below(i + 1));
-            }
-            for rows in perm.chunks(p.minibatch_size) {
-                // the minibatch
-                let m = rows.len();
-                let mut a: Vec<f32> = rows.iter().map(|&i| adv[i]).collect();
-                if p.normalize_advantage && m > 1 {
-                    let mean = a.iter().map(|&v| v as f64).sum::<f64>() / m as f64;
-                    let var =
-                        a.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / (m - 1) as f64;
-                    let sd = var.sqrt() + 1e-8;
-                    a.iter_mut()
-                        .for_each(|v| *v = ((*v as f64 - mean) / sd) as f32);
-                }
-                // Smoothness pairs: (row k of the minibatch, rollout row of the step after it in its episode).
-                let pairs: Vec<(usize, usize)> = if p.smooth_coef > 0.0 {
-                    rows.iter()
-                        .enumerate()
-                        .filter_map(|(k, &i)| next_of[i].map(|j| (k, j)))
-                        .collect()
-                } else {
-                    Vec::new()
-                };
-                let successors: Vec<(usize, Vec<f32>)> = match &host_ac {
-                    Some(_) => pairs
-                        .iter()
-                        .map(|&(k, j)| (k, r.obs[j * ds..(j + 1) * ds].to_vec()))
-                        .collect(),
-                    None => Vec::new(),
-                };
-                let (obs, actions) = (
-                    gather_rows(&r.obs, rows, ds),
-                    gather_rows(&r.actions, rows, da),
-                );
-                let (old_logp, old_values, returns) = (
-                    gather_rows(&r.logp, rows, 1),
-                    gather_rows(&r.values, rows, 1),
-                    gather_rows(&ret, rows, 1),
-                );
-                let mb = Minibatch {
-                    obs: &obs,
-                    actions: &actions,
-                    old_logp: &old_logp,
-                    adv: &a,
-                    old_values: &old_values,
-                    returns: &returns,
-                    successors: &successors,
-                };
-                // the loss, by the engine
-                let (stats, step) = match &host_ac {
-                    Some(h) => {
-                        let (stats, grads) = h.loss(&mb, &coefs, p.threads);
-                        (stats, Step::Host(grads))
-                    }
-                    None => {
-                        let (input, leaf) = self.actor_input(
-                            &r,
-                            rows,
-                            &obs,
-                            &dev,
-                            dpt_host.as_mut().map(|d| (d, 0)),
-                        );
-                        let next = (!pairs.is_empty()).then(|| {
-                            let js: Vec<usize> = pairs.iter().map(|&(_, j)| j).collect();
-                            self.actor_input(
-                                &r,
-                                &js,
-                                &gather_rows(&r.obs, &js, ds),
-                                &dev,
-                                dpt_host.as_mut().map(|d| (d, 1)),
-                            )
-                        });
-                        let next_leaf = next.as_ref().and_then(|(_, l)| l.clone());
-                        let ks: Vec<usize> = pairs.iter().map(|&(k, _)| k).collect();
-                        let (loss, stats) = tensor_loss(
-                            &self.model,
-                            &mb,
-                            &input,
-                            next.map(|(n, _)| (ks.as_slice(), n)),
-                            &coefs,
-                            &dev,
-                        );
-                        (stats, Step::Tensor(loss, [leaf, next_leaf]))
-                    }
-                };
-                if check(&stats)? {
-                    break 'epochs;
-                }
-                // the optimiser step (global gradient-norm clip, Adam)
-                grad_norm = match step {
-                    Step::Host(grads) => {
-                        let h = host_ac.as_mut().expect("host engine");
-                        self.optim
-                            .step_host(lr, h.params_mut(), &grads, Some(p.max_grad_norm))
-                    }
-                    Step::Tensor(loss, leaves) => {
-                        let g = loss.backward();
-                        // The host engine's means: their gradient, carried through the DPT on the host.
-                        let [a, b] = leaves.map(|t| t.and_then(|t| t.grad(&g)).map(host));
-                        let mut grads = GradientsParams::from_grads(g, &self.model);
-                        if let Some(d) = dpt_host.as_mut() {
-                            d.register(&mut grads, [a.as_deref(), b.as_deref()]);
-                        }
-                        if self.updates < self.cfg.finetune.freeze_backbone_updates {
-                            bsp_nn::optim::drop_grads(&mut grads, &self.backbone_params);
-                        }
-                        let (model, norm) =
-                            self.optim
-                                .step(lr, self.model.clone(), grads, Some(p.max_grad_norm));
-                        self.model = model;
-                        if let (Some(d), ActorNet::Dpt(a)) = (dpt_host.as_mut(), &self.model.actor)
-                        {
-                            d.refresh(a)?;
-                        }
-                        norm
-                    }
-                };
-                for (s, v) in sums.iter_mut().zip(&stats) {
-                    *s += *v as f64;
-                }
-                count += 1;
-            }
-        }
-        if let Some(h) = host_ac {
-            self.model = h.write_back(self.model.clone());
-        }
-        self.updates += 1;
-        let c = count.max(1) as f64;
-        let log_std: Vec<f64> = host(self.log_std(&self.model))
-            .iter()
-            .map(|&v| v as f64)
-            .collect();
-        let ep = finished.len();
-        Ok(UpdateStats {
-            update: self.updates,
-            step: self.steps,
-            episodic_return: (ep > 0)
-                .then(|| finished.iter().map(|f| f.0).sum::<f64>() / ep as f64),
-            episodic_length: (ep > 0)
-                .then(|| finished.iter().map(|f| f.1 as f64).sum::<f64>() / ep as f64),
-            episodes: ep,
-            sps: (total * self.cfg.env.action_repeat) as f64 / start.elapsed().as_secs_f64(),
-            policy_loss: sums[0] / c,
-            value_loss: sums[1] / c,
-            entropy_loss: sums[2] / c,
-            smoothness_loss: sums[3] / c,
-            approx_kl: sums[4] / c,
-            clip_fraction: sums[5] / c,
-            explained_variance: explained_variance(&r.values, &ret),
-            log_std_mean: log_std.iter().sum::<f64>() / log_std.len() as f64,
-            action_saturation: saturation_fraction(&r.env_actions),
-            grad_norm,
-            learning_rate: lr,
-            minibatches: count,
-            collect_seconds,
-            update_seconds: start.elapsed().as_secs_f64() - collect_seconds,
-        })
     }
 
     /// Deterministic evaluation: one episode on each eval env (their streams continue from the last evaluation),

@@ -1,7 +1,7 @@
 //! The networks PPO trains: an MLP (actor or critic), the DPT actor (backbone + action head of spec 3.3), and the
 //! actor-critic module that holds them with the state-independent log-std.
 use crate::error::AgentError;
-use crate::hostnet::HostNet;
+use crate::ppo_host::HostNet;
 use bsp_nn::{ActionHead, Backbone, DptConfig, DptInput, Pooling};
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, Linear};

@@ -1,0 +1,33 @@
+//! What the `bsp` command-line tests share: running the binary, and the reference traces' paths.
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+/// Runs the built `bsp` with `args`.
+pub fn bsp(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_bsp"))
+        .args(args)
+        .output()
+        .expect("run bsp")
+}
+
+/// A file of the reference traces (`scripts/test.sh` makes them), which must exist.
+pub fn reference(rel: &str) -> PathBuf {
+    let p = PathBuf::from(env!("BSP_DEFAULT_REFERENCE_DIR")).join(rel);
+    assert!(
+        p.exists(),
+        "{} missing: run `bash scripts/test.sh`",
+        p.display()
+    );
+    p
+}
+
+/// Runs the built `bsp` with `args` and requires it to succeed (a failure shows its stderr).
+pub fn bsp_ok(args: &[&str]) -> Output {
+    let out = bsp(args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
