@@ -48,6 +48,22 @@ pub(crate) fn named_tensors<'a>(
     t
 }
 
+/// Every parameter of `nets` finite (the divergence guard after an iteration), else an error naming the first
+/// tensor and element that is not.
+pub(crate) fn check_finite(
+    nets: &[(String, &dyn FlatNet)],
+    gradient_steps: usize,
+) -> Result<(), AgentError> {
+    for (name, shape, v) in named_tensors(nets) {
+        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            return Err(AgentError::NonFinite(format!(
+                "parameter: tensor `{name}` {shape:?} element {i} is non-finite after gradient step {gradient_steps}"
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Writes `nets` to the safetensors file `path`.
 pub(crate) fn save(path: &Path, nets: &[(String, &dyn FlatNet)]) -> Result<(), AgentError> {
     bsp_nn::checkpoint::save_f32(path, &named_tensors(nets)).map_err(bsp_nn::NnError::from)?;

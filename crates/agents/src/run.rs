@@ -31,94 +31,69 @@ pub trait RunStats {
     fn line(&self) -> String;
 }
 
-impl RunStats for UpdateStats {
-    fn step(&self) -> usize {
-        self.step
-    }
-    fn episodic_return(&self) -> Option<f64> {
-        self.episodic_return
-    }
-    fn sps(&self) -> f64 {
-        self.sps
-    }
-    fn line(&self) -> String {
-        let ret = self
-            .episodic_return
-            .map_or("-".into(), |r| format!("{r:.1}"));
-        format!(
-            "update {} step {} return {ret} sps {:.0} kl {:.4} clip {:.3} ev {:.3} log_std {:.3} sat {:.3}",
-            self.update,
-            self.step,
-            self.sps,
-            self.approx_kl,
-            self.clip_fraction,
-            self.explained_variance,
-            self.log_std_mean,
-            self.action_saturation
-        )
-    }
+/// [`RunStats`] for an iteration's stats type with `step`, `episodic_return` and `sps` fields; `line` writes its
+/// `--log` line from the stats and the return as printed (`-` when no episode ended).
+macro_rules! run_stats {
+    ($t:ty, $line:expr) => {
+        impl RunStats for $t {
+            fn step(&self) -> usize {
+                self.step
+            }
+            fn episodic_return(&self) -> Option<f64> {
+                self.episodic_return
+            }
+            fn sps(&self) -> f64 {
+                self.sps
+            }
+            fn line(&self) -> String {
+                let line: fn(&$t, String) -> String = $line;
+                let ret = self
+                    .episodic_return
+                    .map_or("-".into(), |r| format!("{r:.1}"));
+                line(self, ret)
+            }
+        }
+    };
 }
 
-impl RunStats for SacStats {
-    fn step(&self) -> usize {
-        self.step
-    }
-    fn episodic_return(&self) -> Option<f64> {
-        self.episodic_return
-    }
-    fn sps(&self) -> f64 {
-        self.sps
-    }
-    fn line(&self) -> String {
-        let ret = self
-            .episodic_return
-            .map_or("-".into(), |r| format!("{r:.1}"));
-        format!(
-            "iteration {} step {} return {ret} sps {:.0} critic {:.4} actor {:.3} alpha {:.4} q {:.2} entropy {:.3} \
-             saturation {:.3}",
-            self.update,
-            self.step,
-            self.sps,
-            self.critic_loss,
-            self.actor_loss,
-            self.alpha,
-            self.q_mean,
-            self.entropy,
-            self.action_saturation
-        )
-    }
-}
-
-impl RunStats for TdStats {
-    fn step(&self) -> usize {
-        self.step
-    }
-    fn episodic_return(&self) -> Option<f64> {
-        self.episodic_return
-    }
-    fn sps(&self) -> f64 {
-        self.sps
-    }
-    fn line(&self) -> String {
-        let ret = self
-            .episodic_return
-            .map_or("-".into(), |r| format!("{r:.1}"));
-        format!(
-            "iteration {} step {} return {ret} sps {:.1} consistency {:.4} reward {:.4} value {:.4} pi {:.3} \
-             scale {:.2} plan {:.1}s update {:.1}s",
-            self.update,
-            self.step,
-            self.sps,
-            self.consistency_loss,
-            self.reward_loss,
-            self.value_loss,
-            self.pi_loss,
-            self.pi_scale,
-            self.plan_seconds,
-            self.update_seconds
-        )
-    }
-}
+run_stats!(UpdateStats, |s, ret| format!(
+    "update {} step {} return {ret} sps {:.0} kl {:.4} clip {:.3} ev {:.3} log_std {:.3} sat {:.3}",
+    s.update,
+    s.step,
+    s.sps,
+    s.approx_kl,
+    s.clip_fraction,
+    s.explained_variance,
+    s.log_std_mean,
+    s.action_saturation
+));
+run_stats!(SacStats, |s, ret| format!(
+    "iteration {} step {} return {ret} sps {:.0} critic {:.4} actor {:.3} alpha {:.4} q {:.2} entropy {:.3} \
+     saturation {:.3}",
+    s.update,
+    s.step,
+    s.sps,
+    s.critic_loss,
+    s.actor_loss,
+    s.alpha,
+    s.q_mean,
+    s.entropy,
+    s.action_saturation
+));
+run_stats!(TdStats, |s, ret| format!(
+    "iteration {} step {} return {ret} sps {:.1} consistency {:.4} reward {:.4} value {:.4} pi {:.3} \
+     scale {:.2} plan {:.1}s update {:.1}s",
+    s.update,
+    s.step,
+    s.sps,
+    s.consistency_loss,
+    s.reward_loss,
+    s.value_loss,
+    s.pi_loss,
+    s.pi_scale,
+    s.plan_seconds,
+    s.update_seconds
+));
 
 /// What the run loop needs of an agent: iterations, evaluations, its state in and out of a checkpoint directory.
 pub trait Agent {

@@ -448,23 +448,7 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
         "eval.every=300",
     ];
     let go = |name: &str, extra: &[&str], set_flag: &str| {
-        let mut a: Vec<String> = [
-            "experiment",
-            name,
-            "--seeds",
-            "1",
-            "--steps",
-            "300",
-            "--pretrain-steps",
-            "400",
-            "--runs",
-            runs.to_str().unwrap(),
-            "--results",
-            results.to_str().unwrap(),
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+        let mut a = tiny_experiment(name, &runs, &results);
         a.extend(extra.iter().map(|s| s.to_string()));
         if name != "cheetah-autoconfig" {
             a.extend(["--tasks".into(), "walker-stand".into()]);
@@ -678,23 +662,7 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
         "actor.dpt={ d_model = 16, layers = 2, heads = 2 }",
     ];
     let go = |name: &str, extra: &[&str]| {
-        let mut a: Vec<String> = [
-            "experiment",
-            name,
-            "--seeds",
-            "1",
-            "--steps",
-            "300",
-            "--pretrain-steps",
-            "400",
-            "--runs",
-            runs.to_str().unwrap(),
-            "--results",
-            results.to_str().unwrap(),
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+        let mut a = tiny_experiment(name, &runs, &results);
         a.extend(extra.iter().map(|s| s.to_string()));
         for s in pre {
             a.extend(["--pretrain-set".into(), s.into()]);
@@ -849,4 +817,26 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("nowhere"));
     std::fs::remove_dir_all(&tmp).unwrap();
+}
+
+/// `bsp experiment NAME` at the tests' tiny budget (1 seed, 300 fine-tuning and 400 pretraining steps) into `runs`
+/// and `results`.
+fn tiny_experiment(name: &str, runs: &std::path::Path, results: &std::path::Path) -> Vec<String> {
+    [
+        "experiment",
+        name,
+        "--seeds",
+        "1",
+        "--steps",
+        "300",
+        "--pretrain-steps",
+        "400",
+        "--runs",
+        runs.to_str().unwrap(),
+        "--results",
+        results.to_str().unwrap(),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect()
 }

@@ -11,9 +11,8 @@ use anyhow::{Context, Result, bail};
 use bsp_core::RandomState;
 use bsp_env::{Body, ControlEnv, Env, MjModel, TaskId, VecEnv, load_model, model_dir};
 use clap::{Args, Subcommand};
-use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
+use std::process::Command;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -517,17 +516,13 @@ pub(crate) const VEC_BLOCK: usize = 25;
 
 /// Python dm_control stepping the same workload block by block on request (`dmc_reference.py serve`), timing each
 /// block itself so the pipe's latency is not counted.
-struct DmControl {
-    child: Child,
-    stdin: ChildStdin,
-    stdout: BufReader<ChildStdout>,
-}
+struct DmControl(crate::peer::Server);
 
 impl DmControl {
     fn start(python: &Path, w: &Workload) -> Result<Self> {
         let script = repo_root().join("scripts/reference/dmc_reference.py");
-        let mut child = Command::new(python)
-            .arg(&script)
+        let mut cmd = Command::new(python);
+        cmd.arg(&script)
             .args([
                 "serve",
                 "--task",
@@ -536,49 +531,17 @@ impl DmControl {
                 &w.steps.to_string(),
             ])
             .args(["--seed", &w.seed.to_string()])
-            .env("MUJOCO_GL", "disable")
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .with_context(|| format!("cannot run {}", python.display()))?;
-        let stdin = child.stdin.take().context("dm_control stdin")?;
-        let stdout = BufReader::new(child.stdout.take().context("dm_control stdout")?);
-        let mut me = Self {
-            child,
-            stdin,
-            stdout,
-        };
-        let ready = me.read_line()?;
+            .env("MUJOCO_GL", "disable");
+        let (server, ready) = crate::peer::Server::start(cmd, "the dm_control benchmark process")?;
         if ready != "ready" {
             bail!("dm_control server said `{ready}` instead of `ready`");
         }
-        Ok(me)
-    }
-
-    fn read_line(&mut self) -> Result<String> {
-        let mut line = String::new();
-        if self.stdout.read_line(&mut line)? == 0 {
-            bail!("the dm_control benchmark process exited early (see its error above)");
-        }
-        Ok(line.trim().to_string())
+        Ok(Self(server))
     }
 
     /// Steps the next `n` control steps; returns Python's own timing of them.
     fn run(&mut self, n: usize) -> Result<f64> {
-        writeln!(self.stdin, "run {n}")?;
-        self.stdin.flush()?;
-        let line = self.read_line()?;
-        line.parse()
-            .with_context(|| format!("dm_control server replied `{line}`"))
-    }
-}
-
-impl Drop for DmControl {
-    fn drop(&mut self) {
-        let _ = writeln!(self.stdin, "quit");
-        let _ = self.stdin.flush();
-        let _ = self.child.wait();
+        self.0.run(n)
     }
 }
 

@@ -15,16 +15,13 @@ use crate::bench::{
 use crate::repo_root;
 use anyhow::{Context, Result, bail};
 use bsp_env::{Body, ControlEnv, Env, MjModel, Suite, TaskId, VecEnv, load_model, model_dir};
-use std::io::{BufRead, BufReader, Write};
 use std::path::Path;
-use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
+use std::process::Command;
 use std::sync::Arc;
 
 /// Playground's env serving batched steps of the workload on request.
 struct Playground {
-    child: Child,
-    stdin: ChildStdin,
-    stdout: BufReader<ChildStdout>,
+    server: crate::peer::Server,
     /// Seconds from the first reset to the end of the first (compiling) block.
     compile_seconds: f64,
 }
@@ -39,55 +36,25 @@ impl Playground {
         seed: u32,
     ) -> Result<Self> {
         let script = repo_root().join("scripts/reference/playground_bench.py");
-        let mut child = Command::new(python)
-            .arg(&script)
+        let mut cmd = Command::new(python);
+        cmd.arg(&script)
             .args(["serve", "--task", task.name()])
             .args(["--batch", &batch.to_string(), "--steps", &steps.to_string()])
-            .args(["--block", &block.to_string(), "--seed", &seed.to_string()])
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .with_context(|| format!("cannot run {}", python.display()))?;
-        let stdin = child.stdin.take().context("Playground's stdin")?;
-        let stdout = BufReader::new(child.stdout.take().context("Playground's stdout")?);
-        let mut me = Self {
-            child,
-            stdin,
-            stdout,
-            compile_seconds: 0.0,
-        };
-        let ready = me.read_line()?;
+            .args(["--block", &block.to_string(), "--seed", &seed.to_string()]);
+        let (server, ready) = crate::peer::Server::start(cmd, "Playground's benchmark process")?;
         let Some(s) = ready.strip_prefix("ready ") else {
             bail!("Playground's benchmark process said `{ready}` instead of `ready <seconds>`");
         };
-        me.compile_seconds = s.parse().context("Playground's compile seconds")?;
-        Ok(me)
-    }
-
-    fn read_line(&mut self) -> Result<String> {
-        let mut line = String::new();
-        if self.stdout.read_line(&mut line)? == 0 {
-            bail!("Playground's benchmark process exited early (see its error above)");
-        }
-        Ok(line.trim().to_string())
+        let compile_seconds = s.parse().context("Playground's compile seconds")?;
+        Ok(Self {
+            server,
+            compile_seconds,
+        })
     }
 
     /// The next `n` batched steps; Playground's own timing of them.
     fn run(&mut self, n: usize) -> Result<f64> {
-        writeln!(self.stdin, "run {n}")?;
-        self.stdin.flush()?;
-        let line = self.read_line()?;
-        line.parse()
-            .with_context(|| format!("Playground's benchmark process replied `{line}`"))
-    }
-}
-
-impl Drop for Playground {
-    fn drop(&mut self) {
-        let _ = writeln!(self.stdin, "quit");
-        let _ = self.stdin.flush();
-        let _ = self.child.wait();
+        self.server.run(n)
     }
 }
 

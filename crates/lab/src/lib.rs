@@ -19,6 +19,7 @@ pub mod experiment_probes;
 pub mod experiment_reuse;
 pub mod experiment_tdmpc2;
 pub mod jobs;
+mod peer;
 pub mod report;
 pub mod results;
 pub mod rollout;

@@ -163,10 +163,6 @@ impl Sac {
         v
     }
 
-    fn net_tensors(&self) -> Vec<(String, Vec<usize>, &[f32])> {
-        crate::checkpoint::named_tensors(&self.nets())
-    }
-
     /// Weights (`model.safetensors`), normaliser and configuration into `dir`: what `checkpoints/final/` holds.
     pub fn save_weights(&self, dir: &Path) -> Result<(), AgentError> {
         std::fs::create_dir_all(dir).map_err(|e| AgentError::file(dir, e))?;
@@ -321,14 +317,7 @@ impl Sac {
 
     /// Every parameter finite (the divergence guard after an iteration), naming the tensor that is not.
     pub fn check_finite(&self) -> Result<(), AgentError> {
-        for (name, shape, v) in self.net_tensors() {
-            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-                return Err(AgentError::NonFinite(format!(
-                    "parameter: tensor `{name}` {shape:?} element {i} is non-finite after gradient step {}",
-                    self.gradient_steps
-                )));
-            }
-        }
+        crate::checkpoint::check_finite(&self.nets(), self.gradient_steps)?;
         if let Some(i) = self.obs.iter().position(|v| !v.is_finite()) {
             return Err(AgentError::NonFinite(format!(
                 "observation: env {} observation component {} is non-finite",

@@ -56,10 +56,6 @@ impl TdMpc2 {
         names.into_iter().zip(v).collect()
     }
 
-    fn net_tensors(&self) -> Vec<(String, Vec<usize>, &[f32])> {
-        crate::checkpoint::named_tensors(&self.nets())
-    }
-
     /// Weights (`model.safetensors`) and configuration into `dir`.
     pub fn save_weights(&self, dir: &Path) -> Result<(), AgentError> {
         std::fs::create_dir_all(dir).map_err(|e| AgentError::file(dir, e))?;
@@ -189,15 +185,7 @@ impl TdMpc2 {
 
     /// Every parameter finite, naming the tensor that is not.
     pub fn check_finite(&self) -> Result<(), AgentError> {
-        for (name, shape, v) in self.net_tensors() {
-            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-                return Err(AgentError::NonFinite(format!(
-                    "parameter: tensor `{name}` {shape:?} element {i} is non-finite after update {}",
-                    self.gradient_steps
-                )));
-            }
-        }
-        Ok(())
+        crate::checkpoint::check_finite(&self.nets(), self.gradient_steps)
     }
 
     /// Multiply-adds of one plan and of one update at this configuration (for `bsp bench tdmpc2`).
