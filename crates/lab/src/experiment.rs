@@ -69,30 +69,34 @@ pub struct ExperimentArgs {
     /// Extra configuration overrides for every seed (key=value).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
-    /// finetune-walker: the tasks (default walker-stand,walker-walk,walker-run); tdmpc2-walker: (default
-    /// walker-stand,walker-walk).
+    /// Only these tasks this sitting (default: the experiment's; the others' finished results are kept):
+    /// finetune-walker, tdmpc2-walker, ddpg-divergence, ablations-walker, body-reuse.
     #[arg(long, value_delimiter = ',')]
     pub tasks: Vec<String>,
-    /// finetune-walker: environment steps of each pretraining run (default 160000).
+    /// Environment steps of each pretraining run (default: the experiment's, 160000 for most): the experiments
+    /// that pretrain.
     #[arg(long)]
     pub pretrain_steps: Option<usize>,
-    /// finetune-walker: overrides for the pretraining runs (key=value, repeatable).
+    /// Overrides for the pretraining runs (key=value, repeatable): the experiments that pretrain.
     #[arg(long = "pretrain-set", value_name = "KEY=VALUE")]
     pub pretrain_sets: Vec<String>,
     /// finetune-walker: leave out the from-scratch baselines (ppo-mlp, sac-mlp, sac-mlp-norm, sb3-sac).
     #[arg(long)]
     pub no_baseline: bool,
-    /// finetune-walker: only these variants this sitting (default all; the others' finished results are kept).
+    /// Only these variants this sitting (default all; the others' finished results are kept): finetune-walker,
+    /// ddpg-divergence, ablations-walker, cheetah-autoconfig, body-reuse.
     #[arg(long, value_delimiter = ',')]
     pub variants: Vec<String>,
-    /// finetune-walker: this sitting runs only seeds below N of each chosen cell (a sitting's choice, like
-    /// --tasks and --variants: the experiment keeps its seed count, and the results list the rest as not run yet).
+    /// This sitting runs only seeds below N of each chosen cell (a sitting's choice, like --tasks and --variants:
+    /// the experiment keeps its seed count, and the results list the rest as not run yet): finetune-walker,
+    /// ablations-walker, cheetah-autoconfig, body-reuse.
     #[arg(long, value_name = "N")]
     pub sitting_seeds: Option<u64>,
-    /// finetune-walker: overrides for the SAC variants' runs (key=value, repeatable; `--set` is for the PPO ones).
+    /// Overrides for the SAC runs (key=value, repeatable; in finetune-walker `--set` is for the PPO ones):
+    /// finetune-walker, ablations-walker, cheetah-autoconfig, body-reuse.
     #[arg(long = "sac-set", value_name = "KEY=VALUE")]
     pub sac_sets: Vec<String>,
-    /// finetune-walker, tdmpc2-walker: start no run; write the results from the runs so far (marked partial).
+    /// Start no run; write the results from the runs so far (marked partial where runs are missing).
     #[arg(long)]
     pub collect_only: bool,
 }
