@@ -840,3 +840,25 @@ fn tiny_experiment(name: &str, runs: &std::path::Path, results: &std::path::Path
     .map(|s| s.to_string())
     .collect()
 }
+
+/// `--collect-only` never starts a run: pretrain-explorers, which collects only after its runs, refuses it before
+/// it writes anything.
+#[test]
+fn collect_only_refuses_where_it_would_start_runs() {
+    let tmp = std::env::temp_dir().join(format!("bsp-collect-only-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
+    let out = bsp(&[
+        "experiment",
+        "pretrain-explorers",
+        "--collect-only",
+        "--runs",
+        runs.to_str().unwrap(),
+        "--results",
+        results.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no --collect-only"), "{err}");
+    assert!(!runs.exists() && !results.exists());
+}

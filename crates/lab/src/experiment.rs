@@ -96,7 +96,8 @@ pub struct ExperimentArgs {
     /// finetune-walker, ablations-walker, cheetah-autoconfig, body-reuse.
     #[arg(long = "sac-set", value_name = "KEY=VALUE")]
     pub sac_sets: Vec<String>,
-    /// Start no run; write the results from the runs so far (marked partial where runs are missing).
+    /// Start no run; write the results from the runs so far (marked partial where runs are missing): every
+    /// experiment but ppo-walker-stand and pretrain-explorers (which refuse it).
     #[arg(long)]
     pub collect_only: bool,
 }

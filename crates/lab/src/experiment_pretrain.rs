@@ -191,6 +191,11 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         args.sitting_seeds.is_none(),
         "--sitting-seeds is an option of finetune-walker"
     );
+    anyhow::ensure!(
+        !args.collect_only,
+        "pretrain-explorers has no --collect-only: it collects after its runs, and finished runs are kept (run the \
+         same command again to write the results from them)"
+    );
     let steps = args.steps.unwrap_or(STEPS);
     let runs = args.runs.join(NAME);
     std::fs::create_dir_all(&runs)?;
