@@ -678,6 +678,16 @@ pub fn refuse_required_unsets(
     Ok(())
 }
 
+/// The `algo` key of TOML text (None when the text does not parse or has none): what tells a run's
+/// configuration file's algorithm apart ([`crate::sac::is_sac`], [`crate::tdmpc2::is_tdmpc2`]).
+pub fn algo_of(text: &str) -> Option<String> {
+    toml::from_str::<toml::Table>(text)
+        .ok()?
+        .get("algo")?
+        .as_str()
+        .map(str::to_string)
+}
+
 /// The first of `counts` that is 0, as a configuration error ("`k` must be at least 1"): the check every
 /// algorithm's `validate` makes of its counts.
 pub(crate) fn require_counts(counts: &[(&str, usize)]) -> Result<(), AgentError> {

@@ -170,13 +170,10 @@ pub const DDPG_NOISE: f64 = 0.1;
 
 /// Whether TOML text is an off-policy configuration of this module (its `algo` key says "sac" or "ddpg").
 pub fn is_sac(text: &str) -> bool {
-    toml::from_str::<toml::Table>(text)
-        .ok()
-        .and_then(|t| {
-            t.get("algo")
-                .and_then(|v| v.as_str().map(|s| s == "sac" || s == "ddpg"))
-        })
-        .unwrap_or(false)
+    matches!(
+        crate::config::algo_of(text).as_deref(),
+        Some("sac" | "ddpg")
+    )
 }
 
 impl SacRunConfig {

@@ -154,13 +154,10 @@ impl Sac {
 
     /// [`Sac::optimisers`], mutable, in the same order.
     fn optimisers_mut(&mut self) -> Vec<(String, &mut BlockAdam)> {
-        let ddpg = self.cfg.is_ddpg();
+        let names: Vec<String> = self.optimisers().into_iter().map(|(n, _)| n).collect();
         let [q0, q1] = &mut self.opt_q;
-        let mut v = vec![("actor".into(), &mut self.opt_actor), ("q0".into(), q0)];
-        if !ddpg {
-            v.push(("q1".into(), q1));
-        }
-        v
+        let opts = [&mut self.opt_actor, q0, q1];
+        names.into_iter().zip(opts).collect()
     }
 
     /// Weights (`model.safetensors`), normaliser and configuration into `dir`: what `checkpoints/final/` holds.

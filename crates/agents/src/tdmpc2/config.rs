@@ -146,13 +146,7 @@ pub fn model_dims(size: usize) -> Option<Dims> {
 
 /// Whether TOML text is a TD-MPC2 configuration (its `algo` key says "tdmpc2").
 pub fn is_tdmpc2(text: &str) -> bool {
-    toml::from_str::<toml::Table>(text)
-        .ok()
-        .and_then(|t| {
-            t.get("algo")
-                .and_then(|v| v.as_str().map(|s| s == "tdmpc2"))
-        })
-        .unwrap_or(false)
+    crate::config::algo_of(text).as_deref() == Some("tdmpc2")
 }
 
 impl TdRunConfig {
