@@ -37,12 +37,30 @@ pub enum Experiment {
     /// Issue 39: linear probes of the DPT's outputs (pretrained vs random-init, 3 backbone seeds) to the next
     /// state, every walker task's reward and a trained SAC policy's return.
     LinearProbes,
+    /// Issue 40 (spec 7.2): stage 1 on MuJoCo Playground's walker and body-reuse's `bsp-full` against SAC from
+    /// scratch on Playground's walker-walk and walker-run; 5 seeds x 100k steps.
+    PlaygroundWalker,
+}
+
+impl Experiment {
+    /// The committed experiments that are spec files (`configs/experiments/NAME.toml`).
+    fn spec_name(self) -> Option<&'static str> {
+        match self {
+            Experiment::BodyReuse => Some("body-reuse"),
+            Experiment::PlaygroundWalker => Some("playground-walker"),
+            _ => None,
+        }
+    }
 }
 
 #[derive(Args)]
 pub struct ExperimentArgs {
-    #[arg(value_enum)]
-    pub name: Experiment,
+    #[arg(value_enum, required_unless_present = "spec")]
+    pub name: Option<Experiment>,
+    /// Run the experiment a spec file describes (the format: `bsp_lab::experiment_spec`, the committed ones in
+    /// configs/experiments/) instead of a named one.
+    #[arg(long, value_name = "FILE", conflicts_with = "name")]
+    pub spec: Option<PathBuf>,
     /// Seeds per cell (default: the experiment's).
     #[arg(long)]
     pub seeds: Option<u64>,
@@ -70,7 +88,8 @@ pub struct ExperimentArgs {
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
     /// Only these tasks this sitting (default: the experiment's; the others' finished results are kept):
-    /// finetune-walker, tdmpc2-walker, ddpg-divergence, ablations-walker, body-reuse.
+    /// finetune-walker, tdmpc2-walker, ddpg-divergence, ablations-walker and the spec files (body-reuse,
+    /// playground-walker, --spec).
     #[arg(long, value_delimiter = ',')]
     pub tasks: Vec<String>,
     /// Environment steps of each pretraining run (default: the experiment's, 160000 for most): the experiments
@@ -84,16 +103,16 @@ pub struct ExperimentArgs {
     #[arg(long)]
     pub no_baseline: bool,
     /// Only these variants this sitting (default all; the others' finished results are kept): finetune-walker,
-    /// ddpg-divergence, ablations-walker, cheetah-autoconfig, body-reuse.
+    /// ddpg-divergence, ablations-walker, cheetah-autoconfig and the spec files.
     #[arg(long, value_delimiter = ',')]
     pub variants: Vec<String>,
     /// This sitting runs only seeds below N of each chosen cell (a sitting's choice, like --tasks and --variants:
     /// the experiment keeps its seed count, and the results list the rest as not run yet): finetune-walker,
-    /// ablations-walker, cheetah-autoconfig, body-reuse.
+    /// ablations-walker, cheetah-autoconfig and the spec files.
     #[arg(long, value_name = "N")]
     pub sitting_seeds: Option<u64>,
     /// Overrides for the SAC runs (key=value, repeatable; in finetune-walker `--set` is for the PPO ones):
-    /// finetune-walker, ablations-walker, cheetah-autoconfig, body-reuse.
+    /// finetune-walker, ablations-walker, cheetah-autoconfig and the spec files.
     #[arg(long = "sac-set", value_name = "KEY=VALUE")]
     pub sac_sets: Vec<String>,
     /// Start no run; write the results from the runs so far (marked partial where runs are missing): every
@@ -118,7 +137,8 @@ fn spec(e: Experiment) -> Spec {
         | Experiment::AblationsWalker
         | Experiment::CheetahAutoconfig
         | Experiment::BodyReuse
-        | Experiment::LinearProbes => {
+        | Experiment::LinearProbes
+        | Experiment::PlaygroundWalker => {
             unreachable!("not a PPO experiment")
         }
         Experiment::PpoWalkerStand => Spec {
@@ -559,14 +579,30 @@ pub(crate) fn last_step(run: &Path) -> usize {
 }
 
 pub fn run(args: ExperimentArgs) -> Result<()> {
-    match args.name {
+    let name = match (&args.spec, args.name) {
+        (Some(path), _) => {
+            return crate::experiment_spec::run(
+                &args,
+                &crate::experiment_spec::ExperimentSpec::read(path)?,
+            );
+        }
+        (None, Some(name)) => name,
+        (None, None) => unreachable!("clap requires a name or --spec"),
+    };
+    if let Some(spec) = name.spec_name() {
+        return crate::experiment_spec::run(
+            &args,
+            &crate::experiment_spec::ExperimentSpec::builtin(spec)?,
+        );
+    }
+    match name {
         Experiment::PretrainExplorers => return crate::experiment_pretrain::run(&args),
         Experiment::FinetuneWalker => return crate::experiment_finetune::run(&args),
         Experiment::Tdmpc2Walker => return crate::experiment_tdmpc2::run(&args),
         Experiment::DdpgDivergence => return crate::experiment_ddpg::run(&args),
         Experiment::AblationsWalker => return crate::experiment_ablations::run(&args),
         Experiment::CheetahAutoconfig => return crate::experiment_cheetah::run(&args),
-        Experiment::BodyReuse => return crate::experiment_reuse::run(&args),
+        Experiment::BodyReuse | Experiment::PlaygroundWalker => unreachable!("spec files"),
         Experiment::LinearProbes => return crate::experiment_probes::run(&args),
         Experiment::PpoWalkerStand => {}
     }
@@ -582,7 +618,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         "--tasks, --variants, --sitting-seeds, --pretrain-steps, --pretrain-set, --sac-set, --collect-only and \
          --no-baseline are options of finetune-walker"
     );
-    let s = spec(args.name);
+    let s = spec(name);
     let seeds = args.seeds.unwrap_or(5);
     anyhow::ensure!(
         seeds >= 1 && args.jobs >= 1,

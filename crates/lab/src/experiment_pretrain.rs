@@ -60,6 +60,22 @@ pub(crate) fn cell_run(
     user_sets: &[String],
 ) -> Result<(PathBuf, PretrainConfig, Vec<String>, usize)> {
     let (body, algo, variant, extra) = cell;
+    let extra: Vec<String> = extra.iter().map(|x| x.to_string()).collect();
+    body_run(root, body, algo, variant, &extra, seed, steps, user_sets)
+}
+
+/// [`cell_run`] of the cell (`body`, `algo`, `variant`, `extra`).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn body_run(
+    root: &Path,
+    body: &str,
+    algo: Algo,
+    variant: &str,
+    extra: &[String],
+    seed: u64,
+    steps: usize,
+    user_sets: &[String],
+) -> Result<(PathBuf, PretrainConfig, Vec<String>, usize)> {
     // One thread per run for everything: runs go two at a time on this machine's two cores, and a run's numbers
     // depend on its thread count, so it is fixed whatever --jobs says.
     let mut sets = vec![
@@ -67,7 +83,7 @@ pub(crate) fn cell_run(
         "collect.threads=1".to_string(),
         "dpt_train.threads=1".to_string(),
     ];
-    sets.extend(extra.iter().map(|x| x.to_string()));
+    sets.extend(extra.iter().cloned());
     let rounds = steps.div_ceil(resolve(body, algo, None, &sets)?.steps_per_round());
     sets.push(format!("rounds={rounds}"));
     sets.extend(user_sets.iter().cloned());
@@ -163,7 +179,7 @@ pub(crate) fn pretrain_job(
     }))
 }
 
-fn read_metrics(dir: &Path) -> Result<Vec<RoundMetrics>> {
+pub(crate) fn read_metrics(dir: &Path) -> Result<Vec<RoundMetrics>> {
     let p = dir.join("metrics.jsonl");
     let text =
         std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;

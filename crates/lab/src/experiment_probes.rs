@@ -106,7 +106,10 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         })
         .collect::<Result<_>>()?;
     let (task, variant, pseed) = POLICY;
-    let policy = crate::experiment_reuse::spec_of(args, &runs, task, variant, pseed, policy_steps)?;
+    let reuse = crate::experiment_spec::ExperimentSpec::builtin("body-reuse")?;
+    let policy =
+        crate::experiment_spec::plan(&reuse, args, &runs, task, variant, pseed, policy_steps)?;
+    let policy = (policy.dir, policy.want, policy.args);
     if !args.collect_only {
         let mut phase1 = Vec::new();
         for (s, (d, w, sets, rounds)) in pre.iter().enumerate() {

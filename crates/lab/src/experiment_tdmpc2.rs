@@ -161,12 +161,34 @@ fn collect(
         let mut curves: Vec<(u64, Vec<(usize, f64)>)> = Vec::new();
         for seed in 0..seeds {
             let dir = run_dir(runs, task, seed);
-            let Ok(evals) = read_evals(&dir.join("eval.csv")) else {
-                continue;
+            // The run directory's evaluations, else the seed an earlier sitting committed with this
+            // configuration (its CSV, its recorded configuration and its README's cost line).
+            let old = args.results.join(NAME);
+            let old_config = old.join(format!("config-{task}-seed{seed}.toml"));
+            let from_run = read_evals(&dir.join("eval.csv"))
+                .ok()
+                .filter(|e| !e.is_empty());
+            let carried = || -> Option<crate::experiment::Evals> {
+                let want = seed_config(args, task, seed, steps, &dir).ok()?.0;
+                let got =
+                    TdRunConfig::parse(&std::fs::read_to_string(&old_config).ok()?, &[]).ok()?;
+                (got == want)
+                    .then(|| {
+                        crate::experiment::read_result_csv(
+                            &old.join(format!("{task}-{VARIANT}-seed{seed}.csv")),
+                        )
+                        .ok()
+                    })
+                    .flatten()
+                    .filter(|e| !e.is_empty())
             };
-            if evals.is_empty() {
-                continue;
-            }
+            let (evals, config_file) = match from_run {
+                Some(e) => (e, dir.join("config.toml")),
+                None => match carried() {
+                    Some(e) => (e, old_config.clone()),
+                    None => continue,
+                },
+            };
             let mut csv = String::from("step,eval_return,episode_returns\n");
             for (step, mean, eps) in &evals {
                 let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
@@ -175,7 +197,8 @@ fn collect(
             }
             std::fs::write(out.join(format!("{task}-{VARIANT}-seed{seed}.csv")), csv)?;
             if settings.is_empty() {
-                let cfg = recorded_config(&dir, |t| TdRunConfig::parse(t, &[]))?;
+                let cfg = TdRunConfig::parse(&std::fs::read_to_string(&config_file)?, &[])
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", config_file.display()))?;
                 let t = &cfg.tdmpc2;
                 settings = format!(
                     "model size {} ({} latent, MLPs {} wide, {} Q functions), plan = {}: MPPI {} iterations x {} \
@@ -200,12 +223,24 @@ fn collect(
                     cfg.eval.every
                 );
                 std::fs::copy(
-                    dir.join("config.toml"),
+                    &config_file,
                     out.join(format!("config-{task}-seed{seed}.toml")),
                 )?;
             }
             let (p, u, at) = costs(&dir);
-            if at > 0 {
+            if config_file == old_config {
+                let head = format!("- {task} seed {seed}: ");
+                cost_lines.extend(
+                    std::fs::read_to_string(old.join("README.md"))
+                        .unwrap_or_default()
+                        .lines()
+                        .filter_map(|l| {
+                            l.strip_prefix(&head)
+                                .map(|r| format!("{task} seed {seed}: {r}"))
+                        })
+                        .take(1),
+                );
+            } else if at > 0 {
                 cost_lines.push(format!(
                     "{task} seed {seed}: {at} steps so far (the first {} of random actions), {:.2} h planning + \
                      {:.2} h updates, evaluations aside",

@@ -16,7 +16,7 @@ pub mod experiment_ddpg;
 pub mod experiment_finetune;
 pub mod experiment_pretrain;
 pub mod experiment_probes;
-pub mod experiment_reuse;
+pub mod experiment_spec;
 pub mod experiment_tdmpc2;
 pub mod jobs;
 mod peer;

@@ -68,6 +68,8 @@ pub fn write_summary(dir: &Path, experiment: &str, command: &str, entries: &[Ent
 /// A results directory being written: every file goes into a staging directory beside the target, which replaces
 /// the target whole on [`Staged::commit`], so a results directory never mixes two runs' files. A target holding
 /// another experiment's results, or this experiment's under another configuration, is refused unless `force`.
+/// What a collect does not make is not lost with the old directory: a `bsp report` there is drawn again from the
+/// new files, and the files of another tool ([`made_elsewhere`]) are carried over.
 pub struct Staged {
     /// Where to write the files now.
     pub dir: PathBuf,
@@ -75,6 +77,23 @@ pub struct Staged {
     /// The `## Reading` section a person wrote into the target's README, carried over when the configuration is
     /// the same (dropped with `--force`: it is about other numbers).
     reading: String,
+    /// The old directory's files that a collect does not make, to carry over (empty with `--force`).
+    carry: Vec<PathBuf>,
+    /// Whether the old directory held a `bsp report` (drawn again after the commit).
+    report: bool,
+}
+
+/// Whether a results directory's file `name` is made by something other than an experiment's collect or
+/// `bsp report` (a script's diagnostics, a probe's output beside the results): not a per-seed CSV, a plot, a
+/// recorded configuration, the summary, the comparisons, the README or the report.
+pub fn made_elsewhere(name: &str) -> bool {
+    let ext = name.rsplit_once('.').map_or("", |x| x.1);
+    !(matches!(ext, "csv" | "png" | "svg")
+        || (name.starts_with("config-") && ext == "toml")
+        || matches!(
+            name,
+            "summary.json" | "comparisons.json" | "README.md" | "report.md" | "report.html"
+        ))
 }
 
 /// `command` without the options that say where results go and which tasks a sitting of finetune-walker runs (it
@@ -145,6 +164,18 @@ pub fn stage(target: &Path, experiment: &str, command: &str, force: bool) -> Res
             }
         }
     }
+    let (mut carry, mut report) = (Vec::new(), false);
+    if nonempty && !force {
+        for e in std::fs::read_dir(target)?.flatten() {
+            let name = e.file_name().to_string_lossy().to_string();
+            if name == "report.md" {
+                report = true;
+            } else if e.path().is_file() && made_elsewhere(&name) {
+                carry.push(e.path());
+            }
+        }
+        carry.sort();
+    }
     let dir = target.with_file_name(format!(".{name}.staging"));
     if dir.exists() {
         std::fs::remove_dir_all(&dir).with_context(|| format!("cannot clear {}", dir.display()))?;
@@ -154,6 +185,8 @@ pub fn stage(target: &Path, experiment: &str, command: &str, force: bool) -> Res
         dir,
         target: target.to_path_buf(),
         reading,
+        carry,
+        report,
     })
 }
 
@@ -169,6 +202,14 @@ impl Staged {
         let path = self.dir.join("README.md");
         std::fs::write(&path, readme + &self.reading)
             .with_context(|| format!("cannot write {}", path.display()))?;
+        for f in &self.carry {
+            let to = self.dir.join(f.file_name().expect("a file"));
+            if !to.exists() {
+                std::fs::copy(f, &to)
+                    .with_context(|| format!("cannot carry {} over", f.display()))?;
+                println!("kept {} (not made by this collect)", f.display());
+            }
+        }
         let name = self
             .target
             .file_name()
@@ -187,6 +228,14 @@ impl Staged {
             .with_context(|| format!("cannot move the results into {}", self.target.display()))?;
         if old.exists() {
             std::fs::remove_dir_all(&old)?;
+        }
+        if self.report {
+            crate::report::run(crate::report::ReportArgs {
+                dir: self.target.clone(),
+                out: None,
+                with: Vec::new(),
+            })
+            .with_context(|| format!("cannot draw {}'s report again", self.target.display()))?;
         }
         Ok(self.target)
     }
