@@ -517,13 +517,18 @@ pub(crate) fn finetune_args(
     dir: &Path,
     sets: Vec<String>,
 ) -> Vec<String> {
-    let mut a: Vec<String> = [
-        "finetune", "--algo", algo, "--task", task, "--init", init, "--log", "--out",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    a.push(dir.display().to_string());
+    bsp_args(
+        &["finetune", "--algo", algo, "--task", task, "--init", init],
+        dir,
+        sets,
+    )
+}
+
+/// The arguments of a `bsp` run writing `dir`: `head` (the command and its options), `--log --out DIR`, then each
+/// of `sets` as a `--set`.
+pub(crate) fn bsp_args(head: &[&str], dir: &Path, sets: Vec<String>) -> Vec<String> {
+    let mut a: Vec<String> = head.iter().map(|s| s.to_string()).collect();
+    a.extend(["--log".into(), "--out".into(), dir.display().to_string()]);
     for s in sets {
         a.extend(["--set".into(), s]);
     }
@@ -642,15 +647,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         want_sets.extend(sets.iter().cloned());
         let want = bsp_agents::RunConfig::parse(preset, &want_sets)
             .with_context(|| format!("the configuration of seed {seed} (--set)"))?;
-        let mut fresh: Vec<String> = ["train", "--algo", "ppo", "--task", s.task, "--log", "--out"]
-            .iter()
-            .map(|x| x.to_string())
-            .collect();
-        fresh.push(dir.display().to_string());
-        for x in sets {
-            fresh.push("--set".into());
-            fresh.push(x);
-        }
+        let fresh = bsp_args(&["train", "--algo", "ppo", "--task", s.task], &dir, sets);
         let Some(a) = crate::jobs::run_args(&dir, &want, &format!("seed {seed}"), fresh)? else {
             continue;
         };

@@ -39,9 +39,9 @@
 //! `{pretrain}` in a string stands for the variant's pretraining run directory of the same seed.
 use crate::aggregate::probability_of_improvement;
 use crate::experiment::{
-    ExperimentArgs, command_tail, commit_results, complete, finetune_args, portable_pretrain,
-    portable_sac, read_evals, read_result_csv, reading_placeholder, recorded_pretrain_is,
-    recorded_sac_is, run_phases, sac_job, seed_entries, write_result_csv,
+    ExperimentArgs, bsp_args, command_tail, commit_results, complete, finetune_args,
+    portable_pretrain, portable_sac, read_evals, read_result_csv, reading_placeholder,
+    recorded_pretrain_is, recorded_sac_is, run_phases, sac_job, seed_entries, write_result_csv,
 };
 use crate::experiment_pretrain::{body_run, pretrain_job};
 use crate::results::{Curve, Entry, plot, stage, write_summary};
@@ -387,14 +387,7 @@ pub(crate) fn plan(
             let mut all = vec![format!("env.task={task:?}")];
             all.extend(sets.iter().cloned());
             let want = SacRunConfig::parse(preset, &all)?;
-            let mut a: Vec<String> = ["train", "--algo", &v.algo, "--task", task, "--log", "--out"]
-                .iter()
-                .map(|s| s.to_string())
-                .collect();
-            a.push(dir.display().to_string());
-            for s in sets {
-                a.extend(["--set".into(), s]);
-            }
+            let a = bsp_args(&["train", "--algo", &v.algo, "--task", task], &dir, sets);
             (want, a)
         }
         Some(init) => {

@@ -41,17 +41,8 @@ fn seed_config(
     want_sets.extend(sets.iter().cloned());
     let want = TdRunConfig::parse(preset, &want_sets)
         .with_context(|| format!("the configuration of {task} seed {seed} (--set)"))?;
-    let mut fresh: Vec<String> = [
-        "train", "--algo", "tdmpc2", "--task", task, "--log", "--out",
-    ]
-    .iter()
-    .map(|x| x.to_string())
-    .collect();
-    fresh.push(dir.display().to_string());
-    for x in sets {
-        fresh.push("--set".into());
-        fresh.push(x);
-    }
+    let fresh =
+        crate::experiment::bsp_args(&["train", "--algo", "tdmpc2", "--task", task], dir, sets);
     Ok((want, fresh))
 }
 
