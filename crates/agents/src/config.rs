@@ -329,57 +329,6 @@ impl Default for MlpConfig {
     }
 }
 
-/// The DPT's architecture without its input sizes (taken from the environment).
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct DptArch {
-    pub d_model: usize,
-    pub layers: usize,
-    pub heads: usize,
-    pub mlp_ratio: usize,
-    pub dropout: f64,
-    pub simnorm: bool,
-    pub simnorm_group: usize,
-    pub action_hidden: usize,
-    /// The next-state query predicts the change from the newest state ([`DptConfig::next_state_residual`]).
-    pub next_state_residual: bool,
-}
-
-impl Default for DptArch {
-    fn default() -> Self {
-        let d = DptConfig::new(1, 1);
-        Self {
-            d_model: d.d_model,
-            layers: d.layers,
-            heads: d.heads,
-            mlp_ratio: d.mlp_ratio,
-            dropout: d.dropout,
-            simnorm: d.simnorm,
-            simnorm_group: d.simnorm_group,
-            action_hidden: d.action_hidden,
-            next_state_residual: d.next_state_residual,
-        }
-    }
-}
-
-impl DptArch {
-    pub fn config(&self, obs_dim: usize, act_dim: usize) -> DptConfig {
-        DptConfig {
-            obs_dim,
-            act_dim,
-            d_model: self.d_model,
-            layers: self.layers,
-            heads: self.heads,
-            mlp_ratio: self.mlp_ratio,
-            dropout: self.dropout,
-            simnorm: self.simnorm,
-            simnorm_group: self.simnorm_group,
-            action_hidden: self.action_hidden,
-            next_state_residual: self.next_state_residual,
-        }
-    }
-}
-
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ActorConfig {
@@ -387,7 +336,7 @@ pub struct ActorConfig {
     /// The MLP actor.
     pub mlp: MlpConfig,
     /// The DPT actor.
-    pub dpt: DptArch,
+    pub dpt: DptConfig,
     /// Steps of history the DPT actor sees (H, current step included).
     pub history: usize,
     pub pooling: Pooling,
@@ -406,7 +355,7 @@ impl Default for ActorConfig {
         Self {
             kind: ActorKind::Mlp,
             mlp: MlpConfig::default(),
-            dpt: DptArch::default(),
+            dpt: DptConfig::default(),
             history: 16,
             pooling: Pooling::Last,
             head_gain: None,
@@ -603,8 +552,7 @@ impl RunConfig {
         }
         self.actor
             .dpt
-            .config(1, 1)
-            .validate()
+            .validate_arch()
             .map_err(|e| AgentError::Config(e.to_string().replace("model.", "actor.dpt.")))
     }
 }
@@ -793,5 +741,29 @@ mod tests {
         for task in ["walker-stand", "walker-walk", "walker-run"] {
             RunConfig::parse(crate::presets::preset("ppo", task).unwrap(), &[]).unwrap();
         }
+    }
+
+    /// The DPT actor's architecture is bsp-nn's `DptConfig` without its input sizes: they are the environment's,
+    /// refused when given, and left out of the recorded configuration.
+    #[test]
+    fn the_dpt_architecture_leaves_its_input_sizes_to_the_environment() {
+        let dpt = [
+            "actor.kind=\"dpt\"".to_string(),
+            "actor.dpt.d_model=32".into(),
+        ];
+        let c = RunConfig::parse("total_steps = 100\n", &dpt).unwrap();
+        assert_eq!((c.actor.dpt.d_model, c.actor.dpt.obs_dim), (32, 0));
+        assert_eq!(c.actor.dpt.with_dims(24, 6).obs_dim, 24);
+        assert!(!c.to_toml().contains("obs_dim"), "{}", c.to_toml());
+        let e = RunConfig::parse(
+            "total_steps = 100\n",
+            &[dpt[0].clone(), "actor.dpt.obs_dim=24".into()],
+        )
+        .unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("actor.dpt.obs_dim is the environment's"),
+            "{e}"
+        );
     }
 }

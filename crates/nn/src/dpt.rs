@@ -16,13 +16,17 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 use std::sync::Mutex;
 
-/// The model section of a configuration.
+/// The DPT's configuration: a model's (`model.json`: every field) and, with its input sizes left at 0, the
+/// architecture a run configuration names (`[dpt]` of `bsp pretrain`, `[actor.dpt]` of the DPT actor: the
+/// environment gives the sizes, [`DptConfig::with_dims`]).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DptConfig {
-    /// Size of a state (observation) vector.
+    /// Size of a state (observation) vector (0 in a run configuration's architecture).
+    #[serde(default, skip_serializing_if = "is_zero")]
     pub obs_dim: usize,
-    /// Size of an action vector.
+    /// Size of an action vector (0 in a run configuration's architecture).
+    #[serde(default, skip_serializing_if = "is_zero")]
     pub act_dim: usize,
     /// Width of every token.
     #[serde(default = "defaults::d_model")]
@@ -50,6 +54,17 @@ pub struct DptConfig {
     /// was, so a `model.json` that does not name it keeps meaning what it trained).
     #[serde(default)]
     pub next_state_residual: bool,
+}
+
+fn is_zero(x: &usize) -> bool {
+    *x == 0
+}
+
+/// The architecture's defaults, input sizes unset.
+impl Default for DptConfig {
+    fn default() -> Self {
+        Self::new(0, 0)
+    }
 }
 
 mod defaults {
@@ -104,6 +119,30 @@ impl DptConfig {
             action_hidden: defaults::action_hidden(),
             next_state_residual: false,
         }
+    }
+
+    /// This architecture with the environment's input sizes.
+    pub fn with_dims(&self, obs_dim: usize, act_dim: usize) -> Self {
+        Self {
+            obs_dim,
+            act_dim,
+            ..self.clone()
+        }
+    }
+
+    /// Checks an architecture as a run configuration names it: the input sizes are the environment's, so they
+    /// are not given; the rest as [`DptConfig::validate`] checks it.
+    pub fn validate_arch(&self) -> Result<(), NnError> {
+        if let Some(name) = [("obs_dim", self.obs_dim), ("act_dim", self.act_dim)]
+            .iter()
+            .find(|(_, v)| *v != 0)
+            .map(|x| x.0)
+        {
+            return Err(NnError::Config(format!(
+                "model.{name} is the environment's (set when the model is built); remove it"
+            )));
+        }
+        self.with_dims(1, 1).validate()
     }
 
     pub fn validate(&self) -> Result<(), NnError> {

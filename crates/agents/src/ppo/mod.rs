@@ -272,7 +272,12 @@ impl Ppo {
             (Some(p), Some(_)) => {
                 // Stage 2 (spec 3.3): the pretrained backbone and the normaliser it was trained with; the action
                 // head and the critic stay fresh.
-                check_pretrained(&p, &cfg.actor.dpt.config(ds, da), &cfg.env.task, spec.body)?;
+                check_pretrained(
+                    &p,
+                    &cfg.actor.dpt.with_dims(ds, da),
+                    &cfg.env.task,
+                    spec.body,
+                )?;
                 let ActorNet::Dpt(a) = &mut model.actor else {
                     return Err(AgentError::Config(
                         "a pretrained backbone needs actor.kind = \"dpt\"".into(),
@@ -473,7 +478,7 @@ impl Ppo {
             }),
             ActorKind::Dpt => {
                 let a = DptActor::new(
-                    &cfg.actor.dpt.config(ds, da),
+                    &cfg.actor.dpt.with_dims(ds, da),
                     cfg.actor.pooling,
                     actor_seed,
                     device,

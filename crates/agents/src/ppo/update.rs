@@ -41,7 +41,7 @@ impl Ppo {
         match (&self.model.actor, self.cfg.actor.engine) {
             (ActorNet::Dpt(a), bsp_nn::Engine::Host) => Ok(Some(HostDptActor::of(
                 a,
-                &self.cfg.actor.dpt.config(self.obs_dim, self.act_dim),
+                &self.cfg.actor.dpt.with_dims(self.obs_dim, self.act_dim),
                 self.cfg.ppo.threads,
             )?)),
             _ => Ok(None),

@@ -330,8 +330,7 @@ impl SacRunConfig {
             }
             self.actor
                 .dpt
-                .config(1, 1)
-                .validate()
+                .validate_arch()
                 .map_err(|e| AgentError::Config(e.to_string().replace("model.", "actor.dpt.")))?;
         } else if f.init.is_some() {
             return Err(AgentError::Config(

@@ -256,7 +256,7 @@ impl Sac {
                 None
             }
             ActorKind::Dpt => {
-                let dcfg = cfg.actor.dpt.config(ds, da);
+                let dcfg = cfg.actor.dpt.with_dims(ds, da);
                 let device = burn::tensor::Device::flex();
                 let mut actor = DptActor::new(
                     &dcfg,

@@ -2,7 +2,7 @@
 use crate::error::PipelineError;
 use bsp_agents::burn_nets::Activation;
 use bsp_agents::config::{
-    ActorConfig, ActorKind, DptArch, EvalConfig, MlpConfig, PpoConfig, RunConfig, parse_with_sets,
+    ActorConfig, ActorKind, EvalConfig, MlpConfig, PpoConfig, RunConfig, parse_with_sets,
 };
 use bsp_agents::ddpg::DdpgConfig;
 use bsp_data::WindowLengths;
@@ -293,7 +293,7 @@ pub struct PretrainConfig {
     #[serde(default = "defaults::net")]
     pub critic: MlpConfig,
     #[serde(default)]
-    pub dpt: DptArch,
+    pub dpt: bsp_nn::DptConfig,
     #[serde(default)]
     pub dpt_train: DptTrainConfig,
     #[serde(default)]
@@ -545,8 +545,7 @@ impl PretrainConfig {
             .map_err(|e| PipelineError::Config(format!("dpt_train.{e}")))?;
         self.ddpg.validate()?;
         self.dpt
-            .config(1, 1)
-            .validate()
+            .validate_arch()
             .map_err(|e| PipelineError::Config(e.to_string().replace("model.", "dpt.")))?;
         Ok(self.run_config().validate()?)
     }

@@ -158,7 +158,7 @@ impl Pretrainer {
         let spec = first.spec().clone();
         let (ds, da) = (spec.obs_dim, spec.act_dim);
         let device = Device::flex().autodiff();
-        let dpt_config = cfg.dpt.config(ds, da);
+        let dpt_config = cfg.dpt.with_dims(ds, da);
         let dpt = dpt_config.init(derive_seed(cfg.seed, "dpt", 0) as u64, &device)?;
         let norm =
             || ObsNormalizer::new(ds, Some(cfg.ppo.obs_clip), 1e-8).map_err(PipelineError::from);
