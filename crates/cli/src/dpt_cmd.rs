@@ -166,7 +166,7 @@ pub fn run(cmd: DptCommand) -> Result<()> {
         json,
     } = cmd
     {
-        let r = bsp_nn::probe::evaluate_checkpoint(&model, &data, windows, k, seed, threads)?;
+        let r = bsp_nn::heldout::evaluate_checkpoint(&model, &data, windows, k, seed, threads)?;
         if json {
             println!("{}", serde_json::to_string_pretty(&r)?);
         } else {

@@ -2,10 +2,10 @@
 //!
 //! Argument parsing and dispatch only: each subcommand's work is a library call (`bsp_pipeline`, `bsp_agents`,
 //! `bsp_lab`, ...).
+mod autoconfig_cmd;
 mod dpt_cmd;
 mod env_cmd;
 mod pretrain_cmd;
-mod probe_cmd;
 mod rollout;
 mod train_cmd;
 
@@ -35,7 +35,7 @@ enum Command {
     #[command(subcommand)]
     Dpt(dpt_cmd::DptCommand),
     /// A random-policy probe of a task and the defaults derived from it (spec 7.3's auto-config).
-    Probe(probe_cmd::ProbeArgs),
+    Probe(autoconfig_cmd::ProbeArgs),
     /// Stage 1: reward-free curiosity pretraining of the DPT on a body.
     Pretrain(pretrain_cmd::PretrainArgs),
     /// Stage 2 on a task with PPO, SAC or DDPG, reusing a pretraining run (or a random-init DPT): backbone,
@@ -76,7 +76,7 @@ fn main() {
     install_stop_handlers();
     let result = match cli.command {
         Command::Rollout(args) => rollout::run(args),
-        Command::Probe(args) => probe_cmd::run(args),
+        Command::Probe(args) => autoconfig_cmd::run(args),
         Command::Env(cmd) => env_cmd::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Dpt(cmd) => dpt_cmd::run(cmd),

@@ -55,7 +55,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
     let (cfg, out, resume) = match &args.resume {
         Some(dir) => (None, dir.clone(), true),
         None => {
-            let sets = bsp_pipeline::probe::with_auto_config(
+            let sets = bsp_pipeline::autoconfig::with_auto_config(
                 args.auto_config.as_deref(),
                 "pretrain",
                 &args.sets,

@@ -247,7 +247,9 @@ fn auto_config_sets(
             "--auto-config: the probe derives no TD-MPC2 settings (its rules cover PPO, SAC and pretraining)"
         ),
     };
-    Ok(bsp_pipeline::probe::with_auto_config(file, table, sets)?)
+    Ok(bsp_pipeline::autoconfig::with_auto_config(
+        file, table, sets,
+    )?)
 }
 
 #[derive(Args)]

@@ -608,7 +608,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         Experiment::AblationsWalker => return crate::experiment_ablations::run(&args),
         Experiment::CheetahAutoconfig => return crate::experiment_cheetah::run(&args),
         Experiment::BodyReuse | Experiment::PlaygroundWalker => unreachable!("spec files"),
-        Experiment::LinearProbes => return crate::experiment_probes::run(&args),
+        Experiment::LinearProbes => return crate::experiment_linear_probes::run(&args),
         Experiment::PpoWalkerStand => {}
     }
     anyhow::ensure!(

@@ -45,8 +45,8 @@ fn probe_file(runs: &Path) -> Result<PathBuf> {
     let p = runs.join(NAME).join(format!("{TASK}-probe.toml"));
     if !p.exists() {
         std::fs::create_dir_all(p.parent().expect("a parent"))?;
-        let probe = bsp_pipeline::probe::measure(TASK.parse()?, 5, 0)?;
-        let text = bsp_pipeline::probe::preset_toml(
+        let probe = bsp_pipeline::autoconfig::measure(TASK.parse()?, 5, 0)?;
+        let text = bsp_pipeline::autoconfig::preset_toml(
             &probe,
             &format!("bsp probe --task {TASK} --episodes 5 --seed 0"),
         );
@@ -59,7 +59,7 @@ fn probe_file(runs: &Path) -> Result<PathBuf> {
 /// The variant's settings for one command's table (none for the walker presets).
 fn auto_sets(variant: &str, probe: &Path, table: &str, sets: &[String]) -> Result<Vec<String>> {
     Ok(if variant == "auto-config" {
-        bsp_pipeline::probe::with_auto_config(Some(probe), table, sets)?
+        bsp_pipeline::autoconfig::with_auto_config(Some(probe), table, sets)?
     } else {
         sets.to_vec()
     })

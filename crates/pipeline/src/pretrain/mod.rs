@@ -16,8 +16,8 @@
 mod checkpoint;
 mod config;
 mod coverage;
+mod heldout;
 mod learner;
-mod probe;
 mod run;
 
 pub use checkpoint::{load_module, save_module};
@@ -42,8 +42,8 @@ use bsp_nn::optim::BurnAdam;
 use bsp_nn::{Dpt, DptConfig};
 use burn::module::Module;
 use burn::tensor::Device;
+use heldout::Probe;
 use learner::{Absorbed, Learner};
-use probe::Probe;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
@@ -64,7 +64,7 @@ pub struct RoundMetrics {
     /// per-dimension std (the same yardstick for every run of the body), and of predicting "no change".
     pub next_state_error_heldout: f64,
     pub copy_last_error_heldout: f64,
-    /// The same `probe.k` steps ahead open loop ([`bsp_nn::probe`]), on the held-out windows with k steps after
+    /// The same `probe.k` steps ahead open loop ([`bsp_nn::heldout`]), on the held-out windows with k steps after
     /// them, and copy-last at k.
     #[serde(default)]
     pub next_state_k_heldout: f64,

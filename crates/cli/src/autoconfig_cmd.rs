@@ -1,7 +1,7 @@
 //! `bsp probe`: a random-policy probe of a task and the defaults derived from it (spec 7.3).
 use anyhow::{Context, Result};
 use bsp_env::TaskId;
-use bsp_pipeline::probe;
+use bsp_pipeline::autoconfig;
 use clap::Args;
 use std::path::PathBuf;
 
@@ -25,8 +25,8 @@ pub struct ProbeArgs {
 }
 
 pub fn run(args: ProbeArgs) -> Result<()> {
-    let p = probe::measure(args.task, args.episodes, args.seed)?;
-    let derived = probe::derive(&p);
+    let p = autoconfig::measure(args.task, args.episodes, args.seed)?;
+    let derived = autoconfig::derive(&p);
     let command = format!(
         "bsp probe --task {} --episodes {} --seed {}",
         args.task, args.episodes, args.seed
@@ -68,7 +68,7 @@ pub fn run(args: ProbeArgs) -> Result<()> {
         }
     }
     if let Some(out) = &args.out {
-        bsp_core::fs::write_atomic(out, probe::preset_toml(&p, &command).as_bytes())
+        bsp_core::fs::write_atomic(out, autoconfig::preset_toml(&p, &command).as_bytes())
             .with_context(|| format!("cannot write {}", out.display()))?;
         if !args.json {
             println!("preset written to {}", out.display());

@@ -6,8 +6,8 @@ use bsp_agents::rollout::{collect_segments, random_actions};
 use bsp_core::{ObsNormalizer, RandomState, derive_seed};
 use bsp_data::{TrajectoryBuffer, Window};
 use bsp_env::{EnvSpec, VecEnv};
+use bsp_nn::heldout::{BodyProbe, ProbeErrors};
 use bsp_nn::host::dpt::{HostDpt, Workspace};
-use bsp_nn::probe::{BodyProbe, ProbeErrors};
 use bsp_nn::{Dpt, MaskConfig, WindowBatch, masked_reconstruction_loss, sample_token_mask};
 use burn::tensor::Device;
 

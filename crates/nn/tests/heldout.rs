@@ -1,10 +1,10 @@
-//! The body-model probe of issue 15 (`bsp_nn::probe`): k steps open loop feeds the model's own predictions back.
+//! The body-model probe of issue 15 (`bsp_nn::heldout`): k steps open loop feeds the model's own predictions back.
 use bsp_core::{ObsNormalizer, RandomState};
 use bsp_data::{Episode, TrajectoryBuffer, WindowLengths};
 use bsp_env::TaskId;
 use bsp_nn::DptConfig;
+use bsp_nn::heldout::BodyProbe;
 use bsp_nn::host::dpt::{HostDpt, Workspace};
-use bsp_nn::probe::BodyProbe;
 
 fn buffer() -> TrajectoryBuffer {
     let mut r = RandomState::new(5);
