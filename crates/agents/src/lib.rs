@@ -1,6 +1,7 @@
 //! bsp's agents: PPO as in Stable-Baselines3 with the method's regularisers (spec 3.3, 4.2, 4.5) and DDPG, the MLP
 //! and DPT actors, and the run loop that writes a run directory. Knows the DPT as a network, never a pretraining
 //! run's files: stage 2 hands a pretrained backbone in (`bsp_pipeline::finetune`).
+pub mod any_config;
 pub mod burn_nets;
 mod checkpoint;
 pub mod config;
@@ -23,6 +24,7 @@ pub mod run;
 pub mod sac;
 pub mod tdmpc2;
 
+pub use any_config::AnyConfig;
 pub use config::{Engine, RunConfig};
 pub use error::AgentError;
 pub use eval::EvalResult;

@@ -2,10 +2,7 @@
 //! `bsp_agents::run`);
 //! `bsp finetune --algo ppo|sac`: the same with a DPT actor from a pretraining run or random init.
 use anyhow::{Context, Result};
-use bsp_agents::RunConfig;
 use bsp_agents::run::{Event, RunOptions};
-use bsp_agents::sac::SacRunConfig;
-use bsp_agents::tdmpc2::TdRunConfig;
 use clap::{Args, ValueEnum};
 use std::path::PathBuf;
 
@@ -19,36 +16,8 @@ pub enum Algo {
     Tdmpc2,
 }
 
-/// A resolved configuration of either algorithm.
-pub enum Cfg {
-    Ppo(RunConfig),
-    Sac(SacRunConfig),
-    Tdmpc2(TdRunConfig),
-}
-
-impl Cfg {
-    fn task(&self) -> &str {
-        match self {
-            Cfg::Ppo(c) => &c.env.task,
-            Cfg::Sac(c) => &c.env.task,
-            Cfg::Tdmpc2(c) => &c.env.task,
-        }
-    }
-    fn seed(&self) -> u64 {
-        match self {
-            Cfg::Ppo(c) => c.seed,
-            Cfg::Sac(c) => c.seed,
-            Cfg::Tdmpc2(c) => c.seed,
-        }
-    }
-    fn total_steps(&self) -> usize {
-        match self {
-            Cfg::Ppo(c) => c.total_steps,
-            Cfg::Sac(c) => c.total_steps,
-            Cfg::Tdmpc2(c) => c.total_steps,
-        }
-    }
-}
+/// A resolved configuration of any algorithm (`bsp_agents::AnyConfig`).
+pub use bsp_agents::AnyConfig as Cfg;
 
 #[derive(Args)]
 pub struct TrainArgs {
@@ -125,14 +94,7 @@ fn resumed_config(dir: &std::path::Path, given: &[(&str, bool)]) -> Result<Cfg> 
             dir.display()
         )
     })?;
-    let at = || format!("{}", p.display());
-    Ok(if bsp_agents::sac::is_sac(&text) {
-        Cfg::Sac(SacRunConfig::parse(&text, &[]).with_context(at)?)
-    } else if bsp_agents::tdmpc2::is_tdmpc2(&text) {
-        Cfg::Tdmpc2(TdRunConfig::parse(&text, &[]).with_context(at)?)
-    } else {
-        Cfg::Ppo(RunConfig::parse(&text, &[]).with_context(at)?)
-    })
+    Cfg::parse_recorded(&text).with_context(|| format!("{}", p.display()))
 }
 
 pub fn run(args: TrainArgs) -> Result<()> {
@@ -148,12 +110,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 ("--out", args.out.is_some()),
             ],
         )?;
-        let label = match &cfg {
-            Cfg::Ppo(_) => "ppo",
-            Cfg::Sac(c) if c.is_ddpg() => "ddpg",
-            Cfg::Sac(_) => "sac",
-            Cfg::Tdmpc2(_) => "tdmpc2",
-        };
+        let label = cfg.algo();
         return train_into(cfg, dir, &opts, args.run.log(), label);
     }
     bsp_pipeline::finetune::refuse_flag_keys(&args.sets, &[("env.task", "--task")])?;
@@ -177,11 +134,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             bsp_pipeline::tasks_with(preset_of)
         )
     })?;
-    let cfg = match args.algo {
-        Algo::Ppo => Cfg::Ppo(RunConfig::parse(&text, &sets)?),
-        Algo::Sac | Algo::Ddpg => Cfg::Sac(SacRunConfig::parse(&text, &sets)?),
-        Algo::Tdmpc2 => Cfg::Tdmpc2(TdRunConfig::parse(&text, &sets)?),
-    };
+    let cfg = Cfg::parse(label, &text, &sets)?;
     matching_algo(&cfg, args.algo)?;
     let out = args.out.unwrap_or_else(|| {
         PathBuf::from(format!("runs/{label}-{}-seed{}", cfg.task(), cfg.seed()))

@@ -35,8 +35,7 @@ use crate::experiment::read_evals;
 use crate::jobs::{Job, run_args_of, run_jobs};
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result, bail};
-use bsp_agents::RunConfig;
-use bsp_agents::sac::SacRunConfig;
+use bsp_agents::AnyConfig;
 use clap::Args;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -142,10 +141,7 @@ pub struct Run {
     pub args: Vec<String>,
 }
 
-enum Want {
-    Ppo(Box<RunConfig>),
-    Sac(Box<SacRunConfig>),
-}
+type Want = Box<AnyConfig>;
 
 impl Spec {
     pub fn read(path: &Path) -> Result<Self> {
@@ -259,35 +255,23 @@ fn resolve(v: &Variant, task: &str, sets: &[String]) -> Result<Want> {
         all
     };
     let missing = |kind: &str| format!("no {kind} preset for {task} with algo {}", v.algo);
-    Ok(match (v.command.as_str(), v.algo.as_str()) {
-        ("train", "ppo") => Want::Ppo(Box::new(RunConfig::parse(
-            bsp_agents::presets::preset("ppo", task).with_context(|| missing("train"))?,
+    Ok(Box::new(match v.command.as_str() {
+        "train" => AnyConfig::parse(
+            &v.algo,
+            bsp_agents::presets::preset(&v.algo, task).with_context(|| missing("train"))?,
             &with_task(),
-        )?)),
-        ("train", "sac") => Want::Sac(Box::new(SacRunConfig::parse(
-            bsp_agents::presets::preset("sac", task).with_context(|| missing("train"))?,
-            &with_task(),
-        )?)),
-        ("train", "ddpg") => Want::Sac(Box::new(SacRunConfig::parse(
-            bsp_agents::presets::preset("ddpg", task).with_context(|| missing("train"))?,
-            &with_task(),
-        )?)),
-        ("finetune", algo) => {
+        )?,
+        _ => {
             let init = v.init.as_deref().expect("validated");
-            match algo {
-                "ppo" => Want::Ppo(Box::new(bsp_pipeline::finetune::config(
-                    task, init, None, sets,
-                )?)),
-                "sac" => Want::Sac(Box::new(bsp_pipeline::finetune::sac_config(
-                    task, init, None, sets,
-                )?)),
-                _ => Want::Sac(Box::new(bsp_pipeline::finetune::ddpg_config(
-                    task, init, None, sets,
-                )?)),
+            match v.algo.as_str() {
+                "ppo" => AnyConfig::Ppo(bsp_pipeline::finetune::config(task, init, None, sets)?),
+                "sac" => {
+                    AnyConfig::Sac(bsp_pipeline::finetune::sac_config(task, init, None, sets)?)
+                }
+                _ => AnyConfig::Sac(bsp_pipeline::finetune::ddpg_config(task, init, None, sets)?),
             }
         }
-        _ => unreachable!("validated"),
-    })
+    }))
 }
 
 impl Run {
@@ -298,22 +282,13 @@ impl Run {
     /// The arguments that (continue to) make this run, or None when it is finished.
     fn todo(&self) -> Result<Option<Vec<String>>> {
         let label = self.label();
-        match &self.want {
-            Want::Ppo(c) => run_args_of(
-                &self.dir,
-                c.as_ref(),
-                |t| RunConfig::parse(t, &[]),
-                &label,
-                self.args.clone(),
-            ),
-            Want::Sac(c) => run_args_of(
-                &self.dir,
-                c.as_ref(),
-                |t| SacRunConfig::parse(t, &[]),
-                &label,
-                self.args.clone(),
-            ),
-        }
+        run_args_of(
+            &self.dir,
+            self.want.as_ref(),
+            AnyConfig::parse_recorded,
+            &label,
+            self.args.clone(),
+        )
     }
 }
 
