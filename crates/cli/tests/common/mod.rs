@@ -31,3 +31,29 @@ pub fn bsp_ok(args: &[&str]) -> Output {
     );
     out
 }
+
+/// `bsp experiment NAME` at the tests' tiny budget (1 seed, 300 fine-tuning and 400 pretraining steps) into `runs`
+/// and `results`.
+pub fn tiny_experiment(
+    name: &str,
+    runs: &std::path::Path,
+    results: &std::path::Path,
+) -> Vec<String> {
+    [
+        "experiment",
+        name,
+        "--seeds",
+        "1",
+        "--steps",
+        "300",
+        "--pretrain-steps",
+        "400",
+        "--runs",
+        runs.to_str().unwrap(),
+        "--results",
+        results.to_str().unwrap(),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect()
+}
