@@ -1,7 +1,7 @@
 //! The `bsp` command line run as a user runs it: pretraining, the experiments' results contract, sweeps.
 #[allow(dead_code)]
 mod common;
-use common::{bsp, bsp_ok, tiny_experiment};
+use common::{TINY_PRETRAIN, bsp, bsp_ok, tiny_experiment};
 
 #[test]
 fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
@@ -640,19 +640,7 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
     let tmp = std::env::temp_dir().join(format!("bsp-issue39-exp-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     let (runs, results) = (tmp.join("runs"), tmp.join("results"));
-    let pre = [
-        "collect.n_envs=2",
-        "collect.n_steps=200",
-        "ppo.minibatch_size=200",
-        "ppo.epochs=2",
-        "dpt.d_model=16",
-        "dpt.heads=2",
-        "dpt_train.updates_per_round=4",
-        "dpt_train.batch=8",
-        "probe.episodes=1",
-        "probe.windows=16",
-        "probe.coverage_states=50",
-    ];
+    let pre = TINY_PRETRAIN;
     let small = [
         "sac.learning_starts=100",
         "sac.batch_size=32",

@@ -1,7 +1,7 @@
 //! Experiments as spec files (issue 41) run as a user runs them: `bsp experiment --spec FILE`.
 #[allow(dead_code)]
 mod common;
-use common::{bsp, bsp_ok, tiny_experiment};
+use common::{TINY_PRETRAIN, bsp, bsp_ok, tiny_experiment};
 
 /// Issue 41: an experiment as a spec file (`--spec`, here the committed playground-walker's, issue 40's re-run)
 /// writes the results contract with stage 1's table, and `--collect-only` without its run directories reproduces
@@ -18,19 +18,7 @@ fn an_experiment_spec_runs_and_its_collect_reproduces_it_byte_for_byte() {
         a[1] = "--spec".into();
         a.insert(2, spec.to_str().unwrap().into());
         a.extend(["--tasks", "playground-walker-run"].map(String::from));
-        for s in [
-            "collect.n_envs=2",
-            "collect.n_steps=200",
-            "ppo.minibatch_size=200",
-            "ppo.epochs=2",
-            "dpt.d_model=16",
-            "dpt.heads=2",
-            "dpt_train.updates_per_round=4",
-            "dpt_train.batch=8",
-            "probe.episodes=1",
-            "probe.windows=16",
-            "probe.coverage_states=50",
-        ] {
+        for s in TINY_PRETRAIN {
             a.extend(["--pretrain-set".into(), s.into()]);
         }
         for s in [

@@ -24,6 +24,7 @@ use crate::experiment::{
     seed_entries, write_result_csv,
 };
 use crate::experiment_pretrain::{Cell, HUMANOID_PPO, WALKER_PPO, pretrain_job};
+use crate::experiment_spec::selected;
 use crate::jobs::Job;
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result, bail};
@@ -116,21 +117,6 @@ fn seed_runs(
         run_dir(runs, task, variant, seed),
         |dir, init| run_spec(args, dir, task, variant, seed, steps, init),
     )
-}
-
-fn selected<'a>(given: &'a [String], all: &[&'a str], what: &str) -> Result<Vec<&'a str>> {
-    for g in given {
-        anyhow::ensure!(
-            all.contains(&g.as_str()),
-            "--{what}: {g} is not one of {}",
-            all.join(", ")
-        );
-    }
-    Ok(all
-        .iter()
-        .copied()
-        .filter(|x| given.is_empty() || given.iter().any(|g| g == x))
-        .collect())
 }
 
 pub fn run(args: &ExperimentArgs) -> Result<()> {

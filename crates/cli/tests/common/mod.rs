@@ -57,3 +57,18 @@ pub fn tiny_experiment(
     .map(|s| s.to_string())
     .collect()
 }
+
+/// `--pretrain-set`s of a pretraining at the tests' tiny budget (one round of 2 x 200 steps, a small DPT).
+pub const TINY_PRETRAIN: [&str; 11] = [
+    "collect.n_envs=2",
+    "collect.n_steps=200",
+    "ppo.minibatch_size=200",
+    "ppo.epochs=2",
+    "dpt.d_model=16",
+    "dpt.heads=2",
+    "dpt_train.updates_per_round=4",
+    "dpt_train.batch=8",
+    "probe.episodes=1",
+    "probe.windows=16",
+    "probe.coverage_states=50",
+];

@@ -444,7 +444,11 @@ pub(super) fn carried(
 }
 
 /// The names `list` picks from `all` (all of them when it is empty), in `all`'s order; an unknown one is an error.
-fn selected<'a>(list: &'a [String], all: &[&'a str], what: &str) -> Result<Vec<&'a str>> {
+pub(crate) fn selected<'a>(
+    list: &'a [String],
+    all: &[&'a str],
+    what: &str,
+) -> Result<Vec<&'a str>> {
     for x in list {
         anyhow::ensure!(
             all.contains(&x.as_str()),
