@@ -827,4 +827,22 @@ fn collect_only_refuses_where_it_would_start_runs() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("no --collect-only"), "{err}");
     assert!(!runs.exists() && !results.exists());
+    // ppo-walker-stand collects from its run directories or its committed seeds; with neither it says so.
+    let out = bsp(&[
+        "experiment",
+        "ppo-walker-stand",
+        "--seeds",
+        "2",
+        "--collect-only",
+        "--runs",
+        runs.to_str().unwrap(),
+        "--results",
+        results.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("seed 0: no run directory") && err.contains("no committed seed"),
+        "{err}"
+    );
 }

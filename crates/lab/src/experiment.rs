@@ -116,7 +116,7 @@ pub struct ExperimentArgs {
     #[arg(long = "sac-set", value_name = "KEY=VALUE")]
     pub sac_sets: Vec<String>,
     /// Start no run; write the results from the runs so far (marked partial where runs are missing): every
-    /// experiment but ppo-walker-stand and pretrain-explorers (which refuse it).
+    /// experiment but pretrain-explorers (which refuses it).
     #[arg(long)]
     pub collect_only: bool,
 }
@@ -618,10 +618,9 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
             && args.variants.is_empty()
             && args.sitting_seeds.is_none()
             && args.sac_sets.is_empty()
-            && !args.collect_only
             && args.pretrain_sets.is_empty(),
-        "--tasks, --variants, --sitting-seeds, --pretrain-steps, --pretrain-set, --sac-set, --collect-only and \
-         --no-baseline are options of finetune-walker"
+        "--tasks, --variants, --sitting-seeds, --pretrain-steps, --pretrain-set, --sac-set and --no-baseline are \
+         options of finetune-walker"
     );
     let s = spec(name);
     let seeds = args.seeds.unwrap_or(5);
@@ -636,18 +635,11 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         bsp_agents::presets::preset("ppo", s.task).context("experiment task has no preset")?;
     let mut jobs = Vec::new();
     for seed in 0..seeds {
+        if args.collect_only {
+            break;
+        }
         let dir = runs.join(format!("seed{seed}"));
-        let mut sets = vec![
-            format!("seed={seed}"),
-            format!("total_steps={steps}"),
-            "ppo.threads=1".to_string(),
-        ];
-        sets.extend(args.sets.iter().cloned());
-        let mut want_sets = vec![format!("env.task={:?}", s.task)];
-        want_sets.extend(sets.iter().cloned());
-        let want = bsp_agents::RunConfig::parse(preset, &want_sets)
-            .with_context(|| format!("the configuration of seed {seed} (--set)"))?;
-        let fresh = bsp_args(&["train", "--algo", "ppo", "--task", s.task], &dir, sets);
+        let (want, fresh) = ppo_seed(&s, preset, &args, seed, steps, &dir)?;
         let Some(a) = crate::jobs::run_args(&dir, &want, &format!("seed {seed}"), fresh)? else {
             continue;
         };
@@ -664,6 +656,63 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     aggregate(&s, &runs, &args, seeds, steps)
 }
 
+/// Seed `seed`'s configuration in ppo-walker-stand and the `bsp train` arguments that start it in `dir`.
+fn ppo_seed(
+    s: &Spec,
+    preset: &str,
+    args: &ExperimentArgs,
+    seed: u64,
+    steps: usize,
+    dir: &Path,
+) -> Result<(bsp_agents::RunConfig, Vec<String>)> {
+    let mut sets = vec![
+        format!("seed={seed}"),
+        format!("total_steps={steps}"),
+        "ppo.threads=1".to_string(),
+    ];
+    sets.extend(args.sets.iter().cloned());
+    let mut want_sets = vec![format!("env.task={:?}", s.task)];
+    want_sets.extend(sets.iter().cloned());
+    let want = bsp_agents::RunConfig::parse(preset, &want_sets)
+        .with_context(|| format!("the configuration of seed {seed} (--set)"))?;
+    let fresh = bsp_args(&["train", "--algo", "ppo", "--task", s.task], dir, sets);
+    Ok((want, fresh))
+}
+
+/// A seed's evaluations and its configuration file: from its run directory, else the seed an earlier sitting
+/// committed (`VARIANT-seedS.csv`) when the committed `config-seed0.toml` is this invocation's configuration
+/// (seed aside).
+fn ppo_seed_evals(
+    s: &Spec,
+    runs: &Path,
+    args: &ExperimentArgs,
+    seed: u64,
+    steps: usize,
+) -> Result<(Evals, PathBuf)> {
+    let dir = runs.join(format!("seed{seed}"));
+    if dir.join("eval.csv").exists() {
+        return Ok((read_evals(&dir.join("eval.csv"))?, dir.join("config.toml")));
+    }
+    let old = args.results.join(s.name);
+    let config = old.join("config-seed0.toml");
+    let preset =
+        bsp_agents::presets::preset("ppo", s.task).context("experiment task has no preset")?;
+    let mut want = ppo_seed(s, preset, args, seed, steps, &dir)?.0;
+    want.seed = 0;
+    let same = std::fs::read_to_string(&config)
+        .ok()
+        .and_then(|t| bsp_agents::RunConfig::parse(&t, &[]).ok())
+        .is_some_and(|c| c == want);
+    let csv = old.join(format!("{}-seed{seed}.csv", s.variant));
+    anyhow::ensure!(
+        same && csv.exists(),
+        "seed {seed}: no run directory ({}) and no committed seed of this configuration in {}",
+        dir.display(),
+        old.display()
+    );
+    Ok((read_result_csv(&csv)?, config))
+}
+
 fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, seeds: u64, steps: usize) -> Result<()> {
     let mut command = format!(
         "bsp experiment {} --seeds {} --steps {steps}",
@@ -677,9 +726,9 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, seeds: u64, steps: us
     let out = staged.dir.clone();
     let mut curves: Vec<Vec<(usize, f64)>> = Vec::new();
     let mut long = String::from("variant,seed,step,eval_return\n");
+    let mut config0 = None;
     for seed in 0..seeds {
-        let dir = runs.join(format!("seed{seed}"));
-        let evals = read_evals(&dir.join("eval.csv"))?;
+        let (evals, config) = ppo_seed_evals(s, runs, args, seed, steps)?;
         let mut csv = String::from("step,eval_return,episode_returns\n");
         for (step, mean, eps) in &evals {
             let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
@@ -689,7 +738,8 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, seeds: u64, steps: us
         std::fs::write(out.join(format!("{}-seed{seed}.csv", s.variant)), csv)?;
         curves.push(evals.iter().map(|e| (e.0, e.1)).collect());
         if seed == 0 {
-            std::fs::copy(dir.join("config.toml"), out.join("config-seed0.toml"))?;
+            std::fs::copy(&config, out.join("config-seed0.toml"))?;
+            config0 = Some(config);
         }
     }
     std::fs::write(out.join("eval_curves.csv"), long)?;
@@ -714,9 +764,9 @@ fn aggregate(s: &Spec, runs: &Path, args: &ExperimentArgs, seeds: u64, steps: us
         })
         .collect();
     // What the README says of the schedule comes from the configuration the seeds ran.
-    let cfg = recorded_config(&runs.join("seed0"), |t| {
-        bsp_agents::RunConfig::parse(t, &[])
-    })?;
+    let config0 = config0.context("no seeds")?;
+    let cfg = bsp_agents::RunConfig::parse(&std::fs::read_to_string(&config0)?, &[])
+        .map_err(|e| anyhow::anyhow!("{}: {e}", config0.display()))?;
     let (every, episodes) = (cfg.eval.every, cfg.eval.episodes);
     write_summary(&out, s.name, &command, &entries)?;
     let refs: Vec<&Entry> = entries.iter().collect();
