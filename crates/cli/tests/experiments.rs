@@ -807,8 +807,8 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
     std::fs::remove_dir_all(&tmp).unwrap();
 }
 
-/// `--collect-only` never starts a run: pretrain-explorers, which collects only after its runs, refuses it before
-/// it writes anything.
+/// `--collect-only` never starts a run: with neither a run directory nor a committed seed, pretrain-explorers and
+/// ppo-walker-stand say which seed is missing and write no results.
 #[test]
 fn collect_only_refuses_where_it_would_start_runs() {
     let tmp = std::env::temp_dir().join(format!("bsp-collect-only-{}", std::process::id()));
@@ -825,8 +825,11 @@ fn collect_only_refuses_where_it_would_start_runs() {
     ]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("no --collect-only"), "{err}");
-    assert!(!runs.exists() && !results.exists());
+    assert!(
+        err.contains("seed 0: no finished run directory") && err.contains("no committed seed"),
+        "{err}"
+    );
+    assert!(!results.join("pretrain-explorers").exists());
     // ppo-walker-stand collects from its run directories or its committed seeds; with neither it says so.
     let out = bsp(&[
         "experiment",

@@ -116,7 +116,8 @@ pub struct ExperimentArgs {
     #[arg(long = "sac-set", value_name = "KEY=VALUE")]
     pub sac_sets: Vec<String>,
     /// Start no run; write the results from the runs so far (marked partial where runs are missing): every
-    /// experiment but pretrain-explorers (which refuses it).
+    /// experiment (a seed from its run directory or, where the committed results hold it with this
+    /// configuration, from them).
     #[arg(long)]
     pub collect_only: bool,
 }

@@ -207,11 +207,6 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         args.sitting_seeds.is_none(),
         "--sitting-seeds is an option of finetune-walker"
     );
-    anyhow::ensure!(
-        !args.collect_only,
-        "pretrain-explorers has no --collect-only: it collects after its runs, and finished runs are kept (run the \
-         same command again to write the results from them)"
-    );
     let steps = args.steps.unwrap_or(STEPS);
     let runs = args.runs.join(NAME);
     std::fs::create_dir_all(&runs)?;
@@ -223,6 +218,9 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         for seed in 0..seeds {
             let (dir, want, sets, r) = cell_run(&args.runs, cell, seed, steps, &args.sets)?;
             rounds = r;
+            if args.collect_only {
+                continue;
+            }
             let label = format!("{} {} seed {seed}", cell.0, cell.2);
             jobs.extend(pretrain_job(
                 &dir,
@@ -236,6 +234,134 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     }
     run_jobs(NAME, "rounds", jobs, args.jobs, rounds_done)?;
     aggregate(args, &cells, &runs, seeds, steps, rounds)
+}
+
+fn cell_of(cells: &[Cell], body: &str, variant: &str) -> Cell {
+    *cells
+        .iter()
+        .find(|c| c.0 == body && c.2 == variant)
+        .expect("a selected cell")
+}
+
+/// A run's rounds as a committed per-seed CSV holds them (each metric at the CSV's precision, read back), so that a
+/// seed gives the same results whether it is read from its run directory or carried from its committed CSV.
+fn at_csv_precision(m: &RoundMetrics) -> RoundMetrics {
+    let p = |x: f64, d: usize| -> f64 {
+        format!("{x:.d$}")
+            .parse()
+            .expect("a formatted float parses")
+    };
+    let mut m = m.clone();
+    for x in [
+        &mut m.mlm_loss_train,
+        &mut m.mlm_loss_heldout,
+        &mut m.next_state_error_heldout,
+        &mut m.copy_last_error_heldout,
+        &mut m.next_state_k_heldout,
+        &mut m.copy_last_k_heldout,
+        &mut m.intrinsic_mean,
+        &mut m.intrinsic_std,
+        &mut m.action_saturation,
+    ] {
+        *x = p(*x, 5);
+    }
+    m.coverage_knn_entropy = p(m.coverage_knn_entropy, 4);
+    for k in ["explained_variance", "grad_norm"] {
+        if let Some(v) = m.agent[k].as_f64() {
+            m.agent[k] = serde_json::json!(p(v, 4));
+        }
+    }
+    m.seconds.total = p(m.seconds.total, 1);
+    m
+}
+
+/// A committed per-seed CSV's rounds (the columns [`aggregate`] writes; what it does not write stays empty).
+fn read_committed_rounds(path: &Path) -> Result<Vec<RoundMetrics>> {
+    crate::experiment::csv_rows(path, |l| {
+        let f: Vec<&str> = l.split(',').collect();
+        anyhow::ensure!(f.len() == 22, "{}: malformed line {l:?}", path.display());
+        let x = |i: usize| -> Result<f64> { Ok(f[i].parse::<f64>()?) };
+        let n = |i: usize| -> Result<usize> { Ok(f[i].parse::<usize>()?) };
+        let agent = |i: usize| -> Result<serde_json::Value> {
+            let v = x(i)?;
+            Ok(if v.is_nan() {
+                serde_json::Value::Null
+            } else {
+                serde_json::json!(v)
+            })
+        };
+        Ok(RoundMetrics {
+            round: n(3)?,
+            step: n(4)?,
+            dpt_updates: n(5)?,
+            mlm_loss_train: x(6)?,
+            dpt_loss_train: f64::NAN,
+            mlm_loss_heldout: x(7)?,
+            next_state_error_heldout: x(8)?,
+            copy_last_error_heldout: x(9)?,
+            next_state_k_heldout: x(10)?,
+            copy_last_k_heldout: x(11)?,
+            intrinsic_mean: x(12)?,
+            intrinsic_std: x(13)?,
+            intrinsic_max: f64::NAN,
+            task_mix: Default::default(),
+            truncations: [
+                ("dead_end", n(18)?),
+                ("time_limit", n(19)?),
+                ("round_end", n(20)?),
+            ]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect(),
+            action_saturation: x(14)?,
+            coverage_knn_entropy: x(15)?,
+            buffer_transitions: 0,
+            buffer_episodes: 0,
+            buffer_evicted: 0,
+            agent: serde_json::json!({ "explained_variance": agent(16)?, "grad_norm": agent(17)? }),
+            seconds: bsp_pipeline::pretrain::Seconds {
+                total: x(21)?,
+                ..Default::default()
+            },
+        })
+    })
+}
+
+/// A seed's rounds and its configuration file: from its run directory when it finished, else the seed an earlier
+/// sitting committed (`<body>-<variant>-seedS.csv`) when the committed `config-<body>-<variant>.toml` is this
+/// invocation's configuration (seed aside).
+fn seed_metrics(
+    args: &ExperimentArgs,
+    cell: Cell,
+    seed: u64,
+    steps: usize,
+    dir: &Path,
+) -> Result<(Vec<RoundMetrics>, PathBuf)> {
+    if dir.join("buffer.json").exists() {
+        let ms = read_metrics(dir)?.iter().map(at_csv_precision).collect();
+        return Ok((ms, dir.join("config.toml")));
+    }
+    let (body, _, variant, _) = cell;
+    let old = args.results.join(NAME);
+    let config = old.join(format!("config-{body}-{variant}.toml"));
+    let mut want = cell_run(&args.runs, cell, seed, steps, &args.sets)?.1;
+    want.seed = 0;
+    let same = std::fs::read_to_string(&config)
+        .ok()
+        .and_then(|t| PretrainConfig::parse(&t, &[]).ok())
+        .is_some_and(|mut c| {
+            c.seed = 0;
+            c == want
+        });
+    let csv = old.join(format!("{body}-{variant}-seed{seed}.csv"));
+    anyhow::ensure!(
+        same && csv.exists(),
+        "{body}-{variant} seed {seed}: no finished run directory ({}) and no committed seed of this configuration \
+         in {}",
+        dir.display(),
+        old.display()
+    );
+    Ok((read_committed_rounds(&csv)?, config))
 }
 
 /// One metric of a round, by name.
@@ -342,7 +468,8 @@ fn aggregate(
         let mut per = Vec::new();
         for seed in 0..seeds {
             let dir = runs.join(format!("{body}-{variant}-seed{seed}"));
-            let ms = read_metrics(&dir)?;
+            let (ms, config) =
+                seed_metrics(args, cell_of(cells, body, variant), seed, steps, &dir)?;
             anyhow::ensure!(
                 ms.len() == rounds,
                 "{} has {} of {rounds} rounds",
@@ -379,10 +506,7 @@ fn aggregate(
             }
             std::fs::write(out.join(format!("{body}-{variant}-seed{seed}.csv")), csv)?;
             if seed == 0 {
-                std::fs::copy(
-                    dir.join("config.toml"),
-                    out.join(format!("config-{body}-{variant}.toml")),
-                )?;
+                std::fs::copy(&config, out.join(format!("config-{body}-{variant}.toml")))?;
             }
             per.push(ms);
         }
@@ -474,14 +598,12 @@ fn aggregate(
             f("explained_variance"),
         ));
     }
-    // The probe and the random control as the first cell's run recorded them.
+    // The probe and the random control as the first cell's seed 0 recorded them (copied into the results).
     let first = all
         .first()
         .and_then(|(b, v, _)| {
-            recorded_config(&runs.join(format!("{b}-{v}-seed0")), |t| {
-                PretrainConfig::parse(t, &[])
-            })
-            .ok()
+            let text = std::fs::read_to_string(out.join(format!("config-{b}-{v}.toml"))).ok()?;
+            PretrainConfig::parse(&text, &[]).ok()
         })
         .context("no recorded configuration to describe")?;
     let (k, knn, states) = (first.probe.k, first.probe.knn, first.probe.coverage_states);
