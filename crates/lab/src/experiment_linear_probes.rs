@@ -181,7 +181,12 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
                             &random
                         };
                         let tab = table(b, d, HORIZON, 2)?;
-                        Some(probes(&tab, d, GAMMA, name == &"sac", 0)?)
+                        // At the CSV's precision, as a carried seed is read back: the same results either way.
+                        let mut s = probes(&tab, d, GAMMA, name == &"sac", 0)?;
+                        for x in &mut s {
+                            x.r2 = format!("{:.6}", x.r2).parse()?;
+                        }
+                        Some(s)
                     }
                     _ if carry_ok && old.join(&file).exists() => {
                         Some(read_scores(&old.join(&file))?)
