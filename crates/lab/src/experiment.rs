@@ -180,7 +180,14 @@ pub(crate) fn read_evals(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
 /// run directory and the same seed carried from its committed CSV then give the same numbers, so that two arms
 /// with equal runs compare as ties (a probability of improvement of exactly 0.5) however each was read.
 pub(crate) fn committed_precision(x: f64) -> f64 {
-    format!("{x:.3}").parse().expect("a formatted float parses")
+    at_precision(x, 3)
+}
+
+/// `x` as a CSV written with `decimals` decimals holds it, read back (the committed files' precisions).
+pub(crate) fn at_precision(x: f64, decimals: usize) -> f64 {
+    format!("{x:.decimals$}")
+        .parse()
+        .expect("a formatted float parses")
 }
 
 /// The configuration recorded in `dir/config.toml`, read by `parse`. An unreadable or unparsable file is an error

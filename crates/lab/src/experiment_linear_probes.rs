@@ -184,7 +184,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
                         // At the CSV's precision, as a carried seed is read back: the same results either way.
                         let mut s = probes(&tab, d, GAMMA, name == &"sac", 0)?;
                         for x in &mut s {
-                            x.r2 = format!("{:.6}", x.r2).parse()?;
+                            x.r2 = crate::experiment::at_precision(x.r2, 6);
                         }
                         Some(s)
                     }

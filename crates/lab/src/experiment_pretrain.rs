@@ -246,11 +246,7 @@ fn cell_of(cells: &[Cell], body: &str, variant: &str) -> Cell {
 /// A run's rounds as a committed per-seed CSV holds them (each metric at the CSV's precision, read back), so that a
 /// seed gives the same results whether it is read from its run directory or carried from its committed CSV.
 fn at_csv_precision(m: &RoundMetrics) -> RoundMetrics {
-    let p = |x: f64, d: usize| -> f64 {
-        format!("{x:.d$}")
-            .parse()
-            .expect("a formatted float parses")
-    };
+    let p = crate::experiment::at_precision;
     let mut m = m.clone();
     for x in [
         &mut m.mlm_loss_train,
