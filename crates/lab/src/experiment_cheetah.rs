@@ -325,7 +325,7 @@ fn collect(
         )?;
     }
     let at = |es: &[Entry], s: usize| es.iter().find(|e| e.step >= s).cloned();
-    let end = crate::experiment_ablations::steps_label(steps);
+    let end = crate::experiment::steps_label(steps);
     let mut table = format!("| variant | 30k | 50k | {end} |\n|---|---|---|---|\n");
     let fmt = |e: Option<Entry>| {
         e.map_or("-".into(), |e| {

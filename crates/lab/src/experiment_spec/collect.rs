@@ -1,10 +1,10 @@
 //! Collecting a spec experiment: its runs' (or the committed seeds') evaluations into the results contract, the
 //! README's tables and comparisons, and stage 1's table.
-use super::{ExperimentSpec, carried, committed, plan};
+use super::{ExperimentSpec, carried, committed, fill, plan, pretrain_config_name, pretraining};
 use crate::aggregate::probability_of_improvement;
 use crate::experiment::{
     ExperimentArgs, command_tail, commit_results, portable_pretrain, portable_sac, read_evals,
-    read_result_csv, reading_placeholder, recorded_pretrain_is, seed_entries, write_result_csv,
+    read_result_csv, reading_placeholder, seed_entries, write_result_csv,
 };
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::Result;
@@ -40,6 +40,8 @@ pub(super) fn collect(
     let mut entries: Vec<Entry> = Vec::new();
     let mut missing: Missing = Vec::new();
     let mut tables = String::new();
+    let mut versus = String::new();
+    let mut evaluated = String::new();
     let mut poi_rows = Vec::new();
     let mut poi_md = String::from(
         "| task | x | y | step | P(x > y) [95% CI] | IQM x | IQM y |\n|---|---|---|---:|---|---:|---:|\n",
@@ -54,7 +56,7 @@ pub(super) fn collect(
                 let p = plan(spec, args, runs, task, variant, seed, steps)?;
                 let (csv, ft, pt) = committed(spec, args, task, variant, seed);
                 let config = out.join(format!("config-{task}-{variant}.toml"));
-                let pconfig = out.join(format!("config-pretrain-{task}-{variant}.toml"));
+                let pconfig = out.join(pretrain_config_name(spec, task, variant));
                 let ev = if p.dir.join("final_eval.json").exists() {
                     Some(read_evals(&p.dir.join("eval.csv"))?)
                 } else if carried(spec, args, task, variant, seed, steps, &p) {
@@ -76,6 +78,10 @@ pub(super) fn collect(
                     continue;
                 };
                 std::fs::write(&config, portable_sac(&p.want).to_toml())?;
+                evaluated = format!(
+                    ", evaluated every {} steps on {} episodes",
+                    p.want.eval.every, p.want.eval.episodes
+                );
                 if let Some(pre) = &p.pre {
                     std::fs::write(&pconfig, portable_pretrain(&pre.want).to_toml())?;
                 }
@@ -113,16 +119,14 @@ pub(super) fn collect(
             let cells: Vec<String> = spec
                 .eval_at
                 .iter()
-                .map(|&s| {
-                    at(es, s).map_or("-".into(), |e| {
-                        format!(
-                            "{:.1} [{:.1}, {:.1}] ({})",
-                            e.iqm, e.ci95[0], e.ci95[1], e.seeds
-                        )
-                    })
-                })
+                .map(|&s| fmt_entry(at(es, s).as_ref()))
                 .collect();
             tables.push_str(&format!("| {v} | {} |\n", cells.join(" | ")));
+        }
+        if let Some(base) = &spec.report.versus
+            && !curves.is_empty()
+        {
+            versus.push_str(&versus_table(spec, task, base, &by_variant));
         }
         for [x, y] in &spec.report.compare {
             let (Some(xs), Some(ys)) = (
@@ -153,16 +157,18 @@ pub(super) fn collect(
         entries.extend(by_variant.into_iter().flat_map(|v| v.1));
     }
     write_summary(&out, name, &command, &entries)?;
-    std::fs::write(
-        out.join("comparisons.json"),
-        serde_json::to_string_pretty(
-            &serde_json::json!({ "probability_of_improvement": poi_rows }),
-        )?,
-    )?;
-    let stage1 = if spec.report.pretraining {
-        pretraining_table(spec, args, &out, tasks, variants, steps)?
-    } else {
-        String::new()
+    if !spec.report.compare.is_empty() {
+        std::fs::write(
+            out.join("comparisons.json"),
+            serde_json::to_string_pretty(
+                &serde_json::json!({ "probability_of_improvement": poi_rows }),
+            )?,
+        )?;
+    }
+    let stage1 = match spec.report.pretraining.as_deref() {
+        Some("held-out") => pretraining::held_out(spec, args, &out, tasks, variants, steps)?,
+        Some(_) => pretraining::yardsticks(spec, args, &out, tasks[0], variants, steps)?,
+        None => String::new(),
     };
     let status = status(spec, &command, tasks, variants, &missing);
     let keep = reading_placeholder(&staged);
@@ -185,112 +191,119 @@ pub(super) fn collect(
     } else {
         " and `config-pretrain-<task>-<variant>.toml`"
     };
-    let readme = format!(
-        "# {name}\n\n{intro}\n\nCommand: `{command}`\n\n{status}\n\n## Eval return, IQM [95% CI] (seeds)\n{tables}\n\
-         ## Probability of improvement (rliable's, 95% bootstrap interval; also in `comparisons.json`)\n\n{poi_md}\n{stage1}\
-         Files: `<task>-<variant>-seedS.csv` (step, mean return, the 10 episodes' returns), `summary.json`, \
+    let files = format!(
+        "Files: `<task>-<variant>-seedS.csv` (step, mean return, the 10 episodes' returns), `summary.json`, \
          `comparisons.json`, `learning_curve_<task>.png`/`.svg`, `config-<task>-<variant>.toml`{pretrain_files} \
          (the recorded configurations, seed 0 and run paths left out: a later sitting carries a committed seed \
-         only when they are its own).\n{keep}"
+         only when they are its own)."
     );
+    let readme = match &spec.report.readme {
+        None => format!(
+            "# {name}\n\n{intro}\n\nCommand: `{command}`\n\n{status}\n\n## Eval return, IQM [95% CI] (seeds)\n{tables}\n\
+             ## Probability of improvement (rliable's, 95% bootstrap interval; also in `comparisons.json`)\n\n{poi_md}\n\
+             {stage1}{files}\n{keep}"
+        ),
+        Some(template) => {
+            let seeds = args.seeds.unwrap_or(spec.seeds).to_string();
+            let variants_list: String = spec
+                .variants
+                .iter()
+                .filter_map(|v| v.about.as_ref().map(|a| format!("- `{}`: {a}\n", v.name)))
+                .collect();
+            let blocks: BTreeMap<&str, String> = [
+                ("name", name.to_string()),
+                ("intro", intro),
+                ("command", command.clone()),
+                ("status", status),
+                ("tables", tables),
+                ("comparisons", poi_md),
+                ("pretraining", stage1),
+                ("versus", versus),
+                ("variants", variants_list),
+                ("tasks", english_list(tasks)),
+                ("seeds", seeds),
+                ("steps", steps.to_string()),
+                ("pretrain_steps", pretrain_steps),
+                ("evaluated", evaluated),
+                ("files", files),
+                ("reading", keep.to_string()),
+            ]
+            .into_iter()
+            .collect();
+            debug_assert!(super::README_BLOCKS.iter().all(|b| blocks.contains_key(b)));
+            fill(template, &blocks)
+        }
+    };
     commit_results(staged, readme, name, missing.is_empty())
 }
 
-/// Stage 1's held-out next-state error at its final round, per pretraining run the chosen variants read: the run
-/// directories' `metrics.jsonl`, else the rows an earlier sitting committed in `pretraining.csv` for a pretraining
-/// of this configuration. Writes `pretraining.csv` and returns the README's section.
-fn pretraining_table(
-    spec: &ExperimentSpec,
-    args: &ExperimentArgs,
-    out: &Path,
-    tasks: &[&str],
-    variants: &[&str],
-    steps: usize,
-) -> Result<String> {
-    let old = std::fs::read_to_string(args.results.join(&spec.name).join(PRETRAINING_CSV))
-        .unwrap_or_default();
-    let runs = std::path::absolute(&args.runs)?;
-    // (pretraining, body, seed) -> (rounds, 1-step ratio, k-step ratio)
-    let mut rows: BTreeMap<(String, String, u64), (usize, f64, f64)> = BTreeMap::new();
-    for &task in tasks {
-        for &variant in variants {
-            let v = spec.variant(variant).expect("selected");
-            let Some(name) = &v.pretrain else { continue };
-            for seed in 0..spec.planned(args, v) {
-                let p = plan(spec, args, &runs, task, variant, seed, steps)?;
-                let pre = p.pre.as_ref().expect("a pretraining variant");
-                let body = pre.body.to_string();
-                let key = (name.clone(), body.clone(), seed);
-                if rows.contains_key(&key) {
-                    continue;
-                }
-                let metrics =
-                    crate::experiment_pretrain::read_metrics(&pre.dir).unwrap_or_default();
-                let row = if metrics.len() == pre.rounds && pre.dir.join("buffer.json").exists() {
-                    let m = metrics.last().expect("rounds >= 1");
-                    Some((
-                        metrics.len(),
-                        crate::experiment::committed_precision(
-                            m.next_state_error_heldout / m.copy_last_error_heldout,
-                        ),
-                        crate::experiment::committed_precision(
-                            m.next_state_k_heldout / m.copy_last_k_heldout,
-                        ),
-                    ))
-                } else {
-                    let (_, _, pt) = committed(spec, args, task, variant, seed);
-                    let head = format!("{name},{body},{seed},");
-                    old.lines()
-                        .find_map(|l| l.strip_prefix(&head))
-                        .filter(|_| recorded_pretrain_is(&pt, &pre.want))
-                        .and_then(|r| {
-                            let f: Vec<&str> = r.split(',').collect();
-                            Some((
-                                f.first()?.parse().ok()?,
-                                f.get(1)?.parse().ok()?,
-                                f.get(2)?.parse().ok()?,
-                            ))
-                        })
-                };
-                if let Some(r) = row {
-                    rows.insert(key, r);
-                }
-            }
-        }
+/// `a`, `a and b`, `a, b and c`.
+fn english_list(xs: &[&str]) -> String {
+    match xs {
+        [] => String::new(),
+        [x] => x.to_string(),
+        [init @ .., last] => format!("{} and {last}", init.join(", ")),
     }
-    let mut csv = String::from("pretraining,body,seed,rounds,next_state_ratio,k_step_ratio\n");
-    for ((n, b, s), (r, one, k)) in &rows {
-        csv.push_str(&format!("{n},{b},{s},{r},{one:.3},{k:.3}\n"));
-    }
-    std::fs::write(out.join(PRETRAINING_CSV), csv)?;
-    let mut md = String::from(
-        "## Stage 1: held-out next-state error at the final round, in units of copy-last (IQM [95% CI], seeds)\n\n\
-         | pretraining | body | 1 step | k steps open loop | seeds |\n|---|---|---:|---:|---:|\n",
-    );
-    let mut groups: Vec<(&str, &str)> = rows
-        .keys()
-        .map(|(n, b, _)| (n.as_str(), b.as_str()))
-        .collect();
-    groups.dedup();
-    for (n, b) in groups {
-        let of = |i: usize| -> Vec<f64> {
-            rows.iter()
-                .filter(|((n2, b2, _), _)| n2 == n && b2 == b)
-                .map(|(_, r)| if i == 0 { r.1 } else { r.2 })
-                .collect()
-        };
-        let (one, k) = (Entry::new(b, n, 0, of(0)), Entry::new(b, n, 1, of(1)));
-        md.push_str(&format!(
-            "| {n} | {b} | {:.3} [{:.3}, {:.3}] | {:.3} [{:.3}, {:.3}] | {} |\n",
-            one.iqm, one.ci95[0], one.ci95[1], k.iqm, k.ci95[0], k.ci95[1], one.seeds
-        ));
-    }
-    md.push_str("\nPer run: `pretraining.csv`.\n\n");
-    Ok(md)
 }
 
-/// The pretraining runs' final held-out errors ([`pretraining_table`]).
-const PRETRAINING_CSV: &str = "pretraining.csv";
+/// The fine-tuning table of one task with a last column comparing every variant with `base`: P(variant > base) at
+/// each `compare_at` step.
+fn versus_table(
+    spec: &ExperimentSpec,
+    task: &str,
+    base: &str,
+    by_variant: &[(&str, Vec<Entry>)],
+) -> String {
+    let at = |es: &[Entry], s: usize| es.iter().find(|e| e.step == s).cloned();
+    let label = |s: &usize| crate::experiment::steps_label(*s);
+    let cols: Vec<String> = spec.eval_at.iter().map(label).collect();
+    let pcols: Vec<String> = spec.compare_at.iter().map(label).collect();
+    let mut t = format!(
+        "\n### {task}\n\n| variant | {} | P(variant > {base}) at {} |\n|---|{}---|\n",
+        cols.join(" | "),
+        pcols.join(" / "),
+        "---|".repeat(cols.len())
+    );
+    let none = Vec::new();
+    let b = by_variant
+        .iter()
+        .find(|(n, _)| *n == base)
+        .map_or(&none, |x| &x.1);
+    for (name, es) in by_variant {
+        let cells: Vec<String> = spec
+            .eval_at
+            .iter()
+            .map(|&s| fmt_entry(at(es, s).as_ref()))
+            .collect();
+        let poi: Vec<String> = spec
+            .compare_at
+            .iter()
+            .map(|&s| match (at(es, s), at(b, s)) {
+                (Some(x), Some(y)) if *name != base => {
+                    let (p, ci) = probability_of_improvement(&x.per_seed, &y.per_seed, s as u32);
+                    format!("{p:.2} [{:.2}, {:.2}]", ci[0], ci[1])
+                }
+                _ => "-".into(),
+            })
+            .collect();
+        t.push_str(&format!(
+            "| {name} | {} | {} |\n",
+            cells.join(" | "),
+            poi.join(" / ")
+        ));
+    }
+    t
+}
+
+/// `IQM [lo, hi] (seeds)`, or `-`.
+fn fmt_entry(e: Option<&Entry>) -> String {
+    e.map_or("-".into(), |e| {
+        format!(
+            "{:.1} [{:.1}, {:.1}] ({})",
+            e.iqm, e.ci95[0], e.ci95[1], e.seeds
+        )
+    })
+}
 
 /// The README's line on what is complete, what is not run yet and what this collect left out.
 fn status(
@@ -313,7 +326,12 @@ fn status(
         .filter(|x| !tasks.contains(x) && !variants.contains(x))
         .collect();
     if missing.is_empty() && left_out.is_empty() {
-        return format!("Complete for its arms.{unbuilt}");
+        let done = spec
+            .report
+            .complete
+            .as_deref()
+            .unwrap_or("Complete for its arms.");
+        return format!("{done}{unbuilt}");
     }
     let mut s = String::from("**Partial**");
     if !missing.is_empty() {

@@ -27,17 +27,25 @@
 //! init = "{pretrain}"        # finetune: the backbone, "{pretrain}" or "random"
 //! seeds = 5                  # optional
 //! set = { "sac.obs_norm" = true, "finetune.replay_init" = "{pretrain}" }
+//! about = "..."              # optional: its line in the README's {variants} list
+//! runs_as = "finetune-walker/sac-pretrained"   # optional: another experiment's runs of this configuration
 //!
 //! [report]
-//! compare = [["data", "sac-mlp"]]    # P(x > y) at compare_at
+//! compare = [["data", "sac-mlp"]]    # P(x > y) at compare_at (also comparisons.json)
 //! plot_title = "reusing stage 1"
 //! intro = "..."              # {steps}, {pretrain_steps} and {plan} are filled in
 //! plan = "..."               # the seeds per arm, in words
 //! unbuilt = "..."            # optional: what the experiment asks for that is not built yet
+//! pretraining = "held-out"   # optional: stage 1's table, "held-out" or "yardsticks"
+//! versus = "bsp"             # optional: {versus}, the tables with P(variant > bsp) in a last column
+//! pretrain_configs = "per-variant"   # optional: config-pretrain-<variant>.toml (one body)
+//! complete = "Complete."     # optional: the status line of complete results
+//! readme = "..."             # optional: the README as a template of README_BLOCKS ({command}, {status}, ...)
 //! ```
 //!
 //! `{pretrain}` in a string stands for the variant's pretraining run directory of the same seed.
 mod collect;
+mod pretraining;
 
 use crate::experiment::{
     ExperimentArgs, bsp_args, complete, finetune_args, recorded_pretrain_is, recorded_sac_is,
@@ -51,7 +59,11 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The committed experiments that are spec files: (name, the file's text).
-const BUILTIN: [(&str, &str); 2] = [
+const BUILTIN: [(&str, &str); 3] = [
+    (
+        "ablations-walker",
+        include_str!("../../../../configs/experiments/ablations-walker.toml"),
+    ),
     (
         "body-reuse",
         include_str!("../../../../configs/experiments/body-reuse.toml"),
@@ -105,6 +117,13 @@ pub struct Variant {
     pub seeds: Option<u64>,
     #[serde(default)]
     pub set: toml::Table,
+    /// What the README's `{variants}` list says of the variant.
+    #[serde(default)]
+    pub about: Option<String>,
+    /// `EXPERIMENT/VARIANT`: the variant's runs are that experiment's (RUNS/EXPERIMENT/<task>-VARIANT-seedS,
+    /// shared), when the configurations are the same.
+    #[serde(default)]
+    pub runs_as: Option<String>,
 }
 
 #[derive(Clone, Debug, serde::Deserialize)]
@@ -117,9 +136,85 @@ pub struct Report {
     pub plan: String,
     #[serde(default)]
     pub unbuilt: Option<String>,
-    /// Whether the README tabulates the pretraining runs' final held-out next-state error (`pretraining.csv`).
+    /// Stage 1's table: `held-out` (the final held-out next-state error per pretraining run, `pretraining.csv`) or
+    /// `yardsticks` (spec 6.3's six last-round measures per variant, `pretrain.csv`; one body).
     #[serde(default)]
-    pub pretraining: bool,
+    pub pretraining: Option<String>,
+    /// A variant every other is compared with in the fine-tuning tables' last column (`{versus}`).
+    #[serde(default)]
+    pub versus: Option<String>,
+    /// `per-variant`: the pretraining configurations are recorded as `config-pretrain-<variant>.toml` (one body);
+    /// by default `config-pretrain-<task>-<variant>.toml`.
+    #[serde(default)]
+    pub pretrain_configs: Option<String>,
+    /// The status line of complete results (default "Complete for its arms.").
+    #[serde(default)]
+    pub complete: Option<String>,
+    /// The README as a template of the blocks in [`README_BLOCKS`] (default: intro, command, status, the tables,
+    /// the comparisons, stage 1's table, the files).
+    #[serde(default)]
+    pub readme: Option<String>,
+}
+
+/// The blocks a `report.readme` template may name, `{block}`.
+pub const README_BLOCKS: [&str; 16] = [
+    "name",
+    "intro",
+    "command",
+    "status",
+    "tables",
+    "comparisons",
+    "pretraining",
+    "versus",
+    "variants",
+    "tasks",
+    "seeds",
+    "steps",
+    "pretrain_steps",
+    "evaluated",
+    "files",
+    "reading",
+];
+
+/// The `{word}` placeholders of a template, in order.
+fn placeholders(template: &str) -> Vec<&str> {
+    let mut out = Vec::new();
+    let mut rest = template;
+    while let Some(i) = rest.find('{') {
+        rest = &rest[i + 1..];
+        if let Some(j) = rest.find('}') {
+            let w = &rest[..j];
+            if !w.is_empty() && w.chars().all(|c| c.is_ascii_lowercase() || c == '_') {
+                out.push(w);
+            }
+        }
+    }
+    out
+}
+
+/// `template` with each `{block}` replaced by its text (one pass: a block's text is not searched again).
+fn fill(template: &str, blocks: &BTreeMap<&str, String>) -> String {
+    let mut out = String::new();
+    let mut rest = template;
+    while let Some(i) = rest.find('{') {
+        out.push_str(&rest[..i]);
+        let after = &rest[i + 1..];
+        match after
+            .find('}')
+            .and_then(|j| blocks.get(&after[..j]).map(|b| (j, b)))
+        {
+            Some((j, b)) => {
+                out.push_str(b);
+                rest = &after[j + 1..];
+            }
+            None => {
+                out.push('{');
+                rest = after;
+            }
+        }
+    }
+    out.push_str(rest);
+    out
 }
 
 /// The placeholder for a variant's pretraining run directory.
@@ -275,6 +370,52 @@ impl ExperimentSpec {
             }
             anyhow::ensure!(v.seeds != Some(0), "variants {n}: seeds must be at least 1");
         }
+        let r = &self.report;
+        anyhow::ensure!(
+            matches!(
+                r.pretraining.as_deref(),
+                None | Some("held-out" | "yardsticks")
+            ),
+            "report.pretraining {:?}: \"held-out\" or \"yardsticks\"",
+            r.pretraining.as_deref().unwrap_or_default()
+        );
+        anyhow::ensure!(
+            matches!(r.pretrain_configs.as_deref(), None | Some("per-variant")),
+            "report.pretrain_configs {:?}: \"per-variant\" or left out",
+            r.pretrain_configs.as_deref().unwrap_or_default()
+        );
+        if r.pretraining.as_deref() == Some("yardsticks") || r.pretrain_configs.is_some() {
+            let body = |t: &String| t.parse::<bsp_env::TaskId>().map(|t| t.body().name()).ok();
+            anyhow::ensure!(
+                self.tasks.iter().all(|t| body(t) == body(&self.tasks[0])),
+                "report: `pretraining = \"yardsticks\"` and `pretrain_configs` need tasks of one body"
+            );
+        }
+        if let Some(v) = &r.versus {
+            anyhow::ensure!(
+                self.variant(v).is_some(),
+                "report.versus: {v} is not a variant"
+            );
+        }
+        if let Some(t) = &r.readme {
+            for w in placeholders(t) {
+                anyhow::ensure!(
+                    README_BLOCKS.contains(&w),
+                    "report.readme: no block {{{w}}}; the blocks: {}",
+                    README_BLOCKS.join(", ")
+                );
+            }
+        }
+        for v in &self.variants {
+            if let Some(r) = &v.runs_as {
+                anyhow::ensure!(
+                    r.split_once('/')
+                        .is_some_and(|(e, w)| names_ok(e) && names_ok(w) && !w.contains('/')),
+                    "variants {}: runs_as {r:?}: EXPERIMENT/VARIANT",
+                    v.name
+                );
+            }
+        }
         for [x, y] in &self.report.compare {
             for z in [x, y] {
                 anyhow::ensure!(
@@ -335,9 +476,12 @@ pub(crate) fn plan(
             spec.variant_names().join(", ")
         )
     })?;
-    let dir = runs
-        .join(&spec.name)
-        .join(format!("{task}-{variant}-seed{seed}"));
+    let dir = match v.runs_as.as_ref().and_then(|r| r.split_once('/')) {
+        Some((exp, var)) => runs.join(exp).join(format!("{task}-{var}-seed{seed}")),
+        None => runs
+            .join(&spec.name)
+            .join(format!("{task}-{variant}-seed{seed}")),
+    };
     let pre = v
         .pretrain
         .as_ref()
@@ -421,8 +565,16 @@ pub(super) fn committed(
     (
         old.join(format!("{task}-{variant}-seed{seed}.csv")),
         old.join(format!("config-{task}-{variant}.toml")),
-        old.join(format!("config-pretrain-{task}-{variant}.toml")),
+        old.join(pretrain_config_name(spec, task, variant)),
     )
+}
+
+/// The file name of a cell's recorded pretraining configuration (`report.pretrain_configs`).
+pub(super) fn pretrain_config_name(spec: &ExperimentSpec, task: &str, variant: &str) -> String {
+    match spec.report.pretrain_configs {
+        Some(_) => format!("config-pretrain-{variant}.toml"),
+        None => format!("config-pretrain-{task}-{variant}.toml"),
+    }
 }
 
 /// Whether an earlier sitting committed this seed whole, with this invocation's configurations.
@@ -498,9 +650,13 @@ pub fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
                         continue;
                     }
                     let p = plan(spec, args, &runs, task, variant, seed, steps)?;
-                    if p.dir.join("final_eval.json").exists()
-                        || carried(spec, args, task, variant, seed, steps, &p)
-                    {
+                    let label = format!("{task} {variant} seed {seed}");
+                    if p.dir.join("final_eval.json").exists() {
+                        println!("{label}: done earlier, kept");
+                        continue;
+                    }
+                    if carried(spec, args, task, variant, seed, steps, &p) {
+                        println!("{label}: in the committed results, kept");
                         continue;
                     }
                     if let Some(pre) = &p.pre
@@ -515,7 +671,6 @@ pub fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
                             pre.rounds,
                         )?);
                     }
-                    let label = format!("{task} {variant} seed {seed}");
                     phase2.extend(sac_job(&p.dir, &p.want, label, p.args.clone(), steps)?);
                 }
             }
@@ -550,6 +705,71 @@ plot_title = "t"
 intro = "i"
 plan = "p"
 "#;
+
+    /// `bsp experiment` arguments as the command line gives them.
+    fn args(line: &[&str]) -> ExperimentArgs {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Cli {
+            #[command(flatten)]
+            a: ExperimentArgs,
+        }
+        let mut all = vec!["bsp"];
+        all.extend(line);
+        Cli::parse_from(all).a
+    }
+
+    /// ablations-walker's BSP arm is finetune-walker's `sac-pretrained` run on pretrain-explorers' `walker-ppo`
+    /// backbone (shared runs); every other arm pretrains with a configuration of its own; every arm resolves.
+    #[test]
+    fn ablations_bsp_arm_shares_finetune_walkers_runs_and_each_ablation_changes_pretraining() {
+        let spec = ExperimentSpec::builtin("ablations-walker").unwrap();
+        let a = args(&["ablations-walker", "--runs", "/tmp/bsp-abl-test"]);
+        let runs = Path::new("/tmp/bsp-abl-test");
+        let p = |task: &str, v: &str, seed| plan(&spec, &a, runs, task, v, seed, 1000).unwrap();
+        let bsp = p("walker-stand", "bsp", 3);
+        assert!(
+            bsp.dir
+                .ends_with("finetune-walker/walker-stand-sac-pretrained-seed3")
+        );
+        let bsp_pre = bsp.pre.unwrap();
+        assert!(bsp_pre.dir.ends_with("pretrain-explorers/walker-ppo-seed3"));
+        for v in spec.variant_names().into_iter().skip(1) {
+            for task in ["walker-stand", "walker-walk"] {
+                let got = p(task, v, 3);
+                assert!(
+                    got.dir
+                        .ends_with(format!("ablations-walker/{task}-{v}-seed3"))
+                );
+                let pre = got.pre.unwrap();
+                assert_ne!(pre.want, bsp_pre.want, "{v}");
+                assert_ne!(pre.dir, bsp_pre.dir, "{v}");
+            }
+        }
+        // The hard clip's bounds, written as a TOML table, reach the explorer whole.
+        let hard = p("walker-stand", "hard-clip", 0).pre.unwrap().want;
+        let text = hard.to_toml();
+        assert!(text.contains("clip = \"hard\""), "{text}");
+    }
+
+    #[test]
+    fn a_readme_template_fills_its_blocks_once_and_names_an_unknown_one() {
+        let blocks: BTreeMap<&str, String> =
+            [("name", "{steps}".to_string()), ("steps", "9".to_string())]
+                .into_iter()
+                .collect();
+        assert_eq!(
+            fill("# {name} {steps} {x} { a }", &blocks),
+            "# {steps} 9 {x} { a }"
+        );
+        let text = MINIMAL.replacen(
+            "plan = \"p\"",
+            "plan = \"p\"\nreadme = \"{name} {stpes}\"",
+            1,
+        );
+        let e = format!("{:#}", ExperimentSpec::parse(&text, "t").unwrap_err());
+        assert!(e.contains("no block {stpes}"), "{e}");
+    }
 
     #[test]
     fn every_builtin_spec_parses() {

@@ -1,0 +1,334 @@
+//! Stage 1's tables in a spec experiment's README (`report.pretraining`): `held-out`, the final round's held-out
+//! next-state error per pretraining run (`pretraining.csv`), or `yardsticks`, spec 6.3's six last-round measures
+//! per variant (`pretrain.csv`). A run's values come from its run directory, else from the rows an earlier sitting
+//! committed for a pretraining of this configuration, else (yardsticks) from pretrain-explorers' committed CSVs.
+use super::{ExperimentSpec, committed, plan};
+use crate::experiment::{ExperimentArgs, csv_rows, portable_pretrain, recorded_pretrain_is};
+use crate::results::Entry;
+use anyhow::Result;
+use bsp_pipeline::pretrain::{PretrainConfig, RoundMetrics};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Stage 1's held-out next-state error at its final round, per pretraining run the chosen variants read: the run
+/// directories' `metrics.jsonl`, else the rows an earlier sitting committed in `pretraining.csv` for a pretraining
+/// of this configuration. Writes `pretraining.csv` and returns the README's section.
+pub(super) fn held_out(
+    spec: &ExperimentSpec,
+    args: &ExperimentArgs,
+    out: &Path,
+    tasks: &[&str],
+    variants: &[&str],
+    steps: usize,
+) -> Result<String> {
+    let old = std::fs::read_to_string(args.results.join(&spec.name).join(PRETRAINING_CSV))
+        .unwrap_or_default();
+    let runs = std::path::absolute(&args.runs)?;
+    // (pretraining, body, seed) -> (rounds, 1-step ratio, k-step ratio)
+    let mut rows: BTreeMap<(String, String, u64), (usize, f64, f64)> = BTreeMap::new();
+    for &task in tasks {
+        for &variant in variants {
+            let v = spec.variant(variant).expect("selected");
+            let Some(name) = &v.pretrain else { continue };
+            for seed in 0..spec.planned(args, v) {
+                let p = plan(spec, args, &runs, task, variant, seed, steps)?;
+                let pre = p.pre.as_ref().expect("a pretraining variant");
+                let body = pre.body.to_string();
+                let key = (name.clone(), body.clone(), seed);
+                if rows.contains_key(&key) {
+                    continue;
+                }
+                let metrics =
+                    crate::experiment_pretrain::read_metrics(&pre.dir).unwrap_or_default();
+                let row = if metrics.len() == pre.rounds && pre.dir.join("buffer.json").exists() {
+                    let m = metrics.last().expect("rounds >= 1");
+                    Some((
+                        metrics.len(),
+                        crate::experiment::committed_precision(
+                            m.next_state_error_heldout / m.copy_last_error_heldout,
+                        ),
+                        crate::experiment::committed_precision(
+                            m.next_state_k_heldout / m.copy_last_k_heldout,
+                        ),
+                    ))
+                } else {
+                    let (_, _, pt) = committed(spec, args, task, variant, seed);
+                    let head = format!("{name},{body},{seed},");
+                    old.lines()
+                        .find_map(|l| l.strip_prefix(&head))
+                        .filter(|_| recorded_pretrain_is(&pt, &pre.want))
+                        .and_then(|r| {
+                            let f: Vec<&str> = r.split(',').collect();
+                            Some((
+                                f.first()?.parse().ok()?,
+                                f.get(1)?.parse().ok()?,
+                                f.get(2)?.parse().ok()?,
+                            ))
+                        })
+                };
+                if let Some(r) = row {
+                    rows.insert(key, r);
+                }
+            }
+        }
+    }
+    let mut csv = String::from("pretraining,body,seed,rounds,next_state_ratio,k_step_ratio\n");
+    for ((n, b, s), (r, one, k)) in &rows {
+        csv.push_str(&format!("{n},{b},{s},{r},{one:.3},{k:.3}\n"));
+    }
+    std::fs::write(out.join(PRETRAINING_CSV), csv)?;
+    let mut md = String::from(
+        "## Stage 1: held-out next-state error at the final round, in units of copy-last (IQM [95% CI], seeds)\n\n\
+         | pretraining | body | 1 step | k steps open loop | seeds |\n|---|---|---:|---:|---:|\n",
+    );
+    let mut groups: Vec<(&str, &str)> = rows
+        .keys()
+        .map(|(n, b, _)| (n.as_str(), b.as_str()))
+        .collect();
+    groups.dedup();
+    for (n, b) in groups {
+        let of = |i: usize| -> Vec<f64> {
+            rows.iter()
+                .filter(|((n2, b2, _), _)| n2 == n && b2 == b)
+                .map(|(_, r)| if i == 0 { r.1 } else { r.2 })
+                .collect()
+        };
+        let (one, k) = (Entry::new(b, n, 0, of(0)), Entry::new(b, n, 1, of(1)));
+        md.push_str(&format!(
+            "| {n} | {b} | {:.3} [{:.3}, {:.3}] | {:.3} [{:.3}, {:.3}] | {} |\n",
+            one.iqm, one.ci95[0], one.ci95[1], k.iqm, k.ci95[0], k.ci95[1], one.seeds
+        ));
+    }
+    md.push_str("\nPer run: `pretraining.csv`.\n\n");
+    Ok(md)
+}
+
+/// The pretraining runs' final held-out errors ([`held_out`]).
+const PRETRAINING_CSV: &str = "pretraining.csv";
+
+/// The yardsticks of spec 6.3's table, from a run's last round: (`pretrain.csv` column, README heading).
+const YARDSTICKS: [(&str, &str); 6] = [
+    ("mlm_loss_heldout", "held-out MLM loss"),
+    (
+        "next_state_vs_copy_last",
+        "held-out 1-step error / copy-last",
+    ),
+    ("k_step_vs_copy_last", "held-out k-step error / copy-last"),
+    ("intrinsic_mean", "intrinsic reward"),
+    ("coverage_knn_entropy", "coverage (k-NN entropy)"),
+    ("action_saturation", "explorer saturation"),
+];
+
+/// The [`YARDSTICKS`] of a round (`f` looks a value up by its metrics.jsonl name).
+fn yardstick_values<E>(f: impl Fn(&str) -> Result<f64, E>) -> Result<Vec<f64>, E> {
+    Ok(vec![
+        f("mlm_loss_heldout")?,
+        f("next_state_error_heldout")? / f("copy_last_error_heldout")?,
+        f("next_state_k_heldout")? / f("copy_last_k_heldout")?,
+        f("intrinsic_mean")?,
+        f("coverage_knn_entropy")?,
+        f("action_saturation")?,
+    ])
+}
+
+/// The [`YARDSTICKS`] of a run directory's last round.
+fn run_yardsticks(m: &RoundMetrics) -> Vec<f64> {
+    let f = |k: &str| -> Result<f64, ()> {
+        Ok(match k {
+            "mlm_loss_heldout" => m.mlm_loss_heldout,
+            "next_state_error_heldout" => m.next_state_error_heldout,
+            "copy_last_error_heldout" => m.copy_last_error_heldout,
+            "next_state_k_heldout" => m.next_state_k_heldout,
+            "copy_last_k_heldout" => m.copy_last_k_heldout,
+            "intrinsic_mean" => m.intrinsic_mean,
+            "coverage_knn_entropy" => m.coverage_knn_entropy,
+            "action_saturation" => m.action_saturation,
+            _ => unreachable!("a yardstick"),
+        })
+    };
+    yardstick_values(f).expect("every yardstick is a field")
+}
+
+/// The last round of seed `seed` of pretrain-explorers' cell `body`-`variant` as committed under `dir` (its
+/// `<body>-<variant>-seedS.csv`, read by column name), as the [`YARDSTICKS`], when the cell's recorded
+/// `config-<body>-<variant>.toml` is `want` (seed aside) and the CSV's last round is the run's last (`want.rounds`).
+/// A cell pretrain-explorers does not run has no such files.
+fn explorers_values(
+    dir: &Path,
+    body: &str,
+    variant: &str,
+    seed: u64,
+    want: &PretrainConfig,
+) -> Option<Vec<f64>> {
+    if !recorded_pretrain_is(&dir.join(format!("config-{body}-{variant}.toml")), want) {
+        return None;
+    }
+    let text =
+        std::fs::read_to_string(dir.join(format!("{body}-{variant}-seed{seed}.csv"))).ok()?;
+    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+    let head: Vec<&str> = lines.next()?.split(',').collect();
+    let last: Vec<&str> = lines.last()?.split(',').collect();
+    let f = |k: &str| -> Option<f64> {
+        let i = head.iter().position(|h| *h == k)?;
+        last.get(i)?.parse().ok()
+    };
+    if f("round")? as usize != want.rounds {
+        return None;
+    }
+    yardstick_values(|k| f(k).ok_or(())).ok()
+}
+
+/// Spec 6.3's pretraining table: each chosen variant's pretraining runs (one body), the [`YARDSTICKS`] of their last
+/// round, IQM [95% CI] over seeds. Writes `pretrain.csv` and `config-pretrain-<variant>.toml`; returns the table.
+pub(super) fn yardsticks(
+    spec: &ExperimentSpec,
+    args: &ExperimentArgs,
+    out: &Path,
+    task: &str,
+    variants: &[&str],
+    steps: usize,
+) -> Result<String> {
+    let old = args.results.join(&spec.name);
+    let runs = std::path::absolute(&args.runs)?;
+    let pretrain_steps = args
+        .pretrain_steps
+        .or(spec.pretrain_steps)
+        .expect("validated");
+    let mut table = format!(
+        "| variant | seeds | {} |\n|---|---:|{}\n",
+        YARDSTICKS.map(|m| m.1).join(" | "),
+        "---|".repeat(YARDSTICKS.len())
+    );
+    let mut csv = format!("variant,seed,{}\n", YARDSTICKS.map(|m| m.0).join(","));
+    let committed_rows = csv_rows(&old.join(YARDSTICKS_CSV), |l| {
+        let f: Vec<&str> = l.split(',').collect();
+        Ok((
+            f[0].to_string(),
+            f[1].parse::<u64>()?,
+            f[2..]
+                .iter()
+                .map(|x| x.parse::<f64>())
+                .collect::<Result<Vec<_>, _>>()?,
+        ))
+    })
+    .unwrap_or_default();
+    for &variant in variants {
+        let v = spec.variant(variant).expect("selected");
+        let Some(name) = &v.pretrain else { continue };
+        let mut per: Vec<Vec<f64>> = Vec::new();
+        for seed in 0..spec.planned(args, v) {
+            let p = plan(spec, args, &runs, task, variant, seed, steps)?;
+            let pre = p.pre.as_ref().expect("a pretraining variant");
+            let metrics = crate::experiment_pretrain::read_metrics(&pre.dir).ok();
+            let got = metrics
+                .filter(|_| pre.dir.join("buffer.json").exists())
+                .and_then(|m| m.last().map(run_yardsticks));
+            let (_, _, pt) = committed(spec, args, task, variant, seed);
+            let got = got.or_else(|| {
+                committed_rows
+                    .iter()
+                    .find(|r| r.0 == variant && r.1 == seed)
+                    .filter(|_| recorded_pretrain_is(&pt, &pre.want))
+                    .map(|r| r.2.clone())
+            });
+            let got = got.or_else(|| {
+                explorers_values(
+                    &args.results.join("pretrain-explorers"),
+                    pre.body,
+                    &spec.pretrain[name].variant,
+                    seed,
+                    &pre.want,
+                )
+            });
+            let Some(vals) = got else { continue };
+            if per.is_empty() {
+                std::fs::write(
+                    out.join(format!("config-pretrain-{variant}.toml")),
+                    portable_pretrain(&pre.want).to_toml(),
+                )?;
+            }
+            let s: Vec<String> = vals.iter().map(|x| format!("{x:.5}")).collect();
+            csv.push_str(&format!("{variant},{seed},{}\n", s.join(",")));
+            per.push(vals);
+        }
+        let cells: Vec<String> = (0..YARDSTICKS.len())
+            .map(|k| {
+                let xs: Vec<f64> = per.iter().map(|p| p[k]).collect();
+                if xs.is_empty() {
+                    "-".into()
+                } else {
+                    let e = Entry::new("", variant, pretrain_steps, xs);
+                    format!("{:.3} [{:.3}, {:.3}]", e.iqm, e.ci95[0], e.ci95[1])
+                }
+            })
+            .collect();
+        table.push_str(&format!(
+            "| {variant} | {} | {} |\n",
+            per.len(),
+            cells.join(" | ")
+        ));
+    }
+    std::fs::write(out.join(YARDSTICKS_CSV), csv)?;
+    Ok(table)
+}
+
+/// The pretraining runs' yardsticks ([`yardsticks`]).
+const YARDSTICKS_CSV: &str = "pretrain.csv";
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A pretraining's yardsticks come from pretrain-explorers' committed CSV (by column name, last round) only when
+    /// its recorded configuration is this one and the last round is the run's last.
+    #[test]
+    fn yardsticks_are_carried_from_pretrain_explorers_only_for_its_configuration() {
+        let dir = std::env::temp_dir().join(format!("bsp-yardsticks-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let root = Path::new("/tmp/bsp-yardsticks-test");
+        let pre = |extra: &[String]| {
+            crate::experiment_pretrain::body_run(
+                root,
+                "walker",
+                bsp_pipeline::pretrain::Algo::Ppo,
+                "ppo",
+                extra,
+                1,
+                16_000,
+                &[],
+            )
+            .unwrap()
+            .1
+        };
+        let want = pre(&[]);
+        let rounds = want.rounds;
+        let head = "body,variant,seed,round,step,mlm_loss_heldout,next_state_error_heldout,copy_last_error_heldout,\
+                    next_state_k_heldout,copy_last_k_heldout,intrinsic_mean,action_saturation,coverage_knn_entropy";
+        let row =
+            |round: usize, mlm: f64| format!("walker,ppo,1,{round},0,{mlm},2,8,5,20,3,0.25,40\n");
+        let csv = dir.join("walker-ppo-seed1.csv");
+        std::fs::write(&csv, format!("{head}\n{}{}", row(1, 9.0), row(rounds, 0.5))).unwrap();
+        let got = |seed, want: &PretrainConfig| explorers_values(&dir, "walker", "ppo", seed, want);
+        // No recorded configuration: nothing carried.
+        assert_eq!(got(1, &want), None);
+        std::fs::write(
+            dir.join("config-walker-ppo.toml"),
+            portable_pretrain(&want).to_toml(),
+        )
+        .unwrap();
+        assert_eq!(got(1, &want), Some(vec![0.5, 0.25, 0.25, 3.0, 40.0, 0.25]));
+        assert_eq!(got(2, &want), None, "no CSV of seed 2");
+        // A run cut short (its last round is not the configuration's last) is not carried.
+        std::fs::write(&csv, format!("{head}\n{}", row(rounds - 1, 0.5))).unwrap();
+        assert_eq!(got(1, &want), None);
+        // Another configuration (SimNorm off) is not carried either.
+        std::fs::write(&csv, format!("{head}\n{}", row(rounds, 0.5))).unwrap();
+        assert_eq!(got(1, &pre(&["dpt.simnorm=false".into()])), None);
+        // And a cell pretrain-explorers does not run finds no files.
+        assert_eq!(
+            explorers_values(&dir, "walker", "ppo-simnorm-off", 1, &want),
+            None
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
