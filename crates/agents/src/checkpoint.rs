@@ -1,5 +1,5 @@
-//! Networks whose parameters are one flat block with named tensors at offsets (SAC's [`crate::host_mlp::Net`] and
-//! TD-MPC2's [`crate::tdmpc2::net::TdNet`]): their named views, and `model.safetensors` written from and read
+//! Networks whose parameters are one flat block with named tensors at offsets (SAC's and TD-MPC2's
+//! [`crate::host_mlp::Net`]): their named views, and `model.safetensors` written from and read
 //! back into a list of them; the other files of a step checkpoint the agents share: their optimisers' moments
 //! (`optim.safetensors`) and their state (JSON).
 use crate::error::AgentError;
@@ -31,7 +31,7 @@ macro_rules! flat_net {
     )*};
 }
 
-flat_net!(crate::host_mlp::Net, crate::tdmpc2::net::TdNet);
+flat_net!(crate::host_mlp::Net);
 
 /// Every tensor of `nets` as `<net>.<tensor>`, in order: what a checkpoint holds.
 pub(crate) fn named_tensors<'a>(

@@ -386,13 +386,11 @@ impl RunConfig {
     /// Parses TOML text, applies `key=value` overrides (values parsed as TOML, else taken as strings; `none`
     /// unsets an optional key) and validates the result.
     pub fn parse(text: &str, sets: &[String]) -> Result<Self, AgentError> {
-        let cfg: RunConfig = parse_with_sets(text, sets)?;
-        refuse_required_unsets(&cfg, sets)?;
-        cfg.validate()?;
-        Ok(cfg)
+        parse_run(text, sets, Self::validate)
     }
+
     pub fn to_toml(&self) -> String {
-        toml::to_string_pretty(self).expect("config serialises")
+        run_toml(self)
     }
 
     /// The biggest buffers this configuration allocates (bytes), for [`bsp_core::memory::check_fits`]: the
@@ -555,6 +553,24 @@ impl RunConfig {
             .validate_arch()
             .map_err(|e| AgentError::Config(e.to_string().replace("model.", "actor.dpt.")))
     }
+}
+
+/// A run configuration (PPO's, SAC's and DDPG's, TD-MPC2's) from TOML text with `key=value` overrides: parsed,
+/// required keys not unset, `validate`d.
+pub(crate) fn parse_run<T: serde::de::DeserializeOwned + serde::Serialize>(
+    text: &str,
+    sets: &[String],
+    validate: impl Fn(&T) -> Result<(), AgentError>,
+) -> Result<T, AgentError> {
+    let cfg: T = parse_with_sets(text, sets)?;
+    refuse_required_unsets(&cfg, sets)?;
+    validate(&cfg)?;
+    Ok(cfg)
+}
+
+/// A run configuration as the TOML a run directory records.
+pub(crate) fn run_toml(cfg: &impl serde::Serialize) -> String {
+    toml::to_string_pretty(cfg).expect("config serialises")
 }
 
 /// Parses TOML `text` into `T` after applying `key=value` overrides (values parsed as TOML, else taken as

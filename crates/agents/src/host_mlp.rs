@@ -1,9 +1,13 @@
-//! The host networks of SAC (`bsp_agents::sac`): a multilayer perceptron whose parameters are one flat block
-//! (so Adam, Polyak averaging and checkpoints work on one slice), ReLU hidden layers with an optional LayerNorm
-//! before each activation (the critic blocks of BRO and CrossQ), or SimBa's residual network (an input layer,
-//! blocks `h + W2 relu(W1 LN(h))` with a 4x inner width, a final LayerNorm and the output layer); forward and
-//! backward by hand on `gemm`.
+//! The host MLP of SAC (`bsp_agents::sac`), its body model and TD-MPC2 (`bsp_agents::tdmpc2`): parameters in one
+//! flat block (so Adam, Polyak averaging and checkpoints work on one slice), hidden layers
+//! `Linear -> [Dropout] -> [LayerNorm] -> activation`, then a plain `Linear` output or `Linear -> LayerNorm ->
+//! SimNorm`. SAC's form ([`Net::new`]): ReLU, PyTorch's default initialisation, an optional LayerNorm (the critic
+//! blocks of BRO and CrossQ); TD-MPC2's (`layers.mlp` of the authors' code, [`Net::tdmpc2`]): LayerNorm and Mish,
+//! dropout on the first layer (its Q functions), a SimNorm output for the encoder and the latent dynamics. Also
+//! SimBa's residual network ([`Net::residual`]: an input layer, blocks `h + W2 relu(W1 LN(h))` with a 4x inner
+//! width, a final LayerNorm and the output layer). Forward and backward by hand on `gemm`.
 use bsp_core::RandomState;
+use bsp_nn::host::act::{mish_backward, mish_forward, simnorm_backward, simnorm_forward};
 use bsp_nn::host::kernels::matmul;
 use bsp_nn::host::layernorm::{layernorm_backward, layernorm_forward};
 use bsp_nn::host::linear::{linear_backward, linear_forward};
@@ -24,6 +28,18 @@ pub struct Net {
     pub params: Vec<f32>,
     layers: Vec<Layer>,
     res: Option<Res>,
+    act: Act,
+    /// Dropout probability of the first layer (0: none), applied by [`Net::forward_dropout`].
+    dropout: f32,
+    /// The output is `LayerNorm -> SimNorm` over groups of this size (None: a plain linear output).
+    simnorm: Option<usize>,
+}
+
+/// The hidden layers' activation.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Act {
+    Relu,
+    Mish,
 }
 
 /// The residual network's parts: `layers[0]` the input layer, `layers[1 + 2k]` and `layers[2 + 2k]` block k's two
@@ -35,15 +51,18 @@ struct Res {
     ln: Vec<usize>,
 }
 
-/// What a forward pass keeps for the backward: per hidden layer the LayerNorm input (the affine output), its row
-/// statistics and the activation; the output.
+/// What a forward pass keeps for the backward: per layer with a LayerNorm or activation the LayerNorm's input (the
+/// affine output after dropout), its row statistics, its output (the activation's input; Mish only) and the
+/// activation; the first layer's dropout scales; the output.
 #[derive(Clone, Debug, Default)]
 pub struct Acts {
     pub rows: usize,
     z: Vec<Vec<f32>>,
     mean: Vec<Vec<f32>>,
     rstd: Vec<Vec<f32>>,
+    n: Vec<Vec<f32>>,
     h: Vec<Vec<f32>>,
+    drop: Vec<f32>,
     pub out: Vec<f32>,
 }
 
@@ -90,6 +109,71 @@ impl Net {
             params,
             layers,
             res: None,
+            act: Act::Relu,
+            dropout: 0.0,
+            simnorm: None,
+        }
+    }
+
+    /// TD-MPC2's MLP with the authors' initialisation (`init.weight_init`): weights from a normal of std 0.02
+    /// truncated to [-2, 2], biases 0, LayerNorm gains 1 and shifts 0; every hidden layer `LayerNorm -> Mish`, the
+    /// output `LayerNorm -> SimNorm` with `simnorm` (groups of that size) or plain; dropout `dropout` on the first
+    /// layer in training mode; `zero_out` zeroes the output layer's weights (the reward and Q heads). Drawn from
+    /// `rng` layer by layer.
+    pub fn tdmpc2(
+        d_in: usize,
+        hidden: &[usize],
+        d_out: usize,
+        simnorm: Option<usize>,
+        dropout: f32,
+        zero_out: bool,
+        rng: &mut RandomState,
+    ) -> Self {
+        let dims: Vec<usize> = std::iter::once(d_in)
+            .chain(hidden.iter().copied())
+            .chain(std::iter::once(d_out))
+            .collect();
+        let mut params = Vec::new();
+        let mut layers = Vec::new();
+        let last = dims.len() - 2;
+        for k in 0..=last {
+            let (i, o) = (dims[k], dims[k + 1]);
+            let w = params.len();
+            if k == last && zero_out {
+                params.extend(std::iter::repeat_n(0.0, i * o));
+            } else {
+                params.extend((0..i * o).map(|_| {
+                    loop {
+                        let v = 0.02 * rng.normal();
+                        if v.abs() <= 2.0 {
+                            break v as f32;
+                        }
+                    }
+                }));
+            }
+            let b = params.len();
+            params.extend(std::iter::repeat_n(0.0, o));
+            let ln = (k < last || simnorm.is_some()).then(|| {
+                let at = params.len();
+                params.extend(std::iter::repeat_n(1.0, o));
+                params.extend(std::iter::repeat_n(0.0, o));
+                at
+            });
+            layers.push(Layer {
+                d_in: i,
+                d_out: o,
+                w,
+                b,
+                ln,
+            });
+        }
+        Self {
+            params,
+            layers,
+            res: None,
+            act: Act::Mish,
+            dropout,
+            simnorm,
         }
     }
 
@@ -138,6 +222,9 @@ impl Net {
             params,
             layers,
             res: Some(Res { width, blocks, ln }),
+            act: Act::Relu,
+            dropout: 0.0,
+            simnorm: None,
         }
     }
 
@@ -187,22 +274,45 @@ impl Net {
         &self.params[at..at + n]
     }
 
-    /// `x: [rows, d_in]` -> the output `[rows, d_out]`, keeping what [`Net::backward`] needs in `acts`.
+    /// Multiply-adds of one row's forward.
+    pub fn macs(&self) -> usize {
+        self.layers.iter().map(|l| l.d_in * l.d_out).sum()
+    }
+
+    /// `x: [rows, d_in]` -> the output `[rows, d_out]`, keeping what [`Net::backward`] needs in `acts` (no dropout:
+    /// evaluation mode).
     pub fn forward(&self, x: &[f32], acts: &mut Acts) {
+        self.forward_dropout(x, acts, None)
+    }
+
+    /// [`Net::forward`] in training mode when `dropout_rng` is given: the first layer's dropout drawn from it.
+    pub fn forward_dropout(
+        &self,
+        x: &[f32],
+        acts: &mut Acts,
+        dropout_rng: Option<&mut RandomState>,
+    ) {
         if self.res.is_some() {
             return self.forward_res(x, acts);
         }
         let rows = x.len() / self.d_in();
         assert_eq!(x.len(), rows * self.d_in(), "Net::forward: input shape");
-        let hidden = self.layers.len() - 1;
+        let nl = self.layers.len();
         acts.rows = rows;
-        acts.z.resize(hidden, Vec::new());
-        acts.mean.resize(hidden, Vec::new());
-        acts.rstd.resize(hidden, Vec::new());
-        acts.h.resize(hidden, Vec::new());
+        for v in [
+            &mut acts.z,
+            &mut acts.mean,
+            &mut acts.rstd,
+            &mut acts.n,
+            &mut acts.h,
+        ] {
+            v.resize(nl, Vec::new());
+        }
+        acts.drop.clear();
+        let mut rng = dropout_rng.filter(|_| self.dropout > 0.0);
         for (k, l) in self.layers.iter().enumerate() {
-            let input: &[f32] = if k == 0 { x } else { &acts.h[k - 1] };
             let mut y = vec![0.0f32; rows * l.d_out];
+            let input: &[f32] = if k == 0 { x } else { &acts.h[k - 1] };
             linear_forward(
                 &mut y,
                 input,
@@ -210,11 +320,27 @@ impl Net {
                 self.slice(l.b, l.d_out),
                 l.d_in,
             );
-            if k == hidden {
+            if k == 0
+                && let Some(r) = rng.as_deref_mut()
+            {
+                let keep = 1.0 / (1.0 - self.dropout);
+                acts.drop = (0..y.len())
+                    .map(|_| {
+                        if r.random_sample() < self.dropout as f64 {
+                            0.0
+                        } else {
+                            keep
+                        }
+                    })
+                    .collect();
+                y.iter_mut().zip(&acts.drop).for_each(|(v, m)| *v *= m);
+            }
+            let last = k + 1 == nl;
+            if last && self.simnorm.is_none() {
                 acts.out = y;
                 break;
             }
-            let mut h = match l.ln {
+            let n = match l.ln {
                 Some(g) => {
                     let mut n = vec![0.0f32; rows * l.d_out];
                     acts.mean[k].resize(rows, 0.0);
@@ -233,17 +359,101 @@ impl Net {
                 }
                 None => y.clone(),
             };
-            h.iter_mut().for_each(|v| *v = v.max(0.0));
             acts.z[k] = y;
-            acts.h[k] = h;
+            if last {
+                let mut h = vec![0.0f32; rows * l.d_out];
+                simnorm_forward(&mut h, &n, self.simnorm.expect("a normed output"));
+                acts.n[k] = n;
+                acts.out = h;
+                break;
+            }
+            acts.h[k] = match self.act {
+                Act::Relu => {
+                    let mut h = n;
+                    h.iter_mut().for_each(|v| *v = v.max(0.0));
+                    h
+                }
+                Act::Mish => {
+                    let mut h = vec![0.0f32; rows * l.d_out];
+                    mish_forward(&mut h, &n);
+                    acts.n[k] = n;
+                    h
+                }
+            };
         }
     }
 
-    /// The output for `x` without keeping anything.
+    /// The output for `x` (evaluation mode: no dropout), keeping nothing: the planner's and the actors' path, two
+    /// buffers per layer (the affine output starts as the bias rows, the activation overwrites it) instead of the
+    /// training forward's four. The same values as [`Net::forward`].
     pub fn output(&self, x: &[f32]) -> Vec<f32> {
-        let mut a = Acts::default();
-        self.forward(x, &mut a);
-        a.out
+        if self.res.is_some() {
+            let mut a = Acts::default();
+            self.forward(x, &mut a);
+            return a.out;
+        }
+        let rows = x.len() / self.d_in();
+        assert_eq!(x.len(), rows * self.d_in(), "Net::output: input shape");
+        let nl = self.layers.len();
+        let mut cur: Vec<f32> = Vec::new();
+        let (mut mean, mut rstd) = (vec![0.0f32; rows], vec![0.0f32; rows]);
+        for (k, l) in self.layers.iter().enumerate() {
+            let mut y = Vec::with_capacity(rows * l.d_out);
+            let bias = self.slice(l.b, l.d_out);
+            for _ in 0..rows {
+                y.extend_from_slice(bias);
+            }
+            let input: &[f32] = if k == 0 { x } else { &cur };
+            matmul(
+                rows,
+                l.d_out,
+                l.d_in,
+                &mut y,
+                true,
+                input,
+                (l.d_in, 1),
+                self.slice(l.w, l.d_in * l.d_out),
+                (l.d_out, 1),
+            );
+            let last = k + 1 == nl;
+            if last && self.simnorm.is_none() {
+                return y;
+            }
+            if let Some(g) = l.ln {
+                let mut n = vec![0.0f32; rows * l.d_out];
+                layernorm_forward(
+                    &mut n,
+                    &mut mean,
+                    &mut rstd,
+                    &y,
+                    self.slice(g, l.d_out),
+                    self.slice(g + l.d_out, l.d_out),
+                    l.d_out,
+                    LN_EPS,
+                );
+                match (last, self.act) {
+                    (true, _) => simnorm_forward(&mut y, &n, self.simnorm.expect("SimNorm")),
+                    (false, Act::Mish) => mish_forward(&mut y, &n),
+                    (false, Act::Relu) => {
+                        y.iter_mut().zip(&n).for_each(|(v, &m)| *v = m.max(0.0));
+                    }
+                }
+            } else {
+                match (last, self.act) {
+                    (true, _) => {
+                        let n = y.clone();
+                        simnorm_forward(&mut y, &n, self.simnorm.expect("SimNorm"));
+                    }
+                    (false, Act::Mish) => {
+                        let n = y.clone();
+                        mish_forward(&mut y, &n);
+                    }
+                    (false, Act::Relu) => y.iter_mut().for_each(|v| *v = v.max(0.0)),
+                }
+            }
+            cur = y;
+        }
+        cur
     }
 
     /// Backward of a loss with `dy = dL/d output` through the last [`Net::forward`] of input `x`: adds the parameter
@@ -261,54 +471,72 @@ impl Net {
             return self.backward_res(x, acts, dy, grad, want_input);
         }
         let rows = acts.rows;
-        let mut dz = dy.to_vec();
-        for k in (0..self.layers.len()).rev() {
+        let nl = self.layers.len();
+        let mut d = dy.to_vec();
+        for k in (0..nl).rev() {
             let l = &self.layers[k];
-            let input: &[f32] = if k == 0 { x } else { &acts.h[k - 1] };
-            let dinp = self.affine_back(
-                l,
-                input,
-                &dz,
-                rows,
-                grad.as_deref_mut(),
-                k > 0 || want_input,
-            );
-            if k == 0 {
-                return dinp;
-            }
-            let mut dh = dinp.expect("hidden layers pass a gradient down");
-            // Through the ReLU of layer k - 1, then its LayerNorm.
-            let p = &self.layers[k - 1];
-            for (d, &h) in dh.iter_mut().zip(&acts.h[k - 1]) {
-                *d = if h <= 0.0 { 0.0 } else { *d };
-            }
-            dz = match p.ln {
-                Some(gofs) => {
-                    let mut dzz = vec![0.0f32; rows * p.d_out];
-                    let (mut dg, mut db) = (vec![0.0f32; p.d_out], vec![0.0f32; p.d_out]);
-                    layernorm_backward(
-                        &mut dzz,
-                        &mut dg,
-                        &mut db,
-                        &dh,
-                        &acts.z[k - 1],
-                        self.slice(gofs, p.d_out),
-                        &acts.mean[k - 1],
-                        &acts.rstd[k - 1],
-                        p.d_out,
-                    );
-                    if let Some(g) = grad.as_deref_mut() {
-                        for (a, b) in g[gofs..gofs + p.d_out].iter_mut().zip(&dg) {
-                            *a += b;
-                        }
-                        for (a, b) in g[gofs + p.d_out..gofs + 2 * p.d_out].iter_mut().zip(&db) {
-                            *a += b;
-                        }
+            let last = k + 1 == nl;
+            // d is dL/d(this layer's output); take it back through the activation and the LayerNorm to dL/d(affine
+            // output).
+            if !(last && self.simnorm.is_none()) {
+                let dn = match (last, self.act) {
+                    (true, _) => {
+                        let mut dn = vec![0.0f32; rows * l.d_out];
+                        simnorm_backward(&mut dn, &d, &acts.out, self.simnorm.expect("SimNorm"));
+                        dn
                     }
-                    dzz
-                }
-                None => dh,
-            };
+                    (false, Act::Mish) => {
+                        let mut dn = vec![0.0f32; rows * l.d_out];
+                        mish_backward(&mut dn, &d, &acts.n[k]);
+                        dn
+                    }
+                    (false, Act::Relu) => {
+                        for (v, &h) in d.iter_mut().zip(&acts.h[k]) {
+                            *v = if h <= 0.0 { 0.0 } else { *v };
+                        }
+                        d
+                    }
+                };
+                d = match l.ln {
+                    Some(g) => {
+                        let mut dz = vec![0.0f32; rows * l.d_out];
+                        let (mut dg, mut db) = (vec![0.0f32; l.d_out], vec![0.0f32; l.d_out]);
+                        layernorm_backward(
+                            &mut dz,
+                            &mut dg,
+                            &mut db,
+                            &dn,
+                            &acts.z[k],
+                            self.slice(g, l.d_out),
+                            &acts.mean[k],
+                            &acts.rstd[k],
+                            l.d_out,
+                        );
+                        if let Some(gr) = grad.as_deref_mut() {
+                            gr[g..g + l.d_out]
+                                .iter_mut()
+                                .zip(&dg)
+                                .for_each(|(a, b)| *a += b);
+                            gr[g + l.d_out..g + 2 * l.d_out]
+                                .iter_mut()
+                                .zip(&db)
+                                .for_each(|(a, b)| *a += b);
+                        }
+                        dz
+                    }
+                    None => dn,
+                };
+            }
+            if k == 0 && !acts.drop.is_empty() {
+                d.iter_mut().zip(&acts.drop).for_each(|(v, m)| *v *= m);
+            }
+            let input: &[f32] = if k == 0 { x } else { &acts.h[k - 1] };
+            let dinp =
+                self.affine_back(l, input, &d, rows, grad.as_deref_mut(), k > 0 || want_input);
+            match dinp {
+                Some(di) if k > 0 => d = di,
+                other => return other,
+            }
         }
         None
     }
@@ -497,7 +725,9 @@ impl Net {
     /// `self <- (1 - tau) self + tau online` (Polyak averaging of a target network).
     pub fn polyak_from(&mut self, online: &Net, tau: f64) {
         assert!(
-            self.layers == online.layers && self.res == online.res,
+            self.layers == online.layers
+                && self.res == online.res
+                && (self.act, self.simnorm) == (online.act, online.simnorm),
             "polyak: same architecture"
         );
         let t = tau as f32;
@@ -571,6 +801,84 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// TD-MPC2's form: parameter and input gradients against central differences, for each output kind.
+    #[test]
+    fn tdmpc2_gradients_match_finite_differences() {
+        for simnorm in [None, Some(4)] {
+            let mut rng = RandomState::new(3);
+            let mut net = Net::tdmpc2(5, &[7, 6], 8, simnorm, 0.0, false, &mut rng);
+            // Larger weights than the init so the check sees curvature.
+            net.params.iter_mut().for_each(|p| *p = *p * 20.0 + 0.05);
+            let x: Vec<f32> = (0..15).map(|_| rng.normal() as f32).collect();
+            let c: Vec<f32> = (0..24).map(|_| rng.normal() as f32).collect();
+            let mut acts = Acts::default();
+            net.forward(&x, &mut acts);
+            let mut g = vec![0.0f32; net.params.len()];
+            let dx = net.backward(&x, &acts, &c, Some(&mut g), true).unwrap();
+            let h = 1e-2f32;
+            for i in (0..net.params.len()).step_by(7) {
+                let (mut p, mut m) = (net.clone(), net.clone());
+                p.params[i] += h;
+                m.params[i] -= h;
+                let num = (loss(&p, &x, &c) - loss(&m, &x, &c)) / (2.0 * h as f64);
+                assert!(
+                    (g[i] as f64 - num).abs() < 2e-2 * (1.0 + num.abs()),
+                    "param {i}: {} vs {num}",
+                    g[i]
+                );
+            }
+            for i in 0..x.len() {
+                let (mut p, mut m) = (x.clone(), x.clone());
+                p[i] += h;
+                m[i] -= h;
+                let num = (loss(&net, &p, &c) - loss(&net, &m, &c)) / (2.0 * h as f64);
+                assert!(
+                    (dx[i] as f64 - num).abs() < 2e-2 * (1.0 + num.abs()),
+                    "x {i}: {} vs {num}",
+                    dx[i]
+                );
+            }
+        }
+    }
+
+    /// The lean output (the planner's and the actors' path) is the training forward's to the bit, in every form.
+    #[test]
+    fn the_lean_output_equals_the_training_forward() {
+        let mut rng = RandomState::new(5);
+        let nets = [
+            Net::tdmpc2(9, &[33, 17], 16, None, 0.0, false, &mut rng),
+            Net::tdmpc2(9, &[33, 17], 16, Some(8), 0.0, false, &mut rng),
+            Net::new(9, &[33, 17], 16, false, &mut rng),
+            Net::new(9, &[33, 17], 16, true, &mut rng),
+        ];
+        let x: Vec<f32> = (0..27).map(|_| rng.normal() as f32).collect();
+        for net in &nets {
+            let mut a = Acts::default();
+            net.forward(&x, &mut a);
+            assert_eq!(net.output(&x), a.out);
+        }
+    }
+
+    #[test]
+    fn dropout_only_in_training_mode_and_zero_init_output() {
+        let mut rng = RandomState::new(1);
+        let net = Net::tdmpc2(4, &[64], 3, None, 0.5, true, &mut rng);
+        let x = vec![0.3f32; 8];
+        assert!(
+            net.output(&x).iter().all(|&v| v == 0.0),
+            "zeroed output weights, zero biases"
+        );
+        let mut a = Acts::default();
+        net.forward_dropout(&x, &mut a, Some(&mut RandomState::new(2)));
+        let dropped = a.drop.iter().filter(|&&m| m == 0.0).count();
+        assert!(
+            dropped > 20 && dropped < 108,
+            "about half of 128 dropped, got {dropped}"
+        );
+        net.forward(&x, &mut a);
+        assert!(a.drop.is_empty());
     }
 
     #[test]

@@ -46,7 +46,7 @@ fn filled(extra: &[&str]) -> TdMpc2 {
 }
 
 /// Zeroes the output layer (weights and biases) of a network.
-fn zero_output(net: &mut bsp_agents::tdmpc2::net::TdNet) {
+fn zero_output(net: &mut bsp_agents::host_mlp::Net) {
     let t = net.tensors();
     let last = t
         .iter()

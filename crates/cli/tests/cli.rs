@@ -184,19 +184,14 @@ fn a_full_observation_backbone_fine_tunes_with_its_reward_feature() {
         pre.to_str().unwrap(),
     ];
     let sets = [
-        "collect.n_envs=2",
-        "collect.n_steps=200",
-        "ppo.minibatch_size=200",
-        "ppo.epochs=2",
-        "dpt_train.updates_per_round=4",
-        "dpt_train.batch=8",
-        "probe.episodes=1",
-        "probe.windows=16",
-        "probe.coverage_states=50",
-        "rounds=1",
-        "env.reward_in_obs=true",
-        "intrinsic.task_reward_weight=1",
-    ];
+        &common::SMALL_PRETRAIN[..],
+        &[
+            "rounds=1",
+            "env.reward_in_obs=true",
+            "intrinsic.task_reward_weight=1",
+        ],
+    ]
+    .concat();
     for s in &sets {
         args.extend(["--set", s]);
     }

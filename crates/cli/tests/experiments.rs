@@ -1,7 +1,7 @@
 //! The `bsp` command line run as a user runs it: pretraining, the experiments' results contract, sweeps.
 #[allow(dead_code)]
 mod common;
-use common::{TINY_PRETRAIN, bsp, bsp_ok, tiny_experiment};
+use common::{SMALL_PRETRAIN, bsp, bsp_ok, tiny_experiment, tiny_pretrain};
 
 #[test]
 fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
@@ -429,17 +429,7 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
     let tmp = std::env::temp_dir().join(format!("bsp-issue19-exp-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     let (runs, results) = (tmp.join("runs"), tmp.join("results"));
-    let pre = [
-        "collect.n_envs=2",
-        "collect.n_steps=200",
-        "ppo.minibatch_size=200",
-        "ppo.epochs=2",
-        "dpt_train.updates_per_round=4",
-        "dpt_train.batch=8",
-        "probe.episodes=1",
-        "probe.windows=16",
-        "probe.coverage_states=50",
-    ];
+    let pre = SMALL_PRETRAIN;
     let small = [
         "sac.learning_starts=100",
         "sac.batch_size=32",
@@ -640,7 +630,7 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
     let tmp = std::env::temp_dir().join(format!("bsp-issue39-exp-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     let (runs, results) = (tmp.join("runs"), tmp.join("results"));
-    let pre = TINY_PRETRAIN;
+    let pre = tiny_pretrain();
     let small = [
         "sac.learning_starts=100",
         "sac.batch_size=32",
@@ -652,8 +642,8 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
     let go = |name: &str, extra: &[&str]| {
         let mut a = tiny_experiment(name, &runs, &results);
         a.extend(extra.iter().map(|s| s.to_string()));
-        for s in pre {
-            a.extend(["--pretrain-set".into(), s.into()]);
+        for s in &pre {
+            a.extend(["--pretrain-set".into(), (*s).into()]);
         }
         for s in small {
             // The MLP arms have no DPT to size.

@@ -1,6 +1,9 @@
 //! Runs killed at random points and resumed: `bsp train`, `bsp finetune` and `bsp pretrain` are SIGKILLed (and
 //! once SIGTERMed) several times at pseudo-random moments, resumed with `--resume` each time, and must end with the
 //! same metrics (wall-clock fields aside), evaluations and weights as one uninterrupted run.
+#[allow(dead_code)]
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -226,6 +229,50 @@ fn with_sets(mut a: Vec<String>, sets: &[&str]) -> Vec<String> {
     a
 }
 
+/// A fresh run's command line: `bsp HEAD.. --log --checkpoint-every 0 --out DIR` (`pretrain` checkpoints every
+/// round) with SETS.
+fn command(head: &[&str], sets: &[&str], dir: &Path) -> Vec<String> {
+    let mut v = strings(head);
+    v.push("--log".into());
+    if head[0] != "pretrain" {
+        v.extend(strings(&["--checkpoint-every", "0"]));
+    }
+    v.extend(strings(&["--out", dir.to_str().unwrap()]));
+    with_sets(v, sets)
+}
+
+/// A small pretraining run on walker in `dir`, finished (the fine-tuning tests' backbone).
+fn small_pretraining(dir: &Path) {
+    finish(&command(
+        &["pretrain", "--body", "walker"],
+        &pretrain_small(),
+        dir,
+    ));
+}
+
+/// [`reference_and_killed`] of the run `command(head, sets, _)` in `root/NAME-a` (uninterrupted) and `root/NAME-b`
+/// (killed and resumed); returns the two directories.
+fn killed_pair(
+    root: &Path,
+    name: &str,
+    head: &[&str],
+    sets: &[&str],
+    rng: &mut Lcg,
+) -> (PathBuf, PathBuf) {
+    let (a, b) = (
+        root.join(format!("{name}-a")),
+        root.join(format!("{name}-b")),
+    );
+    let fresh = |d: &Path| command(head, sets, d);
+    let (extra, jitter): (&[&str], u32) = if head[0] == "pretrain" {
+        (&[], 10)
+    } else {
+        (&["--checkpoint-every", "0"], 20)
+    };
+    reference_and_killed(head[0], &fresh, &a, &b, extra, rng, jitter);
+    (a, b)
+}
+
 const PPO_SMALL: [&str; 7] = [
     "total_steps=16384",
     "ppo.n_envs=2",
@@ -241,71 +288,20 @@ fn train_and_finetune_resume_bit_identically_after_kills() {
     let root = tmp("ppo");
     let mut rng = Lcg(7);
     // bsp train (MLP actor).
-    let (a, b) = (root.join("train-a"), root.join("train-b"));
-    let fresh = |d: &Path| {
-        with_sets(
-            strings(&[
-                "train",
-                "--task",
-                "walker-stand",
-                "--log",
-                "--checkpoint-every",
-                "0",
-                "--out",
-                d.to_str().unwrap(),
-            ]),
-            &PPO_SMALL,
-        )
-    };
-    reference_and_killed(
-        "train",
-        &fresh,
-        &a,
-        &b,
-        &["--checkpoint-every", "0"],
-        &mut rng,
-        20,
-    );
+    let walker = ["train", "--task", "walker-stand"];
+    let (a, b) = killed_pair(&root, "train", &walker, &PPO_SMALL, &mut rng);
     // bsp finetune (DPT actor with its history) from a small pretraining run.
     let pre = root.join("pretrain");
-    finish(&with_sets(
-        strings(&[
-            "pretrain",
-            "--body",
-            "walker",
-            "--log",
-            "--out",
-            pre.to_str().unwrap(),
-        ]),
-        &PRETRAIN_SMALL,
-    ));
-    let (fa, fb) = (root.join("ft-a"), root.join("ft-b"));
-    let fresh_ft = |d: &Path| {
-        with_sets(
-            strings(&[
-                "finetune",
-                "--task",
-                "walker-stand",
-                "--init",
-                pre.to_str().unwrap(),
-                "--log",
-                "--checkpoint-every",
-                "0",
-                "--out",
-                d.to_str().unwrap(),
-            ]),
-            &[&PPO_SMALL[..], &["actor.history=4", "total_steps=8192"]].concat(),
-        )
-    };
-    reference_and_killed(
+    small_pretraining(&pre);
+    let head = [
         "finetune",
-        &fresh_ft,
-        &fa,
-        &fb,
-        &["--checkpoint-every", "0"],
-        &mut rng,
-        20,
-    );
+        "--task",
+        "walker-stand",
+        "--init",
+        pre.to_str().unwrap(),
+    ];
+    let sets = [&PPO_SMALL[..], &["actor.history=4", "total_steps=8192"]].concat();
+    let (fa, fb) = killed_pair(&root, "ft", &head, &sets, &mut rng);
     for (x, y) in [(&a, &b), (&fa, &fb)] {
         same_run(x, y);
         assert_eq!(
@@ -344,17 +340,7 @@ fn sac_train_and_finetune_resume_bit_identically_after_kills() {
     let root = tmp("sac");
     let mut rng = Lcg(11);
     let pre = root.join("pretrain");
-    finish(&with_sets(
-        strings(&[
-            "pretrain",
-            "--body",
-            "walker",
-            "--log",
-            "--out",
-            pre.to_str().unwrap(),
-        ]),
-        &PRETRAIN_SMALL,
-    ));
+    small_pretraining(&pre);
     let mut pairs = Vec::new();
     let model = format!("finetune.model={:?}", pre.display().to_string());
     let replay = format!("finetune.replay_init={:?}", pre.display().to_string());
@@ -415,31 +401,7 @@ fn sac_train_and_finetune_resume_bit_identically_after_kills() {
             ],
         ),
     ] {
-        let (a, b) = (
-            root.join(format!("{name}-a")),
-            root.join(format!("{name}-b")),
-        );
-        let fresh = |d: &Path| {
-            let mut v = strings(&head);
-            v.extend(strings(&[
-                "--log",
-                "--checkpoint-every",
-                "0",
-                "--out",
-                d.to_str().unwrap(),
-            ]));
-            with_sets(v, &SAC_SMALL)
-        };
-        reference_and_killed(
-            head[0],
-            &fresh,
-            &a,
-            &b,
-            &["--checkpoint-every", "0"],
-            &mut rng,
-            20,
-        );
-        pairs.push((a, b));
+        pairs.push(killed_pair(&root, name, &head, &SAC_SMALL, &mut rng));
     }
     for (x, y) in &pairs {
         same_run(x, y);
@@ -471,63 +433,25 @@ const TDMPC2_SMALL: [&str; 15] = [
 fn tdmpc2_train_resumes_bit_identically_after_kills() {
     let root = tmp("tdmpc2");
     let mut rng = Lcg(13);
-    let (a, b) = (root.join("a"), root.join("b"));
-    let fresh = |d: &Path| {
-        let mut v = strings(&["train", "--algo", "tdmpc2", "--task", "walker-stand"]);
-        v.extend(strings(&[
-            "--log",
-            "--checkpoint-every",
-            "0",
-            "--out",
-            d.to_str().unwrap(),
-        ]));
-        with_sets(v, &TDMPC2_SMALL)
-    };
-    reference_and_killed(
-        "train",
-        &fresh,
-        &a,
-        &b,
-        &["--checkpoint-every", "0"],
-        &mut rng,
-        20,
-    );
+    let head = ["train", "--algo", "tdmpc2", "--task", "walker-stand"];
+    let (a, b) = killed_pair(&root, "train", &head, &TDMPC2_SMALL, &mut rng);
     same_run(&a, &b);
     let _ = std::fs::remove_dir_all(&root);
 }
 
-const PRETRAIN_SMALL: [&str; 10] = [
-    "collect.n_envs=2",
-    "collect.n_steps=200",
-    "ppo.minibatch_size=200",
-    "ppo.epochs=2",
-    "dpt_train.updates_per_round=4",
-    "dpt_train.batch=8",
-    "probe.episodes=1",
-    "probe.windows=16",
-    "probe.coverage_states=50",
-    "rounds=8",
-];
+/// The tests' small pretraining, 8 rounds.
+fn pretrain_small() -> Vec<&'static str> {
+    let mut v = common::SMALL_PRETRAIN.to_vec();
+    v.push("rounds=8");
+    v
+}
 
 #[test]
 fn pretrain_resumes_bit_identically_after_kills() {
     let root = tmp("pretrain");
     let mut rng = Lcg(11);
-    let (a, b) = (root.join("a"), root.join("b"));
-    let fresh = |d: &Path| {
-        with_sets(
-            strings(&[
-                "pretrain",
-                "--body",
-                "walker",
-                "--log",
-                "--out",
-                d.to_str().unwrap(),
-            ]),
-            &PRETRAIN_SMALL,
-        )
-    };
-    reference_and_killed("pretrain", &fresh, &a, &b, &[], &mut rng, 10);
+    let head = ["pretrain", "--body", "walker"];
+    let (a, b) = killed_pair(&root, "pretrain", &head, &pretrain_small(), &mut rng);
     assert_eq!(
         metrics(&a.join("metrics.jsonl")),
         metrics(&b.join("metrics.jsonl"))
@@ -609,21 +533,7 @@ fn largest_file(dir: &Path) -> PathBuf {
 #[test]
 fn a_damaged_checkpoint_is_named_and_resume_falls_back_to_the_older_one() {
     let root = tmp("damaged");
-    let fresh = |d: &Path| {
-        with_sets(
-            strings(&[
-                "train",
-                "--task",
-                "walker-stand",
-                "--log",
-                "--checkpoint-every",
-                "0",
-                "--out",
-                d.to_str().unwrap(),
-            ]),
-            &PPO_SMALL,
-        )
-    };
+    let fresh = |d: &Path| command(&["train", "--task", "walker-stand"], &PPO_SMALL, d);
     let resume = |d: &Path, kind: &str| {
         Command::new(exe())
             .args([kind, "--resume", d.to_str().unwrap(), "--log"])
@@ -664,19 +574,7 @@ fn a_damaged_checkpoint_is_named_and_resume_falls_back_to_the_older_one() {
     );
     // bsp pretrain: its round checkpoints, the file `latest` names damaged.
     let (pa, pb) = (root.join("pa"), root.join("pb"));
-    let fresh_pre = |d: &Path| {
-        with_sets(
-            strings(&[
-                "pretrain",
-                "--body",
-                "walker",
-                "--log",
-                "--out",
-                d.to_str().unwrap(),
-            ]),
-            &PRETRAIN_SMALL,
-        )
-    };
+    let fresh_pre = |d: &Path| command(&["pretrain", "--body", "walker"], &pretrain_small(), d);
     finish(&fresh_pre(&pa));
     stop_after_two(&fresh_pre(&pb), &pb, "round-");
     let newest = kept(&pb, "round-").pop().unwrap();

@@ -1,7 +1,7 @@
 //! Experiments as spec files (issue 41) run as a user runs them: `bsp experiment --spec FILE`.
 #[allow(dead_code)]
 mod common;
-use common::{TINY_PRETRAIN, bsp, bsp_ok, tiny_experiment};
+use common::{bsp, bsp_ok, tiny_experiment, tiny_pretrain};
 
 /// Issue 41: an experiment as a spec file (`--spec`, here the committed playground-walker's, issue 40's re-run)
 /// writes the results contract with stage 1's table, and `--collect-only` without its run directories reproduces
@@ -18,7 +18,7 @@ fn an_experiment_spec_runs_and_its_collect_reproduces_it_byte_for_byte() {
         a[1] = "--spec".into();
         a.insert(2, spec.to_str().unwrap().into());
         a.extend(["--tasks", "playground-walker-run"].map(String::from));
-        for s in TINY_PRETRAIN {
+        for s in tiny_pretrain() {
             a.extend(["--pretrain-set".into(), s.into()]);
         }
         for s in [

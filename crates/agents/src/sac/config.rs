@@ -179,14 +179,11 @@ pub fn is_sac(text: &str) -> bool {
 impl SacRunConfig {
     /// Parses TOML text with `key=value` overrides (as [`crate::RunConfig::parse`]) and validates it.
     pub fn parse(text: &str, sets: &[String]) -> Result<Self, AgentError> {
-        let cfg: Self = crate::config::parse_with_sets(text, sets)?;
-        crate::config::refuse_required_unsets(&cfg, sets)?;
-        cfg.validate()?;
-        Ok(cfg)
+        crate::config::parse_run(text, sets, Self::validate)
     }
 
     pub fn to_toml(&self) -> String {
-        toml::to_string_pretty(self).expect("config serialises")
+        crate::config::run_toml(self)
     }
 
     /// Whether this is a DDPG run (`algo = "ddpg"`).

@@ -151,14 +151,11 @@ pub fn is_tdmpc2(text: &str) -> bool {
 
 impl TdRunConfig {
     pub fn parse(text: &str, sets: &[String]) -> Result<Self, AgentError> {
-        let cfg: Self = crate::config::parse_with_sets(text, sets)?;
-        crate::config::refuse_required_unsets(&cfg, sets)?;
-        cfg.validate()?;
-        Ok(cfg)
+        crate::config::parse_run(text, sets, Self::validate)
     }
 
     pub fn to_toml(&self) -> String {
-        toml::to_string_pretty(self).expect("config serialises")
+        crate::config::run_toml(self)
     }
 
     /// The preset's widths with the overrides applied.

@@ -16,13 +16,12 @@
 //! draw from the same distribution). Single-threaded: a run is a function of its seed and configuration.
 //!
 //! Layout: `config` (the run configuration, sizes, presets), `update` (the world model's losses and gradients,
-//! the policy step), `state` (weights, checkpoints, resume), [`mppi`] (planning), [`net`], [`buffer`], [`math`];
+//! the policy step), `state` (weights, checkpoints, resume), [`mppi`] (planning), [`buffer`], [`math`];
 //! acting, the loop and evaluation here.
 pub mod buffer;
 mod config;
 pub mod math;
 pub mod mppi;
-pub mod net;
 mod state;
 mod update;
 
@@ -34,6 +33,7 @@ use crate::checkpoint::FlatNet;
 use crate::config::{EvalConfig, require_counts, require_nonnegative, require_positive};
 use crate::error::AgentError;
 use crate::eval::{EvalEpisodes, EvalResult};
+use crate::host_mlp::{Acts, Net};
 use crate::sac::concat_rows;
 use bsp_core::{RandomState, derive_seed};
 use bsp_env::VecEnv;
@@ -42,7 +42,6 @@ use bsp_nn::host::adam::BlockAdam;
 use buffer::{Episode, EpisodeBuffer, Slices};
 use math::{RunningScale, Support, two_of};
 use mppi::MppiConfig;
-use net::{TdActs, TdNet};
 use std::path::Path;
 use std::time::Instant;
 
@@ -157,12 +156,12 @@ impl Streams {
 pub struct TdMpc2 {
     pub cfg: TdRunConfig,
     pub dims: Dims,
-    pub enc: TdNet,
-    pub dynamics: TdNet,
-    pub reward: TdNet,
-    pub pi: TdNet,
-    pub qs: Vec<TdNet>,
-    pub q_target: Vec<TdNet>,
+    pub enc: Net,
+    pub dynamics: Net,
+    pub reward: Net,
+    pub pi: Net,
+    pub qs: Vec<Net>,
+    pub q_target: Vec<Net>,
     /// Encoder, dynamics, reward, then one per Q function.
     opt: Vec<BlockAdam>,
     opt_pi: BlockAdam,
@@ -204,13 +203,13 @@ impl TdMpc2 {
         let sn = Some(t.simnorm_dim);
         let mut init = RandomState::new(derive_seed(cfg.seed, "tdmpc2-init", 0));
         let enc_hidden = vec![d.enc_dim; d.num_enc_layers.saturating_sub(1).max(1)];
-        let enc = TdNet::new(ds, &enc_hidden, l, sn, 0.0, false, &mut init);
-        let dynamics = TdNet::new(l + da, &[m, m], l, sn, 0.0, false, &mut init);
-        let reward = TdNet::new(l + da, &[m, m], t.num_bins, None, 0.0, true, &mut init);
-        let pi = TdNet::new(l, &[m, m], 2 * da, None, 0.0, false, &mut init);
-        let qs: Vec<TdNet> = (0..d.num_q)
+        let enc = Net::tdmpc2(ds, &enc_hidden, l, sn, 0.0, false, &mut init);
+        let dynamics = Net::tdmpc2(l + da, &[m, m], l, sn, 0.0, false, &mut init);
+        let reward = Net::tdmpc2(l + da, &[m, m], t.num_bins, None, 0.0, true, &mut init);
+        let pi = Net::tdmpc2(l, &[m, m], 2 * da, None, 0.0, false, &mut init);
+        let qs: Vec<Net> = (0..d.num_q)
             .map(|_| {
-                TdNet::new(
+                Net::tdmpc2(
                     l + da,
                     &[m, m],
                     t.num_bins,
@@ -280,8 +279,8 @@ impl TdMpc2 {
     }
 
     /// The policy prior on latents `z` (`[rows, L]`), sampled with noise from `rng` (None: noise 0).
-    fn pi_forward(&self, z: &[f32], acts: &mut TdActs, rng: Option<&mut RandomState>) -> PiOut {
-        self.pi.forward(z, acts, None);
+    fn pi_forward(&self, z: &[f32], acts: &mut Acts, rng: Option<&mut RandomState>) -> PiOut {
+        self.pi.forward(z, acts);
         let da = self.act_dim;
         let rows = acts.rows;
         let (lo, hi) = (
@@ -322,7 +321,7 @@ impl TdMpc2 {
     }
 
     /// Q values (decoded) of members `which` on `[z, a]` rows, in evaluation mode; their mean or minimum.
-    fn q_pair(&self, nets: &[TdNet], which: [usize; 2], x: &[f32], min: bool) -> Vec<f32> {
+    fn q_pair(&self, nets: &[Net], which: [usize; 2], x: &[f32], min: bool) -> Vec<f32> {
         let nb = self.support.len();
         let mut p = vec![0.0f32; nb];
         let a = nets[which[0]].output(x);
@@ -365,7 +364,7 @@ impl TdMpc2 {
             g.iter_mut().zip(&r).for_each(|(gi, ri)| *gi += disc * ri);
             disc *= self.discount;
         }
-        let mut acts = TdActs::default();
+        let mut acts = Acts::default();
         let a = self.pi_forward(&zs, &mut acts, Some(rng)).action;
         let which = two_of(self.dims.num_q, rng);
         let q = self.q_pair(&self.qs, which, &concat_rows(&zs, l, &a, da), false);
@@ -384,7 +383,7 @@ impl TdMpc2 {
     ) -> Vec<f32> {
         let x: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
         let z = self.enc.output(&x);
-        let mut acts = TdActs::default();
+        let mut acts = Acts::default();
         if !self.cfg.tdmpc2.plan {
             let o = self.pi_forward(&z, &mut acts, (!eval_mode).then_some(&mut *rng));
             return if eval_mode { o.mean } else { o.action };

@@ -53,8 +53,7 @@ impl TdMpc2 {
         }
         let grad_norm = clip_all(&mut w.grads, t.grad_clip_norm);
         {
-            let mut nets: Vec<&mut TdNet> =
-                vec![&mut self.enc, &mut self.dynamics, &mut self.reward];
+            let mut nets: Vec<&mut Net> = vec![&mut self.enc, &mut self.dynamics, &mut self.reward];
             nets.extend(self.qs.iter_mut());
             for (k, ((net, g), opt)) in nets
                 .into_iter()
@@ -92,7 +91,7 @@ impl TdMpc2 {
         let (ds, da, l) = (self.obs_dim, self.act_dim, self.dims.latent_dim);
         let b = s.rewards.len() / self.cfg.tdmpc2.horizon;
         let next_z = self.enc.output(&s.obs[b * ds..]);
-        let mut acts = TdActs::default();
+        let mut acts = Acts::default();
         let mut noise = std::mem::replace(&mut self.rng.noise, RandomState::new(0));
         let next_a = self.pi_forward(&next_z, &mut acts, Some(&mut noise)).action;
         self.rng.noise = noise;
@@ -129,17 +128,17 @@ impl TdMpc2 {
         let nq = self.dims.num_q;
         // Latent rollout.
         let obs0 = &s.obs[..b * ds];
-        let mut enc_acts = TdActs::default();
-        self.enc.forward(obs0, &mut enc_acts, None);
+        let mut enc_acts = Acts::default();
+        self.enc.forward(obs0, &mut enc_acts);
         let mut zs: Vec<Vec<f32>> = vec![enc_acts.out.clone()];
         let mut xins: Vec<Vec<f32>> = Vec::with_capacity(h);
-        let mut dyn_acts: Vec<TdActs> = Vec::with_capacity(h);
+        let mut dyn_acts: Vec<Acts> = Vec::with_capacity(h);
         let mut consistency = 0.0f64;
         let mut dz: Vec<Vec<f32>> = vec![vec![0.0f32; b * l]; h + 1];
         for k in 0..h {
             let x = concat_rows(&zs[k], l, &s.actions[k * b * da..(k + 1) * b * da], da);
-            let mut a = TdActs::default();
-            self.dynamics.forward(&x, &mut a, None);
+            let mut a = Acts::default();
+            self.dynamics.forward(&x, &mut a);
             let w = t.rho.powi(k as i32);
             let target = &next_z[k * b * l..(k + 1) * b * l];
             let mut se = 0.0f64;
@@ -156,8 +155,8 @@ impl TdMpc2 {
         }
         let xall: Vec<f32> = xins.concat();
         // Reward and value heads on every step's latent.
-        let mut rew_acts = TdActs::default();
-        self.reward.forward(&xall, &mut rew_acts, None);
+        let mut rew_acts = Acts::default();
+        self.reward.forward(&xall, &mut rew_acts);
         let mut d_rew = vec![0.0f32; h * b * nb];
         let mut reward_loss = 0.0f64;
         for k in 0..h {
@@ -183,8 +182,8 @@ impl TdMpc2 {
             .expect("input gradient");
         let mut value_loss = 0.0f64;
         for q in 0..nq {
-            let mut qa = TdActs::default();
-            self.qs[q].forward(&xall, &mut qa, dropout.then_some(&mut self.rng.dropout));
+            let mut qa = Acts::default();
+            self.qs[q].forward_dropout(&xall, &mut qa, dropout.then_some(&mut self.rng.dropout));
             let mut dq = vec![0.0f32; h * b * nb];
             for k in 0..h {
                 let w = t.rho.powi(k as i32);
@@ -252,17 +251,17 @@ impl TdMpc2 {
         let t = self.cfg.tdmpc2.clone();
         let (da, l, nb) = (self.act_dim, self.dims.latent_dim, self.support.len());
         let rows = steps * b;
-        let mut acts = TdActs::default();
+        let mut acts = Acts::default();
         let mut noise = std::mem::replace(&mut self.rng.noise, RandomState::new(0));
         let o = self.pi_forward(zp, &mut acts, Some(&mut noise));
         self.rng.noise = noise;
         let x = concat_rows(zp, l, &o.action, da);
         let which = two_of(self.dims.num_q, &mut self.rng.pick);
-        let mut qacts = [TdActs::default(), TdActs::default()];
+        let mut qacts = [Acts::default(), Acts::default()];
         let mut q = vec![0.0f32; rows];
         let mut probs = [vec![0.0f32; rows * nb], vec![0.0f32; rows * nb]];
         for (m, &w) in which.iter().enumerate() {
-            self.qs[w].forward(&x, &mut qacts[m], Some(&mut self.rng.dropout));
+            self.qs[w].forward_dropout(&x, &mut qacts[m], Some(&mut self.rng.dropout));
             for r in 0..rows {
                 let v = self.support.decode(
                     &qacts[m].out[r * nb..(r + 1) * nb],

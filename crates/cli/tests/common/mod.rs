@@ -58,17 +58,22 @@ pub fn tiny_experiment(
     .collect()
 }
 
-/// `--pretrain-set`s of a pretraining at the tests' tiny budget (one round of 2 x 200 steps, a small DPT).
-pub const TINY_PRETRAIN: [&str; 11] = [
+/// The sets of a pretraining at the tests' small budget (rounds of 2 x 200 steps, few DPT updates, a short probe).
+pub const SMALL_PRETRAIN: [&str; 9] = [
     "collect.n_envs=2",
     "collect.n_steps=200",
     "ppo.minibatch_size=200",
     "ppo.epochs=2",
-    "dpt.d_model=16",
-    "dpt.heads=2",
     "dpt_train.updates_per_round=4",
     "dpt_train.batch=8",
     "probe.episodes=1",
     "probe.windows=16",
     "probe.coverage_states=50",
 ];
+
+/// [`SMALL_PRETRAIN`] with a small DPT: the tests' tiny pretraining.
+pub fn tiny_pretrain() -> Vec<&'static str> {
+    let mut v = SMALL_PRETRAIN.to_vec();
+    v.extend(["dpt.d_model=16", "dpt.heads=2"]);
+    v
+}
