@@ -48,6 +48,7 @@ impl Experiment {
         match self {
             Experiment::BodyReuse => Some("body-reuse"),
             Experiment::AblationsWalker => Some("ablations-walker"),
+            Experiment::CheetahAutoconfig => Some("cheetah-autoconfig"),
             Experiment::PlaygroundWalker => Some("playground-walker"),
             _ => None,
         }
@@ -594,8 +595,10 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         Experiment::FinetuneWalker => crate::experiment_finetune::run(&args),
         Experiment::Tdmpc2Walker => crate::experiment_tdmpc2::run(&args),
         Experiment::DdpgDivergence => crate::experiment_ddpg::run(&args),
-        Experiment::CheetahAutoconfig => crate::experiment_cheetah::run(&args),
-        Experiment::BodyReuse | Experiment::PlaygroundWalker | Experiment::AblationsWalker => {
+        Experiment::BodyReuse
+        | Experiment::PlaygroundWalker
+        | Experiment::AblationsWalker
+        | Experiment::CheetahAutoconfig => {
             unreachable!("spec files")
         }
         Experiment::LinearProbes => crate::experiment_linear_probes::run(&args),

@@ -40,6 +40,8 @@ pub(super) fn collect(
     let mut entries: Vec<Entry> = Vec::new();
     let mut missing: Missing = Vec::new();
     let mut tables = String::new();
+    let mut tables_bare = String::new();
+    let mut comparisons_line = String::new();
     let mut versus = String::new();
     let mut evaluated = String::new();
     let mut poi_rows = Vec::new();
@@ -106,23 +108,25 @@ pub(super) fn collect(
                 &curves,
             )?;
         }
-        tables.push_str(&format!(
-            "\n### {task}\n\n| variant | {} |\n|---|{}\n",
+        let mut table = format!(
+            "| variant | {} |\n|---|{}\n",
             spec.eval_at
                 .iter()
                 .map(|s| format!("{}k", s / 1000))
                 .collect::<Vec<_>>()
                 .join(" | "),
             "---|".repeat(spec.eval_at.len())
-        ));
+        );
         for (v, es) in &by_variant {
             let cells: Vec<String> = spec
                 .eval_at
                 .iter()
                 .map(|&s| fmt_entry(at(es, s).as_ref()))
                 .collect();
-            tables.push_str(&format!("| {v} | {} |\n", cells.join(" | ")));
+            table.push_str(&format!("| {v} | {} |\n", cells.join(" | ")));
         }
+        tables.push_str(&format!("\n### {task}\n\n{table}"));
+        tables_bare.push_str(&table);
         if let Some(base) = &spec.report.versus
             && !curves.is_empty()
         {
@@ -135,11 +139,18 @@ pub(super) fn collect(
             ) else {
                 continue;
             };
+            let mut line = Vec::new();
             for &s in &spec.compare_at {
                 let (Some(a), Some(b)) = (at(&xs.1, s), at(&ys.1, s)) else {
                     continue;
                 };
                 let (p, ci) = probability_of_improvement(&a.per_seed, &b.per_seed, s as u32);
+                line.push(format!(
+                    "{}k: {p:.2} [{:.2}, {:.2}]",
+                    s / 1000,
+                    ci[0],
+                    ci[1]
+                ));
                 poi_md.push_str(&format!(
                     "| {task} | {x} | {y} | {}k | {p:.2} [{:.2}, {:.2}] | {:.1} | {:.1} |\n",
                     s / 1000,
@@ -153,11 +164,18 @@ pub(super) fn collect(
                     "ci95": ci, "iqm_x": a.iqm, "iqm_y": b.iqm,
                 }));
             }
+            comparisons_line.push_str(&format!("\nP({x} > {y}): {}.\n", line.join("; ")));
         }
         entries.extend(by_variant.into_iter().flat_map(|v| v.1));
     }
     write_summary(&out, name, &command, &entries)?;
-    if !spec.report.compare.is_empty() {
+    // comparisons.json goes with the README's comparisons table (the default README shows it).
+    let shows_table = spec
+        .report
+        .readme
+        .as_ref()
+        .is_none_or(|t| t.contains("{comparisons}"));
+    if !spec.report.compare.is_empty() && shows_table {
         std::fs::write(
             out.join("comparisons.json"),
             serde_json::to_string_pretty(
@@ -165,8 +183,17 @@ pub(super) fn collect(
             )?,
         )?;
     }
+    let probe = match super::probe_path(spec, runs) {
+        Some(path) => {
+            let name = path.file_name().expect("a file name");
+            std::fs::copy(&path, out.join(name))?;
+            format!("```toml\n{}```", std::fs::read_to_string(&path)?)
+        }
+        None => String::new(),
+    };
     let stage1 = match spec.report.pretraining.as_deref() {
         Some("held-out") => pretraining::held_out(spec, args, &out, tasks, variants, steps)?,
+        Some("stability") => pretraining::stability(spec, args, &out, tasks[0], variants, steps)?,
         Some(_) => pretraining::yardsticks(spec, args, &out, tasks[0], variants, steps)?,
         None => String::new(),
     };
@@ -212,6 +239,9 @@ pub(super) fn collect(
                 .collect();
             let blocks: BTreeMap<&str, String> = [
                 ("name", name.to_string()),
+                ("tables_bare", tables_bare),
+                ("comparisons_line", comparisons_line),
+                ("probe", probe),
                 ("intro", intro),
                 ("command", command.clone()),
                 ("status", status),

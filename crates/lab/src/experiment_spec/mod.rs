@@ -36,7 +36,7 @@
 //! intro = "..."              # {steps}, {pretrain_steps} and {plan} are filled in
 //! plan = "..."               # the seeds per arm, in words
 //! unbuilt = "..."            # optional: what the experiment asks for that is not built yet
-//! pretraining = "held-out"   # optional: stage 1's table, "held-out" or "yardsticks"
+//! pretraining = "held-out"   # optional: stage 1's table, "held-out", "yardsticks" or "stability"
 //! versus = "bsp"             # optional: {versus}, the tables with P(variant > bsp) in a last column
 //! pretrain_configs = "per-variant"   # optional: config-pretrain-<variant>.toml (one body)
 //! complete = "Complete."     # optional: the status line of complete results
@@ -59,10 +59,14 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The committed experiments that are spec files: (name, the file's text).
-const BUILTIN: [(&str, &str); 3] = [
+const BUILTIN: [(&str, &str); 4] = [
     (
         "ablations-walker",
         include_str!("../../../../configs/experiments/ablations-walker.toml"),
+    ),
+    (
+        "cheetah-autoconfig",
+        include_str!("../../../../configs/experiments/cheetah-autoconfig.toml"),
     ),
     (
         "body-reuse",
@@ -90,8 +94,20 @@ pub struct ExperimentSpec {
     pub set: toml::Table,
     #[serde(default)]
     pub pretrain: BTreeMap<String, Pretraining>,
+    /// The auto-config probe (`bsp probe`) whose preset the `auto_config` pretrainings and variants apply.
+    #[serde(default)]
+    pub probe: Option<ProbeSpec>,
     pub variants: Vec<Variant>,
     pub report: Report,
+}
+
+/// `bsp probe --task TASK --episodes N --seed S`, run once into RUNS/<name>/<task>-probe.toml.
+#[derive(Clone, Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProbeSpec {
+    pub task: String,
+    pub episodes: usize,
+    pub seed: u32,
 }
 
 #[derive(Clone, Debug, serde::Deserialize)]
@@ -101,6 +117,9 @@ pub struct Pretraining {
     pub variant: String,
     #[serde(default)]
     pub set: toml::Table,
+    /// The probe's `[pretrain]` table applied under the overrides (`--auto-config`).
+    #[serde(default)]
+    pub auto_config: bool,
 }
 
 #[derive(Clone, Debug, serde::Deserialize)]
@@ -124,6 +143,9 @@ pub struct Variant {
     /// shared), when the configurations are the same.
     #[serde(default)]
     pub runs_as: Option<String>,
+    /// The probe's `[train-sac]` table applied under the overrides (`--auto-config`).
+    #[serde(default)]
+    pub auto_config: bool,
 }
 
 #[derive(Clone, Debug, serde::Deserialize)]
@@ -157,8 +179,11 @@ pub struct Report {
 }
 
 /// The blocks a `report.readme` template may name, `{block}`.
-pub const README_BLOCKS: [&str; 16] = [
+pub const README_BLOCKS: [&str; 19] = [
     "name",
+    "tables_bare",
+    "comparisons_line",
+    "probe",
     "intro",
     "command",
     "status",
@@ -372,23 +397,17 @@ impl ExperimentSpec {
         }
         let r = &self.report;
         anyhow::ensure!(
-            matches!(
-                r.pretraining.as_deref(),
-                None | Some("held-out" | "yardsticks")
-            ),
-            "report.pretraining {:?}: \"held-out\" or \"yardsticks\"",
-            r.pretraining.as_deref().unwrap_or_default()
-        );
-        anyhow::ensure!(
             matches!(r.pretrain_configs.as_deref(), None | Some("per-variant")),
             "report.pretrain_configs {:?}: \"per-variant\" or left out",
             r.pretrain_configs.as_deref().unwrap_or_default()
         );
-        if r.pretraining.as_deref() == Some("yardsticks") || r.pretrain_configs.is_some() {
+        if matches!(r.pretraining.as_deref(), Some("yardsticks" | "stability"))
+            || r.pretrain_configs.is_some()
+        {
             let body = |t: &String| t.parse::<bsp_env::TaskId>().map(|t| t.body().name()).ok();
             anyhow::ensure!(
                 self.tasks.iter().all(|t| body(t) == body(&self.tasks[0])),
-                "report: `pretraining = \"yardsticks\"` and `pretrain_configs` need tasks of one body"
+                "report: `pretraining = \"yardsticks\"` or \"stability\" and `pretrain_configs` need tasks of one body"
             );
         }
         if let Some(v) = &r.versus {
@@ -406,6 +425,26 @@ impl ExperimentSpec {
                 );
             }
         }
+        if let Some(p) = &self.probe {
+            p.task
+                .parse::<bsp_env::TaskId>()
+                .map_err(|e| anyhow::anyhow!("probe.task: {e}"))?;
+            anyhow::ensure!(p.episodes >= 1, "probe.episodes must be at least 1");
+        }
+        let auto = self.variants.iter().any(|v| v.auto_config)
+            || self.pretrain.values().any(|p| p.auto_config);
+        anyhow::ensure!(
+            !auto || self.probe.is_some(),
+            "auto_config needs a [probe] table (the task, episodes and seed of `bsp probe`)"
+        );
+        anyhow::ensure!(
+            matches!(
+                r.pretraining.as_deref(),
+                None | Some("held-out" | "yardsticks" | "stability")
+            ),
+            "report.pretraining {:?}: \"held-out\", \"yardsticks\" or \"stability\"",
+            r.pretraining.as_deref().unwrap_or_default()
+        );
         for v in &self.variants {
             if let Some(r) = &v.runs_as {
                 anyhow::ensure!(
@@ -497,6 +536,7 @@ pub(crate) fn plan(
                 .pretrain_steps
                 .or(spec.pretrain_steps)
                 .expect("validated");
+            let user = auto_sets(spec, runs, p.auto_config, "pretrain", &args.pretrain_sets)?;
             let (dir, want, sets, rounds) = body_run(
                 &args.runs,
                 body,
@@ -505,7 +545,7 @@ pub(crate) fn plan(
                 &overrides(&p.set, None),
                 seed,
                 pretrain_steps,
-                &args.pretrain_sets,
+                &user,
             )?;
             Ok(PreRun {
                 body,
@@ -523,6 +563,7 @@ pub(crate) fn plan(
     sets.extend(overrides(&spec.set, pdir.as_deref()));
     sets.extend(overrides(&v.set, pdir.as_deref()));
     sets.extend(args.sac_sets.iter().cloned());
+    let sets = auto_sets(spec, runs, v.auto_config, "train-sac", &sets)?;
     let (want, a) = match &v.init {
         None => {
             let preset = bsp_agents::presets::preset(&v.algo, task)
@@ -550,6 +591,49 @@ pub(crate) fn plan(
         dir,
         want,
         args: a,
+    })
+}
+
+/// The probe's preset file of a spec with a `[probe]`: RUNS/<name>/<task>-probe.toml.
+pub(super) fn probe_path(spec: &ExperimentSpec, runs: &Path) -> Option<PathBuf> {
+    let p = spec.probe.as_ref()?;
+    Some(runs.join(&spec.name).join(format!("{}-probe.toml", p.task)))
+}
+
+/// Runs the spec's probe once (it is deterministic; an existing file is kept).
+fn write_probe(spec: &ExperimentSpec, runs: &Path) -> Result<()> {
+    let (Some(p), Some(path)) = (&spec.probe, probe_path(spec, runs)) else {
+        return Ok(());
+    };
+    if !path.exists() {
+        std::fs::create_dir_all(path.parent().expect("a parent"))?;
+        let probe = bsp_pipeline::autoconfig::measure(p.task.parse()?, p.episodes, p.seed)?;
+        let text = bsp_pipeline::autoconfig::preset_toml(
+            &probe,
+            &format!(
+                "bsp probe --task {} --episodes {} --seed {}",
+                p.task, p.episodes, p.seed
+            ),
+        );
+        bsp_core::write_atomic(&path, text.as_bytes())
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// `sets` with the probe preset's `table` in front when `auto` (as `--auto-config` applies it).
+fn auto_sets(
+    spec: &ExperimentSpec,
+    runs: &Path,
+    auto: bool,
+    table: &str,
+    sets: &[String],
+) -> Result<Vec<String>> {
+    Ok(if auto {
+        let probe = probe_path(spec, runs).expect("validated: auto_config has a probe");
+        bsp_pipeline::autoconfig::with_auto_config(Some(&probe), table, sets)?
+    } else {
+        sets.to_vec()
     })
 }
 
@@ -633,6 +717,7 @@ pub fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
     let steps = args.steps.unwrap_or(spec.steps);
     std::fs::create_dir_all(args.runs.join(name))?;
     let runs = std::path::absolute(&args.runs)?;
+    write_probe(spec, &runs)?;
     if !args.collect_only {
         let (mut phase1, mut phase2) = (Vec::new(), Vec::new());
         let mut pretraining = std::collections::BTreeSet::new();
@@ -848,5 +933,15 @@ plan = "p"
             "b is not a variant",
         );
         bad("name = \"a\"", "name = \"a b\"", "names directories");
+        bad(
+            "pretrain = \"c\"",
+            "pretrain = \"c\"\nauto_config = true",
+            "auto_config needs a [probe] table",
+        );
+        bad(
+            "plan = \"p\"",
+            "plan = \"p\"\npretraining = \"everything\"",
+            "report.pretraining",
+        );
     }
 }

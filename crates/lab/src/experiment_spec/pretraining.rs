@@ -1,8 +1,8 @@
 //! Stage 1's tables in a spec experiment's README (`report.pretraining`): `held-out`, the final round's held-out
-//! next-state error per pretraining run (`pretraining.csv`), or `yardsticks`, spec 6.3's six last-round measures
-//! per variant (`pretrain.csv`). A run's values come from its run directory, else from the rows an earlier sitting
+//! next-state error per pretraining run (`pretraining.csv`); `yardsticks`, spec 6.3's six last-round measures
+//! per variant (`pretrain.csv`); or `stability`, whether each seed's two stages ran stably (`pretrain.csv`). A run's values come from its run directory, else from the rows an earlier sitting
 //! committed for a pretraining of this configuration, else (yardsticks) from pretrain-explorers' committed CSVs.
-use super::{ExperimentSpec, committed, plan};
+use super::{ExperimentSpec, carried, committed, plan};
 use crate::experiment::{ExperimentArgs, csv_rows, portable_pretrain, recorded_pretrain_is};
 use crate::results::Entry;
 use anyhow::Result;
@@ -272,7 +272,92 @@ pub(super) fn yardsticks(
     Ok(table)
 }
 
-/// The pretraining runs' yardsticks ([`yardsticks`]).
+/// A pretraining run whose explorer ends with saturation at or above this has collapsed ([`stability`]).
+const COLLAPSE: f64 = 0.9;
+
+/// Spec 7.3's stability table: per chosen variant and seed, the pretraining run's last round (held-out 1-step error
+/// over copy-last, the explorer's saturation, whether it stopped on a non-finite value), whether the fine-tuning
+/// run stopped on one, and whether the seed is stable (neither, saturation below [`COLLAPSE`], finished). Writes
+/// `pretrain.csv` and `config-pretrain-<variant>.toml`; returns the table.
+pub(super) fn stability(
+    spec: &ExperimentSpec,
+    args: &ExperimentArgs,
+    out: &Path,
+    task: &str,
+    variants: &[&str],
+    steps: usize,
+) -> Result<String> {
+    let old = args.results.join(&spec.name).join(YARDSTICKS_CSV);
+    let runs = std::path::absolute(&args.runs)?;
+    let committed_rows = csv_rows(&old, |l| {
+        let f: Vec<&str> = l.split(',').collect();
+        Ok((
+            f[0].to_string(),
+            f[1].parse::<u64>()?,
+            (f[2].parse::<f64>()?, f[3].parse::<f64>()?, f[4] == "true"),
+        ))
+    })
+    .unwrap_or_default();
+    let mut csv = String::from("variant,seed,next_state_vs_copy_last,action_saturation,diverged\n");
+    let mut table = String::from(
+        "| variant | seed | pretraining: 1-step error / copy-last | explorer saturation | stopped non-finite | \
+         fine-tuning: stopped non-finite | stable |\n|---|---:|---:|---:|---|---|---|\n",
+    );
+    let yes = |b: bool| if b { "yes" } else { "no" };
+    for &variant in variants {
+        let v = spec.variant(variant).expect("selected");
+        if v.pretrain.is_none() {
+            continue;
+        }
+        for seed in 0..spec.planned(args, v) {
+            let p = plan(spec, args, &runs, task, variant, seed, steps)?;
+            let pre = p.pre.as_ref().expect("a pretraining variant");
+            let from_run = crate::experiment_pretrain::read_metrics(&pre.dir)
+                .ok()
+                .and_then(|m| m.last().cloned())
+                .map(|m| {
+                    (
+                        m.next_state_error_heldout / m.copy_last_error_heldout,
+                        m.action_saturation,
+                        pre.dir.join("diverged.json").exists(),
+                    )
+                });
+            let (_, _, pt) = committed(spec, args, task, variant, seed);
+            let got = from_run.or_else(|| {
+                committed_rows
+                    .iter()
+                    .find(|r| r.0 == variant && r.1 == seed)
+                    .filter(|_| recorded_pretrain_is(&pt, &pre.want))
+                    .map(|r| r.2)
+            });
+            let Some((err, sat, nan)) = got else { continue };
+            std::fs::write(
+                out.join(format!("config-pretrain-{variant}.toml")),
+                portable_pretrain(&pre.want).to_toml(),
+            )?;
+            let ft_nan = p.dir.join("diverged.json").exists();
+            let done = p.dir.join("final_eval.json").exists()
+                || carried(spec, args, task, variant, seed, steps, &p);
+            csv.push_str(&format!("{variant},{seed},{err:.5},{sat:.5},{nan}\n"));
+            let stable = if !nan && !ft_nan && sat < COLLAPSE && done {
+                "yes"
+            } else if !done && !ft_nan {
+                "(not finished)"
+            } else {
+                "no"
+            };
+            table.push_str(&format!(
+                "| {variant} | {seed} | {err:.3} | {sat:.3} | {} | {} | {stable} |\n",
+                yes(nan),
+                yes(ft_nan)
+            ));
+        }
+    }
+    std::fs::write(out.join(YARDSTICKS_CSV), csv)?;
+    Ok(table)
+}
+
+/// The pretraining runs' yardsticks ([`yardsticks`]) or stability ([`stability`]).
 const YARDSTICKS_CSV: &str = "pretrain.csv";
 
 #[cfg(test)]
