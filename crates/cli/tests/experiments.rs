@@ -468,7 +468,7 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
         (dir, summary, String::from_utf8_lossy(&o.stdout).to_string())
     };
     let ddpg_args: [&str; 2] = ["--variants", "ddpg,sac-soft"];
-    let (dir, summary, _) = go("ddpg-divergence", &ddpg_args, "--set");
+    let (dir, summary, _) = go("ddpg-divergence", &ddpg_args, "--sac-set");
     let variants: Vec<&str> = summary["entries"]
         .as_array()
         .unwrap()
@@ -569,7 +569,7 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
     )
     .unwrap();
     std::fs::rename(&runs, tmp.join("runs-gone")).unwrap();
-    let (_, _, out) = go("ddpg-divergence", &ddpg_args, "--set");
+    let (_, _, out) = go("ddpg-divergence", &ddpg_args, "--sac-set");
     assert!(
         out.contains("walker-stand sac-soft seed 0: in the committed results, kept"),
         "{out}"
@@ -612,7 +612,7 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
     std::fs::write(&rec, text.replace("tau = 0.005", "tau = 0.01")).unwrap();
     let mut again: Vec<&str> = vec!["--collect-only"];
     again.extend(ddpg_args);
-    let (_, _, _) = go("ddpg-divergence", &again, "--set");
+    let (_, _, _) = go("ddpg-divergence", &again, "--sac-set");
     let readme = std::fs::read_to_string(results.join("ddpg-divergence/README.md")).unwrap();
     assert!(
         readme.contains("walker-stand ddpg seed 0")

@@ -49,6 +49,7 @@ impl Experiment {
             Experiment::BodyReuse => Some("body-reuse"),
             Experiment::AblationsWalker => Some("ablations-walker"),
             Experiment::CheetahAutoconfig => Some("cheetah-autoconfig"),
+            Experiment::DdpgDivergence => Some("ddpg-divergence"),
             Experiment::PlaygroundWalker => Some("playground-walker"),
             _ => None,
         }
@@ -86,12 +87,13 @@ pub struct ExperimentArgs {
     /// all).
     #[arg(long, value_delimiter = ',')]
     pub cells: Vec<String>,
-    /// Extra configuration overrides for every seed (key=value).
+    /// Extra configuration overrides for every seed (key=value): ppo-walker-stand, pretrain-explorers,
+    /// finetune-walker's PPO runs and tdmpc2-walker (the spec files take --sac-set and --pretrain-set).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
     /// Only these tasks this sitting (default: the experiment's; the others' finished results are kept):
-    /// finetune-walker, tdmpc2-walker, ddpg-divergence, ablations-walker and the spec files (body-reuse,
-    /// playground-walker, --spec).
+    /// finetune-walker, tdmpc2-walker and the spec files (body-reuse, playground-walker, ablations-walker,
+    /// cheetah-autoconfig, ddpg-divergence, --spec).
     #[arg(long, value_delimiter = ',')]
     pub tasks: Vec<String>,
     /// Environment steps of each pretraining run (default: the experiment's, 160000 for most): the experiments
@@ -104,17 +106,17 @@ pub struct ExperimentArgs {
     /// finetune-walker: leave out the from-scratch baselines (ppo-mlp, sac-mlp, sac-mlp-norm, sb3-sac).
     #[arg(long)]
     pub no_baseline: bool,
-    /// Only these variants this sitting (default all; the others' finished results are kept): finetune-walker,
-    /// ddpg-divergence, ablations-walker, cheetah-autoconfig and the spec files.
+    /// Only these variants this sitting (default all; the others' finished results are kept): finetune-walker and
+    /// the spec files.
     #[arg(long, value_delimiter = ',')]
     pub variants: Vec<String>,
     /// This sitting runs only seeds below N of each chosen cell (a sitting's choice, like --tasks and --variants:
-    /// the experiment keeps its seed count, and the results list the rest as not run yet): finetune-walker,
-    /// ablations-walker, cheetah-autoconfig and the spec files.
+    /// the experiment keeps its seed count, and the results list the rest as not run yet): finetune-walker and
+    /// the spec files.
     #[arg(long, value_name = "N")]
     pub sitting_seeds: Option<u64>,
-    /// Overrides for the SAC runs (key=value, repeatable; in finetune-walker `--set` is for the PPO ones):
-    /// finetune-walker, ablations-walker, cheetah-autoconfig and the spec files.
+    /// Overrides for the SAC and DDPG runs (key=value, repeatable; in finetune-walker `--set` is for the PPO ones):
+    /// finetune-walker and the spec files.
     #[arg(long = "sac-set", value_name = "KEY=VALUE")]
     pub sac_sets: Vec<String>,
     /// Start no run; write the results from the runs so far (marked partial where runs are missing): every
@@ -385,18 +387,6 @@ pub(crate) fn write_backbones(
 /// The file name of [`read_backbones`].
 pub(crate) const BACKBONES: &str = "backbones.csv";
 
-/// Whether an earlier sitting committed a seed that counts as this invocation's: its per-seed CSV holds the whole
-/// run (an evaluation at `steps`) and its cell's recorded fine-tuning (`ft`) and pretraining (`pt`)
-/// configurations are `want` and `pre` ([`recorded_sac_is`], [`recorded_pretrain_is`]).
-pub(crate) fn committed_seed_is(
-    [csv, ft, pt]: [&Path; 3],
-    steps: usize,
-    want: &bsp_agents::sac::SacRunConfig,
-    pre: &bsp_pipeline::pretrain::PretrainConfig,
-) -> bool {
-    complete(csv, steps) && recorded_sac_is(ft, want) && recorded_pretrain_is(pt, pre)
-}
-
 /// The IQM entries of one task and variant from its seeds' evaluations, at the first seed's steps that every seed
 /// has.
 pub(crate) fn seed_entries(task: &str, variant: &str, seeds: &[Evals]) -> Vec<Entry> {
@@ -452,50 +442,6 @@ pub(crate) fn sac_job(
             total: steps as u64,
         }),
     )
-}
-
-/// One seed of an experiment's cell on one task: the pretraining run its backbone comes from
-/// ([`crate::experiment_pretrain::cell_run`]'s directory, configuration, settings and rounds) and its fine-tuning
-/// run (directory, configuration, the `bsp finetune` arguments that start it).
-pub(crate) struct SeedRuns {
-    pub pre: (
-        PathBuf,
-        bsp_pipeline::pretrain::PretrainConfig,
-        Vec<String>,
-        usize,
-    ),
-    pub dir: PathBuf,
-    pub want: bsp_agents::sac::SacRunConfig,
-    pub fresh: Vec<String>,
-}
-
-impl SeedRuns {
-    /// Seed `seed`'s pretraining run of `cell` (under `args.runs`, `pretrain_steps` long, `args.pretrain_sets`
-    /// applied) and its fine-tuning run in `dir`, whose configuration and arguments `spec` makes from `dir` and the
-    /// backbone's directory.
-    pub fn new(
-        args: &ExperimentArgs,
-        cell: crate::experiment_pretrain::Cell,
-        seed: u64,
-        pretrain_steps: usize,
-        dir: PathBuf,
-        spec: impl FnOnce(&Path, &str) -> Result<(bsp_agents::sac::SacRunConfig, Vec<String>)>,
-    ) -> Result<Self> {
-        let pre = crate::experiment_pretrain::cell_run(
-            &args.runs,
-            cell,
-            seed,
-            pretrain_steps,
-            &args.pretrain_sets,
-        )?;
-        let (want, fresh) = spec(&dir, &pre.0.display().to_string())?;
-        Ok(Self {
-            pre,
-            dir,
-            want,
-            fresh,
-        })
-    }
 }
 
 /// The `bsp finetune` arguments of an off-policy (`algo` = sac or ddpg) run of `task` in `dir` on the backbone
@@ -594,11 +540,11 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         Experiment::PretrainExplorers => crate::experiment_pretrain::run(&args),
         Experiment::FinetuneWalker => crate::experiment_finetune::run(&args),
         Experiment::Tdmpc2Walker => crate::experiment_tdmpc2::run(&args),
-        Experiment::DdpgDivergence => crate::experiment_ddpg::run(&args),
         Experiment::BodyReuse
         | Experiment::PlaygroundWalker
         | Experiment::AblationsWalker
-        | Experiment::CheetahAutoconfig => {
+        | Experiment::CheetahAutoconfig
+        | Experiment::DdpgDivergence => {
             unreachable!("spec files")
         }
         Experiment::LinearProbes => crate::experiment_linear_probes::run(&args),
@@ -609,6 +555,12 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_runs_log_sits_beside_it_whatever_dots_its_name_has() {
+        let log = log_beside(Path::new("/r/walker-stand-ddpg-noise-0.3-seed1"));
+        assert_eq!(log, Path::new("/r/walker-stand-ddpg-noise-0.3-seed1.log"));
+    }
 
     /// Issue 41 item 6: a seed read from its run's eval.csv equals the same seed carried from its committed CSV, so
     /// two equal arms, one fresh and one carried, compare as ties (0.48 before: 855.409561 against 855.41).

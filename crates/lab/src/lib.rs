@@ -10,7 +10,6 @@ pub mod bench_ppo;
 pub mod bench_sac;
 pub mod bench_tdmpc2;
 pub mod experiment;
-pub mod experiment_ddpg;
 pub mod experiment_finetune;
 pub mod experiment_linear_probes;
 pub mod experiment_ppo;

@@ -1,5 +1,6 @@
 //! Collecting a spec experiment: its runs' (or the committed seeds') evaluations into the results contract, the
 //! README's tables and comparisons, and stage 1's table.
+use super::logged::{LoggedTable, committed_logged, read_logged};
 use super::{ExperimentSpec, carried, committed, fill, plan, pretrain_config_name, pretraining};
 use crate::aggregate::probability_of_improvement;
 use crate::experiment::{
@@ -44,6 +45,7 @@ pub(super) fn collect(
     let mut comparisons_line = String::new();
     let mut versus = String::new();
     let mut evaluated = String::new();
+    let mut logged = spec.report.logged.as_ref().map(|_| LoggedTable::new());
     let mut poi_rows = Vec::new();
     let mut poi_md = String::from(
         "| task | x | y | step | P(x > y) [95% CI] | IQM x | IQM y |\n|---|---|---|---:|---|---:|---:|\n",
@@ -51,15 +53,18 @@ pub(super) fn collect(
     let at = |es: &[Entry], s: usize| es.iter().find(|e| e.step == s).cloned();
     for &task in tasks {
         let mut curves = Vec::new();
+        let mut logged_curves = Vec::new();
         let mut by_variant: Vec<(&str, Vec<Entry>)> = Vec::new();
         for &variant in variants {
             let mut evals = Vec::new();
+            let mut logs = Vec::new();
             for seed in 0..spec.planned(args, spec.variant(variant).expect("selected")) {
                 let p = plan(spec, args, runs, task, variant, seed, steps)?;
                 let (csv, ft, pt) = committed(spec, args, task, variant, seed);
                 let config = out.join(format!("config-{task}-{variant}.toml"));
                 let pconfig = out.join(pretrain_config_name(spec, task, variant));
-                let ev = if p.dir.join("final_eval.json").exists() {
+                let fresh = p.dir.join("final_eval.json").exists();
+                let ev = if fresh {
                     Some(read_evals(&p.dir.join("eval.csv"))?)
                 } else if carried(spec, args, task, variant, seed, steps, &p) {
                     if !config.exists() {
@@ -89,6 +94,15 @@ pub(super) fn collect(
                 }
                 write_result_csv(&out.join(format!("{task}-{variant}-seed{seed}.csv")), &ev)?;
                 evals.push(ev);
+                if let Some(t) = logged.as_mut() {
+                    let log = if fresh {
+                        read_logged(&p.dir)?
+                    } else {
+                        committed_logged(&args.results.join(name), task, variant, seed)
+                    };
+                    t.seed(task, variant, seed, &log);
+                    logs.push(log);
+                }
             }
             let es = seed_entries(task, variant, &evals);
             if !es.is_empty() {
@@ -98,7 +112,15 @@ pub(super) fn collect(
                     true,
                 ));
             }
+            if let Some(t) = logged.as_mut()
+                && !logs.is_empty()
+            {
+                logged_curves.push(t.cell(task, variant, &logs, &es));
+            }
             by_variant.push((variant, es));
+        }
+        if !logged_curves.is_empty() {
+            LoggedTable::plots(&out, task, logged_curves)?;
         }
         if !curves.is_empty() {
             plot(
@@ -183,6 +205,10 @@ pub(super) fn collect(
             )?,
         )?;
     }
+    let logged = match logged {
+        Some(t) => t.finish(&out)?,
+        None => String::new(),
+    };
     let probe = match super::probe_path(spec, runs) {
         Some(path) => {
             let name = path.file_name().expect("a file name");
@@ -239,6 +265,7 @@ pub(super) fn collect(
                 .collect();
             let blocks: BTreeMap<&str, String> = [
                 ("name", name.to_string()),
+                ("logged", logged),
                 ("tables_bare", tables_bare),
                 ("comparisons_line", comparisons_line),
                 ("probe", probe),

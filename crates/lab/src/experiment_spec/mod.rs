@@ -45,6 +45,7 @@
 //!
 //! `{pretrain}` in a string stands for the variant's pretraining run directory of the same seed.
 mod collect;
+mod logged;
 mod pretraining;
 
 use crate::experiment::{
@@ -59,7 +60,11 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The committed experiments that are spec files: (name, the file's text).
-const BUILTIN: [(&str, &str); 4] = [
+const BUILTIN: [(&str, &str); 5] = [
+    (
+        "ddpg-divergence",
+        include_str!("../../../../configs/experiments/ddpg-divergence.toml"),
+    ),
     (
         "ablations-walker",
         include_str!("../../../../configs/experiments/ablations-walker.toml"),
@@ -169,6 +174,10 @@ pub struct Report {
     /// by default `config-pretrain-<task>-<variant>.toml`.
     #[serde(default)]
     pub pretrain_configs: Option<String>,
+    /// `saturation`: every run's logged action saturation, Q scale and actor gradient norm (`metrics.csv`, their
+    /// plots, the `{logged}` table with each seed's divergence step).
+    #[serde(default)]
+    pub logged: Option<String>,
     /// The status line of complete results (default "Complete for its arms.").
     #[serde(default)]
     pub complete: Option<String>,
@@ -179,8 +188,9 @@ pub struct Report {
 }
 
 /// The blocks a `report.readme` template may name, `{block}`.
-pub const README_BLOCKS: [&str; 19] = [
+pub const README_BLOCKS: [&str; 20] = [
     "name",
+    "logged",
     "tables_bare",
     "comparisons_line",
     "probe",
@@ -397,12 +407,20 @@ impl ExperimentSpec {
         }
         let r = &self.report;
         anyhow::ensure!(
-            matches!(r.pretrain_configs.as_deref(), None | Some("per-variant")),
-            "report.pretrain_configs {:?}: \"per-variant\" or left out",
+            matches!(
+                r.pretrain_configs.as_deref(),
+                None | Some("per-variant" | "per-body")
+            ),
+            "report.pretrain_configs {:?}: \"per-variant\", \"per-body\" or left out",
             r.pretrain_configs.as_deref().unwrap_or_default()
         );
+        anyhow::ensure!(
+            matches!(r.logged.as_deref(), None | Some("saturation")),
+            "report.logged {:?}: \"saturation\" or left out",
+            r.logged.as_deref().unwrap_or_default()
+        );
         if matches!(r.pretraining.as_deref(), Some("yardsticks" | "stability"))
-            || r.pretrain_configs.is_some()
+            || r.pretrain_configs.as_deref() == Some("per-variant")
         {
             let body = |t: &String| t.parse::<bsp_env::TaskId>().map(|t| t.body().name()).ok();
             anyhow::ensure!(
@@ -655,8 +673,12 @@ pub(super) fn committed(
 
 /// The file name of a cell's recorded pretraining configuration (`report.pretrain_configs`).
 pub(super) fn pretrain_config_name(spec: &ExperimentSpec, task: &str, variant: &str) -> String {
-    match spec.report.pretrain_configs {
-        Some(_) => format!("config-pretrain-{variant}.toml"),
+    match spec.report.pretrain_configs.as_deref() {
+        Some("per-variant") => format!("config-pretrain-{variant}.toml"),
+        Some(_) => format!(
+            "config-pretrain-{}.toml",
+            task.split('-').next().unwrap_or(task)
+        ),
         None => format!("config-pretrain-{task}-{variant}.toml"),
     }
 }
@@ -677,6 +699,9 @@ pub(super) fn carried(
         && p.pre
             .as_ref()
             .is_none_or(|pre| recorded_pretrain_is(&pt, &pre.want))
+        && (spec.report.logged.is_none()
+            || !logged::committed_logged(&args.results.join(&spec.name), task, variant, seed)
+                .is_empty())
 }
 
 /// The names `list` picks from `all` (all of them when it is empty), in `all`'s order; an unknown one is an error.
