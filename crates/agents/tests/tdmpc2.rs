@@ -74,8 +74,8 @@ fn the_consistency_loss_is_zero_for_dynamics_that_reproduce_the_encoder() {
     );
     // Encoder and dynamics with zero output layers both give SimNorm of LayerNorm(0): the uniform latent, whatever
     // the input, so the rollout reproduces the encoding of every next observation exactly.
-    zero_output(&mut agent.enc);
-    zero_output(&mut agent.dynamics);
+    zero_output(&mut agent.model.enc);
+    zero_output(&mut agent.model.dynamics);
     let (td, next_z) = agent.td_targets(&s);
     let exact = agent.world_model_grads(&s, &td, &next_z, false);
     assert_eq!(exact.consistency, 0.0);
@@ -96,8 +96,8 @@ fn the_world_model_gradient_matches_finite_differences() {
     let (td, next_z) = agent.td_targets(&s);
     // Larger output weights than the zero init, so the heads' gradients reach the latents.
     let mut r = RandomState::new(8);
-    let mut nets = vec![&mut agent.reward];
-    nets.extend(agent.qs.iter_mut());
+    let mut nets = vec![&mut agent.model.reward];
+    nets.extend(agent.model.qs.iter_mut());
     for net in nets {
         net.params
             .iter_mut()
@@ -108,10 +108,10 @@ fn the_world_model_gradient_matches_finite_differences() {
     let mut checked = 0;
     for net_idx in 0..6 {
         let len = match net_idx {
-            0 => agent.enc.params.len(),
-            1 => agent.dynamics.params.len(),
-            2 => agent.reward.params.len(),
-            q => agent.qs[q - 3].params.len(),
+            0 => agent.model.enc.params.len(),
+            1 => agent.model.dynamics.params.len(),
+            2 => agent.model.reward.params.len(),
+            q => agent.model.qs[q - 3].params.len(),
         };
         let mut pick = RandomState::new(net_idx as u32 + 20);
         for _ in 0..12 {
@@ -119,10 +119,10 @@ fn the_world_model_gradient_matches_finite_differences() {
             let g = w.grads[net_idx][i] as f64;
             let at = |d: f32, a: &mut TdMpc2| {
                 let p = match net_idx {
-                    0 => &mut a.enc.params,
-                    1 => &mut a.dynamics.params,
-                    2 => &mut a.reward.params,
-                    q => &mut a.qs[q - 3].params,
+                    0 => &mut a.model.enc.params,
+                    1 => &mut a.model.dynamics.params,
+                    2 => &mut a.model.reward.params,
+                    q => &mut a.model.qs[q - 3].params,
                 };
                 p[i] += d;
             };
@@ -199,9 +199,9 @@ fn same_seed_same_run() {
         }
         (
             evals,
-            a.pi.params.clone(),
-            a.qs[2].params.clone(),
-            a.enc.params.clone(),
+            a.model.pi.params.clone(),
+            a.model.qs[2].params.clone(),
+            a.model.enc.params.clone(),
         )
     };
     let x = run("seed=0");

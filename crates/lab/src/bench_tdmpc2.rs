@@ -84,11 +84,11 @@ pub fn bench_tdmpc2(args: TdBenchArgs) -> Result<()> {
         let evals = (cfg.total_steps / cfg.eval.every.max(1)) as f64 + 1.0;
         let eval_plans = evals * cfg.eval.episodes as f64 * 1000.0 / repeat;
         let run_s = decisions * (plan_s + upd_s) + eval_plans * plan_s;
-        let params = agent.enc.params.len()
-            + agent.dynamics.params.len()
-            + agent.reward.params.len()
-            + agent.pi.params.len()
-            + agent.qs.iter().map(|q| q.params.len()).sum::<usize>();
+        let params = agent.model.enc.params.len()
+            + agent.model.dynamics.params.len()
+            + agent.model.reward.params.len()
+            + agent.model.pi.params.len()
+            + agent.model.qs.iter().map(|q| q.params.len()).sum::<usize>();
         rows.push(Row {
             model_size: size,
             params,

@@ -15,19 +15,20 @@
 //! 1e-8))` equals; the final elite is drawn from its categorical weights directly (the authors' Gumbel-max is a
 //! draw from the same distribution). Single-threaded: a run is a function of its seed and configuration.
 //!
-//! Layout: `config` (the run configuration, sizes, presets), `update` (the world model's losses and gradients,
-//! the policy step), `state` (weights, checkpoints, resume), [`mppi`] (planning), [`buffer`], [`math`];
-//! acting, the loop and evaluation here.
+//! Layout: `config` (the run configuration, sizes, presets), [`world_model`] (the networks, the losses and
+//! their gradients), `update` (the optimisers' steps on them), `state` (weights, checkpoints, resume), [`mppi`]
+//! (planning), [`buffer`], [`math`]; the agent (acting, the loop, evaluation) here.
 pub mod buffer;
 mod config;
 pub mod math;
 pub mod mppi;
 mod state;
 mod update;
+pub mod world_model;
 
 pub use config::*;
 pub use state::TdState;
-pub use update::WorldModelGrads;
+pub use world_model::WorldModelGrads;
 
 use crate::checkpoint::FlatNet;
 use crate::config::{EvalConfig, require_counts, require_nonnegative, require_positive};
@@ -44,6 +45,7 @@ use math::{RunningScale, Support, two_of};
 use mppi::MppiConfig;
 use std::path::Path;
 use std::time::Instant;
+pub use world_model::{PiGrads, WorldModel};
 
 /// What one logged iteration did (means over its updates).
 #[derive(Clone, Debug, Default, serde::Serialize)]
@@ -95,7 +97,7 @@ struct PiOut {
 
 /// The random streams of a run, each from the root seed.
 #[derive(Clone, Debug)]
-struct Streams {
+pub struct Streams {
     /// Seed-step actions.
     explore: RandomState,
     /// MPPI and the policy prior's noise while acting in training.
@@ -155,19 +157,12 @@ impl Streams {
 
 pub struct TdMpc2 {
     pub cfg: TdRunConfig,
-    pub dims: Dims,
-    pub enc: Net,
-    pub dynamics: Net,
-    pub reward: Net,
-    pub pi: Net,
-    pub qs: Vec<Net>,
-    pub q_target: Vec<Net>,
+    /// The networks and what they compute.
+    pub model: WorldModel,
     /// Encoder, dynamics, reward, then one per Q function.
     opt: Vec<BlockAdam>,
     opt_pi: BlockAdam,
     pub scale: RunningScale,
-    pub support: Support,
-    pub discount: f32,
     pub seed_steps: usize,
     envs: VecEnv,
     eval_envs: VecEnv,
@@ -181,8 +176,6 @@ pub struct TdMpc2 {
     pub decisions: usize,
     pub iterations: usize,
     pub gradient_steps: usize,
-    obs_dim: usize,
-    act_dim: usize,
     low: Vec<f64>,
     high: Vec<f64>,
 }
@@ -198,53 +191,21 @@ impl TdMpc2 {
         let spec = envs.spec().clone();
         let (ds, da) = (spec.obs_dim, spec.act_dim);
         let t = &cfg.tdmpc2;
-        let d = cfg.dims();
-        let (l, m) = (d.latent_dim, d.mlp_dim);
-        let sn = Some(t.simnorm_dim);
         let mut init = RandomState::new(derive_seed(cfg.seed, "tdmpc2-init", 0));
-        let enc_hidden = vec![d.enc_dim; d.num_enc_layers.saturating_sub(1).max(1)];
-        let enc = Net::tdmpc2(ds, &enc_hidden, l, sn, 0.0, false, &mut init);
-        let dynamics = Net::tdmpc2(l + da, &[m, m], l, sn, 0.0, false, &mut init);
-        let reward = Net::tdmpc2(l + da, &[m, m], t.num_bins, None, 0.0, true, &mut init);
-        let pi = Net::tdmpc2(l, &[m, m], 2 * da, None, 0.0, false, &mut init);
-        let qs: Vec<Net> = (0..d.num_q)
-            .map(|_| {
-                Net::tdmpc2(
-                    l + da,
-                    &[m, m],
-                    t.num_bins,
-                    None,
-                    t.dropout as f32,
-                    true,
-                    &mut init,
-                )
-            })
-            .collect();
-        let opt = [&enc, &dynamics, &reward]
+        let episode_len = spec.time_limit;
+        let model = WorldModel::new(&cfg, ds, da, episode_len, &mut init);
+        let opt = [&model.enc, &model.dynamics, &model.reward]
             .into_iter()
-            .chain(qs.iter())
+            .chain(model.qs.iter())
             .map(|n| BlockAdam::new(n.params.len(), 1e-8, 0.0))
             .collect();
-        let opt_pi = BlockAdam::new(pi.params.len(), 1e-5, 0.0);
-        let episode_len = spec.time_limit;
-        let discount = t.discount.unwrap_or_else(|| {
-            let frac = episode_len as f64 / 5.0;
-            ((frac - 1.0) / frac).clamp(0.95, 0.995)
-        }) as f32;
+        let opt_pi = BlockAdam::new(model.pi.params.len(), 1e-5, 0.0);
         let seed_steps = t.seed_steps.unwrap_or((5 * episode_len).max(1000));
         Ok(Self {
-            dims: d,
-            q_target: qs.clone(),
-            qs,
-            enc,
-            dynamics,
-            reward,
-            pi,
+            model,
             opt,
             opt_pi,
             scale: RunningScale::default(),
-            support: Support::new(t.num_bins, t.vmin as f32, t.vmax as f32),
-            discount,
             seed_steps,
             envs,
             eval_envs,
@@ -258,8 +219,6 @@ impl TdMpc2 {
             decisions: 0,
             iterations: 0,
             gradient_steps: 0,
-            obs_dim: ds,
-            act_dim: da,
             low: spec.action_low.clone(),
             high: spec.action_high.clone(),
             cfg,
@@ -267,109 +226,15 @@ impl TdMpc2 {
     }
 
     pub fn obs_dim(&self) -> usize {
-        self.obs_dim
+        self.model.obs_dim
     }
 
     pub fn act_dim(&self) -> usize {
-        self.act_dim
+        self.model.act_dim
     }
 
     fn env_action(&self, a: &[f32]) -> Vec<f64> {
         crate::policy::to_bounds(a, &self.low, &self.high)
-    }
-
-    /// The policy prior on latents `z` (`[rows, L]`), sampled with noise from `rng` (None: noise 0).
-    fn pi_forward(&self, z: &[f32], acts: &mut Acts, rng: Option<&mut RandomState>) -> PiOut {
-        self.pi.forward(z, acts);
-        let da = self.act_dim;
-        let rows = acts.rows;
-        let (lo, hi) = (
-            self.cfg.tdmpc2.log_std_min as f32,
-            self.cfg.tdmpc2.log_std_max as f32,
-        );
-        let dif = hi - lo;
-        let eps: Vec<f32> = match rng {
-            Some(r) => (0..rows * da).map(|_| r.normal() as f32).collect(),
-            None => vec![0.0; rows * da],
-        };
-        let mut o = PiOut {
-            action: vec![0.0; rows * da],
-            mean: vec![0.0; rows * da],
-            std: vec![0.0; rows * da],
-            th: vec![0.0; rows * da],
-            log_prob: vec![0.0; rows],
-            eps,
-        };
-        for r in 0..rows {
-            let row = &acts.out[r * 2 * da..(r + 1) * 2 * da];
-            let mut lp = 0.0f32;
-            for j in 0..da {
-                let i = r * da + j;
-                let th = row[da + j].tanh();
-                let log_std = lo + 0.5 * dif * (th + 1.0);
-                let std = log_std.exp();
-                let e = o.eps[i];
-                lp += -0.5 * e * e - log_std - HALF_LOG_2PI;
-                o.th[i] = th;
-                o.std[i] = std;
-                o.mean[i] = row[j].tanh();
-                o.action[i] = (row[j] + e * std).tanh();
-            }
-            o.log_prob[r] = lp;
-        }
-        o
-    }
-
-    /// Q values (decoded) of members `which` on `[z, a]` rows, in evaluation mode; their mean or minimum.
-    fn q_pair(&self, nets: &[Net], which: [usize; 2], x: &[f32], min: bool) -> Vec<f32> {
-        let nb = self.support.len();
-        let mut p = vec![0.0f32; nb];
-        let a = nets[which[0]].output(x);
-        let b = nets[which[1]].output(x);
-        a.chunks_exact(nb)
-            .zip(b.chunks_exact(nb))
-            .map(|(la, lb)| {
-                let v = [
-                    self.support.decode(la, &mut p),
-                    self.support.decode(lb, &mut p),
-                ];
-                reduce_pair(&v, [0, 1], min)
-            })
-            .collect()
-    }
-
-    /// Decoded reward predictions of `[z, a]` rows.
-    fn reward_of(&self, x: &[f32]) -> Vec<f32> {
-        let nb = self.support.len();
-        let mut p = vec![0.0f32; nb];
-        self.reward
-            .output(x)
-            .chunks_exact(nb)
-            .map(|l| self.support.decode(l, &mut p))
-            .collect()
-    }
-
-    /// The value of action sequences `[H, N, A]` from latent `z` (`[L]`): discounted predicted rewards plus the
-    /// discounted Q of the policy's action at the end (the authors' `_estimate_value`).
-    fn estimate_value(&self, z: &[f32], actions: &[f32], rng: &mut RandomState) -> Vec<f32> {
-        let (h, da, l) = (self.cfg.tdmpc2.horizon, self.act_dim, self.dims.latent_dim);
-        let n = actions.len() / (h * da);
-        let mut zs: Vec<f32> = z.repeat(n);
-        let mut g = vec![0.0f32; n];
-        let mut disc = 1.0f32;
-        for t in 0..h {
-            let x = concat_rows(&zs, l, &actions[t * n * da..(t + 1) * n * da], da);
-            let r = self.reward_of(&x);
-            zs = self.dynamics.output(&x);
-            g.iter_mut().zip(&r).for_each(|(gi, ri)| *gi += disc * ri);
-            disc *= self.discount;
-        }
-        let mut acts = Acts::default();
-        let a = self.pi_forward(&zs, &mut acts, Some(rng)).action;
-        let which = two_of(self.dims.num_q, rng);
-        let q = self.q_pair(&self.qs, which, &concat_rows(&zs, l, &a, da), false);
-        g.iter_mut().zip(&q).for_each(|(gi, qi)| *gi += disc * qi);
-        g
     }
 
     /// An action for raw observation `obs` (policy space): MPPI (or the policy prior with `tdmpc2.plan = false`)
@@ -382,21 +247,28 @@ impl TdMpc2 {
         eval_mode: bool,
     ) -> Vec<f32> {
         let x: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
-        let z = self.enc.output(&x);
+        let z = self.model.enc.output(&x);
         let mut acts = Acts::default();
         if !self.cfg.tdmpc2.plan {
-            let o = self.pi_forward(&z, &mut acts, (!eval_mode).then_some(&mut *rng));
+            let o = self
+                .model
+                .pi_forward(&z, &mut acts, (!eval_mode).then_some(&mut *rng));
             return if eval_mode { o.mean } else { o.action };
         }
         let c = self.cfg.mppi();
-        let (h, p, da, l) = (c.horizon, c.pi_trajs, self.act_dim, self.dims.latent_dim);
+        let (h, p, da, l) = (
+            c.horizon,
+            c.pi_trajs,
+            self.model.act_dim,
+            self.model.dims.latent_dim,
+        );
         let mut pi_actions = vec![0.0f32; h * p * da];
         if p > 0 {
             let mut zz = z.repeat(p);
             for t in 0..h {
-                let a = self.pi_forward(&zz, &mut acts, Some(rng)).action;
+                let a = self.model.pi_forward(&zz, &mut acts, Some(rng)).action;
                 if t + 1 < h {
-                    zz = self.dynamics.output(&concat_rows(&zz, l, &a, da));
+                    zz = self.model.dynamics.output(&concat_rows(&zz, l, &a, da));
                 }
                 pi_actions[t * p * da..(t + 1) * p * da].copy_from_slice(&a);
             }
@@ -408,7 +280,7 @@ impl TdMpc2 {
             da,
             prev_mean.as_deref(),
             &pi_actions,
-            |a| self.estimate_value(&z, a, &mut vr),
+            |a| self.model.estimate_value(&z, a, &mut vr),
             rng,
             eval_mode,
         );
@@ -440,7 +312,7 @@ impl TdMpc2 {
         plan_s: &mut f64,
         upd_s: &mut f64,
     ) -> Result<(), AgentError> {
-        let (ds, da) = (self.obs_dim, self.act_dim);
+        let (ds, da) = (self.model.obs_dim, self.model.act_dim);
         if self.obs.is_empty() {
             let (obs, _) = self.envs.reset()?;
             self.episode = Episode {
@@ -545,8 +417,8 @@ impl TdMpc2 {
     /// without the final noise, or the policy prior's mean).
     pub fn evaluate(&mut self) -> Result<EvalResult, AgentError> {
         let k = self.eval_envs.len();
-        let da = self.act_dim;
-        let ds = self.obs_dim;
+        let da = self.model.act_dim;
+        let ds = self.model.obs_dim;
         let mut ev = EvalEpisodes::start(&mut self.eval_envs)?;
         let mut means: Vec<Option<Vec<f32>>> = vec![None; k];
         let mut rng = std::mem::replace(&mut self.rng.eval, RandomState::new(0));

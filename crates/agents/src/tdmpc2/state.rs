@@ -27,15 +27,15 @@ impl TdMpc2 {
     /// `<net>.<tensor>`).
     fn nets(&self) -> Vec<(String, &dyn FlatNet)> {
         let mut v: Vec<(String, &dyn FlatNet)> = vec![
-            ("encoder".to_string(), &self.enc),
-            ("dynamics".into(), &self.dynamics),
-            ("reward".into(), &self.reward),
-            ("pi".into(), &self.pi),
+            ("encoder".to_string(), &self.model.enc),
+            ("dynamics".into(), &self.model.dynamics),
+            ("reward".into(), &self.model.reward),
+            ("pi".into(), &self.model.pi),
         ];
-        for (i, q) in self.qs.iter().enumerate() {
+        for (i, q) in self.model.qs.iter().enumerate() {
             v.push((format!("q{i}"), q));
         }
-        for (i, q) in self.q_target.iter().enumerate() {
+        for (i, q) in self.model.q_target.iter().enumerate() {
             v.push((format!("q{i}_target"), q));
         }
         v
@@ -45,12 +45,17 @@ impl TdMpc2 {
     fn nets_mut(&mut self) -> Vec<(String, &mut dyn FlatNet)> {
         let names: Vec<String> = self.nets().into_iter().map(|(n, _)| n).collect();
         let mut v: Vec<&mut dyn FlatNet> = vec![
-            &mut self.enc,
-            &mut self.dynamics,
-            &mut self.reward,
-            &mut self.pi,
+            &mut self.model.enc,
+            &mut self.model.dynamics,
+            &mut self.model.reward,
+            &mut self.model.pi,
         ];
-        for q in self.qs.iter_mut().chain(self.q_target.iter_mut()) {
+        for q in self
+            .model
+            .qs
+            .iter_mut()
+            .chain(self.model.q_target.iter_mut())
+        {
             v.push(q);
         }
         names.into_iter().zip(v).collect()
@@ -74,7 +79,7 @@ impl TdMpc2 {
         let mut v: Vec<(String, &BlockAdam)> = ["encoder", "dynamics", "reward"]
             .iter()
             .map(|s| s.to_string())
-            .chain((0..self.dims.num_q).map(|i| format!("q{i}")))
+            .chain((0..self.model.dims.num_q).map(|i| format!("q{i}")))
             .zip(self.opt.iter())
             .collect();
         v.push(("pi".into(), &self.opt_pi));
@@ -89,8 +94,16 @@ impl TdMpc2 {
         let mut rep: Vec<(String, Vec<usize>, &[f32])> = Vec::new();
         for (i, e) in self.buffer.episodes.iter().enumerate() {
             let n = e.len();
-            rep.push((format!("ep{i}.obs"), vec![n + 1, self.obs_dim], &e.obs));
-            rep.push((format!("ep{i}.actions"), vec![n, self.act_dim], &e.actions));
+            rep.push((
+                format!("ep{i}.obs"),
+                vec![n + 1, self.model.obs_dim],
+                &e.obs,
+            ));
+            rep.push((
+                format!("ep{i}.actions"),
+                vec![n, self.model.act_dim],
+                &e.actions,
+            ));
             rep.push((format!("ep{i}.rewards"), vec![n], &e.rewards));
         }
         bsp_nn::checkpoint::save_f32(&dir.join("replay.safetensors"), &rep)
@@ -148,15 +161,18 @@ impl TdMpc2 {
                     )
                 })?
                 .shape()[0];
-            expect.push((format!("ep{i}.obs"), vec![n + 1, self.obs_dim]));
-            expect.push((format!("ep{i}.actions"), vec![n, self.act_dim]));
+            expect.push((format!("ep{i}.obs"), vec![n + 1, self.model.obs_dim]));
+            expect.push((format!("ep{i}.actions"), vec![n, self.model.act_dim]));
             expect.push((format!("ep{i}.rewards"), vec![n]));
         }
         let r = bsp_nn::checkpoint::load_f32(&dir.join("replay.safetensors"), &expect, true)
             .map_err(bsp_nn::NnError::from)?;
         let mut it = r.into_iter();
-        let mut buffer =
-            EpisodeBuffer::new(self.cfg.tdmpc2.buffer_size, self.obs_dim, self.act_dim);
+        let mut buffer = EpisodeBuffer::new(
+            self.cfg.tdmpc2.buffer_size,
+            self.model.obs_dim,
+            self.model.act_dim,
+        );
         for _ in 0..count {
             buffer.add(Episode {
                 obs: it.next().expect("obs"),
@@ -198,11 +214,11 @@ impl TdMpc2 {
             t.batch_size as f64,
         );
         let (dy, r, pi, q, e) = (
-            self.dynamics.macs() as f64,
-            self.reward.macs() as f64,
-            self.pi.macs() as f64,
-            self.qs[0].macs() as f64,
-            self.enc.macs() as f64,
+            self.model.dynamics.macs() as f64,
+            self.model.reward.macs() as f64,
+            self.model.pi.macs() as f64,
+            self.model.qs[0].macs() as f64,
+            self.model.enc.macs() as f64,
         );
         let plan = if t.plan {
             e + p * (h * pi + (h - 1.0) * dy)
@@ -210,7 +226,7 @@ impl TdMpc2 {
         } else {
             e + pi
         };
-        let nq = self.dims.num_q as f64;
+        let nq = self.model.dims.num_q as f64;
         // Forward: targets (encoder, policy, two target Qs on H x B), rollout, heads; backward ~2x forward for the
         // trained parts; the policy step's forward and the two Qs' input-gradient backward.
         let fwd_targets = h * b * (e + pi + 2.0 * q);
