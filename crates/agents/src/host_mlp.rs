@@ -68,6 +68,47 @@ pub struct Acts {
 
 const LN_EPS: f32 = 1e-5;
 
+/// Appends an affine layer `i -> o` to `params`, its weights then its biases drawn by `draw(true)` and
+/// `draw(false)` in that order, then (with `ln`) its LayerNorm's gains 1 and shifts 0.
+fn push_layer(
+    params: &mut Vec<f32>,
+    i: usize,
+    o: usize,
+    ln: bool,
+    mut draw: impl FnMut(bool) -> f32,
+) -> Layer {
+    let w = params.len();
+    params.extend((0..i * o).map(|_| draw(true)));
+    let b = params.len();
+    params.extend((0..o).map(|_| draw(false)));
+    let ln = ln.then(|| {
+        let at = params.len();
+        params.extend(std::iter::repeat_n(1.0, o));
+        params.extend(std::iter::repeat_n(0.0, o));
+        at
+    });
+    Layer {
+        d_in: i,
+        d_out: o,
+        w,
+        b,
+        ln,
+    }
+}
+
+/// [`push_layer`] with PyTorch's default `nn.Linear` initialisation: weights and biases uniform in
+/// +-1/sqrt(fan_in).
+fn torch_layer(
+    params: &mut Vec<f32>,
+    i: usize,
+    o: usize,
+    ln: bool,
+    rng: &mut RandomState,
+) -> Layer {
+    let bound = 1.0 / (i as f64).sqrt();
+    push_layer(params, i, o, ln, |_| rng.uniform(-bound, bound) as f32)
+}
+
 impl Net {
     /// PyTorch's default initialisation of `nn.Linear` (Stable-Baselines3's SAC networks): weights and biases
     /// uniform in +-1/sqrt(fan_in); LayerNorm gains 1 and shifts 0. Drawn from `rng` layer by layer.
@@ -86,24 +127,8 @@ impl Net {
         let mut layers = Vec::new();
         for k in 0..dims.len() - 1 {
             let (i, o) = (dims[k], dims[k + 1]);
-            let bound = 1.0 / (i as f64).sqrt();
-            let w = params.len();
-            params.extend((0..i * o).map(|_| rng.uniform(-bound, bound) as f32));
-            let b = params.len();
-            params.extend((0..o).map(|_| rng.uniform(-bound, bound) as f32));
-            let ln = (layer_norm && k + 2 < dims.len()).then(|| {
-                let at = params.len();
-                params.extend(std::iter::repeat_n(1.0, o));
-                params.extend(std::iter::repeat_n(0.0, o));
-                at
-            });
-            layers.push(Layer {
-                d_in: i,
-                d_out: o,
-                w,
-                b,
-                ln,
-            });
+            let ln = layer_norm && k + 2 < dims.len();
+            layers.push(torch_layer(&mut params, i, o, ln, rng));
         }
         Self {
             params,
@@ -138,34 +163,19 @@ impl Net {
         let last = dims.len() - 2;
         for k in 0..=last {
             let (i, o) = (dims[k], dims[k + 1]);
-            let w = params.len();
-            if k == last && zero_out {
-                params.extend(std::iter::repeat_n(0.0, i * o));
-            } else {
-                params.extend((0..i * o).map(|_| {
-                    loop {
-                        let v = 0.02 * rng.normal();
-                        if v.abs() <= 2.0 {
-                            break v as f32;
-                        }
+            let zero = k == last && zero_out;
+            let ln = k < last || simnorm.is_some();
+            layers.push(push_layer(&mut params, i, o, ln, |weight| {
+                if !weight || zero {
+                    return 0.0;
+                }
+                loop {
+                    let v = 0.02 * rng.normal();
+                    if v.abs() <= 2.0 {
+                        break v as f32;
                     }
-                }));
-            }
-            let b = params.len();
-            params.extend(std::iter::repeat_n(0.0, o));
-            let ln = (k < last || simnorm.is_some()).then(|| {
-                let at = params.len();
-                params.extend(std::iter::repeat_n(1.0, o));
-                params.extend(std::iter::repeat_n(0.0, o));
-                at
-            });
-            layers.push(Layer {
-                d_in: i,
-                d_out: o,
-                w,
-                b,
-                ln,
-            });
+                }
+            }));
         }
         Self {
             params,
@@ -189,20 +199,8 @@ impl Net {
     ) -> Self {
         let mut params = Vec::new();
         let mut layers = Vec::new();
-        let mut dense = |params: &mut Vec<f32>, i: usize, o: usize| {
-            let bound = 1.0 / (i as f64).sqrt();
-            let w = params.len();
-            params.extend((0..i * o).map(|_| rng.uniform(-bound, bound) as f32));
-            let b = params.len();
-            params.extend((0..o).map(|_| rng.uniform(-bound, bound) as f32));
-            Layer {
-                d_in: i,
-                d_out: o,
-                w,
-                b,
-                ln: None,
-            }
-        };
+        let mut dense =
+            |params: &mut Vec<f32>, i: usize, o: usize| torch_layer(params, i, o, false, rng);
         let norm = |params: &mut Vec<f32>| {
             let at = params.len();
             params.extend(std::iter::repeat_n(1.0, width));

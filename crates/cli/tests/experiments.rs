@@ -1,7 +1,7 @@
 //! The `bsp` command line run as a user runs it: pretraining, the experiments' results contract, sweeps.
 #[allow(dead_code)]
 mod common;
-use common::{SMALL_PRETRAIN, bsp, bsp_ok, tiny_experiment, tiny_pretrain};
+use common::{SMALL_PRETRAIN, bsp, bsp_ok, experiment_ok, tiny_experiment, tiny_pretrain};
 
 #[test]
 fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
@@ -453,19 +453,7 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
         {
             a.extend([set_flag.to_string(), s.to_string()]);
         }
-        let refs: Vec<&str> = a.iter().map(String::as_str).collect();
-        let o = bsp(&refs);
-        assert!(
-            o.status.success(),
-            "{name}: {}",
-            String::from_utf8_lossy(&o.stderr)
-        );
-        let dir = results.join(name);
-        let summary: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
-                .unwrap();
-        assert_eq!(summary["experiment"], name);
-        (dir, summary, String::from_utf8_lossy(&o.stdout).to_string())
+        experiment_ok(name, &a, &results)
     };
     let ddpg_args: [&str; 2] = ["--variants", "ddpg,sac-soft"];
     let (dir, summary, _) = go("ddpg-divergence", &ddpg_args, "--sac-set");
@@ -652,18 +640,7 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
             }
             a.extend(["--sac-set".into(), s.into()]);
         }
-        let refs: Vec<&str> = a.iter().map(String::as_str).collect();
-        let o = bsp(&refs);
-        assert!(
-            o.status.success(),
-            "{name}: {}",
-            String::from_utf8_lossy(&o.stderr)
-        );
-        let dir = results.join(name);
-        let summary: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
-                .unwrap();
-        assert_eq!(summary["experiment"], name);
+        let (dir, summary, _) = experiment_ok(name, &a, &results);
         (dir, summary)
     };
     let (dir, summary) = go(

@@ -58,6 +58,27 @@ pub fn tiny_experiment(
     .collect()
 }
 
+/// Runs `bsp` with the `bsp experiment NAME ...` arguments `a`, requires it to succeed and its
+/// `results/NAME/summary.json` to name the experiment: (the results directory, the summary, stdout).
+pub fn experiment_ok(
+    name: &str,
+    a: &[String],
+    results: &std::path::Path,
+) -> (PathBuf, serde_json::Value, String) {
+    let refs: Vec<&str> = a.iter().map(String::as_str).collect();
+    let o = bsp(&refs);
+    assert!(
+        o.status.success(),
+        "{name}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let dir = results.join(name);
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["experiment"], name);
+    (dir, summary, String::from_utf8_lossy(&o.stdout).to_string())
+}
+
 /// The sets of a pretraining at the tests' small budget (rounds of 2 x 200 steps, few DPT updates, a short probe).
 pub const SMALL_PRETRAIN: [&str; 9] = [
     "collect.n_envs=2",
