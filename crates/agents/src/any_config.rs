@@ -77,6 +77,15 @@ impl AnyConfig {
         }
     }
 
+    /// When and how the run is evaluated.
+    pub fn eval(&self) -> &crate::config::EvalConfig {
+        match self {
+            AnyConfig::Ppo(c) => &c.eval,
+            AnyConfig::Sac(c) => &c.eval,
+            AnyConfig::Tdmpc2(c) => &c.eval,
+        }
+    }
+
     /// The configuration as a run directory records it.
     pub fn to_toml(&self) -> String {
         match self {

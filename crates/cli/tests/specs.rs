@@ -98,3 +98,115 @@ fn an_experiment_spec_runs_and_its_collect_reproduces_it_byte_for_byte() {
     );
     std::fs::remove_dir_all(&tmp).unwrap();
 }
+
+/// Issue 41 item 2 through the spec runner: a spec's variants may train with any algorithm (`algo = "ppo"`,
+/// `"tdmpc2"` beside the off-policy ones), each run's configuration recorded as its algorithm's, and a second
+/// sitting without the run directories carries both.
+#[test]
+fn a_spec_trains_ppo_and_tdmpc2_variants_and_carries_them() {
+    let tmp = std::env::temp_dir().join(format!("bsp-spec-algos-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).unwrap();
+    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
+    let spec = tmp.join("algos.toml");
+    std::fs::write(
+        &spec,
+        r#"
+name = "algos"
+tasks = ["walker-stand"]
+steps = 512
+seeds = 1
+eval_at = [512]
+[[variants]]
+name = "ppo-mlp"
+command = "train"
+algo = "ppo"
+set = { "ppo.n_envs" = 2, "ppo.n_steps" = 128, "ppo.minibatch_size" = 64, "ppo.epochs" = 1, "ppo.threads" = 1, "eval.episodes" = 1, "eval.every" = 256 }
+[[variants]]
+name = "tdmpc2"
+command = "train"
+algo = "tdmpc2"
+set = { "tdmpc2.seed_steps" = 200, "tdmpc2.enc_dim" = 16, "tdmpc2.mlp_dim" = 16, "tdmpc2.latent_dim" = 8, "tdmpc2.num_q" = 2, "tdmpc2.batch_size" = 8, "tdmpc2.num_samples" = 16, "tdmpc2.num_elites" = 4, "tdmpc2.num_pi_trajs" = 2, "tdmpc2.iterations" = 1, "tdmpc2.log_every" = 100, "eval.episodes" = 1, "eval.every" = 256 }
+[report]
+plot_title = "any algorithm"
+intro = "A PPO and a TD-MPC2 variant."
+plan = "1 each"
+"#,
+    )
+    .unwrap();
+    let go = |extra: &[&str]| {
+        let mut a: Vec<String> = [
+            "experiment",
+            "--spec",
+            spec.to_str().unwrap(),
+            "--runs",
+            runs.to_str().unwrap(),
+            "--results",
+            results.to_str().unwrap(),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        a.extend(extra.iter().map(|s| s.to_string()));
+        let refs: Vec<&str> = a.iter().map(String::as_str).collect();
+        String::from_utf8_lossy(&bsp_ok(&refs).stdout).to_string()
+    };
+    go(&[]);
+    let dir = results.join("algos");
+    let summary = std::fs::read_to_string(dir.join("summary.json")).unwrap();
+    for v in ["ppo-mlp", "tdmpc2"] {
+        assert!(
+            summary.contains(&format!("\"variant\": \"{v}\"")),
+            "{summary}"
+        );
+        assert!(dir.join(format!("walker-stand-{v}-seed0.csv")).exists());
+    }
+    let td = std::fs::read_to_string(dir.join("config-walker-stand-tdmpc2.toml")).unwrap();
+    assert!(
+        td.contains("algo = \"tdmpc2\"") && td.contains("seed = 0"),
+        "{td}"
+    );
+    let ppo = std::fs::read_to_string(dir.join("config-walker-stand-ppo-mlp.toml")).unwrap();
+    assert!(
+        ppo.contains("[ppo]") && ppo.contains("n_steps = 128"),
+        "{ppo}"
+    );
+    let before = std::fs::read_to_string(dir.join("summary.json")).unwrap();
+    std::fs::remove_dir_all(&runs).unwrap();
+    let out = go(&[]);
+    for v in ["ppo-mlp", "tdmpc2"] {
+        assert!(
+            out.contains(&format!(
+                "walker-stand {v} seed 0: in the committed results, kept"
+            )),
+            "{out}"
+        );
+    }
+    assert_eq!(
+        std::fs::read_to_string(dir.join("summary.json")).unwrap(),
+        before
+    );
+    // An algorithm `finetune` does not take is named.
+    let text = std::fs::read_to_string(&spec).unwrap();
+    std::fs::write(
+        &spec,
+        text.replacen(
+            "command = \"train\"",
+            "command = \"finetune\"\ninit = \"random\"",
+            1,
+        ),
+    )
+    .unwrap();
+    let o = bsp(&[
+        "experiment",
+        "--spec",
+        spec.to_str().unwrap(),
+        "--collect-only",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("`finetune` sac and ddpg"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&tmp).unwrap();
+}

@@ -294,12 +294,31 @@ pub(crate) fn recorded_is<T: PartialEq>(
         .is_some_and(|got| got == *want)
 }
 
-/// [`recorded_is`] for an off-policy run's recorded configuration.
-pub(crate) fn recorded_sac_is(path: &Path, want: &bsp_agents::sac::SacRunConfig) -> bool {
-    recorded_is(path, &portable_sac(want), |t| {
-        bsp_agents::sac::SacRunConfig::parse(t, &[])
+/// Any run's configuration as a results directory records it: seed 0 and no run-directory paths.
+pub(crate) fn portable_any(c: &bsp_agents::AnyConfig) -> bsp_agents::AnyConfig {
+    use bsp_agents::AnyConfig as A;
+    match c {
+        A::Sac(c) => A::Sac(portable_sac(c)),
+        A::Ppo(c) => {
+            let mut c = c.clone();
+            c.seed = 0;
+            portable_finetune(&mut c.finetune);
+            A::Ppo(c)
+        }
+        A::Tdmpc2(c) => {
+            let mut c = c.clone();
+            c.seed = 0;
+            A::Tdmpc2(c)
+        }
+    }
+}
+
+/// [`recorded_is`] for any run's recorded configuration (its `algo` key says which; PPO's files have none).
+pub(crate) fn recorded_any_is(path: &Path, want: &bsp_agents::AnyConfig) -> bool {
+    recorded_is(path, &portable_any(want), |t| {
+        bsp_agents::AnyConfig::parse_recorded(t)
             .ok()
-            .map(|c| portable_sac(&c))
+            .map(|c| portable_any(&c))
     })
 }
 
@@ -422,26 +441,31 @@ pub(crate) fn log_beside(dir: &Path) -> PathBuf {
     dir.with_file_name(name)
 }
 
-/// The job that (continues to) make the off-policy (SAC or DDPG) run in `dir` of configuration `want`, `fresh` the
-/// arguments that start it; None when it is finished.
-pub(crate) fn sac_job(
+/// The job of a training run (any algorithm) in `dir` with configuration `want`: None when a finished run of
+/// that configuration is there, a resume when an unfinished one has a checkpoint, else `fresh`
+/// ([`crate::jobs::run_args_of`]).
+pub(crate) fn any_job(
     dir: &Path,
-    want: &bsp_agents::sac::SacRunConfig,
+    want: &bsp_agents::AnyConfig,
     label: String,
     fresh: Vec<String>,
     steps: usize,
 ) -> Result<Option<Job>> {
-    let parse = |t: &str| bsp_agents::sac::SacRunConfig::parse(t, &[]);
-    Ok(
-        crate::jobs::run_args_of(dir, want, parse, &label, fresh)?.map(|args| Job {
-            program: None,
-            label,
-            log: log_beside(dir),
-            dir: dir.to_path_buf(),
-            args,
-            total: steps as u64,
-        }),
-    )
+    Ok(crate::jobs::run_args_of(
+        dir,
+        want,
+        bsp_agents::AnyConfig::parse_recorded,
+        &label,
+        fresh,
+    )?
+    .map(|args| Job {
+        program: None,
+        label,
+        log: log_beside(dir),
+        dir: dir.to_path_buf(),
+        args,
+        total: steps as u64,
+    }))
 }
 
 /// The `bsp finetune` arguments of an off-policy (`algo` = sac or ddpg) run of `task` in `dir` on the backbone

@@ -8,8 +8,8 @@
 //! cycled). Targets: the next-state change, every walker task's reward, and on `sac` the discounted return
 //! (gamma 0.99) of walker-run.
 use crate::experiment::{
-    ExperimentArgs, commit_results, csv_rows, portable_pretrain, portable_sac, reading_placeholder,
-    recorded_pretrain_is, recorded_sac_is, run_phases, sac_job,
+    ExperimentArgs, commit_results, csv_rows, portable_any, portable_pretrain, reading_placeholder,
+    recorded_any_is, recorded_pretrain_is, run_phases,
 };
 use crate::experiment_pretrain::{WALKER_PPO, cell_run, pretrain_job};
 use crate::results::{Entry, stage, write_summary};
@@ -122,7 +122,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
                 *rounds,
             )?);
         }
-        let phase2: Vec<_> = sac_job(
+        let phase2: Vec<_> = crate::experiment::any_job(
             &policy.0,
             &policy.1,
             format!("{task} {variant} seed {pseed} (the probed policy)"),
@@ -144,7 +144,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let pt_config = out.join("config-pretrain.toml");
     let sac_config = out.join("config-policy.toml");
     let carry_ok = recorded_pretrain_is(&old.join("config-pretrain.toml"), &pre[0].1)
-        && recorded_sac_is(&old.join("config-policy.toml"), &policy.1);
+        && recorded_any_is(&old.join("config-policy.toml"), &policy.1);
     let mut missing = Vec::new();
     // (data, backbone, seed) -> scores
     let mut all: Vec<((String, String, u64), Vec<Score>)> = Vec::new();
@@ -204,7 +204,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         }
     }
     std::fs::write(&pt_config, portable_pretrain(&pre[0].1).to_toml())?;
-    std::fs::write(&sac_config, portable_sac(&policy.1).to_toml())?;
+    std::fs::write(&sac_config, portable_any(&policy.1).to_toml())?;
     // Summary: one entry per data:target x backbone/feature, "step" the pretraining's steps.
     let mut entries = Vec::new();
     let mut tables = String::new();

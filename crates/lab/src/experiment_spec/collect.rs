@@ -4,7 +4,7 @@ use super::logged::{LoggedTable, committed_logged, read_logged};
 use super::{ExperimentSpec, carried, committed, fill, plan, pretrain_config_name, pretraining};
 use crate::aggregate::probability_of_improvement;
 use crate::experiment::{
-    ExperimentArgs, command_tail, commit_results, portable_pretrain, portable_sac, read_evals,
+    ExperimentArgs, command_tail, commit_results, portable_any, portable_pretrain, read_evals,
     read_result_csv, reading_placeholder, seed_entries, write_result_csv,
 };
 use crate::results::{Curve, Entry, plot, stage, write_summary};
@@ -84,10 +84,11 @@ pub(super) fn collect(
                     }
                     continue;
                 };
-                std::fs::write(&config, portable_sac(&p.want).to_toml())?;
+                std::fs::write(&config, portable_any(&p.want).to_toml())?;
                 evaluated = format!(
                     ", evaluated every {} steps on {} episodes",
-                    p.want.eval.every, p.want.eval.episodes
+                    p.want.eval().every,
+                    p.want.eval().episodes
                 );
                 if let Some(pre) = &p.pre {
                     std::fs::write(&pconfig, portable_pretrain(&pre.want).to_toml())?;

@@ -22,7 +22,7 @@
 //! [[variants]]               # in the tables' and plots' order
 //! name = "data"
 //! command = "train"          # train | finetune
-//! algo = "sac"               # sac | ddpg
+//! algo = "sac"               # train: ppo | sac | ddpg | tdmpc2; finetune: sac | ddpg
 //! pretrain = "curiosity"     # optional: the pretraining this variant reads
 //! init = "{pretrain}"        # finetune: the backbone, "{pretrain}" or "random"
 //! seeds = 5                  # optional
@@ -49,12 +49,12 @@ mod logged;
 mod pretraining;
 
 use crate::experiment::{
-    ExperimentArgs, bsp_args, complete, finetune_args, recorded_pretrain_is, recorded_sac_is,
-    run_phases, sac_job,
+    ExperimentArgs, any_job, bsp_args, complete, finetune_args, recorded_any_is,
+    recorded_pretrain_is, run_phases,
 };
 use crate::experiment_pretrain::{body_run, pretrain_job};
 use anyhow::{Context, Result, bail};
-use bsp_agents::sac::SacRunConfig;
+use bsp_agents::AnyConfig;
 use bsp_pipeline::pretrain::{Algo, PretrainConfig};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -374,10 +374,10 @@ impl ExperimentSpec {
                 "variants: {n} twice"
             );
             match (v.command.as_str(), v.algo.as_str()) {
-                ("train" | "finetune", "sac" | "ddpg") => {}
+                ("train", "ppo" | "sac" | "ddpg" | "tdmpc2") | ("finetune", "sac" | "ddpg") => {}
                 (c, a) => bail!(
-                    "variants {n}: command {c:?} with algo {a:?}; commands: train, finetune; algos: sac, ddpg \
-                     (PPO experiments are not spec files yet)"
+                    "variants {n}: command {c:?} with algo {a:?}; `train` takes ppo, sac, ddpg and tdmpc2, \
+                     `finetune` sac and ddpg (PPO fine-tuning is not a spec variant yet)"
                 ),
             }
             anyhow::ensure!(
@@ -513,7 +513,7 @@ struct PreRun {
 pub(crate) struct Planned {
     pre: Option<PreRun>,
     pub dir: PathBuf,
-    pub want: SacRunConfig,
+    pub want: AnyConfig,
     pub args: Vec<String>,
 }
 
@@ -588,7 +588,7 @@ pub(crate) fn plan(
                 .with_context(|| format!("task {task} has no {} preset", v.algo))?;
             let mut all = vec![format!("env.task={task:?}")];
             all.extend(sets.iter().cloned());
-            let want = SacRunConfig::parse(preset, &all)?;
+            let want = AnyConfig::parse(&v.algo, preset, &all)?;
             let a = bsp_args(&["train", "--algo", &v.algo, "--task", task], &dir, sets);
             (want, a)
         }
@@ -597,10 +597,10 @@ pub(crate) fn plan(
                 Some(p) => init.replace(PRETRAIN_DIR, p),
                 None => init.clone(),
             };
-            let want = match v.algo.as_str() {
+            let want = AnyConfig::Sac(match v.algo.as_str() {
                 "sac" => bsp_pipeline::finetune::sac_config(task, &init, None, &sets)?,
                 _ => bsp_pipeline::finetune::ddpg_config(task, &init, None, &sets)?,
-            };
+            });
             (want, finetune_args(&v.algo, task, &init, &dir, sets))
         }
     };
@@ -695,7 +695,7 @@ pub(super) fn carried(
 ) -> bool {
     let (csv, ft, pt) = committed(spec, args, task, variant, seed);
     complete(&csv, steps)
-        && recorded_sac_is(&ft, &p.want)
+        && recorded_any_is(&ft, &p.want)
         && p.pre
             .as_ref()
             .is_none_or(|pre| recorded_pretrain_is(&pt, &pre.want))
@@ -781,7 +781,7 @@ pub fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
                             pre.rounds,
                         )?);
                     }
-                    phase2.extend(sac_job(&p.dir, &p.want, label, p.args.clone(), steps)?);
+                    phase2.extend(any_job(&p.dir, &p.want, label, p.args.clone(), steps)?);
                 }
             }
         }

@@ -153,8 +153,8 @@ fn bad_specs_are_named() {
     bad("pretrain = \"c\"", "", "needs `pretrain`");
     bad(
         "algo = \"sac\"",
-        "algo = \"ppo\"",
-        "PPO experiments are not spec files yet",
+        "algo = \"a2c\"",
+        "`train` takes ppo, sac, ddpg and tdmpc2",
     );
     bad("command = \"train\"", "command = \"finetune\"", "`init`");
     bad("walker-run", "walker-fly", "tasks:");
