@@ -96,6 +96,14 @@ fn push_layer(
     }
 }
 
+/// `d_in, hidden.., d_out`.
+fn widths(d_in: usize, hidden: &[usize], d_out: usize) -> Vec<usize> {
+    std::iter::once(d_in)
+        .chain(hidden.iter().copied())
+        .chain(std::iter::once(d_out))
+        .collect()
+}
+
 /// [`push_layer`] with PyTorch's default `nn.Linear` initialisation: weights and biases uniform in
 /// +-1/sqrt(fan_in).
 fn torch_layer(
@@ -119,12 +127,8 @@ impl Net {
         layer_norm: bool,
         rng: &mut RandomState,
     ) -> Self {
-        let dims: Vec<usize> = std::iter::once(d_in)
-            .chain(hidden.iter().copied())
-            .chain(std::iter::once(d_out))
-            .collect();
-        let mut params = Vec::new();
-        let mut layers = Vec::new();
+        let dims = widths(d_in, hidden, d_out);
+        let (mut params, mut layers) = (Vec::new(), Vec::new());
         for k in 0..dims.len() - 1 {
             let (i, o) = (dims[k], dims[k + 1]);
             let ln = layer_norm && k + 2 < dims.len();
@@ -154,12 +158,8 @@ impl Net {
         zero_out: bool,
         rng: &mut RandomState,
     ) -> Self {
-        let dims: Vec<usize> = std::iter::once(d_in)
-            .chain(hidden.iter().copied())
-            .chain(std::iter::once(d_out))
-            .collect();
-        let mut params = Vec::new();
-        let mut layers = Vec::new();
+        let dims = widths(d_in, hidden, d_out);
+        let (mut params, mut layers) = (Vec::new(), Vec::new());
         let last = dims.len() - 2;
         for k in 0..=last {
             let (i, o) = (dims[k], dims[k + 1]);
