@@ -781,36 +781,29 @@ fn collect_only_refuses_where_it_would_start_runs() {
     let tmp = std::env::temp_dir().join(format!("bsp-collect-only-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     let (runs, results) = (tmp.join("runs"), tmp.join("results"));
-    let out = bsp(&[
-        "experiment",
-        "pretrain-explorers",
-        "--collect-only",
-        "--runs",
-        runs.to_str().unwrap(),
-        "--results",
-        results.to_str().unwrap(),
-    ]);
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    // The experiment's collect with `head` in front: it fails, and its stderr.
+    let refused = |head: &[&str]| -> String {
+        let mut a = vec!["experiment"];
+        a.extend(head);
+        a.extend([
+            "--collect-only",
+            "--runs",
+            runs.to_str().unwrap(),
+            "--results",
+            results.to_str().unwrap(),
+        ]);
+        let out = bsp(&a);
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).to_string()
+    };
+    let err = refused(&["pretrain-explorers"]);
     assert!(
         err.contains("seed 0: no finished run directory") && err.contains("no committed seed"),
         "{err}"
     );
     assert!(!results.join("pretrain-explorers").exists());
     // ppo-walker-stand collects from its run directories or its committed seeds; with neither it says so.
-    let out = bsp(&[
-        "experiment",
-        "ppo-walker-stand",
-        "--seeds",
-        "2",
-        "--collect-only",
-        "--runs",
-        runs.to_str().unwrap(),
-        "--results",
-        results.to_str().unwrap(),
-    ]);
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = refused(&["ppo-walker-stand", "--seeds", "2"]);
     assert!(
         err.contains("seed 0: no run directory") && err.contains("no committed seed"),
         "{err}"
