@@ -1,8 +1,10 @@
 //! `bsp experiment ppo-walker-stand`: PPO with the MLP actor on walker-stand, 5 seeds x 1M steps. Each seed is a
 //! `bsp train` run of its own (`runs/experiments/ppo-walker-stand/seedS`); a seed whose run directory is gone is
 //! carried from the committed results when their `config-seed0.toml` is this invocation's configuration.
-use crate::experiment::{Evals, ExperimentArgs, bsp_args, last_step, read_evals, read_result_csv};
-use crate::jobs::{Job, run_jobs};
+use crate::experiment::{
+    Evals, ExperimentArgs, any_job, bsp_args, last_step, read_evals, read_result_csv,
+};
+use crate::jobs::run_jobs;
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
@@ -52,17 +54,8 @@ pub(crate) fn run(args: &ExperimentArgs) -> Result<()> {
         }
         let dir = runs.join(format!("seed{seed}"));
         let (want, fresh) = ppo_seed(&s, preset, args, seed, steps, &dir)?;
-        let Some(a) = crate::jobs::run_args(&dir, &want, &format!("seed {seed}"), fresh)? else {
-            continue;
-        };
-        jobs.push(Job {
-            program: None,
-            label: format!("seed {seed}"),
-            dir: dir.clone(),
-            log: runs.join(format!("seed{seed}.log")),
-            args: a,
-            total: steps as u64,
-        });
+        let want = bsp_agents::AnyConfig::Ppo(want);
+        jobs.extend(any_job(&dir, &want, format!("seed {seed}"), fresh, steps)?);
     }
     run_jobs(s.name, "steps", jobs, args.jobs, |d| last_step(d) as u64)?;
     aggregate(&s, &runs, args, seeds, steps)

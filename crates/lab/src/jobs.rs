@@ -19,23 +19,8 @@ pub struct Job {
 /// The arguments that (continue to) make the `bsp train` / `bsp finetune` run in `dir` from `fresh` (this
 /// experiment's arguments for it, `fresh[0]` the command), or None when a finished run with configuration `want`
 /// is there. A run of another configuration is refused; an unfinished one resumes from its checkpoint (or, without
-/// one, `fresh` starts it again in place); a directory that bsp did not make is refused, never deleted.
-pub fn run_args(
-    dir: &Path,
-    want: &bsp_agents::RunConfig,
-    label: &str,
-    fresh: Vec<String>,
-) -> Result<Option<Vec<String>>> {
-    run_args_of(
-        dir,
-        want,
-        |t| bsp_agents::RunConfig::parse(t, &[]),
-        label,
-        fresh,
-    )
-}
-
-/// [`run_args`] for a configuration type read by `parse` (a PPO or a SAC run's).
+/// one, `fresh` starts it again in place); a directory that bsp did not make is refused, never deleted. `parse`
+/// reads a recorded configuration of `want`'s type.
 pub fn run_args_of<T: PartialEq, E: std::fmt::Display>(
     dir: &Path,
     want: &T,

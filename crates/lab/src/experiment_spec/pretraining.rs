@@ -1,7 +1,8 @@
 //! Stage 1's tables in a spec experiment's README (`report.pretraining`): `held-out`, the final round's held-out
 //! next-state error per pretraining run (`pretraining.csv`); `yardsticks`, spec 6.3's six last-round measures
-//! per variant (`pretrain.csv`); or `stability`, whether each seed's two stages ran stably (`pretrain.csv`). A run's values come from its run directory, else from the rows an earlier sitting
-//! committed for a pretraining of this configuration, else (yardsticks) from pretrain-explorers' committed CSVs.
+//! per variant (`pretrain.csv`); or `stability`, whether each seed's two stages ran stably (`pretrain.csv`). A run's
+//! values come from its run directory, else from the rows an earlier sitting committed for a pretraining of this
+//! configuration, else (yardsticks) from pretrain-explorers' committed CSVs.
 use super::{ExperimentSpec, carried, committed, plan};
 use crate::experiment::{ExperimentArgs, csv_rows, portable_pretrain, recorded_pretrain_is};
 use crate::results::Entry;
