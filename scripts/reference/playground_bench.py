@@ -26,17 +26,8 @@ import jax  # noqa: E402
 import jax.numpy as jp  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco_playground import registry, wrapper  # noqa: E402
+from playground_tasks import TASKS  # noqa: E402
 
-# bsp's task name -> Playground's registry name (as scripts/reference/playground_reference.py).
-TASKS = {
-    "playground-walker-stand": "WalkerStand",
-    "playground-walker-walk": "WalkerWalk",
-    "playground-walker-run": "WalkerRun",
-    "playground-humanoid-stand": "HumanoidStand",
-    "playground-humanoid-walk": "HumanoidWalk",
-    "playground-humanoid-run": "HumanoidRun",
-    "playground-cheetah-run": "CheetahRun",
-}
 
 
 def cmd_serve(task, batch, steps, block, seed):

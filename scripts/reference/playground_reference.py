@@ -38,17 +38,8 @@ import jax.numpy as jp  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 from mujoco_playground import registry  # noqa: E402
+from playground_tasks import TASKS  # noqa: E402
 
-# bsp's task name -> Playground's registry name.
-TASKS = {
-    "playground-walker-stand": "WalkerStand",
-    "playground-walker-walk": "WalkerWalk",
-    "playground-walker-run": "WalkerRun",
-    "playground-humanoid-stand": "HumanoidStand",
-    "playground-humanoid-walk": "HumanoidWalk",
-    "playground-humanoid-run": "HumanoidRun",
-    "playground-cheetah-run": "CheetahRun",
-}
 # One task per body for the resets (every task of a body resets the same way).
 RESET_TASKS = {"walker": "playground-walker-run", "humanoid": "playground-humanoid-run",
                "cheetah": "playground-cheetah-run"}

@@ -3,26 +3,13 @@ logged iterations, the critic loss and Q at the chosen step beside the baseline'
 real replay from the newest step checkpoint, and clear errors on a run without a body model or without the step.
 Standard library only; run with `python3 -m unittest discover -s scripts/tests`."""
 import json
-import struct
-import subprocess
-import sys
 import tempfile
 import unittest
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "scripts" / "body_model_stats.py"
+from fixtures import safetensors, script
 
-
-def safetensors(tensors):
-    """A safetensors file holding F32 tensors {name: (shape, [values])}."""
-    header, blob = {}, b""
-    for name, (shape, values) in tensors.items():
-        raw = struct.pack(f"<{len(values)}f", *values)
-        header[name] = {"dtype": "F32", "shape": shape, "data_offsets": [len(blob), len(blob) + len(raw)]}
-        blob += raw
-    text = json.dumps(header).encode()
-    return struct.pack("<Q", len(text)) + text + blob
+run = script("body_model_stats.py")
 
 
 def run_dir(root, name, rows, pool=None):
@@ -53,10 +40,6 @@ def run_dir(root, name, rows, pool=None):
                 )
             )
     return str(d)
-
-
-def run(*args):
-    return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True)
 
 
 class BodyModelStats(unittest.TestCase):

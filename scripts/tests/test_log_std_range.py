@@ -2,26 +2,18 @@
 metrics.jsonl, each dimension's log-std from the latest checkpoint's agent.safetensors, and a clear error on a run
 directory without metrics. Standard library only; run with `python3 -m unittest discover -s scripts/tests`."""
 import json
-import struct
-import subprocess
-import sys
 import tempfile
 import unittest
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "scripts" / "log_std_range.py"
+from fixtures import safetensors, script
+
+run = script("log_std_range.py")
 
 
-def safetensors(tensors):
-    """A safetensors file holding F32 tensors {name: [values]}, one dimension each."""
-    header, blob = {}, b""
-    for name, values in tensors.items():
-        raw = struct.pack(f"<{len(values)}f", *values)
-        header[name] = {"dtype": "F32", "shape": [len(values)], "data_offsets": [len(blob), len(blob) + len(raw)]}
-        blob += raw
-    text = json.dumps(header).encode()
-    return struct.pack("<Q", len(text)) + text + blob
+def vectors(tensors):
+    """safetensors of one-dimensional F32 tensors {name: [values]}."""
+    return safetensors({name: ([len(v)], v) for name, v in tensors.items()})
 
 
 def run_dir(root, name, means, final=None):
@@ -35,15 +27,11 @@ def run_dir(root, name, means, final=None):
         (ck / "round-00001").mkdir()
         (ck / "latest").write_text("round-00002")
         # An older round with values outside every range: only the latest is read.
-        (ck / "round-00001" / "agent.safetensors").write_bytes(safetensors({"log_std": [9.0] * len(final)}))
+        (ck / "round-00001" / "agent.safetensors").write_bytes(vectors({"log_std": [9.0] * len(final)}))
         (ck / "round-00002" / "agent.safetensors").write_bytes(
-            safetensors({"actor.bias": [7.0, -7.0], "log_std": final})
+            vectors({"actor.bias": [7.0, -7.0], "log_std": final})
         )
     return str(d)
-
-
-def run(*args):
-    return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True)
 
 
 class LogStdRange(unittest.TestCase):

@@ -68,6 +68,15 @@ impl Mlp {
         }
         h
     }
+
+    /// Every layer's weight (`[in, out]` row-major) then bias, in layer order: the parameters as one vector.
+    pub fn flat(&self) -> Vec<f32> {
+        HostNet::of(self)
+            .layers
+            .iter()
+            .flat_map(|l| l.w.iter().chain(&l.b).copied())
+            .collect()
+    }
 }
 
 /// An [`Mlp`]'s weights copied to the host, for rollouts: at the batch sizes of acting (one row per env) a plain

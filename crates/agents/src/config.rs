@@ -382,17 +382,9 @@ impl Default for EvalConfig {
     }
 }
 
+crate::config::run_config_file!(RunConfig);
+
 impl RunConfig {
-    /// Parses TOML text, applies `key=value` overrides (values parsed as TOML, else taken as strings; `none`
-    /// unsets an optional key) and validates the result.
-    pub fn parse(text: &str, sets: &[String]) -> Result<Self, AgentError> {
-        parse_run(text, sets, Self::validate)
-    }
-
-    pub fn to_toml(&self) -> String {
-        run_toml(self)
-    }
-
     /// The biggest buffers this configuration allocates (bytes), for [`bsp_core::memory::check_fits`]: the
     /// rollout, and with the DPT actor the rollout's history windows and the attention scores of a training
     /// minibatch (every layer's kept for the backward pass) and of a rollout step.
@@ -439,17 +431,16 @@ impl RunConfig {
         self.env.validate()?;
         self.check_memory()?;
         let p = &self.ppo;
-        let counts = [
-            ("total_steps", self.total_steps),
-            ("ppo.n_envs", p.n_envs),
-            ("ppo.n_steps", p.n_steps),
-            ("ppo.epochs", p.epochs),
-            ("ppo.minibatch_size", p.minibatch_size),
-            ("ppo.threads", p.threads),
+        require_counts(&[("total_steps", self.total_steps)])?;
+        require_counts(&keyed!(
+            p,
+            "ppo",
+            [n_envs, n_steps, epochs, minibatch_size, threads]
+        ))?;
+        require_counts(&[
             ("eval.episodes", self.eval.episodes),
             ("actor.history", self.actor.history),
-        ];
-        require_counts(&counts)?;
+        ])?;
         if p.minibatch_size > p.n_envs * p.n_steps {
             return Err(AgentError::Config(format!(
                 "ppo.minibatch_size ({}) exceeds the rollout (n_envs x n_steps = {})",
@@ -457,20 +448,20 @@ impl RunConfig {
                 p.n_envs * p.n_steps
             )));
         }
-        require_unit(&[("ppo.gamma", p.gamma), ("ppo.gae_lambda", p.gae_lambda)])?;
-        require_positive(&[
-            ("ppo.lr", p.lr),
-            ("ppo.clip_range", p.clip_range),
-            ("ppo.max_grad_norm", p.max_grad_norm),
-            ("ppo.adam_eps", p.adam_eps),
-            ("ppo.obs_clip", p.obs_clip),
-            ("ppo.reward_clip", p.reward_clip),
-        ])?;
-        require_nonnegative(&[
-            ("ppo.vf_coef", p.vf_coef),
-            ("ppo.ent_coef", p.ent_coef),
-            ("ppo.smooth_coef", p.smooth_coef),
-        ])?;
+        require_unit(&keyed!(p, "ppo", [gamma, gae_lambda]))?;
+        require_positive(&keyed!(
+            p,
+            "ppo",
+            [
+                lr,
+                clip_range,
+                max_grad_norm,
+                adam_eps,
+                obs_clip,
+                reward_clip
+            ]
+        ))?;
+        require_nonnegative(&keyed!(p, "ppo", [vf_coef, ent_coef, smooth_coef]))?;
         for (k, v) in [
             ("ppo.clip_range_vf", p.clip_range_vf),
             ("ppo.target_kl", p.target_kl),
@@ -554,6 +545,34 @@ impl RunConfig {
             .map_err(|e| AgentError::Config(e.to_string().replace("model.", "actor.dpt.")))
     }
 }
+
+/// `[("prefix.field", value.field), ...]`: the named fields of `value` beside their configuration keys, for the
+/// `require_*` checks.
+macro_rules! keyed {
+    ($v:expr, $prefix:literal, [$($f:ident),* $(,)?]) => {
+        [$((concat!($prefix, ".", stringify!($f)), $v.$f)),*]
+    };
+}
+pub(crate) use keyed;
+
+/// A run configuration type's `parse` (TOML text with `key=value` overrides, values parsed as TOML, else taken as
+/// strings, `none` unsetting an optional key; then its `validate`) and `to_toml` (the TOML a run directory records).
+macro_rules! run_config_file {
+    ($cfg:ty) => {
+        impl $cfg {
+            /// Parses TOML text, applies `key=value` overrides (values parsed as TOML, else taken as strings;
+            /// `none` unsets an optional key) and validates the result.
+            pub fn parse(text: &str, sets: &[String]) -> Result<Self, AgentError> {
+                crate::config::parse_run(text, sets, Self::validate)
+            }
+
+            pub fn to_toml(&self) -> String {
+                crate::config::run_toml(self)
+            }
+        }
+    };
+}
+pub(crate) use run_config_file;
 
 /// A run configuration (PPO's, SAC's and DDPG's, TD-MPC2's) from TOML text with `key=value` overrides: parsed,
 /// required keys not unset, `validate`d.

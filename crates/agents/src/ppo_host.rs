@@ -520,27 +520,14 @@ mod tests {
     fn host_loss_and_gradients_match_the_tensor_engine() {
         let device = Device::flex().autodiff();
         let (ds, da, m) = (7, 3, 37);
+        let soft = Some(LogStdBounds {
+            min: -5.0,
+            max: 2.0,
+            clip: Clip::Soft,
+        });
         for (relu, clip_vf, bounds, threads) in [
-            (
-                true,
-                None,
-                Some(LogStdBounds {
-                    min: -5.0,
-                    max: 2.0,
-                    clip: Clip::Soft,
-                }),
-                1,
-            ),
-            (
-                true,
-                None,
-                Some(LogStdBounds {
-                    min: -5.0,
-                    max: 2.0,
-                    clip: Clip::Soft,
-                }),
-                2,
-            ),
+            (true, None, soft, 1),
+            (true, None, soft, 2),
             (false, Some(0.1f64), None, 2),
             // The hard clamp with the raw log-std -0.4 inside, 0.3 above and -1.2 below [-1, 0].
             (

@@ -27,6 +27,11 @@ const PRESETS: &[(&str, &str, &str)] = &[
     ),
     (
         "sac",
+        "humanoid-stand",
+        include_str!("../../../configs/sac/humanoid-stand.toml"),
+    ),
+    (
+        "sac",
         "walker-run",
         include_str!("../../../configs/sac/walker-run.toml"),
     ),

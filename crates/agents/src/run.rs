@@ -117,23 +117,39 @@ pub trait Agent {
     fn divergence_hint(&self) -> &'static str;
 }
 
+/// The mean of `f` over `xs`, summed in order (0 for none): an iteration's mean of its updates' measures.
+pub(crate) fn mean_by<T>(xs: &[T], f: impl Fn(&T) -> f64) -> f64 {
+    if xs.is_empty() {
+        0.0
+    } else {
+        xs.iter().map(f).sum::<f64>() / xs.len() as f64
+    }
+}
+
+/// [`Agent`]'s counters, read from the agent's `steps`, the named update counter and its configuration.
+macro_rules! agent_counters {
+    ($updates:ident) => {
+        fn steps(&self) -> usize {
+            self.steps
+        }
+        fn updates(&self) -> usize {
+            self.$updates
+        }
+        fn total_steps(&self) -> usize {
+            self.cfg.total_steps
+        }
+        fn eval_every(&self) -> usize {
+            self.cfg.eval.every
+        }
+        fn eval_episodes(&self) -> usize {
+            self.cfg.eval.episodes
+        }
+    };
+}
+
 impl Agent for Ppo {
     type Stats = UpdateStats;
-    fn steps(&self) -> usize {
-        self.steps
-    }
-    fn updates(&self) -> usize {
-        self.updates
-    }
-    fn total_steps(&self) -> usize {
-        self.cfg.total_steps
-    }
-    fn eval_every(&self) -> usize {
-        self.cfg.eval.every
-    }
-    fn eval_episodes(&self) -> usize {
-        self.cfg.eval.episodes
-    }
+    agent_counters!(updates);
     fn iterate(&mut self) -> Result<UpdateStats, AgentError> {
         Ppo::iterate(self)
     }
@@ -167,21 +183,7 @@ macro_rules! off_policy_agent {
     ($agent:ty, $stats:ty, $hint:literal) => {
         impl Agent for $agent {
             type Stats = $stats;
-            fn steps(&self) -> usize {
-                self.steps
-            }
-            fn updates(&self) -> usize {
-                self.gradient_steps
-            }
-            fn total_steps(&self) -> usize {
-                self.cfg.total_steps
-            }
-            fn eval_every(&self) -> usize {
-                self.cfg.eval.every
-            }
-            fn eval_episodes(&self) -> usize {
-                self.cfg.eval.episodes
-            }
+            agent_counters!(gradient_steps);
             fn iterate(&mut self) -> Result<$stats, AgentError> {
                 <$agent>::iterate(self)
             }

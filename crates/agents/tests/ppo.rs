@@ -271,24 +271,7 @@ fn host_adam_clips_the_global_norm_and_takes_torch_steps() {
         let loss = m.forward(x.clone()).powi_scalar(2).sum() * 100.0;
         GradientsParams::from_grads(loss.backward(), m)
     };
-    let flat = |m: &Mlp| -> Vec<f32> {
-        m.layers
-            .iter()
-            .flat_map(|l| {
-                let mut w = l.weight.val().into_data().try_into_vec::<f32>().unwrap();
-                w.extend(
-                    l.bias
-                        .as_ref()
-                        .unwrap()
-                        .val()
-                        .into_data()
-                        .try_into_vec::<f32>()
-                        .unwrap(),
-                );
-                w
-            })
-            .collect()
-    };
+    let flat = Mlp::flat;
     // The norm is computed over all tensors together, before clipping.
     let mut g = grads_of(&m);
     let mut manual = 0.0f64;

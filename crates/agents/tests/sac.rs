@@ -2,7 +2,7 @@
 //! against their definitions, seeded replay sampling, a small problem learnt quickly, same seed same run.
 #[allow(dead_code)]
 mod common;
-use bsp_agents::sac::{Sac, SacRunConfig, squash};
+use bsp_agents::sac::{Batch, Sac, SacRunConfig, squash};
 use bsp_core::RandomState;
 use common::*;
 
@@ -199,6 +199,31 @@ fn the_hard_clamp_passes_no_log_std_gradient_outside_its_bounds() {
     }
 }
 
+/// The small problems' batch: 64 random terminal transitions rewarded `-sum (a - 0.3)^2`.
+fn one_step_batch(ds: usize, da: usize, rng: &mut RandomState) -> Batch {
+    let mut b = random_batch(64, ds, da, rng, 1.0);
+    for i in 0..64 {
+        b.rewards[i] = -b.actions[i * da..(i + 1) * da]
+            .iter()
+            .map(|a| (a - 0.3) * (a - 0.3))
+            .sum::<f32>();
+    }
+    b
+}
+
+/// SAC or DDPG (`make`'s configuration) with 64 x 64 networks, the actor at rate `actor_lr` and the critics at
+/// 1e-3: the small problems' agent.
+fn small_agent(make: fn(&[&str]) -> SacRunConfig, actor_lr: &str) -> Sac {
+    let lr = format!("sac.actor_lr={actor_lr}");
+    let sets = [
+        "actor.mlp.hidden=[64, 64]",
+        "critic.hidden=[64, 64]",
+        &lr,
+        "sac.critic_lr=1e-3",
+    ];
+    Sac::new(make(&sets), None).unwrap()
+}
+
 fn ddpg_config(extra: &[&str]) -> SacRunConfig {
     let mut sets = vec!["algo=\"ddpg\""];
     sets.extend_from_slice(extra);
@@ -250,16 +275,7 @@ fn the_ddpg_actor_gradient_matches_finite_differences() {
 /// gradient vanishes), spec 5.2's failure in miniature.
 #[test]
 fn a_ddpg_step_moves_the_targets_by_tau_and_learns_a_small_problem() {
-    let mut sac = Sac::new(
-        ddpg_config(&[
-            "actor.mlp.hidden=[64, 64]",
-            "critic.hidden=[64, 64]",
-            "sac.actor_lr=1e-4",
-            "sac.critic_lr=1e-3",
-        ]),
-        None,
-    )
-    .unwrap();
+    let mut sac = small_agent(ddpg_config, "1e-4");
     let (ds, da) = (sac.obs_dim(), sac.act_dim());
     let mut rng = RandomState::new(9);
     let target0 = sac.actor_target.clone().unwrap();
@@ -272,13 +288,7 @@ fn a_ddpg_step_moves_the_targets_by_tau_and_learns_a_small_problem() {
         assert!((t.params[i] - want).abs() < 1e-6, "parameter {i}");
     }
     for _ in 0..1000 {
-        let mut b = random_batch(64, ds, da, &mut rng, 1.0);
-        for i in 0..64 {
-            b.rewards[i] = -b.actions[i * da..(i + 1) * da]
-                .iter()
-                .map(|a| (a - 0.3) * (a - 0.3))
-                .sum::<f32>();
-        }
+        let b = one_step_batch(ds, da, &mut rng);
         sac.update_ddpg(&b).unwrap();
     }
     let obs: Vec<f32> = (0..8 * ds).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
@@ -322,26 +332,11 @@ fn replay_sampling_is_seeded() {
 /// deterministic action must reach 0.3 within a few hundred gradient steps.
 #[test]
 fn sac_learns_a_small_problem_quickly() {
-    let mut sac = Sac::new(
-        config(&[
-            "actor.mlp.hidden=[64, 64]",
-            "critic.hidden=[64, 64]",
-            "sac.actor_lr=1e-3",
-            "sac.critic_lr=1e-3",
-        ]),
-        None,
-    )
-    .unwrap();
+    let mut sac = small_agent(config, "1e-3");
     let (ds, da) = (sac.obs_dim(), sac.act_dim());
     let mut rng = RandomState::new(9);
     for _ in 0..600 {
-        let mut b = random_batch(64, ds, da, &mut rng, 1.0);
-        for i in 0..64 {
-            b.rewards[i] = -b.actions[i * da..(i + 1) * da]
-                .iter()
-                .map(|a| (a - 0.3) * (a - 0.3))
-                .sum::<f32>();
-        }
+        let b = one_step_batch(ds, da, &mut rng);
         let eps = normals(64 * da, &mut rng);
         let eps2 = normals(64 * da, &mut rng);
         sac.update_on(&b, &eps, &eps2).unwrap();

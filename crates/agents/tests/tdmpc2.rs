@@ -10,20 +10,11 @@ fn config(extra: &[&str]) -> TdRunConfig {
     let mut sets: Vec<String> = [
         "total_steps=1200",
         "tdmpc2.seed_steps=200",
-        "tdmpc2.enc_dim=32",
-        "tdmpc2.mlp_dim=32",
-        "tdmpc2.latent_dim=16",
         "tdmpc2.num_q=3",
-        "tdmpc2.batch_size=16",
-        "tdmpc2.num_samples=32",
-        "tdmpc2.num_elites=8",
-        "tdmpc2.num_pi_trajs=4",
-        "tdmpc2.iterations=2",
-        "tdmpc2.log_every=100",
-        "eval.episodes=1",
-        "eval.every=600",
     ]
     .iter()
+    .chain(&bsp_agents::tdmpc2::TINY)
+    .chain(&["tdmpc2.log_every=100", "eval.episodes=1", "eval.every=600"])
     .map(|s| s.to_string())
     .collect();
     sets.extend(extra.iter().map(|s| s.to_string()));

@@ -2,7 +2,7 @@
 use anyhow::Result;
 use bsp_nn::TrainConfig;
 use bsp_nn::run::Event;
-use clap::Subcommand;
+use clap::{Args, Subcommand};
 use std::path::PathBuf;
 
 #[derive(Subcommand)]
@@ -71,14 +71,8 @@ pub enum DptCommand {
         /// Steps of the open-loop prediction.
         #[arg(long, default_value_t = 10)]
         k: usize,
-        /// Seed of the windows drawn.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
-        /// Print the report as JSON.
-        #[arg(long)]
-        json: bool,
+        #[command(flatten)]
+        read: ReadFlags,
     },
     /// Linear probes (closed-form ridge, held-out episodes) from each DPT output a stage-2 agent could read, and
     /// from the normalised observation, to the next-state change, every task of the body's reward and (with
@@ -103,15 +97,23 @@ pub enum DptCommand {
         returns: bool,
         #[arg(long, default_value_t = 0.99)]
         gamma: f64,
-        /// Seed of the episode split.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
-        /// Print the scores as JSON.
-        #[arg(long)]
-        json: bool,
+        #[command(flatten)]
+        read: ReadFlags,
     },
+}
+
+/// What `dpt eval` and `dpt linear-probe` share.
+#[derive(Args)]
+pub struct ReadFlags {
+    /// Seed of what is drawn: `eval`'s windows, `linear-probe`'s episode split.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Host engine worker threads.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Print the result (`eval`'s report, `linear-probe`'s scores) as JSON.
+    #[arg(long)]
+    json: bool,
 }
 
 pub fn run(cmd: DptCommand) -> Result<()> {
@@ -122,9 +124,11 @@ pub fn run(cmd: DptCommand) -> Result<()> {
         horizon,
         returns,
         gamma,
-        seed,
-        threads,
-        json,
+        read: ReadFlags {
+            seed,
+            threads,
+            json,
+        },
     } = cmd
     {
         use bsp_pipeline::linear_probe::{Backbone, probes, table};
@@ -161,9 +165,11 @@ pub fn run(cmd: DptCommand) -> Result<()> {
         data,
         windows,
         k,
-        seed,
-        threads,
-        json,
+        read: ReadFlags {
+            seed,
+            threads,
+            json,
+        },
     } = cmd
     {
         let r = bsp_nn::heldout::evaluate_checkpoint(&model, &data, windows, k, seed, threads)?;

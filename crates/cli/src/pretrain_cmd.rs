@@ -21,15 +21,8 @@ pub struct PretrainArgs {
     /// The explorer (default ppo).
     #[arg(long, value_enum)]
     pub algo: Option<Algo>,
-    /// A TOML configuration file (replaces the preset).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Overrides, e.g. --set rounds=5 --set seed=3 (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub sets: Vec<String>,
-    /// A preset `bsp probe --out` wrote: its [pretrain] settings, applied before --set.
-    #[arg(long, value_name = "FILE")]
-    pub auto_config: Option<PathBuf>,
+    #[command(flatten)]
+    pub cfg: crate::train_cmd::ConfigFlags,
     /// Run directory; default runs/pretrain-<body>-<algo>-seed<seed>.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -56,14 +49,14 @@ pub fn run(args: PretrainArgs) -> Result<()> {
         Some(dir) => (None, dir.clone(), true),
         None => {
             let sets = bsp_pipeline::autoconfig::with_auto_config(
-                args.auto_config.as_deref(),
+                args.cfg.auto_config.as_deref(),
                 "pretrain",
-                &args.sets,
+                &args.cfg.sets,
             )?;
             let cfg = resolve(
                 args.body.as_deref().unwrap_or("walker"),
                 args.algo.unwrap_or(Algo::Ppo).into(),
-                args.config.as_deref(),
+                args.cfg.config.as_deref(),
                 &sets,
             )?;
             let out = args.out.clone().unwrap_or_else(|| {

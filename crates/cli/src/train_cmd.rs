@@ -27,20 +27,29 @@ pub struct TrainArgs {
     /// configs/sac/<task>.toml, configs/tdmpc2/<task>.toml) is the base configuration unless --config is given.
     #[arg(long)]
     pub task: Option<String>,
-    /// A TOML configuration file (replaces the preset).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Overrides, e.g. --set ppo.lr=1e-4 --set seed=3 (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub sets: Vec<String>,
-    /// A preset `bsp probe --out` wrote: its [train-ppo] or [train-sac] settings, applied before --set.
-    #[arg(long, value_name = "FILE")]
-    pub auto_config: Option<PathBuf>,
+    #[command(flatten)]
+    pub cfg: ConfigFlags,
     /// Run directory; default runs/<algo>-<task>-seed<seed>.
     #[arg(long)]
     pub out: Option<PathBuf>,
     #[command(flatten)]
     pub run: RunFlags,
+}
+
+/// Where a run's configuration comes from, shared by `bsp pretrain`, `bsp train` and `bsp finetune`: the preset
+/// (or --config), then an auto-config preset, then --set.
+#[derive(Args)]
+pub struct ConfigFlags {
+    /// A TOML configuration file (replaces the preset).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Overrides of the configuration's keys, e.g. --set seed=3 --set ppo.lr=1e-4 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// A preset `bsp probe --out` wrote: its section for this command ([pretrain], [train-ppo] or [train-sac]),
+    /// applied before --set.
+    #[arg(long, value_name = "FILE")]
+    pub auto_config: Option<PathBuf>,
 }
 
 /// What `bsp train` and `bsp finetune` share: resuming, checkpointing, logging.
@@ -79,9 +88,21 @@ impl RunFlags {
     }
 }
 
-/// The recorded configuration of the run in `dir`, for `--resume` (refusing the options that would change it).
-fn resumed_config(dir: &std::path::Path, given: &[(&str, bool)]) -> Result<Cfg> {
-    if let Some((flag, _)) = given.iter().find(|(_, set)| *set) {
+/// The recorded configuration of the run in `dir`, for `--resume` (refusing the options that would change it: the
+/// configuration's flags, --out and the command's `more`).
+fn resumed_config(
+    dir: &std::path::Path,
+    cfg: &ConfigFlags,
+    out: &Option<PathBuf>,
+    more: &[(&str, bool)],
+) -> Result<Cfg> {
+    let given = [
+        ("--config", cfg.config.is_some()),
+        ("--set", !cfg.sets.is_empty()),
+        ("--auto-config", cfg.auto_config.is_some()),
+        ("--out", out.is_some()),
+    ];
+    if let Some((flag, _)) = more.iter().chain(&given).find(|(_, set)| *set) {
         anyhow::bail!(
             "--resume continues a run with its own config.toml; {flag} cannot be given beside it"
         );
@@ -102,24 +123,20 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if let Some(dir) = &args.run.resume {
         let cfg = resumed_config(
             dir,
-            &[
-                ("--task", args.task.is_some()),
-                ("--config", args.config.is_some()),
-                ("--set", !args.sets.is_empty()),
-                ("--auto-config", args.auto_config.is_some()),
-                ("--out", args.out.is_some()),
-            ],
+            &args.cfg,
+            &args.out,
+            &[("--task", args.task.is_some())],
         )?;
         let label = cfg.algo();
         return train_into(cfg, dir, &opts, args.run.log(), label);
     }
-    bsp_pipeline::finetune::refuse_flag_keys(&args.sets, &[("env.task", "--task")])?;
-    let task = task_or_config(args.task.as_deref(), args.config.as_deref())?;
+    bsp_pipeline::finetune::refuse_flag_keys(&args.cfg.sets, &[("env.task", "--task")])?;
+    let task = task_or_config(args.task.as_deref(), args.cfg.config.as_deref())?;
     let mut sets = vec![format!("env.task={task:?}")];
     sets.extend(auto_config_sets(
-        args.auto_config.as_deref(),
+        args.cfg.auto_config.as_deref(),
         args.algo,
-        &args.sets,
+        &args.cfg.sets,
     )?);
     let label = match args.algo {
         Algo::Ppo => "ppo",
@@ -128,7 +145,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         Algo::Tdmpc2 => "tdmpc2",
     };
     let preset_of = |t: &str| bsp_agents::presets::preset(label, t);
-    let text = bsp_pipeline::config_text(args.config.as_deref(), preset_of(&task), || {
+    let text = bsp_pipeline::config_text(args.cfg.config.as_deref(), preset_of(&task), || {
         format!(
             "no {label} preset for task {task:?} (presets: {}); pass --config FILE",
             bsp_pipeline::tasks_with(preset_of)
@@ -218,15 +235,8 @@ pub struct FinetuneArgs {
     /// A pretraining run directory (its dpt/ is loaded), or `random` for a fresh backbone.
     #[arg(long, required_unless_present = "resume")]
     pub init: Option<String>,
-    /// A TOML configuration file (replaces the preset).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Overrides, e.g. --set finetune.freeze_backbone_updates=5 (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub sets: Vec<String>,
-    /// A preset `bsp probe --out` wrote: its [train-ppo] or [train-sac] settings, applied before --set.
-    #[arg(long, value_name = "FILE")]
-    pub auto_config: Option<PathBuf>,
+    #[command(flatten)]
+    pub cfg: ConfigFlags,
     /// Run directory; default runs/finetune-<task>-<pretrained|random>-seed<seed> (with SAC:
     /// runs/finetune-sac-...).
     #[arg(long)]
@@ -238,17 +248,11 @@ pub struct FinetuneArgs {
 pub fn finetune(args: FinetuneArgs) -> Result<()> {
     let opts = args.run.options("finetune")?;
     if let Some(dir) = &args.run.resume {
-        let cfg = resumed_config(
-            dir,
-            &[
-                ("--task", args.task.is_some()),
-                ("--init", args.init.is_some()),
-                ("--config", args.config.is_some()),
-                ("--set", !args.sets.is_empty()),
-                ("--auto-config", args.auto_config.is_some()),
-                ("--out", args.out.is_some()),
-            ],
-        )?;
+        let more = [
+            ("--task", args.task.is_some()),
+            ("--init", args.init.is_some()),
+        ];
+        let cfg = resumed_config(dir, &args.cfg, &args.out, &more)?;
         return train_into(cfg, dir, &opts, args.run.log(), "finetune");
     }
     let init = args
@@ -256,9 +260,9 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         .as_deref()
         .expect("clap requires --init without --resume");
     bsp_pipeline::finetune::check_init(init)?;
-    let all = auto_config_sets(args.auto_config.as_deref(), args.algo, &args.sets)?;
-    let task = task_or_config(args.task.as_deref(), args.config.as_deref())?;
-    let (task, config, sets) = (&task, args.config.as_deref(), &all);
+    let all = auto_config_sets(args.cfg.auto_config.as_deref(), args.algo, &args.cfg.sets)?;
+    let task = task_or_config(args.task.as_deref(), args.cfg.config.as_deref())?;
+    let (task, config, sets) = (&task, args.cfg.config.as_deref(), &all);
     let (cfg, algo) = match args.algo {
         Algo::Ppo => (
             Cfg::Ppo(bsp_pipeline::finetune::config(task, init, config, sets)?),

@@ -1,7 +1,7 @@
 //! The `bsp` command line run as a user runs it: environments, probes, benches, recording, DPT and agent training.
 #[allow(dead_code)]
 mod common;
-use common::{bsp, bsp_ok, reference};
+use common::{bsp, bsp_line, bsp_ok, bsp_ok_line, has_files, reference};
 use std::path::PathBuf;
 use std::process::Command;
 
@@ -96,15 +96,7 @@ fn unknown_task_is_a_clear_error() {
         );
     }
     // A known task without a preset lists the tasks that have one.
-    let o = bsp(&[
-        "train",
-        "--algo",
-        "ddpg",
-        "--task",
-        "walker-run",
-        "--out",
-        out,
-    ]);
+    let o = bsp_line(&format!("train --algo ddpg --task walker-run --out {out}"));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         err.contains("no ddpg preset for task \"walker-run\" (presets: walker-stand")
@@ -198,30 +190,16 @@ fn a_full_observation_backbone_fine_tunes_with_its_reward_feature() {
     bsp_ok(&args);
     let finetune = |extra: &[&str], name: &str| {
         let out_dir = dir.join(name);
-        let mut a = vec![
-            "finetune",
-            "--algo",
-            "sac",
-            "--task",
-            "walker-stand",
-            "--init",
-            pre.to_str().unwrap(),
-            "--log",
-            "--out",
-            out_dir.to_str().unwrap(),
-        ];
-        for s in [
-            "total_steps=300",
-            "sac.learning_starts=100",
-            "sac.batch_size=32",
-            "eval.episodes=1",
-        ] {
-            a.extend(["--set", s]);
-        }
+        let mut line = format!(
+            "finetune --algo sac --task walker-stand --init {} --log --out {} --set total_steps=300 \
+             --set sac.learning_starts=100 --set sac.batch_size=32 --set eval.episodes=1",
+            pre.display(),
+            out_dir.display()
+        );
         for s in extra {
-            a.extend(["--set", s]);
+            line += &format!(" --set {s}");
         }
-        (bsp(&a), out_dir)
+        (bsp_line(&line), out_dir)
     };
     let (bad, bad_dir) = finetune(&[], "without");
     let err = String::from_utf8_lossy(&bad.stderr);
@@ -261,16 +239,10 @@ fn probe_derives_a_preset_on_every_task() {
             "{task} not in `bsp env list`: {listed}"
         );
         let out = dir.join(format!("{task}.toml"));
-        let o = bsp(&[
-            "probe",
-            "--task",
-            task,
-            "--episodes",
-            "1",
-            "--json",
-            "--out",
-            out.to_str().unwrap(),
-        ]);
+        let o = bsp_line(&format!(
+            "probe --task {task} --episodes 1 --json --out {}",
+            out.display()
+        ));
         assert!(
             o.status.success(),
             "{task}: {}",
@@ -291,43 +263,23 @@ fn probe_derives_a_preset_on_every_task() {
     // --auto-config applies the command's table, and a --set beside it wins. Humanoid's probe derives an
     // entropy weight (0.0014) unlike the walker preset's (0.005).
     let run = dir.join("run");
-    let o = bsp(&[
-        "train",
-        "--task",
-        "walker-stand",
-        "--auto-config",
-        dir.join("humanoid-stand.toml").to_str().unwrap(),
-        "--set",
-        "ppo.log_std_init=-1.0",
-        "--set",
-        "total_steps=256",
-        "--set",
-        "ppo.n_envs=2",
-        "--set",
-        "ppo.n_steps=128",
-        "--set",
-        "ppo.minibatch_size=64",
-        "--set",
-        "ppo.epochs=1",
-        "--set",
-        "eval.every=0",
-        "--set",
-        "eval.episodes=1",
-        "--out",
-        run.to_str().unwrap(),
-    ]);
+    let humanoid = dir.join("humanoid-stand.toml");
+    let o = bsp_line(&format!(
+        "train --task walker-stand --auto-config {} --set ppo.log_std_init=-1.0 --set total_steps=256 \
+         --set ppo.n_envs=2 --set ppo.n_steps=128 --set ppo.minibatch_size=64 --set ppo.epochs=1 \
+         --set eval.every=0 --set eval.episodes=1 --out {}",
+        humanoid.display(),
+        run.display()
+    ));
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let cfg: toml::Value =
         toml::from_str(&std::fs::read_to_string(run.join("config.toml")).unwrap()).unwrap();
     assert_eq!(cfg["ppo"]["ent_coef"].as_float().unwrap(), 0.0014);
     assert_eq!(cfg["ppo"]["log_std_init"].as_float().unwrap(), -1.0);
-    let o = bsp(&[
-        "train",
-        "--algo",
-        "tdmpc2",
-        "--auto-config",
-        dir.join("humanoid-stand.toml").to_str().unwrap(),
-    ]);
+    let o = bsp_line(&format!(
+        "train --algo tdmpc2 --auto-config {}",
+        humanoid.display()
+    ));
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("no TD-MPC2 settings"));
     std::fs::remove_dir_all(&dir).unwrap();
@@ -345,20 +297,9 @@ fn rollout_prints_a_return_per_task() {
 
 #[test]
 fn bench_env_reports_every_figure_as_json() {
-    let out = bsp_ok(&[
-        "bench",
-        "env",
-        "--json",
-        "--steps",
-        "2000",
-        "--rounds",
-        "1",
-        "--envs",
-        "2",
-        "--body",
-        "walker",
-        "--vs-dm-control",
-    ]);
+    let out = bsp_ok_line(
+        "bench env --json --steps 2000 --rounds 1 --envs 2 --body walker --vs-dm-control",
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let r = &v["results"][0];
     assert_eq!(r["body"], "walker");
@@ -383,20 +324,9 @@ fn bench_env_vs_playground_times_all_three_and_refuses_a_dm_control_body() {
         err.contains("walker is dm_control's") && err.contains("playground-walker"),
         "{err}"
     );
-    let out = bsp_ok(&[
-        "bench",
-        "env",
-        "--vs-playground",
-        "--json",
-        "--steps",
-        "1000",
-        "--rounds",
-        "1",
-        "--envs",
-        "2",
-        "--body",
-        "playground-cheetah",
-    ]);
+    let out = bsp_ok_line(
+        "bench env --vs-playground --json --steps 1000 --rounds 1 --envs 2 --body playground-cheetah",
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let r = &v["results"][0];
     assert_eq!(r["task"], "playground-cheetah-run");
@@ -416,16 +346,10 @@ fn bench_env_vs_playground_times_all_three_and_refuses_a_dm_control_body() {
 #[test]
 fn env_record_writes_trajectories_that_python_safetensors_reads() {
     let out_dir = std::env::temp_dir().join(format!("bsp-record-{}", std::process::id()));
-    let out = bsp_ok(&[
-        "env",
-        "record",
-        "--task",
-        "walker",
-        "--steps",
-        "1500",
-        "--out",
-        out_dir.to_str().unwrap(),
-    ]);
+    let out = bsp_ok_line(&format!(
+        "env record --task walker --steps 1500 --out {}",
+        out_dir.display()
+    ));
     assert!(String::from_utf8_lossy(&out.stdout).contains("recorded 1500 steps in 2 episodes"));
     let data = bsp_data::Dataset::load(&out_dir).unwrap();
     assert_eq!(
@@ -456,31 +380,16 @@ fn env_record_writes_trajectories_that_python_safetensors_reads() {
 fn dpt_train_runs_on_recorded_data_and_writes_metrics() {
     let root = std::env::temp_dir().join(format!("bsp-dpt-{}", std::process::id()));
     let data = root.join("data");
-    bsp_ok(&[
-        "env",
-        "record",
-        "--task",
-        "walker-walk",
-        "--steps",
-        "3000",
-        "--out",
-        data.to_str().unwrap(),
-    ]);
+    bsp_ok_line(&format!(
+        "env record --task walker-walk --steps 3000 --out {}",
+        data.display()
+    ));
     let run = root.join("run");
-    let out = bsp_ok(&[
-        "dpt",
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        run.to_str().unwrap(),
-        "--steps",
-        "4",
-        "--batch",
-        "8",
-        "--eval-every",
-        "2",
-    ]);
+    let out = bsp_ok_line(&format!(
+        "dpt train --data {} --out {} --steps 4 --batch 8 --eval-every 2",
+        data.display(),
+        run.display()
+    ));
     assert!(String::from_utf8_lossy(&out.stdout).contains("copy-last-state"));
     let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     let lines: Vec<serde_json::Value> = metrics
@@ -505,19 +414,11 @@ fn dpt_train_runs_on_recorded_data_and_writes_metrics() {
         "{config}"
     );
     // bsp dpt eval on the run (its checkpoints/final/) and the same data: 1-step and k-step beside copy-last.
-    let ev = bsp_ok(&[
-        "dpt",
-        "eval",
-        "--model",
-        run.to_str().unwrap(),
-        "--data",
-        data.to_str().unwrap(),
-        "--windows",
-        "64",
-        "--k",
-        "3",
-        "--json",
-    ]);
+    let ev = bsp_ok_line(&format!(
+        "dpt eval --model {} --data {} --windows 64 --k 3 --json",
+        run.display(),
+        data.display()
+    ));
     let r: serde_json::Value = serde_json::from_slice(&ev.stdout).unwrap();
     assert_eq!(r["k_step"].as_array().unwrap().len(), 3);
     assert_eq!(r["windows"].as_u64(), Some(64));
@@ -527,33 +428,18 @@ fn dpt_train_runs_on_recorded_data_and_writes_metrics() {
     );
     assert!(e.is_finite() && c > 0.0 && (r["ratio"].as_f64().unwrap() - e / c).abs() < 1e-12);
     // A directory without a checkpoint is a clear error naming what it looked for.
-    let bad = bsp(&[
-        "dpt",
-        "eval",
-        "--model",
-        data.to_str().unwrap(),
-        "--data",
-        data.to_str().unwrap(),
-    ]);
+    let bad = bsp_line(&format!(
+        "dpt eval --model {} --data {}",
+        data.display(),
+        data.display()
+    ));
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("no DPT checkpoint here"));
 }
 
 #[test]
 fn bench_dpt_reports_inference_and_training_throughput() {
-    let out = bsp_ok(&[
-        "bench",
-        "dpt",
-        "--json",
-        "--reps",
-        "1",
-        "--infer-batch",
-        "2",
-        "--train-batch",
-        "4",
-        "--window",
-        "4",
-    ]);
+    let out = bsp_ok_line("bench dpt --json --reps 1 --infer-batch 2 --train-batch 4 --window 4");
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let rows = v["rows"].as_array().unwrap();
     // Each kind on burn-flex and on the host engine with 1 and 2 threads.
@@ -601,17 +487,18 @@ fn train_writes_a_run_directory_and_refuses_unknown_keys() {
         args.extend(["--set", s]);
     }
     bsp_ok(&args);
-    for f in [
-        "config.toml",
-        "metrics.jsonl",
-        "eval.csv",
-        "final_eval.json",
-        "checkpoints/final/model.safetensors",
-        "checkpoints/final/normalizer.json",
-        "tb/events.out.tfevents.bsp",
-    ] {
-        assert!(out.join(f).exists(), "{f} missing");
-    }
+    has_files(
+        &out,
+        &[
+            "config.toml",
+            "metrics.jsonl",
+            "eval.csv",
+            "final_eval.json",
+            "checkpoints/final/model.safetensors",
+            "checkpoints/final/normalizer.json",
+            "tb/events.out.tfevents.bsp",
+        ],
+    );
     // TensorBoard's file is written from the logs: the same bytes again from the same logs.
     let tb = std::fs::read(out.join("tb/events.out.tfevents.bsp")).unwrap();
     assert!(
@@ -642,15 +529,9 @@ fn train_writes_a_run_directory_and_refuses_unknown_keys() {
     let again = bsp(&args);
     assert!(!again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("holds a finished run"));
-    let bad = bsp(&[
-        "train",
-        "--task",
-        "walker-stand",
-        "--set",
-        "ppo.learning_rate=1",
-        "--out",
-        o,
-    ]);
+    let bad = bsp_line(&format!(
+        "train --task walker-stand --set ppo.learning_rate=1 --out {o}"
+    ));
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("learning_rate"));
     let _ = std::fs::remove_dir_all(&out);
@@ -674,56 +555,28 @@ fn a_configuration_file_runs_its_own_task() {
         preset("ppo/walker-walk.toml"),
         preset("finetune/sac/walker-walk.toml"),
     );
-    let runs: [(PathBuf, Vec<&str>); 2] = [
+    let runs = [
         (
             train.clone(),
-            vec![
-                "train",
-                "--algo",
-                "ppo",
-                "--config",
-                &ppo,
-                "--set",
-                "total_steps=256",
-                "--set",
-                "ppo.n_envs=2",
-                "--set",
-                "ppo.n_steps=128",
-                "--set",
-                "ppo.minibatch_size=128",
-            ],
+            format!(
+                "train --algo ppo --config {ppo} --set total_steps=256 --set ppo.n_envs=2 --set ppo.n_steps=128 \
+                 --set ppo.minibatch_size=128"
+            ),
         ),
         (
             finetune.clone(),
-            vec![
-                "finetune",
-                "--algo",
-                "sac",
-                "--init",
-                "random",
-                "--config",
-                &sac,
-                "--set",
-                "total_steps=64",
-                "--set",
-                "sac.learning_starts=32",
-                "--set",
-                "sac.batch_size=16",
-            ],
+            format!(
+                "finetune --algo sac --init random --config {sac} --set total_steps=64 \
+                 --set sac.learning_starts=32 --set sac.batch_size=16"
+            ),
         ),
     ];
-    for (dir, args) in &runs {
-        let mut a = args.clone();
+    for (dir, line) in &runs {
         let d = dir.to_str().unwrap();
-        a.extend([
-            "--set",
-            "eval.episodes=1",
-            "--set",
-            "eval.every=0",
-            "--out",
-            d,
-        ]);
-        bsp_ok(&a);
+        bsp_ok_line(&format!(
+            "{line} --set eval.episodes=1 --set eval.every=0 --out {d}"
+        ));
+        let args = common::argv(line);
         let cfg: toml::Table = std::fs::read_to_string(dir.join("config.toml"))
             .unwrap()
             .parse()
@@ -734,7 +587,7 @@ fn a_configuration_file_runs_its_own_task() {
             "{}",
             args[0]
         );
-        let again = bsp(&[args[0], "--resume", d, "--task", "walker-stand"]);
+        let again = bsp(&[&args[0], "--resume", d, "--task", "walker-stand"]);
         let err = String::from_utf8_lossy(&again.stderr);
         assert!(
             !again.status.success() && err.contains("--task cannot be given beside it"),

@@ -1,7 +1,9 @@
 //! The `bsp` command line run as a user runs it: pretraining, the experiments' results contract, sweeps.
 #[allow(dead_code)]
 mod common;
-use common::{SMALL_PRETRAIN, bsp, bsp_ok, experiment_ok, tiny_experiment, tiny_pretrain};
+use common::{
+    SMALL_PRETRAIN, bsp, bsp_ok, experiment_ok, has_files, tiny_experiment, tiny_pretrain,
+};
 
 #[test]
 fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
@@ -34,15 +36,16 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     }
     let o = bsp(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    for f in [
-        "config.toml",
-        "metrics.jsonl",
-        "dpt/model.safetensors",
-        "dpt/normalizer.json",
-        "buffer.json",
-    ] {
-        assert!(run_dir.join(f).exists(), "{f} missing");
-    }
+    has_files(
+        &run_dir,
+        &[
+            "config.toml",
+            "metrics.jsonl",
+            "dpt/model.safetensors",
+            "dpt/normalizer.json",
+            "buffer.json",
+        ],
+    );
     let m: serde_json::Value = serde_json::from_str(
         std::fs::read_to_string(run_dir.join("metrics.jsonl"))
             .unwrap()
@@ -347,9 +350,7 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
 /// `--collect-only` rewrites them from the finished runs without starting any.
 #[test]
 fn tdmpc2_experiment_writes_the_results_contract() {
-    let tmp = std::env::temp_dir().join(format!("bsp-tdmpc2-exp-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
+    let (tmp, runs, results) = common::fresh("bsp-tdmpc2-exp");
     let mut args = vec![
         "experiment".to_string(),
         "tdmpc2-walker".into(),
@@ -364,20 +365,13 @@ fn tdmpc2_experiment_writes_the_results_contract() {
         "--results".into(),
         results.display().to_string(),
     ];
-    for s in [
+    let small = [
         "tdmpc2.seed_steps=100",
-        "tdmpc2.enc_dim=32",
-        "tdmpc2.mlp_dim=32",
-        "tdmpc2.latent_dim=16",
-        "tdmpc2.batch_size=16",
-        "tdmpc2.num_samples=32",
-        "tdmpc2.num_elites=8",
-        "tdmpc2.num_pi_trajs=4",
-        "tdmpc2.iterations=2",
         "tdmpc2.log_every=50",
         "eval.episodes=1",
         "eval.every=300",
-    ] {
+    ];
+    for s in bsp_agents::tdmpc2::TINY.into_iter().chain(small) {
         args.extend(["--set".to_string(), s.to_string()]);
     }
     let refs: Vec<&str> = args.iter().map(String::as_str).collect();
@@ -397,16 +391,17 @@ fn tdmpc2_experiment_writes_the_results_contract() {
             .iter()
             .all(|e| e["seeds"] == 2 && e["variant"] == "tdmpc2")
     );
-    for f in [
-        "walker-stand-tdmpc2-seed0.csv",
-        "walker-stand-tdmpc2-seed1.csv",
-        "learning_curve_walker-stand.png",
-        "learning_curve_walker-stand.svg",
-        "eval_curves.csv",
-        "config-walker-stand-seed0.toml",
-    ] {
-        assert!(dir.join(f).exists(), "{f} missing");
-    }
+    has_files(
+        &dir,
+        &[
+            "walker-stand-tdmpc2-seed0.csv",
+            "walker-stand-tdmpc2-seed1.csv",
+            "learning_curve_walker-stand.png",
+            "learning_curve_walker-stand.svg",
+            "eval_curves.csv",
+            "config-walker-stand-seed0.toml",
+        ],
+    );
     let readme = std::fs::read_to_string(dir.join("README.md")).unwrap();
     assert!(
         readme.contains("Complete.") && readme.contains("MPPI 2 iterations x 32 samples"),
@@ -426,9 +421,7 @@ fn tdmpc2_experiment_writes_the_results_contract() {
 /// configuration differs.
 #[test]
 fn ddpg_and_ablation_experiments_write_the_results_contract() {
-    let tmp = std::env::temp_dir().join(format!("bsp-issue19-exp-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
+    let (tmp, runs, results) = common::fresh("bsp-issue19-exp");
     let pre = SMALL_PRETRAIN;
     let small = [
         "sac.learning_starts=100",
@@ -474,13 +467,14 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
             .lines()
             .any(|l| l.starts_with("walker-stand,ddpg,0,"))
     );
-    for f in [
-        "saturation_walker-stand.png",
-        "saturation_walker-stand.svg",
-        "README.md",
-    ] {
-        assert!(dir.join(f).exists(), "{f} missing");
-    }
+    has_files(
+        &dir,
+        &[
+            "saturation_walker-stand.png",
+            "saturation_walker-stand.svg",
+            "README.md",
+        ],
+    );
     let abl_args: [&str; 2] = ["--variants", "bsp,full-obs"];
     let (dir, summary, _) = go("ablations-walker", &abl_args, "--sac-set");
     assert_eq!(
@@ -615,9 +609,7 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
 /// each writing the results contract; and the commands' bad input named.
 #[test]
 fn body_reuse_and_linear_probes_write_the_results_contract() {
-    let tmp = std::env::temp_dir().join(format!("bsp-issue39-exp-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
+    let (tmp, runs, results) = common::fresh("bsp-issue39-exp");
     let pre = tiny_pretrain();
     let small = [
         "sac.learning_starts=100",
@@ -693,13 +685,14 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
     )
     .unwrap();
     assert!(metrics.contains("\"model_error_ratio\""), "{metrics}");
-    for f in [
-        "comparisons.json",
-        "learning_curve_walker-run.png",
-        "learning_curve_walker-run.svg",
-    ] {
-        assert!(dir.join(f).exists(), "{f} missing");
-    }
+    has_files(
+        &dir,
+        &[
+            "comparisons.json",
+            "learning_curve_walker-run.png",
+            "learning_curve_walker-run.svg",
+        ],
+    );
     let readme = std::fs::read_to_string(dir.join("README.md")).unwrap();
     assert!(
         readme.contains("**Partial**") && readme.contains("cheetah-run"),
@@ -723,15 +716,16 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
             .iter()
             .all(|e| e["per_seed"].as_array().unwrap().len() == 1)
     );
-    for f in [
-        "sac-pretrained-seed0.csv",
-        "random-random-init-seed0.csv",
-        "r2_sac.png",
-        "r2_random.svg",
-        "README.md",
-    ] {
-        assert!(dir.join(f).exists(), "{f} missing");
-    }
+    has_files(
+        &dir,
+        &[
+            "sac-pretrained-seed0.csv",
+            "random-random-init-seed0.csv",
+            "r2_sac.png",
+            "r2_random.svg",
+            "README.md",
+        ],
+    );
     let data = runs.join("linear-probes").join("data-sac");
     let probe = bsp_ok(&[
         "dpt",
@@ -778,9 +772,7 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
 /// ppo-walker-stand say which seed is missing and write no results.
 #[test]
 fn collect_only_refuses_where_it_would_start_runs() {
-    let tmp = std::env::temp_dir().join(format!("bsp-collect-only-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
+    let (_, runs, results) = common::fresh("bsp-collect-only");
     // The experiment's collect with `head` in front: it fails, and its stderr.
     let refused = |head: &[&str]| -> String {
         let mut a = vec!["experiment"];

@@ -145,6 +145,18 @@ fn reference_and_killed(
     );
 }
 
+/// Two pretraining runs are one: the same metrics (wall clock aside) and DPT weights.
+fn same_pretraining(a: &Path, b: &Path) {
+    assert_eq!(
+        metrics(&a.join("metrics.jsonl")),
+        metrics(&b.join("metrics.jsonl"))
+    );
+    same_tensors(
+        &a.join("dpt/model.safetensors"),
+        &b.join("dpt/model.safetensors"),
+    );
+}
+
 /// Metrics lines with the wall-clock fields taken out.
 fn metrics(path: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path)
@@ -344,63 +356,30 @@ fn sac_train_and_finetune_resume_bit_identically_after_kills() {
     let mut pairs = Vec::new();
     let model = format!("finetune.model={:?}", pre.display().to_string());
     let replay = format!("finetune.replay_init={:?}", pre.display().to_string());
+    let pre = pre.display();
+    let train = "train --algo sac --task walker-stand";
     for (name, head) in [
-        (
-            "train",
-            vec!["train", "--algo", "sac", "--task", "walker-stand"],
-        ),
+        ("train", train.to_string()),
         // Stage 1's data in the replay and its DPT as a body model (two-step rollouts, kept training).
         (
             "train-model",
-            vec![
-                "train",
-                "--algo",
-                "sac",
-                "--task",
-                "walker-stand",
-                "--set",
-                "sac.obs_norm=true",
-                "--set",
-                &model,
-                "--set",
-                &replay,
-                "--set",
-                "finetune.model_every=150",
-                "--set",
-                "finetune.model_rollouts=64",
-                "--set",
-                "finetune.model_horizon=2",
-                "--set",
-                "finetune.model_lr=1e-3",
-                "--set",
-                "finetune.model_updates=2",
-            ],
+            format!(
+                "{train} --set sac.obs_norm=true --set {model} --set {replay} --set finetune.model_every=150 \
+                 --set finetune.model_rollouts=64 --set finetune.model_horizon=2 --set finetune.model_lr=1e-3 \
+                 --set finetune.model_updates=2"
+            ),
         ),
         (
             "finetune",
-            vec![
-                "finetune",
-                "--algo",
-                "sac",
-                "--task",
-                "walker-stand",
-                "--init",
-                pre.to_str().unwrap(),
-            ],
+            format!("finetune --algo sac --task walker-stand --init {pre}"),
         ),
         (
             "finetune-ddpg",
-            vec![
-                "finetune",
-                "--algo",
-                "ddpg",
-                "--task",
-                "walker-stand",
-                "--init",
-                pre.to_str().unwrap(),
-            ],
+            format!("finetune --algo ddpg --task walker-stand --init {pre}"),
         ),
     ] {
+        let head = common::argv(&head);
+        let head: Vec<&str> = head.iter().map(String::as_str).collect();
         pairs.push(killed_pair(&root, name, &head, &SAC_SMALL, &mut rng));
     }
     for (x, y) in &pairs {
@@ -409,24 +388,6 @@ fn sac_train_and_finetune_resume_bit_identically_after_kills() {
     let _ = std::fs::remove_dir_all(&root);
 }
 
-const TDMPC2_SMALL: [&str; 15] = [
-    "total_steps=3000",
-    "tdmpc2.seed_steps=200",
-    "tdmpc2.enc_dim=32",
-    "tdmpc2.mlp_dim=32",
-    "tdmpc2.latent_dim=16",
-    "tdmpc2.num_q=3",
-    "tdmpc2.batch_size=16",
-    "tdmpc2.num_samples=32",
-    "tdmpc2.num_elites=8",
-    "tdmpc2.num_pi_trajs=4",
-    "tdmpc2.iterations=2",
-    "tdmpc2.log_every=50",
-    "eval.episodes=1",
-    "eval.every=1000",
-    "seed=2",
-];
-
 /// TD-MPC2's state (six networks and their targets, seven Adam states, the running scale, the replay's episodes
 /// and the one in progress, the planner's warm start, every stream, both vector envs) survives kills.
 #[test]
@@ -434,7 +395,21 @@ fn tdmpc2_train_resumes_bit_identically_after_kills() {
     let root = tmp("tdmpc2");
     let mut rng = Lcg(13);
     let head = ["train", "--algo", "tdmpc2", "--task", "walker-stand"];
-    let (a, b) = killed_pair(&root, "train", &head, &TDMPC2_SMALL, &mut rng);
+    let sets: Vec<&str> = [
+        "total_steps=3000",
+        "tdmpc2.seed_steps=200",
+        "tdmpc2.num_q=3",
+    ]
+    .into_iter()
+    .chain(bsp_agents::tdmpc2::TINY)
+    .chain([
+        "tdmpc2.log_every=50",
+        "eval.episodes=1",
+        "eval.every=1000",
+        "seed=2",
+    ])
+    .collect();
+    let (a, b) = killed_pair(&root, "train", &head, &sets, &mut rng);
     same_run(&a, &b);
     let _ = std::fs::remove_dir_all(&root);
 }
@@ -452,14 +427,7 @@ fn pretrain_resumes_bit_identically_after_kills() {
     let mut rng = Lcg(11);
     let head = ["pretrain", "--body", "walker"];
     let (a, b) = killed_pair(&root, "pretrain", &head, &pretrain_small(), &mut rng);
-    assert_eq!(
-        metrics(&a.join("metrics.jsonl")),
-        metrics(&b.join("metrics.jsonl"))
-    );
-    same_tensors(
-        &a.join("dpt/model.safetensors"),
-        &b.join("dpt/model.safetensors"),
-    );
+    same_pretraining(&a, &b);
     let _ = std::fs::remove_dir_all(&root);
 }
 
@@ -587,13 +555,6 @@ fn a_damaged_checkpoint_is_named_and_resume_falls_back_to_the_older_one() {
         err.contains("is damaged") && err.contains(&hit.display().to_string()),
         "{err}"
     );
-    assert_eq!(
-        metrics(&pa.join("metrics.jsonl")),
-        metrics(&pb.join("metrics.jsonl"))
-    );
-    same_tensors(
-        &pa.join("dpt/model.safetensors"),
-        &pb.join("dpt/model.safetensors"),
-    );
+    same_pretraining(&pa, &pb);
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -1,7 +1,7 @@
 //! Experiments as spec files (issue 41) run as a user runs them: `bsp experiment --spec FILE`.
 #[allow(dead_code)]
 mod common;
-use common::{bsp, bsp_ok, tiny_experiment, tiny_pretrain};
+use common::{argv, bsp, bsp_line, bsp_ok, has_files, tiny_experiment, tiny_pretrain};
 
 /// Issue 41: an experiment as a spec file (`--spec`, here the committed playground-walker's, issue 40's re-run)
 /// writes the results contract with stage 1's table, and `--collect-only` without its run directories reproduces
@@ -44,17 +44,18 @@ fn an_experiment_spec_runs_and_its_collect_reproduces_it_byte_for_byte() {
             && readme.contains("| curiosity | playground-walker |"),
         "{readme}"
     );
-    for f in [
-        "playground-walker-run-sac-mlp-norm-seed0.csv",
-        "playground-walker-run-data-seed0.csv",
-        "config-pretrain-playground-walker-run-data.toml",
-        "pretraining.csv",
-        "summary.json",
-        "comparisons.json",
-        "learning_curve_playground-walker-run.svg",
-    ] {
-        assert!(dir.join(f).exists(), "{f} missing");
-    }
+    has_files(
+        &dir,
+        &[
+            "playground-walker-run-sac-mlp-norm-seed0.csv",
+            "playground-walker-run-data-seed0.csv",
+            "config-pretrain-playground-walker-run-data.toml",
+            "pretraining.csv",
+            "summary.json",
+            "comparisons.json",
+            "learning_curve_playground-walker-run.svg",
+        ],
+    );
     std::fs::write(dir.join("notes.json"), "{}").unwrap();
     let snapshot = |d: &std::path::Path| -> Vec<(String, Vec<u8>)> {
         let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(d)
@@ -135,18 +136,12 @@ plan = "1 each"
     )
     .unwrap();
     let go = |extra: &[&str]| {
-        let mut a: Vec<String> = [
-            "experiment",
-            "--spec",
-            spec.to_str().unwrap(),
-            "--runs",
-            runs.to_str().unwrap(),
-            "--results",
-            results.to_str().unwrap(),
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+        let mut a = argv(&format!(
+            "experiment --spec {} --runs {} --results {}",
+            spec.display(),
+            runs.display(),
+            results.display()
+        ));
         a.extend(extra.iter().map(|s| s.to_string()));
         let refs: Vec<&str> = a.iter().map(String::as_str).collect();
         String::from_utf8_lossy(&bsp_ok(&refs).stdout).to_string()
@@ -197,12 +192,10 @@ plan = "1 each"
         ),
     )
     .unwrap();
-    let o = bsp(&[
-        "experiment",
-        "--spec",
-        spec.to_str().unwrap(),
-        "--collect-only",
-    ]);
+    let o = bsp_line(&format!(
+        "experiment --spec {} --collect-only",
+        spec.display()
+    ));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         !o.status.success() && err.contains("`finetune` sac and ddpg"),

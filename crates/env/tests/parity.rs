@@ -5,17 +5,15 @@ use bsp_env::trace::replay;
 use bsp_env::{ControlEnv, Env, TaskId};
 use std::path::PathBuf;
 
+mod common;
+
 fn reference_dir() -> PathBuf {
-    let dir = std::env::var_os("BSP_REFERENCE_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("BSP_DEFAULT_REFERENCE_DIR")));
-    assert!(
-        dir.join("stamp.txt").is_file(),
-        "no dm_control reference data in {}: run `bash scripts/test.sh` (it makes the venv and the data), or \
-         `.cache/venv/bin/python scripts/reference/dmc_reference.py all --out .cache/reference`",
-        dir.display()
-    );
-    dir
+    common::reference_dir(
+        "BSP_REFERENCE_DIR",
+        env!("BSP_DEFAULT_REFERENCE_DIR"),
+        "dm_control",
+        ".cache/venv/bin/python scripts/reference/dmc_reference.py all --out .cache/reference",
+    )
 }
 
 #[test]
@@ -67,14 +65,7 @@ struct ResetLine {
 /// cheetah resets touch no BLAS routine: exact on every machine.
 const HUMANOID_ULPS: f64 = 1e-15;
 
-/// The largest absolute difference of two equally long vectors.
-fn max_diff(a: &[f64], b: &[f64], what: &str) -> f64 {
-    assert_eq!(a.len(), b.len(), "{what}: lengths");
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
-}
+use common::max_diff;
 
 #[test]
 fn seeded_resets_match_dm_control() {

@@ -8,18 +8,16 @@
 use bsp_env::{Body, ControlEnv, Env, TaskId};
 use std::path::PathBuf;
 
+mod common;
+
 fn reference_dir() -> PathBuf {
-    let dir = std::env::var_os("BSP_PLAYGROUND_REFERENCE_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("BSP_DEFAULT_PLAYGROUND_REFERENCE_DIR")));
-    assert!(
-        dir.join("stamp.txt").is_file(),
-        "no Playground reference data in {}: run `bash scripts/test.sh` (it makes the venv and the data), or \
-         `python3 scripts/setup.py --playground-venv && .cache/playground-venv/bin/python \
-         scripts/reference/playground_reference.py all --out .cache/playground-reference`",
-        dir.display()
-    );
-    dir
+    common::reference_dir(
+        "BSP_PLAYGROUND_REFERENCE_DIR",
+        env!("BSP_DEFAULT_PLAYGROUND_REFERENCE_DIR"),
+        "Playground",
+        "python3 scripts/setup.py --playground-venv && .cache/playground-venv/bin/python \
+         scripts/reference/playground_reference.py all --out .cache/playground-reference",
+    )
 }
 
 fn jsonl(path: &std::path::Path) -> Vec<serde_json::Value> {
@@ -38,13 +36,7 @@ fn floats(v: &serde_json::Value) -> Vec<f64> {
         .collect()
 }
 
-fn max_diff(a: &[f64], b: &[f64], what: &str) -> f64 {
-    assert_eq!(a.len(), b.len(), "{what}: lengths");
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
-}
+use common::max_diff;
 
 /// Observations and rewards of one state, computed by MJX (float64) and by MuJoCo C: forward kinematics, the
 /// centre-of-mass velocity sensor and the reward arithmetic, all float64. Measured: at most 3.6e-15 (obs) and

@@ -40,6 +40,8 @@ pub enum Experiment {
     /// Issue 40 (spec 7.2): stage 1 on MuJoCo Playground's walker and body-reuse's `bsp-full` against SAC from
     /// scratch on Playground's walker-walk and walker-run; 5 seeds x 100k steps.
     PlaygroundWalker,
+    /// Issue 39's stretch: body-reuse's `bsp-full` against SAC from scratch on humanoid-stand, 3 seeds x 500k steps.
+    HumanoidStretch,
 }
 
 impl Experiment {
@@ -51,6 +53,7 @@ impl Experiment {
             Experiment::CheetahAutoconfig => Some("cheetah-autoconfig"),
             Experiment::DdpgDivergence => Some("ddpg-divergence"),
             Experiment::PlaygroundWalker => Some("playground-walker"),
+            Experiment::HumanoidStretch => Some("humanoid-stretch"),
             _ => None,
         }
     }
@@ -566,6 +569,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         Experiment::Tdmpc2Walker => crate::experiment_tdmpc2::run(&args),
         Experiment::BodyReuse
         | Experiment::PlaygroundWalker
+        | Experiment::HumanoidStretch
         | Experiment::AblationsWalker
         | Experiment::CheetahAutoconfig
         | Experiment::DdpgDivergence => {

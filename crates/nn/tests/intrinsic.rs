@@ -17,16 +17,21 @@ fn episode(steps: usize, seed: u32) -> Episode {
     e
 }
 
-#[test]
-fn reward_equals_the_next_state_error_computed_by_hand() {
-    let device = Device::flex();
-    let cfg = DptConfig {
+/// A one-layer DPT of width 16 for 3 state and 2 action dimensions.
+fn tiny() -> DptConfig {
+    DptConfig {
         d_model: 16,
         heads: 2,
         layers: 1,
         action_hidden: 8,
         ..DptConfig::new(3, 2)
-    };
+    }
+}
+
+#[test]
+fn reward_equals_the_next_state_error_computed_by_hand() {
+    let device = Device::flex();
+    let cfg = tiny();
     let model = cfg.init(7, &device).unwrap();
     let e = episode(6, 1);
     let r = intrinsic_rewards(&model, &e, None, 3, 4, &device).unwrap();
@@ -78,15 +83,7 @@ fn windows_never_reach_across_the_episode_start() {
     // The rewards of an episode do not depend on any other episode: the same steps give the same rewards
     // whichever episode preceded them in a buffer (the function sees one episode only) and batch size.
     let device = Device::flex();
-    let model = DptConfig {
-        d_model: 16,
-        heads: 2,
-        layers: 1,
-        action_hidden: 8,
-        ..DptConfig::new(3, 2)
-    }
-    .init(3, &device)
-    .unwrap();
+    let model = tiny().init(3, &device).unwrap();
     let e = episode(5, 9);
     let a = intrinsic_rewards(&model, &e, None, 4, 5, &device).unwrap();
     let b = intrinsic_rewards(&model, &e, None, 4, 2, &device).unwrap();

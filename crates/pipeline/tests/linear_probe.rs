@@ -20,18 +20,9 @@ fn tiny() -> PretrainConfig {
         "ppo.minibatch_size=40",
         "actor.hidden=[16]",
         "critic.hidden=[16]",
-        "dpt.d_model=16",
-        "dpt.layers=1",
-        "dpt.heads=2",
-        "dpt_train.updates_per_round=2",
-        "dpt_train.batch=8",
-        "dpt_train.windows={ h_max = 8, k = 4.0 }",
-        "intrinsic.horizon=4",
-        "probe.episodes=1",
-        "probe.windows=16",
-        "probe.coverage_states=40",
     ]
     .iter()
+    .chain(&bsp_pipeline::pretrain::TINY)
     .map(|s| s.to_string())
     .collect();
     PretrainConfig::parse(

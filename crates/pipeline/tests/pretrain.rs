@@ -23,22 +23,13 @@ fn tiny(algo: &str, extra: &[&str]) -> PretrainConfig {
         "ddpg.batch_size=16",
         "actor.hidden=[32]",
         "critic.hidden=[32]",
-        "dpt.d_model=16",
-        "dpt.layers=1",
-        "dpt.heads=2",
-        "dpt_train.updates_per_round=2",
-        "dpt_train.batch=8",
-        "dpt_train.windows={ h_max = 8, k = 4.0 }",
-        "intrinsic.horizon=4",
-        "probe.episodes=1",
-        "probe.windows=16",
-        "probe.coverage_states=40",
         // Short dead-end patience so the rule fires on some stuck walker.
         "env.dead_end.patience=20",
     ]
     .iter()
     .map(|s| s.to_string())
     .collect();
+    sets.extend(bsp_pipeline::pretrain::TINY.iter().map(|s| s.to_string()));
     sets.extend(extra.iter().map(|s| s.to_string()));
     PretrainConfig::parse(
         bsp_agents::presets::preset("pretrain", "walker").unwrap(),
@@ -226,24 +217,7 @@ fn polyak_moves_the_target_by_tau() {
     let target = bsp_nn::seeded(&dev, 2, || {
         Mlp::new(3, &[4], 2, Activation::Relu, 1.0, &dev)
     });
-    let w = |m: &Mlp| -> Vec<f32> {
-        m.layers
-            .iter()
-            .flat_map(|l| {
-                let mut v = l.weight.val().into_data().try_into_vec::<f32>().unwrap();
-                v.extend(
-                    l.bias
-                        .as_ref()
-                        .unwrap()
-                        .val()
-                        .into_data()
-                        .try_into_vec::<f32>()
-                        .unwrap(),
-                );
-                v
-            })
-            .collect()
-    };
+    let w = Mlp::flat;
     let (wo, wt) = (w(&online), w(&target));
     let moved = polyak(target.clone(), &online, 0.25);
     for ((m, o), t) in w(&moved).iter().zip(&wo).zip(&wt) {

@@ -176,16 +176,9 @@ pub fn is_sac(text: &str) -> bool {
     )
 }
 
+crate::config::run_config_file!(SacRunConfig);
+
 impl SacRunConfig {
-    /// Parses TOML text with `key=value` overrides (as [`crate::RunConfig::parse`]) and validates it.
-    pub fn parse(text: &str, sets: &[String]) -> Result<Self, AgentError> {
-        crate::config::parse_run(text, sets, Self::validate)
-    }
-
-    pub fn to_toml(&self) -> String {
-        crate::config::run_toml(self)
-    }
-
     /// Whether this is a DDPG run (`algo = "ddpg"`).
     pub fn is_ddpg(&self) -> bool {
         self.algo == SacAlgo::Ddpg
@@ -227,27 +220,24 @@ impl SacRunConfig {
         self.env.validate()?;
         bsp_core::memory::check_fits(&self.memory_needs()?, None)?;
         let s = &self.sac;
-        let counts = [
-            ("total_steps", self.total_steps),
-            ("sac.n_envs", s.n_envs),
-            ("sac.buffer_size", s.buffer_size),
-            ("sac.batch_size", s.batch_size),
-            ("sac.utd", s.utd),
-            ("sac.log_every", s.log_every),
-            ("sac.threads", s.threads),
+        require_counts(&[("total_steps", self.total_steps)])?;
+        require_counts(&keyed!(
+            s,
+            "sac",
+            [n_envs, buffer_size, batch_size, utd, log_every, threads]
+        ))?;
+        require_counts(&[
             ("eval.episodes", self.eval.episodes),
             ("actor.history", self.actor.history),
-        ];
-        require_counts(&counts)?;
-        require_unit(&[("sac.gamma", s.gamma), ("sac.tau", s.tau)])?;
-        require_positive(&[
-            ("sac.actor_lr", s.actor_lr),
-            ("sac.critic_lr", s.critic_lr),
-            ("sac.alpha_lr", s.alpha_lr),
-            ("sac.init_alpha", s.init_alpha),
-            ("sac.adam_eps", s.adam_eps),
-            ("sac.obs_clip", s.obs_clip),
         ])?;
+        require_unit(&keyed!(s, "sac", [gamma, tau]))?;
+        require_positive(&keyed!(
+            s,
+            "sac",
+            [
+                actor_lr, critic_lr, alpha_lr, init_alpha, adam_eps, obs_clip
+            ]
+        ))?;
         if !(s.log_std_min.is_finite()
             && s.log_std_max.is_finite()
             && s.log_std_min < s.log_std_max)

@@ -29,7 +29,7 @@ mod update;
 use crate::burn_nets::{Activation, DptActor};
 use crate::checkpoint::FlatNet;
 use crate::config::{
-    ActorConfig, ActorKind, EvalConfig, FinetuneConfig, MlpConfig, require_counts,
+    ActorConfig, ActorKind, EvalConfig, FinetuneConfig, MlpConfig, keyed, require_counts,
     require_positive, require_unit,
 };
 use crate::error::AgentError;
@@ -773,13 +773,7 @@ impl Sac {
             }
         }
         self.iterations += 1;
-        let mean = |f: fn(&StepInfo) -> f64| {
-            if infos.is_empty() {
-                0.0
-            } else {
-                infos.iter().map(f).sum::<f64>() / infos.len() as f64
-            }
-        };
+        let mean = |f: fn(&StepInfo) -> f64| crate::run::mean_by(&infos, f);
         let elapsed = start.elapsed().as_secs_f64();
         let k = finished.len();
         // The body model's last generation's measures, once it has run one.

@@ -145,19 +145,26 @@ pub fn model_dims(size: usize) -> Option<Dims> {
 }
 
 /// Whether TOML text is a TD-MPC2 configuration (its `algo` key says "tdmpc2").
+/// The smallest TD-MPC2 that runs every path of the agent in seconds (widths 32 and 16, batches of 16, 32 planner
+/// samples over 2 iterations): the tests' configuration, before their steps, ensemble and evaluation settings.
+pub const TINY: [&str; 8] = [
+    "tdmpc2.enc_dim=32",
+    "tdmpc2.mlp_dim=32",
+    "tdmpc2.latent_dim=16",
+    "tdmpc2.batch_size=16",
+    "tdmpc2.num_samples=32",
+    "tdmpc2.num_elites=8",
+    "tdmpc2.num_pi_trajs=4",
+    "tdmpc2.iterations=2",
+];
+
 pub fn is_tdmpc2(text: &str) -> bool {
     crate::config::algo_of(text).as_deref() == Some("tdmpc2")
 }
 
+crate::config::run_config_file!(TdRunConfig);
+
 impl TdRunConfig {
-    pub fn parse(text: &str, sets: &[String]) -> Result<Self, AgentError> {
-        crate::config::parse_run(text, sets, Self::validate)
-    }
-
-    pub fn to_toml(&self) -> String {
-        crate::config::run_toml(self)
-    }
-
     /// The preset's widths with the overrides applied.
     pub fn dims(&self) -> Dims {
         let t = &self.tdmpc2;
@@ -211,19 +218,22 @@ impl TdRunConfig {
                 "env.task: TD-MPC2 trains on one task, not the {body} body's cycle"
             )));
         }
-        let counts = [
-            ("total_steps", self.total_steps),
-            ("tdmpc2.batch_size", t.batch_size),
-            ("tdmpc2.horizon", t.horizon),
-            ("tdmpc2.buffer_size", t.buffer_size),
-            ("tdmpc2.iterations", t.iterations),
-            ("tdmpc2.num_samples", t.num_samples),
-            ("tdmpc2.num_elites", t.num_elites),
-            ("tdmpc2.simnorm_dim", t.simnorm_dim),
-            ("tdmpc2.log_every", t.log_every),
-            ("eval.episodes", self.eval.episodes),
-        ];
-        require_counts(&counts)?;
+        require_counts(&[("total_steps", self.total_steps)])?;
+        require_counts(&keyed!(
+            t,
+            "tdmpc2",
+            [
+                batch_size,
+                horizon,
+                buffer_size,
+                iterations,
+                num_samples,
+                num_elites,
+                simnorm_dim,
+                log_every
+            ]
+        ))?;
+        require_counts(&[("eval.episodes", self.eval.episodes)])?;
         if t.num_pi_trajs >= t.num_samples || t.num_elites > t.num_samples {
             return Err(AgentError::Config(format!(
                 "tdmpc2: num_pi_trajs ({}) must be below num_samples ({}) and num_elites ({}) at most it",
@@ -249,11 +259,7 @@ impl TdRunConfig {
                 "tdmpc2.num_bins must be at least 2 and tdmpc2.vmin below tdmpc2.vmax (discrete regression)".into(),
             ));
         }
-        for (k, v) in [
-            ("tdmpc2.rho", t.rho),
-            ("tdmpc2.tau", t.tau),
-            ("tdmpc2.dropout", t.dropout),
-        ] {
+        for (k, v) in keyed!(t, "tdmpc2", [rho, tau, dropout]) {
             if !(0.0..=1.0).contains(&v) || (k == "tdmpc2.dropout" && v >= 1.0) {
                 return Err(AgentError::Config(format!(
                     "{k} must be in [0, 1), got {v}"
@@ -267,20 +273,23 @@ impl TdRunConfig {
                 "tdmpc2.discount must be in [0, 1), got {g}"
             )));
         }
-        require_positive(&[
-            ("tdmpc2.lr", t.lr),
-            ("tdmpc2.enc_lr_scale", t.enc_lr_scale),
-            ("tdmpc2.grad_clip_norm", t.grad_clip_norm),
-            ("tdmpc2.min_std", t.min_std),
-            ("tdmpc2.max_std", t.max_std),
-            ("tdmpc2.temperature", t.temperature),
-        ])?;
-        require_nonnegative(&[
-            ("tdmpc2.consistency_coef", t.consistency_coef),
-            ("tdmpc2.reward_coef", t.reward_coef),
-            ("tdmpc2.value_coef", t.value_coef),
-            ("tdmpc2.entropy_coef", t.entropy_coef),
-        ])?;
+        require_positive(&keyed!(
+            t,
+            "tdmpc2",
+            [
+                lr,
+                enc_lr_scale,
+                grad_clip_norm,
+                min_std,
+                max_std,
+                temperature
+            ]
+        ))?;
+        require_nonnegative(&keyed!(
+            t,
+            "tdmpc2",
+            [consistency_coef, reward_coef, value_coef, entropy_coef]
+        ))?;
         if t.min_std > t.max_std
             || !(t.log_std_min.is_finite()
                 && t.log_std_max.is_finite()

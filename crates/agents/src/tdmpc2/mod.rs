@@ -31,7 +31,7 @@ pub use state::TdState;
 pub use world_model::WorldModelGrads;
 
 use crate::checkpoint::FlatNet;
-use crate::config::{EvalConfig, require_counts, require_nonnegative, require_positive};
+use crate::config::{EvalConfig, keyed, require_counts, require_nonnegative, require_positive};
 use crate::error::AgentError;
 use crate::eval::{EvalEpisodes, EvalResult};
 use crate::host_mlp::{Acts, Net};
@@ -384,13 +384,7 @@ impl TdMpc2 {
             self.step_once(&mut finished, &mut infos, &mut plan_s, &mut upd_s)?;
         }
         self.iterations += 1;
-        let mean = |f: fn(&UpdateInfo) -> f64| {
-            if infos.is_empty() {
-                0.0
-            } else {
-                infos.iter().map(f).sum::<f64>() / infos.len() as f64
-            }
-        };
+        let mean = |f: fn(&UpdateInfo) -> f64| crate::run::mean_by(&infos, f);
         let k = finished.len();
         Ok(TdStats {
             update: self.iterations,

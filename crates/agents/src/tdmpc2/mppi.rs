@@ -198,25 +198,18 @@ mod tests {
         let target = [0.5f32];
         let c = cfg();
         let pi = vec![0.1f32; c.horizon * c.pi_trajs];
-        let a = plan(
-            &c,
-            1,
-            Some(&[9.0, 0.2, 0.4]),
-            &pi,
-            quadratic(&target),
-            &mut RandomState::new(3),
-            false,
-        );
-        let b = plan(
-            &c,
-            1,
-            Some(&[9.0, 0.2, 0.4]),
-            &pi,
-            quadratic(&target),
-            &mut RandomState::new(3),
-            false,
-        );
-        assert_eq!(a, b);
+        let seeded = || {
+            plan(
+                &c,
+                1,
+                Some(&[9.0, 0.2, 0.4]),
+                &pi,
+                quadratic(&target),
+                &mut RandomState::new(3),
+                false,
+            )
+        };
+        assert_eq!(seeded(), seeded());
         // The first round samples around the shifted mean [0.2, 0.4, 0]: with one round and a tiny std the plan
         // stays there.
         let one = MppiConfig {

@@ -39,23 +39,43 @@ pub fn tiny_experiment(
     runs: &std::path::Path,
     results: &std::path::Path,
 ) -> Vec<String> {
-    [
-        "experiment",
-        name,
-        "--seeds",
-        "1",
-        "--steps",
-        "300",
-        "--pretrain-steps",
-        "400",
-        "--runs",
-        runs.to_str().unwrap(),
-        "--results",
-        results.to_str().unwrap(),
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect()
+    argv(&format!(
+        "experiment {name} --seeds 1 --steps 300 --pretrain-steps 400 --runs {} --results {}",
+        runs.display(),
+        results.display()
+    ))
+}
+
+/// Each of `files` exists in `dir` (the first missing one named).
+pub fn has_files(dir: &std::path::Path, files: &[&str]) {
+    for f in files {
+        assert!(dir.join(f).exists(), "{f} missing in {}", dir.display());
+    }
+}
+
+/// A fresh temporary directory `NAME-<pid>` (an earlier one removed) and its `runs/` and `results/` paths.
+pub fn fresh(name: &str) -> (PathBuf, PathBuf, PathBuf) {
+    let tmp = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
+    (tmp, runs, results)
+}
+
+/// Runs the built `bsp` with a command line's words ([`argv`]).
+pub fn bsp_line(line: &str) -> Output {
+    let words = argv(line);
+    bsp(&words.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+/// [`bsp_line`], required to succeed (a failure shows its stderr).
+pub fn bsp_ok_line(line: &str) -> Output {
+    let words = argv(line);
+    bsp_ok(&words.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+/// A command line's words (split at whitespace; the tests' paths have none).
+pub fn argv(line: &str) -> Vec<String> {
+    line.split_whitespace().map(str::to_string).collect()
 }
 
 /// Runs `bsp` with the `bsp experiment NAME ...` arguments `a`, requires it to succeed and its

@@ -218,12 +218,15 @@ pub(super) fn collect(
         }
         None => String::new(),
     };
-    let stage1 = match spec.report.pretraining.as_deref() {
-        Some("held-out") => pretraining::held_out(spec, args, &out, tasks, variants, steps)?,
-        Some("stability") => pretraining::stability(spec, args, &out, tasks[0], variants, steps)?,
-        Some(_) => pretraining::yardsticks(spec, args, &out, tasks[0], variants, steps)?,
-        None => String::new(),
-    };
+    let stage1 = pretraining::table(pretraining::Chosen {
+        spec,
+        args,
+        out: &out,
+        runs,
+        tasks,
+        variants,
+        steps,
+    })?;
     let status = status(spec, &command, tasks, variants, &missing);
     let keep = reading_placeholder(&staged);
     let plan = match args.seeds {

@@ -60,7 +60,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The committed experiments that are spec files: (name, the file's text).
-const BUILTIN: [(&str, &str); 5] = [
+const BUILTIN: [(&str, &str); 6] = [
     (
         "ddpg-divergence",
         include_str!("../../../../configs/experiments/ddpg-divergence.toml"),
@@ -80,6 +80,10 @@ const BUILTIN: [(&str, &str); 5] = [
     (
         "playground-walker",
         include_str!("../../../../configs/experiments/playground-walker.toml"),
+    ),
+    (
+        "humanoid-stretch",
+        include_str!("../../../../configs/experiments/humanoid-stretch.toml"),
     ),
 ];
 

@@ -11,23 +11,43 @@ use bsp_pipeline::pretrain::{PretrainConfig, RoundMetrics};
 use std::collections::BTreeMap;
 use std::path::Path;
 
+/// What a pretraining table reads: the spec, the command's arguments, the staged results and the runs' directories,
+/// the chosen tasks (the first one's body for the yardstick and stability tables) and variants, and the fine-tuning
+/// runs' steps.
+#[derive(Clone, Copy)]
+pub(super) struct Chosen<'a> {
+    pub spec: &'a ExperimentSpec,
+    pub args: &'a ExperimentArgs,
+    pub out: &'a Path,
+    /// The run directories' root (absolute).
+    pub runs: &'a Path,
+    pub tasks: &'a [&'a str],
+    pub variants: &'a [&'a str],
+    pub steps: usize,
+}
+
+/// The README's pretraining section `report.pretraining` names ([`held_out`], [`stability`] or [`yardsticks`]), or
+/// none.
+pub(super) fn table(c: Chosen) -> Result<String> {
+    match c.spec.report.pretraining.as_deref() {
+        Some("held-out") => held_out(c),
+        Some("stability") => stability(c),
+        Some(_) => yardsticks(c),
+        None => Ok(String::new()),
+    }
+}
+
 /// Stage 1's held-out next-state error at its final round, per pretraining run the chosen variants read: the run
 /// directories' `metrics.jsonl`, else the rows an earlier sitting committed in `pretraining.csv` for a pretraining
 /// of this configuration. Writes `pretraining.csv` and returns the README's section.
-pub(super) fn held_out(
-    spec: &ExperimentSpec,
-    args: &ExperimentArgs,
-    out: &Path,
-    tasks: &[&str],
-    variants: &[&str],
-    steps: usize,
-) -> Result<String> {
+fn held_out(c: Chosen) -> Result<String> {
+    let (spec, args, out, variants, steps) = (c.spec, c.args, c.out, c.variants, c.steps);
     let old = std::fs::read_to_string(args.results.join(&spec.name).join(PRETRAINING_CSV))
         .unwrap_or_default();
-    let runs = std::path::absolute(&args.runs)?;
+    let runs = c.runs;
     // (pretraining, body, seed) -> (rounds, 1-step ratio, k-step ratio)
     let mut rows: BTreeMap<(String, String, u64), (usize, f64, f64)> = BTreeMap::new();
-    for &task in tasks {
+    for &task in c.tasks {
         for &variant in variants {
             let v = spec.variant(variant).expect("selected");
             let Some(name) = &v.pretrain else { continue };
@@ -181,16 +201,11 @@ fn explorers_values(
 
 /// Spec 6.3's pretraining table: each chosen variant's pretraining runs (one body), the [`YARDSTICKS`] of their last
 /// round, IQM [95% CI] over seeds. Writes `pretrain.csv` and `config-pretrain-<variant>.toml`; returns the table.
-pub(super) fn yardsticks(
-    spec: &ExperimentSpec,
-    args: &ExperimentArgs,
-    out: &Path,
-    task: &str,
-    variants: &[&str],
-    steps: usize,
-) -> Result<String> {
+fn yardsticks(c: Chosen) -> Result<String> {
+    let (spec, args, out, variants, steps) = (c.spec, c.args, c.out, c.variants, c.steps);
+    let task = c.tasks[0];
     let old = args.results.join(&spec.name);
-    let runs = std::path::absolute(&args.runs)?;
+    let runs = c.runs;
     let pretrain_steps = args
         .pretrain_steps
         .or(spec.pretrain_steps)
@@ -280,16 +295,11 @@ const COLLAPSE: f64 = 0.9;
 /// over copy-last, the explorer's saturation, whether it stopped on a non-finite value), whether the fine-tuning
 /// run stopped on one, and whether the seed is stable (neither, saturation below [`COLLAPSE`], finished). Writes
 /// `pretrain.csv` and `config-pretrain-<variant>.toml`; returns the table.
-pub(super) fn stability(
-    spec: &ExperimentSpec,
-    args: &ExperimentArgs,
-    out: &Path,
-    task: &str,
-    variants: &[&str],
-    steps: usize,
-) -> Result<String> {
+fn stability(c: Chosen) -> Result<String> {
+    let (spec, args, out, variants, steps) = (c.spec, c.args, c.out, c.variants, c.steps);
+    let task = c.tasks[0];
     let old = args.results.join(&spec.name).join(YARDSTICKS_CSV);
-    let runs = std::path::absolute(&args.runs)?;
+    let runs = c.runs;
     let committed_rows = csv_rows(&old, |l| {
         let f: Vec<&str> = l.split(',').collect();
         Ok((

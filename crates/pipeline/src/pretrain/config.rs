@@ -264,6 +264,21 @@ impl Default for ProbeConfig {
     }
 }
 
+/// The smallest DPT and held-out probe a pretraining round runs in well under a second (width 16, one layer, 2
+/// updates of 8 windows per round): the tests' configuration, before their explorer and round settings.
+pub const TINY: [&str; 10] = [
+    "dpt.d_model=16",
+    "dpt.layers=1",
+    "dpt.heads=2",
+    "dpt_train.updates_per_round=2",
+    "dpt_train.batch=8",
+    "dpt_train.windows={ h_max = 8, k = 4.0 }",
+    "intrinsic.horizon=4",
+    "probe.episodes=1",
+    "probe.windows=16",
+    "probe.coverage_states=40",
+];
+
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PretrainConfig {

@@ -23,7 +23,7 @@ mod run;
 pub use checkpoint::{load_module, save_module};
 pub use config::{
     Algo, CollectConfig, DptTrainConfig, IntrinsicConfig, PretrainConfig, ProbeConfig,
-    RandomActions, RandomConfig, RewardNorm, Score, resolve,
+    RandomActions, RandomConfig, RewardNorm, Score, TINY, resolve,
 };
 pub use coverage::knn_entropy;
 pub use learner::{observe_rewards, scaled_reward};
