@@ -29,9 +29,6 @@ pub struct TrainArgs {
     pub task: Option<String>,
     #[command(flatten)]
     pub cfg: ConfigFlags,
-    /// Run directory; default runs/<algo>-<task>-seed<seed>.
-    #[arg(long)]
-    pub out: Option<PathBuf>,
     #[command(flatten)]
     pub run: RunFlags,
 }
@@ -52,9 +49,13 @@ pub struct ConfigFlags {
     pub auto_config: Option<PathBuf>,
 }
 
-/// What `bsp train` and `bsp finetune` share: resuming, checkpointing, logging.
+/// What `bsp train` and `bsp finetune` share: the run directory, resuming, checkpointing, logging.
 #[derive(Args)]
 pub struct RunFlags {
+    /// Run directory; default runs/<algo>-<task>-seed<seed> (`bsp finetune`:
+    /// runs/finetune-<task>-<pretrained|random>-seed<seed>, with SAC runs/finetune-sac-...).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
     /// Continue the run in this directory from its newest checkpoint, with its own config.toml (task, --config,
     /// --set and --out are refused beside it).
     #[arg(long, value_name = "RUN_DIR")]
@@ -124,7 +125,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         let cfg = resumed_config(
             dir,
             &args.cfg,
-            &args.out,
+            &args.run.out,
             &[("--task", args.task.is_some())],
         )?;
         let label = cfg.algo();
@@ -153,7 +154,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     })?;
     let cfg = Cfg::parse(label, &text, &sets)?;
     matching_algo(&cfg, args.algo)?;
-    let out = args.out.unwrap_or_else(|| {
+    let out = args.run.out.clone().unwrap_or_else(|| {
         PathBuf::from(format!("runs/{label}-{}-seed{}", cfg.task(), cfg.seed()))
     });
     train_into(cfg, &out, &opts, args.run.log(), label)
@@ -237,10 +238,6 @@ pub struct FinetuneArgs {
     pub init: Option<String>,
     #[command(flatten)]
     pub cfg: ConfigFlags,
-    /// Run directory; default runs/finetune-<task>-<pretrained|random>-seed<seed> (with SAC:
-    /// runs/finetune-sac-...).
-    #[arg(long)]
-    pub out: Option<PathBuf>,
     #[command(flatten)]
     pub run: RunFlags,
 }
@@ -252,7 +249,7 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
             ("--task", args.task.is_some()),
             ("--init", args.init.is_some()),
         ];
-        let cfg = resumed_config(dir, &args.cfg, &args.out, &more)?;
+        let cfg = resumed_config(dir, &args.cfg, &args.run.out, &more)?;
         return train_into(cfg, dir, &opts, args.run.log(), "finetune");
     }
     let init = args
@@ -290,7 +287,7 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
     } else {
         "pretrained"
     };
-    let out = args.out.unwrap_or_else(|| {
+    let out = args.run.out.clone().unwrap_or_else(|| {
         PathBuf::from(format!(
             "runs/finetune-{algo}{}-{arm}-seed{}",
             cfg.task(),
