@@ -144,7 +144,6 @@ pub fn model_dims(size: usize) -> Option<Dims> {
     })
 }
 
-/// Whether TOML text is a TD-MPC2 configuration (its `algo` key says "tdmpc2").
 /// The smallest TD-MPC2 that runs every path of the agent in seconds (widths 32 and 16, batches of 16, 32 planner
 /// samples over 2 iterations): the tests' configuration, before their steps, ensemble and evaluation settings.
 pub const TINY: [&str; 8] = [
@@ -158,6 +157,7 @@ pub const TINY: [&str; 8] = [
     "tdmpc2.iterations=2",
 ];
 
+/// Whether TOML text is a TD-MPC2 configuration (its `algo` key says "tdmpc2").
 pub fn is_tdmpc2(text: &str) -> bool {
     crate::config::algo_of(text).as_deref() == Some("tdmpc2")
 }

@@ -41,10 +41,10 @@ pub(super) fn table(c: Chosen) -> Result<String> {
 /// directories' `metrics.jsonl`, else the rows an earlier sitting committed in `pretraining.csv` for a pretraining
 /// of this configuration. Writes `pretraining.csv` and returns the README's section.
 fn held_out(c: Chosen) -> Result<String> {
-    let (spec, args, out, variants, steps) = (c.spec, c.args, c.out, c.variants, c.steps);
+    let (spec, args, out, runs) = (c.spec, c.args, c.out, c.runs);
+    let (variants, steps) = (c.variants, c.steps);
     let old = std::fs::read_to_string(args.results.join(&spec.name).join(PRETRAINING_CSV))
         .unwrap_or_default();
-    let runs = c.runs;
     // (pretraining, body, seed) -> (rounds, 1-step ratio, k-step ratio)
     let mut rows: BTreeMap<(String, String, u64), (usize, f64, f64)> = BTreeMap::new();
     for &task in c.tasks {
@@ -202,10 +202,10 @@ fn explorers_values(
 /// Spec 6.3's pretraining table: each chosen variant's pretraining runs (one body), the [`YARDSTICKS`] of their last
 /// round, IQM [95% CI] over seeds. Writes `pretrain.csv` and `config-pretrain-<variant>.toml`; returns the table.
 fn yardsticks(c: Chosen) -> Result<String> {
-    let (spec, args, out, variants, steps) = (c.spec, c.args, c.out, c.variants, c.steps);
+    let (spec, args, out, runs) = (c.spec, c.args, c.out, c.runs);
+    let (variants, steps) = (c.variants, c.steps);
     let task = c.tasks[0];
     let old = args.results.join(&spec.name);
-    let runs = c.runs;
     let pretrain_steps = args
         .pretrain_steps
         .or(spec.pretrain_steps)
@@ -296,10 +296,10 @@ const COLLAPSE: f64 = 0.9;
 /// run stopped on one, and whether the seed is stable (neither, saturation below [`COLLAPSE`], finished). Writes
 /// `pretrain.csv` and `config-pretrain-<variant>.toml`; returns the table.
 fn stability(c: Chosen) -> Result<String> {
-    let (spec, args, out, variants, steps) = (c.spec, c.args, c.out, c.variants, c.steps);
+    let (spec, args, out, runs) = (c.spec, c.args, c.out, c.runs);
+    let (variants, steps) = (c.variants, c.steps);
     let task = c.tasks[0];
     let old = args.results.join(&spec.name).join(YARDSTICKS_CSV);
-    let runs = c.runs;
     let committed_rows = csv_rows(&old, |l| {
         let f: Vec<&str> = l.split(',').collect();
         Ok((
