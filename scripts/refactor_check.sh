@@ -144,10 +144,21 @@ run_all "$work/bsp-base" "$work/base" base
 echo "refactor check: running the commands with the working tree's binary"
 run_all "$work/bsp-new" "$work/new" new
 
+# --- the declared change: issue 41's item 5 wrote PPO's loss once (crates/agents/src/loss.rs), so the tensor engine
+# (`ppo.engine = "tensor"`: stage 1's PPO explorer, the DPT actor's PPO runs) moved in the last bits, and with it
+# every run that reads a PPO pretraining run. Against a revision before it, those outputs are listed as declared
+# moves; everything else must stay byte-identical.
+declared=""
+if ! git -C "$root" grep -q "fn tensor_step" "$rev" -- crates/agents/src/loss.rs 2>/dev/null; then
+    declared="train-tensor train-dpt pretrain-ppo finetune-pretrained finetune-random finetune-sac train-sac-reuse
+        finetune-sac-critic"
+fi
+
 # --- the diff: every file, metrics without wall-clock fields; paths that name the side are made the same
-python3 - "$work/base" "$work/new" <<'PY'
+python3 - "$work/base" "$work/new" "$declared" <<'PY'
 import json, pathlib, sys
-base, new = (pathlib.Path(p) for p in sys.argv[1:])
+base, new = (pathlib.Path(p) for p in sys.argv[1:3])
+declared = set(sys.argv[3].split())
 CLOCK = {"sps", "collect_seconds", "update_seconds", "plan_seconds", "seconds"}
 def content(p, side):
     data = p.read_bytes()
@@ -180,10 +191,14 @@ files = sorted({p.relative_to(base) for p in base.rglob("*") if p.is_file()}
 # included, so they differ from run to run wherever the metrics' wall-clock fields do.
 files = sorted(f for f in files if not (f.parts[-2:-1] == ("tb",) and f.name.startswith("events.out.tfevents")))
 bad = []
+moved = {}
 manifests = 0
 for rel in files:
     a, b = base / rel, new / rel
-    if rel.name == "checksums.json" and b.exists() and not a.exists():
+    if rel.parts[0] in declared:
+        if not (a.exists() and b.exists() and content(a, base) == content(b, new)):
+            moved[rel.parts[0]] = moved.get(rel.parts[0], 0) + 1
+    elif rel.name == "checksums.json" and b.exists() and not a.exists():
         # Issue 41 item 7: a revision before it writes no checkpoint manifests; new files, declared.
         manifests += 1
     elif not a.exists() or not b.exists():
@@ -198,6 +213,9 @@ for res in sorted(p for p in root.iterdir() if p.is_dir() and (p / "summary.json
         if regenerated.read_bytes() != f.read_bytes():
             bad.append(f"results/{res.name}/{f.relative_to(res)}: changed by bsp report")
 print(f"refactor check: {len(files)} files compared, {len(bad)} differ")
+if moved:
+    print(f"  (declared: issue 41's item 5 moves {sum(moved.values())} files, PPO's tensor engine and what reads a "
+          "PPO pretraining run: " + ", ".join(f"{d}/ {n}" for d, n in sorted(moved.items())) + ")")
 if manifests:
     print(f"  (declared: {manifests} checkpoint checksums.json files only in the working tree, issue 41's manifests)")
 for line in bad:

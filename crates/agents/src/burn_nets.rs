@@ -193,8 +193,6 @@ pub enum ActorNet {
 pub enum ActorInput {
     Obs(Tensor<2>),
     Window(DptInput),
-    /// Action means computed elsewhere (the DPT host engine), as leaves of the loss graph.
-    Means(Tensor<2>),
 }
 
 impl ActorNet {
@@ -203,7 +201,6 @@ impl ActorNet {
         match (self, input) {
             (ActorNet::Mlp(m), ActorInput::Obs(x)) => m.forward(x.clone()),
             (ActorNet::Dpt(d), ActorInput::Window(w)) => d.forward(w),
-            (ActorNet::Dpt(_), ActorInput::Means(m)) => m.clone(),
             _ => panic!("actor input does not match the actor kind"),
         }
     }

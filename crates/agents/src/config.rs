@@ -256,9 +256,12 @@ pub struct PpoConfig {
     pub log_std_bounds: Option<LogStdBounds>,
     /// Worker threads stepping the envs (and, with the host engine, computing each minibatch's two halves).
     pub threads: usize,
-    /// How minibatch updates are computed: "tensor" (burn's autodiff; any actor) or "host" (the MLP actor-critic's
-    /// forward and backward by hand on gemm kernels, with batched acting: `bsp_agents::ppo_host`). Same loss, other
-    /// summation order: runs differ in the last bits, then diverge as RL runs do.
+    /// How minibatch updates are differentiated: "tensor" (burn's autodiff through the networks; any actor) or
+    /// "host" (the MLP actor-critic's forward and backward by hand on gemm kernels: `bsp_agents::ppo_host`). One
+    /// loss, `bsp_agents::loss`, computed on the networks' outputs for both; they act alike (batched host copies of
+    /// the MLPs). Other summation order in the networks' gradients: runs differ in the last bits, then diverge as RL
+    /// runs do. Until issue 41's item 5 the tensor engine had a loss graph and a row-by-row acting loop of its own:
+    /// its runs from before it reproduce at the revision they record.
     pub engine: Engine,
 }
 

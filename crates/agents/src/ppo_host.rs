@@ -1,20 +1,18 @@
 //! PPO's MLP actor-critic trained on the host (`ppo.engine = "host"`): forward and backward passes written out by
 //! hand on `gemm`'s matrix kernels (the ones burn's flex backend calls), so a minibatch costs a dozen matrix
-//! products instead of a tensor graph of ~60 operations with their allocations. The loss is the tensor engine's
-//! (clipped surrogate, value loss with optional clipping, entropy bonus, smoothness penalty on consecutive means,
-//! tanh soft-clipped log-std); it computes the same function, in another summation order, so the last bits differ.
+//! products instead of a tensor graph of ~60 operations with their allocations. The loss is [`crate::loss`]'s, the
+//! one both engines use (clipped surrogate, value loss with optional clipping, entropy bonus, smoothness penalty on
+//! consecutive means, tanh soft-clipped log-std); the engines differ in how the networks are differentiated, so in
+//! the last bits.
 //!
 //! The parameters live in the burn [`ActorCritic`] between iterations (checkpoints, evaluation, the optimiser's
 //! parameter ids are the module's): an iteration copies them out ([`HostActorCritic::of`]), steps them with
 //! [`bsp_nn::optim::BurnAdam::step_host`] and writes them back ([`HostActorCritic::write_back`]).
 use crate::burn_nets::{ActorCritic, ActorNet, Mlp};
-use crate::loss::{LossCoefs, Minibatch};
-use crate::policy::Clip;
+use crate::loss::{Ctx, LossCoefs, Minibatch};
 use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::tensor::{Tensor, TensorData};
 use std::collections::HashMap;
-
-const LOG_2PI: f32 = 1.837_877_1;
 
 pub use bsp_nn::host::kernels::tanh;
 use bsp_nn::host::linear::{linear_backward, linear_forward};
@@ -162,30 +160,6 @@ impl HostNet {
     }
 }
 
-/// [`LossCoefs`] in the f32 the host loss computes in.
-#[derive(Clone, Copy, Debug)]
-struct Coefs32 {
-    clip_range: f32,
-    clip_range_vf: Option<f32>,
-    vf_coef: f32,
-    ent_coef: f32,
-    smooth_coef: f32,
-    bounds: Option<crate::policy::LogStdBounds>,
-}
-
-impl Coefs32 {
-    fn of(c: &LossCoefs) -> Self {
-        Self {
-            clip_range: c.clip_range as f32,
-            clip_range_vf: c.clip_range_vf.map(|v| v as f32),
-            vf_coef: c.vf_coef as f32,
-            ent_coef: c.ent_coef as f32,
-            smooth_coef: c.smooth_coef as f32,
-            bounds: c.bounds,
-        }
-    }
-}
-
 /// The MLP actor, the raw log-std and the critic on the host.
 pub struct HostActorCritic {
     pub actor: HostNet,
@@ -244,162 +218,46 @@ impl HostActorCritic {
         model.map(&mut SetParams(values))
     }
 
-    /// PPO's loss on one minibatch: the statistics `[policy loss, value loss, entropy loss (-H), smoothness, approx
-    /// KL, clip fraction]` and the gradient of `policy + vf_coef value - ent_coef H + smooth_coef smoothness` with
-    /// respect to every parameter, in [`HostActorCritic::params_mut`]'s order. With `threads >= 2` the rows are
-    /// split in two contiguous halves computed side by side and summed in a fixed order (so the result depends on
-    /// `threads`, never on scheduling).
+    /// PPO's loss on one minibatch ([`crate::loss`]): the statistics `[policy loss, value loss, entropy loss (-H),
+    /// smoothness, approx KL, clip fraction]` and the gradient of `policy + vf_coef value - ent_coef H + smooth_coef
+    /// smoothness` with respect to every parameter, in [`HostActorCritic::params_mut`]'s order. With `threads >= 2`
+    /// the rows are split in two contiguous halves computed side by side and summed in a fixed order (so the result
+    /// depends on `threads`, never on scheduling).
     pub fn loss(&self, mb: &Minibatch, c: &LossCoefs, threads: usize) -> ([f32; 6], Vec<Vec<f32>>) {
-        let c = &Coefs32::of(c);
         let m = mb.old_logp.len();
-        let ls: Vec<f32> = self
-            .log_std
-            .iter()
-            .map(|&x| match c.bounds {
-                Some(b) if b.clip == Clip::Hard => x.clamp(b.min as f32, b.max as f32),
-                Some(b) => (x.tanh() + 1.0) * (0.5 * (b.max - b.min)) as f32 + b.min as f32,
-                None => x,
-            })
-            .collect();
-        let ctx = Ctx {
-            mb,
-            c,
-            inv_std: ls.iter().map(|&l| (-l).exp()).collect(),
-            ls: &ls,
-            m,
-            pairs: if c.smooth_coef > 0.0 {
-                mb.successors.len()
-            } else {
-                0
-            },
-        };
+        let ctx = Ctx::new(mb, c, &self.log_std, mb.successors.len());
         // Splitting pays where a half's matrix products dwarf a thread's start (~50 us): not for SB3's 64x64 nets.
         let macs: usize = [&self.actor, &self.critic]
             .iter()
             .flat_map(|n| n.layers.iter().map(|l| l.d_in * l.d_out))
             .sum();
-        let mut part = if threads >= 2 && m >= 2 && m * macs >= 1 << 22 {
+        let part = if threads >= 2 && m >= 2 && m * macs >= 1 << 22 {
             let half = m / 2;
             let (a, b) = std::thread::scope(|s| {
-                let second = s.spawn(|| self.part(&ctx, half..m));
-                let first = self.part(&ctx, 0..half);
+                let second = s.spawn(|| self.part(&ctx, mb, half..m));
+                let first = self.part(&ctx, mb, 0..half);
                 (first, second.join().expect("PPO loss thread panicked"))
             });
             a.add(b)
         } else {
-            self.part(&ctx, 0..m)
+            self.part(&ctx, mb, 0..m)
         };
-        let entropy: f32 = ls.iter().map(|l| l + 0.5 * (1.0 + LOG_2PI)).sum();
-        part.dls.iter_mut().for_each(|d| *d -= c.ent_coef);
-        let dlog_std: Vec<f32> = match c.bounds {
-            Some(b) if b.clip == Clip::Hard => self
-                .log_std
-                .iter()
-                .zip(&part.dls)
-                .map(|(&x, &d)| {
-                    if x >= b.min as f32 && x <= b.max as f32 {
-                        d
-                    } else {
-                        0.0
-                    }
-                })
-                .collect(),
-            Some(b) => self
-                .log_std
-                .iter()
-                .zip(&part.dls)
-                .map(|(&x, &d)| {
-                    let t = x.tanh();
-                    d * (0.5 * (b.max - b.min)) as f32 * (1.0 - t * t)
-                })
-                .collect(),
-            None => part.dls,
-        };
+        let (stats, dlog_std) = ctx.finish(&self.log_std, part.sums, part.dls);
         let mut grads = part.actor;
         grads.push(dlog_std);
         grads.extend(part.critic);
-        let [policy, value, smooth, kl, clipped] = part.sums;
-        let mf = m as f64;
-        let stats = [
-            (-policy / mf) as f32,
-            (value / mf) as f32,
-            -entropy,
-            if ctx.pairs > 0 {
-                (smooth / ctx.pairs as f64) as f32
-            } else {
-                0.0
-            },
-            (kl / mf) as f32,
-            (clipped / mf) as f32,
-        ];
         (stats, grads)
     }
 
-    /// The loss's sums and gradients over minibatch rows `rows` (means scaled by the whole minibatch's size).
-    fn part(&self, x: &Ctx, rows: std::ops::Range<usize>) -> Part {
-        let (mb, c, ls, inv_std) = (x.mb, x.c, x.ls, &x.inv_std);
-        let da = ls.len();
+    /// The loss's sums and gradients over minibatch rows `rows`: the networks' forward passes, the loss on their
+    /// outputs ([`Ctx::rows`]), the backward passes.
+    fn part(&self, x: &Ctx, mb: &Minibatch, rows: std::ops::Range<usize>) -> Part {
         let ds = self.actor.layers[0].d_in;
         let (r0, m) = (rows.start, rows.len());
-        let mf = x.m as f32;
         let obs = &mb.obs[r0 * ds..rows.end * ds];
         let a_outs = self.actor.forward(obs, m);
-        let mu = a_outs.last().expect("actor has layers");
         let c_outs = self.critic.forward(obs, m);
-        let v = c_outs.last().expect("critic has layers");
-
-        let mut dmu = vec![0.0f32; m * da];
-        let mut dls = vec![0.0f32; da];
-        let mut sums = [0.0f64; 5];
-        let (lo, hi) = (1.0 - c.clip_range, 1.0 + c.clip_range);
-        let mut z = vec![0.0f32; da];
-        for i in 0..m {
-            let g = r0 + i;
-            for j in 0..da {
-                z[j] = (mb.actions[g * da + j] - mu[i * da + j]) * inv_std[j];
-            }
-            let logp: f32 = z
-                .iter()
-                .zip(ls)
-                .map(|(z, l)| -0.5 * z * z - l - 0.5 * LOG_2PI)
-                .sum();
-            let log_ratio = logp - mb.old_logp[g];
-            let ratio = log_ratio.exp();
-            let a = mb.adv[g];
-            let (s1, s2) = (ratio * a, ratio.clamp(lo, hi) * a);
-            sums[0] += s1.min(s2) as f64;
-            sums[3] += ((ratio - 1.0) - log_ratio) as f64;
-            if (ratio - 1.0).abs() > c.clip_range {
-                sums[4] += 1.0;
-            }
-            // Where the clipped term is the smaller one the ratio lies outside the clip range: no gradient.
-            let g_logp = if s1 <= s2 { -a * ratio / mf } else { 0.0 };
-            if g_logp != 0.0 {
-                for j in 0..da {
-                    dmu[i * da + j] = g_logp * z[j] * inv_std[j];
-                    dls[j] += g_logp * (z[j] * z[j] - 1.0);
-                }
-            }
-        }
-        let mut dv = vec![0.0f32; m];
-        for i in 0..m {
-            let g = r0 + i;
-            let (vi, old) = (v[i], mb.old_values[g]);
-            let (vp, pass) = match c.clip_range_vf {
-                Some(r) => {
-                    let d = vi - old;
-                    (old + d.clamp(-r, r), (-r..=r).contains(&d))
-                }
-                None => (vi, true),
-            };
-            let e = mb.returns[g] - vp;
-            sums[1] += (e * e) as f64;
-            if pass {
-                dv[i] = -2.0 * e / mf * c.vf_coef;
-            }
-        }
-        let mut actor = self.actor.zero_grads();
-        let succ: Vec<&(usize, Vec<f32>)> = if x.pairs > 0 {
+        let succ: Vec<&(usize, Vec<f32>)> = if x.has_pairs() {
             mb.successors
                 .iter()
                 .filter(|(k, _)| rows.contains(k))
@@ -407,48 +265,36 @@ impl HostActorCritic {
         } else {
             Vec::new()
         };
-        if !succ.is_empty() {
-            let p = succ.len();
-            let next_obs: Vec<f32> = succ.iter().flat_map(|(_, o)| o.iter().copied()).collect();
-            let n_outs = self.actor.forward(&next_obs, p);
-            let next = n_outs.last().expect("actor has layers");
-            let mut dnext = vec![0.0f32; p * da];
-            let scale = 2.0 * c.smooth_coef / x.pairs as f32;
-            for (q, &&(k, _)) in succ.iter().enumerate() {
-                let k = k - r0;
-                let mut s = 0.0f32;
-                for j in 0..da {
-                    let d = next[q * da + j] - mu[k * da + j];
-                    s += d * d;
-                    dnext[q * da + j] = scale * d;
-                    dmu[k * da + j] -= scale * d;
-                }
-                sums[2] += s as f64;
-            }
+        let p = succ.len();
+        let ks: Vec<usize> = succ.iter().map(|s| s.0).collect();
+        let next_obs: Vec<f32> = succ.iter().flat_map(|(_, o)| o.iter().copied()).collect();
+        let n_outs = if p > 0 {
+            self.actor.forward(&next_obs, p)
+        } else {
+            Vec::new()
+        };
+        let r = x.rows(
+            rows,
+            a_outs.last().expect("actor has layers"),
+            c_outs.last().expect("critic has layers"),
+            &ks,
+            n_outs.last().map_or(&[][..], |v| v),
+        );
+        let mut actor = self.actor.zero_grads();
+        if p > 0 {
             self.actor
-                .backward(&next_obs, p, &n_outs, dnext, &mut actor);
+                .backward(&next_obs, p, &n_outs, r.dnext, &mut actor);
         }
-        self.actor.backward(obs, m, &a_outs, dmu, &mut actor);
+        self.actor.backward(obs, m, &a_outs, r.dmu, &mut actor);
         let mut critic = self.critic.zero_grads();
-        self.critic.backward(obs, m, &c_outs, dv, &mut critic);
+        self.critic.backward(obs, m, &c_outs, r.dv, &mut critic);
         Part {
-            sums,
-            dls,
+            sums: r.sums,
+            dls: r.dls,
             actor,
             critic,
         }
     }
-}
-
-/// What every part of a minibatch's loss reads.
-struct Ctx<'a> {
-    mb: &'a Minibatch<'a>,
-    c: &'a Coefs32,
-    ls: &'a [f32],
-    inv_std: Vec<f32>,
-    /// Rows of the whole minibatch, and smoothness pairs in it (0 when the term is off).
-    m: usize,
-    pairs: usize,
 }
 
 /// One part's sums (policy objective, squared value error, smoothness, KL, clipped count) and gradients (the
@@ -481,30 +327,25 @@ impl Part {
 mod tests {
     use super::*;
     use crate::burn_nets::{Activation, ActorInput};
-    use crate::policy::{LogStdBounds, host, tensor2};
+    use crate::loss::tests::{Batch, coefs, rand_vec};
+    use crate::policy::{Clip, LogStdBounds, host, tensor2};
     use burn::optim::GradientsParams;
     use burn::tensor::Device;
 
-    fn rand_vec(rng: &mut bsp_core::RandomState, n: usize, scale: f64) -> Vec<f32> {
-        (0..n)
-            .map(|_| (scale * (2.0 * rng.random_sample() - 1.0)) as f32)
-            .collect()
-    }
-
-    /// The tensor engine's loss of training ([`crate::loss::tensor_loss`]) and its gradients, on `mb`.
+    /// The loss as one burn graph (the tests' oracle, [`crate::loss::tests::tensor_loss`]) and its gradients, on `mb`.
     fn tensor_loss(
         model: &ActorCritic,
         mb: &Minibatch,
         c: &LossCoefs,
         ds: usize,
         device: &Device,
-    ) -> (Vec<f32>, GradientsParams) {
+    ) -> (crate::loss::LossStats, GradientsParams) {
         let m = mb.old_logp.len();
         let obs = tensor2(mb.obs.to_vec(), m, ds, device);
         let rows: Vec<usize> = mb.successors.iter().map(|s| s.0).collect();
         let next_obs: Vec<f32> = mb.successors.iter().flat_map(|s| s.1.clone()).collect();
         let next = ActorInput::Obs(tensor2(next_obs, rows.len(), ds, device));
-        let (loss, stats) = crate::loss::tensor_loss(
+        let (loss, stats) = crate::loss::tests::tensor_loss(
             model,
             mb,
             &ActorInput::Obs(obs),
@@ -513,11 +354,11 @@ mod tests {
             device,
         );
         let grads = GradientsParams::from_grads(loss.backward(), model);
-        (stats.to_vec(), grads)
+        (stats, grads)
     }
 
     #[test]
-    fn host_loss_and_gradients_match_the_tensor_engine() {
+    fn host_loss_and_gradients_match_the_graph_loss() {
         let device = Device::flex().autodiff();
         let (ds, da, m) = (7, 3, 37);
         let soft = Some(LogStdBounds {
@@ -558,64 +399,23 @@ mod tests {
                 critic: Mlp::new(ds, &[16, 12], 1, act, 1.0, &device),
             });
             let mut rng = bsp_core::RandomState::new(11);
-            let obs = rand_vec(&mut rng, m * ds, 2.0);
-            let actions = rand_vec(&mut rng, m * da, 1.5);
-            // Old log-probs within +-0.3 of the current ones: some ratios inside the clip range, some out.
             let hm = HostActorCritic::of(&model).unwrap();
-            let mu = hm.actor.output(&obs, m);
             let ls: Vec<f32> = hm
                 .log_std
                 .iter()
                 .map(|&x| bounds.map_or(x, |b| b.apply(x as f64) as f32))
                 .collect();
-            let old_logp: Vec<f32> = (0..m)
-                .map(|i| {
-                    let lp: f32 = (0..da)
-                        .map(|j| {
-                            let z = (actions[i * da + j] - mu[i * da + j]) * (-ls[j]).exp();
-                            -0.5 * z * z - ls[j] - 0.5 * LOG_2PI
-                        })
-                        .sum();
-                    lp + 0.3 * (2.0 * rng.random_sample() as f32 - 1.0)
-                })
-                .collect();
-            let adv = rand_vec(&mut rng, m, 1.0);
-            let old_values = rand_vec(&mut rng, m, 0.3);
-            let returns = rand_vec(&mut rng, m, 1.0);
+            let mean = |x: &[f32]| hm.actor.output(x, x.len() / ds);
+            let batch = Batch::new(&mut rng, [m, ds, da], mean, &ls);
             let successors: Vec<(usize, Vec<f32>)> = (0..m)
                 .step_by(3)
                 .map(|k| (k, rand_vec(&mut rng, ds, 2.0)))
                 .collect();
-            let mb = Minibatch {
-                obs: &obs,
-                actions: &actions,
-                old_logp: &old_logp,
-                adv: &adv,
-                old_values: &old_values,
-                returns: &returns,
-                successors: &successors,
-            };
-            let c = LossCoefs {
-                clip_range: 0.2,
-                clip_range_vf: clip_vf,
-                vf_coef: 0.5,
-                ent_coef: 0.01,
-                smooth_coef: 0.3,
-                bounds,
-            };
+            let mb = batch.minibatch(&successors);
+            let c = coefs(clip_vf, bounds);
             let (stats, grads) = hm.loss(&mb, &c, threads);
             let (want, mut tgrads) = tensor_loss(&model, &mb, &c, ds, &device);
-            assert!(
-                stats[5] > 0.0 && stats[5] < 1.0,
-                "clip fraction {}",
-                stats[5]
-            );
-            for (k, (h, t)) in stats.iter().zip(&want).enumerate() {
-                assert!(
-                    (h - t).abs() <= 1e-4 * (1.0 + t.abs()),
-                    "stat {k}: host {h} tensor {t}"
-                );
-            }
+            crate::loss::tests::assert_stats(&stats, &want, 1e-4);
             let ids = bsp_nn::optim::param_ids(&model);
             assert_eq!(ids.len(), grads.len());
             for ((id, rank), g) in ids.into_iter().zip(&grads) {

@@ -7,14 +7,14 @@
 //! construction, state, collection and evaluation here.
 mod update;
 
-use crate::burn_nets::{ActorCritic, ActorInput, ActorNet, DptActor, HostMlp, Mlp};
+use crate::burn_nets::{ActorCritic, ActorInput, ActorNet, DptActor, Mlp};
 use crate::config::{ActorKind, Engine, RunConfig, Schedule};
 use crate::dpt_host::HostDptActor;
 use crate::error::AgentError;
 use crate::eval::{EvalEpisodes, EvalResult, push_running};
 use crate::gae::{GaeInput, explained_variance, gae};
 use crate::history::{History, WindowBatchHost};
-use crate::loss::{LossCoefs, Minibatch, tensor_loss};
+use crate::loss::{LossCoefs, Means, Minibatch, tensor_step};
 use crate::policy::{host, randn, saturation_fraction, tensor1, tensor2};
 use crate::ppo_host::{HostActorCritic, HostNet};
 use crate::pretrained::{Pretrained, check_pretrained};
@@ -64,47 +64,25 @@ fn gather_rows(v: &[f32], rows: &[usize], width: usize) -> Vec<f32> {
         .collect()
 }
 
-/// A host copy of an MLP for acting: the row-by-row loop of [`HostMlp`] (the tensor engine's, kept so its runs
-/// reproduce) or the host engine's batched gemm forward.
-enum HostCopy {
-    Loop(HostMlp),
-    Gemm(HostNet),
-}
-
-impl HostCopy {
-    fn new(m: &Mlp, engine: Engine) -> Self {
-        match engine {
-            Engine::Tensor => HostCopy::Loop(HostMlp::new(m)),
-            Engine::Host => HostCopy::Gemm(HostNet::of(m)),
-        }
-    }
-
-    fn forward(&self, x: &[f32]) -> Vec<f32> {
-        match self {
-            HostCopy::Loop(m) => m.forward(x),
-            HostCopy::Gemm(n) => n.output(x, x.len() / n.layers[0].d_in),
-        }
-    }
-}
-
-/// The networks as used for acting: host copies of MLPs, the tensor model or the DPT host engine for the DPT actor.
+/// The networks as used for acting: host copies of the MLPs (batched gemm forward passes, for either engine), the
+/// tensor model or the DPT host engine for the DPT actor.
 struct Acting {
     model: ActorCritic,
-    actor: Option<HostCopy>,
+    actor: Option<HostNet>,
     dpt: Option<HostDptActor>,
-    critic: HostCopy,
+    critic: HostNet,
 }
 
 impl Acting {
-    fn new(model: &ActorCritic, engine: Engine, dpt: Option<HostDptActor>) -> Self {
+    fn new(model: &ActorCritic, dpt: Option<HostDptActor>) -> Self {
         let model = model.valid();
         Self {
             actor: match &model.actor {
-                ActorNet::Mlp(m) => Some(HostCopy::new(m, engine)),
+                ActorNet::Mlp(m) => Some(HostNet::of(m)),
                 ActorNet::Dpt(_) => None,
             },
             dpt,
-            critic: HostCopy::new(&model.critic, engine),
+            critic: HostNet::of(&model.critic),
             model,
         }
     }
@@ -116,23 +94,24 @@ impl Acting {
         input: impl FnOnce() -> ActorInput,
     ) -> Vec<f32> {
         match (&self.actor, &mut self.dpt) {
-            (Some(m), _) => m.forward(norm),
+            (Some(m), _) => m.output(norm, norm.len() / m.layers[0].d_in),
             (None, Some(d)) => d.means(window.expect("DPT windows"), 0),
             (None, None) => host(self.model.actor.forward(&input())),
         }
     }
 
     fn values(&self, norm: &[f32]) -> Vec<f32> {
-        self.critic.forward(norm)
+        self.critic
+            .output(norm, norm.len() / self.critic.layers[0].d_in)
     }
 }
 
-/// A minibatch's loss waiting for its optimiser step: the host engine's gradients, or the tensor engine's loss
-/// graph (its gradients by autodiff).
+/// A minibatch's loss waiting for its optimiser step: the host engine's gradients, or the tensor engine's surrogate
+/// (its gradients by autodiff) and the loss's gradient with respect to the means the DPT host engine computed (the
+/// minibatch's, its successors').
 enum Step {
     Host(Vec<Vec<f32>>),
-    /// The loss, and the DPT host engine's action means (the minibatch's, its successors') where it computed them.
-    Tensor(Tensor<1>, [Option<Tensor<2>>; 2]),
+    Tensor(Tensor<1>, [Option<Vec<f32>>; 2]),
 }
 
 /// A rollout of `T` steps of `N` envs, time-major.
@@ -566,7 +545,7 @@ impl Ppo {
         let mut recorder = self
             .record
             .then(|| Recorder::start(&self.obs, &self.tasks, ds, da));
-        let mut infer = Acting::new(&self.model, self.cfg.ppo.engine, self.host_dpt()?);
+        let mut infer = Acting::new(&self.model, self.host_dpt()?);
         let dev = Device::flex();
         let log_std: Vec<f64> = host(self.log_std(&infer.model))
             .iter()
@@ -716,7 +695,7 @@ impl Ppo {
     pub fn evaluate(&mut self) -> Result<EvalResult, AgentError> {
         let k = self.eval_envs.len();
         let (ds, da) = (self.obs_dim, self.act_dim);
-        let mut infer = Acting::new(&self.model, self.cfg.ppo.engine, self.host_dpt()?);
+        let mut infer = Acting::new(&self.model, self.host_dpt()?);
         let dev = Device::flex();
         let mut ev = EvalEpisodes::start(&mut self.eval_envs)?;
         let mut history = self

@@ -2,38 +2,31 @@
 use super::*;
 
 impl Ppo {
-    /// The actor's input for rollout rows `rows`, whose normalised observations are `obs` (gathered by the
-    /// caller): the observations themselves for the MLP actor, the history windows for the DPT actor.
-    /// With the DPT host engine (`dpt`), the means it computes for those windows (kept in workspace `slot`) as a
-    /// leaf tensor, returned beside the input so the update can read its gradient.
-    fn actor_input(
+    /// The actor's means for rollout rows `rows`, whose normalised observations are `obs` (gathered by the caller),
+    /// for the tensor engine's loss: a node of the graph (the MLP actor on the observations, the burn DPT on the
+    /// history windows), or computed by the DPT host engine (`dpt`, in its workspace `slot`).
+    fn actor_means(
         &self,
         r: &Rollout,
         rows: &[usize],
         obs: &[f32],
         device: &Device,
         dpt: Option<(&mut HostDptActor, usize)>,
-    ) -> (ActorInput, Option<Tensor<2>>) {
-        match &r.windows {
-            None => (
-                ActorInput::Obs(tensor2(obs.to_vec(), rows.len(), self.obs_dim, device)),
-                None,
-            ),
+    ) -> Means {
+        let input = match &r.windows {
+            None => ActorInput::Obs(tensor2(obs.to_vec(), rows.len(), self.obs_dim, device)),
             Some(w) => {
                 let mut b = WindowBatchHost::new(w.horizon, w.obs_dim, w.act_dim);
                 for &i in rows {
                     b.push_from(w, i);
                 }
                 match dpt {
-                    Some((d, slot)) => {
-                        let means = d.means(&b, slot);
-                        let leaf = tensor2(means, rows.len(), self.act_dim, device).require_grad();
-                        (ActorInput::Means(leaf.clone()), Some(leaf))
-                    }
-                    None => (ActorInput::Window(b.input(device)), None),
+                    Some((d, slot)) => return Means::Host(d.means(&b, slot)),
+                    None => ActorInput::Window(b.input(device)),
                 }
             }
-        }
+        };
+        Means::Graph(self.model.actor.forward(&input))
     }
 
     /// The DPT actor's host engine copy when `actor.engine = "host"`.
@@ -182,16 +175,17 @@ impl Ppo {
                         (stats, Step::Host(grads))
                     }
                     None => {
-                        let (input, leaf) = self.actor_input(
+                        let mean = self.actor_means(
                             &r,
                             rows,
                             &obs,
                             &dev,
                             dpt_host.as_mut().map(|d| (d, 0)),
                         );
+                        let ks: Vec<usize> = pairs.iter().map(|&(k, _)| k).collect();
                         let next = (!pairs.is_empty()).then(|| {
                             let js: Vec<usize> = pairs.iter().map(|&(_, j)| j).collect();
-                            self.actor_input(
+                            self.actor_means(
                                 &r,
                                 &js,
                                 &gather_rows(&r.obs, &js, ds),
@@ -199,17 +193,15 @@ impl Ppo {
                                 dpt_host.as_mut().map(|d| (d, 1)),
                             )
                         });
-                        let next_leaf = next.as_ref().and_then(|(_, l)| l.clone());
-                        let ks: Vec<usize> = pairs.iter().map(|&(k, _)| k).collect();
-                        let (loss, stats) = tensor_loss(
+                        let (surrogate, stats, carried) = tensor_step(
                             &self.model,
                             &mb,
-                            &input,
-                            next.map(|(n, _)| (ks.as_slice(), n)),
                             &coefs,
+                            mean,
+                            next.map(|n| (ks.as_slice(), n)),
                             &dev,
                         );
-                        (stats, Step::Tensor(loss, [leaf, next_leaf]))
+                        (stats, Step::Tensor(surrogate, carried))
                     }
                 };
                 if check(&stats)? {
@@ -222,11 +214,10 @@ impl Ppo {
                         self.optim
                             .step_host(lr, h.params_mut(), &grads, Some(p.max_grad_norm))
                     }
-                    Step::Tensor(loss, leaves) => {
-                        let g = loss.backward();
-                        // The host engine's means: their gradient, carried through the DPT on the host.
-                        let [a, b] = leaves.map(|t| t.and_then(|t| t.grad(&g)).map(host));
-                        let mut grads = GradientsParams::from_grads(g, &self.model);
+                    Step::Tensor(surrogate, [a, b]) => {
+                        let mut grads =
+                            GradientsParams::from_grads(surrogate.backward(), &self.model);
+                        // The DPT host engine's means: the loss's gradient, carried through the DPT on the host.
                         if let Some(d) = dpt_host.as_mut() {
                             d.register(&mut grads, [a.as_deref(), b.as_deref()]);
                         }
