@@ -103,7 +103,8 @@ impl LogStdBounds {
 }
 
 /// `[B]`: log-density of `actions [B, A]` under N(mean, exp(log_std)^2), summed over components.
-/// `log_std` is `[A]` (state-independent).
+/// `log_std` is `[A]` (state-independent). The tests' oracle (`crate::loss::tests::tensor_loss`).
+#[cfg(test)]
 pub fn gaussian_log_prob(mean: Tensor<2>, log_std: Tensor<1>, actions: Tensor<2>) -> Tensor<1> {
     let [b, a] = mean.dims();
     let ls = log_std.reshape([1, a]);
@@ -112,7 +113,8 @@ pub fn gaussian_log_prob(mean: Tensor<2>, log_std: Tensor<1>, actions: Tensor<2>
     per.sum_dim(1).reshape([b])
 }
 
-/// Entropy of the diagonal Gaussian, summed over components (the same for every state).
+/// Entropy of the diagonal Gaussian, summed over components (the same for every state). The tests' oracle.
+#[cfg(test)]
 pub fn gaussian_entropy(log_std: Tensor<1>) -> Tensor<1> {
     (log_std + 0.5 * (1.0 + LOG_2PI)).sum()
 }

@@ -89,8 +89,9 @@ impl HostNet {
         outs
     }
 
-    /// The network's output for `x: [rows, d_in]`.
-    pub fn output(&self, x: &[f32], rows: usize) -> Vec<f32> {
+    /// The network's output for `x: [rows, d_in]` (the rows counted from `x`'s length).
+    pub fn output(&self, x: &[f32]) -> Vec<f32> {
+        let rows = x.len() / self.layers[0].d_in;
         self.forward(x, rows).pop().unwrap_or_default()
     }
 
@@ -405,7 +406,7 @@ mod tests {
                 .iter()
                 .map(|&x| bounds.map_or(x, |b| b.apply(x as f64) as f32))
                 .collect();
-            let mean = |x: &[f32]| hm.actor.output(x, x.len() / ds);
+            let mean = |x: &[f32]| hm.actor.output(x);
             let batch = Batch::new(&mut rng, [m, ds, da], mean, &ls);
             let successors: Vec<(usize, Vec<f32>)> = (0..m)
                 .step_by(3)
@@ -463,7 +464,7 @@ mod tests {
         // Forward passes agree with the tensor MLP.
         let x = vec![0.5f32, -1.0, 2.0, 0.1, 1.0, 1.0, -0.3, 0.0];
         let t = host(back.critic.forward(tensor2(x.clone(), 2, 4, &device)));
-        let o = h2.critic.output(&x, 2);
+        let o = h2.critic.output(&x);
         for (a, b) in o.iter().zip(&t) {
             assert!((a - b).abs() < 1e-5, "{a} vs {b}");
         }

@@ -94,15 +94,14 @@ impl Acting {
         input: impl FnOnce() -> ActorInput,
     ) -> Vec<f32> {
         match (&self.actor, &mut self.dpt) {
-            (Some(m), _) => m.output(norm, norm.len() / m.layers[0].d_in),
+            (Some(m), _) => m.output(norm),
             (None, Some(d)) => d.means(window.expect("DPT windows"), 0),
             (None, None) => host(self.model.actor.forward(&input())),
         }
     }
 
     fn values(&self, norm: &[f32]) -> Vec<f32> {
-        self.critic
-            .output(norm, norm.len() / self.critic.layers[0].d_in)
+        self.critic.output(norm)
     }
 }
 
