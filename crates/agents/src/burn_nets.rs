@@ -1,9 +1,9 @@
 //! The networks PPO trains: an MLP (actor or critic), the DPT actor (backbone + action head of spec 3.3), and the
 //! actor-critic module that holds them with the state-independent log-std.
 use crate::error::AgentError;
-use crate::ppo_host::HostNet;
+use crate::host_mlp::Net;
 use bsp_nn::{ActionHead, Backbone, DptConfig, DptInput, Pooling};
-use burn::module::{Module, Param};
+use burn::module::{Module, Param, ParamId};
 use burn::nn::{Initializer, Linear};
 use burn::tensor::activation::relu;
 use burn::tensor::{Bool, Device, Tensor};
@@ -71,38 +71,73 @@ impl Mlp {
 
     /// Every layer's weight (`[in, out]` row-major) then bias, in layer order: the parameters as one vector.
     pub fn flat(&self) -> Vec<f32> {
-        HostNet::of(self)
-            .layers
+        self.host().params
+    }
+
+    /// The weights copied to the host as a [`Net`] (its block: [`Mlp::flat`]'s order), for PPO's host engine and
+    /// acting.
+    pub fn host(&self) -> Net {
+        let layers = self.layers.iter().map(|l| {
+            let bias = l.bias.as_ref().expect("MLP layers have biases");
+            (floats(l.weight.val()), floats(bias.val()))
+        });
+        Net::from_layers(layers, self.relu)
+    }
+
+    /// The burn parameter ids of every layer's weight then bias, in layer order (the tensors of [`Mlp::host`]'s
+    /// block).
+    pub fn param_ids(&self) -> Vec<ParamId> {
+        self.layers
             .iter()
-            .flat_map(|l| l.w.iter().chain(&l.b).copied())
+            .flat_map(|l| {
+                [
+                    l.weight.id,
+                    l.bias.as_ref().expect("MLP layers have biases").id,
+                ]
+            })
             .collect()
     }
 }
 
+/// A parameter tensor's values on the host.
+pub(crate) fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("f32 parameter")
+}
+
 /// An [`Mlp`]'s weights copied to the host, for rollouts: at the batch sizes of acting (one row per env) a plain
 /// loop avoids dispatching a dozen tensor ops per step, and it computes the same function (summation order, and so
-/// the last bits, may differ from the tensor path). The weights are [`HostNet`]'s; this is its row-by-row forward.
+/// the last bits, may differ from the tensor path and from [`Net::output`]'s gemm). The weights are
+/// [`Mlp::host`]'s; this is their row-by-row forward (DDPG's acting).
 #[derive(Clone, Debug)]
-pub struct HostMlp(HostNet);
+pub struct HostMlp {
+    net: Net,
+    relu: bool,
+}
 
 impl HostMlp {
     pub fn new(m: &Mlp) -> Self {
-        Self(HostNet::of(m))
+        Self {
+            net: m.host(),
+            relu: m.relu,
+        }
     }
 
     /// `x: [rows, in]` row-major -> `[rows, out]`.
     pub fn forward(&self, x: &[f32]) -> Vec<f32> {
-        let net = &self.0;
-        let d_in = net.layers[0].d_in;
+        let d_in = self.net.d_in();
         let rows = x.len() / d_in;
-        let last = net.layers.len() - 1;
+        let last = self.net.depth() - 1;
         let mut out = Vec::new();
         for r in 0..rows {
             let mut h: Vec<f32> = x[r * d_in..(r + 1) * d_in].to_vec();
-            for (k, l) in net.layers.iter().enumerate() {
-                let (w, o) = (&l.w, l.d_out);
-                let mut y = l.b.clone();
-                for (a, xi) in h.iter().enumerate().take(l.d_in) {
+            for k in 0..=last {
+                let (w, b) = self.net.layer(k);
+                let o = b.len();
+                let mut y = b.to_vec();
+                for (a, xi) in h.iter().enumerate() {
                     let row = &w[a * o..(a + 1) * o];
                     for (yj, wj) in y.iter_mut().zip(row) {
                         *yj += xi * wj;
@@ -110,7 +145,7 @@ impl HostMlp {
                 }
                 if k < last {
                     for v in &mut y {
-                        *v = if net.relu { v.max(0.0) } else { v.tanh() };
+                        *v = if self.relu { v.max(0.0) } else { v.tanh() };
                     }
                 }
                 h = y;

@@ -5,10 +5,11 @@
 //! blocks of BRO and CrossQ); TD-MPC2's (`layers.mlp` of the authors' code, [`Net::tdmpc2`]): LayerNorm and Mish,
 //! dropout on the first layer (its Q functions), a SimNorm output for the encoder and the latent dynamics. Also
 //! SimBa's residual network ([`Net::residual`]: an input layer, blocks `h + W2 relu(W1 LN(h))` with a 4x inner
-//! width, a final LayerNorm and the output layer). Forward and backward by hand on `gemm`.
+//! width, a final LayerNorm and the output layer). PPO's MLPs ([`Net::from_layers`]: the burn `Mlp`'s weights, ReLU
+//! or tanh, no LayerNorm) on its host engine and for acting. Forward and backward by hand on `gemm`.
 use bsp_core::RandomState;
 use bsp_nn::host::act::{mish_backward, mish_forward, simnorm_backward, simnorm_forward};
-use bsp_nn::host::kernels::matmul;
+use bsp_nn::host::kernels::{matmul, tanh};
 use bsp_nn::host::layernorm::{layernorm_backward, layernorm_forward};
 use bsp_nn::host::linear::{linear_backward, linear_forward};
 
@@ -40,6 +41,7 @@ pub struct Net {
 enum Act {
     Relu,
     Mish,
+    Tanh,
 }
 
 /// The residual network's parts: `layers[0]` the input layer, `layers[1 + 2k]` and `layers[2 + 2k]` block k's two
@@ -226,6 +228,50 @@ impl Net {
         }
     }
 
+    /// A plain MLP with the given weights, layer by layer `(w [d_in, d_out] row-major, b [d_out])` (burn's `Linear`
+    /// layout): hidden layers ReLU (`relu`) or tanh, a linear output, no LayerNorm. PPO's networks, copied from
+    /// its burn modules.
+    pub fn from_layers(layers: impl IntoIterator<Item = (Vec<f32>, Vec<f32>)>, relu: bool) -> Self {
+        let mut params = Vec::new();
+        let layers = layers
+            .into_iter()
+            .map(|(w, b)| {
+                let (d_in, d_out) = (w.len() / b.len().max(1), b.len());
+                assert_eq!(w.len(), d_in * d_out, "Net::from_layers: weight shape");
+                let at = params.len();
+                params.extend(w);
+                params.extend(b);
+                Layer {
+                    d_in,
+                    d_out,
+                    w: at,
+                    b: at + d_in * d_out,
+                    ln: None,
+                }
+            })
+            .collect::<Vec<_>>();
+        assert!(!layers.is_empty(), "Net::from_layers: no layer");
+        Self {
+            params,
+            layers,
+            res: None,
+            act: if relu { Act::Relu } else { Act::Tanh },
+            dropout: 0.0,
+            simnorm: None,
+        }
+    }
+
+    /// Affine layer `k`'s weights (`[d_in, d_out]` row-major) and biases.
+    pub fn layer(&self, k: usize) -> (&[f32], &[f32]) {
+        let l = &self.layers[k];
+        (self.slice(l.w, l.d_in * l.d_out), self.slice(l.b, l.d_out))
+    }
+
+    /// The number of affine layers.
+    pub fn depth(&self) -> usize {
+        self.layers.len()
+    }
+
     pub fn d_in(&self) -> usize {
         self.layers[0].d_in
     }
@@ -377,6 +423,11 @@ impl Net {
                     acts.n[k] = n;
                     h
                 }
+                Act::Tanh => {
+                    let mut h = n;
+                    h.iter_mut().for_each(|v| *v = tanh(*v));
+                    h
+                }
             };
         }
     }
@@ -435,6 +486,9 @@ impl Net {
                     (false, Act::Relu) => {
                         y.iter_mut().zip(&n).for_each(|(v, &m)| *v = m.max(0.0));
                     }
+                    (false, Act::Tanh) => {
+                        y.iter_mut().zip(&n).for_each(|(v, &m)| *v = tanh(m));
+                    }
                 }
             } else {
                 match (last, self.act) {
@@ -447,6 +501,7 @@ impl Net {
                         mish_forward(&mut y, &n);
                     }
                     (false, Act::Relu) => y.iter_mut().for_each(|v| *v = v.max(0.0)),
+                    (false, Act::Tanh) => y.iter_mut().for_each(|v| *v = tanh(*v)),
                 }
             }
             cur = y;
@@ -491,6 +546,12 @@ impl Net {
                     (false, Act::Relu) => {
                         for (v, &h) in d.iter_mut().zip(&acts.h[k]) {
                             *v = if h <= 0.0 { 0.0 } else { *v };
+                        }
+                        d
+                    }
+                    (false, Act::Tanh) => {
+                        for (v, &h) in d.iter_mut().zip(&acts.h[k]) {
+                            *v *= 1.0 - h * h;
                         }
                         d
                     }

@@ -1,6 +1,7 @@
-//! PPO's MLP actor-critic trained on the host (`ppo.engine = "host"`): forward and backward passes written out by
-//! hand on `gemm`'s matrix kernels (the ones burn's flex backend calls), so a minibatch costs a dozen matrix
-//! products instead of a tensor graph of ~60 operations with their allocations. The loss is [`crate::loss`]'s, the
+//! PPO's MLP actor-critic trained on the host (`ppo.engine = "host"`): the networks are [`Net`]s, the host MLP
+//! SAC and TD-MPC2 use (forward and backward by hand on `gemm`'s matrix kernels, the ones burn's flex backend
+//! calls), so a minibatch costs a dozen matrix products instead of a tensor graph of ~60 operations with their
+//! allocations. The loss is [`crate::loss`]'s, the
 //! one both engines use (clipped surrogate, value loss with optional clipping, entropy bonus, smoothness penalty on
 //! consecutive means, tanh soft-clipped log-std); the engines differ in how the networks are differentiated, so in
 //! the last bits.
@@ -8,165 +9,65 @@
 //! The parameters live in the burn [`ActorCritic`] between iterations (checkpoints, evaluation, the optimiser's
 //! parameter ids are the module's): an iteration copies them out ([`HostActorCritic::of`]), steps them with
 //! [`bsp_nn::optim::BurnAdam::step_host`] and writes them back ([`HostActorCritic::write_back`]).
-use crate::burn_nets::{ActorCritic, ActorNet, Mlp};
+use crate::burn_nets::{ActorCritic, ActorNet, Mlp, floats};
+use crate::host_mlp::{Acts, Net};
 use crate::loss::{Ctx, LossCoefs, Minibatch};
 use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::tensor::{Tensor, TensorData};
 use std::collections::HashMap;
 
 pub use bsp_nn::host::kernels::tanh;
-use bsp_nn::host::linear::{linear_backward, linear_forward};
 
-/// One affine layer: `w` is `[d_in, d_out]` row-major (burn's `Linear` layout).
+/// An MLP of the actor-critic on the host ([`Mlp::host`]) with the burn parameter ids of its block's tensors.
 #[derive(Clone, Debug)]
-pub struct Dense {
-    pub w: Vec<f32>,
-    pub b: Vec<f32>,
-    pub d_in: usize,
-    pub d_out: usize,
-    ids: (ParamId, ParamId),
+pub struct HostMlpParams {
+    pub net: Net,
+    ids: Vec<ParamId>,
 }
 
-/// An [`Mlp`]'s weights on the host.
-#[derive(Clone, Debug)]
-pub struct HostNet {
-    pub layers: Vec<Dense>,
-    pub relu: bool,
-}
-
-fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("f32 parameter")
-}
-
-impl HostNet {
-    pub fn of(m: &Mlp) -> Self {
-        let layers = m
-            .layers
-            .iter()
-            .map(|l| {
-                let [d_in, d_out] = l.weight.val().dims();
-                let bias = l.bias.as_ref().expect("MLP layers have biases");
-                Dense {
-                    w: floats(l.weight.val()),
-                    b: floats(bias.val()),
-                    d_in,
-                    d_out,
-                    ids: (l.weight.id, bias.id),
-                }
-            })
-            .collect();
+impl HostMlpParams {
+    fn of(m: &Mlp) -> Self {
         Self {
-            layers,
-            relu: m.relu,
+            net: m.host(),
+            ids: m.param_ids(),
         }
     }
 
-    pub fn d_out(&self) -> usize {
-        self.layers.last().map_or(0, |l| l.d_out)
-    }
-
-    /// `x: [rows, d_in]` row-major -> every layer's output (after the activation; the last layer's is linear).
-    pub fn forward(&self, x: &[f32], rows: usize) -> Vec<Vec<f32>> {
-        let last = self.layers.len() - 1;
-        let mut outs: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
-        for (k, l) in self.layers.iter().enumerate() {
-            let input = if k == 0 { x } else { &outs[k - 1] };
-            assert_eq!(input.len(), rows * l.d_in, "HostNet::forward: input shape");
-            let mut y = vec![0.0f32; rows * l.d_out];
-            linear_forward(&mut y, input, &l.w, &l.b, l.d_in);
-            if k < last {
-                if self.relu {
-                    y.iter_mut().for_each(|v| *v = v.max(0.0));
-                } else {
-                    y.iter_mut().for_each(|v| *v = tanh(*v));
-                }
-            }
-            outs.push(y);
+    /// The block's tensors as `(id, values)`, in block order.
+    fn params_mut(&mut self) -> Vec<(ParamId, &mut [f32])> {
+        let ranges = self.net.ranges();
+        let mut rest = self.net.params.as_mut_slice();
+        let mut out = Vec::with_capacity(ranges.len());
+        for ((_, n), &id) in ranges.into_iter().zip(&self.ids) {
+            let (t, r) = std::mem::take(&mut rest).split_at_mut(n);
+            rest = r;
+            out.push((id, t));
         }
-        outs
-    }
-
-    /// The network's output for `x: [rows, d_in]` (the rows counted from `x`'s length).
-    pub fn output(&self, x: &[f32]) -> Vec<f32> {
-        let rows = x.len() / self.layers[0].d_in;
-        self.forward(x, rows).pop().unwrap_or_default()
-    }
-
-    /// Adds the gradients of a loss with `dy = dL/d(output)` to `grads` (`[w0, b0, w1, b1, ...]`, zeroed by the
-    /// caller), given the input and the outputs [`HostNet::forward`] returned.
-    pub fn backward(
-        &self,
-        x: &[f32],
-        rows: usize,
-        outs: &[Vec<f32>],
-        dy: Vec<f32>,
-        grads: &mut [Vec<f32>],
-    ) {
-        let mut dz = dy;
-        for k in (0..self.layers.len()).rev() {
-            let l = &self.layers[k];
-            let input = if k == 0 { x } else { &outs[k - 1] };
-            let (gw, gb) = grads[2 * k..2 * k + 2].split_at_mut(1);
-            if k == 0 {
-                linear_backward(None, &mut gw[0], &mut gb[0], &dz, input, &l.w, l.d_in);
-                break;
-            }
-            let mut dh = vec![0.0f32; rows * l.d_in];
-            linear_backward(
-                Some(&mut dh),
-                &mut gw[0],
-                &mut gb[0],
-                &dz,
-                input,
-                &l.w,
-                l.d_in,
-            );
-            let h = &outs[k - 1];
-            if self.relu {
-                // A select, not a conditional store: this loop vectorises (it was an eighth of a PPO run's time).
-                for (d, &hv) in dh.iter_mut().zip(h) {
-                    *d = if hv <= 0.0 { 0.0 } else { *d };
-                }
-            } else {
-                for (d, &hv) in dh.iter_mut().zip(h) {
-                    *d *= 1.0 - hv * hv;
-                }
-            }
-            dz = dh;
-        }
-    }
-
-    /// Zeroed gradient buffers in the layout [`HostNet::backward`] fills.
-    pub fn zero_grads(&self) -> Vec<Vec<f32>> {
-        self.layers
-            .iter()
-            .flat_map(|l| [vec![0.0; l.w.len()], vec![0.0; l.b.len()]])
-            .collect()
-    }
-
-    fn params_mut(&mut self) -> impl Iterator<Item = (ParamId, &mut [f32])> {
-        self.layers
-            .iter_mut()
-            .flat_map(|l| [(l.ids.0, l.w.as_mut_slice()), (l.ids.1, l.b.as_mut_slice())])
+        out
     }
 
     fn values_by_id(&self, out: &mut HashMap<ParamId, Vec<f32>>) {
-        for l in &self.layers {
-            out.insert(l.ids.0, l.w.clone());
-            out.insert(l.ids.1, l.b.clone());
+        for ((o, n), &id) in self.net.ranges().into_iter().zip(&self.ids) {
+            out.insert(id, self.net.params[o..o + n].to_vec());
         }
+    }
+
+    /// A gradient of the whole block split into its tensors (block order).
+    fn split(&self, g: &[f32]) -> Vec<Vec<f32>> {
+        self.net
+            .ranges()
+            .into_iter()
+            .map(|(o, n)| g[o..o + n].to_vec())
+            .collect()
     }
 }
 
 /// The MLP actor, the raw log-std and the critic on the host.
 pub struct HostActorCritic {
-    pub actor: HostNet,
+    pub actor: HostMlpParams,
     pub log_std: Vec<f32>,
     log_std_id: ParamId,
-    pub critic: HostNet,
+    pub critic: HostMlpParams,
 }
 
 /// Sets the parameters named in the map (by id) to the given values.
@@ -194,17 +95,17 @@ impl HostActorCritic {
             return None;
         };
         Some(Self {
-            actor: HostNet::of(actor),
+            actor: HostMlpParams::of(actor),
             log_std: floats(model.log_std.val()),
             log_std_id: model.log_std.id,
-            critic: HostNet::of(&model.critic),
+            critic: HostMlpParams::of(&model.critic),
         })
     }
 
     /// The parameters in the module's order (actor layers, log-std, critic layers), as [`HostActorCritic::loss`]
     /// orders its gradients.
     pub fn params_mut(&mut self) -> Vec<(ParamId, &mut [f32])> {
-        let mut v: Vec<(ParamId, &mut [f32])> = self.actor.params_mut().collect();
+        let mut v = self.actor.params_mut();
         v.push((self.log_std_id, self.log_std.as_mut_slice()));
         v.extend(self.critic.params_mut());
         v
@@ -228,10 +129,7 @@ impl HostActorCritic {
         let m = mb.old_logp.len();
         let ctx = Ctx::new(mb, c, &self.log_std, mb.successors.len());
         // Splitting pays where a half's matrix products dwarf a thread's start (~50 us): not for SB3's 64x64 nets.
-        let macs: usize = [&self.actor, &self.critic]
-            .iter()
-            .flat_map(|n| n.layers.iter().map(|l| l.d_in * l.d_out))
-            .sum();
+        let macs = self.actor.net.macs() + self.critic.net.macs();
         let part = if threads >= 2 && m >= 2 && m * macs >= 1 << 22 {
             let half = m / 2;
             let (a, b) = std::thread::scope(|s| {
@@ -244,20 +142,22 @@ impl HostActorCritic {
             self.part(&ctx, mb, 0..m)
         };
         let (stats, dlog_std) = ctx.finish(&self.log_std, part.sums, part.dls);
-        let mut grads = part.actor;
+        let mut grads = self.actor.split(&part.actor);
         grads.push(dlog_std);
-        grads.extend(part.critic);
+        grads.extend(self.critic.split(&part.critic));
         (stats, grads)
     }
 
     /// The loss's sums and gradients over minibatch rows `rows`: the networks' forward passes, the loss on their
     /// outputs ([`Ctx::rows`]), the backward passes.
     fn part(&self, x: &Ctx, mb: &Minibatch, rows: std::ops::Range<usize>) -> Part {
-        let ds = self.actor.layers[0].d_in;
-        let (r0, m) = (rows.start, rows.len());
-        let obs = &mb.obs[r0 * ds..rows.end * ds];
-        let a_outs = self.actor.forward(obs, m);
-        let c_outs = self.critic.forward(obs, m);
+        let (actor, critic) = (&self.actor.net, &self.critic.net);
+        let ds = actor.d_in();
+        let obs = &mb.obs[rows.start * ds..rows.end * ds];
+        let (mut a_acts, mut c_acts, mut n_acts) =
+            (Acts::default(), Acts::default(), Acts::default());
+        actor.forward(obs, &mut a_acts);
+        critic.forward(obs, &mut c_acts);
         let succ: Vec<&(usize, Vec<f32>)> = if x.has_pairs() {
             mb.successors
                 .iter()
@@ -269,31 +169,22 @@ impl HostActorCritic {
         let p = succ.len();
         let ks: Vec<usize> = succ.iter().map(|s| s.0).collect();
         let next_obs: Vec<f32> = succ.iter().flat_map(|(_, o)| o.iter().copied()).collect();
-        let n_outs = if p > 0 {
-            self.actor.forward(&next_obs, p)
-        } else {
-            Vec::new()
-        };
-        let r = x.rows(
-            rows,
-            a_outs.last().expect("actor has layers"),
-            c_outs.last().expect("critic has layers"),
-            &ks,
-            n_outs.last().map_or(&[][..], |v| v),
-        );
-        let mut actor = self.actor.zero_grads();
         if p > 0 {
-            self.actor
-                .backward(&next_obs, p, &n_outs, r.dnext, &mut actor);
+            actor.forward(&next_obs, &mut n_acts);
         }
-        self.actor.backward(obs, m, &a_outs, r.dmu, &mut actor);
-        let mut critic = self.critic.zero_grads();
-        self.critic.backward(obs, m, &c_outs, r.dv, &mut critic);
+        let r = x.rows(rows, &a_acts.out, &c_acts.out, &ks, &n_acts.out);
+        let mut ga = vec![0.0f32; actor.params.len()];
+        if p > 0 {
+            actor.backward(&next_obs, &n_acts, &r.dnext, Some(&mut ga), false);
+        }
+        actor.backward(obs, &a_acts, &r.dmu, Some(&mut ga), false);
+        let mut gc = vec![0.0f32; critic.params.len()];
+        critic.backward(obs, &c_acts, &r.dv, Some(&mut gc), false);
         Part {
             sums: r.sums,
             dls: r.dls,
-            actor,
-            critic,
+            actor: ga,
+            critic: gc,
         }
     }
 }
@@ -303,8 +194,8 @@ impl HostActorCritic {
 struct Part {
     sums: [f64; 5],
     dls: Vec<f32>,
-    actor: Vec<Vec<f32>>,
-    critic: Vec<Vec<f32>>,
+    actor: Vec<f32>,
+    critic: Vec<f32>,
 }
 
 impl Part {
@@ -314,12 +205,8 @@ impl Part {
         }
         let add = |x: &mut [f32], y: &[f32]| x.iter_mut().zip(y).for_each(|(a, b)| *a += b);
         add(&mut self.dls, &o.dls);
-        for (a, b) in self.actor.iter_mut().zip(&o.actor) {
-            add(a, b);
-        }
-        for (a, b) in self.critic.iter_mut().zip(&o.critic) {
-            add(a, b);
-        }
+        add(&mut self.actor, &o.actor);
+        add(&mut self.critic, &o.critic);
         self
     }
 }
@@ -406,7 +293,7 @@ mod tests {
                 .iter()
                 .map(|&x| bounds.map_or(x, |b| b.apply(x as f64) as f32))
                 .collect();
-            let mean = |x: &[f32]| hm.actor.output(x);
+            let mean = |x: &[f32]| hm.actor.net.output(x);
             let batch = Batch::new(&mut rng, [m, ds, da], mean, &ls);
             let successors: Vec<(usize, Vec<f32>)> = (0..m)
                 .step_by(3)
@@ -445,26 +332,23 @@ mod tests {
             critic: Mlp::new(4, &[8], 1, Activation::Relu, 1.0, &device),
         });
         let mut h = HostActorCritic::of(&model).unwrap();
-        h.actor.layers[1].b[1] = 7.0;
+        // The block: l0.weight [4, 8], l0.bias [8], l1.weight [8, 2], l1.bias [2].
+        let l1_bias = 4 * 8 + 8 + 8 * 2;
+        h.actor.net.params[l1_bias + 1] = 7.0;
         h.log_std[0] = -1.5;
         let back = h.write_back(model.clone());
         let h2 = HostActorCritic::of(&back).unwrap();
-        assert_eq!(h2.actor.layers[1].b, vec![0.0, 7.0]);
+        assert_eq!(h2.actor.net.layer(1).1, &[0.0, 7.0]);
         assert_eq!(h2.log_std, vec![-1.5, 0.0]);
-        assert_eq!(
-            h2.actor.layers[0].w,
-            HostNet::of(match &model.actor {
-                ActorNet::Mlp(m) => m,
-                _ => unreachable!(),
-            })
-            .layers[0]
-                .w
-        );
-        assert_eq!(h2.critic.layers[0].w, h.critic.layers[0].w);
+        let ActorNet::Mlp(m) = &model.actor else {
+            unreachable!()
+        };
+        assert_eq!(h2.actor.net.layer(0), m.host().layer(0));
+        assert_eq!(h2.critic.net.params, h.critic.net.params);
         // Forward passes agree with the tensor MLP.
         let x = vec![0.5f32, -1.0, 2.0, 0.1, 1.0, 1.0, -0.3, 0.0];
         let t = host(back.critic.forward(tensor2(x.clone(), 2, 4, &device)));
-        let o = h2.critic.output(&x);
+        let o = h2.critic.net.output(&x);
         for (a, b) in o.iter().zip(&t) {
             assert!((a - b).abs() < 1e-5, "{a} vs {b}");
         }

@@ -73,12 +73,12 @@ run_stats!(SacStats, |s, ret| format!(
     s.update,
     s.step,
     s.sps,
-    s.critic_loss,
-    s.actor_loss,
-    s.alpha,
-    s.q_mean,
-    s.entropy,
-    s.action_saturation
+    s.info.critic_loss,
+    s.info.actor_loss,
+    s.info.alpha,
+    s.info.q_mean,
+    s.info.entropy,
+    s.info.action_saturation
 ));
 run_stats!(TdStats, |s, ret| format!(
     "iteration {} step {} return {ret} sps {:.1} consistency {:.4} reward {:.4} value {:.4} pi {:.3} \
@@ -86,10 +86,10 @@ run_stats!(TdStats, |s, ret| format!(
     s.update,
     s.step,
     s.sps,
-    s.consistency_loss,
-    s.reward_loss,
-    s.value_loss,
-    s.pi_loss,
+    s.info.consistency_loss,
+    s.info.reward_loss,
+    s.info.value_loss,
+    s.info.pi_loss,
     s.pi_scale,
     s.plan_seconds,
     s.update_seconds

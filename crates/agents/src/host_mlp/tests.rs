@@ -9,13 +9,29 @@ fn loss(net: &Net, x: &[f32], w: &[f32]) -> f64 {
         .sum()
 }
 
-/// Parameter and input gradients against central differences, with and without LayerNorm.
+/// PPO's form: `net`'s weights in a plain MLP with tanh hidden layers.
+fn tanh_copy(net: &Net) -> Net {
+    let layers = (0..net.depth()).map(|k| {
+        let (w, b) = net.layer(k);
+        (w.to_vec(), b.to_vec())
+    });
+    Net::from_layers(layers, false)
+}
+
+/// Parameter and input gradients against central differences, with and without LayerNorm, and PPO's tanh form.
 #[test]
 fn gradients_match_finite_differences() {
-    for (ln, res) in [(false, false), (true, false), (false, true)] {
+    for (ln, res, tanh) in [
+        (false, false, false),
+        (true, false, false),
+        (false, true, false),
+        (false, false, true),
+    ] {
         let mut rng = RandomState::new(3);
         let net = if res {
             Net::residual(5, 6, 2, 3, &mut rng)
+        } else if tanh {
+            tanh_copy(&Net::new(5, &[7, 6], 3, false, &mut rng))
         } else {
             Net::new(5, &[7, 6], 3, ln, &mut rng)
         };
@@ -45,7 +61,7 @@ fn gradients_match_finite_differences() {
             let num = (loss(&p, &x, &c) - loss(&m, &x, &c)) / (2.0 * h as f64);
             assert!(
                 (num - g[i] as f64).abs() < 2e-3 * (1.0 + num.abs()),
-                "ln {ln} res {res} param {i}: numeric {num} analytic {}",
+                "ln {ln} res {res} tanh {tanh} param {i}: numeric {num} analytic {}",
                 g[i]
             );
         }
@@ -56,7 +72,7 @@ fn gradients_match_finite_differences() {
             let num = (loss(&net, &xp, &c) - loss(&net, &xm, &c)) / (2.0 * h as f64);
             assert!(
                 (num - dx[i] as f64).abs() < 2e-3 * (1.0 + num.abs()),
-                "ln {ln} res {res} input {i}: numeric {num} analytic {}",
+                "ln {ln} res {res} tanh {tanh} input {i}: numeric {num} analytic {}",
                 dx[i]
             );
         }
@@ -112,6 +128,7 @@ fn the_lean_output_equals_the_training_forward() {
         Net::tdmpc2(9, &[33, 17], 16, Some(8), 0.0, false, &mut rng),
         Net::new(9, &[33, 17], 16, false, &mut rng),
         Net::new(9, &[33, 17], 16, true, &mut rng),
+        tanh_copy(&Net::new(9, &[33, 17], 16, false, &mut rng)),
     ];
     let x: Vec<f32> = (0..27).map(|_| rng.normal() as f32).collect();
     for net in &nets {

@@ -14,9 +14,10 @@ use crate::error::AgentError;
 use crate::eval::{EvalEpisodes, EvalResult, push_running};
 use crate::gae::{GaeInput, explained_variance, gae};
 use crate::history::{History, WindowBatchHost};
+use crate::host_mlp::Net;
 use crate::loss::{LossCoefs, Means, Minibatch, tensor_step};
 use crate::policy::{host, randn, saturation_fraction, tensor1, tensor2};
-use crate::ppo_host::{HostActorCritic, HostNet};
+use crate::ppo_host::HostActorCritic;
 use crate::pretrained::{Pretrained, check_pretrained};
 use crate::rollout::{Recorder, Segment};
 use bsp_core::{ObsNormalizer, RandomState, Welford, derive_seed};
@@ -68,9 +69,9 @@ fn gather_rows(v: &[f32], rows: &[usize], width: usize) -> Vec<f32> {
 /// tensor model or the DPT host engine for the DPT actor.
 struct Acting {
     model: ActorCritic,
-    actor: Option<HostNet>,
+    actor: Option<Net>,
     dpt: Option<HostDptActor>,
-    critic: HostNet,
+    critic: Net,
 }
 
 impl Acting {
@@ -78,11 +79,11 @@ impl Acting {
         let model = model.valid();
         Self {
             actor: match &model.actor {
-                ActorNet::Mlp(m) => Some(HostNet::of(m)),
+                ActorNet::Mlp(m) => Some(m.host()),
                 ActorNet::Dpt(_) => None,
             },
             dpt,
-            critic: HostNet::of(&model.critic),
+            critic: model.critic.host(),
             model,
         }
     }

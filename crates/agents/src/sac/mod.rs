@@ -64,19 +64,9 @@ pub struct SacStats {
     pub episodic_length: Option<f64>,
     pub episodes: usize,
     pub sps: f64,
-    pub critic_loss: f64,
-    pub actor_loss: f64,
-    pub alpha: f64,
-    pub alpha_loss: f64,
-    pub q_mean: f64,
-    /// -mean log-prob of the sampled actions.
-    pub entropy: f64,
-    pub log_std_mean: f64,
-    /// Share of the policy's deterministic action components (`tanh` of the mean) on the batches' states with
-    /// `|a| >= 0.99`: spec 5.2's divergence signal.
-    pub action_saturation: f64,
-    /// L2 norm of the actor loss's gradient in the actor's parameters.
-    pub actor_grad_norm: f64,
+    /// The means over the iteration's gradient steps (`alpha`: the current one before the first step).
+    #[serde(flatten)]
+    pub info: StepInfo,
     pub collect_seconds: f64,
     pub update_seconds: f64,
     /// With a body model (`finetune.model`): its last generation's one-step error on the newest real transitions
@@ -92,18 +82,23 @@ pub struct SacStats {
     pub imagined: Option<usize>,
 }
 
-/// One gradient step's numbers.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct StepInfo {
-    pub critic_loss: f64,
-    pub actor_loss: f64,
-    pub alpha: f64,
-    pub alpha_loss: f64,
-    pub q_mean: f64,
-    pub entropy: f64,
-    pub log_std_mean: f64,
-    pub action_saturation: f64,
-    pub actor_grad_norm: f64,
+per_update! {
+    /// One gradient step's numbers.
+    pub struct StepInfo {
+        pub critic_loss: f64,
+        pub actor_loss: f64,
+        pub alpha: f64,
+        pub alpha_loss: f64,
+        pub q_mean: f64,
+        /// -mean log-prob of the sampled actions.
+        pub entropy: f64,
+        pub log_std_mean: f64,
+        /// Share of the policy's deterministic action components (`tanh` of the mean) on the batches' states with
+        /// `|a| >= 0.99`: spec 5.2's divergence signal.
+        pub action_saturation: f64,
+        /// L2 norm of the actor loss's gradient in the actor's parameters.
+        pub actor_grad_norm: f64,
+    }
 }
 
 /// A sampled batch, ready for [`Sac::update_on`]: the actor's inputs (`[B, feat + obs]`), the critics' state part
@@ -773,7 +768,10 @@ impl Sac {
             }
         }
         self.iterations += 1;
-        let mean = |f: fn(&StepInfo) -> f64| crate::run::mean_by(&infos, f);
+        let mut info = StepInfo::mean(&infos);
+        if infos.is_empty() {
+            info.alpha = self.alpha();
+        }
         let elapsed = start.elapsed().as_secs_f64();
         let k = finished.len();
         // The body model's last generation's measures, once it has run one.
@@ -791,19 +789,7 @@ impl Sac {
                 .then(|| finished.iter().map(|e| e.1 as f64).sum::<f64>() / k as f64),
             episodes: k,
             sps: (self.steps - steps0) as f64 / elapsed,
-            critic_loss: mean(|i| i.critic_loss),
-            actor_loss: mean(|i| i.actor_loss),
-            alpha: if infos.is_empty() {
-                self.alpha()
-            } else {
-                mean(|i| i.alpha)
-            },
-            alpha_loss: mean(|i| i.alpha_loss),
-            q_mean: mean(|i| i.q_mean),
-            entropy: mean(|i| i.entropy),
-            log_std_mean: mean(|i| i.log_std_mean),
-            action_saturation: mean(|i| i.action_saturation),
-            actor_grad_norm: mean(|i| i.actor_grad_norm),
+            info,
             collect_seconds: elapsed - update_seconds,
             update_seconds,
             model_error_ratio: measured.map(|m| m.error_ratio),

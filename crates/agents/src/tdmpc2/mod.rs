@@ -57,30 +57,26 @@ pub struct TdStats {
     pub episodic_return: Option<f64>,
     pub episodes: usize,
     pub sps: f64,
-    pub consistency_loss: f64,
-    pub reward_loss: f64,
-    pub value_loss: f64,
-    pub total_loss: f64,
-    pub grad_norm: f64,
-    pub pi_loss: f64,
-    pub pi_grad_norm: f64,
-    pub pi_entropy: f64,
+    /// The means over the iteration's updates.
+    #[serde(flatten)]
+    pub info: UpdateInfo,
     pub pi_scale: f64,
     pub plan_seconds: f64,
     pub update_seconds: f64,
 }
 
-/// One update's numbers.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct UpdateInfo {
-    pub consistency_loss: f64,
-    pub reward_loss: f64,
-    pub value_loss: f64,
-    pub total_loss: f64,
-    pub grad_norm: f64,
-    pub pi_loss: f64,
-    pub pi_grad_norm: f64,
-    pub pi_entropy: f64,
+per_update! {
+    /// One update's numbers.
+    pub struct UpdateInfo {
+        pub consistency_loss: f64,
+        pub reward_loss: f64,
+        pub value_loss: f64,
+        pub total_loss: f64,
+        pub grad_norm: f64,
+        pub pi_loss: f64,
+        pub pi_grad_norm: f64,
+        pub pi_entropy: f64,
+    }
 }
 
 /// The policy prior's output on latents: squashed sample, squashed mean and what the backward needs.
@@ -294,13 +290,19 @@ impl TdMpc2 {
         if self.obs.is_empty() {
             self.obs = self.envs.reset()?.0;
         }
+        Ok(self.plan_training())
+    }
+
+    /// The training action for the current observation: the planner (or the policy prior) with the warm start of
+    /// the previous decision and the planning stream.
+    fn plan_training(&mut self) -> Vec<f32> {
         let mut pm = self.prev_mean.take();
         let mut rng = std::mem::replace(&mut self.rng.plan, RandomState::new(0));
         let obs = self.obs.clone();
         let a = self.act(&obs, &mut pm, &mut rng, false);
         self.rng.plan = rng;
         self.prev_mean = pm;
-        Ok(a)
+        a
     }
 
     /// One decision in the training env, and its updates (the authors' online trainer: seed-step random actions
@@ -325,13 +327,7 @@ impl TdMpc2 {
         }
         let tp = Instant::now();
         let action: Vec<f32> = if self.decisions > self.seed_steps {
-            let mut pm = self.prev_mean.take();
-            let mut rng = std::mem::replace(&mut self.rng.plan, RandomState::new(0));
-            let obs = self.obs.clone();
-            let a = self.act(&obs, &mut pm, &mut rng, false);
-            self.rng.plan = rng;
-            self.prev_mean = pm;
-            a
+            self.plan_training()
         } else {
             (0..da)
                 .map(|_| self.rng.explore.uniform(-1.0, 1.0) as f32)
@@ -384,7 +380,6 @@ impl TdMpc2 {
             self.step_once(&mut finished, &mut infos, &mut plan_s, &mut upd_s)?;
         }
         self.iterations += 1;
-        let mean = |f: fn(&UpdateInfo) -> f64| crate::run::mean_by(&infos, f);
         let k = finished.len();
         Ok(TdStats {
             update: self.iterations,
@@ -393,14 +388,7 @@ impl TdMpc2 {
             episodic_return: (k > 0).then(|| finished.iter().sum::<f64>() / k as f64),
             episodes: k,
             sps: (self.steps - steps0) as f64 / start.elapsed().as_secs_f64(),
-            consistency_loss: mean(|i| i.consistency_loss),
-            reward_loss: mean(|i| i.reward_loss),
-            value_loss: mean(|i| i.value_loss),
-            total_loss: mean(|i| i.total_loss),
-            grad_norm: mean(|i| i.grad_norm),
-            pi_loss: mean(|i| i.pi_loss),
-            pi_grad_norm: mean(|i| i.pi_grad_norm),
-            pi_entropy: mean(|i| i.pi_entropy),
+            info: UpdateInfo::mean(&infos),
             pi_scale: self.scale.value as f64,
             plan_seconds: plan_s,
             update_seconds: upd_s,
