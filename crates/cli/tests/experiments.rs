@@ -698,6 +698,14 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
         readme.contains("**Partial**") && readme.contains("cheetah-run"),
         "{readme}"
     );
+    // The sitting's --tasks and --variants chose runs, not results: the command is the whole experiment's and the
+    // cells not run are listed as missing.
+    let command = summary["command"].as_str().unwrap();
+    assert!(
+        !command.contains("--tasks") && !command.contains("--variants"),
+        "{command}"
+    );
+    assert!(readme.contains("walker-run sac-mlp-norm seed"), "{readme}");
     // The data arm's run started from the relabelled transitions: its replay holds them beside its own.
     let log = std::fs::read_to_string(
         runs.join("body-reuse")

@@ -5,7 +5,7 @@ use super::{ExperimentSpec, carried, committed, fill, plan, pretrain_config_name
 use crate::aggregate::probability_of_improvement;
 use crate::experiment::{
     ExperimentArgs, command_tail, commit_results, portable_any, portable_pretrain, read_evals,
-    read_result_csv, reading_placeholder, seed_entries, write_result_csv,
+    read_result_csv, reading_placeholder, recorded_config, seed_entries, write_result_csv,
 };
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::Result;
@@ -24,17 +24,14 @@ pub(super) fn collect(
     steps: usize,
 ) -> Result<()> {
     let name = spec.name.as_str();
-    let mut command = format!("bsp experiment {name}");
+    let mut command = match &spec.file {
+        None => format!("bsp experiment {name}"),
+        Some(file) => format!("bsp experiment --spec {file}"),
+    };
     if let Some(n) = args.seeds {
         command.push_str(&format!(" --seeds {n}"));
     }
     command.push_str(&format!(" --steps {steps}"));
-    if !args.tasks.is_empty() {
-        command.push_str(&format!(" --tasks {}", tasks.join(",")));
-    }
-    if !args.variants.is_empty() {
-        command.push_str(&format!(" --variants {}", variants.join(",")));
-    }
     command.push_str(&command_tail(args));
     let staged = stage(&args.results.join(name), name, &command, args.force)?;
     let out = staged.dir.clone();
@@ -64,6 +61,17 @@ pub(super) fn collect(
                 let config = out.join(format!("config-{task}-{variant}.toml"));
                 let pconfig = out.join(pretrain_config_name(spec, task, variant));
                 let fresh = p.dir.join("final_eval.json").exists();
+                // A finished run directory counts only with this experiment's configuration (a run of another
+                // sitting's options, or of another spec of the same name, is not this cell's seed).
+                if fresh {
+                    let got = recorded_config(&p.dir, bsp_agents::AnyConfig::parse_recorded)?;
+                    anyhow::ensure!(
+                        got == p.want,
+                        "{} was run with another configuration than this experiment's (--steps, --sac-set and the \
+                         other options); move it away or pass the same options",
+                        p.dir.display()
+                    );
+                }
                 let ev = if fresh {
                     Some(read_evals(&p.dir.join("eval.csv"))?)
                 } else if carried(spec, args, task, variant, seed, steps, &p) {
@@ -227,7 +235,7 @@ pub(super) fn collect(
         variants,
         steps,
     })?;
-    let status = status(spec, &command, tasks, variants, &missing);
+    let status = status(spec, &command, &missing);
     let keep = reading_placeholder(&staged);
     let plan = match args.seeds {
         Some(n) => format!("{n} (`--seeds`)"),
@@ -366,27 +374,14 @@ fn fmt_entry(e: Option<&Entry>) -> String {
     })
 }
 
-/// The README's line on what is complete, what is not run yet and what this collect left out.
-fn status(
-    spec: &ExperimentSpec,
-    command: &str,
-    tasks: &[&str],
-    variants: &[&str],
-    missing: &Missing,
-) -> String {
+/// The README's line on what is complete and what is not run yet.
+fn status(spec: &ExperimentSpec, command: &str, missing: &Missing) -> String {
     let unbuilt = spec
         .report
         .unbuilt
         .as_ref()
         .map_or(String::new(), |u| format!(" Not built yet: {u}."));
-    let left_out: Vec<&str> = spec
-        .tasks
-        .iter()
-        .map(String::as_str)
-        .chain(spec.variant_names())
-        .filter(|x| !tasks.contains(x) && !variants.contains(x))
-        .collect();
-    if missing.is_empty() && left_out.is_empty() {
+    if missing.is_empty() {
         let done = spec
             .report
             .complete
@@ -394,30 +389,21 @@ fn status(
             .unwrap_or("Complete for its arms.");
         return format!("{done}{unbuilt}");
     }
-    let mut s = String::from("**Partial**");
-    if !missing.is_empty() {
-        s.push_str(&format!(
-            ": `{}` without `--collect-only` runs the rest; not run yet: {}",
-            command.replace(" --collect-only", ""),
-            missing
-                .iter()
-                .map(|(t, v, list)| format!(
-                    "{t} {v} seed{} {}",
-                    if list.len() > 1 { "s" } else { "" },
-                    list.iter()
-                        .map(|x| x.to_string())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ))
-                .collect::<Vec<_>>()
-                .join("; ")
-        ));
-    }
-    if !left_out.is_empty() {
-        s.push_str(&format!(
-            "; this collect leaves out (--tasks / --variants): {}",
-            left_out.join(", ")
-        ));
-    }
+    let s = format!(
+        "**Partial**: `{}` without `--collect-only` runs the rest; not run yet: {}",
+        command.replace(" --collect-only", ""),
+        missing
+            .iter()
+            .map(|(t, v, list)| format!(
+                "{t} {v} seed{} {}",
+                if list.len() > 1 { "s" } else { "" },
+                list.iter()
+                    .map(|x| x.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+            .collect::<Vec<_>>()
+            .join("; ")
+    );
     format!("{s}.{unbuilt}")
 }

@@ -108,6 +108,10 @@ pub struct ExperimentSpec {
     pub probe: Option<ProbeSpec>,
     pub variants: Vec<Variant>,
     pub report: Report,
+    /// The spec file this was read from when its text is not a built-in experiment's (the results' command is then
+    /// `bsp experiment --spec FILE`, not `bsp experiment NAME`).
+    #[serde(skip)]
+    pub file: Option<String>,
 }
 
 /// `bsp probe --task TASK --episodes N --seed S`, run once into RUNS/<name>/<task>-probe.toml.
@@ -325,7 +329,10 @@ impl ExperimentSpec {
     pub fn read(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read the experiment spec {}", path.display()))?;
-        Self::parse(&text, &path.display().to_string())
+        let mut spec = Self::parse(&text, &path.display().to_string())?;
+        let builtin = BUILTIN.iter().any(|&(n, t)| n == spec.name && t == text);
+        spec.file = (!builtin).then(|| path.display().to_string());
+        Ok(spec)
     }
 
     /// A committed experiment's spec (built into the binary from `configs/experiments/NAME.toml`).
@@ -791,7 +798,9 @@ pub fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
         }
         run_phases(name, phase1, phase2, args.jobs)?;
     }
-    collect::collect(spec, args, &runs, &tasks, &variants, steps)
+    // The results are the whole experiment's whatever this sitting ran (--tasks, --variants and --sitting-seeds
+    // choose runs, not results): the other cells' seeds come from their run directories or the committed results.
+    collect::collect(spec, args, &runs, &all_tasks, &spec.variant_names(), steps)
 }
 
 #[cfg(test)]

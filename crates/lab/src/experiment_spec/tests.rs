@@ -111,6 +111,22 @@ fn every_committed_spec_file_is_built_in() {
     assert_eq!(files, built);
 }
 
+/// A committed spec read from its file is the built-in experiment (its results' command `bsp experiment NAME`);
+/// any other text of the same name, such as the main job's configs/main.toml, is its file
+/// (`bsp experiment --spec FILE`).
+#[test]
+fn a_spec_file_is_named_by_its_file_unless_it_is_the_built_in_text() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let committed =
+        ExperimentSpec::read(&root.join("configs/experiments/body-reuse.toml")).unwrap();
+    assert_eq!(committed.file, None);
+    let main = root.join("configs/main.toml");
+    let m = ExperimentSpec::read(&main).unwrap();
+    assert_eq!(m.name, "body-reuse");
+    assert_eq!(m.file, Some(main.display().to_string()));
+    assert_eq!(ExperimentSpec::builtin("body-reuse").unwrap().file, None);
+}
+
 #[test]
 fn typed_overrides_flatten_to_dotted_keys_with_the_pretraining_run_filled_in() {
     let s = ExperimentSpec::parse(MINIMAL, "test").unwrap();
