@@ -809,3 +809,90 @@ fn collect_only_refuses_where_it_would_start_runs() {
         "{err}"
     );
 }
+
+/// Stopping an experiment by its process group (`kill -TERM -- -PGID`, as a terminal's Ctrl-C does) stops every
+/// running seed at a checkpoint: each seed sits in a group of its own and gets the runner's one SIGTERM (before,
+/// the group's and the runner's, two, and bsp exits at once on a second signal: the seeds died without their stop
+/// checkpoint). Iterations are made longer than the runner's 2 s poll, so that a second signal would land inside one.
+#[test]
+fn stopping_an_experiment_by_its_group_checkpoints_its_seeds() {
+    use std::os::unix::process::CommandExt;
+    let tmp = std::env::temp_dir().join(format!("bsp-exp-stop-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_bsp"))
+        .args([
+            "experiment",
+            "ppo-walker-stand",
+            "--seeds",
+            "2",
+            "--jobs",
+            "2",
+        ])
+        .args(["--steps", "1000000", "--runs", runs.to_str().unwrap()])
+        .args(["--results", results.to_str().unwrap()])
+        .args(["--set", "ppo.n_steps=8192", "--set", "ppo.epochs=10"])
+        .args(["--set", "eval.every=0"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    // The seeds' run directories, once both have logged an iteration.
+    let seed_dirs = || -> Vec<std::path::PathBuf> {
+        let Ok(d) = std::fs::read_dir(runs.join("ppo-walker-stand")) else {
+            return Vec::new();
+        };
+        d.flatten()
+            .map(|e| e.path())
+            .filter(|p| p.is_dir())
+            .filter(|p| {
+                std::fs::read_to_string(p.join("metrics.jsonl"))
+                    .is_ok_and(|m| m.lines().count() >= 1)
+            })
+            .collect()
+    };
+    let start = std::time::Instant::now();
+    while seed_dirs().len() < 2 {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the experiment ended early"
+        );
+        assert!(
+            start.elapsed().as_secs() < 600,
+            "no iteration logged in 10 min"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    let pgid = format!("-{}", child.id());
+    assert!(
+        std::process::Command::new("kill")
+            .args(["-TERM", "--", &pgid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let status = child.wait().unwrap();
+    let mut err = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
+    assert!(
+        !status.success() && err.contains("stopped by a signal"),
+        "{err}"
+    );
+    for dir in seed_dirs() {
+        let names: Vec<String> = std::fs::read_dir(dir.join("checkpoints"))
+            .map(|d| {
+                d.flatten()
+                    .map(|e| e.file_name().to_string_lossy().to_string())
+                    .collect()
+            })
+            .unwrap_or_default();
+        assert!(
+            names.iter().any(|n| n.starts_with("step-"))
+                && !names.iter().any(|n| n.starts_with(".partial")),
+            "{}: {names:?}",
+            dir.display()
+        );
+    }
+    let _ = std::fs::remove_dir_all(&tmp);
+}

@@ -57,6 +57,25 @@ pub fn run_args_of<T: PartialEq, E: std::fmt::Display>(
     }
 }
 
+/// Starts a seed in a process group of its own, so that a stop sent to the experiment's group (a terminal's
+/// Ctrl-C, `kill -- -PGID`) reaches the runner alone, which passes one SIGTERM on: a seed that got two would exit at
+/// the second, in the middle of writing its stop checkpoint (bsp's handler exits at once on a repeated signal).
+/// The seed is sent SIGTERM when the runner dies (SIGKILL included), so none outlives it.
+fn own_group_stopped_with_runner(command: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    command.process_group(0);
+    // SAFETY: the closure runs in the child between fork and exec and calls only prctl(2), which is
+    // async-signal-safe.
+    unsafe {
+        command.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+}
+
 /// Runs `jobs`, `parallel` at a time; `progress(dir)` reads how far a running job is. Fails on the first job that
 /// fails, naming its log.
 pub fn run_jobs(
@@ -89,11 +108,14 @@ pub fn run_jobs(
                 .open(&job.log)
                 .with_context(|| format!("cannot open {}", job.log.display()))?;
             let program = job.program.as_ref().unwrap_or(&exe);
-            let child = Command::new(program)
+            let mut command = Command::new(program);
+            command
                 .args(&job.args)
                 .stdout(log.try_clone()?)
                 .stderr(log)
-                .stdin(Stdio::null())
+                .stdin(Stdio::null());
+            own_group_stopped_with_runner(&mut command);
+            let child = command
                 .spawn()
                 .with_context(|| {
                     format!(
