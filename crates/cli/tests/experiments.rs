@@ -864,14 +864,7 @@ fn stopping_an_experiment_by_its_group_checkpoints_its_seeds() {
         );
         std::thread::sleep(std::time::Duration::from_millis(100));
     }
-    let pgid = format!("-{}", child.id());
-    assert!(
-        std::process::Command::new("kill")
-            .args(["-TERM", "--", &pgid])
-            .status()
-            .unwrap()
-            .success()
-    );
+    common::sigterm(&format!("-{}", child.id()));
     let status = child.wait().unwrap();
     let mut err = String::new();
     std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();

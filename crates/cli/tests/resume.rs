@@ -93,14 +93,7 @@ fn run_interrupted(
         }
         live += 1;
         if k == 2 {
-            let pid = child.id().to_string();
-            assert!(
-                Command::new("kill")
-                    .args(["-TERM", &pid])
-                    .status()
-                    .unwrap()
-                    .success()
-            );
+            common::sigterm(&child.id().to_string());
             let status = child.wait().unwrap();
             let mut err = String::new();
             std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();

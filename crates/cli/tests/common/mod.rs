@@ -118,3 +118,15 @@ pub fn tiny_pretrain() -> Vec<&'static str> {
     v.extend(["dpt.d_model=16", "dpt.heads=2"]);
     v
 }
+
+/// Sends SIGTERM to `target` (a pid, or `-PGID` for a process group) and checks that `kill` did.
+pub fn sigterm(target: &str) {
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", "--", target])
+            .status()
+            .unwrap()
+            .success(),
+        "kill -TERM {target}"
+    );
+}
