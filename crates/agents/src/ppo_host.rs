@@ -18,27 +18,31 @@ use std::collections::HashMap;
 
 pub use bsp_nn::host::kernels::tanh;
 
-/// An MLP of the actor-critic on the host ([`Mlp::host`]) with the burn parameter ids of its block's tensors.
+/// An MLP of the actor-critic on the host ([`Mlp::host`]) with each tensor of its block: the burn parameter id,
+/// the offset and the length (found once: the loss and the optimiser step of every minibatch use them).
 #[derive(Clone, Debug)]
 pub struct HostMlpParams {
     pub net: Net,
-    ids: Vec<ParamId>,
+    tensors: Vec<(ParamId, usize, usize)>,
 }
 
 impl HostMlpParams {
     fn of(m: &Mlp) -> Self {
-        Self {
-            net: m.host(),
-            ids: m.param_ids(),
-        }
+        let net = m.host();
+        let tensors = m
+            .param_ids()
+            .into_iter()
+            .zip(net.ranges())
+            .map(|(id, (o, n))| (id, o, n))
+            .collect();
+        Self { net, tensors }
     }
 
     /// The block's tensors as `(id, values)`, in block order.
     fn params_mut(&mut self) -> Vec<(ParamId, &mut [f32])> {
-        let ranges = self.net.ranges();
         let mut rest = self.net.params.as_mut_slice();
-        let mut out = Vec::with_capacity(ranges.len());
-        for ((_, n), &id) in ranges.into_iter().zip(&self.ids) {
+        let mut out = Vec::with_capacity(self.tensors.len());
+        for &(id, _, n) in &self.tensors {
             let (t, r) = std::mem::take(&mut rest).split_at_mut(n);
             rest = r;
             out.push((id, t));
@@ -47,17 +51,16 @@ impl HostMlpParams {
     }
 
     fn values_by_id(&self, out: &mut HashMap<ParamId, Vec<f32>>) {
-        for ((o, n), &id) in self.net.ranges().into_iter().zip(&self.ids) {
+        for &(id, o, n) in &self.tensors {
             out.insert(id, self.net.params[o..o + n].to_vec());
         }
     }
 
     /// A gradient of the whole block split into its tensors (block order).
     fn split(&self, g: &[f32]) -> Vec<Vec<f32>> {
-        self.net
-            .ranges()
-            .into_iter()
-            .map(|(o, n)| g[o..o + n].to_vec())
+        self.tensors
+            .iter()
+            .map(|&(_, o, n)| g[o..o + n].to_vec())
             .collect()
     }
 }

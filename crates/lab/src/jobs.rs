@@ -16,6 +16,23 @@ pub struct Job {
     pub total: u64,
 }
 
+/// Fails unless the run in `dir` recorded the configuration `want` (its config.toml, read by `parse`), naming it.
+pub fn check_recorded<T: PartialEq, E: std::fmt::Display>(
+    dir: &Path,
+    want: &T,
+    parse: impl Fn(&str) -> Result<T, E>,
+) -> Result<()> {
+    let got = crate::experiment::recorded_config(dir, parse)?;
+    if &got != want {
+        bail!(
+            "{} was run with another configuration than this experiment's (--steps, --set, --sac-set and the other \
+             options); move it away or pass the same options",
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
 /// The arguments that (continue to) make the `bsp train` / `bsp finetune` run in `dir` from `fresh` (this
 /// experiment's arguments for it, `fresh[0]` the command), or None when a finished run with configuration `want`
 /// is there. A run of another configuration is refused; an unfinished one resumes from its checkpoint (or, without
@@ -29,14 +46,7 @@ pub fn run_args_of<T: PartialEq, E: std::fmt::Display>(
     fresh: Vec<String>,
 ) -> Result<Option<Vec<String>>> {
     if dir.join("config.toml").exists() {
-        let got = crate::experiment::recorded_config(dir, parse)?;
-        if &got != want {
-            bail!(
-                "{} was run with another configuration than this experiment's (--steps, --set and the other \
-                 options); move it away or pass the same options",
-                dir.display()
-            );
-        }
+        check_recorded(dir, want, parse)?;
     }
     if dir.join("final_eval.json").exists() {
         println!("{label}: done earlier, kept ({})", dir.display());
@@ -64,12 +74,17 @@ pub fn run_args_of<T: PartialEq, E: std::fmt::Display>(
 fn own_group_stopped_with_runner(command: &mut Command) {
     use std::os::unix::process::CommandExt;
     command.process_group(0);
-    // SAFETY: the closure runs in the child between fork and exec and calls only prctl(2), which is
-    // async-signal-safe.
+    let runner = std::process::id() as libc::pid_t;
+    // SAFETY: the closure runs in the child between fork and exec and calls only prctl(2) and getppid(2), which
+    // are async-signal-safe.
     unsafe {
-        command.pre_exec(|| {
+        command.pre_exec(move || {
             if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
                 return Err(std::io::Error::last_os_error());
+            }
+            // A runner that died before the prctl would never send the signal: start nothing then.
+            if libc::getppid() != runner {
+                return Err(std::io::Error::other("the experiment runner is gone"));
             }
             Ok(())
         });

@@ -5,8 +5,9 @@ use super::{ExperimentSpec, carried, committed, fill, plan, pretrain_config_name
 use crate::aggregate::probability_of_improvement;
 use crate::experiment::{
     ExperimentArgs, command_tail, commit_results, portable_any, portable_pretrain, read_evals,
-    read_result_csv, reading_placeholder, recorded_config, seed_entries, write_result_csv,
+    read_result_csv, reading_placeholder, seed_entries, write_result_csv,
 };
+use crate::jobs::check_recorded;
 use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::Result;
 use std::collections::BTreeMap;
@@ -15,15 +16,16 @@ use std::path::Path;
 /// One cell's seeds that are missing: (task, variant, seeds).
 type Missing<'a> = Vec<(&'a str, &'a str, Vec<u64>)>;
 
+/// The whole experiment's results (every task and variant of `spec`, whatever a sitting ran).
 pub(super) fn collect(
     spec: &ExperimentSpec,
     args: &ExperimentArgs,
     runs: &Path,
-    tasks: &[&str],
-    variants: &[&str],
     steps: usize,
 ) -> Result<()> {
     let name = spec.name.as_str();
+    let tasks: Vec<&str> = spec.tasks.iter().map(String::as_str).collect();
+    let variants = spec.variant_names();
     let mut command = match &spec.file {
         None => format!("bsp experiment {name}"),
         Some(file) => format!("bsp experiment --spec {file}"),
@@ -48,11 +50,11 @@ pub(super) fn collect(
         "| task | x | y | step | P(x > y) [95% CI] | IQM x | IQM y |\n|---|---|---|---:|---|---:|---:|\n",
     );
     let at = |es: &[Entry], s: usize| es.iter().find(|e| e.step == s).cloned();
-    for &task in tasks {
+    for &task in &tasks {
         let mut curves = Vec::new();
         let mut logged_curves = Vec::new();
         let mut by_variant: Vec<(&str, Vec<Entry>)> = Vec::new();
-        for &variant in variants {
+        for &variant in &variants {
             let mut evals = Vec::new();
             let mut logs = Vec::new();
             for seed in 0..spec.planned(args, spec.variant(variant).expect("selected")) {
@@ -64,13 +66,7 @@ pub(super) fn collect(
                 // A finished run directory counts only with this experiment's configuration (a run of another
                 // sitting's options, or of another spec of the same name, is not this cell's seed).
                 if fresh {
-                    let got = recorded_config(&p.dir, bsp_agents::AnyConfig::parse_recorded)?;
-                    anyhow::ensure!(
-                        got == p.want,
-                        "{} was run with another configuration than this experiment's (--steps, --sac-set and the \
-                         other options); move it away or pass the same options",
-                        p.dir.display()
-                    );
+                    check_recorded(&p.dir, &p.want, bsp_agents::AnyConfig::parse_recorded)?;
                 }
                 let ev = if fresh {
                     Some(read_evals(&p.dir.join("eval.csv"))?)
@@ -231,8 +227,8 @@ pub(super) fn collect(
         args,
         out: &out,
         runs,
-        tasks,
-        variants,
+        tasks: &tasks,
+        variants: &variants,
         steps,
     })?;
     let status = status(spec, &command, &missing);
@@ -289,7 +285,7 @@ pub(super) fn collect(
                 ("pretraining", stage1),
                 ("versus", versus),
                 ("variants", variants_list),
-                ("tasks", english_list(tasks)),
+                ("tasks", english_list(&tasks)),
                 ("seeds", seeds),
                 ("steps", steps.to_string()),
                 ("pretrain_steps", pretrain_steps),

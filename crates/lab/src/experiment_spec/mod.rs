@@ -800,7 +800,7 @@ pub fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
     }
     // The results are the whole experiment's whatever this sitting ran (--tasks, --variants and --sitting-seeds
     // choose runs, not results): the other cells' seeds come from their run directories or the committed results.
-    collect::collect(spec, args, &runs, &all_tasks, &spec.variant_names(), steps)
+    collect::collect(spec, args, &runs, steps)
 }
 
 #[cfg(test)]
