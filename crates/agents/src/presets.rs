@@ -156,7 +156,7 @@ mod tests {
     #[test]
     fn the_table_holds_every_preset_file() {
         let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
-        // configs/experiments/ holds experiment specs, not presets.
+        // configs/experiments/ holds experiment specs, not presets, and so does configs/main.toml (the main job's).
         let mut files = Vec::new();
         let mut stack = vec![root.clone()];
         while let Some(d) = stack.pop() {
@@ -166,7 +166,8 @@ mod tests {
                     if p.file_name().is_some_and(|n| n != "experiments") {
                         stack.push(p);
                     }
-                } else if p.extension().is_some_and(|x| x == "toml") {
+                } else if p.extension().is_some_and(|x| x == "toml") && p != root.join("main.toml")
+                {
                     let rel = p.strip_prefix(&root).unwrap().with_extension("");
                     files.push(rel.to_string_lossy().replace('\\', "/"));
                 }
