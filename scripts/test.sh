@@ -9,7 +9,7 @@ python3 scripts/setup.py --venv --playground-venv
 .cache/playground-venv/bin/python scripts/reference/playground_reference.py all --out .cache/playground-reference
 python3 -m unittest discover -s scripts/tests
 cargo fmt --all -- --check
-# Debian's chromium: the report's test opens the HTML page in it, headless (crates/lab/src/report/tests.rs).
+# Debian's chromium: the report's test opens the HTML page in it, headless (crates/results/src/report/tests.rs).
 if ! command -v chromium >/dev/null; then
     echo "test.sh: installing Debian's chromium (the report test renders its HTML in a headless browser)"
     sudo=""; [ "$(id -u)" = 0 ] || sudo=sudo

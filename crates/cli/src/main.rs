@@ -9,7 +9,9 @@ mod pretrain_cmd;
 mod rollout;
 mod train_cmd;
 
-use bsp_lab::{bench, experiment, report, sweep};
+use bsp_bench as bench;
+use bsp_lab::{experiment, sweep};
+use bsp_results::report;
 
 use clap::{Parser, Subcommand};
 

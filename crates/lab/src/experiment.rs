@@ -4,8 +4,8 @@
 //! bsp did not create is deleted. The results land in `DIR/NAME/` (`--results`, default `runs/results`; the
 //! committed ones: `--results results`) under the results contract, replacing that directory whole.
 use crate::jobs::{Job, run_jobs};
-use crate::results::Entry;
 use anyhow::{Context, Result};
+use bsp_results::Entry;
 use clap::{Args, ValueEnum};
 use std::path::{Path, PathBuf};
 
@@ -428,8 +428,8 @@ pub(crate) fn seed_entries(task: &str, variant: &str, seeds: &[Evals]) -> Vec<En
 }
 
 /// The README's `## Reading` placeholder for results no one has read yet; empty when `staged` carries the section
-/// written into the old README ([`crate::results::Staged::commit`] appends it after the text).
-pub(crate) fn reading_placeholder(staged: &crate::results::Staged) -> &'static str {
+/// written into the old README ([`bsp_results::Staged::commit`] appends it after the text).
+pub(crate) fn reading_placeholder(staged: &bsp_results::Staged) -> &'static str {
     if staged.has_reading() {
         ""
     } else {
@@ -523,7 +523,7 @@ pub(crate) fn run_phases(
 
 /// Puts staged results in place with their README and says where they are.
 pub(crate) fn commit_results(
-    staged: crate::results::Staged,
+    staged: bsp_results::Staged,
     readme: String,
     name: &str,
     complete: bool,
@@ -609,7 +609,7 @@ mod tests {
         assert_eq!(fresh[0].1, 855.41);
         let x: Vec<f64> = [851.249, 915.635, 292.481, 689.176, fresh[0].1].to_vec();
         let carried: Vec<f64> = [851.249, 915.635, 292.481, 689.176, 855.41].to_vec();
-        let (p, ci) = crate::aggregate::probability_of_improvement(&x, &carried, 7);
+        let (p, ci) = bsp_results::aggregate::probability_of_improvement(&x, &carried, 7);
         assert_eq!(p, 0.5);
         assert!(ci[0] <= 0.5 && ci[1] >= 0.5);
         std::fs::remove_dir_all(&tmp).unwrap();

@@ -12,9 +12,9 @@ use crate::experiment::{
     recorded_any_is, recorded_pretrain_is, run_phases,
 };
 use crate::experiment_pretrain::{WALKER_PPO, cell_run, pretrain_job};
-use crate::results::{Entry, stage, write_summary};
 use anyhow::{Context, Result};
 use bsp_pipeline::linear_probe::{Backbone, FEATURES, Score, probes, table};
+use bsp_results::{Entry, stage, write_summary};
 use plotters::prelude::*;
 use std::path::Path;
 

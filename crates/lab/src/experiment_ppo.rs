@@ -5,8 +5,8 @@ use crate::experiment::{
     Evals, ExperimentArgs, any_job, bsp_args, last_step, read_evals, read_result_csv,
 };
 use crate::jobs::run_jobs;
-use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result};
+use bsp_results::{Curve, Entry, plot, stage, write_summary};
 use std::path::{Path, PathBuf};
 
 struct Spec {

@@ -2,11 +2,11 @@
 //! humanoid, and on walker the random-action control, each a `bsp pretrain` run of its own in
 //! `runs/experiments/pretrain-explorers/<body>-<algo>-seedS` (unfinished runs are resumed from their checkpoint,
 //! finished ones kept if their configuration is this invocation's). Results in `results/pretrain-explorers/`.
-use crate::experiment::{ExperimentArgs, recorded_config};
+use crate::experiment::ExperimentArgs;
 use crate::jobs::{Job, run_jobs};
-use crate::results::{Curve, Entry, plot, stage, write_summary};
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use bsp_pipeline::pretrain::{Algo, PretrainConfig, RoundMetrics, resolve};
+use bsp_results::{Curve, Entry, plot, stage, write_summary};
 use std::path::{Path, PathBuf};
 
 const NAME: &str = "pretrain-explorers";
@@ -135,14 +135,7 @@ pub(crate) fn pretrain_job(
 ) -> Result<Option<Job>> {
     let mut a: Vec<String> = vec!["pretrain".into(), "--log".into()];
     if dir.join("config.toml").exists() {
-        let got = recorded_config(dir, |t| PretrainConfig::parse(t, &[]))?;
-        if &got != want {
-            bail!(
-                "{} was run with another configuration than this experiment's (--steps, --pretrain-steps, --set, \
-                 --pretrain-set); move it away or pass the same options",
-                dir.display()
-            );
-        }
+        crate::jobs::check_recorded(dir, want, |t| PretrainConfig::parse(t, &[]))?;
         if dir.join("buffer.json").exists() {
             println!("{label}: done earlier, kept");
             return Ok(None);

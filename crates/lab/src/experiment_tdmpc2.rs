@@ -7,9 +7,9 @@
 //! README marks the cells that are partial.
 use crate::experiment::{ExperimentArgs, last_step, read_evals, recorded_config};
 use crate::jobs::{Job, run_args_of, run_jobs};
-use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result};
 use bsp_agents::tdmpc2::TdRunConfig;
+use bsp_results::{Curve, Entry, plot, stage, write_summary};
 use std::path::{Path, PathBuf};
 
 const NAME: &str = "tdmpc2-walker";
@@ -113,7 +113,7 @@ fn costs(dir: &Path) -> (f64, f64, usize) {
 
 /// The authors' returns at `step` (one per seed), from the anchors.
 fn published(task: &str, step: usize) -> Vec<f64> {
-    let path = crate::repo_root().join(format!("anchors/tdmpc2-results/tdmpc2/{task}.csv"));
+    let path = bsp_core::repo_root().join(format!("anchors/tdmpc2-results/tdmpc2/{task}.csv"));
     crate::experiment::csv_rows(&path, |l| {
         let f: Vec<&str> = l.split(',').collect();
         Ok((f[0].parse::<usize>()?, f[1].parse::<f64>()?))

@@ -25,8 +25,8 @@ pub fn check_recorded<T: PartialEq, E: std::fmt::Display>(
     let got = crate::experiment::recorded_config(dir, parse)?;
     if &got != want {
         bail!(
-            "{} was run with another configuration than this experiment's (--steps, --set, --sac-set and the other \
-             options); move it away or pass the same options",
+            "{} was run with another configuration than this experiment's (--steps, --pretrain-steps, --set, \
+             --sac-set, --pretrain-set and the other options); move it away or pass the same options",
             dir.display()
         );
     }

@@ -33,9 +33,9 @@
 //! ```
 use crate::experiment::read_evals;
 use crate::jobs::{Job, run_args_of, run_jobs};
-use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result, bail};
 use bsp_agents::AnyConfig;
+use bsp_results::{Curve, Entry, plot, stage, write_summary};
 use clap::Args;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

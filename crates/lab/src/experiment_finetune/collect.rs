@@ -1,6 +1,6 @@
 //! finetune-walker's collection: the summary, the comparisons, the steps to each threshold and the README.
 use super::*;
-use crate::aggregate::probability_of_improvement;
+use bsp_results::aggregate::probability_of_improvement;
 
 /// Steps to reach `th` per seed (None: not within the run), their median (unreached seeds count as never) and a
 /// 95% bootstrap interval of the median.

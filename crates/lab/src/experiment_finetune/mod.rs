@@ -22,11 +22,11 @@
 use crate::experiment::{ExperimentArgs, last_step, read_evals, read_result_csv};
 use crate::experiment_pretrain::{WALKER_PPO, cell_run, pretrain_job, rounds_done};
 use crate::jobs::{Job, run_args_of, run_jobs};
-use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::{Context, Result, bail};
 use bsp_agents::RunConfig;
 use bsp_agents::sac::SacRunConfig;
 use bsp_core::RandomState;
+use bsp_results::{Curve, Entry, plot, stage, write_summary};
 use std::path::{Path, PathBuf};
 
 mod collect;
@@ -351,7 +351,7 @@ fn run_spec(
     Ok(match variant {
         "ppo-mlp" => {
             // The fine-tuning preset's PPO with the MLP actor (the same PPO configuration as the DPT arms).
-            let file = crate::repo_root().join(format!("configs/finetune/{task}.toml"));
+            let file = bsp_core::repo_root().join(format!("configs/finetune/{task}.toml"));
             let mut sets = vec![
                 "actor.kind=\"mlp\"".to_string(),
                 "ppo.engine=\"host\"".into(),
@@ -443,8 +443,8 @@ fn run_spec(
             let c = sac_mlp(&sac_sets)?;
             let eval = (c.eval.every, c.eval.episodes);
             // The venv is needed to run it (checked in `job_for`), not to compare a recorded configuration.
-            let python = crate::bench_ppo::sb3_python(None);
-            let script = crate::repo_root().join("scripts/sb3/sac.py");
+            let python = bsp_core::sb3_python(None);
+            let script = bsp_core::repo_root().join("scripts/sb3/sac.py");
             let a: Vec<String> = vec![
                 script.display().to_string(),
                 "train".into(),

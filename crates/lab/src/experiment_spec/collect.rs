@@ -2,14 +2,14 @@
 //! README's tables and comparisons, and stage 1's table.
 use super::logged::{LoggedTable, committed_logged, read_logged};
 use super::{ExperimentSpec, carried, committed, fill, plan, pretrain_config_name, pretraining};
-use crate::aggregate::probability_of_improvement;
 use crate::experiment::{
     ExperimentArgs, command_tail, commit_results, portable_any, portable_pretrain, read_evals,
     read_result_csv, reading_placeholder, seed_entries, write_result_csv,
 };
 use crate::jobs::check_recorded;
-use crate::results::{Curve, Entry, plot, stage, write_summary};
 use anyhow::Result;
+use bsp_results::aggregate::probability_of_improvement;
+use bsp_results::{Curve, Entry, plot, stage, write_summary};
 use std::collections::BTreeMap;
 use std::path::Path;
 

@@ -5,8 +5,8 @@
 //! saturation stays >= [`DIVERGED`] to the end (the definition fixed before the runs). A seed carried from the
 //! committed results needs its iterations in the committed `metrics.csv`.
 use crate::experiment::csv_rows;
-use crate::results::{Curve, Entry, plot};
 use anyhow::{Context, Result};
+use bsp_results::{Curve, Entry, plot};
 use std::path::Path;
 
 /// Saturation at or above this, to the end of the run, is divergence.

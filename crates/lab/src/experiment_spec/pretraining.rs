@@ -5,9 +5,9 @@
 //! configuration, else (yardsticks) from pretrain-explorers' committed CSVs.
 use super::{ExperimentSpec, carried, committed, plan};
 use crate::experiment::{ExperimentArgs, csv_rows, portable_pretrain, recorded_pretrain_is};
-use crate::results::Entry;
 use anyhow::Result;
 use bsp_pipeline::pretrain::{PretrainConfig, RoundMetrics};
+use bsp_results::Entry;
 use std::collections::BTreeMap;
 use std::path::Path;
 

@@ -2,8 +2,8 @@
 //! resident set size (VmRSS from /proc) at an interval, to show that a long run's memory stays flat. Writes
 //! `DIR/NAME.csv` (seconds, rss_mib), `DIR/NAME.png`/`.svg` and `DIR/NAME.json` (first, median, last and peak RSS,
 //! and the growth from the end of the first tenth of the run to its end).
-use crate::results::{Curve, XAxis, plot_on};
 use anyhow::{Context, Result, bail};
+use bsp_results::{Curve, XAxis, plot_on};
 use clap::Args;
 use std::path::PathBuf;
 use std::process::Command;

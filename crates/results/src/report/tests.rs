@@ -58,7 +58,7 @@ fn every_variant_has_one_colour_of_its_own() {
     let colours: Vec<(u8, u8, u8)> = labels
         .iter()
         .map(|l| {
-            let c = crate::results::color_of(l).unwrap_or_else(|| panic!("{l} has no colour"));
+            let c = crate::color_of(l).unwrap_or_else(|| panic!("{l} has no colour"));
             (c.0, c.1, c.2)
         })
         .collect();
@@ -66,7 +66,7 @@ fn every_variant_has_one_colour_of_its_own() {
     distinct.sort();
     distinct.dedup();
     assert_eq!(distinct.len(), labels.len(), "{colours:?}");
-    assert!(crate::results::color_of("seed 3").is_none());
+    assert!(crate::color_of("seed 3").is_none());
 }
 
 /// The TD-MPC2 authors' SAC on walker-stand: rows `100000,209.7,3`, `100000,424.5,2`, `100000,390.1,1` (341.4
@@ -98,7 +98,7 @@ fn published_anchors_are_markers_at_their_measured_steps() {
     let at = |xmax: f64| super::published_markers("walker-stand", xmax, &published).unwrap();
     let c = at(100_352.0);
     assert!(c.iter().all(|c| c.markers));
-    let steps = |c: &crate::results::Curve| c.points.iter().map(|p| p.0).collect::<Vec<_>>();
+    let steps = |c: &crate::Curve| c.points.iter().map(|p| p.0).collect::<Vec<_>>();
     assert_eq!(
         steps(&c[0]),
         vec![0.0, 100_000.0],
@@ -113,18 +113,14 @@ fn published_anchors_are_markers_at_their_measured_steps() {
     assert_eq!(c.len(), 2);
     assert_eq!(steps(&c[0]), vec![0.0]);
     // The legend goes to the corner with the fewest points: here the empty lower right.
-    let pts = |v: Vec<(f64, f64)>| crate::results::Curve {
+    let pts = |v: Vec<(f64, f64)>| crate::Curve {
         label: "x".into(),
         points: v.into_iter().map(|(x, y)| (x, y, y, y)).collect(),
         seeds: Vec::new(),
         markers: true,
     };
-    let corner = |c: &[crate::results::Curve]| {
-        format!(
-            "{:?}",
-            crate::results::legend_corner(c, (0.0, 100.0), (0.0, 100.0))
-        )
-    };
+    let corner =
+        |c: &[crate::Curve]| format!("{:?}", crate::legend_corner(c, (0.0, 100.0), (0.0, 100.0)));
     assert_eq!(
         corner(&[pts(vec![(1.0, 99.0), (99.0, 99.0)])]),
         "LowerRight"
@@ -138,7 +134,7 @@ fn published_anchors_are_markers_at_their_measured_steps() {
 /// `--with` adds another experiment's entries to the table and to the anchor plots of their task.
 #[test]
 fn joined_experiments_appear_in_the_table_and_plots() {
-    use crate::results::{Entry, write_summary};
+    use crate::{Entry, write_summary};
     let root = std::env::temp_dir().join(format!("bsp-report-with-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let (a, b) = (root.join("finetune"), root.join("tdmpc2"));
@@ -196,7 +192,7 @@ fn joined_experiments_appear_in_the_table_and_plots() {
 /// captions have no backticks). The across-task aggregates and their performance profile are there.
 #[test]
 fn the_html_report_renders_in_headless_chromium_with_every_plot_and_no_raw_markdown() {
-    use crate::results::{Curve, Entry, plot, write_summary};
+    use crate::{Curve, Entry, plot, write_summary};
     let ok = std::process::Command::new("chromium")
         .arg("--version")
         .output()
@@ -333,7 +329,7 @@ fn the_html_report_renders_in_headless_chromium_with_every_plot_and_no_raw_markd
 /// The aggregates read episode returns of suite tasks: a summary per body (pretrain-explorers') gets none.
 #[test]
 fn across_task_aggregates_skip_summaries_that_are_not_task_returns() {
-    use crate::results::Entry;
+    use crate::Entry;
     let e = |t: &str, v: &str| Entry::new(t, v, 100_000, vec![0.3, 0.4]);
     let dir = std::env::temp_dir();
     let bodies = [

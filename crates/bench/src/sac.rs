@@ -10,11 +10,11 @@
 //! one-step rollouts every 250 transitions, the reward model's steps, and the DPT's own training at
 //! `--model-lr`), alternated round by round in the same process; the ratio is the model's env steps/s over
 //! `sac-mlp-norm`'s (issue 39's goal: >= 0.5).
-use crate::bench::median;
-use crate::bench_ppo::sb3_python;
-use crate::repo_root;
+use crate::median;
 use anyhow::{Result, bail};
 use bsp_agents::sac::{Sac, SacRunConfig};
+use bsp_core::repo_root;
+use bsp_core::sb3_python;
 use clap::Args;
 use std::path::PathBuf;
 use std::process::Command;
@@ -130,7 +130,7 @@ fn sb3_sps(python: &PathBuf, cfg: &SacRunConfig, args: &SacBenchArgs) -> Result<
         .args(["--utd", &s.utd.to_string()])
         .arg("--hidden")
         .args(cfg.actor.mlp.hidden.iter().map(|h| h.to_string()));
-    crate::bench_ppo::sb3_output_sps(cmd, python, "SB3 SAC benchmark")
+    crate::ppo::sb3_output_sps(cmd, python, "SB3 SAC benchmark")
 }
 
 pub fn bench_sac(args: SacBenchArgs) -> Result<()> {
@@ -138,7 +138,7 @@ pub fn bench_sac(args: SacBenchArgs) -> Result<()> {
         args.rounds >= 1 && args.steps >= 1 && args.threads >= 1,
         "need --rounds, --steps and --threads >= 1"
     );
-    let python = sb3_python(args.python.as_ref());
+    let python = sb3_python(args.python.as_deref());
     if args.vs_sb3 && !python.exists() {
         bail!(
             "{} not found: run `bash scripts/sb3/setup_venv.sh` (installs torch + stable-baselines3, ~6 GB) first",

@@ -3,7 +3,7 @@
 //! 3), each timed over `--reps` calls after a replay of random episodes is filled, with their multiply-adds and the
 //! rate that makes. The environment steps per second of training follow as `action_repeat / (plan + update)`; an
 //! evaluation episode costs 500 plans more.
-use crate::bench::median;
+use crate::median;
 use anyhow::Result;
 use bsp_agents::tdmpc2::{TdMpc2, TdRunConfig};
 use clap::Args;

@@ -3,7 +3,7 @@
 //! improvement averaged over tasks, and performance profiles (the share of runs above each score threshold), each
 //! with a 95% **stratified** bootstrap interval: the seeds are resampled with replacement within each task, 2000
 //! times, from a fixed stream, so a task with more seeds does not stand in for another.
-use crate::results::{Entry, iqm};
+use crate::{Entry, iqm};
 use bsp_core::RandomState;
 use std::collections::BTreeMap;
 

@@ -1,3 +1,8 @@
+//! bsp's speed benchmarks (`bsp bench`), each against its Python peer side by side in one run: the environments
+//! and the DPT (this file) against dm_control, Playground ([`playground`]) and PyTorch, PPO ([`ppo`]) and SAC
+//! ([`sac`]) against SB3, TD-MPC2's update ([`tdmpc2`]), a run's memory over time ([`memory`]). Above the agents
+//! and bsp-results; below only the command line.
+//!
 //! `bsp bench env`: control steps per second of the port, against bare `mj_step` and Python dm_control.
 //!
 //! Every measurement replays the same workload: the body's walk task reset with one seed and driven by the same
@@ -6,9 +11,16 @@
 //! (bare mj_step, one env and dm_control: 500 control steps each; the vector env on 1 and N threads: 25 steps),
 //! because this machine's speed drifts by tens of percent over seconds. dm_control runs in its own process, stepping
 //! block by block on request and timing each block itself. Each figure is the median over rounds.
-use crate::repo_root;
+pub mod memory;
+mod peer;
+pub mod playground;
+pub mod ppo;
+pub mod sac;
+pub mod tdmpc2;
+
 use anyhow::{Context, Result, bail};
 use bsp_core::RandomState;
+use bsp_core::repo_root;
 use bsp_env::{Body, ControlEnv, Env, MjModel, TaskId, VecEnv, load_model, model_dir};
 use clap::{Args, Subcommand};
 use std::path::{Path, PathBuf};
@@ -25,13 +37,13 @@ pub enum BenchCommand {
     Dpt(DptBenchArgs),
     /// PPO steps per second end to end (collection + updates), MLP and DPT actors; `--vs-sb3` runs
     /// Stable-Baselines3 with the same hyperparameters and prints the ratio.
-    Ppo(crate::bench_ppo::PpoBenchArgs),
+    Ppo(crate::ppo::PpoBenchArgs),
     /// Resident memory of a bsp command sampled over its run (CSV, plot, summary JSON).
-    Memory(crate::bench_memory::MemoryArgs),
+    Memory(crate::memory::MemoryArgs),
     /// SAC env steps per second against Stable-Baselines3's SAC at its defaults.
-    Sac(crate::bench_sac::SacBenchArgs),
+    Sac(crate::sac::SacBenchArgs),
     /// TD-MPC2's plan and update times per model size, their multiply-adds and the env steps per second they allow.
-    Tdmpc2(crate::bench_tdmpc2::TdBenchArgs),
+    Tdmpc2(crate::tdmpc2::TdBenchArgs),
 }
 
 #[derive(Args)]
@@ -134,7 +146,7 @@ fn fma_peak() -> (f64, String) {
 
 /// PyTorch's windows/s for each (kind, batch), from scripts/torch/dpt_bench.py; None if torch is not installed.
 fn torch_dpt(args: &DptBenchArgs) -> Result<Option<(String, Vec<(String, usize, f64)>)>> {
-    let python = crate::bench_ppo::sb3_python(args.python.as_ref());
+    let python = bsp_core::sb3_python(args.python.as_deref());
     let has_torch = python.exists()
         && Command::new(&python)
             .args(["-c", "import torch"])
@@ -453,7 +465,7 @@ struct BodyResult {
     ratio_vs_dm_control: Option<f64>,
 }
 
-/// What `bsp bench env --vs-playground` runs (crate::bench_playground).
+/// What `bsp bench env --vs-playground` runs (crate::playground).
 pub(crate) struct PlaygroundBench {
     pub steps: usize,
     pub rounds: usize,
@@ -636,10 +648,10 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Env(args) => bench_env(args),
         BenchCommand::Dpt(args) => bench_dpt(args),
-        BenchCommand::Ppo(args) => crate::bench_ppo::bench_ppo(args),
-        BenchCommand::Memory(args) => crate::bench_memory::bench_memory(args),
-        BenchCommand::Sac(args) => crate::bench_sac::bench_sac(args),
-        BenchCommand::Tdmpc2(args) => crate::bench_tdmpc2::bench_tdmpc2(args),
+        BenchCommand::Ppo(args) => crate::ppo::bench_ppo(args),
+        BenchCommand::Memory(args) => crate::memory::bench_memory(args),
+        BenchCommand::Sac(args) => crate::sac::bench_sac(args),
+        BenchCommand::Tdmpc2(args) => crate::tdmpc2::bench_tdmpc2(args),
     }
 }
 
@@ -652,7 +664,7 @@ fn bench_env(args: EnvBenchArgs) -> Result<()> {
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     if args.vs_playground {
-        return crate::bench_playground::bench_vs_playground(&PlaygroundBench {
+        return crate::playground::bench_vs_playground(&PlaygroundBench {
             steps: args.steps,
             rounds: args.rounds,
             envs: args.envs,

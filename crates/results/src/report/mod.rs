@@ -1,7 +1,7 @@
 //! `bsp report DIR`: a self-contained HTML page (plots embedded) and a Markdown page from an experiment's results
 //! directory (its `summary.json`, plots, resolved configs and README), with the published reference results of
 //! `anchors/` drawn on the same axes where a task has them.
-use crate::results::{Curve, Entry, plot};
+use crate::{Curve, Entry, plot};
 use anyhow::{Context, Result};
 use clap::Args;
 use std::collections::BTreeMap;
@@ -40,7 +40,7 @@ struct Summary {
 }
 
 fn anchors_dir() -> PathBuf {
-    crate::repo_root().join("anchors")
+    bsp_core::repo_root().join("anchors")
 }
 
 /// Mean over seeds per step of an anchor CSV (`step,reward,seed`). The TD-MPC2 authors' steps already count
@@ -442,13 +442,13 @@ fn across_tasks(entries: &[Entry], out: &Path) -> Result<Option<Across>> {
             .collect();
         if curves.len() >= 2 {
             let stem = format!("profile_{}k", s / 1000);
-            crate::results::plot_on(
+            crate::plot_on(
                 &out.join(&stem),
                 &format!(
                     "performance profile at {}k steps, all tasks pooled (95% stratified bootstrap)",
                     s / 1000
                 ),
-                crate::results::XAxis {
+                crate::XAxis {
                     desc: "normalised score tau (return / 1000)",
                     thousands: false,
                 },

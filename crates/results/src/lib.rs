@@ -1,9 +1,14 @@
-//! The results contract shared by every experiment: per-seed CSVs, `summary.json` entries (IQM over seeds with a
-//! 95% bootstrap interval), and learning-curve plots as PNG and SVG.
+//! bsp's results: the contract every experiment writes (per-seed CSVs, `summary.json` entries: IQM over seeds with
+//! a 95% bootstrap interval; learning-curve plots as PNG and SVG; a results directory staged and swapped in whole),
+//! the aggregates across tasks ([`aggregate`], rliable's), and `bsp report` ([`report`]: the HTML and Markdown
+//! pages with the published anchors). Reads and writes files only: it runs no job. Above bsp-core and bsp-env.
 use anyhow::{Context, Result, bail};
 use bsp_core::RandomState;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
+
+pub mod aggregate;
+pub mod report;
 
 /// The interquartile mean: the mean of the values left after cutting `floor(n / 4)` from each end (scipy's
 /// `trim_mean(x, 0.25)`, which rliable uses).

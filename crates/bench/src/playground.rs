@@ -9,11 +9,9 @@
 //! `--threads`, its twin's, Playground vmapped over the same batch; blocks of 25 batched steps). Playground steps
 //! each block as one compiled `jax.lax.scan` and times it itself (after `block_until_ready`), so neither the pipe
 //! nor Python's per-call dispatch is counted; its compile time is reported apart. Medians over `--rounds`.
-use crate::bench::{
-    BLOCK, PlaygroundBench, Stepper, VEC_BLOCK, interleaved, median, workload_actions,
-};
-use crate::repo_root;
+use crate::{BLOCK, PlaygroundBench, Stepper, VEC_BLOCK, interleaved, median, workload_actions};
 use anyhow::{Context, Result, bail};
+use bsp_core::repo_root;
 use bsp_env::{Body, ControlEnv, Env, MjModel, Suite, TaskId, VecEnv, load_model, model_dir};
 use std::path::Path;
 use std::process::Command;

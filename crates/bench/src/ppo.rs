@@ -7,10 +7,10 @@
 //! `scripts/sb3/ppo_bench.py` (DummyVecEnv, VecNormalize where normalising) in its own process; the two sides
 //! alternate round by round and each figure is the median over rounds. Only training is timed (not set-up). The
 //! preset's target-KL stop is off on both sides, so every iteration does its full epochs x minibatches.
-use crate::bench::median;
-use crate::repo_root;
+use crate::median;
 use anyhow::{Context, Result, bail};
 use bsp_agents::{Ppo, RunConfig};
+use bsp_core::repo_root;
 use clap::Args;
 use std::path::PathBuf;
 use std::process::Command;
@@ -167,18 +167,12 @@ pub fn sb3_output_sps(mut cmd: Command, python: &PathBuf, what: &str) -> Result<
     v["sps"].as_f64().context("SB3 output lacks sps")
 }
 
-pub fn sb3_python(given: Option<&PathBuf>) -> PathBuf {
-    given
-        .cloned()
-        .unwrap_or_else(|| repo_root().join(".cache/sb3-venv/bin/python"))
-}
-
 pub fn bench_ppo(args: PpoBenchArgs) -> Result<()> {
     anyhow::ensure!(
         args.rounds >= 1 && args.steps >= 1,
         "need rounds >= 1 and steps >= 1"
     );
-    let python = sb3_python(args.python.as_ref());
+    let python = bsp_core::sb3_python(args.python.as_deref());
     if args.vs_sb3 && !python.exists() {
         bail!(
             "{} not found: run `bash scripts/sb3/setup_venv.sh` (installs torch + stable-baselines3, ~6 GB) first",
