@@ -776,8 +776,8 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
     std::fs::remove_dir_all(&tmp).unwrap();
 }
 
-/// `--collect-only` never starts a run: with neither a run directory nor a committed seed, pretrain-explorers and
-/// ppo-walker-stand say which seed is missing and write no results.
+/// `--collect-only` never starts a run: with neither a run directory nor a committed seed, pretrain-explorers says
+/// which seed is missing and writes no results, and a spec experiment (ppo-walker-stand) lists the seeds not run.
 #[test]
 fn collect_only_refuses_where_it_would_start_runs() {
     let (_, runs, results) = common::fresh("bsp-collect-only");
@@ -802,12 +802,33 @@ fn collect_only_refuses_where_it_would_start_runs() {
         "{err}"
     );
     assert!(!results.join("pretrain-explorers").exists());
-    // ppo-walker-stand collects from its run directories or its committed seeds; with neither it says so.
-    let err = refused(&["ppo-walker-stand", "--seeds", "2"]);
+    // A spec experiment (ppo-walker-stand) collects from its run directories or its committed seeds; with
+    // neither it starts nothing and writes partial results that name every seed as not run yet.
+    let out = bsp(&[
+        "experiment",
+        "ppo-walker-stand",
+        "--seeds",
+        "2",
+        "--collect-only",
+        "--runs",
+        runs.to_str().unwrap(),
+        "--results",
+        results.to_str().unwrap(),
+    ]);
     assert!(
-        err.contains("seed 0: no run directory") && err.contains("no committed seed"),
-        "{err}"
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
     );
+    let readme = std::fs::read_to_string(results.join("ppo-walker-stand/README.md")).unwrap();
+    assert!(
+        readme.contains("not run yet: walker-stand ppo-mlp seeds 0, 1"),
+        "{readme}"
+    );
+    let started = std::fs::read_dir(runs.join("ppo-walker-stand"))
+        .map(|d| d.flatten().filter(|e| e.path().is_dir()).count())
+        .unwrap_or(0);
+    assert_eq!(started, 0, "a run directory was made");
 }
 
 /// Stopping an experiment by its process group (`kill -TERM -- -PGID`, as a terminal's Ctrl-C does) stops every

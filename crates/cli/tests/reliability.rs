@@ -106,7 +106,7 @@ fn experiment_results_are_never_clobbered_nor_mixed() {
     ok(&bsp(&with_sets(forced, &sets)));
     let after = names(&target);
     assert!(
-        !after.contains(&"ppo-mlp-seed1.csv".to_string()),
+        !after.contains(&"walker-stand-ppo-mlp-seed1.csv".to_string()),
         "{after:?}"
     );
     assert!(!after.contains(&"report.html".to_string()), "{after:?}");
@@ -116,17 +116,34 @@ fn experiment_results_are_never_clobbered_nor_mixed() {
         "the old reading was kept:\n{readme}"
     );
     assert!(
-        readme.contains("evaluated every 256 steps") && readme.contains("on 1 deterministic"),
+        readme.contains("evaluated every 256 steps on 1 episodes"),
+        "{readme}"
+    );
+    // The spec's per-cell blocks: the final IQM against its goal, the last-5 mean, the peak, the per-seed table.
+    assert!(
+        readme.contains("Final IQM over seeds: **")
+            && readme.contains("; goal >= 600: not met.")
+            && readme.contains(
+                "last 5 evaluations (single evaluations swing by 100-200 between neighbours): IQM "
+            )
+            && readme.contains("Peak IQM over the run: ")
+            && readme.contains("| step | IQM | 95% CI | per seed |"),
         "{readme}"
     );
     // The same command again regenerates in place (no --force needed).
     ok(&bsp(&with_sets(base.clone(), &sets)));
     // A seed directory of the user's (no marker) is refused and kept with its file.
     let other = root.join("runs2");
-    let seed0 = other.join("ppo-walker-stand").join("seed0");
+    let seed0 = other
+        .join("ppo-walker-stand")
+        .join("walker-stand-ppo-mlp-seed0");
     std::fs::create_dir_all(&seed0).unwrap();
     std::fs::write(seed0.join("notes.txt"), "mine").unwrap();
+    // (Another results directory too: seed 0 of this configuration is in `results` now, and a committed seed is
+    // carried without touching its run directory.)
+    let results2 = root.join("results2");
     let mut b2 = base.clone();
+    b2[7] = results2.to_str().unwrap();
     b2[9] = other.to_str().unwrap();
     let o = bsp(&with_sets(b2, &sets));
     refused(&o, &["not a bsp run directory"]);

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum Experiment {
-    /// PPO with the MLP actor on walker-stand (variant `ppo-mlp`), 5 seeds x 1M steps.
+    /// PPO with the MLP actor on walker-stand (variant `ppo-mlp`), 10 seeds x 1M steps.
     PpoWalkerStand,
     /// Stage 1 explorers (spec 5.1): PPO vs DDPG on walker and humanoid, and the random control on walker;
     /// 3 seeds x 240k steps.
@@ -54,6 +54,7 @@ impl Experiment {
             Experiment::DdpgDivergence => Some("ddpg-divergence"),
             Experiment::PlaygroundWalker => Some("playground-walker"),
             Experiment::HumanoidStretch => Some("humanoid-stretch"),
+            Experiment::PpoWalkerStand => Some("ppo-walker-stand"),
             _ => None,
         }
     }
@@ -90,8 +91,8 @@ pub struct ExperimentArgs {
     /// all).
     #[arg(long, value_delimiter = ',')]
     pub cells: Vec<String>,
-    /// Extra configuration overrides for every seed (key=value): ppo-walker-stand, pretrain-explorers,
-    /// finetune-walker's PPO runs and tdmpc2-walker (the spec files take --sac-set and --pretrain-set).
+    /// Extra configuration overrides for every seed (key=value): the spec files (every run, after the variant's
+    /// own; ppo-walker-stand's PPO runs), pretrain-explorers, finetune-walker's PPO runs and tdmpc2-walker.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
     /// Only these tasks this sitting (default: the experiment's; the others' finished results are kept):
@@ -228,6 +229,9 @@ pub(crate) fn command_tail(args: &ExperimentArgs) -> String {
     }
     for x in &args.sac_sets {
         command.push_str(&format!(" --sac-set {x}"));
+    }
+    for x in &args.sets {
+        command.push_str(&format!(" --set {x}"));
     }
     command.push_str(&format!(" --results {}", args.results.display()));
     command
@@ -572,11 +576,11 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         | Experiment::HumanoidStretch
         | Experiment::AblationsWalker
         | Experiment::CheetahAutoconfig
-        | Experiment::DdpgDivergence => {
+        | Experiment::DdpgDivergence
+        | Experiment::PpoWalkerStand => {
             unreachable!("spec files")
         }
         Experiment::LinearProbes => crate::experiment_linear_probes::run(&args),
-        Experiment::PpoWalkerStand => crate::experiment_ppo::run(&args),
     }
 }
 

@@ -5,7 +5,6 @@
 pub mod experiment;
 pub mod experiment_finetune;
 pub mod experiment_linear_probes;
-pub mod experiment_ppo;
 pub mod experiment_pretrain;
 pub mod experiment_spec;
 pub mod experiment_tdmpc2;

@@ -3,8 +3,8 @@
 use super::logged::{LoggedTable, committed_logged, read_logged};
 use super::{ExperimentSpec, carried, committed, fill, plan, pretrain_config_name, pretraining};
 use crate::experiment::{
-    ExperimentArgs, command_tail, commit_results, portable_any, portable_pretrain, read_evals,
-    read_result_csv, reading_placeholder, seed_entries, write_result_csv,
+    Evals, ExperimentArgs, command_tail, commit_results, portable_any, portable_pretrain,
+    read_evals, read_result_csv, reading_placeholder, seed_entries, write_result_csv,
 };
 use crate::jobs::check_recorded;
 use anyhow::Result;
@@ -49,6 +49,7 @@ pub(super) fn collect(
     let mut poi_md = String::from(
         "| task | x | y | step | P(x > y) [95% CI] | IQM x | IQM y |\n|---|---|---|---:|---|---:|---:|\n",
     );
+    let mut cells: Vec<(String, CellSummary)> = Vec::new();
     let at = |es: &[Entry], s: usize| es.iter().find(|e| e.step == s).cloned();
     for &task in &tasks {
         let mut curves = Vec::new();
@@ -110,6 +111,9 @@ pub(super) fn collect(
                 }
             }
             let es = seed_entries(task, variant, &evals);
+            if let Some(c) = cell_summary(spec, &evals, &es) {
+                cells.push((format!("{task} {variant}"), c));
+            }
             if !es.is_empty() {
                 curves.push(Curve::from_entries(
                     variant,
@@ -271,8 +275,26 @@ pub(super) fn collect(
                 .iter()
                 .filter_map(|v| v.about.as_ref().map(|a| format!("- `{}`: {a}\n", v.name)))
                 .collect();
+            let block =
+                |f: fn(&CellSummary) -> &String, sep: &str, head: fn(&str) -> String| match cells
+                    .as_slice()
+                {
+                    [(_, c)] => f(c).clone(),
+                    cs => cs
+                        .iter()
+                        .map(|(label, c)| format!("{}{}", head(label), f(c)))
+                        .collect::<Vec<_>>()
+                        .join(sep),
+                };
             let blocks: BTreeMap<&str, String> = [
                 ("name", name.to_string()),
+                ("final", block(|c| &c.last, "; ", |l| format!("{l}: "))),
+                ("tail", block(|c| &c.tail, "; ", |l| format!("{l}: "))),
+                ("peak", block(|c| &c.peak, "; ", |l| format!("{l}: "))),
+                (
+                    "per_seed",
+                    block(|c| &c.per_seed, "\n", |l| format!("#### {l}\n\n")),
+                ),
                 ("logged", logged),
                 ("tables_bare", tables_bare),
                 ("comparisons_line", comparisons_line),
@@ -300,6 +322,69 @@ pub(super) fn collect(
         }
     };
     commit_results(staged, readme, name, missing.is_empty())
+}
+
+/// One cell's (task x variant) lines for the `{final}`, `{tail}`, `{peak}` and `{per_seed}` blocks.
+struct CellSummary {
+    last: String,
+    tail: String,
+    peak: String,
+    per_seed: String,
+}
+
+/// A cell's summary from its seeds' evaluations and their entries (None without any).
+fn cell_summary(spec: &ExperimentSpec, evals: &[Evals], es: &[Entry]) -> Option<CellSummary> {
+    let last = es.last()?;
+    let goal = spec.report.goal.map_or(String::new(), |g| {
+        let met = if last.iqm >= g { "met" } else { "not met" };
+        format!("; goal >= {g}: {met}")
+    });
+    let tail: Vec<f64> = evals
+        .iter()
+        .map(|c| {
+            let k = c.len().min(5);
+            c[c.len() - k..].iter().map(|x| x.1).sum::<f64>() / k as f64
+        })
+        .collect();
+    let tail = Entry::new(&last.task, &last.variant, last.step, tail);
+    let peak = es.iter().max_by(|a, b| a.iqm.total_cmp(&b.iqm))?;
+    let per = |e: &Entry| {
+        e.per_seed
+            .iter()
+            .map(|x| format!("{x:.0}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let mut per_seed = String::from("| step | IQM | 95% CI | per seed |\n|---:|---:|---|---|\n");
+    for e in spec
+        .eval_at
+        .iter()
+        .filter_map(|&s| es.iter().find(|e| e.step == s))
+    {
+        per_seed.push_str(&format!(
+            "| {} | {:.1} | [{:.1}, {:.1}] | {} |\n",
+            e.step,
+            e.iqm,
+            e.ci95[0],
+            e.ci95[1],
+            per(e)
+        ));
+    }
+    Some(CellSummary {
+        last: format!(
+            "**{:.1}** (95% bootstrap CI [{:.1}, {:.1}]) at step {}{goal}",
+            last.iqm, last.ci95[0], last.ci95[1], last.step
+        ),
+        tail: format!(
+            "IQM {:.1} [{:.1}, {:.1}] (per seed {})",
+            tail.iqm,
+            tail.ci95[0],
+            tail.ci95[1],
+            per(&tail)
+        ),
+        peak: format!("{:.1} at step {}", peak.iqm, peak.step),
+        per_seed,
+    })
 }
 
 /// `a`, `a and b`, `a, b and c`.

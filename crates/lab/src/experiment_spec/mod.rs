@@ -41,7 +41,12 @@
 //! pretrain_configs = "per-variant"   # optional: config-pretrain-<variant>.toml (one body)
 //! complete = "Complete."     # optional: the status line of complete results
 //! readme = "..."             # optional: the README as a template of README_BLOCKS ({command}, {status}, ...)
+//! goal = 600.0               # optional: {final} says whether each cell's final IQM reaches it
 //! ```
+//!
+//! Besides the tables at `eval_at` a template may name each cell's (task x variant) `{final}` IQM with its
+//! interval and step, `{tail}` (each seed's mean over its last 5 evaluations, IQM over seeds), `{peak}` (the
+//! highest IQM over the run and its step) and `{per_seed}` (a table of every seed's return at `eval_at`).
 //!
 //! `{pretrain}` in a string stands for the variant's pretraining run directory of the same seed.
 mod collect;
@@ -60,7 +65,11 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The committed experiments that are spec files: (name, the file's text).
-const BUILTIN: [(&str, &str); 6] = [
+const BUILTIN: [(&str, &str); 7] = [
+    (
+        "ppo-walker-stand",
+        include_str!("../../../../configs/experiments/ppo-walker-stand.toml"),
+    ),
     (
         "ddpg-divergence",
         include_str!("../../../../configs/experiments/ddpg-divergence.toml"),
@@ -193,11 +202,18 @@ pub struct Report {
     /// the comparisons, stage 1's table, the files).
     #[serde(default)]
     pub readme: Option<String>,
+    /// A goal for the final IQM of every cell: the `{final}` block says whether it is met.
+    #[serde(default)]
+    pub goal: Option<f64>,
 }
 
 /// The blocks a `report.readme` template may name, `{block}`.
-pub const README_BLOCKS: [&str; 20] = [
+pub const README_BLOCKS: [&str; 24] = [
     "name",
+    "final",
+    "tail",
+    "peak",
+    "per_seed",
     "logged",
     "tables_bare",
     "comparisons_line",
@@ -592,6 +608,7 @@ pub(crate) fn plan(
     sets.extend(overrides(&spec.set, pdir.as_deref()));
     sets.extend(overrides(&v.set, pdir.as_deref()));
     sets.extend(args.sac_sets.iter().cloned());
+    sets.extend(args.sets.iter().cloned());
     let sets = auto_sets(spec, runs, v.auto_config, "train-sac", &sets)?;
     let (want, a) = match &v.init {
         None => {
@@ -739,9 +756,9 @@ pub(crate) fn selected<'a>(
 pub fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
     let name = spec.name.as_str();
     anyhow::ensure!(
-        !args.no_baseline && args.sets.is_empty() && args.cells.is_empty(),
-        "{name} takes --tasks, --variants, --seeds, --sitting-seeds, --steps, --sac-set, --pretrain-set, --jobs and \
-         --collect-only"
+        !args.no_baseline && args.cells.is_empty(),
+        "{name} takes --tasks, --variants, --seeds, --sitting-seeds, --steps, --set, --sac-set, --pretrain-set, \
+         --jobs and --collect-only"
     );
     anyhow::ensure!(
         args.seeds != Some(0) && args.jobs >= 1 && args.sitting_seeds != Some(0),
