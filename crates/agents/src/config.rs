@@ -53,6 +53,12 @@ pub struct FinetuneConfig {
     /// pretraining run directory (any explorer's, e.g. random actions; the MLP actor too). Unset: empty.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub replay_init: Option<String>,
+    /// SAC only, with `replay_init`: gradient steps on the filled replay before the first environment step
+    /// (offline RL on stage 1's relabelled transitions, as ExORL trains on its exploration data), in SAC's own
+    /// update (`sac.batch_size`, its target and temperature updates). Unset: none, learning starts with the
+    /// collection as without it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub replay_updates: Option<usize>,
     /// SAC only: a pretraining run whose DPT is the body model that imagines part of every batch (model reuse,
     /// [`crate::model`]): "pretraining" for the run `init` names, or a pretraining run directory. Unset: no model.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -510,9 +516,10 @@ impl RunConfig {
                 "finetune.normalizer needs the DPT actor and ppo.obs_norm = true".into(),
             ));
         }
-        if f.replay_init.is_some() {
+        if f.replay_init.is_some() || f.replay_updates.is_some() {
             return Err(AgentError::Config(
-                "finetune.replay_init fills an off-policy replay buffer: it is SAC's (algo = \"sac\"); PPO has none"
+                "finetune.replay_init and replay_updates fill and train on an off-policy replay buffer: they are \
+                 SAC's (algo = \"sac\"); PPO has none"
                     .into(),
             ));
         }

@@ -210,6 +210,76 @@ fn the_replay_starts_filled_with_relabelled_transitions() {
     assert!(e.contains("wide"), "{e}");
 }
 
+/// `finetune.replay_updates`: N gradient steps on the filled replay before the first environment step (the
+/// offline phase on stage 1's relabelled transitions), once: the first iteration (no online update yet, the
+/// replay's first 100 transitions are `learning_starts`) has made exactly N, the weights are others than without
+/// it, the run is a function of its seed, and an agent resumed from a checkpoint after it does not make them again.
+/// Refused by name: without `replay_init`, 0 and PPO's; left out of the written configuration when unset.
+#[test]
+fn replay_updates_train_on_the_filled_replay_before_the_first_step() {
+    let data = bsp_data::record::record_random("walker", 600, 3, |_| {}).unwrap();
+    let build = |extra: &[&str]| {
+        let mut sets = vec!["finetune.replay_init=\"/some/run\""];
+        sets.extend_from_slice(extra);
+        let mut cfg = config(&sets);
+        cfg.env.task = "walker-run".into();
+        let mut sac = Sac::new(cfg, None).unwrap();
+        sac.prefill(&data).unwrap();
+        sac
+    };
+    let first = |extra: &[&str]| {
+        let mut sac = build(extra);
+        sac.iterate().unwrap();
+        sac
+    };
+    let plain = first(&[]);
+    let mut off = first(&["finetune.replay_updates=7"]);
+    assert_eq!(plain.gradient_steps, 0);
+    assert_eq!(off.gradient_steps, 7);
+    assert_ne!(off.actor.params, plain.actor.params);
+    assert_ne!(off.q[0].params, plain.q[0].params);
+    assert_eq!(
+        first(&["finetune.replay_updates=7"]).actor.params,
+        off.actor.params
+    );
+    assert!(!plain.cfg.to_toml().contains("replay_updates"));
+    assert!(off.cfg.to_toml().contains("replay_updates = 7"));
+    // A checkpoint after the first iteration, loaded into a new agent: its second iteration is the same.
+    let dir = std::env::temp_dir().join(format!("bsp-replay-updates-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    off.save_state(&dir).unwrap();
+    let mut resumed = build(&["finetune.replay_updates=7"]);
+    resumed.load_state(&dir).unwrap();
+    resumed.iterate().unwrap();
+    off.iterate().unwrap();
+    assert_eq!(resumed.gradient_steps, off.gradient_steps);
+    assert_eq!(resumed.actor.params, off.actor.params);
+    std::fs::remove_dir_all(&dir).unwrap();
+    for (sets, says) in [
+        (vec!["finetune.replay_updates=10"], "set replay_init too"),
+        (
+            vec!["finetune.replay_init=\"/x\"", "finetune.replay_updates=0"],
+            "at least 1",
+        ),
+    ] {
+        let sets: Vec<String> = sets.into_iter().map(String::from).collect();
+        let e = SacRunConfig::parse(
+            bsp_agents::presets::preset("sac", "walker-stand").unwrap(),
+            &sets,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains(says), "{sets:?}: {e}");
+    }
+    let e = bsp_agents::RunConfig::parse(
+        bsp_agents::presets::preset("ppo", "walker-stand").unwrap(),
+        &["finetune.replay_updates=10".to_string()],
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("PPO has none"), "{e}");
+}
+
 /// A stand-in pretraining run: `dir/dpt/` with a small residual DPT of random weights and a normaliser fitted to
 /// random walker-sized observations (what [`bsp_agents::model::BodyModel::load`] reads).
 fn fake_pretraining(name: &str) -> std::path::PathBuf {

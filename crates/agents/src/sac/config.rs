@@ -337,6 +337,20 @@ impl SacRunConfig {
             ));
         }
         f.replay_run()?;
+        if let Some(n) = f.replay_updates {
+            if f.replay_init.is_none() {
+                return Err(AgentError::Config(
+                    "finetune.replay_updates trains on the replay that finetune.replay_init fills before the first \
+                     step: set replay_init too, or leave replay_updates out"
+                        .into(),
+                ));
+            }
+            if n == 0 {
+                return Err(AgentError::Config(
+                    "finetune.replay_updates must be at least 1 (leave it out for none)".into(),
+                ));
+            }
+        }
         if f.model_settings()?.is_some() && (self.is_ddpg() || self.actor.kind != ActorKind::Mlp) {
             return Err(AgentError::Config(
                 "finetune.model imagines transitions for SAC with the MLP actor and critics (algo = \"sac\", \

@@ -756,6 +756,25 @@ impl Sac {
         let steps0 = self.steps;
         let end = self.transitions + s.log_every;
         let total = self.cfg.transitions();
+        // `finetune.replay_updates`: the offline phase on the prefilled replay, once, before the first step (a
+        // resumed run's checkpoint comes after it: it has transitions).
+        if let Some(n) = self.cfg.finetune.replay_updates
+            && self.transitions == 0
+            && self.gradient_steps == 0
+        {
+            if self.replay.len == 0 {
+                return Err(AgentError::Config(
+                    "finetune.replay_updates: the replay holds no transitions before the first step (is \
+                     finetune.replay_init's data empty?)"
+                        .into(),
+                ));
+            }
+            let t = Instant::now();
+            for _ in 0..n {
+                self.update()?;
+            }
+            update_seconds += t.elapsed().as_secs_f64();
+        }
         while self.transitions < end.min(total) {
             self.collect_step(&mut finished)?;
             if self.transitions > s.learning_starts {
