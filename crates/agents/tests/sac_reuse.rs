@@ -6,6 +6,18 @@ use bsp_agents::sac::{Sac, SacRunConfig};
 use bsp_core::RandomState;
 use common::*;
 
+/// SAC's walker-stand preset with `sets` is refused, its error saying `says`.
+fn refused_by_name(sets: &[&str], says: &str) {
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    let e = SacRunConfig::parse(
+        bsp_agents::presets::preset("sac", "walker-stand").unwrap(),
+        &sets,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains(says), "{sets:?}: {e}");
+}
+
 /// A tiny DPT actor on walker-stand (random backbone) with `extra` settings.
 fn dpt_config(extra: &[&str]) -> SacRunConfig {
     let mut sets = vec![
@@ -119,14 +131,7 @@ fn dpt_features_can_feed_the_critics_and_be_any_of_the_outputs() {
         (vec!["sac.critic_features=true"], "DPT actor"),
         (vec!["sac.actor_obs=false"], "DPT actor"),
     ] {
-        let sets: Vec<String> = sets.into_iter().map(String::from).collect();
-        let e = SacRunConfig::parse(
-            bsp_agents::presets::preset("sac", "walker-stand").unwrap(),
-            &sets,
-        )
-        .unwrap_err()
-        .to_string();
-        assert!(e.contains(key), "{sets:?}: {e}");
+        refused_by_name(&sets, key);
     }
     for f in ["[]", "[\"state\", \"state\"]"] {
         let e = std::panic::catch_unwind(|| dpt_config(&[&format!("sac.features={f}")]));
@@ -255,22 +260,11 @@ fn replay_updates_train_on_the_filled_replay_before_the_first_step() {
     assert_eq!(resumed.gradient_steps, off.gradient_steps);
     assert_eq!(resumed.actor.params, off.actor.params);
     std::fs::remove_dir_all(&dir).unwrap();
-    for (sets, says) in [
-        (vec!["finetune.replay_updates=10"], "set replay_init too"),
-        (
-            vec!["finetune.replay_init=\"/x\"", "finetune.replay_updates=0"],
-            "at least 1",
-        ),
-    ] {
-        let sets: Vec<String> = sets.into_iter().map(String::from).collect();
-        let e = SacRunConfig::parse(
-            bsp_agents::presets::preset("sac", "walker-stand").unwrap(),
-            &sets,
-        )
-        .unwrap_err()
-        .to_string();
-        assert!(e.contains(says), "{sets:?}: {e}");
-    }
+    refused_by_name(&["finetune.replay_updates=10"], "set replay_init too");
+    refused_by_name(
+        &["finetune.replay_init=\"/x\"", "finetune.replay_updates=0"],
+        "at least 1",
+    );
     let e = bsp_agents::RunConfig::parse(
         bsp_agents::presets::preset("ppo", "walker-stand").unwrap(),
         &["finetune.replay_updates=10".to_string()],
