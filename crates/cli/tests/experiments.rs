@@ -781,45 +781,27 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
 #[test]
 fn collect_only_refuses_where_it_would_start_runs() {
     let (_, runs, results) = common::fresh("bsp-collect-only");
-    // The experiment's collect with `head` in front: it fails, and its stderr.
-    let refused = |head: &[&str]| -> String {
+    // The experiment's collect with `head` in front: whether it succeeded, and its stderr.
+    let collect = |head: &[&str]| -> (bool, String) {
         let mut a = vec!["experiment"];
         a.extend(head);
-        a.extend([
-            "--collect-only",
-            "--runs",
-            runs.to_str().unwrap(),
-            "--results",
-            results.to_str().unwrap(),
-        ]);
+        a.extend(["--collect-only", "--runs", runs.to_str().unwrap()]);
+        a.extend(["--results", results.to_str().unwrap()]);
         let out = bsp(&a);
-        assert!(!out.status.success());
-        String::from_utf8_lossy(&out.stderr).to_string()
+        let err = String::from_utf8_lossy(&out.stderr).to_string();
+        (out.status.success(), err)
     };
-    let err = refused(&["pretrain-explorers"]);
+    let (ok, err) = collect(&["pretrain-explorers"]);
     assert!(
-        err.contains("seed 0: no finished run directory") && err.contains("no committed seed"),
+        !ok && err.contains("seed 0: no finished run directory")
+            && err.contains("no committed seed"),
         "{err}"
     );
     assert!(!results.join("pretrain-explorers").exists());
     // A spec experiment (ppo-walker-stand) collects from its run directories or its committed seeds; with
     // neither it starts nothing and writes partial results that name every seed as not run yet.
-    let out = bsp(&[
-        "experiment",
-        "ppo-walker-stand",
-        "--seeds",
-        "2",
-        "--collect-only",
-        "--runs",
-        runs.to_str().unwrap(),
-        "--results",
-        results.to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let (ok, err) = collect(&["ppo-walker-stand", "--seeds", "2"]);
+    assert!(ok, "{err}");
     let readme = std::fs::read_to_string(results.join("ppo-walker-stand/README.md")).unwrap();
     assert!(
         readme.contains("not run yet: walker-stand ppo-mlp seeds 0, 1"),
