@@ -4,12 +4,12 @@
     python3 scripts/body_model_stats.py --baseline BASE_RUN --step 10000 MODEL_RUN ...
 
 Per MODEL_RUN (a `bsp train --algo sac` run directory with `finetune.model`): the median over its logged iterations
-of `model_error_ratio` (the model's one-step error on the newest real transitions over copy-last's) and of
-`reward_model_mse`, and its `critic_loss` and `q_mean` at `--step` beside BASE_RUN's. Where the run's newest step
-checkpoint is there (`checkpoints/step-*/` with `body_model.safetensors` and `replay.safetensors`), it also compares
-the imagined pool with the real replay: the mean absolute one-step change per observation dimension (imagined over
-real), the range of the imagined next states, and the mean rewards. Prints JSON. Used by results/body-reuse's
-Reading (`results/body-reuse/model_diagnostics.json`).
+of `model_error_ratio` (the model's one-step error on the newest real transitions over copy-last's; its 10th and
+90th percentiles too) and of `reward_model_mse`, and its `critic_loss` and `q_mean` at `--step` beside BASE_RUN's.
+Where the run's newest step checkpoint is there (`checkpoints/step-*/` with `body_model.safetensors` and
+`replay.safetensors`), it also compares the imagined pool with the real replay: the mean absolute one-step change
+per observation dimension (imagined over real), the range of the imagined next states, and the mean rewards. Prints
+JSON. Used by results/body-reuse's Reading (`results/body-reuse/model_diagnostics.json`).
 """
 import argparse
 import json
@@ -24,6 +24,15 @@ def metrics(run):
     if not path.is_file():
         sys.exit(f"{path}: no metrics.jsonl; pass a `bsp train --algo sac` run directory")
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def deciles(xs):
+    """The 10th and 90th percentiles of `xs` (statistics.quantiles' inclusive deciles: inside the logged range);
+    None with fewer than two values."""
+    if len(xs) < 2:
+        return None
+    q = statistics.quantiles(xs, n=10, method="inclusive")
+    return [q[0], q[-1]]
 
 
 def at_step(rows, step, run):
@@ -111,6 +120,7 @@ def main():
                 "run": run,
                 "iterations": len(err),
                 "model_error_ratio_median": statistics.median(err),
+                "model_error_ratio_p10_p90": deciles(err),
                 "reward_model_mse_median": statistics.median(r["reward_model_mse"] for r in rows if "reward_model_mse" in r),
                 "critic_loss": here["critic_loss"],
                 "q_mean": here["q_mean"],

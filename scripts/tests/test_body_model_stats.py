@@ -59,6 +59,9 @@ class BodyModelStats(unittest.TestCase):
             r = d["runs"][0]
             self.assertEqual(r["iterations"], 3)
             self.assertAlmostEqual(r["model_error_ratio_median"], 0.5)
+            lo, hi = r["model_error_ratio_p10_p90"]
+            self.assertAlmostEqual(lo, 0.26)
+            self.assertAlmostEqual(hi, 0.82)
             self.assertAlmostEqual(r["reward_model_mse_median"], 0.2)
             self.assertEqual((r["critic_loss"], r["q_mean"]), (2.0, 9.0))
             p = r["pool"]
