@@ -36,19 +36,14 @@ def make(task, seed):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--task", default="walker-stand")
-    ap.add_argument("--steps", type=int, default=20480)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--n-envs", type=int, default=1)
-    ap.add_argument("--n-steps", type=int, default=2048)
-    ap.add_argument("--batch-size", type=int, default=64)
-    ap.add_argument("--epochs", type=int, default=10)
-    ap.add_argument("--lr", type=float, default=3e-4)
-    ap.add_argument("--gamma", type=float, default=0.99)
-    ap.add_argument("--gae-lambda", type=float, default=0.95)
-    ap.add_argument("--clip-range", type=float, default=0.2)
-    ap.add_argument("--ent-coef", type=float, default=0.0)
-    ap.add_argument("--vf-coef", type=float, default=0.5)
-    ap.add_argument("--max-grad-norm", type=float, default=0.5)
+    # Numeric options: (flag, type, default), SB3's PPO defaults but for --steps.
+    for flag, kind, default in [
+        ("--steps", int, 20480), ("--seed", int, 0), ("--n-envs", int, 1), ("--n-steps", int, 2048),
+        ("--batch-size", int, 64), ("--epochs", int, 10), ("--lr", float, 3e-4), ("--gamma", float, 0.99),
+        ("--gae-lambda", float, 0.95), ("--clip-range", float, 0.2), ("--ent-coef", float, 0.0),
+        ("--vf-coef", float, 0.5), ("--max-grad-norm", float, 0.5),
+    ]:
+        ap.add_argument(flag, type=kind, default=default)
     ap.add_argument("--hidden", default="64,64")
     ap.add_argument("--activation", choices=["tanh", "relu"], default="tanh")
     ap.add_argument("--log-std-init", type=float, default=0.0)

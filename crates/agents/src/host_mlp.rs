@@ -629,6 +629,7 @@ impl Net {
                 let (gw, rest) = g[l.w..].split_at_mut(l.d_in * l.d_out);
                 linear_backward(
                     dinp.as_deref_mut(),
+                    false,
                     gw,
                     &mut rest[..l.d_out],
                     dz,

@@ -52,47 +52,21 @@ fn unknown_task_is_a_clear_error() {
     let out_dir = std::env::temp_dir().join(format!("bsp-cli-unknown-task-{}", std::process::id()));
     let out = out_dir.to_str().unwrap();
     // Issue 41 item 4: every command that takes --task names an unknown one as such, not as a missing preset.
-    for args in [
-        vec!["env", "reset", "--task", "walker-fly"],
-        vec!["train", "--task", "walker-fly", "--out", out],
-        vec![
-            "train",
-            "--algo",
-            "sac",
-            "--task",
-            "walker-fly",
-            "--out",
-            out,
-        ],
-        vec![
-            "finetune",
-            "--task",
-            "walker-fly",
-            "--init",
-            "random",
-            "--out",
-            out,
-        ],
-        vec![
-            "finetune",
-            "--algo",
-            "sac",
-            "--task",
-            "walker-fly",
-            "--init",
-            "random",
-            "--out",
-            out,
-        ],
+    for line in [
+        "env reset --task walker-fly".to_string(),
+        format!("train --task walker-fly --out {out}"),
+        format!("train --algo sac --task walker-fly --out {out}"),
+        format!("finetune --task walker-fly --init random --out {out}"),
+        format!("finetune --algo sac --task walker-fly --init random --out {out}"),
     ] {
-        let o = bsp(&args);
+        let o = bsp_line(&line);
         assert!(!o.status.success());
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(
             err.contains("unknown task `walker-fly`")
                 && err.contains("humanoid-stand")
                 && !err.contains("preset"),
-            "{args:?}: {err}"
+            "{line}: {err}"
         );
     }
     // A known task without a preset lists the tasks that have one.

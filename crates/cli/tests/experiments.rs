@@ -2,7 +2,8 @@
 #[allow(dead_code)]
 mod common;
 use common::{
-    SMALL_PRETRAIN, bsp, bsp_ok, experiment_ok, has_files, tiny_experiment, tiny_pretrain,
+    SMALL_PRETRAIN, bsp, bsp_ok, experiment_ok, has_files, readme_with, tiny_experiment,
+    tiny_pretrain,
 };
 
 #[test]
@@ -345,9 +346,10 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     );
 }
 
-/// `bsp experiment tdmpc2-walker` with a small model: the seeds run as jobs, the results follow the contract
-/// (per-seed CSVs, summary.json with one entry per eval step, plots, README with the settings and the cost), and
-/// `--collect-only` rewrites them from the finished runs without starting any.
+/// `bsp experiment tdmpc2-walker` (a spec with `partial_seeds` and the authors' anchors) with a small model: the
+/// seeds run as jobs, the results follow the contract (per-seed CSVs, summary.json with one entry per eval step,
+/// plots, the README with the task left out listed as not run), and `--collect-only` counts an unfinished seed at
+/// the evaluations it reached, from its run directory and, once that is gone, from its committed CSV.
 #[test]
 fn tdmpc2_experiment_writes_the_results_contract() {
     let (tmp, runs, results) = common::fresh("bsp-tdmpc2-exp");
@@ -391,26 +393,52 @@ fn tdmpc2_experiment_writes_the_results_contract() {
             .iter()
             .all(|e| e["seeds"] == 2 && e["variant"] == "tdmpc2")
     );
-    has_files(
+    readme_with(
         &dir,
         &[
             "walker-stand-tdmpc2-seed0.csv",
             "walker-stand-tdmpc2-seed1.csv",
             "learning_curve_walker-stand.png",
             "learning_curve_walker-stand.svg",
-            "eval_curves.csv",
-            "config-walker-stand-seed0.toml",
+            "config-walker-stand-tdmpc2.toml",
         ],
+        &["**Partial**", "not run yet: walker-walk tdmpc2 seeds 0, 1."],
     );
-    let readme = std::fs::read_to_string(dir.join("README.md")).unwrap();
+    let config = std::fs::read_to_string(dir.join("config-walker-stand-tdmpc2.toml")).unwrap();
     assert!(
-        readme.contains("Complete.") && readme.contains("MPPI 2 iterations x 32 samples"),
-        "{readme}"
+        config.contains("iterations = 2") && config.contains("num_samples = 32"),
+        "{config}"
     );
-    assert!(readme.contains("The authors at 100000 environment steps (3 seeds)"));
+    // Seed 1 cut short after its first evaluation (and not in the results, where it was whole): counted at step 0
+    // only, and listed as not finished.
+    std::fs::remove_file(dir.join("walker-stand-tdmpc2-seed1.csv")).unwrap();
+    let seed1 = runs.join("tdmpc2-walker").join("walker-stand-tdmpc2-seed1");
+    std::fs::remove_file(seed1.join("final_eval.json")).unwrap();
+    let eval = std::fs::read_to_string(seed1.join("eval.csv")).unwrap();
+    let first_two: Vec<&str> = eval.lines().take(2).collect();
+    std::fs::write(seed1.join("eval.csv"), first_two.join("\n") + "\n").unwrap();
     args.push("--collect-only".into());
     let refs: Vec<&str> = args.iter().map(String::as_str).collect();
-    bsp_ok(&refs);
+    let seeds_at = || -> Vec<(u64, u64)> {
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
+                .unwrap();
+        s["entries"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| (e["step"].as_u64().unwrap(), e["seeds"].as_u64().unwrap()))
+            .collect()
+    };
+    let said = "not finished (counted at the evaluations they reached): walker-stand tdmpc2 seed 1";
+    for sitting in ["the run directory", "the committed CSV"] {
+        bsp_ok(&refs);
+        assert_eq!(seeds_at(), [(0, 2), (300, 1), (600, 1)], "from {sitting}");
+        readme_with(&dir, &[], &[said]);
+        let csv = std::fs::read_to_string(dir.join("walker-stand-tdmpc2-seed1.csv")).unwrap();
+        assert_eq!(csv.lines().count(), 2, "{csv}");
+        let _ = std::fs::remove_dir_all(&seed1);
+    }
     let _ = std::fs::remove_dir_all(&tmp);
 }
 
@@ -685,18 +713,14 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
     )
     .unwrap();
     assert!(metrics.contains("\"model_error_ratio\""), "{metrics}");
-    has_files(
+    let readme = readme_with(
         &dir,
         &[
             "comparisons.json",
             "learning_curve_walker-run.png",
             "learning_curve_walker-run.svg",
         ],
-    );
-    let readme = std::fs::read_to_string(dir.join("README.md")).unwrap();
-    assert!(
-        readme.contains("**Partial**") && readme.contains("cheetah-run"),
-        "{readme}"
+        &["**Partial**", "cheetah-run"],
     );
     // The sitting's --tasks and --variants chose runs, not results: the command is the whole experiment's and the
     // cells not run are listed as missing.

@@ -186,8 +186,8 @@ plan = "1 each"
     std::fs::write(
         &spec,
         text.replacen(
-            "command = \"train\"",
-            "command = \"finetune\"\ninit = \"random\"",
+            "name = \"tdmpc2\"\ncommand = \"train\"",
+            "name = \"tdmpc2\"\ncommand = \"finetune\"\ninit = \"random\"",
             1,
         ),
     )
@@ -198,8 +198,117 @@ plan = "1 each"
     ));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
-        !o.status.success() && err.contains("`finetune` sac and ddpg"),
+        !o.status.success() && err.contains("`finetune` ppo, sac and ddpg"),
         "{err}"
+    );
+    std::fs::remove_dir_all(&tmp).unwrap();
+}
+
+/// A spec fine-tunes with PPO (`command = "finetune"`, `algo = "ppo"`), trains from a configuration file of the
+/// repository (`config`), runs a variant on some of its tasks only (`tasks`) and plans seeds per task
+/// (`task_seeds`): the runs, the summary's seeds and the README's tables follow.
+#[test]
+fn a_spec_fine_tunes_with_ppo_and_plans_seeds_per_task() {
+    let tmp = std::env::temp_dir().join(format!("bsp-spec-ppo-ft-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).unwrap();
+    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
+    let spec = tmp.join("ppo-ft.toml");
+    std::fs::write(
+        &spec,
+        r#"
+name = "ppo-ft"
+tasks = ["walker-stand", "walker-walk"]
+steps = 256
+seeds = 1
+task_seeds = { "walker-stand" = 2 }
+eval_at = [256]
+set = { "ppo.n_envs" = 2, "ppo.n_steps" = 128, "ppo.minibatch_size" = 64, "ppo.epochs" = 1, "ppo.threads" = 1, "eval.episodes" = 1, "eval.every" = 256 }
+[[variants]]
+name = "ppo-random"
+command = "finetune"
+algo = "ppo"
+init = "random"
+set = { "actor.history" = 4 }
+[[variants]]
+name = "ppo-mlp"
+command = "train"
+algo = "ppo"
+config = "configs/finetune/{task}.toml"
+tasks = ["walker-stand"]
+set = { "actor.kind" = "mlp", "finetune.init" = "none" }
+[report]
+plot_title = "PPO fine-tuning"
+intro = "PPO on a random DPT and the MLP from the same file."
+plan = "2 on walker-stand, 1 on walker-walk"
+"#,
+    )
+    .unwrap();
+    let o = bsp_ok(
+        &argv(&format!(
+            "experiment --spec {} --runs {} --results {}",
+            spec.display(),
+            runs.display(),
+            results.display()
+        ))
+        .iter()
+        .map(String::as_str)
+        .collect::<Vec<_>>(),
+    );
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        out.contains("ppo-ft: results in") && out.contains("(complete)"),
+        "{out}"
+    );
+    let dir = results.join("ppo-ft");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let cells: Vec<(String, String, u64)> = summary["entries"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["step"] == 256)
+        .map(|e| {
+            (
+                e["task"].as_str().unwrap().to_string(),
+                e["variant"].as_str().unwrap().to_string(),
+                e["seeds"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    let cell = |t: &str, v: &str, n: u64| (t.to_string(), v.to_string(), n);
+    assert_eq!(
+        cells,
+        [
+            cell("walker-stand", "ppo-random", 2),
+            cell("walker-stand", "ppo-mlp", 2),
+            cell("walker-walk", "ppo-random", 1),
+        ]
+    );
+    let ft = std::fs::read_to_string(dir.join("config-walker-stand-ppo-random.toml")).unwrap();
+    assert!(
+        ft.contains("kind = \"dpt\"") && ft.contains("init = \"random\""),
+        "{ft}"
+    );
+    // The MLP arm starts from configs/finetune/walker-stand.toml (its PPO: ent_coef 0.005, log_std_init -0.5).
+    let mlp = std::fs::read_to_string(dir.join("config-walker-stand-ppo-mlp.toml")).unwrap();
+    assert!(
+        mlp.contains("kind = \"mlp\"")
+            && mlp.contains("ent_coef = 0.005")
+            && mlp.contains("log_std_init = -0.5"),
+        "{mlp}"
+    );
+    assert!(
+        !runs
+            .join("ppo-ft")
+            .join("walker-walk-ppo-mlp-seed0")
+            .exists()
+    );
+    let readme = std::fs::read_to_string(dir.join("README.md")).unwrap();
+    let walk = &readme[readme.find("### walker-walk").expect("walker-walk's table")..];
+    assert!(
+        walk.contains("| ppo-random |") && !walk.contains("| ppo-mlp |"),
+        "{readme}"
     );
     std::fs::remove_dir_all(&tmp).unwrap();
 }

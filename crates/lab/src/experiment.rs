@@ -55,6 +55,7 @@ impl Experiment {
             Experiment::PlaygroundWalker => Some("playground-walker"),
             Experiment::HumanoidStretch => Some("humanoid-stretch"),
             Experiment::PpoWalkerStand => Some("ppo-walker-stand"),
+            Experiment::Tdmpc2Walker => Some("tdmpc2-walker"),
             _ => None,
         }
     }
@@ -92,12 +93,11 @@ pub struct ExperimentArgs {
     #[arg(long, value_delimiter = ',')]
     pub cells: Vec<String>,
     /// Extra configuration overrides for every seed (key=value): the spec files (every run, after the variant's
-    /// own; ppo-walker-stand's PPO runs), pretrain-explorers, finetune-walker's PPO runs and tdmpc2-walker.
+    /// own), pretrain-explorers and finetune-walker's PPO runs.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
     /// Only these tasks this sitting (default: the experiment's; the others' finished results are kept):
-    /// finetune-walker, tdmpc2-walker and the spec files (body-reuse, playground-walker, ablations-walker,
-    /// cheetah-autoconfig, ddpg-divergence, --spec).
+    /// finetune-walker and the spec files (body-reuse, tdmpc2-walker, ablations-walker, ..., --spec).
     #[arg(long, value_delimiter = ',')]
     pub tasks: Vec<String>,
     /// Environment steps of each pretraining run (default: the experiment's, 160000 for most): the experiments
@@ -570,14 +570,14 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     match name {
         Experiment::PretrainExplorers => crate::experiment_pretrain::run(&args),
         Experiment::FinetuneWalker => crate::experiment_finetune::run(&args),
-        Experiment::Tdmpc2Walker => crate::experiment_tdmpc2::run(&args),
         Experiment::BodyReuse
         | Experiment::PlaygroundWalker
         | Experiment::HumanoidStretch
         | Experiment::AblationsWalker
         | Experiment::CheetahAutoconfig
         | Experiment::DdpgDivergence
-        | Experiment::PpoWalkerStand => {
+        | Experiment::PpoWalkerStand
+        | Experiment::Tdmpc2Walker => {
             unreachable!("spec files")
         }
         Experiment::LinearProbes => crate::experiment_linear_probes::run(&args),

@@ -7,7 +7,6 @@ pub mod experiment_finetune;
 pub mod experiment_linear_probes;
 pub mod experiment_pretrain;
 pub mod experiment_spec;
-pub mod experiment_tdmpc2;
 pub mod jobs;
 pub mod rollout;
 pub mod sweep;

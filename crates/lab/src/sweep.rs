@@ -617,22 +617,22 @@ extra = ["--account=rl"]
 
     #[test]
     fn bad_specs_are_refused_by_name() {
-        let bad = |from: &str, to: &str, key: &str| {
-            let text = SPEC.replacen(from, to, 1);
+        // A line a case: what the spec has | what it gets instead | what the error names (`\n`: a newline).
+        let cases = r#"
+command = "train" | command = "pretrain" | commands: train, finetune
+init = "random"\n |  | init
+seeds = 2 | seeds = 0 | seeds
+name = "t" | name = "a b" | name
+steps = 1000 | steps = 1000\nstep = 3 | step"#;
+        for case in cases.lines().skip(1) {
+            let c: Vec<String> = case.split(" | ").map(|x| x.replace("\\n", "\n")).collect();
+            let (to, key) = (&c[1], &c[2]);
+            let text = SPEC.replacen(&c[0], to, 1);
             let e = toml::from_str::<Spec>(&text)
                 .map_err(anyhow::Error::from)
                 .and_then(|s| s.validate().map(|_| s))
                 .unwrap_err();
-            assert!(format!("{e:#}").contains(key), "{to}: {e:#}");
-        };
-        bad(
-            "command = \"train\"",
-            "command = \"pretrain\"",
-            "commands: train, finetune",
-        );
-        bad("init = \"random\"\n", "", "init");
-        bad("seeds = 2", "seeds = 0", "seeds");
-        bad("name = \"t\"", "name = \"a b\"", "name");
-        bad("steps = 1000", "steps = 1000\nstep = 3", "step");
+            assert!(format!("{e:#}").contains(key.as_str()), "{to}: {e:#}");
+        }
     }
 }

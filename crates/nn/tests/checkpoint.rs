@@ -140,11 +140,12 @@ fn weights_load_in_python_with_stable_names() {
         .arg(d.join("model.safetensors"))
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let (text, err) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
     );
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.starts_with("(24, 64) (64, 24) (256, 6)"), "{text}");
+    assert!(
+        out.status.success() && text.starts_with("(24, 64) (64, 24) (256, 6)"),
+        "{text}{err}"
+    );
 }

@@ -1,5 +1,5 @@
 //! The error type of the pipeline: every message names what went wrong and how to fix it.
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
@@ -12,8 +12,7 @@ pub enum PipelineError {
     /// Training produced a NaN or an infinity (the message says where and what to change).
     #[error("{0}")]
     NonFinite(String),
-    #[error("{path}: {reason}")]
-    File { path: PathBuf, reason: String },
+    /// Also a failed read or write ([`PipelineError::file`]: the agents' `File`, `{path}: {reason}`).
     #[error(transparent)]
     Agent(#[from] bsp_agents::AgentError),
     #[error(transparent)]
@@ -31,9 +30,6 @@ pub enum PipelineError {
 impl PipelineError {
     /// A failed read or write of `path`.
     pub fn file(path: &Path, e: impl std::fmt::Display) -> Self {
-        Self::File {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        }
+        bsp_agents::AgentError::file(path, e).into()
     }
 }

@@ -53,6 +53,22 @@ pub fn has_files(dir: &std::path::Path, files: &[&str]) {
     }
 }
 
+/// A results directory's README, after [`has_files`] checked `files` are there beside it and the README says each
+/// of `says`.
+#[allow(dead_code)]
+pub fn readme_with(dir: &std::path::Path, files: &[&str], says: &[&str]) -> String {
+    has_files(dir, files);
+    let readme = std::fs::read_to_string(dir.join("README.md")).expect("the results' README.md");
+    for s in says {
+        assert!(
+            readme.contains(s),
+            "{s:?} missing from {}:\n{readme}",
+            dir.display()
+        );
+    }
+    readme
+}
+
 /// A fresh temporary directory `NAME-<pid>` (an earlier one removed) and its `runs/` and `results/` paths.
 pub fn fresh(name: &str) -> (PathBuf, PathBuf, PathBuf) {
     let tmp = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));

@@ -4,7 +4,8 @@ use super::logged::{LoggedTable, committed_logged, read_logged};
 use super::{ExperimentSpec, carried, committed, fill, plan, pretrain_config_name, pretraining};
 use crate::experiment::{
     Evals, ExperimentArgs, command_tail, commit_results, portable_any, portable_pretrain,
-    read_evals, read_result_csv, reading_placeholder, seed_entries, write_result_csv,
+    read_evals, read_result_csv, reading_placeholder, recorded_any_is, recorded_pretrain_is,
+    seed_entries, write_result_csv,
 };
 use crate::jobs::check_recorded;
 use anyhow::Result;
@@ -39,6 +40,8 @@ pub(super) fn collect(
     let out = staged.dir.clone();
     let mut entries: Vec<Entry> = Vec::new();
     let mut missing: Missing = Vec::new();
+    let mut unfinished: Missing = Vec::new();
+    let mut anchors = Vec::new();
     let mut tables = String::new();
     let mut tables_bare = String::new();
     let mut comparisons_line = String::new();
@@ -56,9 +59,13 @@ pub(super) fn collect(
         let mut logged_curves = Vec::new();
         let mut by_variant: Vec<(&str, Vec<Entry>)> = Vec::new();
         for &variant in &variants {
+            let planned = spec.planned(args, spec.variant(variant).expect("selected"), task);
+            if planned == 0 {
+                continue; // the variant does not run on this task
+            }
             let mut evals = Vec::new();
             let mut logs = Vec::new();
-            for seed in 0..spec.planned(args, spec.variant(variant).expect("selected")) {
+            for seed in 0..planned {
                 let p = plan(spec, args, runs, task, variant, seed, steps)?;
                 let (csv, ft, pt) = committed(spec, args, task, variant, seed);
                 let config = out.join(format!("config-{task}-{variant}.toml"));
@@ -79,14 +86,16 @@ pub(super) fn collect(
                         }
                     }
                     Some(read_result_csv(&csv)?)
+                } else if spec.report.partial_seeds
+                    && let Some(ev) = so_far(spec, args, task, variant, seed, &p, &config)?
+                {
+                    add_seed(&mut unfinished, task, variant, seed);
+                    Some(ev)
                 } else {
                     None
                 };
                 let Some(ev) = ev else {
-                    match missing.last_mut() {
-                        Some((t, v, list)) if *t == task && *v == variant => list.push(seed),
-                        _ => missing.push((task, variant, vec![seed])),
-                    }
+                    add_seed(&mut missing, task, variant, seed);
                     continue;
                 };
                 std::fs::write(&config, portable_any(&p.want).to_toml())?;
@@ -110,7 +119,11 @@ pub(super) fn collect(
                     logs.push(log);
                 }
             }
-            let es = seed_entries(task, variant, &evals);
+            let es = if spec.report.partial_seeds {
+                entries_so_far(task, variant, &evals)
+            } else {
+                seed_entries(task, variant, &evals)
+            };
             if let Some(c) = cell_summary(spec, &evals, &es) {
                 cells.push((format!("{task} {variant}"), c));
             }
@@ -130,6 +143,15 @@ pub(super) fn collect(
         }
         if !logged_curves.is_empty() {
             LoggedTable::plots(&out, task, logged_curves)?;
+        }
+        if let Some(agent) = &spec.report.anchors {
+            let published = published(agent, task)?;
+            if let Some(line) = at_steps(&published, steps) {
+                anchors.push(format!("- {task}: {line}\n"));
+            }
+            if !curves.is_empty() && !published.is_empty() {
+                curves.push(anchor_curve(agent, &published, steps));
+            }
         }
         if !curves.is_empty() {
             plot(
@@ -235,7 +257,7 @@ pub(super) fn collect(
         variants: &variants,
         steps,
     })?;
-    let status = status(spec, &command, &missing);
+    let status = status(spec, &command, &missing, &unfinished);
     let keep = reading_placeholder(&staged);
     let plan = match args.seeds {
         Some(n) => format!("{n} (`--seeds`)"),
@@ -288,6 +310,7 @@ pub(super) fn collect(
                 };
             let blocks: BTreeMap<&str, String> = [
                 ("name", name.to_string()),
+                ("anchors", anchors.concat()),
                 ("final", block(|c| &c.last, "; ", |l| format!("{l}: "))),
                 ("tail", block(|c| &c.tail, "; ", |l| format!("{l}: "))),
                 ("peak", block(|c| &c.peak, "; ", |l| format!("{l}: "))),
@@ -321,7 +344,12 @@ pub(super) fn collect(
             fill(template, &blocks)
         }
     };
-    commit_results(staged, readme, name, missing.is_empty())
+    commit_results(
+        staged,
+        readme,
+        name,
+        missing.is_empty() && unfinished.is_empty(),
+    )
 }
 
 /// One cell's (task x variant) lines for the `{final}`, `{tail}`, `{peak}` and `{per_seed}` blocks.
@@ -456,13 +484,13 @@ fn fmt_entry(e: Option<&Entry>) -> String {
 }
 
 /// The README's line on what is complete and what is not run yet.
-fn status(spec: &ExperimentSpec, command: &str, missing: &Missing) -> String {
+fn status(spec: &ExperimentSpec, command: &str, missing: &Missing, unfinished: &Missing) -> String {
     let unbuilt = spec
         .report
         .unbuilt
         .as_ref()
         .map_or(String::new(), |u| format!(" Not built yet: {u}."));
-    if missing.is_empty() {
+    if missing.is_empty() && unfinished.is_empty() {
         let done = spec
             .report
             .complete
@@ -470,21 +498,142 @@ fn status(spec: &ExperimentSpec, command: &str, missing: &Missing) -> String {
             .unwrap_or("Complete for its arms.");
         return format!("{done}{unbuilt}");
     }
-    let s = format!(
-        "**Partial**: `{}` without `--collect-only` runs the rest; not run yet: {}",
-        command.replace(" --collect-only", ""),
-        missing
-            .iter()
-            .map(|(t, v, list)| format!(
-                "{t} {v} seed{} {}",
-                if list.len() > 1 { "s" } else { "" },
-                list.iter()
-                    .map(|x| x.to_string())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            ))
+    let cells = |m: &Missing| {
+        m.iter()
+            .map(|(t, v, list)| {
+                format!(
+                    "{t} {v} seed{} {}",
+                    if list.len() > 1 { "s" } else { "" },
+                    list.iter()
+                        .map(|x| x.to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            })
             .collect::<Vec<_>>()
             .join("; ")
-    );
-    format!("{s}.{unbuilt}")
+    };
+    let mut parts = Vec::new();
+    if !missing.is_empty() {
+        parts.push(format!("not run yet: {}", cells(missing)));
+    }
+    if !unfinished.is_empty() {
+        parts.push(format!(
+            "not finished (counted at the evaluations they reached): {}",
+            cells(unfinished)
+        ));
+    }
+    format!(
+        "**Partial**: `{}` without `--collect-only` runs the rest; {}.{unbuilt}",
+        command.replace(" --collect-only", ""),
+        parts.join("; ")
+    )
+}
+
+/// Adds `seed` to the list of its cell (cells arrive in order, each cell's seeds together).
+fn add_seed<'a>(list: &mut Missing<'a>, task: &'a str, variant: &'a str, seed: u64) {
+    match list.last_mut() {
+        Some((t, v, seeds)) if *t == task && *v == variant => seeds.push(seed),
+        _ => list.push((task, variant, vec![seed])),
+    }
+}
+
+/// An unfinished seed's evaluations so far (`report.partial_seeds`): its run directory's, when the run recorded
+/// this cell's configuration, else the committed CSV's, when the committed configurations are this cell's (then
+/// copied to `config`, as a carried seed's are). None without any evaluation.
+fn so_far(
+    spec: &ExperimentSpec,
+    args: &ExperimentArgs,
+    task: &str,
+    variant: &str,
+    seed: u64,
+    p: &super::Planned,
+    config: &Path,
+) -> Result<Option<Evals>> {
+    let eval = p.dir.join("eval.csv");
+    if eval.exists() && recorded_any_is(&p.dir.join("config.toml"), &p.want) {
+        let ev = read_evals(&eval)?;
+        return Ok((!ev.is_empty()).then_some(ev));
+    }
+    let (csv, ft, pt) = committed(spec, args, task, variant, seed);
+    let same = recorded_any_is(&ft, &p.want)
+        && p.pre
+            .as_ref()
+            .is_none_or(|pre| recorded_pretrain_is(&pt, &pre.want));
+    if !same || !csv.exists() {
+        return Ok(None);
+    }
+    let ev = read_result_csv(&csv)?;
+    if !config.exists() {
+        std::fs::copy(&ft, config)?;
+    }
+    Ok((!ev.is_empty()).then_some(ev))
+}
+
+/// The IQM entries of seeds that may stop at different steps: at every step any seed reached, over the seeds
+/// evaluated there.
+fn entries_so_far(task: &str, variant: &str, seeds: &[Evals]) -> Vec<Entry> {
+    let mut steps: Vec<usize> = seeds.iter().flat_map(|e| e.iter().map(|x| x.0)).collect();
+    steps.sort_unstable();
+    steps.dedup();
+    steps
+        .into_iter()
+        .map(|s| {
+            let per = seeds
+                .iter()
+                .filter_map(|e| e.iter().find(|x| x.0 == s).map(|x| x.1))
+                .collect();
+            Entry::new(task, variant, s, per)
+        })
+        .collect()
+}
+
+/// The TD-MPC2 authors' published returns of `agent` on `task` (`anchors/tdmpc2-results/AGENT/<task>.csv`,
+/// `step,reward,seed`), per step in order; empty where they published none.
+fn published(agent: &str, task: &str) -> Result<Vec<(usize, Vec<f64>)>> {
+    let path = bsp_core::repo_root()
+        .join("anchors/tdmpc2-results")
+        .join(agent)
+        .join(format!("{task}.csv"));
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let rows = crate::experiment::csv_rows(&path, |l| {
+        let f: Vec<&str> = l.split(',').collect();
+        anyhow::ensure!(f.len() >= 2, "{}: malformed line {l:?}", path.display());
+        Ok((f[0].parse::<f64>()? as usize, f[1].parse::<f64>()?))
+    })?;
+    let mut by: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
+    for (s, r) in rows {
+        by.entry(s).or_default().push(r);
+    }
+    Ok(by.into_iter().collect())
+}
+
+/// `a, b, c (N seeds)`: the published returns at `steps`, if any.
+fn at_steps(published: &[(usize, Vec<f64>)], steps: usize) -> Option<String> {
+    let (_, rs) = published.iter().find(|p| p.0 == steps)?;
+    let rs: Vec<String> = rs.iter().map(|r| format!("{r:.1}")).collect();
+    Some(format!("{} ({} seeds)", rs.join(", "), rs.len()))
+}
+
+/// The published results up to `steps` as markers at the steps they were measured: the mean over seeds, their
+/// range as the bar.
+fn anchor_curve(agent: &str, published: &[(usize, Vec<f64>)], steps: usize) -> Curve {
+    let name = if agent == "tdmpc2" { "TD-MPC2" } else { "SAC" };
+    Curve {
+        label: format!("{name} (the TD-MPC2 authors', mean and range over seeds)"),
+        points: published
+            .iter()
+            .filter(|(s, _)| *s <= steps)
+            .map(|(s, rs)| {
+                let mean = rs.iter().sum::<f64>() / rs.len() as f64;
+                let lo = rs.iter().copied().fold(f64::INFINITY, f64::min);
+                let hi = rs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                (*s as f64, mean, lo, hi)
+            })
+            .collect(),
+        seeds: Vec::new(),
+        markers: true,
+    }
 }

@@ -9,6 +9,7 @@
 //! tasks = ["walker-run", "cheetah-run"]
 //! steps = 100000             # environment steps per run
 //! seeds = 2                  # seeds per variant unless the variant says
+//! task_seeds = { "walker-walk" = 3 }   # optional: seeds per variant on a task, where not `seeds`
 //! pretrain_steps = 160000    # reward-free steps of every pretraining run
 //! eval_at = [10000, 50000, 100000]   # the README table's columns
 //! compare_at = [50000, 100000]       # where the comparisons are computed
@@ -22,10 +23,12 @@
 //! [[variants]]               # in the tables' and plots' order
 //! name = "data"
 //! command = "train"          # train | finetune
-//! algo = "sac"               # train: ppo | sac | ddpg | tdmpc2; finetune: sac | ddpg
+//! algo = "sac"               # train: ppo | sac | ddpg | tdmpc2; finetune: ppo | sac | ddpg
 //! pretrain = "curiosity"     # optional: the pretraining this variant reads
 //! init = "{pretrain}"        # finetune: the backbone, "{pretrain}" or "random"
 //! seeds = 5                  # optional
+//! tasks = ["walker-run"]     # optional: the spec's tasks it runs on (default all)
+//! config = "configs/finetune/{task}.toml"   # optional, train: a file instead of the algo's preset
 //! set = { "sac.obs_norm" = true, "finetune.replay_init" = "{pretrain}" }
 //! about = "..."              # optional: its line in the README's {variants} list
 //! runs_as = "finetune-walker/sac-pretrained"   # optional: another experiment's runs of this configuration
@@ -42,6 +45,8 @@
 //! complete = "Complete."     # optional: the status line of complete results
 //! readme = "..."             # optional: the README as a template of README_BLOCKS ({command}, {status}, ...)
 //! goal = 600.0               # optional: {final} says whether each cell's final IQM reaches it
+//! partial_seeds = true       # optional: a seed counts at each evaluation it reached, finished or not
+//! anchors = "tdmpc2"         # optional: the TD-MPC2 authors' results of that agent, markers and {anchors}
 //! ```
 //!
 //! Besides the tables at `eval_at` a template may name each cell's (task x variant) `{final}` IQM with its
@@ -65,7 +70,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The committed experiments that are spec files: (name, the file's text).
-const BUILTIN: [(&str, &str); 7] = [
+const BUILTIN: [(&str, &str); 8] = [
     (
         "ppo-walker-stand",
         include_str!("../../../../configs/experiments/ppo-walker-stand.toml"),
@@ -94,6 +99,10 @@ const BUILTIN: [(&str, &str); 7] = [
         "humanoid-stretch",
         include_str!("../../../../configs/experiments/humanoid-stretch.toml"),
     ),
+    (
+        "tdmpc2-walker",
+        include_str!("../../../../configs/experiments/tdmpc2-walker.toml"),
+    ),
 ];
 
 #[derive(Clone, Debug, serde::Deserialize)]
@@ -108,6 +117,9 @@ pub struct ExperimentSpec {
     pub eval_at: Vec<usize>,
     #[serde(default)]
     pub compare_at: Vec<usize>,
+    /// Seeds per variant on the tasks named, where they differ from `seeds` (a variant's own `seeds` wins).
+    #[serde(default)]
+    pub task_seeds: BTreeMap<String, u64>,
     #[serde(default)]
     pub set: toml::Table,
     #[serde(default)]
@@ -156,6 +168,13 @@ pub struct Variant {
     pub init: Option<String>,
     #[serde(default)]
     pub seeds: Option<u64>,
+    /// The spec's tasks this variant runs on (default: all of them).
+    #[serde(default)]
+    pub tasks: Option<Vec<String>>,
+    /// `train`: a configuration file in the repository (`{task}` stands for the task) instead of the algorithm's
+    /// preset, passed as `--config`.
+    #[serde(default)]
+    pub config: Option<String>,
     #[serde(default)]
     pub set: toml::Table,
     /// What the README's `{variants}` list says of the variant.
@@ -205,11 +224,22 @@ pub struct Report {
     /// A goal for the final IQM of every cell: the `{final}` block says whether it is met.
     #[serde(default)]
     pub goal: Option<f64>,
+    /// A seed counts at every evaluation it has reached (an unfinished run's `eval.csv`, a committed CSV short of
+    /// `steps`, either with this cell's configuration), each step's entry over the seeds evaluated there; the
+    /// status line lists such seeds as not finished.
+    #[serde(default)]
+    pub partial_seeds: bool,
+    /// `tdmpc2` or `sac`: that agent's per-seed results published by the TD-MPC2 authors
+    /// (`anchors/tdmpc2-results/NAME/<task>.csv`), drawn as markers at the steps they were measured, and the
+    /// `{anchors}` block (their returns at `steps`, per task).
+    #[serde(default)]
+    pub anchors: Option<String>,
 }
 
 /// The blocks a `report.readme` template may name, `{block}`.
-pub const README_BLOCKS: [&str; 24] = [
+pub const README_BLOCKS: [&str; 25] = [
     "name",
+    "anchors",
     "final",
     "tail",
     "peak",
@@ -373,6 +403,12 @@ impl ExperimentSpec {
         }
         anyhow::ensure!(self.steps > 0, "steps must be at least 1");
         anyhow::ensure!(self.seeds > 0, "seeds must be at least 1");
+        for (t, &n) in &self.task_seeds {
+            anyhow::ensure!(
+                self.tasks.contains(t) && n > 0,
+                "task_seeds: {t} = {n}: a task of the spec's and at least 1 seed"
+            );
+        }
         anyhow::ensure!(
             !self.eval_at.is_empty(),
             "eval_at: give the steps the table shows"
@@ -401,12 +437,24 @@ impl ExperimentSpec {
                 "variants: {n} twice"
             );
             match (v.command.as_str(), v.algo.as_str()) {
-                ("train", "ppo" | "sac" | "ddpg" | "tdmpc2") | ("finetune", "sac" | "ddpg") => {}
+                ("train", "ppo" | "sac" | "ddpg" | "tdmpc2")
+                | ("finetune", "ppo" | "sac" | "ddpg") => {}
                 (c, a) => bail!(
                     "variants {n}: command {c:?} with algo {a:?}; `train` takes ppo, sac, ddpg and tdmpc2, \
-                     `finetune` sac and ddpg (PPO fine-tuning is not a spec variant yet)"
+                     `finetune` ppo, sac and ddpg"
                 ),
             }
+            for t in v.tasks.iter().flatten() {
+                anyhow::ensure!(
+                    self.tasks.contains(t),
+                    "variants {n}: task {t} is not one of the spec's tasks ({})",
+                    self.tasks.join(", ")
+                );
+            }
+            anyhow::ensure!(
+                v.config.is_none() || v.command == "train",
+                "variants {n}: `config` is for `train` variants (`finetune` starts from its own preset)"
+            );
             anyhow::ensure!(
                 (v.command == "finetune") == v.init.is_some(),
                 "variants {n}: `init` (\"{PRETRAIN_DIR}\" or \"random\") is what `finetune` needs and `train` \
@@ -500,6 +548,11 @@ impl ExperimentSpec {
                 );
             }
         }
+        anyhow::ensure!(
+            matches!(r.anchors.as_deref(), None | Some("tdmpc2" | "sac")),
+            "report.anchors {:?}: \"tdmpc2\" or \"sac\" (anchors/tdmpc2-results/NAME), or left out",
+            r.anchors.as_deref().unwrap_or_default()
+        );
         for [x, y] in &self.report.compare {
             for z in [x, y] {
                 anyhow::ensure!(
@@ -515,9 +568,22 @@ impl ExperimentSpec {
         self.variants.iter().find(|v| v.name == name)
     }
 
-    /// Seeds planned for `variant`: `--seeds` for every arm when given, else the variant's, else the spec's.
-    fn planned(&self, args: &ExperimentArgs, variant: &Variant) -> u64 {
-        args.seeds.unwrap_or(variant.seeds.unwrap_or(self.seeds))
+    /// Seeds planned for `variant` on `task`: none where it does not run, else `--seeds` for every arm when given,
+    /// else the variant's, else the task's (`task_seeds`), else the spec's.
+    fn planned(&self, args: &ExperimentArgs, variant: &Variant, task: &str) -> u64 {
+        if variant
+            .tasks
+            .as_ref()
+            .is_some_and(|ts| !ts.iter().any(|t| t == task))
+        {
+            return 0;
+        }
+        args.seeds.unwrap_or(
+            variant
+                .seeds
+                .or(self.task_seeds.get(task).copied())
+                .unwrap_or(self.seeds),
+        )
     }
 
     fn variant_names(&self) -> Vec<&str> {
@@ -612,23 +678,42 @@ pub(crate) fn plan(
     let sets = auto_sets(spec, runs, v.auto_config, "train-sac", &sets)?;
     let (want, a) = match &v.init {
         None => {
-            let preset = bsp_agents::presets::preset(&v.algo, task)
-                .with_context(|| format!("task {task} has no {} preset", v.algo))?;
+            let mut head = vec!["train", "--algo", &v.algo, "--task", task];
+            let file = v.config.as_ref().map(|f| {
+                bsp_core::repo_root()
+                    .join(f.replace("{task}", task))
+                    .display()
+                    .to_string()
+            });
+            let text = match &file {
+                Some(f) => {
+                    head.extend(["--config", f]);
+                    std::fs::read_to_string(f)
+                        .with_context(|| format!("variants {variant}: cannot read config {f}"))?
+                }
+                None => bsp_agents::presets::preset(&v.algo, task)
+                    .with_context(|| format!("task {task} has no {} preset", v.algo))?
+                    .to_string(),
+            };
             let mut all = vec![format!("env.task={task:?}")];
             all.extend(sets.iter().cloned());
-            let want = AnyConfig::parse(&v.algo, preset, &all)?;
-            let a = bsp_args(&["train", "--algo", &v.algo, "--task", task], &dir, sets);
-            (want, a)
+            let want = AnyConfig::parse(&v.algo, &text, &all)?;
+            (want, bsp_args(&head, &dir, sets))
         }
         Some(init) => {
             let init = match &pdir {
                 Some(p) => init.replace(PRETRAIN_DIR, p),
                 None => init.clone(),
             };
-            let want = AnyConfig::Sac(match v.algo.as_str() {
-                "sac" => bsp_pipeline::finetune::sac_config(task, &init, None, &sets)?,
-                _ => bsp_pipeline::finetune::ddpg_config(task, &init, None, &sets)?,
-            });
+            let want = match v.algo.as_str() {
+                "ppo" => AnyConfig::Ppo(bsp_pipeline::finetune::config(task, &init, None, &sets)?),
+                "sac" => AnyConfig::Sac(bsp_pipeline::finetune::sac_config(
+                    task, &init, None, &sets,
+                )?),
+                _ => AnyConfig::Sac(bsp_pipeline::finetune::ddpg_config(
+                    task, &init, None, &sets,
+                )?),
+            };
             (want, finetune_args(&v.algo, task, &init, &dir, sets))
         }
     };
@@ -777,14 +862,14 @@ pub fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
         let most = spec
             .variants
             .iter()
-            .map(|v| spec.planned(args, v))
+            .flat_map(|v| tasks.iter().map(|t| spec.planned(args, v, t)))
             .max()
             .unwrap_or(0);
         // Seed 0 of every chosen cell first, then seed 1, ...
         for seed in 0..most.min(args.sitting_seeds.unwrap_or(most)) {
             for &task in &tasks {
                 for &variant in &variants {
-                    if seed >= spec.planned(args, spec.variant(variant).expect("selected")) {
+                    if seed >= spec.planned(args, spec.variant(variant).expect("selected"), task) {
                         continue;
                     }
                     let p = plan(spec, args, &runs, task, variant, seed, steps)?;

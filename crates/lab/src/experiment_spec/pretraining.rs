@@ -51,7 +51,7 @@ fn held_out(c: Chosen) -> Result<String> {
         for &variant in variants {
             let v = spec.variant(variant).expect("selected");
             let Some(name) = &v.pretrain else { continue };
-            for seed in 0..spec.planned(args, v) {
+            for seed in 0..spec.planned(args, v, task) {
                 let p = plan(spec, args, &runs, task, variant, seed, steps)?;
                 let pre = p.pre.as_ref().expect("a pretraining variant");
                 let body = pre.body.to_string();
@@ -232,7 +232,7 @@ fn yardsticks(c: Chosen) -> Result<String> {
         let v = spec.variant(variant).expect("selected");
         let Some(name) = &v.pretrain else { continue };
         let mut per: Vec<Vec<f64>> = Vec::new();
-        for seed in 0..spec.planned(args, v) {
+        for seed in 0..spec.planned(args, v, task) {
             let p = plan(spec, args, &runs, task, variant, seed, steps)?;
             let pre = p.pre.as_ref().expect("a pretraining variant");
             let metrics = crate::experiment_pretrain::read_metrics(&pre.dir).ok();
@@ -320,7 +320,7 @@ fn stability(c: Chosen) -> Result<String> {
         if v.pretrain.is_none() {
             continue;
         }
-        for seed in 0..spec.planned(args, v) {
+        for seed in 0..spec.planned(args, v, task) {
             let p = plan(spec, args, &runs, task, variant, seed, steps)?;
             let pre = p.pre.as_ref().expect("a pretraining variant");
             let from_run = crate::experiment_pretrain::read_metrics(&pre.dir)

@@ -149,46 +149,34 @@ fn typed_overrides_flatten_to_dotted_keys_with_the_pretraining_run_filled_in() {
 
 #[test]
 fn bad_specs_are_named() {
-    let bad = |from: &str, to: &str, says: &str| {
-        let text = MINIMAL.replacen(from, to, 1);
+    // A line a case: what the minimal spec has | what it gets instead | what the error says (`\n`: a newline).
+    let cases = r#"
+seeds = 2 | seeds = 2\nseedz = 3 | unknown field `seedz`
+pretrain = "c" | pretrain = "d" | pretrain "d" is not one of
+pretrain = "c" |  | needs `pretrain`
+algo = "sac" | algo = "a2c" | `train` takes ppo, sac, ddpg and tdmpc2
+command = "train" | command = "finetune" | `init`
+walker-run | walker-fly | tasks:
+algo = "ppo" | algo = "sgd" | pretrain.c
+plan = "p" | plan = "p"\ncompare = [["a", "b"]] | b is not a variant
+name = "a" | name = "a b" | names directories
+pretrain = "c" | pretrain = "c"\nauto_config = true | auto_config needs a [probe] table
+plan = "p" | plan = "p"\npretraining = "everything" | report.pretraining
+plan = "p" | plan = "p"\nanchors = "td-mpc" | report.anchors "td-mpc""#;
+    let cases = cases.lines().skip(1).map(|l| {
+        let c: Vec<String> = l.split(" | ").map(|x| x.replace("\\n", "\n")).collect();
+        assert_eq!(c.len(), 3, "{l}");
+        (c[0].clone(), c[1].clone(), c[2].clone())
+    });
+    for (from, to, says) in cases {
+        let text = MINIMAL.replacen(&from, &to, 1);
         let e = format!(
             "{:#}",
             ExperimentSpec::parse(&text, "spec.toml").unwrap_err()
         );
         assert!(
-            e.contains(says) && e.contains("spec.toml"),
+            e.contains(&says) && e.contains("spec.toml"),
             "{from} -> {to}: {e}"
         );
-    };
-    bad("seeds = 2", "seeds = 2\nseedz = 3", "unknown field `seedz`");
-    bad(
-        "pretrain = \"c\"",
-        "pretrain = \"d\"",
-        "pretrain \"d\" is not one of",
-    );
-    bad("pretrain = \"c\"", "", "needs `pretrain`");
-    bad(
-        "algo = \"sac\"",
-        "algo = \"a2c\"",
-        "`train` takes ppo, sac, ddpg and tdmpc2",
-    );
-    bad("command = \"train\"", "command = \"finetune\"", "`init`");
-    bad("walker-run", "walker-fly", "tasks:");
-    bad("algo = \"ppo\"", "algo = \"sgd\"", "pretrain.c");
-    bad(
-        "plan = \"p\"",
-        "plan = \"p\"\ncompare = [[\"a\", \"b\"]]",
-        "b is not a variant",
-    );
-    bad("name = \"a\"", "name = \"a b\"", "names directories");
-    bad(
-        "pretrain = \"c\"",
-        "pretrain = \"c\"\nauto_config = true",
-        "auto_config needs a [probe] table",
-    );
-    bad(
-        "plan = \"p\"",
-        "plan = \"p\"\npretraining = \"everything\"",
-        "report.pretraining",
-    );
+    }
 }

@@ -24,23 +24,11 @@ pub fn linear_forward(out: &mut [f32], inp: &[f32], weight: &[f32], bias: &[f32]
 }
 
 /// Adds the gradients of a loss with `dout = dL/d out` (`[rows, d_out]`) to `dweight` (`inp^T dout`) and `dbias`
-/// (the column sums of `dout`), and writes `dinp = dout W^T` when asked (None for a layer whose input needs none).
-pub fn linear_backward(
-    dinp: Option<&mut [f32]>,
-    dweight: &mut [f32],
-    dbias: &mut [f32],
-    dout: &[f32],
-    inp: &[f32],
-    weight: &[f32],
-    d_in: usize,
-) {
-    linear_backward_into(dinp, false, dweight, dbias, dout, inp, weight, d_in)
-}
-
-/// [`linear_backward`], adding `dout W^T` to `dinp` instead of writing it when `accumulate` (a tensor that feeds
-/// several layers, such as the normalised input of attention's query, key and value).
+/// (the column sums of `dout`), and writes `dinp = dout W^T` when asked (None for a layer whose input needs none),
+/// or adds it to `dinp` when `accumulate` (a tensor that feeds several layers, such as the normalised input of
+/// attention's query, key and value).
 #[allow(clippy::too_many_arguments)]
-pub fn linear_backward_into(
+pub fn linear_backward(
     dinp: Option<&mut [f32]>,
     accumulate: bool,
     dweight: &mut [f32],
@@ -120,6 +108,7 @@ mod tests {
         );
         linear_backward(
             Some(&mut dinp),
+            false,
             &mut dw,
             &mut db,
             &dout,

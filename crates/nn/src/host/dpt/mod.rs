@@ -24,7 +24,7 @@ mod io;
 use super::attention::{Shape, attention_backward, attention_forward};
 use super::kernels::{add_assign, relu_backward, relu_inplace};
 use super::layernorm::{layernorm_backward, layernorm_forward};
-use super::linear::{linear_backward_into, linear_forward};
+use super::linear::{linear_backward, linear_forward};
 use super::softmax::{softmax_backward, softmax_forward};
 use crate::dpt::{DptConfig, Pooling};
 use crate::error::NnError;
@@ -72,7 +72,7 @@ impl Lin {
         inp: &[f32],
     ) {
         let (gw, gb) = self.grads(g);
-        linear_backward_into(dinp, acc, gw, gb, dout, inp, self.w(p), self.d_in);
+        linear_backward(dinp, acc, gw, gb, dout, inp, self.w(p), self.d_in);
     }
 }
 
