@@ -451,13 +451,7 @@ fn tdmpc2_experiment_writes_the_results_contract() {
 fn ddpg_and_ablation_experiments_write_the_results_contract() {
     let (tmp, runs, results) = common::fresh("bsp-issue19-exp");
     let pre = SMALL_PRETRAIN;
-    let small = [
-        "sac.learning_starts=100",
-        "sac.batch_size=32",
-        "sac.log_every=100",
-        "eval.episodes=1",
-        "eval.every=300",
-    ];
+    let small = common::SMALL_SAC;
     let go = |name: &str, extra: &[&str], set_flag: &str| {
         let mut a = tiny_experiment(name, &runs, &results);
         a.extend(extra.iter().map(|s| s.to_string()));
@@ -478,12 +472,7 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
     };
     let ddpg_args: [&str; 2] = ["--variants", "ddpg,sac-soft"];
     let (dir, summary, _) = go("ddpg-divergence", &ddpg_args, "--sac-set");
-    let variants: Vec<&str> = summary["entries"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["variant"].as_str().unwrap())
-        .collect();
+    let variants = common::summary_variants(&summary);
     assert!(
         variants.contains(&"ddpg") && variants.contains(&"sac-soft"),
         "{variants:?}"
@@ -639,26 +628,20 @@ fn ddpg_and_ablation_experiments_write_the_results_contract() {
 fn body_reuse_and_linear_probes_write_the_results_contract() {
     let (tmp, runs, results) = common::fresh("bsp-issue39-exp");
     let pre = tiny_pretrain();
-    let small = [
-        "sac.learning_starts=100",
-        "sac.batch_size=32",
-        "sac.log_every=100",
-        "eval.episodes=1",
-        "eval.every=300",
-        "actor.dpt={ d_model = 16, layers = 2, heads = 2 }",
-    ];
+    let mut small = common::SMALL_SAC.to_vec();
+    small.push("actor.dpt={ d_model = 16, layers = 2, heads = 2 }");
     let go = |name: &str, extra: &[&str]| {
         let mut a = tiny_experiment(name, &runs, &results);
         a.extend(extra.iter().map(|s| s.to_string()));
         for s in &pre {
             a.extend(["--pretrain-set".into(), (*s).into()]);
         }
-        for s in small {
+        for s in &small {
             // The MLP arms have no DPT to size.
             if name == "linear-probes" && s.starts_with("actor.dpt") {
                 continue;
             }
-            a.extend(["--sac-set".into(), s.into()]);
+            a.extend(["--sac-set".into(), (*s).into()]);
         }
         let (dir, summary, _) = experiment_ok(name, &a, &results);
         (dir, summary)
@@ -672,12 +655,7 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
             "critic-features,critic-features-random,data,data-random,model,model-random",
         ],
     );
-    let variants: Vec<&str> = summary["entries"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["variant"].as_str().unwrap())
-        .collect();
+    let variants = common::summary_variants(&summary);
     for v in [
         "critic-features",
         "critic-features-random",
@@ -706,12 +684,10 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
         );
     }
     // The model arms log the body model's one-step error on the task's transitions as they run.
-    let metrics = std::fs::read_to_string(
-        runs.join("body-reuse")
-            .join("walker-run-model-seed0")
-            .join("metrics.jsonl"),
-    )
-    .unwrap();
+    let run_file = |run: &str, file: &str| {
+        std::fs::read_to_string(runs.join("body-reuse").join(run).join(file)).unwrap()
+    };
+    let metrics = run_file("walker-run-model-seed0", "metrics.jsonl");
     assert!(metrics.contains("\"model_error_ratio\""), "{metrics}");
     let readme = readme_with(
         &dir,
@@ -731,12 +707,7 @@ fn body_reuse_and_linear_probes_write_the_results_contract() {
     );
     assert!(readme.contains("walker-run sac-mlp-norm seed"), "{readme}");
     // The data arm's run started from the relabelled transitions: its replay holds them beside its own.
-    let log = std::fs::read_to_string(
-        runs.join("body-reuse")
-            .join("walker-run-data-seed0")
-            .join("config.toml"),
-    )
-    .unwrap();
+    let log = run_file("walker-run-data-seed0", "config.toml");
     assert!(log.contains("replay_init"), "{log}");
 
     let (dir, summary) = go("linear-probes", &[]);

@@ -53,6 +53,18 @@ pub fn has_files(dir: &std::path::Path, files: &[&str]) {
     }
 }
 
+/// The variants of a results summary's entries (one per entry).
+#[allow(dead_code)]
+pub fn summary_variants(summary: &serde_json::Value) -> Vec<&str> {
+    let entries = summary["entries"]
+        .as_array()
+        .expect("summary.json's entries");
+    entries
+        .iter()
+        .map(|e| e["variant"].as_str().unwrap())
+        .collect()
+}
+
 /// A results directory's README, after [`has_files`] checked `files` are there beside it and the README says each
 /// of `says`.
 #[allow(dead_code)]
@@ -126,6 +138,16 @@ pub const SMALL_PRETRAIN: [&str; 9] = [
     "probe.episodes=1",
     "probe.windows=16",
     "probe.coverage_states=50",
+];
+
+/// The sets of an off-policy run at the tests' small budget (a short warm-up, small batches, one-episode
+/// evaluations every 300 steps).
+pub const SMALL_SAC: [&str; 5] = [
+    "sac.learning_starts=100",
+    "sac.batch_size=32",
+    "sac.log_every=100",
+    "eval.episodes=1",
+    "eval.every=300",
 ];
 
 /// [`SMALL_PRETRAIN`] with a small DPT: the tests' tiny pretraining.
