@@ -93,7 +93,6 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
         "128",
         "--pretrain-steps",
         "1",
-        "--no-baseline",
         "--variants",
         "ppo-pretrained,ppo-random,sac-pretrained,ppo-pretrained-fresh-norm,ppo-random-pretrained-norm,\
          sac-pretrained-fresh-norm",
@@ -118,7 +117,7 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
         "ppo.epochs=1",
         "actor.history=4",
     ] {
-        args.extend(["--set", s]);
+        args.extend(["--ppo-set", s]);
     }
     for s in [
         "eval.episodes=1",
@@ -133,11 +132,20 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     let o = bsp(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let res = results.join("finetune-walker");
-    let pre = std::fs::read_to_string(res.join("config-walker-stand-ppo-pretrained.toml")).unwrap();
-    let rnd = std::fs::read_to_string(res.join("config-walker-stand-ppo-random.toml")).unwrap();
+    let run_config = |v: &str| {
+        let dir = runs
+            .join("finetune-walker")
+            .join(format!("walker-stand-{v}-seed0"));
+        std::fs::read_to_string(dir.join("config.toml")).unwrap()
+    };
+    let (pre, rnd) = (run_config("ppo-pretrained"), run_config("ppo-random"));
     // SAC's pretrained arm reads the same pretraining run through its frozen DPT actor.
-    let sac = std::fs::read_to_string(res.join("config-walker-stand-sac-pretrained.toml")).unwrap();
+    let sac = run_config("sac-pretrained");
     assert!(sac.contains("algo = \"sac\"") && sac.contains("pretrain-explorers/walker-ppo-seed0"));
+    // The results record the configurations without this machine's run paths.
+    let recorded =
+        std::fs::read_to_string(res.join("config-walker-stand-sac-pretrained.toml")).unwrap();
+    assert!(recorded.contains("algo = \"sac\"") && !recorded.contains("pretrain-explorers"));
     // The cells this sitting did not run are listed as not run yet.
     let readme = std::fs::read_to_string(res.join("README.md")).unwrap();
     assert!(
@@ -177,11 +185,6 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     walk[3] = "walker-walk";
     let o = bsp(&walk);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(
-        String::from_utf8_lossy(&o.stdout).contains(
-            "walker-stand ppo-random: 1 seed(s) finished earlier, carried into the results"
-        )
-    );
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(res.join("summary.json")).unwrap()).unwrap();
     let tasks: std::collections::BTreeSet<&str> = summary["entries"]
@@ -239,7 +242,7 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     std::fs::write(res.join("backbones.csv"), &backbones).unwrap();
     // A later session on a fresh machine (no run directory outlives a session, pretraining's included): the
     // seeds in the committed results are not run again, the pretrained arms' included, and nothing changes.
-    let pre_cfg = std::fs::read_to_string(res.join("config-pretrain.toml")).unwrap();
+    let pre_cfg = std::fs::read_to_string(res.join("config-pretrain-walker.toml")).unwrap();
     std::fs::remove_dir_all(&runs).unwrap();
     let o = bsp(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -272,13 +275,12 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
         stand_csv
     );
     assert_eq!(
-        std::fs::read_to_string(res.join("config-pretrain.toml")).unwrap(),
+        std::fs::read_to_string(res.join("config-pretrain-walker.toml")).unwrap(),
         pre_cfg
     );
-    assert!(
-        std::fs::read_to_string(res.join("config-walker-stand-sac-pretrained.toml"))
-            .unwrap()
-            .contains("pretrain-explorers/walker-ppo-seed0")
+    assert_eq!(
+        std::fs::read_to_string(res.join("config-walker-stand-sac-pretrained.toml")).unwrap(),
+        recorded
     );
     // --sitting-seeds: a sitting runs the first seeds only; the experiment keeps its seed count and lists the rest.
     let mut first = args.clone();
@@ -309,7 +311,7 @@ fn pretrain_resumes_and_finetune_experiment_leaves_a_report_with_plots() {
     let readme2 =
         std::fs::read_to_string(results2.join("finetune-walker").join("README.md")).unwrap();
     assert!(
-        readme2.contains("walker-stand ppo-random (1 of 2 seeds)"),
+        readme2.contains("walker-stand ppo-random seed 1;"),
         "{readme2}"
     );
     let s2: serde_json::Value = serde_json::from_str(

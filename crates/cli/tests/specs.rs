@@ -312,3 +312,111 @@ plan = "2 on walker-stand, 1 on walker-walk"
     );
     std::fs::remove_dir_all(&tmp).unwrap();
 }
+
+/// A `peer` variant (Stable-Baselines3's SAC through `scripts/sb3/sac.py`) runs as a job of the venv's Python, here
+/// a stand-in (`BSP_SB3_PYTHON`) that writes what the script writes: its evaluations become the per-seed CSVs, its
+/// `config.json` (library versions included) the recorded configuration, and a later sitting without the run
+/// directories carries the committed seeds; without the venv a seed still to run is refused by name.
+#[test]
+fn a_peer_variant_runs_through_the_venv_python_and_is_carried() {
+    use std::os::unix::fs::PermissionsExt;
+    let tmp = std::env::temp_dir().join(format!("bsp-spec-peer-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).unwrap();
+    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
+    let python = tmp.join("python");
+    std::fs::write(
+        &python,
+        r#"#!/usr/bin/env bash
+set -e
+if [ "$1" = "-c" ]; then echo '["2.9.2", "2.15.0"]'; exit 0; fi
+[ "$2" = "train" ] || exit 3
+shift 2
+while [ $# -gt 0 ]; do
+  case $1 in --task) task=$2;; --seed) seed=$2;; --steps) steps=$2;; --eval-every) every=$2;;
+             --eval-episodes) eps=$2;; --threads) threads=$2;; --out) out=$2;; esac
+  shift 2
+done
+mkdir -p "$out"
+printf '{"peer": "stable-baselines3 SAC, MlpPolicy, defaults", "sb3": "2.9.2", "torch": "2.15.0", "task": "%s", "seed": %s, "steps": %s, "eval_every": %s, "eval_episodes": %s, "threads": %s}\n' \
+  "$task" "$seed" "$steps" "$every" "$eps" "$threads" > "$out/config.json"
+echo "step,mean,return_0" > "$out/eval.csv"
+for s in $(seq 0 "$every" "$steps"); do echo "$s,$((s + seed)).000000,$((s + seed)).000000" >> "$out/eval.csv"; done
+echo "{\"step\": $steps}" > "$out/final_eval.json"
+"#,
+    )
+    .unwrap();
+    std::fs::set_permissions(&python, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let spec = tmp.join("peer.toml");
+    std::fs::write(
+        &spec,
+        r#"
+name = "peer"
+tasks = ["walker-stand"]
+steps = 200
+seeds = 2
+eval_at = [200]
+[[variants]]
+name = "sb3-sac"
+command = "peer"
+algo = "sb3-sac"
+set = { "eval.episodes" = 1, "eval.every" = 100 }
+[report]
+plot_title = "the peer"
+intro = "SB3's SAC."
+plan = "2"
+"#,
+    )
+    .unwrap();
+    let go = |python: &std::path::Path| {
+        let line = format!(
+            "experiment --spec {} --runs {} --results {}",
+            spec.display(),
+            runs.display(),
+            results.display()
+        );
+        std::process::Command::new(env!("CARGO_BIN_EXE_bsp"))
+            .args(argv(&line))
+            .env("BSP_SB3_PYTHON", python)
+            .output()
+            .unwrap()
+    };
+    let o = go(&python);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let dir = results.join("peer");
+    let csv = std::fs::read_to_string(dir.join("walker-stand-sb3-sac-seed1.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 4, "{csv}");
+    assert!(csv.ends_with("200,201.000,201.000\n"), "{csv}");
+    let recorded = std::fs::read_to_string(dir.join("config-walker-stand-sb3-sac.json")).unwrap();
+    assert!(
+        recorded.contains("\"sb3\": \"2.9.2\"") && recorded.contains("\"eval_every\": 100"),
+        "{recorded}"
+    );
+    let summary = std::fs::read_to_string(dir.join("summary.json")).unwrap();
+    // A later sitting on a machine without the run directories, the venv or the stand-in carries both seeds.
+    std::fs::remove_dir_all(&runs).unwrap();
+    let o = go(&tmp.join("no-such-python"));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        out.contains("walker-stand sb3-sac seed 1: in the committed results, kept"),
+        "{out}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(dir.join("summary.json")).unwrap(),
+        summary
+    );
+    assert_eq!(
+        std::fs::read_to_string(dir.join("config-walker-stand-sb3-sac.json")).unwrap(),
+        recorded
+    );
+    // A seed still to run needs the venv, and says how to make it.
+    std::fs::remove_file(dir.join("walker-stand-sb3-sac-seed1.csv")).unwrap();
+    let o = go(&tmp.join("no-such-python"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("setup_venv.sh") && err.contains("sb3-sac seed 1"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&tmp).unwrap();
+}

@@ -7,9 +7,11 @@ pub fn repo_root() -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
 }
 
-/// The SB3 venv's Python (`scripts/sb3/setup_venv.sh` makes it), or `given` where a command names one.
+/// The SB3 venv's Python (`scripts/sb3/setup_venv.sh` makes it), or `given` where a command names one, or
+/// `$BSP_SB3_PYTHON` where it is set (a venv elsewhere).
 pub fn sb3_python(given: Option<&Path>) -> PathBuf {
     given
         .map(Path::to_path_buf)
+        .or_else(|| std::env::var_os("BSP_SB3_PYTHON").map(PathBuf::from))
         .unwrap_or_else(|| repo_root().join(".cache/sb3-venv/bin/python"))
 }

@@ -56,6 +56,7 @@ impl Experiment {
             Experiment::HumanoidStretch => Some("humanoid-stretch"),
             Experiment::PpoWalkerStand => Some("ppo-walker-stand"),
             Experiment::Tdmpc2Walker => Some("tdmpc2-walker"),
+            Experiment::FinetuneWalker => Some("finetune-walker"),
             _ => None,
         }
     }
@@ -93,11 +94,11 @@ pub struct ExperimentArgs {
     #[arg(long, value_delimiter = ',')]
     pub cells: Vec<String>,
     /// Extra configuration overrides for every seed (key=value): the spec files (every run, after the variant's
-    /// own), pretrain-explorers and finetune-walker's PPO runs.
+    /// own) and pretrain-explorers (its pretraining runs).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
-    /// Only these tasks this sitting (default: the experiment's; the others' finished results are kept):
-    /// finetune-walker and the spec files (body-reuse, tdmpc2-walker, ablations-walker, ..., --spec).
+    /// Only these tasks this sitting (default: the experiment's; the others' finished results are kept): the spec
+    /// files (every experiment but pretrain-explorers and linear-probes, and --spec).
     #[arg(long, value_delimiter = ',')]
     pub tasks: Vec<String>,
     /// Environment steps of each pretraining run (default: the experiment's, 160000 for most): the experiments
@@ -107,22 +108,20 @@ pub struct ExperimentArgs {
     /// Overrides for the pretraining runs (key=value, repeatable): the experiments that pretrain.
     #[arg(long = "pretrain-set", value_name = "KEY=VALUE")]
     pub pretrain_sets: Vec<String>,
-    /// finetune-walker: leave out the from-scratch baselines (ppo-mlp, sac-mlp, sac-mlp-norm, sb3-sac).
-    #[arg(long)]
-    pub no_baseline: bool,
-    /// Only these variants this sitting (default all; the others' finished results are kept): finetune-walker and
-    /// the spec files.
+    /// Only these variants this sitting (default all; the others' finished results are kept): the spec files.
     #[arg(long, value_delimiter = ',')]
     pub variants: Vec<String>,
     /// This sitting runs only seeds below N of each chosen cell (a sitting's choice, like --tasks and --variants:
-    /// the experiment keeps its seed count, and the results list the rest as not run yet): finetune-walker and
-    /// the spec files.
+    /// the experiment keeps its seed count, and the results list the rest as not run yet): the spec files.
     #[arg(long, value_name = "N")]
     pub sitting_seeds: Option<u64>,
-    /// Overrides for the SAC and DDPG runs (key=value, repeatable; in finetune-walker `--set` is for the PPO ones):
-    /// finetune-walker and the spec files.
+    /// Overrides for the SAC and DDPG runs only (key=value, repeatable; a peer's evaluation schedule too): the spec
+    /// files.
     #[arg(long = "sac-set", value_name = "KEY=VALUE")]
     pub sac_sets: Vec<String>,
+    /// Overrides for the PPO runs only (key=value, repeatable): the spec files.
+    #[arg(long = "ppo-set", value_name = "KEY=VALUE")]
+    pub ppo_sets: Vec<String>,
     /// Start no run; write the results from the runs so far (marked partial where runs are missing): every
     /// experiment (a seed from its run directory or, where the committed results hold it with this
     /// configuration, from them).
@@ -217,8 +216,8 @@ pub(crate) fn write_result_csv(path: &Path, evals: &Evals) -> Result<()> {
     std::fs::write(path, csv).with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// The end of an experiment's recorded command: `--pretrain-steps`, each `--pretrain-set` and `--sac-set`, and
-/// `--results`, in that order.
+/// The end of an experiment's recorded command: `--pretrain-steps`, each `--pretrain-set`, `--sac-set`,
+/// `--ppo-set` and `--set`, and `--results`, in that order.
 pub(crate) fn command_tail(args: &ExperimentArgs) -> String {
     let mut command = String::new();
     if let Some(p) = args.pretrain_steps {
@@ -229,6 +228,9 @@ pub(crate) fn command_tail(args: &ExperimentArgs) -> String {
     }
     for x in &args.sac_sets {
         command.push_str(&format!(" --sac-set {x}"));
+    }
+    for x in &args.ppo_sets {
+        command.push_str(&format!(" --ppo-set {x}"));
     }
     for x in &args.sets {
         command.push_str(&format!(" --set {x}"));
@@ -569,7 +571,6 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     }
     match name {
         Experiment::PretrainExplorers => crate::experiment_pretrain::run(&args),
-        Experiment::FinetuneWalker => crate::experiment_finetune::run(&args),
         Experiment::BodyReuse
         | Experiment::PlaygroundWalker
         | Experiment::HumanoidStretch
@@ -577,7 +578,8 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         | Experiment::CheetahAutoconfig
         | Experiment::DdpgDivergence
         | Experiment::PpoWalkerStand
-        | Experiment::Tdmpc2Walker => {
+        | Experiment::Tdmpc2Walker
+        | Experiment::FinetuneWalker => {
             unreachable!("spec files")
         }
         Experiment::LinearProbes => crate::experiment_linear_probes::run(&args),

@@ -81,6 +81,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
             && args.variants.is_empty()
             && args.cells.is_empty()
             && args.sets.is_empty()
+            && args.ppo_sets.is_empty()
             && args.sitting_seeds.is_none(),
         "{NAME} takes --seeds, --steps (the probed SAC policy's), --pretrain-steps, --pretrain-set, --sac-set, \
          --jobs, --runs, --results, --force and --collect-only"

@@ -197,8 +197,8 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         "need --seeds >= 1 and --jobs >= 1"
     );
     anyhow::ensure!(
-        args.sitting_seeds.is_none(),
-        "--sitting-seeds is an option of finetune-walker"
+        args.sitting_seeds.is_none() && args.sac_sets.is_empty() && args.ppo_sets.is_empty(),
+        "{NAME} takes --seeds, --steps, --cells, --set (the pretraining runs'), --jobs and --collect-only"
     );
     let steps = args.steps.unwrap_or(STEPS);
     let runs = args.runs.join(NAME);

@@ -3,7 +3,6 @@
 //! (`experiment_spec`), `bsp sweep` and the random rollouts. Above the pipeline and `bsp-results`; below only the
 //! command line.
 pub mod experiment;
-pub mod experiment_finetune;
 pub mod experiment_linear_probes;
 pub mod experiment_pretrain;
 pub mod experiment_spec;

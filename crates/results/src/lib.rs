@@ -247,6 +247,7 @@ impl Staged {
 }
 
 /// One curve to draw: IQM and its interval per step, and optionally each seed's own curve.
+#[derive(Clone, Debug)]
 pub struct Curve {
     pub label: String,
     /// (step, iqm, lo, hi)

@@ -36,12 +36,19 @@ pub(super) fn collect(
     }
     command.push_str(&format!(" --steps {steps}"));
     command.push_str(&command_tail(args));
+    super::backbones::check(spec, args, runs, steps)?;
+    let recorded_backbones = crate::experiment::read_backbones(&args.results.join(name))?;
+    let mut backbones = super::backbones::Rows::new();
     let staged = stage(&args.results.join(name), name, &command, args.force)?;
     let out = staged.dir.clone();
     let mut entries: Vec<Entry> = Vec::new();
     let mut missing: Missing = Vec::new();
     let mut unfinished: Missing = Vec::new();
     let mut anchors = Vec::new();
+    let mut thresholds = String::from(
+        "| task | variant | threshold | seeds reaching it | steps per seed | median [95% CI] |\n\
+         |---|---|---:|---:|---|---|\n",
+    );
     let mut tables = String::new();
     let mut tables_bare = String::new();
     let mut comparisons_line = String::new();
@@ -53,7 +60,7 @@ pub(super) fn collect(
         "| task | x | y | step | P(x > y) [95% CI] | IQM x | IQM y |\n|---|---|---|---:|---|---:|---:|\n",
     );
     let mut cells: Vec<(String, CellSummary)> = Vec::new();
-    let at = |es: &[Entry], s: usize| es.iter().find(|e| e.step == s).cloned();
+    let at = entry_at;
     for &task in &tasks {
         let mut curves = Vec::new();
         let mut logged_curves = Vec::new();
@@ -68,13 +75,25 @@ pub(super) fn collect(
             for seed in 0..planned {
                 let p = plan(spec, args, runs, task, variant, seed, steps)?;
                 let (csv, ft, pt) = committed(spec, args, task, variant, seed);
-                let config = out.join(format!("config-{task}-{variant}.toml"));
+                let config = out.join(super::config_name(spec, task, variant));
                 let pconfig = out.join(pretrain_config_name(spec, task, variant));
                 let fresh = p.dir.join("final_eval.json").exists();
                 // A finished run directory counts only with this experiment's configuration (a run of another
                 // sitting's options, or of another spec of the same name, is not this cell's seed).
-                if fresh {
-                    check_recorded(&p.dir, &p.want, bsp_agents::AnyConfig::parse_recorded)?;
+                match &p.peer {
+                    Some(run)
+                        if fresh
+                            && !super::peer::recorded_is(&p.dir.join("config.json"), &run.want) =>
+                    {
+                        anyhow::bail!(
+                            "{} was run with another configuration than this experiment's; move it away",
+                            p.dir.display()
+                        )
+                    }
+                    None if fresh => {
+                        check_recorded(&p.dir, &p.want, bsp_agents::AnyConfig::parse_recorded)?
+                    }
+                    _ => {}
                 }
                 let ev = if fresh {
                     Some(read_evals(&p.dir.join("eval.csv"))?)
@@ -98,7 +117,14 @@ pub(super) fn collect(
                     add_seed(&mut missing, task, variant, seed);
                     continue;
                 };
-                std::fs::write(&config, portable_any(&p.want).to_toml())?;
+                // A peer's configuration is its run's own record (with the library versions), carried as it was.
+                match &p.peer {
+                    Some(_) if fresh => {
+                        std::fs::copy(p.dir.join("config.json"), &config)?;
+                    }
+                    Some(_) => {}
+                    None => std::fs::write(&config, portable_any(&p.want).to_toml())?,
+                }
                 evaluated = format!(
                     ", evaluated every {} steps on {} episodes",
                     p.want.eval().every,
@@ -106,6 +132,15 @@ pub(super) fn collect(
                 );
                 if let Some(pre) = &p.pre {
                     std::fs::write(&pconfig, portable_pretrain(&pre.want).to_toml())?;
+                    let key = (task.to_string(), variant.to_string(), seed);
+                    let digest = match (spec.report.backbones, fresh) {
+                        (false, _) => None,
+                        (true, true) => super::backbones::finished_digest(pre)?,
+                        (true, false) => recorded_backbones.get(&key).cloned(),
+                    };
+                    if let Some(d) = digest {
+                        backbones.insert(key, d);
+                    }
                 }
                 write_result_csv(&out.join(format!("{task}-{variant}-seed{seed}.csv")), &ev)?;
                 evals.push(ev);
@@ -128,11 +163,16 @@ pub(super) fn collect(
                 cells.push((format!("{task} {variant}"), c));
             }
             if !es.is_empty() {
-                curves.push(Curve::from_entries(
+                curves.push((
                     variant,
-                    &es.iter().collect::<Vec<_>>(),
-                    true,
+                    Curve::from_entries(variant, &es.iter().collect::<Vec<_>>(), true),
                 ));
+            }
+            for &th in spec.report.thresholds.get(task).into_iter().flatten() {
+                if evals.is_empty() {
+                    break; // no seed of this cell yet
+                }
+                thresholds.push_str(&threshold_row(task, variant, &evals, th));
             }
             if let Some(t) = logged.as_mut()
                 && !logs.is_empty()
@@ -144,22 +184,49 @@ pub(super) fn collect(
         if !logged_curves.is_empty() {
             LoggedTable::plots(&out, task, logged_curves)?;
         }
+        // The default plot (its variants `report.plots`' `learning_curve` where it names them), then the others.
+        let pick = |name: &str| spec.report.plots.iter().find(|p| p.name == name);
+        let of = |variants: Option<&Vec<String>>| -> Vec<Curve> {
+            curves
+                .iter()
+                .filter(|(v, _)| variants.is_none_or(|vs| vs.iter().any(|x| x == v)))
+                .map(|(_, c)| c.clone())
+                .collect()
+        };
+        let mut main = of(pick("learning_curve").map(|p| &p.variants));
         if let Some(agent) = &spec.report.anchors {
             let published = published(agent, task)?;
             if let Some(line) = at_steps(&published, steps) {
                 anchors.push(format!("- {task}: {line}\n"));
             }
-            if !curves.is_empty() && !published.is_empty() {
-                curves.push(anchor_curve(agent, &published, steps));
+            if !main.is_empty() && !published.is_empty() {
+                main.push(anchor_curve(agent, &published, steps));
             }
         }
-        if !curves.is_empty() {
+        let title = format!("{task}: {} (IQM, 95% CI)", spec.report.plot_title);
+        if !main.is_empty() {
             plot(
                 &out.join(format!("learning_curve_{task}")),
-                &format!("{task}: {} (IQM, 95% CI)", spec.report.plot_title),
+                &title,
                 "eval return",
-                &curves,
+                &main,
             )?;
+        }
+        for p in &spec.report.plots {
+            let drawn = of(Some(&p.variants));
+            if p.name != "learning_curve"
+                && p.tasks
+                    .as_ref()
+                    .is_none_or(|ts| ts.iter().any(|t| t == task))
+                && !drawn.is_empty()
+            {
+                plot(
+                    &out.join(format!("{}_{task}", p.name)),
+                    &title,
+                    "eval return",
+                    &drawn,
+                )?;
+            }
         }
         let mut table = format!(
             "| variant | {} |\n|---|{}\n",
@@ -205,15 +272,15 @@ pub(super) fn collect(
                     ci[1]
                 ));
                 poi_md.push_str(&format!(
-                    "| {task} | {x} | {y} | {}k | {p:.2} [{:.2}, {:.2}] | {:.1} | {:.1} |\n",
-                    s / 1000,
+                    "| {task} | {x} | {y} | {} | {p:.2} [{:.2}, {:.2}] | {:.1} | {:.1} |\n",
+                    crate::experiment::steps_label(a.step),
                     ci[0],
                     ci[1],
                     a.iqm,
                     b.iqm
                 ));
                 poi_rows.push(serde_json::json!({
-                    "task": task, "x": x, "y": y, "step": s, "probability_of_improvement": p,
+                    "task": task, "x": x, "y": y, "step": a.step, "probability_of_improvement": p,
                     "ci95": ci, "iqm_x": a.iqm, "iqm_y": b.iqm,
                 }));
             }
@@ -222,6 +289,9 @@ pub(super) fn collect(
         entries.extend(by_variant.into_iter().flat_map(|v| v.1));
     }
     write_summary(&out, name, &command, &entries)?;
+    if !backbones.is_empty() {
+        crate::experiment::write_backbones(&out, &backbones)?;
+    }
     // comparisons.json goes with the README's comparisons table (the default README shows it).
     let shows_table = spec
         .report
@@ -311,6 +381,7 @@ pub(super) fn collect(
             let blocks: BTreeMap<&str, String> = [
                 ("name", name.to_string()),
                 ("anchors", anchors.concat()),
+                ("thresholds", thresholds),
                 ("final", block(|c| &c.last, "; ", |l| format!("{l}: "))),
                 ("tail", block(|c| &c.tail, "; ", |l| format!("{l}: "))),
                 ("peak", block(|c| &c.peak, "; ", |l| format!("{l}: "))),
@@ -384,18 +455,14 @@ fn cell_summary(spec: &ExperimentSpec, evals: &[Evals], es: &[Entry]) -> Option<
             .join(", ")
     };
     let mut per_seed = String::from("| step | IQM | 95% CI | per seed |\n|---:|---:|---|---|\n");
-    for e in spec
-        .eval_at
-        .iter()
-        .filter_map(|&s| es.iter().find(|e| e.step == s))
-    {
+    for e in spec.eval_at.iter().filter_map(|&s| entry_at(es, s)) {
         per_seed.push_str(&format!(
             "| {} | {:.1} | [{:.1}, {:.1}] | {} |\n",
             e.step,
             e.iqm,
             e.ci95[0],
             e.ci95[1],
-            per(e)
+            per(&e)
         ));
     }
     Some(CellSummary {
@@ -432,7 +499,7 @@ fn versus_table(
     base: &str,
     by_variant: &[(&str, Vec<Entry>)],
 ) -> String {
-    let at = |es: &[Entry], s: usize| es.iter().find(|e| e.step == s).cloned();
+    let at = entry_at;
     let label = |s: &usize| crate::experiment::steps_label(*s);
     let cols: Vec<String> = spec.eval_at.iter().map(label).collect();
     let pcols: Vec<String> = spec.compare_at.iter().map(label).collect();
@@ -471,6 +538,12 @@ fn versus_table(
         ));
     }
     t
+}
+
+/// A cell's entry at `step`: its first evaluation at or after it (PPO evaluates at the end of the rollout that
+/// crosses each `eval.every`, at 30720 for 30000).
+fn entry_at(es: &[Entry], step: usize) -> Option<Entry> {
+    es.iter().find(|e| e.step >= step).cloned()
 }
 
 /// `IQM [lo, hi] (seeds)`, or `-`.
@@ -550,6 +623,9 @@ fn so_far(
     p: &super::Planned,
     config: &Path,
 ) -> Result<Option<Evals>> {
+    if p.peer.is_some() {
+        return Ok(None); // a peer cannot resume: its unfinished run starts again
+    }
     let eval = p.dir.join("eval.csv");
     if eval.exists() && recorded_any_is(&p.dir.join("config.toml"), &p.want) {
         let ev = read_evals(&eval)?;
@@ -636,4 +712,57 @@ fn anchor_curve(agent: &str, published: &[(usize, Vec<f64>)], steps: usize) -> C
         seeds: Vec::new(),
         markers: true,
     }
+}
+
+/// The steps-to-threshold table's row of one cell: each seed's first evaluation at or above `th`, how many reach
+/// it, and the median over seeds (a seed that never does counts as never) with a 95% bootstrap interval (2000
+/// resamples seeded by the threshold).
+fn threshold_row(task: &str, variant: &str, seeds: &[Evals], th: f64) -> String {
+    let per: Vec<Option<usize>> = seeds
+        .iter()
+        .map(|c| c.iter().find(|x| x.1 >= th).map(|x| x.0))
+        .collect();
+    let v: Vec<f64> = per
+        .iter()
+        .map(|s| s.map_or(f64::INFINITY, |s| s as f64))
+        .collect();
+    let median = |v: &[f64]| {
+        let mut w = v.to_vec();
+        w.sort_by(f64::total_cmp);
+        let n = w.len();
+        if n % 2 == 1 {
+            w[n / 2]
+        } else {
+            0.5 * (w[n / 2 - 1] + w[n / 2])
+        }
+    };
+    let mut rng = bsp_core::RandomState::new(th as u32);
+    let mut stats: Vec<f64> = (0..2000)
+        .map(|_| {
+            let s: Vec<f64> = (0..v.len()).map(|_| v[rng.below(v.len())]).collect();
+            median(&s)
+        })
+        .collect();
+    stats.sort_by(f64::total_cmp);
+    let at = |q: f64| stats[((q * (stats.len() - 1) as f64).round()) as usize];
+    let text = |s: f64| {
+        if s.is_finite() {
+            format!("{s:.0}")
+        } else {
+            "never".into()
+        }
+    };
+    let each: Vec<String> = per
+        .iter()
+        .map(|s| s.map_or("never".into(), |s| s.to_string()))
+        .collect();
+    format!(
+        "| {task} | {variant} | {th:.0} | {}/{} | {} | {} [{}, {}] |\n",
+        per.iter().filter(|s| s.is_some()).count(),
+        per.len(),
+        each.join(", "),
+        text(median(&v)),
+        text(at(0.025)),
+        text(at(0.975))
+    )
 }

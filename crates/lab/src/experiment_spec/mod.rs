@@ -22,8 +22,8 @@
 //!
 //! [[variants]]               # in the tables' and plots' order
 //! name = "data"
-//! command = "train"          # train | finetune
-//! algo = "sac"               # train: ppo | sac | ddpg | tdmpc2; finetune: ppo | sac | ddpg
+//! command = "train"          # train | finetune | peer
+//! algo = "sac"               # train: ppo | sac | ddpg | tdmpc2; finetune: ppo | sac | ddpg; peer: sb3-sac
 //! pretrain = "curiosity"     # optional: the pretraining this variant reads
 //! init = "{pretrain}"        # finetune: the backbone, "{pretrain}" or "random"
 //! seeds = 5                  # optional
@@ -47,6 +47,9 @@
 //! goal = 600.0               # optional: {final} says whether each cell's final IQM reaches it
 //! partial_seeds = true       # optional: a seed counts at each evaluation it reached, finished or not
 //! anchors = "tdmpc2"         # optional: the TD-MPC2 authors' results of that agent, markers and {anchors}
+//! thresholds = { "walker-stand" = [500.0, 900.0] }   # optional: the {thresholds} table's returns
+//! backbones = true           # optional: backbones.csv, each pretrained seed's backbone digest
+//! plots = [{ name = "normaliser", variants = ["a", "b"], tasks = ["walker-stand"] }]   # optional
 //! ```
 //!
 //! Besides the tables at `eval_at` a template may name each cell's (task x variant) `{final}` IQM with its
@@ -54,23 +57,25 @@
 //! highest IQM over the run and its step) and `{per_seed}` (a table of every seed's return at `eval_at`).
 //!
 //! `{pretrain}` in a string stands for the variant's pretraining run directory of the same seed.
+mod backbones;
 mod collect;
 mod logged;
+mod peer;
+mod plan;
 mod pretraining;
 
-use crate::experiment::{
-    ExperimentArgs, any_job, bsp_args, complete, finetune_args, recorded_any_is,
-    recorded_pretrain_is, run_phases,
-};
-use crate::experiment_pretrain::{body_run, pretrain_job};
+pub(crate) use plan::{Planned, plan};
+use plan::{carried, committed, config_name, pretrain_config_name, probe_path, write_probe};
+
+use crate::experiment::{ExperimentArgs, any_job, run_phases};
+use crate::experiment_pretrain::pretrain_job;
 use anyhow::{Context, Result, bail};
-use bsp_agents::AnyConfig;
-use bsp_pipeline::pretrain::{Algo, PretrainConfig};
+use bsp_pipeline::pretrain::Algo;
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// The committed experiments that are spec files: (name, the file's text).
-const BUILTIN: [(&str, &str); 8] = [
+const BUILTIN: [(&str, &str); 9] = [
     (
         "ppo-walker-stand",
         include_str!("../../../../configs/experiments/ppo-walker-stand.toml"),
@@ -98,6 +103,10 @@ const BUILTIN: [(&str, &str); 8] = [
     (
         "humanoid-stretch",
         include_str!("../../../../configs/experiments/humanoid-stretch.toml"),
+    ),
+    (
+        "finetune-walker",
+        include_str!("../../../../configs/experiments/finetune-walker.toml"),
     ),
     (
         "tdmpc2-walker",
@@ -234,11 +243,34 @@ pub struct Report {
     /// `{anchors}` block (their returns at `steps`, per task).
     #[serde(default)]
     pub anchors: Option<String>,
+    /// Return thresholds per task for the `{thresholds}` table: each cell's steps to reach each, per seed and their
+    /// median with a 95% bootstrap interval.
+    #[serde(default)]
+    pub thresholds: BTreeMap<String, Vec<f64>>,
+    /// `backbones.csv`: the digest of the backbone each seed of a variant with `pretrain` was fine-tuned from, and
+    /// the refusal to carry a committed seed whose pretraining, made again, gives another.
+    #[serde(default)]
+    pub backbones: bool,
+    /// Plots of some variants per task, `NAME_<task>.png/.svg`; one named `learning_curve` chooses the default
+    /// plot's variants instead.
+    #[serde(default)]
+    pub plots: Vec<PlotSpec>,
+}
+
+/// One `[[report.plots]]`: the variants drawn, on the tasks named (default all).
+#[derive(Clone, Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlotSpec {
+    pub name: String,
+    pub variants: Vec<String>,
+    #[serde(default)]
+    pub tasks: Option<Vec<String>>,
 }
 
 /// The blocks a `report.readme` template may name, `{block}`.
-pub const README_BLOCKS: [&str; 25] = [
+pub const README_BLOCKS: [&str; 26] = [
     "name",
+    "thresholds",
     "anchors",
     "final",
     "tail",
@@ -438,12 +470,18 @@ impl ExperimentSpec {
             );
             match (v.command.as_str(), v.algo.as_str()) {
                 ("train", "ppo" | "sac" | "ddpg" | "tdmpc2")
-                | ("finetune", "ppo" | "sac" | "ddpg") => {}
+                | ("finetune", "ppo" | "sac" | "ddpg")
+                | ("peer", "sb3-sac") => {}
                 (c, a) => bail!(
                     "variants {n}: command {c:?} with algo {a:?}; `train` takes ppo, sac, ddpg and tdmpc2, \
-                     `finetune` ppo, sac and ddpg"
+                     `finetune` ppo, sac and ddpg, `peer` sb3-sac"
                 ),
             }
+            anyhow::ensure!(
+                v.command != "peer"
+                    || (v.pretrain.is_none() && v.config.is_none() && !v.auto_config),
+                "variants {n}: a `peer` runs from scratch at its own defaults (no pretrain, config or auto_config)"
+            );
             for t in v.tasks.iter().flatten() {
                 anyhow::ensure!(
                     self.tasks.contains(t),
@@ -553,6 +591,26 @@ impl ExperimentSpec {
             "report.anchors {:?}: \"tdmpc2\" or \"sac\" (anchors/tdmpc2-results/NAME), or left out",
             r.anchors.as_deref().unwrap_or_default()
         );
+        for t in r.thresholds.keys() {
+            anyhow::ensure!(
+                self.tasks.contains(t),
+                "report.thresholds: {t} is not one of the spec's tasks"
+            );
+        }
+        for p in &r.plots {
+            anyhow::ensure!(
+                names_ok(&p.name),
+                "report.plots: name {:?}: letters, digits, '-', '_' and '.' only (it names files)",
+                p.name
+            );
+            for v in &p.variants {
+                anyhow::ensure!(
+                    self.variant(v).is_some(),
+                    "report.plots {}: {v} is not a variant",
+                    p.name
+                );
+            }
+        }
         for [x, y] in &self.report.compare {
             for z in [x, y] {
                 anyhow::ensure!(
@@ -591,232 +649,6 @@ impl ExperimentSpec {
     }
 }
 
-/// A variant's pretraining run of one seed: directory, configuration, overrides, rounds and label.
-struct PreRun {
-    body: &'static str,
-    dir: PathBuf,
-    want: PretrainConfig,
-    algo: Algo,
-    sets: Vec<String>,
-    rounds: usize,
-    label: String,
-}
-
-/// One seed of one variant on one task: its pretraining run (if it reads one), its run and how to start it.
-pub(crate) struct Planned {
-    pre: Option<PreRun>,
-    pub dir: PathBuf,
-    pub want: AnyConfig,
-    pub args: Vec<String>,
-}
-
-/// The runs of `variant` seed `seed` on `task` under `runs` (absolute), at `steps` environment steps.
-pub(crate) fn plan(
-    spec: &ExperimentSpec,
-    args: &ExperimentArgs,
-    runs: &Path,
-    task: &str,
-    variant: &str,
-    seed: u64,
-    steps: usize,
-) -> Result<Planned> {
-    let v = spec.variant(variant).with_context(|| {
-        format!(
-            "unknown variant {variant}; the variants: {}",
-            spec.variant_names().join(", ")
-        )
-    })?;
-    let dir = match v.runs_as.as_ref().and_then(|r| r.split_once('/')) {
-        Some((exp, var)) => runs.join(exp).join(format!("{task}-{var}-seed{seed}")),
-        None => runs
-            .join(&spec.name)
-            .join(format!("{task}-{variant}-seed{seed}")),
-    };
-    let pre = v
-        .pretrain
-        .as_ref()
-        .map(|name| -> Result<PreRun> {
-            let p = &spec.pretrain[name];
-            let body = task
-                .parse::<bsp_env::TaskId>()
-                .map_err(|e| anyhow::anyhow!("{e}"))?
-                .body()
-                .name();
-            let algo = algo_of(&p.algo)?;
-            let pretrain_steps = args
-                .pretrain_steps
-                .or(spec.pretrain_steps)
-                .expect("validated");
-            let user = auto_sets(spec, runs, p.auto_config, "pretrain", &args.pretrain_sets)?;
-            let (dir, want, sets, rounds) = body_run(
-                &args.runs,
-                body,
-                algo,
-                &p.variant,
-                &overrides(&p.set, None),
-                seed,
-                pretrain_steps,
-                &user,
-            )?;
-            Ok(PreRun {
-                body,
-                dir,
-                want,
-                algo,
-                sets,
-                rounds,
-                label: format!("pretrain {body}-{} seed {seed}", p.variant),
-            })
-        })
-        .transpose()?;
-    let pdir = pre.as_ref().map(|p| p.dir.display().to_string());
-    let mut sets = vec![format!("seed={seed}"), format!("total_steps={steps}")];
-    sets.extend(overrides(&spec.set, pdir.as_deref()));
-    sets.extend(overrides(&v.set, pdir.as_deref()));
-    sets.extend(args.sac_sets.iter().cloned());
-    sets.extend(args.sets.iter().cloned());
-    let sets = auto_sets(spec, runs, v.auto_config, "train-sac", &sets)?;
-    let (want, a) = match &v.init {
-        None => {
-            let mut head = vec!["train", "--algo", &v.algo, "--task", task];
-            let file = v.config.as_ref().map(|f| {
-                bsp_core::repo_root()
-                    .join(f.replace("{task}", task))
-                    .display()
-                    .to_string()
-            });
-            let text = match &file {
-                Some(f) => {
-                    head.extend(["--config", f]);
-                    std::fs::read_to_string(f)
-                        .with_context(|| format!("variants {variant}: cannot read config {f}"))?
-                }
-                None => bsp_agents::presets::preset(&v.algo, task)
-                    .with_context(|| format!("task {task} has no {} preset", v.algo))?
-                    .to_string(),
-            };
-            let mut all = vec![format!("env.task={task:?}")];
-            all.extend(sets.iter().cloned());
-            let want = AnyConfig::parse(&v.algo, &text, &all)?;
-            (want, bsp_args(&head, &dir, sets))
-        }
-        Some(init) => {
-            let init = match &pdir {
-                Some(p) => init.replace(PRETRAIN_DIR, p),
-                None => init.clone(),
-            };
-            let want = match v.algo.as_str() {
-                "ppo" => AnyConfig::Ppo(bsp_pipeline::finetune::config(task, &init, None, &sets)?),
-                "sac" => AnyConfig::Sac(bsp_pipeline::finetune::sac_config(
-                    task, &init, None, &sets,
-                )?),
-                _ => AnyConfig::Sac(bsp_pipeline::finetune::ddpg_config(
-                    task, &init, None, &sets,
-                )?),
-            };
-            (want, finetune_args(&v.algo, task, &init, &dir, sets))
-        }
-    };
-    Ok(Planned {
-        pre,
-        dir,
-        want,
-        args: a,
-    })
-}
-
-/// The probe's preset file of a spec with a `[probe]`: RUNS/<name>/<task>-probe.toml.
-pub(super) fn probe_path(spec: &ExperimentSpec, runs: &Path) -> Option<PathBuf> {
-    let p = spec.probe.as_ref()?;
-    Some(runs.join(&spec.name).join(format!("{}-probe.toml", p.task)))
-}
-
-/// Runs the spec's probe once (it is deterministic; an existing file is kept).
-fn write_probe(spec: &ExperimentSpec, runs: &Path) -> Result<()> {
-    let (Some(p), Some(path)) = (&spec.probe, probe_path(spec, runs)) else {
-        return Ok(());
-    };
-    if !path.exists() {
-        std::fs::create_dir_all(path.parent().expect("a parent"))?;
-        let probe = bsp_pipeline::autoconfig::measure(p.task.parse()?, p.episodes, p.seed)?;
-        let text = bsp_pipeline::autoconfig::preset_toml(
-            &probe,
-            &format!(
-                "bsp probe --task {} --episodes {} --seed {}",
-                p.task, p.episodes, p.seed
-            ),
-        );
-        bsp_core::write_atomic(&path, text.as_bytes())
-            .with_context(|| format!("cannot write {}", path.display()))?;
-    }
-    Ok(())
-}
-
-/// `sets` with the probe preset's `table` in front when `auto` (as `--auto-config` applies it).
-fn auto_sets(
-    spec: &ExperimentSpec,
-    runs: &Path,
-    auto: bool,
-    table: &str,
-    sets: &[String],
-) -> Result<Vec<String>> {
-    Ok(if auto {
-        let probe = probe_path(spec, runs).expect("validated: auto_config has a probe");
-        bsp_pipeline::autoconfig::with_auto_config(Some(&probe), table, sets)?
-    } else {
-        sets.to_vec()
-    })
-}
-
-/// A seed's committed CSV and its cell's recorded configurations (fine-tuning, pretraining).
-pub(super) fn committed(
-    spec: &ExperimentSpec,
-    args: &ExperimentArgs,
-    task: &str,
-    variant: &str,
-    seed: u64,
-) -> (PathBuf, PathBuf, PathBuf) {
-    let old = args.results.join(&spec.name);
-    (
-        old.join(format!("{task}-{variant}-seed{seed}.csv")),
-        old.join(format!("config-{task}-{variant}.toml")),
-        old.join(pretrain_config_name(spec, task, variant)),
-    )
-}
-
-/// The file name of a cell's recorded pretraining configuration (`report.pretrain_configs`).
-pub(super) fn pretrain_config_name(spec: &ExperimentSpec, task: &str, variant: &str) -> String {
-    match spec.report.pretrain_configs.as_deref() {
-        Some("per-variant") => format!("config-pretrain-{variant}.toml"),
-        Some(_) => format!(
-            "config-pretrain-{}.toml",
-            task.split('-').next().unwrap_or(task)
-        ),
-        None => format!("config-pretrain-{task}-{variant}.toml"),
-    }
-}
-
-/// Whether an earlier sitting committed this seed whole, with this invocation's configurations.
-pub(super) fn carried(
-    spec: &ExperimentSpec,
-    args: &ExperimentArgs,
-    task: &str,
-    variant: &str,
-    seed: u64,
-    steps: usize,
-    p: &Planned,
-) -> bool {
-    let (csv, ft, pt) = committed(spec, args, task, variant, seed);
-    complete(&csv, steps)
-        && recorded_any_is(&ft, &p.want)
-        && p.pre
-            .as_ref()
-            .is_none_or(|pre| recorded_pretrain_is(&pt, &pre.want))
-        && (spec.report.logged.is_none()
-            || !logged::committed_logged(&args.results.join(&spec.name), task, variant, seed)
-                .is_empty())
-}
-
 /// The names `list` picks from `all` (all of them when it is empty), in `all`'s order; an unknown one is an error.
 pub(crate) fn selected<'a>(
     list: &'a [String],
@@ -841,9 +673,22 @@ pub(crate) fn selected<'a>(
 pub fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
     let name = spec.name.as_str();
     anyhow::ensure!(
-        !args.no_baseline && args.cells.is_empty(),
-        "{name} takes --tasks, --variants, --seeds, --sitting-seeds, --steps, --set, --sac-set, --pretrain-set, \
-         --jobs and --collect-only"
+        args.cells.is_empty(),
+        "{name} takes --tasks, --variants, --seeds, --sitting-seeds, --steps, --set, --sac-set, --ppo-set, \
+         --pretrain-set, --jobs and --collect-only"
+    );
+    let has = |algos: &[&str]| {
+        spec.variants
+            .iter()
+            .any(|v| algos.contains(&v.algo.as_str()))
+    };
+    anyhow::ensure!(
+        args.sac_sets.is_empty() || has(&["sac", "ddpg", "sb3-sac"]),
+        "--sac-set: {name} has no SAC or DDPG variant (--set reaches every run)"
+    );
+    anyhow::ensure!(
+        args.ppo_sets.is_empty() || has(&["ppo"]),
+        "--ppo-set: {name} has no PPO variant (--set reaches every run)"
     );
     anyhow::ensure!(
         args.seeds != Some(0) && args.jobs >= 1 && args.sitting_seeds != Some(0),
@@ -894,10 +739,14 @@ pub fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
                             pre.rounds,
                         )?);
                     }
-                    phase2.extend(any_job(&p.dir, &p.want, label, p.args.clone(), steps)?);
+                    phase2.extend(match &p.peer {
+                        Some(run) => peer::peer_job(run, &p.dir, label, steps)?,
+                        None => any_job(&p.dir, &p.want, label, p.args.clone(), steps)?,
+                    });
                 }
             }
         }
+        backbones::check(spec, args, &runs, steps)?;
         run_phases(name, phase1, phase2, args.jobs)?;
     }
     // The results are the whole experiment's whatever this sitting ran (--tasks, --variants and --sitting-seeds

@@ -162,7 +162,12 @@ plan = "p" | plan = "p"\ncompare = [["a", "b"]] | b is not a variant
 name = "a" | name = "a b" | names directories
 pretrain = "c" | pretrain = "c"\nauto_config = true | auto_config needs a [probe] table
 plan = "p" | plan = "p"\npretraining = "everything" | report.pretraining
-plan = "p" | plan = "p"\nanchors = "td-mpc" | report.anchors "td-mpc""#;
+plan = "p" | plan = "p"\nanchors = "td-mpc" | report.anchors "td-mpc"
+command = "train" | command = "peer" | `peer` sb3-sac
+command = "train"\nalgo = "sac" | command = "peer"\nalgo = "sb3-sac" | a `peer` runs from scratch
+walker-run"] | walker-run"]\ntask_seeds = { "walker-walk" = 3 } | task_seeds: walker-walk
+plan = "p" | plan = "p"\nthresholds = { "walker-walk" = [1.0] } | report.thresholds: walker-walk
+plan = "p" | plan = "p"\nplots = [{ name = "n", variants = ["z"] }] | report.plots n: z is not a variant"#;
     let cases = cases.lines().skip(1).map(|l| {
         let c: Vec<String> = l.split(" | ").map(|x| x.replace("\\n", "\n")).collect();
         assert_eq!(c.len(), 3, "{l}");

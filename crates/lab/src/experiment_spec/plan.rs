@@ -1,0 +1,274 @@
+//! Planning one seed of one variant on one task: its pretraining run, its run directory, its configuration and the
+//! command that makes it; where a committed seed's files are and whether it is carried.
+use super::{ExperimentSpec, PRETRAIN_DIR, algo_of, logged, overrides, peer};
+use crate::experiment::{
+    ExperimentArgs, bsp_args, complete, finetune_args, recorded_any_is, recorded_pretrain_is,
+};
+use crate::experiment_pretrain::body_run;
+use anyhow::{Context, Result};
+use bsp_agents::AnyConfig;
+use bsp_pipeline::pretrain::{Algo, PretrainConfig};
+use std::path::{Path, PathBuf};
+
+/// A variant's pretraining run of one seed: directory, configuration, overrides, rounds and label.
+pub(crate) struct PreRun {
+    pub(super) body: &'static str,
+    pub(super) dir: PathBuf,
+    pub(super) want: PretrainConfig,
+    pub(super) algo: Algo,
+    pub(super) sets: Vec<String>,
+    pub(super) rounds: usize,
+    pub(super) label: String,
+}
+
+/// One seed of one variant on one task: its pretraining run (if it reads one), its run and how to start it.
+pub(crate) struct Planned {
+    pub(super) pre: Option<PreRun>,
+    pub dir: PathBuf,
+    /// The run's configuration (a peer's: the SAC preset's whose budget and evaluation schedule it takes).
+    pub want: AnyConfig,
+    pub args: Vec<String>,
+    /// A `peer` variant's run (`want` and `args` are then its evaluation schedule's source and its script's).
+    pub(super) peer: Option<peer::PeerRun>,
+}
+
+/// The runs of `variant` seed `seed` on `task` under `runs` (absolute), at `steps` environment steps.
+pub(crate) fn plan(
+    spec: &ExperimentSpec,
+    args: &ExperimentArgs,
+    runs: &Path,
+    task: &str,
+    variant: &str,
+    seed: u64,
+    steps: usize,
+) -> Result<Planned> {
+    let v = spec.variant(variant).with_context(|| {
+        format!(
+            "unknown variant {variant}; the variants: {}",
+            spec.variant_names().join(", ")
+        )
+    })?;
+    let dir = match v.runs_as.as_ref().and_then(|r| r.split_once('/')) {
+        Some((exp, var)) => runs.join(exp).join(format!("{task}-{var}-seed{seed}")),
+        None => runs
+            .join(&spec.name)
+            .join(format!("{task}-{variant}-seed{seed}")),
+    };
+    let pre = v
+        .pretrain
+        .as_ref()
+        .map(|name| -> Result<PreRun> {
+            let p = &spec.pretrain[name];
+            let body = task
+                .parse::<bsp_env::TaskId>()
+                .map_err(|e| anyhow::anyhow!("{e}"))?
+                .body()
+                .name();
+            let algo = algo_of(&p.algo)?;
+            let pretrain_steps = args
+                .pretrain_steps
+                .or(spec.pretrain_steps)
+                .expect("validated");
+            let user = auto_sets(spec, runs, p.auto_config, "pretrain", &args.pretrain_sets)?;
+            let (dir, want, sets, rounds) = body_run(
+                &args.runs,
+                body,
+                algo,
+                &p.variant,
+                &overrides(&p.set, None),
+                seed,
+                pretrain_steps,
+                &user,
+            )?;
+            Ok(PreRun {
+                body,
+                dir,
+                want,
+                algo,
+                sets,
+                rounds,
+                label: format!("pretrain {body}-{} seed {seed}", p.variant),
+            })
+        })
+        .transpose()?;
+    let pdir = pre.as_ref().map(|p| p.dir.display().to_string());
+    let mut sets = vec![format!("seed={seed}"), format!("total_steps={steps}")];
+    sets.extend(overrides(&spec.set, pdir.as_deref()));
+    sets.extend(overrides(&v.set, pdir.as_deref()));
+    // --sac-set reaches the off-policy runs (and a peer's schedule, the SAC preset's), --ppo-set the PPO ones.
+    match v.algo.as_str() {
+        "sac" | "ddpg" | "sb3-sac" => sets.extend(args.sac_sets.iter().cloned()),
+        "ppo" => sets.extend(args.ppo_sets.iter().cloned()),
+        _ => {}
+    }
+    sets.extend(args.sets.iter().cloned());
+    let sets = auto_sets(spec, runs, v.auto_config, "train-sac", &sets)?;
+    if v.command == "peer" {
+        let mut all = vec![format!("env.task={task:?}")];
+        all.extend(sets.iter().cloned());
+        let preset = bsp_agents::presets::preset("sac", task)
+            .with_context(|| format!("task {task} has no sac preset (the peer's schedule)"))?;
+        let want = AnyConfig::parse("sac", preset, &all)?;
+        let e = want.eval();
+        let run = peer::peer_run(task, seed, steps, (e.every, e.episodes), &dir)?;
+        return Ok(Planned {
+            pre: None,
+            dir,
+            want,
+            args: run.args.clone(),
+            peer: Some(run),
+        });
+    }
+    let (want, a) = match &v.init {
+        None => {
+            let mut head = vec!["train", "--algo", &v.algo, "--task", task];
+            let file = v.config.as_ref().map(|f| {
+                bsp_core::repo_root()
+                    .join(f.replace("{task}", task))
+                    .display()
+                    .to_string()
+            });
+            let text = match &file {
+                Some(f) => {
+                    head.extend(["--config", f]);
+                    std::fs::read_to_string(f)
+                        .with_context(|| format!("variants {variant}: cannot read config {f}"))?
+                }
+                None => bsp_agents::presets::preset(&v.algo, task)
+                    .with_context(|| format!("task {task} has no {} preset", v.algo))?
+                    .to_string(),
+            };
+            let mut all = vec![format!("env.task={task:?}")];
+            all.extend(sets.iter().cloned());
+            let want = AnyConfig::parse(&v.algo, &text, &all)?;
+            (want, bsp_args(&head, &dir, sets))
+        }
+        Some(init) => {
+            let init = match &pdir {
+                Some(p) => init.replace(PRETRAIN_DIR, p),
+                None => init.clone(),
+            };
+            let want = match v.algo.as_str() {
+                "ppo" => AnyConfig::Ppo(bsp_pipeline::finetune::config(task, &init, None, &sets)?),
+                "sac" => AnyConfig::Sac(bsp_pipeline::finetune::sac_config(
+                    task, &init, None, &sets,
+                )?),
+                _ => AnyConfig::Sac(bsp_pipeline::finetune::ddpg_config(
+                    task, &init, None, &sets,
+                )?),
+            };
+            (want, finetune_args(&v.algo, task, &init, &dir, sets))
+        }
+    };
+    Ok(Planned {
+        pre,
+        dir,
+        want,
+        args: a,
+        peer: None,
+    })
+}
+
+/// The probe's preset file of a spec with a `[probe]`: RUNS/<name>/<task>-probe.toml.
+pub(super) fn probe_path(spec: &ExperimentSpec, runs: &Path) -> Option<PathBuf> {
+    let p = spec.probe.as_ref()?;
+    Some(runs.join(&spec.name).join(format!("{}-probe.toml", p.task)))
+}
+
+/// Runs the spec's probe once (it is deterministic; an existing file is kept).
+pub(super) fn write_probe(spec: &ExperimentSpec, runs: &Path) -> Result<()> {
+    let (Some(p), Some(path)) = (&spec.probe, probe_path(spec, runs)) else {
+        return Ok(());
+    };
+    if !path.exists() {
+        std::fs::create_dir_all(path.parent().expect("a parent"))?;
+        let probe = bsp_pipeline::autoconfig::measure(p.task.parse()?, p.episodes, p.seed)?;
+        let text = bsp_pipeline::autoconfig::preset_toml(
+            &probe,
+            &format!(
+                "bsp probe --task {} --episodes {} --seed {}",
+                p.task, p.episodes, p.seed
+            ),
+        );
+        bsp_core::write_atomic(&path, text.as_bytes())
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// `sets` with the probe preset's `table` in front when `auto` (as `--auto-config` applies it).
+pub(super) fn auto_sets(
+    spec: &ExperimentSpec,
+    runs: &Path,
+    auto: bool,
+    table: &str,
+    sets: &[String],
+) -> Result<Vec<String>> {
+    Ok(if auto {
+        let probe = probe_path(spec, runs).expect("validated: auto_config has a probe");
+        bsp_pipeline::autoconfig::with_auto_config(Some(&probe), table, sets)?
+    } else {
+        sets.to_vec()
+    })
+}
+
+/// A seed's committed CSV and its cell's recorded configurations (fine-tuning, pretraining).
+pub(super) fn committed(
+    spec: &ExperimentSpec,
+    args: &ExperimentArgs,
+    task: &str,
+    variant: &str,
+    seed: u64,
+) -> (PathBuf, PathBuf, PathBuf) {
+    let old = args.results.join(&spec.name);
+    (
+        old.join(format!("{task}-{variant}-seed{seed}.csv")),
+        old.join(config_name(spec, task, variant)),
+        old.join(pretrain_config_name(spec, task, variant)),
+    )
+}
+
+/// The file name of a cell's recorded configuration: `config-<task>-<variant>.toml` (`.json`: a peer's).
+pub(super) fn config_name(spec: &ExperimentSpec, task: &str, variant: &str) -> String {
+    let peer = spec.variant(variant).is_some_and(|v| v.command == "peer");
+    format!(
+        "config-{task}-{variant}.{}",
+        if peer { "json" } else { "toml" }
+    )
+}
+
+/// The file name of a cell's recorded pretraining configuration (`report.pretrain_configs`).
+pub(super) fn pretrain_config_name(spec: &ExperimentSpec, task: &str, variant: &str) -> String {
+    match spec.report.pretrain_configs.as_deref() {
+        Some("per-variant") => format!("config-pretrain-{variant}.toml"),
+        Some(_) => format!(
+            "config-pretrain-{}.toml",
+            task.split('-').next().unwrap_or(task)
+        ),
+        None => format!("config-pretrain-{task}-{variant}.toml"),
+    }
+}
+
+/// Whether an earlier sitting committed this seed whole, with this invocation's configurations.
+pub(super) fn carried(
+    spec: &ExperimentSpec,
+    args: &ExperimentArgs,
+    task: &str,
+    variant: &str,
+    seed: u64,
+    steps: usize,
+    p: &Planned,
+) -> bool {
+    let (csv, ft, pt) = committed(spec, args, task, variant, seed);
+    complete(&csv, steps)
+        && match &p.peer {
+            Some(run) => peer::recorded_is(&ft, &run.want),
+            None => recorded_any_is(&ft, &p.want),
+        }
+        && p.pre
+            .as_ref()
+            .is_none_or(|pre| recorded_pretrain_is(&pt, &pre.want))
+        && (spec.report.logged.is_none()
+            || !logged::committed_logged(&args.results.join(&spec.name), task, variant, seed)
+                .is_empty())
+}
