@@ -105,10 +105,8 @@ fn an_experiment_spec_runs_and_its_collect_reproduces_it_byte_for_byte() {
 /// sitting without the run directories carries both.
 #[test]
 fn a_spec_trains_ppo_and_tdmpc2_variants_and_carries_them() {
-    let tmp = std::env::temp_dir().join(format!("bsp-spec-algos-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
+    let (tmp, runs, results) = common::fresh("bsp-spec-algos");
     std::fs::create_dir_all(&tmp).unwrap();
-    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
     let spec = tmp.join("algos.toml");
     std::fs::write(
         &spec,
@@ -209,10 +207,8 @@ plan = "1 each"
 /// (`task_seeds`): the runs, the summary's seeds and the README's tables follow.
 #[test]
 fn a_spec_fine_tunes_with_ppo_and_plans_seeds_per_task() {
-    let tmp = std::env::temp_dir().join(format!("bsp-spec-ppo-ft-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
+    let (tmp, runs, results) = common::fresh("bsp-spec-ppo-ft");
     std::fs::create_dir_all(&tmp).unwrap();
-    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
     let spec = tmp.join("ppo-ft.toml");
     std::fs::write(
         &spec,
@@ -320,10 +316,8 @@ plan = "2 on walker-stand, 1 on walker-walk"
 #[test]
 fn a_peer_variant_runs_through_the_venv_python_and_is_carried() {
     use std::os::unix::fs::PermissionsExt;
-    let tmp = std::env::temp_dir().join(format!("bsp-spec-peer-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
+    let (tmp, runs, results) = common::fresh("bsp-spec-peer");
     std::fs::create_dir_all(&tmp).unwrap();
-    let (runs, results) = (tmp.join("runs"), tmp.join("results"));
     let python = tmp.join("python");
     std::fs::write(
         &python,
