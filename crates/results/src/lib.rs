@@ -403,6 +403,18 @@ where
                 .legend(move |(x, y)| Circle::new((x + 10, y), 5, color.filled()));
             continue;
         }
+        if let [p] = c.points.as_slice() {
+            // A curve of one evaluation has no line to draw: its point, with its interval as a bar.
+            chart.draw_series(std::iter::once(PathElement::new(
+                vec![(p.0, p.2), (p.0, p.3)],
+                color.stroke_width(2),
+            )))?;
+            chart.draw_series(std::iter::once(Cross::new(
+                (p.0, p.1),
+                6,
+                color.stroke_width(2),
+            )))?;
+        }
         if c.points.len() > 1 {
             let mut band: Vec<(f64, f64)> = c.points.iter().map(|p| (p.0, p.3)).collect();
             band.extend(c.points.iter().rev().map(|p| (p.0, p.2)));
@@ -537,5 +549,31 @@ mod tests {
             "{lo} {hi}"
         );
         assert_eq!(bootstrap_ci(&[4.0; 5], 0), [4.0, 4.0]);
+    }
+
+    /// A curve of one evaluation (a seed stopped after its first) is drawn, as a cross with its interval: a line
+    /// of one point draws nothing.
+    #[test]
+    fn a_curve_of_one_point_is_drawn() {
+        let dir = std::env::temp_dir().join(format!("bsp-one-point-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let svg = |points: Vec<(f64, f64, f64, f64)>| {
+            let curve = Curve {
+                label: "sac-pretrained".into(),
+                points,
+                seeds: Vec::new(),
+                markers: false,
+            };
+            plot(&dir.join("p"), "t", "y", &[curve]).unwrap();
+            std::fs::read_to_string(dir.join("p.svg")).unwrap()
+        };
+        // The cross: two strokes of sac-pretrained's colour (#D62728); the one-point line is an invisible polyline.
+        let cross = |s: &str| s.matches("<line opacity=\"1\" stroke=\"#D62728\"").count();
+        assert_eq!(cross(&svg(vec![(0.0, 108.2, 100.0, 120.0)])), 2);
+        assert_eq!(
+            cross(&svg(vec![(0.0, 1.0, 1.0, 1.0), (10.0, 2.0, 2.0, 2.0)])),
+            0
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
