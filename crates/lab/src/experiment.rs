@@ -13,11 +13,11 @@ use std::path::{Path, PathBuf};
 pub enum Experiment {
     /// PPO with the MLP actor on walker-stand (variant `ppo-mlp`), 10 seeds x 1M steps.
     PpoWalkerStand,
-    /// Stage 1 explorers (spec 5.1): PPO vs DDPG on walker and humanoid, and the random control on walker;
-    /// 3 seeds x 240k steps.
+    /// Stage 1 explorers (spec 5.1): PPO vs DDPG on walker and humanoid, and the random controls; 3 seeds x 160k
+    /// reward-free steps.
     PretrainExplorers,
-    /// Stage 2 (spec 5.4): pretrained vs random-init DPT actor on walker-stand/walk/run, with the PPO-MLP baseline;
-    /// 5 seeds x 100k fine-tuning steps, one pretraining run per seed.
+    /// Stage 2 (spec 5.4, issue 17's arms): PPO and SAC with the pretrained vs random-init DPT actor and from
+    /// scratch, SB3's SAC and the normaliser ablations on walker-stand/walk/run; 5 / 3 seeds x 100k steps.
     FinetuneWalker,
     /// TD-MPC2 from scratch on walker-stand and walker-walk (authors' settings, 1M model), 3 seeds x 100k steps,
     /// against the authors' published results.
@@ -31,8 +31,9 @@ pub enum Experiment {
     /// Spec 7.3 on a third body: cheetah pretraining + SAC fine-tuning on cheetah-run with walker's presets vs the
     /// probe's auto-config; 3 seeds.
     CheetahAutoconfig,
-    /// Issue 39: stage 2 reusing stage 1's body model and data (critic features, relabelled stage-1 transitions)
-    /// against SAC from scratch with the observation normaliser, on walker-run, cheetah-run and walker-walk.
+    /// Issue 39: stage 2 reusing stage 1's backbone, body model and data (critic features, imagined transitions,
+    /// relabelled stage-1 transitions, an offline phase on them) against SAC from scratch with the observation
+    /// normaliser, on walker-run, cheetah-run and walker-walk.
     BodyReuse,
     /// Issue 39: linear probes of the DPT's outputs (pretrained vs random-init, 3 backbone seeds) to the next
     /// state, every walker task's reward and a trained SAC policy's return.
