@@ -4,8 +4,8 @@ use super::logged::{LoggedTable, committed_logged, read_logged};
 use super::{ExperimentSpec, carried, committed, fill, plan, pretrain_config_name, pretraining};
 use crate::experiment::{
     Evals, ExperimentArgs, command_tail, commit_results, portable_any, portable_pretrain,
-    read_evals, read_result_csv, reading_placeholder, recorded_any_is, recorded_pretrain_is,
-    seed_entries, write_result_csv,
+    read_evals, read_result_csv, reading_placeholder, recorded_any_is, seed_entries,
+    write_result_csv,
 };
 use crate::jobs::check_recorded;
 use anyhow::Result;
@@ -632,11 +632,7 @@ fn so_far(
         return Ok((!ev.is_empty()).then_some(ev));
     }
     let (csv, ft, pt) = committed(spec, args, task, variant, seed);
-    let same = recorded_any_is(&ft, &p.want)
-        && p.pre
-            .as_ref()
-            .is_none_or(|pre| recorded_pretrain_is(&pt, &pre.want));
-    if !same || !csv.exists() {
+    if !super::plan::recorded_are(&ft, &pt, p) || !csv.exists() {
         return Ok(None);
     }
     let ev = read_result_csv(&csv)?;

@@ -261,14 +261,20 @@ pub(super) fn carried(
 ) -> bool {
     let (csv, ft, pt) = committed(spec, args, task, variant, seed);
     complete(&csv, steps)
-        && match &p.peer {
-            Some(run) => peer::recorded_is(&ft, &run.want),
-            None => recorded_any_is(&ft, &p.want),
-        }
-        && p.pre
-            .as_ref()
-            .is_none_or(|pre| recorded_pretrain_is(&pt, &pre.want))
+        && recorded_are(&ft, &pt, p)
         && (spec.report.logged.is_none()
             || !logged::committed_logged(&args.results.join(&spec.name), task, variant, seed)
                 .is_empty())
+}
+
+/// Whether a seed's committed configurations (`ft`: the run's, `pt`: its pretraining's) are `p`'s.
+pub(super) fn recorded_are(ft: &Path, pt: &Path, p: &Planned) -> bool {
+    let run = match &p.peer {
+        Some(run) => peer::recorded_is(ft, &run.want),
+        None => recorded_any_is(ft, &p.want),
+    };
+    run && p
+        .pre
+        .as_ref()
+        .is_none_or(|pre| recorded_pretrain_is(pt, &pre.want))
 }
