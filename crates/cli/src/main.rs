@@ -47,7 +47,7 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// Run a committed experiment (seeds in parallel, resumable) and write results/NAME/.
     Experiment(experiment::ExperimentArgs),
-    /// Seeds x variants x tasks from a spec: runs here with a concurrency limit, or a Slurm job array (--slurm).
+    /// An experiment spec file run here, or as Slurm job arrays (--slurm) of its pretraining runs and its runs.
     Sweep(sweep::SweepArgs),
     /// An HTML + Markdown report of a results directory, with the published anchors on the same axes.
     Report(report::ReportArgs),

@@ -1,97 +1,139 @@
-//! `bsp sweep` run as a user runs it: locally, resumed, collected, and its Slurm job array.
+//! `bsp sweep` run as a user runs it: an experiment spec locally, by index as array tasks do, resumed, collected,
+//! and its Slurm job arrays.
 #[allow(dead_code)]
 mod common;
-use common::{bsp, bsp_ok};
+use common::{SMALL_SAC, bsp, bsp_ok, fresh, tiny_pretrain};
 
-/// `bsp sweep`: a spec expands into runs (listed with their array indices), runs here two at a time, a second
-/// invocation keeps what finished, one index alone is what an array task runs, `--collect` writes the results
-/// contract, and `--slurm --dry-run` prints the job array without submitting.
+/// `key=value` overrides as a spec's typed table (`{ "key" = value, ... }`).
+fn table(sets: &[&str]) -> String {
+    let kv: Vec<String> = sets
+        .iter()
+        .map(|s| {
+            let (k, v) = s.split_once('=').unwrap();
+            format!("{k:?} = {v}")
+        })
+        .collect();
+    format!("{{ {} }}", kv.join(", "))
+}
+
+/// `bsp sweep` on an experiment spec with a pretraining dependency: `--list` gives the pretraining runs and the runs
+/// their indices; a run whose pretraining is not finished is refused naming `--pretrain-index`; one pretraining
+/// index, then one run index alone (what the arrays' tasks do); the whole sweep here keeps what finished and
+/// writes the results; `--collect` writes them again from the runs; `--slurm --dry-run` prints both arrays
+/// without submitting; an index past the end and a spec in the old sweep format are named.
 #[test]
-fn a_sweep_runs_locally_resumes_and_collects_and_writes_its_job_array() {
-    let tmp = std::env::temp_dir().join(format!("bsp-sweep-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
+fn a_sweep_runs_by_index_and_locally_and_collects_and_writes_its_job_arrays() {
+    let (tmp, runs, results) = fresh("bsp-sweep");
     std::fs::create_dir_all(&tmp).unwrap();
     let spec = tmp.join("sweep.toml");
+    let mut sac = SMALL_SAC.to_vec();
+    sac.retain(|s| !s.starts_with("eval.every"));
+    sac.push("eval.every=200");
+    let mut ddpg = sac.clone();
+    ddpg.extend([
+        "actor.history=4",
+        "actor.dpt.d_model=16",
+        "actor.dpt.heads=2",
+    ]);
     std::fs::write(
         &spec,
         format!(
-            "name = \"smoke\"\ntasks = [\"walker-stand\"]\nseeds = 2\nsteps = 400\nruns = \"{}\"\n\
-             [variants.sac-mlp]\ncommand = \"train\"\nalgo = \"sac\"\nsets = [\"sac.batch_size=32\", \
-             \"actor.mlp.hidden=[32, 32]\", \"critic.hidden=[32, 32]\", \"eval.episodes=1\", \"eval.every=200\"]\n\
-             [variants.ddpg-random]\ncommand = \"finetune\"\nalgo = \"ddpg\"\ninit = \"random\"\nsets = \
-             [\"sac.batch_size=32\", \"actor.history=4\", \"eval.episodes=1\", \"eval.every=200\"]\n\
+            "name = \"smoke\"\ntasks = [\"walker-stand\"]\nsteps = 400\nseeds = 2\npretrain_steps = 400\n\
+             eval_at = [400]\n[pretrain.curiosity]\nalgo = \"ppo\"\nvariant = \"ppo\"\nset = {}\n\
+             [[variants]]\nname = \"sac-mlp\"\ncommand = \"train\"\nalgo = \"sac\"\nset = {}\n\
+             [[variants]]\nname = \"ddpg-pretrained\"\ncommand = \"finetune\"\nalgo = \"ddpg\"\n\
+             pretrain = \"curiosity\"\ninit = \"{{pretrain}}\"\nset = {}\n\
+             [report]\nplot_title = \"smoke\"\nintro = \"A smoke sweep.\"\nplan = \"2 seeds\"\n\
              [slurm]\ntime = \"00:10:00\"\nmax_parallel = 2\n",
-            tmp.join("runs").display()
+            table(&tiny_pretrain()),
+            table(&sac),
+            table(&ddpg),
         ),
     )
     .unwrap();
-    let s = spec.to_str().unwrap();
-    let list = bsp(&["sweep", s, "--list"]);
-    let listed = String::from_utf8_lossy(&list.stdout).to_string();
-    assert_eq!(listed.lines().count(), 4, "{listed}");
+    let (s, r) = (spec.to_str().unwrap(), runs.to_str().unwrap());
+    let res = results.to_str().unwrap();
+    let sweep = |extra: &[&str]| {
+        let mut a = vec!["sweep", s, "--runs", r, "--results", res];
+        a.extend(extra);
+        bsp(&a)
+    };
+    let text = |o: &std::process::Output| {
+        format!(
+            "{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        )
+    };
+    let list = text(&sweep(&["--list"]));
+    let lines: Vec<&str> = list.lines().collect();
+    assert_eq!(lines.len(), 6, "{list}");
     assert!(
-        listed.starts_with("0\twalker-stand ddpg-random seed 0"),
-        "{listed}"
+        lines[0].starts_with("pretrain 0\tpretrain walker-ppo seed 0\t")
+            && lines[2].starts_with("0\twalker-stand sac-mlp seed 0\t")
+            && lines[3].starts_with("1\twalker-stand ddpg-pretrained seed 0\t"),
+        "{list}"
     );
-    // Index 3 alone (what array task 3 runs), then the whole sweep: the finished run is kept.
-    bsp_ok(&["sweep", s, "--index", "3"]);
+    let early = sweep(&["--index", "1"]);
     assert!(
-        tmp.join("runs/smoke/walker-stand-sac-mlp-seed1/final_eval.json")
+        !early.status.success() && text(&early).contains("--pretrain-index"),
+        "{}",
+        text(&early)
+    );
+    for i in [["--pretrain-index", "0"], ["--index", "1"]] {
+        let o = sweep(&i);
+        assert!(o.status.success(), "{i:?}: {}", text(&o));
+    }
+    assert!(
+        runs.join("smoke/walker-stand-ddpg-pretrained-seed0/final_eval.json")
             .exists()
     );
-    let all = bsp(&["sweep", s, "--jobs", "2"]);
-    let out = String::from_utf8_lossy(&all.stdout).to_string();
+    let all = sweep(&["--jobs", "2"]);
+    let out = text(&all);
+    assert!(all.status.success(), "{out}");
     assert!(
-        all.status.success(),
-        "{}",
-        String::from_utf8_lossy(&all.stderr)
-    );
-    assert!(
-        out.contains("walker-stand sac-mlp seed 1: done earlier, kept"),
+        out.contains("walker-stand ddpg-pretrained seed 0: done earlier, kept"),
         "{out}"
     );
-    let results = tmp.join("results");
-    let c = bsp(&[
-        "sweep",
-        s,
-        "--collect",
-        "--results",
-        results.to_str().unwrap(),
-    ]);
-    assert!(c.status.success(), "{}", String::from_utf8_lossy(&c.stderr));
+    let c = sweep(&["--collect"]);
+    assert!(c.status.success(), "{}", text(&c));
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(results.join("smoke/summary.json")).unwrap())
             .unwrap();
     let entries = summary["entries"].as_array().unwrap();
-    let mut cells: Vec<(String, u64)> = entries
-        .iter()
-        .map(|e| {
-            (
-                e["variant"].as_str().unwrap().to_string(),
-                e["step"].as_u64().unwrap(),
-            )
-        })
-        .collect();
-    cells.sort();
-    let want: Vec<(String, u64)> = ["ddpg-random", "sac-mlp"]
-        .iter()
-        .flat_map(|v| [(v.to_string(), 0), (v.to_string(), 400)])
-        .collect();
-    assert_eq!(cells, want, "2 variants x evaluations at 0 and the end");
-    assert!(entries.iter().all(|e| e["seeds"] == 2));
+    for v in ["sac-mlp", "ddpg-pretrained"] {
+        assert!(
+            entries
+                .iter()
+                .any(|e| e["variant"] == v && e["step"] == 400 && e["seeds"] == 2),
+            "{v}: {summary}"
+        );
+    }
     let readme = std::fs::read_to_string(results.join("smoke/README.md")).unwrap();
-    assert!(readme.contains("Complete."), "{readme}");
-    let dry = bsp(&["sweep", s, "--slurm", "--dry-run"]);
-    let script = String::from_utf8_lossy(&dry.stdout).to_string();
     assert!(
-        script.contains("#SBATCH --array=0-3%2")
-            && script.contains("--index \"$SLURM_ARRAY_TASK_ID\"")
+        readme.contains("A smoke sweep.") && readme.contains("Complete"),
+        "{readme}"
     );
+    let dry = text(&sweep(&["--slurm", "--dry-run"]));
+    for line in [
+        "#SBATCH --array=0-1%2",
+        "#SBATCH --array=0-3%2",
+        &format!("--runs {r} --pretrain-index \"$SLURM_ARRAY_TASK_ID\""),
+        &format!("--runs {r} --index \"$SLURM_ARRAY_TASK_ID\""),
+    ] {
+        assert!(dry.contains(line), "{line} missing from\n{dry}");
+    }
     assert!(
-        !tmp.join("runs/smoke/sweep.sbatch").exists(),
+        !runs.join("smoke/sweep.sbatch").exists(),
         "a dry run writes nothing"
     );
-    let bad = bsp(&["sweep", s, "--index", "9"]);
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("the sweep has 4 runs"));
+    assert!(text(&sweep(&["--index", "9"])).contains("the sweep has 4 runs"));
+    std::fs::write(
+        &spec,
+        "name = \"old\"\ntasks = [\"walker-stand\"]\nseeds = 2\nsteps = 400\n[variants.sac]\ncommand = \"train\"\n",
+    )
+    .unwrap();
+    let old = text(&sweep(&["--list"]));
+    assert!(old.contains("not an experiment spec"), "{old}");
     std::fs::remove_dir_all(&tmp).unwrap();
 }

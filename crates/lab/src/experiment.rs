@@ -63,7 +63,7 @@ impl Experiment {
     }
 }
 
-#[derive(Args)]
+#[derive(Args, Default)]
 pub struct ExperimentArgs {
     #[arg(value_enum, required_unless_present = "spec")]
     pub name: Option<Experiment>,

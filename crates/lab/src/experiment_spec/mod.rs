@@ -1,6 +1,6 @@
-//! Experiments as data (issue 41): an experiment is a spec file, `bsp sweep`'s TOML grown with pretraining
-//! dependencies, a variant list of typed overrides, evaluation steps, comparisons and the README's text, run by
-//! [`run`], which plans the jobs, carries committed seeds, collects, aggregates and writes the results contract.
+//! Experiments as data (issue 41): an experiment is a spec file (issue 20's sweep TOML grown with pretraining
+//! dependencies, a variant list of typed overrides, evaluation steps, comparisons and the README's text) run by
+//! [`run`] (`bsp sweep` runs the same files as Slurm job arrays), which plans the jobs, carries committed seeds, collects, aggregates and writes the results contract.
 //! The committed ones live in `configs/experiments/` and are built into the binary (`bsp experiment NAME`); any
 //! other file runs with `bsp experiment --spec FILE`.
 //!
@@ -50,6 +50,9 @@
 //! thresholds = { "walker-stand" = [500.0, 900.0] }   # optional: the {thresholds} table's returns
 //! backbones = true           # optional: backbones.csv, each pretrained seed's backbone digest
 //! plots = [{ name = "normaliser", variants = ["a", "b"], tasks = ["walker-stand"] }]   # optional
+//!
+//! [slurm]                    # optional: `bsp sweep --slurm`'s job arrays (see `bsp_lab::sweep`)
+//! time = "04:00:00"
 //! ```
 //!
 //! Besides the tables at `eval_at` a template may name each cell's (task x variant) `{final}` IQM with its
@@ -69,10 +72,11 @@ use plan::{carried, committed, config_name, pretrain_config_name, probe_path, wr
 
 use crate::experiment::{ExperimentArgs, any_job, run_phases};
 use crate::experiment_pretrain::pretrain_job;
+use crate::jobs::Job;
 use anyhow::{Context, Result, bail};
 use bsp_pipeline::pretrain::Algo;
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// The committed experiments that are spec files: (name, the file's text).
 const BUILTIN: [(&str, &str); 9] = [
@@ -138,6 +142,9 @@ pub struct ExperimentSpec {
     pub probe: Option<ProbeSpec>,
     pub variants: Vec<Variant>,
     pub report: Report,
+    /// `bsp sweep --slurm`: the job arrays' resources.
+    #[serde(default)]
+    pub slurm: Option<crate::sweep::Slurm>,
     /// The spec file this was read from when its text is not a built-in experiment's (the results' command is then
     /// `bsp experiment --spec FILE`, not `bsp experiment NAME`).
     #[serde(skip)]
@@ -611,6 +618,12 @@ impl ExperimentSpec {
                 );
             }
         }
+        if let Some(s) = &self.slurm {
+            anyhow::ensure!(
+                s.cpus_per_task > 0 && s.max_parallel != Some(0),
+                "slurm.cpus_per_task and slurm.max_parallel must be at least 1"
+            );
+        }
         for [x, y] in &self.report.compare {
             for z in [x, y] {
                 anyhow::ensure!(
@@ -669,8 +682,8 @@ pub(crate) fn selected<'a>(
         .collect())
 }
 
-/// `bsp experiment` on a spec: the runs not finished and not carried (pretraining first), then the results.
-pub fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
+/// The arguments a spec takes, checked against it.
+fn check_args(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
     let name = spec.name.as_str();
     anyhow::ensure!(
         args.cells.is_empty(),
@@ -694,60 +707,136 @@ pub fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
         args.seeds != Some(0) && args.jobs >= 1 && args.sitting_seeds != Some(0),
         "need --seeds >= 1, --sitting-seeds >= 1 and --jobs >= 1"
     );
+    Ok(())
+}
+
+/// One seed of one cell as this invocation schedules it.
+pub(crate) struct Scheduled<'a> {
+    pub task: &'a str,
+    pub variant: &'a str,
+    pub seed: u64,
+    pub label: String,
+    pub plan: Planned,
+}
+
+/// The spec's runs directory for this invocation (absolute, made, the probe's preset written) and its steps.
+pub(crate) fn prepare(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<(PathBuf, usize)> {
+    check_args(args, spec)?;
+    std::fs::create_dir_all(args.runs.join(&spec.name))?;
+    let runs = std::path::absolute(&args.runs)?;
+    write_probe(spec, &runs)?;
+    Ok((runs, args.steps.unwrap_or(spec.steps)))
+}
+
+/// The runs this invocation chooses (`--tasks`, `--variants`, `--sitting-seeds`), planned: seed 0 of every chosen
+/// cell first, then seed 1, ...
+pub(crate) fn schedule<'a>(
+    spec: &'a ExperimentSpec,
+    args: &'a ExperimentArgs,
+    runs: &Path,
+    steps: usize,
+) -> Result<Vec<Scheduled<'a>>> {
     let all_tasks: Vec<&str> = spec.tasks.iter().map(String::as_str).collect();
     let tasks = selected(&args.tasks, &all_tasks, "tasks")?;
     let variants = selected(&args.variants, &spec.variant_names(), "variants")?;
-    let steps = args.steps.unwrap_or(spec.steps);
-    std::fs::create_dir_all(args.runs.join(name))?;
-    let runs = std::path::absolute(&args.runs)?;
-    write_probe(spec, &runs)?;
+    let most = spec
+        .variants
+        .iter()
+        .flat_map(|v| tasks.iter().map(|t| spec.planned(args, v, t)))
+        .max()
+        .unwrap_or(0);
+    let mut out = Vec::new();
+    for seed in 0..most.min(args.sitting_seeds.unwrap_or(most)) {
+        for &task in &tasks {
+            for &variant in &variants {
+                if seed >= spec.planned(args, spec.variant(variant).expect("selected"), task) {
+                    continue;
+                }
+                out.push(Scheduled {
+                    task,
+                    variant,
+                    seed,
+                    label: format!("{task} {variant} seed {seed}"),
+                    plan: plan(spec, args, runs, task, variant, seed, steps)?,
+                });
+            }
+        }
+    }
+    Ok(out)
+}
+
+impl Scheduled<'_> {
+    /// Whether the run needs no job, said so: finished in its directory, or carried from the committed results.
+    pub(crate) fn settled(
+        &self,
+        spec: &ExperimentSpec,
+        args: &ExperimentArgs,
+        steps: usize,
+    ) -> bool {
+        let (p, label) = (&self.plan, &self.label);
+        if p.dir.join("final_eval.json").exists() {
+            println!("{label}: done earlier, kept");
+            return true;
+        }
+        if carried(spec, args, self.task, self.variant, self.seed, steps, p) {
+            println!("{label}: in the committed results, kept");
+            return true;
+        }
+        false
+    }
+
+    /// The job that makes (or resumes) the run's pretraining: None without one or when it is finished.
+    pub(crate) fn pretraining_job(&self) -> Result<Option<Job>> {
+        let Some(pre) = &self.plan.pre else {
+            return Ok(None);
+        };
+        pretrain_job(
+            &pre.dir,
+            &pre.want,
+            pre.algo.name(),
+            &pre.sets,
+            pre.label.clone(),
+            pre.rounds,
+        )
+    }
+
+    /// The job that makes (or resumes) the run itself: None when it is finished.
+    pub(crate) fn job(&self, steps: usize) -> Result<Option<Job>> {
+        let (p, label) = (&self.plan, self.label.clone());
+        match &p.peer {
+            Some(run) => peer::peer_job(run, &p.dir, label, steps),
+            None => any_job(&p.dir, &p.want, label, p.args.clone(), steps),
+        }
+    }
+
+    /// The label and directory of the run's pretraining, if it reads one.
+    pub(crate) fn pretraining(&self) -> Option<(&str, &Path)> {
+        self.plan
+            .pre
+            .as_ref()
+            .map(|p| (p.label.as_str(), p.dir.as_path()))
+    }
+}
+
+/// `bsp experiment` on a spec: the runs not finished and not carried (pretraining first), then the results.
+pub fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
+    let (runs, steps) = prepare(args, spec)?;
     if !args.collect_only {
         let (mut phase1, mut phase2) = (Vec::new(), Vec::new());
         let mut pretraining = std::collections::BTreeSet::new();
-        let most = spec
-            .variants
-            .iter()
-            .flat_map(|v| tasks.iter().map(|t| spec.planned(args, v, t)))
-            .max()
-            .unwrap_or(0);
-        // Seed 0 of every chosen cell first, then seed 1, ...
-        for seed in 0..most.min(args.sitting_seeds.unwrap_or(most)) {
-            for &task in &tasks {
-                for &variant in &variants {
-                    if seed >= spec.planned(args, spec.variant(variant).expect("selected"), task) {
-                        continue;
-                    }
-                    let p = plan(spec, args, &runs, task, variant, seed, steps)?;
-                    let label = format!("{task} {variant} seed {seed}");
-                    if p.dir.join("final_eval.json").exists() {
-                        println!("{label}: done earlier, kept");
-                        continue;
-                    }
-                    if carried(spec, args, task, variant, seed, steps, &p) {
-                        println!("{label}: in the committed results, kept");
-                        continue;
-                    }
-                    if let Some(pre) = &p.pre
-                        && pretraining.insert(pre.dir.clone())
-                    {
-                        phase1.extend(pretrain_job(
-                            &pre.dir,
-                            &pre.want,
-                            pre.algo.name(),
-                            &pre.sets,
-                            pre.label.clone(),
-                            pre.rounds,
-                        )?);
-                    }
-                    phase2.extend(match &p.peer {
-                        Some(run) => peer::peer_job(run, &p.dir, label, steps)?,
-                        None => any_job(&p.dir, &p.want, label, p.args.clone(), steps)?,
-                    });
-                }
+        for s in schedule(spec, args, &runs, steps)? {
+            if s.settled(spec, args, steps) {
+                continue;
             }
+            if let Some((_, dir)) = s.pretraining()
+                && pretraining.insert(dir.to_path_buf())
+            {
+                phase1.extend(s.pretraining_job()?);
+            }
+            phase2.extend(s.job(steps)?);
         }
         backbones::check(spec, args, &runs, steps)?;
-        run_phases(name, phase1, phase2, args.jobs)?;
+        run_phases(&spec.name, phase1, phase2, args.jobs)?;
     }
     // The results are the whole experiment's whatever this sitting ran (--tasks, --variants and --sitting-seeds
     // choose runs, not results): the other cells' seeds come from their run directories or the committed results.
