@@ -6,67 +6,37 @@
 use crate::jobs::{Job, run_jobs};
 use anyhow::{Context, Result};
 use bsp_results::Entry;
-use clap::{Args, ValueEnum};
+use clap::Args;
 use std::path::{Path, PathBuf};
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum Experiment {
-    /// PPO with the MLP actor on walker-stand (variant `ppo-mlp`), 10 seeds x 1M steps.
-    PpoWalkerStand,
-    /// Stage 1 explorers (spec 5.1): PPO vs DDPG on walker and humanoid, and the random controls; 3 seeds x 160k
-    /// reward-free steps.
-    PretrainExplorers,
-    /// Stage 2 (spec 5.4, issue 17's arms): PPO and SAC with the pretrained vs random-init DPT actor and from
-    /// scratch, SB3's SAC and the normaliser ablations on walker-stand/walk/run; 5 / 3 seeds x 100k steps.
-    FinetuneWalker,
-    /// TD-MPC2 from scratch on walker-stand and walker-walk (authors' settings, 1M model), 3 seeds x 100k steps,
-    /// against the authors' published results.
-    Tdmpc2Walker,
-    /// Spec 5.2's DDPG fine-tuning failure: DDPG vs more noise vs SAC (hard clamp, soft clip) on the pretrained DPT,
-    /// humanoid-stand and walker-stand, saturation over time; 3 seeds x 50k steps.
-    DdpgDivergence,
-    /// Spec 6.3/6.4a: BSP vs the full-observation DPT vs each stabilising trick off, pretrained on walker and
-    /// fine-tuned with SAC on walker-stand and walker-walk; 5 seeds x 100k steps.
-    AblationsWalker,
-    /// Spec 7.3 on a third body: cheetah pretraining + SAC fine-tuning on cheetah-run with walker's presets vs the
-    /// probe's auto-config; 3 seeds.
-    CheetahAutoconfig,
-    /// Issue 39: stage 2 reusing stage 1's backbone, body model and data (critic features, imagined transitions,
-    /// relabelled stage-1 transitions, an offline phase on them) against SAC from scratch with the observation
-    /// normaliser, on walker-run, cheetah-run and walker-walk.
-    BodyReuse,
-    /// Issue 39: linear probes of the DPT's outputs (pretrained vs random-init, 3 backbone seeds) to the next
-    /// state, every walker task's reward and a trained SAC policy's return.
-    LinearProbes,
-    /// Issue 40 (spec 7.2): stage 1 on MuJoCo Playground's walker and body-reuse's `bsp-full` against SAC from
-    /// scratch on Playground's walker-walk and walker-run; 5 seeds x 100k steps.
-    PlaygroundWalker,
-    /// Issue 39's stretch: body-reuse's `bsp-full` against SAC from scratch on humanoid-stand, 3 seeds x 500k steps.
-    HumanoidStretch,
-}
-
-impl Experiment {
-    /// The committed experiments that are spec files (`configs/experiments/NAME.toml`).
-    fn spec_name(self) -> Option<&'static str> {
-        match self {
-            Experiment::BodyReuse => Some("body-reuse"),
-            Experiment::AblationsWalker => Some("ablations-walker"),
-            Experiment::CheetahAutoconfig => Some("cheetah-autoconfig"),
-            Experiment::DdpgDivergence => Some("ddpg-divergence"),
-            Experiment::PlaygroundWalker => Some("playground-walker"),
-            Experiment::HumanoidStretch => Some("humanoid-stretch"),
-            Experiment::PpoWalkerStand => Some("ppo-walker-stand"),
-            Experiment::Tdmpc2Walker => Some("tdmpc2-walker"),
-            Experiment::FinetuneWalker => Some("finetune-walker"),
-            _ => None,
-        }
-    }
+/// `bsp experiment NAME`'s names with their help lines: the committed spec files
+/// ([`crate::experiment_spec::BUILTIN`]) and the two experiments written as Rust modules.
+fn names() -> clap::builder::PossibleValuesParser {
+    let modules = [
+        (
+            "pretrain-explorers",
+            "Stage 1 explorers (spec 5.1): PPO vs DDPG on walker and humanoid, and the random controls; 3 seeds x \
+             160k reward-free steps.",
+        ),
+        (
+            "linear-probes",
+            "Issue 39: linear probes of the DPT's outputs (pretrained vs random-init, 3 backbone seeds) to the next \
+             state, every walker task's reward and a trained SAC policy's return.",
+        ),
+    ];
+    let specs = crate::experiment_spec::BUILTIN.map(|(name, help, _)| (name, help));
+    clap::builder::PossibleValuesParser::new(
+        specs
+            .into_iter()
+            .chain(modules)
+            .map(|(name, help)| clap::builder::PossibleValue::new(name).help(help)),
+    )
 }
 
 #[derive(Args, Default)]
 pub struct ExperimentArgs {
-    #[arg(value_enum, required_unless_present = "spec")]
-    pub name: Option<Experiment>,
+    #[arg(value_parser = names(), required_unless_present = "spec")]
+    pub name: Option<String>,
     /// Run the experiment a spec file describes (the format: `bsp_lab::experiment_spec`, the committed ones in
     /// configs/experiments/) instead of a named one.
     #[arg(long, value_name = "FILE", conflicts_with = "name")]
@@ -554,36 +524,13 @@ pub(crate) fn last_step(run: &Path) -> usize {
 }
 
 pub fn run(args: ExperimentArgs) -> Result<()> {
-    let name = match (&args.spec, args.name) {
-        (Some(path), _) => {
-            return crate::experiment_spec::run(
-                &args,
-                &crate::experiment_spec::ExperimentSpec::read(path)?,
-            );
-        }
-        (None, Some(name)) => name,
+    use crate::experiment_spec::{ExperimentSpec, run};
+    match (&args.spec, args.name.as_deref()) {
+        (Some(path), _) => run(&args, &ExperimentSpec::read(path)?),
+        (None, Some("pretrain-explorers")) => crate::experiment_pretrain::run(&args),
+        (None, Some("linear-probes")) => crate::experiment_linear_probes::run(&args),
+        (None, Some(name)) => run(&args, &ExperimentSpec::builtin(name)?),
         (None, None) => unreachable!("clap requires a name or --spec"),
-    };
-    if let Some(spec) = name.spec_name() {
-        return crate::experiment_spec::run(
-            &args,
-            &crate::experiment_spec::ExperimentSpec::builtin(spec)?,
-        );
-    }
-    match name {
-        Experiment::PretrainExplorers => crate::experiment_pretrain::run(&args),
-        Experiment::BodyReuse
-        | Experiment::PlaygroundWalker
-        | Experiment::HumanoidStretch
-        | Experiment::AblationsWalker
-        | Experiment::CheetahAutoconfig
-        | Experiment::DdpgDivergence
-        | Experiment::PpoWalkerStand
-        | Experiment::Tdmpc2Walker
-        | Experiment::FinetuneWalker => {
-            unreachable!("spec files")
-        }
-        Experiment::LinearProbes => crate::experiment_linear_probes::run(&args),
     }
 }
 

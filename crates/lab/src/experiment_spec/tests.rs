@@ -90,7 +90,7 @@ fn a_readme_template_fills_its_blocks_once_and_names_an_unknown_one() {
 
 #[test]
 fn every_builtin_spec_parses() {
-    for (name, _) in BUILTIN {
+    for (name, _, _) in BUILTIN {
         let s = ExperimentSpec::builtin(name).unwrap();
         assert_eq!(s.name, name);
     }
