@@ -414,3 +414,93 @@ plan = "2"
     );
     std::fs::remove_dir_all(&tmp).unwrap();
 }
+
+/// pretrain-explorers as a spec whose variants pretrain (issue 41 item 1): two cells (`--cells`, in that order) x
+/// 2 seeds of tiny pretraining runs write every round's measures, `summary.json` per cell and round, a plot per
+/// metric of the body and the README's table; `--collect-only` without the run directories reproduces the
+/// directory byte for byte from the committed CSVs; an unknown cell and a pretraining spec with `tasks` are named.
+#[test]
+fn pretrain_explorers_runs_as_a_pretraining_spec_and_its_collect_reproduces_it() {
+    let (tmp, runs, results) = common::fresh("bsp-spec-explorers");
+    let go = |runs: &std::path::Path, extra: &str| {
+        let mut line = format!(
+            "experiment pretrain-explorers --seeds 2 --steps 400 --runs {} --results {} {extra}",
+            runs.display(),
+            results.display()
+        );
+        for s in tiny_pretrain() {
+            line.push_str(&format!(" --set {s}"));
+        }
+        bsp_line(&line)
+    };
+    let cells = "--cells walker-random-gaussian,walker-ppo";
+    let o = go(&runs, cells);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let dir = results.join("pretrain-explorers");
+    has_files(
+        &dir,
+        &[
+            "walker-random-gaussian-seed0.csv",
+            "walker-ppo-seed1.csv",
+            "config-walker-ppo.toml",
+            "rounds.csv",
+            "summary.json",
+            "heldout_next_state_walker.svg",
+            "explained_variance_walker.png",
+        ],
+    );
+    let readme = std::fs::read_to_string(dir.join("README.md")).unwrap();
+    let rows: Vec<&str> = readme
+        .lines()
+        .filter(|l| l.starts_with("| walker |"))
+        .collect();
+    assert!(
+        rows.len() == 2 && rows[0].starts_with("| walker | random-gaussian |"),
+        "{readme}"
+    );
+    assert!(
+        readme.contains("2 seeds each, 1 rounds = 400 environment steps"),
+        "{readme}"
+    );
+    let snapshot = |d: &std::path::Path| -> Vec<(String, Vec<u8>)> {
+        let mut v: Vec<_> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .map(|p| (p.display().to_string(), std::fs::read(&p).unwrap()))
+            .collect();
+        v.sort();
+        v
+    };
+    let before = snapshot(&dir);
+    std::fs::remove_dir_all(&runs).unwrap();
+    let again = go(&runs, &format!("{cells} --collect-only"));
+    assert!(
+        again.status.success(),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+    assert!(
+        before == snapshot(&dir),
+        "--collect-only changed the results"
+    );
+    let bad = go(&runs, "--cells walker-dqn --collect-only");
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown cell \"walker-dqn\""));
+    let spec = tmp.join("bad.toml");
+    let text = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../configs/experiments/pretrain-explorers.toml"),
+    )
+    .unwrap()
+    .replace(
+        "bodies = [\"walker\", \"humanoid\"]",
+        "tasks = [\"walker-stand\"]",
+    );
+    std::fs::write(&spec, text).unwrap();
+    let o = bsp(&["experiment", "--spec", spec.to_str().unwrap()]);
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("names `bodies`, not `tasks`"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    std::fs::remove_dir_all(&tmp).unwrap();
+}

@@ -10,20 +10,13 @@ use clap::Args;
 use std::path::{Path, PathBuf};
 
 /// `bsp experiment NAME`'s names with their help lines: the committed spec files
-/// ([`crate::experiment_spec::BUILTIN`]) and the two experiments written as Rust modules.
+/// ([`crate::experiment_spec::BUILTIN`]) and linear-probes, a Rust module.
 fn names() -> clap::builder::PossibleValuesParser {
-    let modules = [
-        (
-            "pretrain-explorers",
-            "Stage 1 explorers (spec 5.1): PPO vs DDPG on walker and humanoid, and the random controls; 3 seeds x \
-             160k reward-free steps.",
-        ),
-        (
-            "linear-probes",
-            "Issue 39: linear probes of the DPT's outputs (pretrained vs random-init, 3 backbone seeds) to the next \
+    let modules = [(
+        "linear-probes",
+        "Issue 39: linear probes of the DPT's outputs (pretrained vs random-init, 3 backbone seeds) to the next \
              state, every walker task's reward and a trained SAC policy's return.",
-        ),
-    ];
+    )];
     let specs = crate::experiment_spec::BUILTIN.map(|(name, help, _)| (name, help));
     clap::builder::PossibleValuesParser::new(
         specs
@@ -527,7 +520,6 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     use crate::experiment_spec::{ExperimentSpec, run};
     match (&args.spec, args.name.as_deref()) {
         (Some(path), _) => run(&args, &ExperimentSpec::read(path)?),
-        (None, Some("pretrain-explorers")) => crate::experiment_pretrain::run(&args),
         (None, Some("linear-probes")) => crate::experiment_linear_probes::run(&args),
         (None, Some(name)) => run(&args, &ExperimentSpec::builtin(name)?),
         (None, None) => unreachable!("clap requires a name or --spec"),

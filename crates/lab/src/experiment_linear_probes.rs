@@ -11,7 +11,7 @@ use crate::experiment::{
     ExperimentArgs, commit_results, csv_rows, portable_any, portable_pretrain, reading_placeholder,
     recorded_any_is, recorded_pretrain_is, run_phases,
 };
-use crate::experiment_pretrain::{WALKER_PPO, cell_run, pretrain_job};
+use crate::experiment_pretrain::{body_run, pretrain_job};
 use anyhow::{Context, Result};
 use bsp_pipeline::linear_probe::{Backbone, FEATURES, Score, probes, table};
 use bsp_results::{Entry, stage, write_summary};
@@ -97,9 +97,12 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let runs = std::path::absolute(&args.runs)?;
     let pre: Vec<_> = (0..seeds)
         .map(|s| {
-            cell_run(
+            body_run(
                 &args.runs,
-                WALKER_PPO,
+                "walker",
+                bsp_pipeline::pretrain::Algo::Ppo,
+                "ppo",
+                &[],
                 s,
                 pretrain_steps,
                 &args.pretrain_sets,

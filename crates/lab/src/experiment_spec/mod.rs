@@ -62,24 +62,29 @@
 //! `{pretrain}` in a string stands for the variant's pretraining run directory of the same seed.
 mod backbones;
 mod collect;
+mod explorers;
 mod logged;
 mod peer;
 mod plan;
 mod pretraining;
 
-pub(crate) use plan::{Planned, plan};
-use plan::{carried, committed, config_name, pretrain_config_name, probe_path, write_probe};
+pub(crate) use plan::{Planned, Scheduled, plan, prepare, schedule};
+use plan::{carried, committed, config_name, pretrain_config_name, probe_path};
 
-use crate::experiment::{ExperimentArgs, any_job, run_phases};
-use crate::experiment_pretrain::pretrain_job;
-use crate::jobs::Job;
+use crate::experiment::{ExperimentArgs, run_phases};
 use anyhow::{Context, Result, bail};
 use bsp_pipeline::pretrain::Algo;
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// The committed experiments that are spec files: (name, `bsp experiment --help`'s line, the file's text).
-pub(crate) const BUILTIN: [(&str, &str, &str); 9] = [
+pub(crate) const BUILTIN: [(&str, &str, &str); 10] = [
+    (
+        "pretrain-explorers",
+        "Stage 1 explorers (spec 5.1): PPO vs DDPG on walker and humanoid, and the random controls; 3 seeds x 160k \
+         reward-free steps.",
+        include_str!("../../../../configs/experiments/pretrain-explorers.toml"),
+    ),
     (
         "ppo-walker-stand",
         "PPO with the MLP actor on walker-stand (variant `ppo-mlp`), 10 seeds x 1M steps.",
@@ -141,11 +146,17 @@ pub(crate) const BUILTIN: [(&str, &str, &str); 9] = [
 #[serde(deny_unknown_fields)]
 pub struct ExperimentSpec {
     pub name: String,
+    /// The tasks (every spec but a pretraining-only one).
+    #[serde(default)]
     pub tasks: Vec<String>,
+    /// A pretraining-only spec's bodies (every variant `command = "pretrain"`).
+    #[serde(default)]
+    pub bodies: Vec<String>,
     pub steps: usize,
     pub seeds: u64,
     #[serde(default)]
     pub pretrain_steps: Option<usize>,
+    #[serde(default)]
     pub eval_at: Vec<usize>,
     #[serde(default)]
     pub compare_at: Vec<usize>,
@@ -206,6 +217,9 @@ pub struct Variant {
     /// The spec's tasks this variant runs on (default: all of them).
     #[serde(default)]
     pub tasks: Option<Vec<String>>,
+    /// A `pretrain` variant: the spec's bodies it runs on (default: all of them).
+    #[serde(default)]
+    pub bodies: Option<Vec<String>>,
     /// `train`: a configuration file in the repository (`{task}` stands for the task) instead of the algorithm's
     /// preset, passed as `--config`.
     #[serde(default)]
@@ -229,8 +243,11 @@ pub struct Variant {
 pub struct Report {
     #[serde(default)]
     pub compare: Vec<[String; 2]>,
+    #[serde(default)]
     pub plot_title: String,
+    #[serde(default)]
     pub intro: String,
+    #[serde(default)]
     pub plan: String,
     #[serde(default)]
     pub unbuilt: Option<String>,
@@ -454,7 +471,23 @@ impl ExperimentSpec {
             "name {:?}: letters, digits, '-' and '_' only (it names directories)",
             self.name
         );
+        if self.variants.iter().any(|v| v.command == "pretrain") {
+            return explorers::validate(self);
+        }
         anyhow::ensure!(!self.tasks.is_empty(), "tasks: give at least one");
+        anyhow::ensure!(
+            self.bodies.is_empty(),
+            "bodies: for a spec whose variants all pretrain (`command = \"pretrain\"`)"
+        );
+        let r = &self.report;
+        anyhow::ensure!(
+            !r.plot_title.is_empty() && !r.plan.is_empty(),
+            "report: give plot_title and plan"
+        );
+        anyhow::ensure!(
+            !r.intro.is_empty() || r.readme.is_some(),
+            "report: give intro (or a readme template)"
+        );
         for t in &self.tasks {
             t.parse::<bsp_env::TaskId>()
                 .map_err(|e| anyhow::anyhow!("tasks: {e}"))?;
@@ -543,6 +576,10 @@ impl ExperimentSpec {
                 );
             }
             anyhow::ensure!(v.seeds != Some(0), "variants {n}: seeds must be at least 1");
+            anyhow::ensure!(
+                v.bodies.is_none(),
+                "variants {n}: `bodies` is for `pretrain` variants (`tasks` chooses a variant's tasks)"
+            );
         }
         let r = &self.report;
         anyhow::ensure!(
@@ -654,6 +691,11 @@ impl ExperimentSpec {
         Ok(())
     }
 
+    /// Whether every variant pretrains (and nothing fine-tunes).
+    pub(crate) fn is_pretraining(&self) -> bool {
+        self.variants.iter().all(|v| v.command == "pretrain")
+    }
+
     fn variant(&self, name: &str) -> Option<&Variant> {
         self.variants.iter().find(|v| v.name == name)
     }
@@ -701,144 +743,11 @@ pub(crate) fn selected<'a>(
         .collect())
 }
 
-/// The arguments a spec takes, checked against it.
-fn check_args(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
-    let name = spec.name.as_str();
-    anyhow::ensure!(
-        args.cells.is_empty(),
-        "{name} takes --tasks, --variants, --seeds, --sitting-seeds, --steps, --set, --sac-set, --ppo-set, \
-         --pretrain-set, --jobs and --collect-only"
-    );
-    let has = |algos: &[&str]| {
-        spec.variants
-            .iter()
-            .any(|v| algos.contains(&v.algo.as_str()))
-    };
-    anyhow::ensure!(
-        args.sac_sets.is_empty() || has(&["sac", "ddpg", "sb3-sac"]),
-        "--sac-set: {name} has no SAC or DDPG variant (--set reaches every run)"
-    );
-    anyhow::ensure!(
-        args.ppo_sets.is_empty() || has(&["ppo"]),
-        "--ppo-set: {name} has no PPO variant (--set reaches every run)"
-    );
-    anyhow::ensure!(
-        args.seeds != Some(0) && args.jobs >= 1 && args.sitting_seeds != Some(0),
-        "need --seeds >= 1, --sitting-seeds >= 1 and --jobs >= 1"
-    );
-    Ok(())
-}
-
-/// One seed of one cell as this invocation schedules it.
-pub(crate) struct Scheduled<'a> {
-    pub task: &'a str,
-    pub variant: &'a str,
-    pub seed: u64,
-    pub label: String,
-    pub plan: Planned,
-}
-
-/// The spec's runs directory for this invocation (absolute, made, the probe's preset written) and its steps.
-pub(crate) fn prepare(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<(PathBuf, usize)> {
-    check_args(args, spec)?;
-    std::fs::create_dir_all(args.runs.join(&spec.name))?;
-    let runs = std::path::absolute(&args.runs)?;
-    write_probe(spec, &runs)?;
-    Ok((runs, args.steps.unwrap_or(spec.steps)))
-}
-
-/// The runs this invocation chooses (`--tasks`, `--variants`, `--sitting-seeds`), planned: seed 0 of every chosen
-/// cell first, then seed 1, ...
-pub(crate) fn schedule<'a>(
-    spec: &'a ExperimentSpec,
-    args: &'a ExperimentArgs,
-    runs: &Path,
-    steps: usize,
-) -> Result<Vec<Scheduled<'a>>> {
-    let all_tasks: Vec<&str> = spec.tasks.iter().map(String::as_str).collect();
-    let tasks = selected(&args.tasks, &all_tasks, "tasks")?;
-    let variants = selected(&args.variants, &spec.variant_names(), "variants")?;
-    let most = spec
-        .variants
-        .iter()
-        .flat_map(|v| tasks.iter().map(|t| spec.planned(args, v, t)))
-        .max()
-        .unwrap_or(0);
-    let mut out = Vec::new();
-    for seed in 0..most.min(args.sitting_seeds.unwrap_or(most)) {
-        for &task in &tasks {
-            for &variant in &variants {
-                if seed >= spec.planned(args, spec.variant(variant).expect("selected"), task) {
-                    continue;
-                }
-                out.push(Scheduled {
-                    task,
-                    variant,
-                    seed,
-                    label: format!("{task} {variant} seed {seed}"),
-                    plan: plan(spec, args, runs, task, variant, seed, steps)?,
-                });
-            }
-        }
-    }
-    Ok(out)
-}
-
-impl Scheduled<'_> {
-    /// Whether the run needs no job, said so: finished in its directory, or carried from the committed results.
-    pub(crate) fn settled(
-        &self,
-        spec: &ExperimentSpec,
-        args: &ExperimentArgs,
-        steps: usize,
-    ) -> bool {
-        let (p, label) = (&self.plan, &self.label);
-        if p.dir.join("final_eval.json").exists() {
-            println!("{label}: done earlier, kept");
-            return true;
-        }
-        if carried(spec, args, self.task, self.variant, self.seed, steps, p) {
-            println!("{label}: in the committed results, kept");
-            return true;
-        }
-        false
-    }
-
-    /// The job that makes (or resumes) the run's pretraining: None without one or when it is finished.
-    pub(crate) fn pretraining_job(&self) -> Result<Option<Job>> {
-        let Some(pre) = &self.plan.pre else {
-            return Ok(None);
-        };
-        pretrain_job(
-            &pre.dir,
-            &pre.want,
-            pre.algo.name(),
-            &pre.sets,
-            pre.label.clone(),
-            pre.rounds,
-        )
-    }
-
-    /// The job that makes (or resumes) the run itself: None when it is finished.
-    pub(crate) fn job(&self, steps: usize) -> Result<Option<Job>> {
-        let (p, label) = (&self.plan, self.label.clone());
-        match &p.peer {
-            Some(run) => peer::peer_job(run, &p.dir, label, steps),
-            None => any_job(&p.dir, &p.want, label, p.args.clone(), steps),
-        }
-    }
-
-    /// The label and directory of the run's pretraining, if it reads one.
-    pub(crate) fn pretraining(&self) -> Option<(&str, &Path)> {
-        self.plan
-            .pre
-            .as_ref()
-            .map(|p| (p.label.as_str(), p.dir.as_path()))
-    }
-}
-
 /// `bsp experiment` on a spec: the runs not finished and not carried (pretraining first), then the results.
 pub fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
+    if spec.is_pretraining() {
+        return explorers::run(args, spec);
+    }
     let (runs, steps) = prepare(args, spec)?;
     if !args.collect_only {
         let (mut phase1, mut phase2) = (Vec::new(), Vec::new());

@@ -1,10 +1,12 @@
 //! Planning one seed of one variant on one task: its pretraining run, its run directory, its configuration and the
 //! command that makes it; where a committed seed's files are and whether it is carried.
-use super::{ExperimentSpec, PRETRAIN_DIR, algo_of, logged, overrides, peer};
+use super::{ExperimentSpec, PRETRAIN_DIR, algo_of, logged, overrides, peer, selected};
 use crate::experiment::{
-    ExperimentArgs, bsp_args, complete, finetune_args, recorded_any_is, recorded_pretrain_is,
+    ExperimentArgs, any_job, bsp_args, complete, finetune_args, recorded_any_is,
+    recorded_pretrain_is,
 };
-use crate::experiment_pretrain::body_run;
+use crate::experiment_pretrain::{body_run, pretrain_job};
+use crate::jobs::Job;
 use anyhow::{Context, Result};
 use bsp_agents::AnyConfig;
 use bsp_pipeline::pretrain::{Algo, PretrainConfig};
@@ -277,4 +279,140 @@ pub(super) fn recorded_are(ft: &Path, pt: &Path, p: &Planned) -> bool {
         .pre
         .as_ref()
         .is_none_or(|pre| recorded_pretrain_is(pt, &pre.want))
+}
+
+/// The arguments a spec takes, checked against it.
+fn check_args(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
+    let name = spec.name.as_str();
+    anyhow::ensure!(
+        args.cells.is_empty(),
+        "{name} takes --tasks, --variants, --seeds, --sitting-seeds, --steps, --set, --sac-set, --ppo-set, \
+         --pretrain-set, --jobs and --collect-only"
+    );
+    let has = |algos: &[&str]| {
+        spec.variants
+            .iter()
+            .any(|v| algos.contains(&v.algo.as_str()))
+    };
+    anyhow::ensure!(
+        args.sac_sets.is_empty() || has(&["sac", "ddpg", "sb3-sac"]),
+        "--sac-set: {name} has no SAC or DDPG variant (--set reaches every run)"
+    );
+    anyhow::ensure!(
+        args.ppo_sets.is_empty() || has(&["ppo"]),
+        "--ppo-set: {name} has no PPO variant (--set reaches every run)"
+    );
+    anyhow::ensure!(
+        args.seeds != Some(0) && args.jobs >= 1 && args.sitting_seeds != Some(0),
+        "need --seeds >= 1, --sitting-seeds >= 1 and --jobs >= 1"
+    );
+    Ok(())
+}
+
+/// One seed of one cell as this invocation schedules it.
+pub(crate) struct Scheduled<'a> {
+    pub task: &'a str,
+    pub variant: &'a str,
+    pub seed: u64,
+    pub label: String,
+    pub plan: Planned,
+}
+
+/// The spec's runs directory for this invocation (absolute, made, the probe's preset written) and its steps.
+pub(crate) fn prepare(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<(PathBuf, usize)> {
+    check_args(args, spec)?;
+    std::fs::create_dir_all(args.runs.join(&spec.name))?;
+    let runs = std::path::absolute(&args.runs)?;
+    write_probe(spec, &runs)?;
+    Ok((runs, args.steps.unwrap_or(spec.steps)))
+}
+
+/// The runs this invocation chooses (`--tasks`, `--variants`, `--sitting-seeds`), planned: seed 0 of every chosen
+/// cell first, then seed 1, ...
+pub(crate) fn schedule<'a>(
+    spec: &'a ExperimentSpec,
+    args: &'a ExperimentArgs,
+    runs: &Path,
+    steps: usize,
+) -> Result<Vec<Scheduled<'a>>> {
+    let all_tasks: Vec<&str> = spec.tasks.iter().map(String::as_str).collect();
+    let tasks = selected(&args.tasks, &all_tasks, "tasks")?;
+    let variants = selected(&args.variants, &spec.variant_names(), "variants")?;
+    let most = spec
+        .variants
+        .iter()
+        .flat_map(|v| tasks.iter().map(|t| spec.planned(args, v, t)))
+        .max()
+        .unwrap_or(0);
+    let mut out = Vec::new();
+    for seed in 0..most.min(args.sitting_seeds.unwrap_or(most)) {
+        for &task in &tasks {
+            for &variant in &variants {
+                if seed >= spec.planned(args, spec.variant(variant).expect("selected"), task) {
+                    continue;
+                }
+                out.push(Scheduled {
+                    task,
+                    variant,
+                    seed,
+                    label: format!("{task} {variant} seed {seed}"),
+                    plan: plan(spec, args, runs, task, variant, seed, steps)?,
+                });
+            }
+        }
+    }
+    Ok(out)
+}
+
+impl Scheduled<'_> {
+    /// Whether the run needs no job, said so: finished in its directory, or carried from the committed results.
+    pub(crate) fn settled(
+        &self,
+        spec: &ExperimentSpec,
+        args: &ExperimentArgs,
+        steps: usize,
+    ) -> bool {
+        let (p, label) = (&self.plan, &self.label);
+        if p.dir.join("final_eval.json").exists() {
+            println!("{label}: done earlier, kept");
+            return true;
+        }
+        if carried(spec, args, self.task, self.variant, self.seed, steps, p) {
+            println!("{label}: in the committed results, kept");
+            return true;
+        }
+        false
+    }
+
+    /// The job that makes (or resumes) the run's pretraining: None without one or when it is finished.
+    pub(crate) fn pretraining_job(&self) -> Result<Option<Job>> {
+        let Some(pre) = &self.plan.pre else {
+            return Ok(None);
+        };
+        pretrain_job(
+            &pre.dir,
+            &pre.want,
+            pre.algo.name(),
+            &pre.sets,
+            pre.label.clone(),
+            pre.rounds,
+        )
+    }
+
+    /// The job that makes (or resumes) the run itself: None when it is finished.
+    pub(crate) fn job(&self, steps: usize) -> Result<Option<Job>> {
+        let (p, label) = (&self.plan, self.label.clone());
+        match &p.peer {
+            Some(run) => peer::peer_job(run, &p.dir, label, steps),
+            None => any_job(&p.dir, &p.want, label, p.args.clone(), steps),
+        }
+    }
+
+    /// The label and directory of the run's pretraining, if it reads one.
+    pub(crate) fn pretraining(&self) -> Option<(&str, &Path)> {
+        self.plan
+            .pre
+            .as_ref()
+            .map(|p| (p.label.as_str(), p.dir.as_path()))
+    }
 }
