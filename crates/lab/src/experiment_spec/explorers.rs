@@ -219,6 +219,23 @@ fn at_csv_precision(m: &RoundMetrics) -> RoundMetrics {
     m
 }
 
+/// The last round of seed `seed` of the cell (`body`, `variant`) a pretraining spec committed under `dir`
+/// (`<body>-<variant>-seedS.csv`), when the cell's recorded `config-<body>-<variant>.toml` is `want` (seed aside)
+/// and that round is the run's last (`want.rounds`). A cell the spec does not run has no such files.
+pub(super) fn committed_last_round(
+    dir: &Path,
+    (body, variant, seed): (&str, &str, u64),
+    want: &PretrainConfig,
+) -> Option<RoundMetrics> {
+    let config = dir.join(format!("config-{body}-{variant}.toml"));
+    if !crate::experiment::recorded_pretrain_is(&config, want) {
+        return None;
+    }
+    let rounds =
+        read_committed_rounds(&dir.join(format!("{body}-{variant}-seed{seed}.csv"))).ok()?;
+    rounds.last().filter(|m| m.round == want.rounds).cloned()
+}
+
 /// A committed per-seed CSV's rounds (the columns [`aggregate`] writes; what it does not write stays empty).
 fn read_committed_rounds(path: &Path) -> Result<Vec<RoundMetrics>> {
     crate::experiment::csv_rows(path, |l| {

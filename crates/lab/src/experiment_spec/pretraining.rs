@@ -6,7 +6,7 @@
 use super::{ExperimentSpec, carried, committed, plan};
 use crate::experiment::{ExperimentArgs, csv_rows, portable_pretrain, recorded_pretrain_is};
 use anyhow::Result;
-use bsp_pipeline::pretrain::{PretrainConfig, RoundMetrics};
+use bsp_pipeline::pretrain::RoundMetrics;
 use bsp_results::Entry;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -140,63 +140,16 @@ const YARDSTICKS: [(&str, &str); 6] = [
     ("action_saturation", "explorer saturation"),
 ];
 
-/// The [`YARDSTICKS`] of a round (`f` looks a value up by its metrics.jsonl name).
-fn yardstick_values<E>(f: impl Fn(&str) -> Result<f64, E>) -> Result<Vec<f64>, E> {
-    Ok(vec![
-        f("mlm_loss_heldout")?,
-        f("next_state_error_heldout")? / f("copy_last_error_heldout")?,
-        f("next_state_k_heldout")? / f("copy_last_k_heldout")?,
-        f("intrinsic_mean")?,
-        f("coverage_knn_entropy")?,
-        f("action_saturation")?,
-    ])
-}
-
-/// The [`YARDSTICKS`] of a run directory's last round.
+/// The [`YARDSTICKS`] of a round.
 fn run_yardsticks(m: &RoundMetrics) -> Vec<f64> {
-    let f = |k: &str| -> Result<f64, ()> {
-        Ok(match k {
-            "mlm_loss_heldout" => m.mlm_loss_heldout,
-            "next_state_error_heldout" => m.next_state_error_heldout,
-            "copy_last_error_heldout" => m.copy_last_error_heldout,
-            "next_state_k_heldout" => m.next_state_k_heldout,
-            "copy_last_k_heldout" => m.copy_last_k_heldout,
-            "intrinsic_mean" => m.intrinsic_mean,
-            "coverage_knn_entropy" => m.coverage_knn_entropy,
-            "action_saturation" => m.action_saturation,
-            _ => unreachable!("a yardstick"),
-        })
-    };
-    yardstick_values(f).expect("every yardstick is a field")
-}
-
-/// The last round of seed `seed` of pretrain-explorers' cell `body`-`variant` as committed under `dir` (its
-/// `<body>-<variant>-seedS.csv`, read by column name), as the [`YARDSTICKS`], when the cell's recorded
-/// `config-<body>-<variant>.toml` is `want` (seed aside) and the CSV's last round is the run's last (`want.rounds`).
-/// A cell pretrain-explorers does not run has no such files.
-fn explorers_values(
-    dir: &Path,
-    body: &str,
-    variant: &str,
-    seed: u64,
-    want: &PretrainConfig,
-) -> Option<Vec<f64>> {
-    if !recorded_pretrain_is(&dir.join(format!("config-{body}-{variant}.toml")), want) {
-        return None;
-    }
-    let text =
-        std::fs::read_to_string(dir.join(format!("{body}-{variant}-seed{seed}.csv"))).ok()?;
-    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    let head: Vec<&str> = lines.next()?.split(',').collect();
-    let last: Vec<&str> = lines.last()?.split(',').collect();
-    let f = |k: &str| -> Option<f64> {
-        let i = head.iter().position(|h| *h == k)?;
-        last.get(i)?.parse().ok()
-    };
-    if f("round")? as usize != want.rounds {
-        return None;
-    }
-    yardstick_values(|k| f(k).ok_or(())).ok()
+    vec![
+        m.mlm_loss_heldout,
+        m.next_state_error_heldout / m.copy_last_error_heldout,
+        m.next_state_k_heldout / m.copy_last_k_heldout,
+        m.intrinsic_mean,
+        m.coverage_knn_entropy,
+        m.action_saturation,
+    ]
 }
 
 /// Spec 6.3's pretraining table: each chosen variant's pretraining runs (one body), the [`YARDSTICKS`] of their last
@@ -248,13 +201,12 @@ fn yardsticks(c: Chosen) -> Result<String> {
                     .map(|r| r.2.clone())
             });
             let got = got.or_else(|| {
-                explorers_values(
+                super::explorers::committed_last_round(
                     &args.results.join("pretrain-explorers"),
-                    pre.body,
-                    &spec.pretrain[name].variant,
-                    seed,
+                    (pre.body, &spec.pretrain[name].variant, seed),
                     &pre.want,
                 )
+                .map(|m| run_yardsticks(&m))
             });
             let Some(vals) = got else { continue };
             if per.is_empty() {
@@ -374,6 +326,7 @@ const YARDSTICKS_CSV: &str = "pretrain.csv";
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bsp_pipeline::pretrain::PretrainConfig;
 
     /// A pretraining's yardsticks come from pretrain-explorers' committed CSV (by column name, last round) only when
     /// its recorded configuration is this one and the last round is the run's last.
@@ -398,13 +351,19 @@ mod tests {
         };
         let want = pre(&[]);
         let rounds = want.rounds;
-        let head = "body,variant,seed,round,step,mlm_loss_heldout,next_state_error_heldout,copy_last_error_heldout,\
-                    next_state_k_heldout,copy_last_k_heldout,intrinsic_mean,action_saturation,coverage_knn_entropy";
-        let row =
-            |round: usize, mlm: f64| format!("walker,ppo,1,{round},0,{mlm},2,8,5,20,3,0.25,40\n");
+        let head = "body,variant,seed,round,step,dpt_updates,mlm_loss_train,mlm_loss_heldout,\
+                    next_state_error_heldout,copy_last_error_heldout,next_state_k_heldout,copy_last_k_heldout,\
+                    intrinsic_mean,intrinsic_std,action_saturation,coverage_knn_entropy,explained_variance,\
+                    grad_norm,dead_end,time_limit,round_end,seconds";
+        let row = |round: usize, mlm: f64| {
+            format!("walker,ppo,1,{round},0,0,1,{mlm},2,8,5,20,3,1,0.25,40,NaN,NaN,0,8,0,1.0\n")
+        };
         let csv = dir.join("walker-ppo-seed1.csv");
         std::fs::write(&csv, format!("{head}\n{}{}", row(1, 9.0), row(rounds, 0.5))).unwrap();
-        let got = |seed, want: &PretrainConfig| explorers_values(&dir, "walker", "ppo", seed, want);
+        let got = |seed, want: &PretrainConfig| {
+            super::super::explorers::committed_last_round(&dir, ("walker", "ppo", seed), want)
+                .map(|m| run_yardsticks(&m))
+        };
         // No recorded configuration: nothing carried.
         assert_eq!(got(1, &want), None);
         std::fs::write(
@@ -421,9 +380,13 @@ mod tests {
         std::fs::write(&csv, format!("{head}\n{}", row(rounds, 0.5))).unwrap();
         assert_eq!(got(1, &pre(&["dpt.simnorm=false".into()])), None);
         // And a cell pretrain-explorers does not run finds no files.
-        assert_eq!(
-            explorers_values(&dir, "walker", "ppo-simnorm-off", 1, &want),
-            None
+        assert!(
+            super::super::explorers::committed_last_round(
+                &dir,
+                ("walker", "ppo-simnorm-off", 1),
+                &want
+            )
+            .is_none()
         );
         std::fs::remove_dir_all(&dir).unwrap();
     }
