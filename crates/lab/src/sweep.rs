@@ -126,6 +126,13 @@ pub fn run(args: SweepArgs) -> Result<()> {
     if !(args.list || args.slurm || args.index.is_some() || args.pretrain_index.is_some()) {
         return crate::experiment_spec::run(&ea, &spec);
     }
+    anyhow::ensure!(
+        !spec.is_pretraining(),
+        "{}: a spec whose variants only pretrain has no job arrays here; `bsp sweep {}` (or `bsp experiment --spec`) \
+         runs it",
+        spec.name,
+        args.spec.display()
+    );
     let (runs, steps) = prepare(&ea, &spec)?;
     let (all, pre) = indexed(&spec, &ea, &runs, steps)?;
     if args.list {
