@@ -191,34 +191,6 @@ pub(super) fn run(args: &ExperimentArgs, spec: &ExperimentSpec) -> Result<()> {
     aggregate(args, spec, &cells, &runs, seeds, steps, rounds)
 }
 
-/// A run's rounds as a committed per-seed CSV holds them (each metric at the CSV's precision, read back), so that a
-/// seed gives the same results whether it is read from its run directory or carried from its committed CSV.
-fn at_csv_precision(m: &RoundMetrics) -> RoundMetrics {
-    let p = crate::experiment::at_precision;
-    let mut m = m.clone();
-    for x in [
-        &mut m.mlm_loss_train,
-        &mut m.mlm_loss_heldout,
-        &mut m.next_state_error_heldout,
-        &mut m.copy_last_error_heldout,
-        &mut m.next_state_k_heldout,
-        &mut m.copy_last_k_heldout,
-        &mut m.intrinsic_mean,
-        &mut m.intrinsic_std,
-        &mut m.action_saturation,
-    ] {
-        *x = p(*x, 5);
-    }
-    m.coverage_knn_entropy = p(m.coverage_knn_entropy, 4);
-    for k in ["explained_variance", "grad_norm"] {
-        if let Some(v) = m.agent[k].as_f64() {
-            m.agent[k] = serde_json::json!(p(v, 4));
-        }
-    }
-    m.seconds.total = p(m.seconds.total, 1);
-    m
-}
-
 /// The last round of seed `seed` of the cell (`body`, `variant`) a pretraining spec committed under `dir`
 /// (`<body>-<variant>-seedS.csv`), when the cell's recorded `config-<body>-<variant>.toml` is `want` (seed aside)
 /// and that round is the run's last (`want.rounds`). A cell the spec does not run has no such files.
@@ -236,56 +208,93 @@ pub(super) fn committed_last_round(
     rounds.last().filter(|m| m.round == want.rounds).cloned()
 }
 
-/// A committed per-seed CSV's rounds (the columns [`aggregate`] writes; what it does not write stays empty).
-fn read_committed_rounds(path: &Path) -> Result<Vec<RoundMetrics>> {
-    crate::experiment::csv_rows(path, |l| {
-        let f: Vec<&str> = l.split(',').collect();
-        anyhow::ensure!(f.len() == 22, "{}: malformed line {l:?}", path.display());
-        let x = |i: usize| -> Result<f64> { Ok(f[i].parse::<f64>()?) };
-        let n = |i: usize| -> Result<usize> { Ok(f[i].parse::<usize>()?) };
-        let agent = |i: usize| -> Result<serde_json::Value> {
-            let v = x(i)?;
-            Ok(if v.is_nan() {
-                serde_json::Value::Null
-            } else {
-                serde_json::json!(v)
-            })
-        };
-        Ok(RoundMetrics {
-            round: n(3)?,
-            step: n(4)?,
-            dpt_updates: n(5)?,
-            mlm_loss_train: x(6)?,
-            dpt_loss_train: f64::NAN,
-            mlm_loss_heldout: x(7)?,
-            next_state_error_heldout: x(8)?,
-            copy_last_error_heldout: x(9)?,
-            next_state_k_heldout: x(10)?,
-            copy_last_k_heldout: x(11)?,
-            intrinsic_mean: x(12)?,
-            intrinsic_std: x(13)?,
-            intrinsic_max: f64::NAN,
-            task_mix: Default::default(),
-            truncations: [
-                ("dead_end", n(18)?),
-                ("time_limit", n(19)?),
-                ("round_end", n(20)?),
-            ]
-            .into_iter()
-            .map(|(k, v)| (k.to_string(), v))
-            .collect(),
-            action_saturation: x(14)?,
-            coverage_knn_entropy: x(15)?,
-            buffer_transitions: 0,
-            buffer_episodes: 0,
-            buffer_evicted: 0,
-            agent: serde_json::json!({ "explained_variance": agent(16)?, "grad_norm": agent(17)? }),
-            seconds: bsp_pipeline::pretrain::Seconds {
-                total: x(21)?,
-                ..Default::default()
-            },
+/// The per-seed CSVs' columns (and `rounds.csv`'s).
+const HEADER: &str = "body,variant,seed,round,step,dpt_updates,mlm_loss_train,mlm_loss_heldout,\
+                      next_state_error_heldout,copy_last_error_heldout,next_state_k_heldout,copy_last_k_heldout,\
+                      intrinsic_mean,intrinsic_std,action_saturation,coverage_knn_entropy,explained_variance,\
+                      grad_norm,dead_end,time_limit,round_end,seconds";
+
+/// A round as a line of the per-seed CSV ([`HEADER`]).
+fn csv_row(body: &str, variant: &str, seed: u64, m: &RoundMetrics) -> String {
+    format!(
+        "{body},{variant},{seed},{},{},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4},{},{},{},{:.1}\n",
+        m.round,
+        m.step,
+        m.dpt_updates,
+        m.mlm_loss_train,
+        m.mlm_loss_heldout,
+        m.next_state_error_heldout,
+        m.copy_last_error_heldout,
+        m.next_state_k_heldout,
+        m.copy_last_k_heldout,
+        m.intrinsic_mean,
+        m.intrinsic_std,
+        m.action_saturation,
+        m.coverage_knn_entropy,
+        metric(m, "explained_variance"),
+        metric(m, "grad_norm"),
+        m.truncations["dead_end"],
+        m.truncations["time_limit"],
+        m.truncations["round_end"],
+        m.seconds.total
+    )
+}
+
+/// A line of a per-seed CSV as a round (what the CSV does not hold stays empty). A run's rounds go through
+/// [`csv_row`] and back, so that a seed gives the same results whether it is read from its run directory or
+/// carried from its committed CSV.
+fn parse_row(path: &Path, l: &str) -> Result<RoundMetrics> {
+    let f: Vec<&str> = l.split(',').collect();
+    anyhow::ensure!(f.len() == 22, "{}: malformed line {l:?}", path.display());
+    let x = |i: usize| -> Result<f64> { Ok(f[i].parse::<f64>()?) };
+    let n = |i: usize| -> Result<usize> { Ok(f[i].parse::<usize>()?) };
+    let agent = |i: usize| -> Result<serde_json::Value> {
+        let v = x(i)?;
+        Ok(if v.is_nan() {
+            serde_json::Value::Null
+        } else {
+            serde_json::json!(v)
         })
+    };
+    Ok(RoundMetrics {
+        round: n(3)?,
+        step: n(4)?,
+        dpt_updates: n(5)?,
+        mlm_loss_train: x(6)?,
+        dpt_loss_train: f64::NAN,
+        mlm_loss_heldout: x(7)?,
+        next_state_error_heldout: x(8)?,
+        copy_last_error_heldout: x(9)?,
+        next_state_k_heldout: x(10)?,
+        copy_last_k_heldout: x(11)?,
+        intrinsic_mean: x(12)?,
+        intrinsic_std: x(13)?,
+        intrinsic_max: f64::NAN,
+        task_mix: Default::default(),
+        truncations: [
+            ("dead_end", n(18)?),
+            ("time_limit", n(19)?),
+            ("round_end", n(20)?),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect(),
+        action_saturation: x(14)?,
+        coverage_knn_entropy: x(15)?,
+        buffer_transitions: 0,
+        buffer_episodes: 0,
+        buffer_evicted: 0,
+        agent: serde_json::json!({ "explained_variance": agent(16)?, "grad_norm": agent(17)? }),
+        seconds: bsp_pipeline::pretrain::Seconds {
+            total: x(21)?,
+            ..Default::default()
+        },
     })
+}
+
+/// A committed per-seed CSV's rounds.
+fn read_committed_rounds(path: &Path) -> Result<Vec<RoundMetrics>> {
+    crate::experiment::csv_rows(path, |l| parse_row(path, l))
 }
 
 /// A seed's rounds and its configuration file: from its run directory when it finished, else the seed an earlier
@@ -299,22 +308,18 @@ fn seed_metrics(
     steps: usize,
     dir: &Path,
 ) -> Result<(Vec<RoundMetrics>, PathBuf)> {
+    let (body, variant) = (cell.body, cell.variant);
     if dir.join("buffer.json").exists() {
-        let ms = read_metrics(dir)?.iter().map(at_csv_precision).collect();
+        let ms = read_metrics(dir)?
+            .iter()
+            .map(|m| parse_row(dir, csv_row(body, variant, seed, m).trim_end()))
+            .collect::<Result<_>>()?;
         return Ok((ms, dir.join("config.toml")));
     }
-    let (body, variant) = (cell.body, cell.variant);
     let old = args.results.join(&spec.name);
     let config = old.join(format!("config-{body}-{variant}.toml"));
-    let mut want = cell_run(args, cell, seed, steps)?.1;
-    want.seed = 0;
-    let same = std::fs::read_to_string(&config)
-        .ok()
-        .and_then(|t| PretrainConfig::parse(&t, &[]).ok())
-        .is_some_and(|mut c| {
-            c.seed = 0;
-            c == want
-        });
+    let want = cell_run(args, cell, seed, steps)?.1;
+    let same = crate::experiment::recorded_pretrain_is(&config, &want);
     let csv = old.join(format!("{body}-{variant}-seed{seed}.csv"));
     anyhow::ensure!(
         same && csv.exists(),
@@ -425,11 +430,7 @@ fn aggregate(
     command.push_str(&format!(" --results {}", args.results.display()));
     let staged = stage(&args.results.join(name), name, &command, args.force)?;
     let out = staged.dir.clone();
-    let mut long = String::from(
-        "body,variant,seed,round,step,dpt_updates,mlm_loss_train,mlm_loss_heldout,next_state_error_heldout,\
-         copy_last_error_heldout,next_state_k_heldout,copy_last_k_heldout,intrinsic_mean,intrinsic_std,\
-         action_saturation,coverage_knn_entropy,explained_variance,grad_norm,dead_end,time_limit,round_end,seconds\n",
-    );
+    let mut long = format!("{HEADER}\n");
     // (body, variant) -> per seed metrics
     let mut all: Vec<(&str, &str, Vec<Vec<RoundMetrics>>)> = Vec::new();
     for cell in cells {
@@ -444,31 +445,9 @@ fn aggregate(
                 dir.display(),
                 ms.len()
             );
-            let mut csv = String::from(long.lines().next().unwrap_or_default());
-            csv.push('\n');
+            let mut csv = format!("{HEADER}\n");
             for m in &ms {
-                let row = format!(
-                    "{body},{variant},{seed},{},{},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4},{},{},{},{:.1}\n",
-                    m.round,
-                    m.step,
-                    m.dpt_updates,
-                    m.mlm_loss_train,
-                    m.mlm_loss_heldout,
-                    m.next_state_error_heldout,
-                    m.copy_last_error_heldout,
-                    m.next_state_k_heldout,
-                    m.copy_last_k_heldout,
-                    m.intrinsic_mean,
-                    m.intrinsic_std,
-                    m.action_saturation,
-                    m.coverage_knn_entropy,
-                    metric(m, "explained_variance"),
-                    metric(m, "grad_norm"),
-                    m.truncations["dead_end"],
-                    m.truncations["time_limit"],
-                    m.truncations["round_end"],
-                    m.seconds.total
-                );
+                let row = csv_row(body, variant, seed, m);
                 csv.push_str(&row);
                 long.push_str(&row);
             }
