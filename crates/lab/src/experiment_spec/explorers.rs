@@ -4,7 +4,7 @@
 //! kept if their configuration is this invocation's). The results: every round of every run (per-seed CSVs and
 //! `rounds.csv`), `summary.json` (the held-out 1-step error in units of copy-last per cell and round), a plot per
 //! stage-1 metric and body, the final round's table and the README from `report.readme`.
-use super::{ExperimentSpec, algo_of, fill, names_ok, overrides, placeholders};
+use super::{ExperimentSpec, algo_of, fill, overrides, placeholders};
 use crate::experiment::ExperimentArgs;
 use crate::experiment_pretrain::{body_run, pretrain_job, read_metrics, rounds_done};
 use crate::jobs::run_jobs;
@@ -19,23 +19,15 @@ pub const EXPLORER_BLOCKS: [&str; 11] = [
     "name", "command", "table", "seeds", "rounds", "steps", "updates", "std", "k", "knn", "states",
 ];
 
-/// Checks a spec whose variants pretrain: bodies, not tasks; explorers and overrides each body's preset takes; a
-/// README template of [`EXPLORER_BLOCKS`].
+/// Checks a spec whose variants pretrain (past the checks every spec gets): bodies, not tasks; explorers and
+/// overrides each body's preset takes; a README template of [`EXPLORER_BLOCKS`].
 pub(super) fn validate(spec: &ExperimentSpec) -> Result<()> {
     anyhow::ensure!(
         spec.tasks.is_empty() && !spec.bodies.is_empty(),
         "a spec whose variants pretrain names `bodies`, not `tasks`"
     );
-    anyhow::ensure!(
-        spec.steps > 0 && spec.seeds > 0,
-        "steps and seeds must be at least 1"
-    );
-    for (i, v) in spec.variants.iter().enumerate() {
+    for v in &spec.variants {
         let n = &v.name;
-        anyhow::ensure!(
-            names_ok(n) && spec.variants[..i].iter().all(|w| &w.name != n),
-            "variants[{i}].name {n:?}: letters, digits, '-', '_' and '.' only, once"
-        );
         anyhow::ensure!(
             v.command == "pretrain",
             "variants {n}: command {:?}; a spec's variants pretrain all or none",

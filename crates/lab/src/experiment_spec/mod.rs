@@ -471,6 +471,21 @@ impl ExperimentSpec {
             "name {:?}: letters, digits, '-' and '_' only (it names directories)",
             self.name
         );
+        // What both kinds of spec (fine-tuning, pretraining-only) need.
+        anyhow::ensure!(self.steps > 0, "steps must be at least 1");
+        anyhow::ensure!(self.seeds > 0, "seeds must be at least 1");
+        anyhow::ensure!(!self.variants.is_empty(), "variants: give at least one");
+        for (i, v) in self.variants.iter().enumerate() {
+            let n = &v.name;
+            anyhow::ensure!(
+                names_ok(n),
+                "variants[{i}].name {n:?}: letters, digits, '-', '_' and '.' only (it names directories)"
+            );
+            anyhow::ensure!(
+                self.variants[..i].iter().all(|w| &w.name != n),
+                "variants: {n} twice"
+            );
+        }
         if self.variants.iter().any(|v| v.command == "pretrain") {
             return explorers::validate(self);
         }
@@ -492,8 +507,6 @@ impl ExperimentSpec {
             t.parse::<bsp_env::TaskId>()
                 .map_err(|e| anyhow::anyhow!("tasks: {e}"))?;
         }
-        anyhow::ensure!(self.steps > 0, "steps must be at least 1");
-        anyhow::ensure!(self.seeds > 0, "seeds must be at least 1");
         for (t, &n) in &self.task_seeds {
             anyhow::ensure!(
                 self.tasks.contains(t) && n > 0,
@@ -504,7 +517,6 @@ impl ExperimentSpec {
             !self.eval_at.is_empty(),
             "eval_at: give the steps the table shows"
         );
-        anyhow::ensure!(!self.variants.is_empty(), "variants: give at least one");
         for (name, p) in &self.pretrain {
             algo_of(&p.algo).with_context(|| format!("pretrain.{name}"))?;
             anyhow::ensure!(
@@ -517,16 +529,8 @@ impl ExperimentSpec {
             self.pretrain.is_empty() || self.pretrain_steps.is_some_and(|s| s > 0),
             "pretrain_steps: the pretraining runs' reward-free steps (at least 1)"
         );
-        for (i, v) in self.variants.iter().enumerate() {
+        for v in &self.variants {
             let n = &v.name;
-            anyhow::ensure!(
-                names_ok(n),
-                "variants[{i}].name {n:?}: letters, digits, '-', '_' and '.' only (it names directories)"
-            );
-            anyhow::ensure!(
-                self.variants[..i].iter().all(|w| &w.name != n),
-                "variants: {n} twice"
-            );
             match (v.command.as_str(), v.algo.as_str()) {
                 ("train", "ppo" | "sac" | "ddpg" | "tdmpc2")
                 | ("finetune", "ppo" | "sac" | "ddpg")
