@@ -1,7 +1,7 @@
 //! Experiments as spec files (issue 41) run as a user runs them: `bsp experiment --spec FILE`.
 #[allow(dead_code)]
 mod common;
-use common::{argv, bsp, bsp_line, bsp_ok, has_files, tiny_experiment, tiny_pretrain};
+use common::{argv, bsp, bsp_line, bsp_ok, dir_files, has_files, tiny_experiment, tiny_pretrain};
 
 /// Issue 41: an experiment as a spec file (`--spec`, here the committed playground-walker's, issue 40's re-run)
 /// writes the results contract with stage 1's table, and `--collect-only` without its run directories reproduces
@@ -57,24 +57,10 @@ fn an_experiment_spec_runs_and_its_collect_reproduces_it_byte_for_byte() {
         ],
     );
     std::fs::write(dir.join("notes.json"), "{}").unwrap();
-    let snapshot = |d: &std::path::Path| -> Vec<(String, Vec<u8>)> {
-        let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(d)
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .map(|p| {
-                (
-                    p.file_name().unwrap().to_string_lossy().to_string(),
-                    std::fs::read(&p).unwrap(),
-                )
-            })
-            .collect();
-        v.sort();
-        v
-    };
-    let before = snapshot(&dir);
+    let before = dir_files(&dir);
     std::fs::remove_dir_all(&runs).unwrap();
     go(args(&runs, &["--collect-only"]));
-    let after = snapshot(&dir);
+    let after = dir_files(&dir);
     assert_eq!(
         before.iter().map(|f| &f.0).collect::<Vec<_>>(),
         after.iter().map(|f| &f.0).collect::<Vec<_>>()
@@ -462,16 +448,7 @@ fn pretrain_explorers_runs_as_a_pretraining_spec_and_its_collect_reproduces_it()
         readme.contains("2 seeds each, 1 rounds = 400 environment steps"),
         "{readme}"
     );
-    let snapshot = |d: &std::path::Path| -> Vec<(String, Vec<u8>)> {
-        let mut v: Vec<_> = std::fs::read_dir(d)
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .map(|p| (p.display().to_string(), std::fs::read(&p).unwrap()))
-            .collect();
-        v.sort();
-        v
-    };
-    let before = snapshot(&dir);
+    let before = dir_files(&dir);
     std::fs::remove_dir_all(&runs).unwrap();
     let again = go(&runs, &format!("{cells} --collect-only"));
     assert!(
@@ -480,7 +457,7 @@ fn pretrain_explorers_runs_as_a_pretraining_spec_and_its_collect_reproduces_it()
         String::from_utf8_lossy(&again.stderr)
     );
     assert!(
-        before == snapshot(&dir),
+        before == dir_files(&dir),
         "--collect-only changed the results"
     );
     let bad = go(&runs, "--cells walker-dqn --collect-only");

@@ -53,6 +53,22 @@ pub fn has_files(dir: &std::path::Path, files: &[&str]) {
     }
 }
 
+/// Every file of `dir` as (file name, bytes), sorted by name: a results directory to compare before and after.
+pub fn dir_files(dir: &std::path::Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .map(|p| {
+            (
+                p.file_name().unwrap().to_string_lossy().to_string(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
+        .collect();
+    v.sort();
+    v
+}
+
 /// The variants of a results summary's entries (one per entry).
 #[allow(dead_code)]
 pub fn summary_variants(summary: &serde_json::Value) -> Vec<&str> {
