@@ -2,7 +2,7 @@
 //! and its Slurm job arrays.
 #[allow(dead_code)]
 mod common;
-use common::{SMALL_SAC, bsp, bsp_ok, fresh, tiny_pretrain};
+use common::{SMALL_SAC, bsp, fresh, tiny_pretrain};
 
 /// `key=value` overrides as a spec's typed table (`{ "key" = value, ... }`).
 fn table(sets: &[&str]) -> String {
