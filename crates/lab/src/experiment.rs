@@ -5,19 +5,28 @@
 //! committed ones: `--results results`) under the results contract, replacing that directory whole.
 use crate::jobs::{Job, run_jobs};
 use anyhow::{Context, Result};
-use bsp_results::Entry;
+use bsp_results::seeds::{Evals, committed_precision, csv_rows};
 use clap::Args;
 use std::path::{Path, PathBuf};
 
 /// `bsp experiment NAME`'s names with their help lines: the committed spec files
-/// ([`crate::experiment_spec::BUILTIN`]) and linear-probes, a Rust module.
+/// ([`crate::experiment_spec::BUILTIN`], each file's `help`) and linear-probes, a Rust module.
 fn names() -> clap::builder::PossibleValuesParser {
+    let help = |text: &str| {
+        let table: toml::Table = toml::from_str(text).unwrap_or_default();
+        table
+            .get("help")
+            .and_then(|h| h.as_str())
+            .unwrap_or_default()
+            .to_string()
+    };
+    let specs = crate::experiment_spec::BUILTIN.map(|(name, text)| (name, help(text)));
     let modules = [(
         "linear-probes",
         "Issue 39: linear probes of the DPT's outputs (pretrained vs random-init, 3 backbone seeds) to the next \
-             state, every walker task's reward and a trained SAC policy's return.",
+         state, every walker task's reward and a trained SAC policy's return."
+            .to_string(),
     )];
-    let specs = crate::experiment_spec::BUILTIN.map(|(name, help, _)| (name, help));
     clap::builder::PossibleValuesParser::new(
         specs
             .into_iter()
@@ -93,19 +102,8 @@ pub struct ExperimentArgs {
     pub collect_only: bool,
 }
 
-/// The rows of a CSV file with a header line (blank lines skipped), each parsed by `row`.
-pub(crate) fn csv_rows<T>(path: &Path, row: impl Fn(&str) -> Result<T>) -> Result<Vec<T>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    text.lines()
-        .skip(1)
-        .filter(|l| !l.trim().is_empty())
-        .map(row)
-        .collect()
-}
-
-/// (step, mean eval return, per-episode returns) rows of a run's eval.csv.
-pub(crate) fn read_evals(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
+/// A run's eval.csv (step, mean eval return, per-episode returns) at the per-seed CSVs' precision.
+pub(crate) fn read_evals(path: &Path) -> Result<Evals> {
     csv_rows(path, |l| {
         let f: Vec<&str> = l.split(',').collect();
         let step = f[0].parse().context("eval.csv step")?;
@@ -116,68 +114,6 @@ pub(crate) fn read_evals(path: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
             .collect::<Result<Vec<_>, _>>()?;
         Ok((step, mean, eps))
     })
-}
-
-/// `x` as a committed per-seed CSV holds it ([`write_result_csv`]'s 3 decimals, read back): a seed read from its
-/// run directory and the same seed carried from its committed CSV then give the same numbers, so that two arms
-/// with equal runs compare as ties (a probability of improvement of exactly 0.5) however each was read.
-pub(crate) fn committed_precision(x: f64) -> f64 {
-    at_precision(x, 3)
-}
-
-/// `x` as a CSV written with `decimals` decimals holds it, read back (the committed files' precisions).
-pub(crate) fn at_precision(x: f64, decimals: usize) -> f64 {
-    format!("{x:.decimals$}")
-        .parse()
-        .expect("a formatted float parses")
-}
-
-/// The configuration recorded in `dir/config.toml`, read by `parse`. An unreadable or unparsable file is an error
-/// that says so, not a configuration that differs.
-pub(crate) fn recorded_config<T, E: std::fmt::Display>(
-    dir: &Path,
-    parse: impl Fn(&str) -> Result<T, E>,
-) -> Result<T> {
-    let path = dir.join("config.toml");
-    let text = std::fs::read_to_string(&path).with_context(|| {
-        format!(
-            "cannot read {}; repair it or move the run directory away",
-            path.display()
-        )
-    })?;
-    parse(&text).map_err(|e| {
-        anyhow::anyhow!(
-            "{} is not a configuration this version reads ({e}); move the run directory away",
-            path.display()
-        )
-    })
-}
-
-/// One seed's evaluations: (step, mean return, the episodes' returns).
-pub(crate) type Evals = Vec<(usize, f64, Vec<f64>)>;
-
-/// A per-seed results CSV, as the experiments write them: `step,eval_return,episode_returns` (returns
-/// space-separated).
-pub(crate) fn read_result_csv(path: &Path) -> Result<Evals> {
-    csv_rows(path, |l| {
-        let f: Vec<&str> = l.split(',').collect();
-        anyhow::ensure!(f.len() == 3, "{}: malformed line {l:?}", path.display());
-        let eps = f[2]
-            .split_whitespace()
-            .map(|x| x.parse::<f64>())
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok((f[0].parse()?, f[1].parse()?, eps))
-    })
-}
-
-/// Writes one seed's evaluations as a per-seed results CSV ([`read_result_csv`] reads it back).
-pub(crate) fn write_result_csv(path: &Path, evals: &Evals) -> Result<()> {
-    let mut csv = String::from("step,eval_return,episode_returns\n");
-    for (s, m, eps) in evals {
-        let e: Vec<String> = eps.iter().map(|x| format!("{x:.3}")).collect();
-        csv.push_str(&format!("{s},{m:.3},{}\n", e.join(" ")));
-    }
-    std::fs::write(path, csv).with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// The end of an experiment's recorded command: `--pretrain-steps`, each `--pretrain-set`, `--sac-set`,
@@ -203,20 +139,6 @@ pub(crate) fn command_tail(args: &ExperimentArgs) -> String {
     command
 }
 
-/// `100k` for 100000 steps; the number itself when it is not a whole thousand.
-pub(crate) fn steps_label(steps: usize) -> String {
-    if steps % 1000 == 0 {
-        format!("{}k", steps / 1000)
-    } else {
-        steps.to_string()
-    }
-}
-
-/// Whether a committed per-seed CSV holds a whole run (an evaluation at or after `steps`).
-pub(crate) fn complete(path: &Path, steps: usize) -> bool {
-    read_result_csv(path).is_ok_and(|r| r.iter().any(|x| x.0 >= steps))
-}
-
 /// `[finetune]` without the paths of this machine's pretraining runs (`init` and `normalizer` name run
 /// directories unless they are `random` / `fresh`).
 pub(crate) fn portable_finetune(f: &mut bsp_agents::config::FinetuneConfig) {
@@ -233,15 +155,6 @@ pub(crate) fn portable_finetune(f: &mut bsp_agents::config::FinetuneConfig) {
     f.replay_init = f.replay_init.take().map(portable);
     // The body model likewise (`finetune.model_init` says whether its weights are the run's).
     f.model = f.model.take().map(portable);
-}
-
-/// An off-policy run's configuration as a results directory records it (`config-<task>-<variant>.toml`): seed 0
-/// and no run-directory paths ([`portable_finetune`]), so that a later sitting on another machine can compare it.
-pub(crate) fn portable_sac(c: &bsp_agents::sac::SacRunConfig) -> bsp_agents::sac::SacRunConfig {
-    let mut c = c.clone();
-    c.seed = 0;
-    portable_finetune(&mut c.finetune);
-    c
 }
 
 /// A pretraining run's configuration as a results directory records it (`config-pretrain*.toml`): seed 0.
@@ -267,11 +180,17 @@ pub(crate) fn recorded_is<T: PartialEq>(
         .is_some_and(|got| got == *want)
 }
 
-/// Any run's configuration as a results directory records it: seed 0 and no run-directory paths.
+/// Any run's configuration as a results directory records it (`config-<task>-<variant>.toml`): seed 0 and no
+/// run-directory paths ([`portable_finetune`]), so that a later sitting on another machine can compare it.
 pub(crate) fn portable_any(c: &bsp_agents::AnyConfig) -> bsp_agents::AnyConfig {
     use bsp_agents::AnyConfig as A;
     match c {
-        A::Sac(c) => A::Sac(portable_sac(c)),
+        A::Sac(c) => {
+            let mut c = c.clone();
+            c.seed = 0;
+            portable_finetune(&mut c.finetune);
+            A::Sac(c)
+        }
         A::Ppo(c) => {
             let mut c = c.clone();
             c.seed = 0;
@@ -305,40 +224,6 @@ pub(crate) fn recorded_pretrain_is(
             .ok()
             .map(|c| portable_pretrain(&c))
     })
-}
-
-/// A digest (SHA-256, hex) of what a fine-tuning run loads from the pretraining run `run`: its DPT's configuration
-/// (`dpt/model.json`), every tensor of `dpt/model.safetensors` (name, dtype, shape and bytes, in name order) and
-/// the normaliser (`dpt/normalizer.json`). The safetensors header itself is not hashed: burn writes its
-/// `__metadata__` entries in hash-map order, so two identical backbones can differ in those bytes.
-pub(crate) fn backbone_digest(run: &Path) -> Result<String> {
-    use sha2::{Digest, Sha256};
-    let dir = run.join("dpt");
-    let read = |name: &str| {
-        std::fs::read(dir.join(name))
-            .with_context(|| format!("cannot read {}", dir.join(name).display()))
-    };
-    let mut h = Sha256::new();
-    let part = |h: &mut Sha256, bytes: &[u8]| {
-        h.update((bytes.len() as u64).to_le_bytes());
-        h.update(bytes);
-    };
-    part(&mut h, &read("model.json")?);
-    let st = read("model.safetensors")?;
-    let file = dir.join("model.safetensors");
-    let tensors = safetensors::SafeTensors::deserialize(&st).map_err(|e| {
-        anyhow::anyhow!("{}: not a complete safetensors file ({e})", file.display())
-    })?;
-    let mut named = tensors.tensors();
-    named.sort_by(|a, b| a.0.cmp(&b.0));
-    for (name, t) in named {
-        part(&mut h, name.as_bytes());
-        part(&mut h, format!("{:?}", t.dtype()).as_bytes());
-        part(&mut h, format!("{:?}", t.shape()).as_bytes());
-        part(&mut h, t.data());
-    }
-    part(&mut h, &read("normalizer.json")?);
-    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
 /// The backbones the committed pretrained cells were fine-tuned from: `backbones.csv` of a results directory,
@@ -378,24 +263,6 @@ pub(crate) fn write_backbones(
 
 /// The file name of [`read_backbones`].
 pub(crate) const BACKBONES: &str = "backbones.csv";
-
-/// The IQM entries of one task and variant from its seeds' evaluations, at the first seed's steps that every seed
-/// has.
-pub(crate) fn seed_entries(task: &str, variant: &str, seeds: &[Evals]) -> Vec<Entry> {
-    let Some(first) = seeds.first() else {
-        return Vec::new();
-    };
-    first
-        .iter()
-        .filter_map(|(s, _, _)| {
-            let per: Option<Vec<f64>> = seeds
-                .iter()
-                .map(|e| e.iter().find(|x| x.0 == *s).map(|x| x.1))
-                .collect();
-            per.map(|p| Entry::new(task, variant, *s, p))
-        })
-        .collect()
-}
 
 /// The README's `## Reading` placeholder for results no one has read yet; empty when `staged` carries the section
 /// written into the old README ([`bsp_results::Staged::commit`] appends it after the text).
@@ -439,22 +306,6 @@ pub(crate) fn any_job(
         args,
         total: steps as u64,
     }))
-}
-
-/// The `bsp finetune` arguments of an off-policy (`algo` = sac or ddpg) run of `task` in `dir` on the backbone
-/// `init`, with `sets` as `--set`s.
-pub(crate) fn finetune_args(
-    algo: &str,
-    task: &str,
-    init: &str,
-    dir: &Path,
-    sets: Vec<String>,
-) -> Vec<String> {
-    bsp_args(
-        &["finetune", "--algo", algo, "--task", task, "--init", init],
-        dir,
-        sets,
-    )
 }
 
 /// The arguments of a `bsp` run writing `dir`: `head` (the command and its options), `--log --out DIR`, then each
@@ -534,83 +385,5 @@ mod tests {
     fn a_runs_log_sits_beside_it_whatever_dots_its_name_has() {
         let log = log_beside(Path::new("/r/walker-stand-ddpg-noise-0.3-seed1"));
         assert_eq!(log, Path::new("/r/walker-stand-ddpg-noise-0.3-seed1.log"));
-    }
-
-    /// Issue 41 item 6: a seed read from its run's eval.csv equals the same seed carried from its committed CSV, so
-    /// two equal arms, one fresh and one carried, compare as ties (0.48 before: 855.409561 against 855.41).
-    #[test]
-    fn a_fresh_seed_reads_as_its_committed_csv_and_equal_arms_tie() {
-        let tmp = std::env::temp_dir().join(format!("bsp-precision-{}", std::process::id()));
-        std::fs::create_dir_all(&tmp).unwrap();
-        let eval = tmp.join("eval.csv");
-        std::fs::write(
-            &eval,
-            "step,mean,ep0,ep1\n0,855.409561,855.000001,855.819121\n10000,292.4805,292.4805,292.4805\n",
-        )
-        .unwrap();
-        let fresh = read_evals(&eval).unwrap();
-        let csv = tmp.join("seed.csv");
-        write_result_csv(&csv, &fresh).unwrap();
-        assert_eq!(read_result_csv(&csv).unwrap(), fresh);
-        assert_eq!(fresh[0].1, 855.41);
-        let x: Vec<f64> = [851.249, 915.635, 292.481, 689.176, fresh[0].1].to_vec();
-        let carried: Vec<f64> = [851.249, 915.635, 292.481, 689.176, 855.41].to_vec();
-        let (p, ci) = bsp_results::aggregate::probability_of_improvement(&x, &carried, 7);
-        assert_eq!(p, 0.5);
-        assert!(ci[0] <= 0.5 && ci[1] >= 0.5);
-        std::fs::remove_dir_all(&tmp).unwrap();
-    }
-
-    /// A pretraining run's `dpt/` with two tensors written in the header order `order` and metadata `meta`.
-    fn fake_run(root: &Path, order: [&str; 2], meta: &str, data: [u8; 8], norm: &str) -> PathBuf {
-        let dpt = root.join("dpt");
-        std::fs::create_dir_all(&dpt).unwrap();
-        std::fs::write(dpt.join("model.json"), "{\"d_model\":2}").unwrap();
-        std::fs::write(dpt.join("normalizer.json"), norm).unwrap();
-        let entry = |name: &str| {
-            let off = if name == "a" { "[0,4]" } else { "[4,8]" };
-            format!("\"{name}\":{{\"dtype\":\"F32\",\"shape\":[1],\"data_offsets\":{off}}}")
-        };
-        let header = format!(
-            "{{\"__metadata__\":{meta},{},{}}}",
-            entry(order[0]),
-            entry(order[1])
-        );
-        let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
-        bytes.extend(header.as_bytes());
-        bytes.extend(data);
-        std::fs::write(dpt.join("model.safetensors"), bytes).unwrap();
-        root.to_path_buf()
-    }
-
-    #[test]
-    fn a_backbone_digest_ignores_the_header_order_and_sees_every_tensor_byte_and_the_normaliser() {
-        let tmp = std::env::temp_dir().join(format!("bsp-digest-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&tmp);
-        let data = [1, 2, 3, 4, 5, 6, 7, 8];
-        let (m1, m2) = (
-            "{\"format\":\"safetensors\",\"producer\":\"burn\"}",
-            "{\"producer\":\"burn\",\"format\":\"safetensors\"}",
-        );
-        let d = |name: &str, order, meta, data, norm| {
-            backbone_digest(&fake_run(&tmp.join(name), order, meta, data, norm)).unwrap()
-        };
-        let base = d("base", ["a", "b"], m1, data, "{\"count\":3}");
-        assert_eq!(base.len(), 64);
-        // burn's metadata in another order, tensors listed in another order: the same backbone.
-        assert_eq!(d("reordered", ["b", "a"], m2, data, "{\"count\":3}"), base);
-        // One byte of the second tensor, or the normaliser: another backbone.
-        let mut other = data;
-        other[7] ^= 1;
-        assert_ne!(d("byte", ["a", "b"], m1, other, "{\"count\":3}"), base);
-        assert_ne!(d("norm", ["a", "b"], m1, data, "{\"count\":4}"), base);
-        // A truncated file is an error that names it, not a digest.
-        let bad = fake_run(&tmp.join("bad"), ["a", "b"], m1, data, "{}");
-        let f = bad.join("dpt/model.safetensors");
-        let bytes = std::fs::read(&f).unwrap();
-        std::fs::write(&f, &bytes[..bytes.len() - 3]).unwrap();
-        let err = backbone_digest(&bad).unwrap_err().to_string();
-        assert!(err.contains("model.safetensors"), "{err}");
-        std::fs::remove_dir_all(&tmp).unwrap();
     }
 }

@@ -8,14 +8,15 @@
 //! cycled). Targets: the next-state change, every walker task's reward, and on `sac` the discounted return
 //! (gamma 0.99) of walker-run.
 use crate::experiment::{
-    ExperimentArgs, commit_results, csv_rows, portable_any, portable_pretrain, reading_placeholder,
+    ExperimentArgs, commit_results, portable_any, portable_pretrain, reading_placeholder,
     recorded_any_is, recorded_pretrain_is, run_phases,
 };
 use crate::experiment_pretrain::{body_run, pretrain_job};
 use anyhow::{Context, Result};
 use bsp_pipeline::linear_probe::{Backbone, FEATURES, Score, probes, table};
+use bsp_results::seeds::csv_rows;
 use bsp_results::{Entry, stage, write_summary};
-use plotters::prelude::*;
+use plotters::style::RGBColor;
 use std::path::Path;
 
 const NAME: &str = "linear-probes";
@@ -188,7 +189,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
                         // At the CSV's precision, as a carried seed is read back: the same results either way.
                         let mut s = probes(&tab, d, GAMMA, name == &"sac", 0)?;
                         for x in &mut s {
-                            x.r2 = crate::experiment::at_precision(x.r2, 6);
+                            x.r2 = bsp_results::seeds::at_precision(x.r2, 6);
                         }
                         Some(s)
                     }
@@ -269,7 +270,17 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
             }
             panels.push((target.clone(), bars));
         }
-        draw_bars(&out.join(format!("r2_{name}")), name, &panels)?;
+        let labels = FEATURES.map(|f| f.replace("state+action+query", "s+a+q"));
+        bsp_results::bars::panels(
+            &out.join(format!("r2_{name}")),
+            &format!("linear probes on `{name}`: held-out R² (IQM over seeds, min-max)"),
+            (&FEATURES, &labels.each_ref().map(String::as_str)),
+            &[
+                ("pretrained", RGBColor(31, 119, 180)),
+                ("random-init", RGBColor(255, 127, 14)),
+            ],
+            &panels,
+        )?;
     }
     write_summary(&out, NAME, &command, &entries)?;
     let status = if missing.is_empty() {
@@ -303,86 +314,4 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
          `config-pretrain.toml`, `config-policy.toml`.\n{keep}"
     );
     commit_results(staged, readme, NAME, missing.is_empty())
-}
-
-type Bar<'a> = (&'a str, &'a str, f64, f64, f64);
-
-/// One panel per target: the features' R² (IQM, whiskers min to max), pretrained and random-init side by side.
-fn draw_bars(stem: &Path, data: &str, panels: &[(String, Vec<Bar<'_>>)]) -> Result<()> {
-    fn draw<DB: DrawingBackend>(
-        root: DrawingArea<DB, plotters::coord::Shift>,
-        data: &str,
-        panels: &[(String, Vec<Bar<'_>>)],
-    ) -> Result<(), Box<dyn std::error::Error>>
-    where
-        DB::ErrorType: 'static,
-    {
-        root.fill(&WHITE)?;
-        let root = root.titled(
-            &format!("linear probes on `{data}`: held-out R² (IQM over seeds, min-max)"),
-            ("sans-serif", 20),
-        )?;
-        let cols = 3.min(panels.len()).max(1);
-        let rows = panels.len().div_ceil(cols);
-        let areas = root.split_evenly((rows, cols));
-        for ((target, bars), area) in panels.iter().zip(areas) {
-            let lo = bars.iter().map(|b| b.3).fold(0.0f64, f64::min).max(-0.5);
-            let mut chart = ChartBuilder::on(&area)
-                .caption(target, ("sans-serif", 15))
-                .margin(8)
-                .x_label_area_size(60)
-                .y_label_area_size(40)
-                .build_cartesian_2d(0f64..FEATURES.len() as f64, lo..1.0f64)?;
-            chart
-                .configure_mesh()
-                .disable_x_mesh()
-                .x_labels(FEATURES.len() + 1)
-                .x_label_formatter(&|x| {
-                    let i = x.floor() as usize;
-                    if (x - x.floor()).abs() < 1e-9 && i < FEATURES.len() {
-                        FEATURES[i]
-                            .replace("state+action+query", "s+a+q")
-                            .to_string()
-                    } else {
-                        String::new()
-                    }
-                })
-                .draw()?;
-            for &(backbone, feature, iqm, min, max) in bars {
-                let i = FEATURES.iter().position(|f| *f == feature).unwrap_or(0) as f64;
-                let (x0, color) = if backbone == "pretrained" {
-                    (i + 0.1, RGBColor(31, 119, 180))
-                } else {
-                    (i + 0.5, RGBColor(255, 127, 14))
-                };
-                let top = iqm.max(lo);
-                chart.draw_series(std::iter::once(Rectangle::new(
-                    [(x0, lo.max(0.0f64.min(top))), (x0 + 0.38, top)],
-                    color.filled(),
-                )))?;
-                chart.draw_series(std::iter::once(PathElement::new(
-                    vec![(x0 + 0.19, min.max(lo)), (x0 + 0.19, max.max(lo))],
-                    BLACK.stroke_width(1),
-                )))?;
-            }
-        }
-        root.present()?;
-        Ok(())
-    }
-    let png = stem.with_extension("png");
-    let svg = stem.with_extension("svg");
-    let h = 300 * panels.len().div_ceil(3).max(1) as u32 + 40;
-    draw(
-        BitMapBackend::new(&png, (1200, h)).into_drawing_area(),
-        data,
-        panels,
-    )
-    .map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", png.display()))?;
-    draw(
-        SVGBackend::new(&svg, (1200, h)).into_drawing_area(),
-        data,
-        panels,
-    )
-    .map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", svg.display()))?;
-    Ok(())
 }

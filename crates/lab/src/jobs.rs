@@ -17,12 +17,25 @@ pub struct Job {
 }
 
 /// Fails unless the run in `dir` recorded the configuration `want` (its config.toml, read by `parse`), naming it.
+/// An unreadable or unparsable file is an error that says so, not a configuration that differs.
 pub fn check_recorded<T: PartialEq, E: std::fmt::Display>(
     dir: &Path,
     want: &T,
     parse: impl Fn(&str) -> Result<T, E>,
 ) -> Result<()> {
-    let got = crate::experiment::recorded_config(dir, parse)?;
+    let path = dir.join("config.toml");
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "cannot read {}; repair it or move the run directory away",
+            path.display()
+        )
+    })?;
+    let got = parse(&text).map_err(|e| {
+        anyhow::anyhow!(
+            "{} is not a configuration this version reads ({e}); move the run directory away",
+            path.display()
+        )
+    })?;
     if &got != want {
         bail!(
             "{} was run with another configuration than this experiment's (--steps, --pretrain-steps, --set, \

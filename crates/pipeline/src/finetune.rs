@@ -217,3 +217,98 @@ pub fn stage1_transitions(run: &Path) -> Result<bsp_data::Dataset, PipelineError
     }
     Ok(data)
 }
+
+/// A digest (SHA-256, hex) of what a fine-tuning run loads from the pretraining run `run` (the results' backbones.csv): its DPT's configuration
+/// (`dpt/model.json`), every tensor of `dpt/model.safetensors` (name, dtype, shape and bytes, in name order) and
+/// the normaliser (`dpt/normalizer.json`). The safetensors header itself is not hashed: burn writes its
+/// `__metadata__` entries in hash-map order, so two identical backbones can differ in those bytes.
+pub fn backbone_digest(run: &Path) -> Result<String, PipelineError> {
+    use sha2::{Digest, Sha256};
+    let dir = run.join("dpt");
+    let read = |name: &str| {
+        std::fs::read(dir.join(name)).map_err(|e| PipelineError::file(&dir.join(name), e))
+    };
+    let mut h = Sha256::new();
+    let part = |h: &mut Sha256, bytes: &[u8]| {
+        h.update((bytes.len() as u64).to_le_bytes());
+        h.update(bytes);
+    };
+    part(&mut h, &read("model.json")?);
+    let st = read("model.safetensors")?;
+    let file = dir.join("model.safetensors");
+    let tensors = safetensors::SafeTensors::deserialize(&st).map_err(|e| {
+        PipelineError::RunDir(format!(
+            "{}: not a complete safetensors file ({e})",
+            file.display()
+        ))
+    })?;
+    let mut named = tensors.tensors();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    for (name, t) in named {
+        part(&mut h, name.as_bytes());
+        part(&mut h, format!("{:?}", t.dtype()).as_bytes());
+        part(&mut h, format!("{:?}", t.shape()).as_bytes());
+        part(&mut h, t.data());
+    }
+    part(&mut h, &read("normalizer.json")?);
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::PathBuf;
+
+    /// A pretraining run's `dpt/` with two tensors written in the header order `order` and metadata `meta`.
+    fn fake_run(root: &Path, order: [&str; 2], meta: &str, data: [u8; 8], norm: &str) -> PathBuf {
+        let dpt = root.join("dpt");
+        std::fs::create_dir_all(&dpt).unwrap();
+        std::fs::write(dpt.join("model.json"), "{\"d_model\":2}").unwrap();
+        std::fs::write(dpt.join("normalizer.json"), norm).unwrap();
+        let entry = |name: &str| {
+            let off = if name == "a" { "[0,4]" } else { "[4,8]" };
+            format!("\"{name}\":{{\"dtype\":\"F32\",\"shape\":[1],\"data_offsets\":{off}}}")
+        };
+        let header = format!(
+            "{{\"__metadata__\":{meta},{},{}}}",
+            entry(order[0]),
+            entry(order[1])
+        );
+        let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
+        bytes.extend(header.as_bytes());
+        bytes.extend(data);
+        std::fs::write(dpt.join("model.safetensors"), bytes).unwrap();
+        root.to_path_buf()
+    }
+
+    #[test]
+    fn a_backbone_digest_ignores_the_header_order_and_sees_every_tensor_byte_and_the_normaliser() {
+        let tmp = std::env::temp_dir().join(format!("bsp-digest-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        let data = [1, 2, 3, 4, 5, 6, 7, 8];
+        let (m1, m2) = (
+            "{\"format\":\"safetensors\",\"producer\":\"burn\"}",
+            "{\"producer\":\"burn\",\"format\":\"safetensors\"}",
+        );
+        let d = |name: &str, order, meta, data, norm| {
+            backbone_digest(&fake_run(&tmp.join(name), order, meta, data, norm)).unwrap()
+        };
+        let base = d("base", ["a", "b"], m1, data, "{\"count\":3}");
+        assert_eq!(base.len(), 64);
+        // burn's metadata in another order, tensors listed in another order: the same backbone.
+        assert_eq!(d("reordered", ["b", "a"], m2, data, "{\"count\":3}"), base);
+        // One byte of the second tensor, or the normaliser: another backbone.
+        let mut other = data;
+        other[7] ^= 1;
+        assert_ne!(d("byte", ["a", "b"], m1, other, "{\"count\":3}"), base);
+        assert_ne!(d("norm", ["a", "b"], m1, data, "{\"count\":4}"), base);
+        // A truncated file is an error that names it, not a digest.
+        let bad = fake_run(&tmp.join("bad"), ["a", "b"], m1, data, "{}");
+        let f = bad.join("dpt/model.safetensors");
+        let bytes = std::fs::read(&f).unwrap();
+        std::fs::write(&f, &bytes[..bytes.len() - 3]).unwrap();
+        let err = backbone_digest(&bad).unwrap_err().to_string();
+        assert!(err.contains("model.safetensors"), "{err}");
+        std::fs::remove_dir_all(&tmp).unwrap();
+    }
+}

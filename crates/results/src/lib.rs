@@ -1,14 +1,17 @@
-//! bsp's results: the contract every experiment writes (per-seed CSVs, `summary.json` entries: IQM over seeds with
-//! a 95% bootstrap interval; learning-curve plots as PNG and SVG; a results directory staged and swapped in whole),
-//! the aggregates across tasks ([`aggregate`], rliable's), and `bsp report` ([`report`]: the HTML and Markdown
-//! pages with the published anchors). Reads and writes files only: it runs no job. Above bsp-core and bsp-env.
+//! bsp's results: the contract every experiment writes (per-seed CSVs, [`seeds`]; `summary.json` entries: IQM
+//! over seeds with a 95% bootstrap interval; learning-curve plots as PNG and SVG, bar charts in [`bars`]; a results
+//! directory staged and swapped in whole), the aggregates across tasks ([`aggregate`], rliable's), and `bsp report`
+//! ([`report`]: the HTML and Markdown pages with the published anchors). Reads and writes files only: it runs no
+//! job. Above bsp-core and bsp-env.
 use anyhow::{Context, Result, bail};
 use bsp_core::RandomState;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
 pub mod aggregate;
+pub mod bars;
 pub mod report;
+pub mod seeds;
 
 /// The interquartile mean: the mean of the values left after cutting `floor(n / 4)` from each end (scipy's
 /// `trim_mean(x, 0.25)`, which rliable uses).
@@ -23,17 +26,35 @@ pub fn iqm(values: &[f64]) -> f64 {
 /// 95% percentile-bootstrap interval of the IQM over seeds (2000 resamples of the seeds with replacement, from a
 /// fixed stream). With one task per entry this is rliable's stratified bootstrap: the stratum is the task.
 pub fn bootstrap_ci(values: &[f64], seed: u32) -> [f64; 2] {
+    bootstrap_interval(values, seed, iqm)
+}
+
+/// 95% percentile-bootstrap interval of `stat` over `values` (2000 resamples with replacement from the stream
+/// `seed`).
+pub fn bootstrap_interval(values: &[f64], seed: u32, stat: impl Fn(&[f64]) -> f64) -> [f64; 2] {
     let n = values.len();
     let mut rng = RandomState::new(seed);
     let mut stats: Vec<f64> = (0..2000)
         .map(|_| {
             let sample: Vec<f64> = (0..n).map(|_| values[rng.below(n)]).collect();
-            iqm(&sample)
+            stat(&sample)
         })
         .collect();
     stats.sort_by(f64::total_cmp);
     let at = |q: f64| stats[((q * (stats.len() - 1) as f64).round()) as usize];
     [at(0.025), at(0.975)]
+}
+
+/// The median (the mean of the middle two of an even count).
+pub fn median(values: &[f64]) -> f64 {
+    let mut w = values.to_vec();
+    w.sort_by(f64::total_cmp);
+    let n = w.len();
+    if n % 2 == 1 {
+        w[n / 2]
+    } else {
+        0.5 * (w[n / 2 - 1] + w[n / 2])
+    }
 }
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -549,6 +570,12 @@ mod tests {
             "{lo} {hi}"
         );
         assert_eq!(bootstrap_ci(&[4.0; 5], 0), [4.0, 4.0]);
+        // The steps-to-threshold table's statistic: a seed that never reaches the threshold counts as infinite.
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
+        assert_eq!(median(&[1.0, f64::INFINITY]), f64::INFINITY);
+        let [lo, hi] = bootstrap_interval(&[1.0, 2.0, f64::INFINITY], 9, median);
+        assert!(lo >= 1.0 && hi == f64::INFINITY, "{lo} {hi}");
     }
 
     /// A curve of one evaluation (a seed stopped after its first) is drawn, as a cross with its interval: a line

@@ -4,9 +4,7 @@
 //! configuration made another backbone, so that seed's evaluations are not what this code gives.
 use super::plan::PreRun;
 use super::{ExperimentSpec, carried, plan};
-use crate::experiment::{
-    BACKBONES, ExperimentArgs, backbone_digest, read_backbones, recorded_pretrain_is,
-};
+use crate::experiment::{BACKBONES, ExperimentArgs, read_backbones, recorded_pretrain_is};
 use anyhow::{Result, bail};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -20,7 +18,7 @@ pub(super) fn finished_digest(pre: &PreRun) -> Result<Option<String>> {
         && pre.dir.join("dpt").join("model.json").exists()
         && recorded_pretrain_is(&pre.dir.join("config.toml"), &pre.want);
     Ok(if done {
-        Some(backbone_digest(&pre.dir)?)
+        Some(bsp_pipeline::finetune::backbone_digest(&pre.dir)?)
     } else {
         None
     })

@@ -3,13 +3,15 @@
 use super::logged::{LoggedTable, committed_logged, read_logged};
 use super::{ExperimentSpec, carried, committed, fill, plan, pretrain_config_name, pretraining};
 use crate::experiment::{
-    Evals, ExperimentArgs, command_tail, commit_results, portable_any, portable_pretrain,
-    read_evals, read_result_csv, reading_placeholder, recorded_any_is, seed_entries,
-    write_result_csv,
+    ExperimentArgs, command_tail, commit_results, portable_any, portable_pretrain, read_evals,
+    reading_placeholder, recorded_any_is,
 };
 use crate::jobs::check_recorded;
 use anyhow::Result;
 use bsp_results::aggregate::probability_of_improvement;
+use bsp_results::seeds::{
+    Evals, entries_so_far, entry_at, read_result_csv, seed_entries, steps_label, write_result_csv,
+};
 use bsp_results::{Curve, Entry, plot, stage, write_summary};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -228,29 +230,14 @@ pub(super) fn collect(
                 )?;
             }
         }
-        let mut table = format!(
-            "| variant | {} |\n|---|{}\n",
-            spec.eval_at
-                .iter()
-                .map(|s| format!("{}k", s / 1000))
-                .collect::<Vec<_>>()
-                .join(" | "),
-            "---|".repeat(spec.eval_at.len())
-        );
-        for (v, es) in &by_variant {
-            let cells: Vec<String> = spec
-                .eval_at
-                .iter()
-                .map(|&s| fmt_entry(at(es, s).as_ref()))
-                .collect();
-            table.push_str(&format!("| {v} | {} |\n", cells.join(" | ")));
-        }
+        let table = task_table(spec, &by_variant, None);
         tables.push_str(&format!("\n### {task}\n\n{table}"));
         tables_bare.push_str(&table);
         if let Some(base) = &spec.report.versus
             && !curves.is_empty()
         {
-            versus.push_str(&versus_table(spec, task, base, &by_variant));
+            let t = task_table(spec, &by_variant, Some(base));
+            versus.push_str(&format!("\n### {task}\n\n{t}"));
         }
         for [x, y] in &spec.report.compare {
             let (Some(xs), Some(ys)) = (
@@ -273,7 +260,7 @@ pub(super) fn collect(
                 ));
                 poi_md.push_str(&format!(
                     "| {task} | {x} | {y} | {} | {p:.2} [{:.2}, {:.2}] | {:.1} | {:.1} |\n",
-                    crate::experiment::steps_label(a.step),
+                    steps_label(a.step),
                     ci[0],
                     ci[1],
                     a.iqm,
@@ -491,59 +478,66 @@ fn english_list(xs: &[&str]) -> String {
     }
 }
 
-/// The fine-tuning table of one task with a last column comparing every variant with `base`: P(variant > base) at
-/// each `compare_at` step.
-fn versus_table(
+/// One task's table: each variant's entries at `eval_at` and, with `versus`, a last column comparing it with that
+/// variant: P(variant > versus) at each `compare_at` step. (The columns of a table without it are named in
+/// thousands, `102k` for 102400, as the committed tables have them.)
+fn task_table(
     spec: &ExperimentSpec,
-    task: &str,
-    base: &str,
     by_variant: &[(&str, Vec<Entry>)],
+    versus: Option<&str>,
 ) -> String {
-    let at = entry_at;
-    let label = |s: &usize| crate::experiment::steps_label(*s);
+    let label = |s: &usize| match versus {
+        Some(_) => steps_label(*s),
+        None => format!("{}k", s / 1000),
+    };
     let cols: Vec<String> = spec.eval_at.iter().map(label).collect();
-    let pcols: Vec<String> = spec.compare_at.iter().map(label).collect();
+    let (last, rule) = match versus {
+        Some(base) => {
+            let p: Vec<String> = spec.compare_at.iter().map(label).collect();
+            (
+                format!(" P(variant > {base}) at {} |", p.join(" / ")),
+                "---|",
+            )
+        }
+        None => (String::new(), ""),
+    };
     let mut t = format!(
-        "\n### {task}\n\n| variant | {} | P(variant > {base}) at {} |\n|---|{}---|\n",
+        "| variant | {} |{last}\n|---|{}{rule}\n",
         cols.join(" | "),
-        pcols.join(" / "),
         "---|".repeat(cols.len())
     );
     let none = Vec::new();
-    let b = by_variant
-        .iter()
-        .find(|(n, _)| *n == base)
-        .map_or(&none, |x| &x.1);
+    let base = versus.map(|b| {
+        by_variant
+            .iter()
+            .find(|(n, _)| *n == b)
+            .map_or(&none, |x| &x.1)
+    });
     for (name, es) in by_variant {
         let cells: Vec<String> = spec
             .eval_at
             .iter()
-            .map(|&s| fmt_entry(at(es, s).as_ref()))
+            .map(|&s| fmt_entry(entry_at(es, s).as_ref()))
             .collect();
-        let poi: Vec<String> = spec
-            .compare_at
-            .iter()
-            .map(|&s| match (at(es, s), at(b, s)) {
-                (Some(x), Some(y)) if *name != base => {
-                    let (p, ci) = probability_of_improvement(&x.per_seed, &y.per_seed, s as u32);
-                    format!("{p:.2} [{:.2}, {:.2}]", ci[0], ci[1])
-                }
-                _ => "-".into(),
-            })
-            .collect();
-        t.push_str(&format!(
-            "| {name} | {} | {} |\n",
-            cells.join(" | "),
-            poi.join(" / ")
-        ));
+        t.push_str(&format!("| {name} | {} |", cells.join(" | ")));
+        if let Some(b) = base {
+            let poi: Vec<String> = spec
+                .compare_at
+                .iter()
+                .map(|&s| match (entry_at(es, s), entry_at(b, s)) {
+                    (Some(x), Some(y)) if Some(*name) != versus => {
+                        let (p, ci) =
+                            probability_of_improvement(&x.per_seed, &y.per_seed, s as u32);
+                        format!("{p:.2} [{:.2}, {:.2}]", ci[0], ci[1])
+                    }
+                    _ => "-".into(),
+                })
+                .collect();
+            t.push_str(&format!(" {} |", poi.join(" / ")));
+        }
+        t.push('\n');
     }
     t
-}
-
-/// A cell's entry at `step`: its first evaluation at or after it (PPO evaluates at the end of the rollout that
-/// crosses each `eval.every`, at 30720 for 30000).
-fn entry_at(es: &[Entry], step: usize) -> Option<Entry> {
-    es.iter().find(|e| e.step >= step).cloned()
 }
 
 /// `IQM [lo, hi] (seeds)`, or `-`.
@@ -642,44 +636,14 @@ fn so_far(
     Ok((!ev.is_empty()).then_some(ev))
 }
 
-/// The IQM entries of seeds that may stop at different steps: at every step any seed reached, over the seeds
-/// evaluated there.
-fn entries_so_far(task: &str, variant: &str, seeds: &[Evals]) -> Vec<Entry> {
-    let mut steps: Vec<usize> = seeds.iter().flat_map(|e| e.iter().map(|x| x.0)).collect();
-    steps.sort_unstable();
-    steps.dedup();
-    steps
-        .into_iter()
-        .map(|s| {
-            let per = seeds
-                .iter()
-                .filter_map(|e| e.iter().find(|x| x.0 == s).map(|x| x.1))
-                .collect();
-            Entry::new(task, variant, s, per)
-        })
-        .collect()
-}
-
 /// The TD-MPC2 authors' published returns of `agent` on `task` (`anchors/tdmpc2-results/AGENT/<task>.csv`,
 /// `step,reward,seed`), per step in order; empty where they published none.
 fn published(agent: &str, task: &str) -> Result<Vec<(usize, Vec<f64>)>> {
-    let path = bsp_core::repo_root()
-        .join("anchors/tdmpc2-results")
-        .join(agent)
-        .join(format!("{task}.csv"));
+    let path = bsp_results::report::anchor_csv(agent, task);
     if !path.exists() {
         return Ok(Vec::new());
     }
-    let rows = crate::experiment::csv_rows(&path, |l| {
-        let f: Vec<&str> = l.split(',').collect();
-        anyhow::ensure!(f.len() >= 2, "{}: malformed line {l:?}", path.display());
-        Ok((f[0].parse::<f64>()? as usize, f[1].parse::<f64>()?))
-    })?;
-    let mut by: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
-    for (s, r) in rows {
-        by.entry(s).or_default().push(r);
-    }
-    Ok(by.into_iter().collect())
+    bsp_results::report::published_returns(&path)
 }
 
 /// `a, b, c (N seeds)`: the published returns at `steps`, if any.
@@ -722,25 +686,7 @@ fn threshold_row(task: &str, variant: &str, seeds: &[Evals], th: f64) -> String 
         .iter()
         .map(|s| s.map_or(f64::INFINITY, |s| s as f64))
         .collect();
-    let median = |v: &[f64]| {
-        let mut w = v.to_vec();
-        w.sort_by(f64::total_cmp);
-        let n = w.len();
-        if n % 2 == 1 {
-            w[n / 2]
-        } else {
-            0.5 * (w[n / 2 - 1] + w[n / 2])
-        }
-    };
-    let mut rng = bsp_core::RandomState::new(th as u32);
-    let mut stats: Vec<f64> = (0..2000)
-        .map(|_| {
-            let s: Vec<f64> = (0..v.len()).map(|_| v[rng.below(v.len())]).collect();
-            median(&s)
-        })
-        .collect();
-    stats.sort_by(f64::total_cmp);
-    let at = |q: f64| stats[((q * (stats.len() - 1) as f64).round()) as usize];
+    let [lo, hi] = bsp_results::bootstrap_interval(&v, th as u32, bsp_results::median);
     let text = |s: f64| {
         if s.is_finite() {
             format!("{s:.0}")
@@ -757,8 +703,8 @@ fn threshold_row(task: &str, variant: &str, seeds: &[Evals], th: f64) -> String 
         per.iter().filter(|s| s.is_some()).count(),
         per.len(),
         each.join(", "),
-        text(median(&v)),
-        text(at(0.025)),
-        text(at(0.975))
+        text(bsp_results::median(&v)),
+        text(lo),
+        text(hi)
     )
 }

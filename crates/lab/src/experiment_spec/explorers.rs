@@ -286,7 +286,7 @@ fn parse_row(path: &Path, l: &str) -> Result<RoundMetrics> {
 
 /// A committed per-seed CSV's rounds.
 fn read_committed_rounds(path: &Path) -> Result<Vec<RoundMetrics>> {
-    crate::experiment::csv_rows(path, |l| parse_row(path, l))
+    bsp_results::seeds::csv_rows(path, |l| parse_row(path, l))
 }
 
 /// A seed's rounds and its configuration file: from its run directory when it finished, else the seed an earlier

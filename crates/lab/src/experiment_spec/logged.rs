@@ -4,8 +4,8 @@
 //! cell at the end of its runs, with the step each seed **diverged** at: the first logged step from which its
 //! saturation stays >= [`DIVERGED`] to the end (the definition fixed before the runs). A seed carried from the
 //! committed results needs its iterations in the committed `metrics.csv`.
-use crate::experiment::csv_rows;
 use anyhow::{Context, Result};
+use bsp_results::seeds::csv_rows;
 use bsp_results::{Curve, Entry, plot};
 use std::path::Path;
 
@@ -91,20 +91,11 @@ fn metric_entries(
     logs: &[Vec<Logged>],
     f: fn(&Logged) -> f64,
 ) -> Vec<Entry> {
-    let Some(first) = logs.first() else {
-        return Vec::new();
-    };
-    first
+    let points: Vec<Vec<(usize, f64)>> = logs
         .iter()
-        .map(|l| l.step)
-        .filter_map(|s| {
-            let per: Option<Vec<f64>> = logs
-                .iter()
-                .map(|log| log.iter().find(|x| x.step == s).map(f))
-                .collect();
-            per.map(|p| Entry::new(task, variant, s, p))
-        })
-        .collect()
+        .map(|log| log.iter().map(|l| (l.step, f(l))).collect())
+        .collect();
+    bsp_results::seeds::common_step_entries(task, variant, &points)
 }
 
 /// What the collect gathers: `metrics.csv`'s lines and the README's table.

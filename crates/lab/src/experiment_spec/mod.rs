@@ -6,6 +6,7 @@
 //!
 //! ```toml
 //! name = "body-reuse"
+//! help = "..."               # optional: its line in `bsp experiment --help`
 //! tasks = ["walker-run", "cheetah-run"]
 //! steps = 100000             # environment steps per run
 //! seeds = 2                  # seeds per variant unless the variant says
@@ -77,75 +78,36 @@ use bsp_pipeline::pretrain::Algo;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-/// The committed experiments that are spec files: (name, `bsp experiment --help`'s line, the file's text).
-pub(crate) const BUILTIN: [(&str, &str, &str); 10] = [
-    (
-        "pretrain-explorers",
-        "Stage 1 explorers (spec 5.1): PPO vs DDPG on walker and humanoid, and the random controls; 3 seeds x 160k \
-         reward-free steps.",
-        include_str!("../../../../configs/experiments/pretrain-explorers.toml"),
-    ),
-    (
-        "ppo-walker-stand",
-        "PPO with the MLP actor on walker-stand (variant `ppo-mlp`), 10 seeds x 1M steps.",
-        include_str!("../../../../configs/experiments/ppo-walker-stand.toml"),
-    ),
-    (
-        "ddpg-divergence",
-        "Spec 5.2's DDPG fine-tuning failure: DDPG vs more noise vs SAC (hard clamp, soft clip) on the \
-         pretrained DPT, humanoid-stand and walker-stand, saturation over time; 3 seeds x 50k steps.",
-        include_str!("../../../../configs/experiments/ddpg-divergence.toml"),
-    ),
-    (
-        "ablations-walker",
-        "Spec 6.3/6.4a: BSP vs the full-observation DPT vs each stabilising trick off, pretrained on walker \
-         and fine-tuned with SAC on walker-stand and walker-walk; 5 seeds x 100k steps.",
-        include_str!("../../../../configs/experiments/ablations-walker.toml"),
-    ),
-    (
-        "cheetah-autoconfig",
-        "Spec 7.3 on a third body: cheetah pretraining + SAC fine-tuning on cheetah-run with walker's presets \
-         vs the probe's auto-config; 3 seeds.",
-        include_str!("../../../../configs/experiments/cheetah-autoconfig.toml"),
-    ),
-    (
-        "body-reuse",
-        "Issue 39: stage 2 reusing stage 1's backbone, body model and data (critic features, imagined \
-         transitions, relabelled stage-1 transitions, an offline phase on them) against SAC from scratch with \
-         the observation normaliser, on walker-run, cheetah-run and walker-walk.",
-        include_str!("../../../../configs/experiments/body-reuse.toml"),
-    ),
-    (
-        "playground-walker",
-        "Issue 40 (spec 7.2): stage 1 on MuJoCo Playground's walker and body-reuse's `bsp-full` against SAC \
-         from scratch on Playground's walker-walk and walker-run; 5 seeds x 100k steps.",
-        include_str!("../../../../configs/experiments/playground-walker.toml"),
-    ),
-    (
-        "humanoid-stretch",
-        "Issue 39's stretch: body-reuse's `bsp-full` against SAC from scratch on humanoid-stand, 3 seeds x \
-         500k steps.",
-        include_str!("../../../../configs/experiments/humanoid-stretch.toml"),
-    ),
-    (
-        "finetune-walker",
-        "Stage 2 (spec 5.4, issue 17's arms): PPO and SAC with the pretrained vs random-init DPT actor and \
-         from scratch, SB3's SAC and the normaliser ablations on walker-stand/walk/run; 5 / 3 seeds x 100k \
-         steps.",
-        include_str!("../../../../configs/experiments/finetune-walker.toml"),
-    ),
-    (
-        "tdmpc2-walker",
-        "TD-MPC2 from scratch on walker-stand and walker-walk (authors' settings, 1M model), 3 seeds x 100k \
-         steps, against the authors' published results.",
-        include_str!("../../../../configs/experiments/tdmpc2-walker.toml"),
-    ),
+/// The committed experiments that are spec files: (name, the text of `configs/experiments/NAME.toml`), in
+/// `bsp experiment --help`'s order (each file's `help` is its line there).
+pub(crate) const BUILTIN: [(&str, &str); 10] = builtin![
+    "pretrain-explorers",
+    "ppo-walker-stand",
+    "ddpg-divergence",
+    "ablations-walker",
+    "cheetah-autoconfig",
+    "body-reuse",
+    "playground-walker",
+    "humanoid-stretch",
+    "finetune-walker",
+    "tdmpc2-walker",
 ];
+
+/// `[(NAME, the text of configs/experiments/NAME.toml), ...]`.
+macro_rules! builtin {
+    ($($name:literal),* $(,)?) => {
+        [$(($name, include_str!(concat!("../../../../configs/experiments/", $name, ".toml")))),*]
+    };
+}
+use builtin;
 
 #[derive(Clone, Debug, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ExperimentSpec {
     pub name: String,
+    /// Its line in `bsp experiment --help` (a committed spec's).
+    #[serde(default)]
+    pub help: Option<String>,
     /// The tasks (every spec but a pretraining-only one).
     #[serde(default)]
     pub tasks: Vec<String>,
@@ -451,16 +413,16 @@ impl ExperimentSpec {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read the experiment spec {}", path.display()))?;
         let mut spec = Self::parse(&text, &path.display().to_string())?;
-        let builtin = BUILTIN.iter().any(|&(n, _, t)| n == spec.name && t == text);
+        let builtin = BUILTIN.iter().any(|&(n, t)| n == spec.name && t == text);
         spec.file = (!builtin).then(|| path.display().to_string());
         Ok(spec)
     }
 
     /// A committed experiment's spec (built into the binary from `configs/experiments/NAME.toml`).
     pub fn builtin(name: &str) -> Result<Self> {
-        let (_, _, text) = BUILTIN
+        let (_, text) = BUILTIN
             .iter()
-            .find(|(n, _, _)| *n == name)
+            .find(|(n, _)| *n == name)
             .with_context(|| format!("no built-in experiment spec {name:?}"))?;
         Self::parse(text, &format!("configs/experiments/{name}.toml"))
     }

@@ -1,15 +1,13 @@
 //! Planning one seed of one variant on one task: its pretraining run, its run directory, its configuration and the
 //! command that makes it; where a committed seed's files are and whether it is carried.
 use super::{ExperimentSpec, PRETRAIN_DIR, algo_of, logged, overrides, peer, selected};
-use crate::experiment::{
-    ExperimentArgs, any_job, bsp_args, complete, finetune_args, recorded_any_is,
-    recorded_pretrain_is,
-};
+use crate::experiment::{ExperimentArgs, any_job, bsp_args, recorded_any_is, recorded_pretrain_is};
 use crate::experiment_pretrain::{body_run, pretrain_job};
 use crate::jobs::Job;
 use anyhow::{Context, Result};
 use bsp_agents::AnyConfig;
 use bsp_pipeline::pretrain::{Algo, PretrainConfig};
+use bsp_results::seeds::complete;
 use std::path::{Path, PathBuf};
 
 /// A variant's pretraining run of one seed: directory, configuration, overrides, rounds and label.
@@ -159,7 +157,10 @@ pub(crate) fn plan(
                     task, &init, None, &sets,
                 )?),
             };
-            (want, finetune_args(&v.algo, task, &init, &dir, sets))
+            let head = [
+                "finetune", "--algo", &v.algo, "--task", task, "--init", &init,
+            ];
+            (want, bsp_args(&head, &dir, sets))
         }
     };
     Ok(Planned {

@@ -4,10 +4,11 @@
 //! values come from its run directory, else from the rows an earlier sitting committed for a pretraining of this
 //! configuration, else (yardsticks) from pretrain-explorers' committed CSVs.
 use super::{ExperimentSpec, carried, committed, plan};
-use crate::experiment::{ExperimentArgs, csv_rows, portable_pretrain, recorded_pretrain_is};
+use crate::experiment::{ExperimentArgs, portable_pretrain, recorded_pretrain_is};
 use anyhow::Result;
 use bsp_pipeline::pretrain::RoundMetrics;
 use bsp_results::Entry;
+use bsp_results::seeds::csv_rows;
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -65,10 +66,10 @@ fn held_out(c: Chosen) -> Result<String> {
                     let m = metrics.last().expect("rounds >= 1");
                     Some((
                         metrics.len(),
-                        crate::experiment::committed_precision(
+                        bsp_results::seeds::committed_precision(
                             m.next_state_error_heldout / m.copy_last_error_heldout,
                         ),
-                        crate::experiment::committed_precision(
+                        bsp_results::seeds::committed_precision(
                             m.next_state_k_heldout / m.copy_last_k_heldout,
                         ),
                     ))

@@ -90,9 +90,13 @@ fn a_readme_template_fills_its_blocks_once_and_names_an_unknown_one() {
 
 #[test]
 fn every_builtin_spec_parses() {
-    for (name, _, _) in BUILTIN {
+    for (name, _) in BUILTIN {
         let s = ExperimentSpec::builtin(name).unwrap();
         assert_eq!(s.name, name);
+        assert!(
+            s.help.is_some_and(|h| !h.is_empty()),
+            "{name}: no help line"
+        );
     }
 }
 

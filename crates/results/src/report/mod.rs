@@ -43,29 +43,38 @@ fn anchors_dir() -> PathBuf {
     bsp_core::repo_root().join("anchors")
 }
 
-/// Mean over seeds per step of an anchor CSV (`step,reward,seed`). The TD-MPC2 authors' steps already count
+/// The returns of an anchor CSV (`step,reward,seed`), per step in order. The TD-MPC2 authors' steps already count
 /// environment control steps (their action repeat of 2 is multiplied back in before the CSVs are written;
 /// nicklashansen/tdmpc2 issue #45), the unit of our `step`: they are used as they are.
-fn anchor_curve(path: &Path) -> Result<Vec<(f64, f64)>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let mut by: BTreeMap<u64, (f64, usize)> = BTreeMap::new();
-    for line in text.lines().skip(1).filter(|l| !l.trim().is_empty()) {
-        let f: Vec<&str> = line.split(',').collect();
-        anyhow::ensure!(f.len() >= 2, "{}: bad row {line:?}", path.display());
+pub fn published_returns(path: &Path) -> Result<Vec<(usize, Vec<f64>)>> {
+    let rows = crate::seeds::csv_rows(path, |l| {
+        let f: Vec<&str> = l.split(',').collect();
+        anyhow::ensure!(f.len() >= 2, "{}: bad row {l:?}", path.display());
         let step: f64 = f[0]
             .parse()
             .with_context(|| format!("{}: step", path.display()))?;
         let r: f64 = f[1]
             .parse()
             .with_context(|| format!("{}: reward", path.display()))?;
-        let e = by.entry(step as u64).or_insert((0.0, 0));
-        e.0 += r;
-        e.1 += 1;
+        Ok((step as usize, r))
+    })?;
+    let mut by: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
+    for (s, r) in rows {
+        by.entry(s).or_default().push(r);
     }
-    Ok(by
+    Ok(by.into_iter().collect())
+}
+
+/// Mean over seeds per step of an anchor CSV ([`published_returns`]).
+fn anchor_curve(path: &Path) -> Result<Vec<(f64, f64)>> {
+    Ok(published_returns(path)?
         .into_iter()
-        .map(|(s, (sum, n))| (s as f64, sum / n as f64))
+        .map(|(s, rs)| {
+            (
+                s as f64,
+                rs.iter().fold(0.0, |a, r| a + r) / rs.len() as f64,
+            )
+        })
         .collect())
 }
 
@@ -204,7 +213,7 @@ fn published() -> Result<serde_json::Value> {
 }
 
 /// The TD-MPC2 authors' per-seed CSV of agent `name` (`tdmpc2`, `sac`) on `task`.
-fn anchor_csv(name: &str, task: &str) -> PathBuf {
+pub fn anchor_csv(name: &str, task: &str) -> PathBuf {
     anchors_dir()
         .join("tdmpc2-results")
         .join(name)
