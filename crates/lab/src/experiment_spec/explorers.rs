@@ -330,7 +330,7 @@ fn metric(m: &RoundMetrics, name: &str) -> f64 {
         "mlm_loss_train" => m.mlm_loss_train,
         "mlm_loss_heldout" => m.mlm_loss_heldout,
         "next_state_error_heldout" => m.next_state_error_heldout,
-        "next_state_ratio" => m.next_state_error_heldout / m.copy_last_error_heldout,
+        "next_state_ratio" => m.vs_copy_last(),
         "k_step_ratio" => m.next_state_k_heldout / m.copy_last_k_heldout,
         "explained_variance" => m.agent["explained_variance"].as_f64().unwrap_or(f64::NAN),
         "grad_norm" => m.agent["grad_norm"].as_f64().unwrap_or(f64::NAN),

@@ -66,9 +66,7 @@ fn held_out(c: Chosen) -> Result<String> {
                     let m = metrics.last().expect("rounds >= 1");
                     Some((
                         metrics.len(),
-                        bsp_results::seeds::committed_precision(
-                            m.next_state_error_heldout / m.copy_last_error_heldout,
-                        ),
+                        bsp_results::seeds::committed_precision(m.vs_copy_last()),
                         bsp_results::seeds::committed_precision(
                             m.next_state_k_heldout / m.copy_last_k_heldout,
                         ),
@@ -145,7 +143,7 @@ const YARDSTICKS: [(&str, &str); 6] = [
 fn run_yardsticks(m: &RoundMetrics) -> Vec<f64> {
     vec![
         m.mlm_loss_heldout,
-        m.next_state_error_heldout / m.copy_last_error_heldout,
+        m.vs_copy_last(),
         m.next_state_k_heldout / m.copy_last_k_heldout,
         m.intrinsic_mean,
         m.coverage_knn_entropy,
@@ -281,7 +279,7 @@ fn stability(c: Chosen) -> Result<String> {
                 .and_then(|m| m.last().cloned())
                 .map(|m| {
                     (
-                        m.next_state_error_heldout / m.copy_last_error_heldout,
+                        m.vs_copy_last(),
                         m.action_saturation,
                         pre.dir.join("diverged.json").exists(),
                     )

@@ -91,6 +91,14 @@ pub struct RoundMetrics {
     pub seconds: Seconds,
 }
 
+impl RoundMetrics {
+    /// The held-out 1-step error in units of copy-last's (stage 1's headline number: below 1, the DPT predicts the
+    /// next state better than "no change" does).
+    pub fn vs_copy_last(&self) -> f64 {
+        self.next_state_error_heldout / self.copy_last_error_heldout
+    }
+}
+
 /// Wall time of a round's phases (excluded when runs are compared for identity).
 #[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct Seconds {
